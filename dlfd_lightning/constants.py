@@ -1,0 +1,28 @@
+"""Names shared across the package: batch keys, camera views and pose layout.
+
+Every dict batch produced by :class:`~dlfd_lightning.data.windows.WindowDataset` uses these keys, so models,
+losses and callbacks never spell a key twice.
+"""
+
+from typing import Final
+
+# Batch keys ------------------------------------------------------------------------------------------------
+IMAGES: Final = "images"  # (N, V, 3, H, W) uint8 frames, or (N, V, F) float features from a feature cache
+STATE: Final = "state"  # (N, D) float robot state, standardised with training-trial statistics
+CALIBRATION: Final = "calibration"  # (V, C) float camera calibration, standardised
+TARGET: Final = "target"  # (7,) float standardised delta: next commanded pose minus current pose
+PAD_MASK: Final = "pad_mask"  # (N,) bool, True where the window reaches before the trial's first sample
+CURRENT_POSE: Final = "current_pose"  # (N, 7) float raw pose of Arm 2 (quaternion xyzw, position mm)
+NEXT_POSE: Final = "next_pose"  # (7,) float raw commanded pose of Arm 2 at t (field f)
+TRIAL: Final = "trial"  # () int trial number
+TIME: Final = "t"  # () int sample index within the trial
+
+# Cameras ---------------------------------------------------------------------------------------------------
+CAMERA_PAIRS: Final = ("p1", "p2", "p3")
+ALL_VIEWS: Final = ("p1_left", "p1_right", "p2_left", "p2_right", "p3_left", "p3_right")
+
+# Pose layout -----------------------------------------------------------------------------------------------
+POSE_DIM: Final = 7  # quaternion (x, y, z, w) then position (x, y, z) in mm
+QUAT_SLICE: Final = slice(0, 4)
+POS_SLICE: Final = slice(4, 7)
+POSE_NAMES: Final = ("qx", "qy", "qz", "qw", "x", "y", "z")
