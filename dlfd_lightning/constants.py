@@ -8,12 +8,12 @@ from typing import Final
 
 # Batch keys ------------------------------------------------------------------------------------------------
 IMAGES: Final = "images"  # (N, V, 3, H, W) uint8 frames, or (N, V, F) float features from a feature cache
-STATE: Final = "state"  # (N, D) float robot state, standardised with training-trial statistics
-CALIBRATION: Final = "calibration"  # (V, C) float camera calibration, standardised
-TARGET: Final = "target"  # (7,) float standardised delta: next commanded pose minus current pose
+STATE: Final = "state"  # (N, D) float robot state, raw units (the model standardises it)
+CALIBRATION: Final = "calibration"  # (V, C) float camera calibration of each view, raw units
 PAD_MASK: Final = "pad_mask"  # (N,) bool, True where the window reaches before the trial's first sample
-CURRENT_POSE: Final = "current_pose"  # (N, 7) float raw pose of Arm 2 (quaternion xyzw, position mm)
-NEXT_POSE: Final = "next_pose"  # (7,) float raw commanded pose of Arm 2 at t (field f)
+CURRENT_POSE: Final = "current_pose"  # (7,) float64 pose of Arm 2 at t (quaternion xyzw, position mm)
+PREVIOUS_POSE: Final = "previous_pose"  # (7,) float64 pose of Arm 2 at t-1 (at t for the first sample)
+NEXT_POSE: Final = "next_pose"  # (7,) float64 commanded pose of Arm 2 at t (field f): the label
 TRIAL: Final = "trial"  # () int trial number
 TIME: Final = "t"  # () int sample index within the trial
 

@@ -1,0 +1,48 @@
+# F-CNN on the real d-lfd data (the paper's Table-1 feed-forward model, CPU-sized).
+#
+# Reproduces: the per-frame F-CNN (blocks of 3x3 convolutions, filters doubling) with the AUG block
+# (image features + robot-state MLP + calibration MLP) and the dense 80 -> 20 -> 7 head, predicting the
+# next commanded pose of Arm 2 as a delta from its current pose.
+# Split: by trial within trials 1-50 (80/20 train/test, 30% of training trials for validation, seed 0).
+# Budget: 2 views at 61x78, every 2nd sample, 10 epochs: about 10 minutes on 2 CPU cores after the frame
+# cache is built once (about 1 minute). For a GPU, raise widths to (64, 128, 256, 512), the image size to
+# (122, 155), sample_stride to 1 and max_epochs to 50.
+#
+#   python -m dlfd_lightning fit --config configs/dlfd/fcnn.yaml --data.root ../shared/d-lfd
+#   python -m dlfd_lightning test --config configs/dlfd/fcnn.yaml --data.root ../shared/d-lfd --ckpt_path best
+seed_everything: 0
+trainer:
+  max_epochs: 10
+  accelerator: auto
+  devices: 1
+  log_every_n_steps: 20
+  default_root_dir: outputs/dlfd/fcnn
+  callbacks:
+    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
+      init_args:
+        monitor: val/model/AE
+        mode: min
+        save_last: true
+model:
+  class_path: dlfd_lightning.tasks.regression.CNNRegressionTask
+  init_args:
+    backbone: fcnn
+    backbone_kwargs:
+      widths: [16, 32, 64, 128]
+    image_features: 30
+    state_features: 25
+    calibration_features: 25
+    head_hidden: [20]
+    optimizer:
+      class_path: torch.optim.Adam
+      init_args:
+        lr: 0.001
+data:
+  root: ../shared/d-lfd
+  views: [p1_left, p2_left]
+  window: 2
+  image_size: [61, 78]
+  sample_stride: 2
+  batch_size: 32
+  num_workers: 1
+  sync: auto

@@ -1,0 +1,5 @@
+"""``python -m dlfd_lightning``."""
+
+from dlfd_lightning.main import main
+
+main()

@@ -1,0 +1,273 @@
+"""The LightningDataModule of windowed multi-view needle-insertion sequences."""
+
+from __future__ import annotations
+
+import logging
+import os
+from collections.abc import Sequence
+from pathlib import Path
+
+import lightning.pytorch as pl
+import numpy as np
+from torch.utils.data import DataLoader
+
+from dlfd_lightning.constants import ALL_VIEWS
+from dlfd_lightning.data.dlfd import Trial, available_trials, check_trials, read_calibration, read_trial
+from dlfd_lightning.data.errors import DatasetError
+from dlfd_lightning.data.frames import FrameCache, FrameSpec, VideoJob
+from dlfd_lightning.data.stats import fit_stats
+from dlfd_lightning.data.windows import TrialSequence, WindowDataset, robot_state, state_dim
+
+log = logging.getLogger(__name__)
+
+CALIBRATION_DIM = 24
+
+
+def default_cache_dir() -> Path:
+    """Where decoded frames go unless told otherwise: ``$DLFD_CACHE_DIR`` or ``~/.cache/dlfd_lightning``."""
+    return Path(os.environ.get("DLFD_CACHE_DIR", Path.home() / ".cache" / "dlfd_lightning"))
+
+
+def split_trials(
+    trials: Sequence[int], test_fraction: float, val_fraction: float, seed: int
+) -> tuple[list[int], list[int], list[int]]:
+    """Split trial numbers (never frames: frames of one trial are near-duplicates) into train/val/test.
+
+    ``test_fraction`` of all trials go to test, then ``val_fraction`` of the rest to validation (the
+    paper's 80/20 with 30% of training for validation by default), drawn by a seeded permutation.
+    """
+    for name, value in (("test_fraction", test_fraction), ("val_fraction", val_fraction)):
+        if not 0 <= value < 1:
+            raise DatasetError(f"{name} must lie in [0, 1), got {value}")
+    order = [int(t) for t in np.random.default_rng(seed).permutation(sorted(trials))]
+    n_test = round(test_fraction * len(order))
+    n_val = round(val_fraction * (len(order) - n_test))
+    test, val, train = order[:n_test], order[n_test : n_test + n_val], order[n_test + n_val :]
+    return sorted(train), sorted(val), sorted(test)
+
+
+class DLfDDataModule(pl.LightningDataModule):
+    """Windows of N past steps of V camera views plus robot state, split by trial.
+
+    Each item is a dict (keys in :mod:`dlfd_lightning.constants`): ``images`` (N, V, C, H, W) uint8,
+    ``state`` (N, D), ``calibration`` (V, 24), ``pad_mask`` (N,), the current, previous and next (label)
+    pose of Arm 2, and the trial number and sample index t. Normalisation statistics are fitted on the
+    training trials in :meth:`setup` and handed to the model, which keeps them in its checkpoint.
+
+    Args:
+        root: dataset root in the d-lfd layout (the folder that holds ``Data/``).
+        views: camera views, in the order the model sees them.
+        window: steps N per window (the label is that of the last step).
+        image_size: (height, width) frames are resized to.
+        grayscale: decode frames to one grey channel.
+        train_trials: explicit training trials; with ``val_trials`` and ``test_trials`` it replaces the
+            seeded split.
+        val_trials: explicit validation trials.
+        test_trials: explicit test trials.
+        trials: the pool the seeded split draws from (default: every trial under ``root``).
+        test_fraction: share of the pool held out for test.
+        val_fraction: share of the remaining trials used for validation.
+        split_seed: seed of the split.
+        sample_stride: label every k-th sample (thins the items; windows stay contiguous).
+        include_arm1: add Arm 1's pose and joints to the state.
+        blank_images: serve zero images (the ablation that measures what the images add).
+        sync: where video sync offsets come from: ``auto``, ``dlfd``, ``derive`` or a CSV path.
+        batch_size: windows per batch.
+        num_workers: DataLoader worker processes.
+        cache_dir: folder of the frame cache (default ``$DLFD_CACHE_DIR`` or ``~/.cache/dlfd_lightning``).
+        cache_workers: processes that decode videos when the cache is built.
+        synthetic_trials: when ``root`` does not exist, write this many synthetic trials there first
+            (0: never; the quickstart makes its data on first use this way).
+        synthetic_seed: seed of that synthetic data.
+        synthetic_samples: inclusive range of samples per synthetic trial.
+    """
+
+    def __init__(
+        self,
+        root: str = "data/synthetic",
+        views: Sequence[str] = ("p1_left", "p2_left"),
+        window: int = 1,
+        image_size: Sequence[int] = (61, 78),
+        grayscale: bool = False,
+        train_trials: Sequence[int] | None = None,
+        val_trials: Sequence[int] | None = None,
+        test_trials: Sequence[int] | None = None,
+        trials: Sequence[int] | None = None,
+        test_fraction: float = 0.2,
+        val_fraction: float = 0.3,
+        split_seed: int = 0,
+        sample_stride: int = 1,
+        include_arm1: bool = False,
+        blank_images: bool = False,
+        sync: str = "auto",
+        batch_size: int = 32,
+        num_workers: int = 0,
+        cache_dir: str | None = None,
+        cache_workers: int = 2,
+        synthetic_trials: int = 0,
+        synthetic_seed: int = 0,
+        synthetic_samples: tuple[int, int] = (129, 220),
+    ) -> None:
+        super().__init__()
+        unknown = [v for v in views if v not in ALL_VIEWS]
+        if not views or unknown or len(set(views)) != len(views):
+            raise DatasetError(f"views must be distinct names from {list(ALL_VIEWS)}, got {list(views)}")
+        if window < 1 or sample_stride < 1 or batch_size < 1:
+            raise DatasetError(
+                f"window, sample_stride and batch_size must be >= 1 (got {window}, {sample_stride}, {batch_size})"
+            )
+        if len(image_size) != 2 or min(image_size) < 8:
+            raise DatasetError(f"image_size must be (height, width) of at least 8 px, got {image_size}")
+        explicit = [train_trials, val_trials, test_trials]
+        if any(s is not None for s in explicit) and not all(s is not None for s in explicit):
+            raise DatasetError("give all three of train_trials, val_trials and test_trials, or none of them")
+        # normalised before they are saved, so the model's linked copies compare equal in the logged hparams
+        views = list(views)
+        image_size = [int(image_size[0]), int(image_size[1])]
+        self.save_hyperparameters()
+        self.root = Path(root)
+        self.views = views
+        self.window = window
+        self.image_size = image_size
+        self.include_arm1 = include_arm1
+        self.batch_size = batch_size
+        self.num_workers = num_workers
+        self.cache = FrameCache(
+            Path(cache_dir) if cache_dir else default_cache_dir() / "frames",
+            FrameSpec(image_size=(image_size[0], image_size[1]), grayscale=grayscale),
+            workers=cache_workers,
+        )
+        self.stats: dict[str, np.ndarray] | None = None
+        self.splits: dict[str, list[int]] = {}
+        self.datasets: dict[str, WindowDataset] = {}
+        self._trials: dict[int, Trial] = {}
+
+    # Shapes the model needs before any data is read (linked into the model by the CLI) -----------------
+    @property
+    def num_views(self) -> int:
+        """Number of camera views V."""
+        return len(self.views)
+
+    @property
+    def in_chans(self) -> int:
+        """Image channels C."""
+        return 1 if self.hparams["grayscale"] else 3
+
+    @property
+    def state_dim(self) -> int:
+        """Length D of a state vector."""
+        return state_dim(self.include_arm1)
+
+    @property
+    def calibration_dim(self) -> int:
+        """Length of a view's calibration vector."""
+        return CALIBRATION_DIM
+
+    # Lightning hooks -----------------------------------------------------------------------------------
+    def prepare_data(self) -> None:
+        """Write synthetic data if asked and absent, then decode every needed video into the cache."""
+        self._ensure_root()
+        train, val, test = self._split()
+        self.cache.build([job for t in [*train, *val, *test] for job in self._jobs(self._trial(t))])
+
+    def setup(self, stage: str | None = None) -> None:
+        """Split by trial, fit statistics on the training trials, and build the window datasets."""
+        self._ensure_root()
+        train, val, test = self._split()
+        self.splits = {"train": train, "val": val, "test": test}
+        calibration = read_calibration(self.root, self.views)  # (V, 24)
+        train_sequences = [self._sequence(t) for t in train]
+        self.stats = fit_stats(train_sequences, calibration)
+        stride = int(self.hparams["sample_stride"])
+        blank = bool(self.hparams["blank_images"])
+        for name, numbers in self.splits.items():
+            sequences = train_sequences if name == "train" else [self._sequence(t) for t in numbers]
+            self.datasets[name] = WindowDataset(sequences, calibration, self.window, stride, blank)
+        log.info(
+            "trials: train %s, val %s, test %s; windows: %s",
+            train,
+            val,
+            test,
+            {k: len(v) for k, v in self.datasets.items()},
+        )
+
+    def train_dataloader(self) -> DataLoader:  # type: ignore[type-arg]
+        """Shuffled training windows."""
+        return self._loader("train", shuffle=True)
+
+    def val_dataloader(self) -> DataLoader:  # type: ignore[type-arg]
+        """Validation windows in trial order."""
+        return self._loader("val", shuffle=False)
+
+    def test_dataloader(self) -> DataLoader:  # type: ignore[type-arg]
+        """Test windows in trial order."""
+        return self._loader("test", shuffle=False)
+
+    def predict_dataloader(self) -> DataLoader:  # type: ignore[type-arg]
+        """The test windows, for ``predict``."""
+        return self._loader("test", shuffle=False)
+
+    # Internals ---------------------------------------------------------------------------------------
+    def _loader(self, split: str, shuffle: bool) -> DataLoader:  # type: ignore[type-arg]
+        if split not in self.datasets:
+            raise RuntimeError("DLfDDataModule.setup() must run before its dataloaders are asked for")
+        return DataLoader(
+            self.datasets[split],
+            batch_size=self.batch_size,
+            shuffle=shuffle,
+            num_workers=self.num_workers,
+            persistent_workers=self.num_workers > 0,
+        )
+
+    def _ensure_root(self) -> None:
+        n = int(self.hparams["synthetic_trials"])
+        if n > 0 and not self.root.exists():
+            from dlfd_lightning.data.synthetic import write_synthetic_dataset
+
+            log.info("writing %d synthetic trials to %s (first use)", n, self.root)
+            write_synthetic_dataset(
+                self.root,
+                trials=n,
+                seed=int(self.hparams["synthetic_seed"]),
+                samples=tuple(self.hparams["synthetic_samples"]),  # type: ignore[arg-type]
+                workers=int(self.hparams["cache_workers"]) or 1,
+            )
+
+    def _split(self) -> tuple[list[int], list[int], list[int]]:
+        hp = self.hparams
+        if hp["train_trials"] is not None:
+            train, val, test = (
+                sorted(int(t) for t in hp[k]) for k in ("train_trials", "val_trials", "test_trials")
+            )
+            overlap = (set(train) & set(val)) | (set(train) & set(test)) | (set(val) & set(test))
+            if overlap:
+                raise DatasetError(f"trials {sorted(overlap)} appear in more than one of train/val/test")
+            check_trials(self.root, [*train, *val, *test])
+        else:
+            pool = list(hp["trials"]) if hp["trials"] is not None else available_trials(self.root)
+            check_trials(self.root, pool)
+            train, val, test = split_trials(pool, hp["test_fraction"], hp["val_fraction"], hp["split_seed"])
+        for name, numbers in (("train", train), ("val", val), ("test", test)):
+            if not numbers:
+                raise DatasetError(
+                    f"the {name} split is empty; give more trials or change test_fraction/val_fraction"
+                )
+        return train, val, test
+
+    def _trial(self, number: int) -> Trial:
+        if number not in self._trials:
+            self._trials[number] = read_trial(self.root, number, self.views, sync=self.hparams["sync"])
+        return self._trials[number]
+
+    def _jobs(self, trial: Trial) -> list[VideoJob]:
+        return [VideoJob(trial.videos[v], tuple(int(i) for i in trial.frame_index)) for v in self.views]
+
+    def _sequence(self, number: int) -> TrialSequence:
+        trial = self._trial(number)
+        return TrialSequence(
+            number=number,
+            state=robot_state(trial, self.include_arm1),
+            current_pose=trial.arm2_pose,
+            next_pose=trial.arm2_next,
+            frames=[self.cache.open(job) for job in self._jobs(trial)],
+        )

@@ -1,0 +1,175 @@
+"""The LightningModule base every model shares: normalisation, loss, metrics, baselines, prediction.
+
+A concrete task implements :meth:`PoseTask.forward` (a batch dict -> (B, 7) standardised pose delta) and
+its optimisers; everything that decides how a result is measured lives here, once.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import lightning.pytorch as pl
+from lightning.pytorch.utilities import rank_zero_info
+from torch import Tensor, nn
+
+from dlfd_lightning import constants as K
+from dlfd_lightning.baselines import BASELINES
+from dlfd_lightning.data.stats import Normalizer
+from dlfd_lightning.metrics import METRIC_NAMES, PoseErrors
+
+log = logging.getLogger(__name__)
+
+CHECKPOINT_FORMAT = 1
+PREDICTORS = ("model", *BASELINES)
+
+
+class PoseTask(pl.LightningModule):
+    """Predict the next commanded pose of Arm 2 from a window of views and robot state.
+
+    The arguments describe the data the model is built for; the CLI links them from the DataModule, and
+    they are saved in every checkpoint so that a mismatch is refused when the model meets other data.
+
+    Args:
+        num_views: number of camera views V.
+        in_chans: image channels (3 colour, 1 grey).
+        state_dim: length of a robot-state vector.
+        calibration_dim: length of a view's calibration vector.
+        window: steps N per window.
+        views: names of the views, in order.
+        image_size: (height, width) of the frames.
+    """
+
+    def __init__(
+        self,
+        num_views: int = 2,
+        in_chans: int = 3,
+        state_dim: int = 13,
+        calibration_dim: int = 24,
+        window: int = 1,
+        views: Sequence[str] = ("p1_left", "p2_left"),
+        image_size: Sequence[int] = (61, 78),
+    ) -> None:
+        super().__init__()
+        self.normalizer = Normalizer(state_dim, calibration_dim)
+        self.metrics = nn.ModuleDict(
+            {stage: nn.ModuleDict({p: PoseErrors() for p in PREDICTORS}) for stage in ("val", "test")}
+        )
+        self.loss_fn = nn.MSELoss()
+
+    # What a concrete task provides ---------------------------------------------------------------------
+    def forward(self, batch: dict[str, Tensor]) -> Tensor:
+        """(batch dict) -> (B, 7) predicted delta in standardised units."""
+        raise NotImplementedError
+
+    # Shared machinery ----------------------------------------------------------------------------------
+    def setup(self, stage: str) -> None:
+        """Take normalisation statistics from the DataModule unless a checkpoint brought them."""
+        datamodule = getattr(self.trainer, "datamodule", None) if self._trainer is not None else None
+        if datamodule is None:
+            return
+        self.check_data_compatible(datamodule)
+        if not bool(self.normalizer.fitted) and getattr(datamodule, "stats", None) is not None:
+            self.normalizer.load_stats(datamodule.stats)
+
+    def check_data_compatible(self, datamodule: Any) -> None:
+        """Refuse data that differs from what the model was built for (views, window, image size)."""
+        expected = {"views": list(self.hparams["views"]), "window": int(self.hparams["window"])}
+        actual = {"views": list(datamodule.views), "window": int(datamodule.window)}
+        if "image_size" in self.hparams and hasattr(datamodule, "image_size"):
+            expected["image_size"] = list(self.hparams["image_size"])
+            actual["image_size"] = list(datamodule.image_size)
+        diff = {k: (expected[k], actual[k]) for k in expected if expected[k] != actual[k]}
+        if diff:
+            details = "; ".join(f"{k}: model {m}, data {d}" for k, (m, d) in diff.items())
+            raise ValueError(
+                f"the model was built for other data ({details}); configure the data to match, "
+                "or adapt the model to new views with dlfd_lightning.transfer"
+            )
+
+    def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        """Stamp the checkpoint format, so later versions can refuse or convert old files."""
+        checkpoint["dlfd_format"] = CHECKPOINT_FORMAT
+
+    def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        """Refuse checkpoints of an unknown format."""
+        version = checkpoint.get("dlfd_format")
+        if version != CHECKPOINT_FORMAT:
+            raise ValueError(f"checkpoint format {version!r} is not supported (expected {CHECKPOINT_FORMAT})")
+
+    def predict_pose(self, batch: dict[str, Tensor], output: Tensor) -> Tensor:
+        """(B, 7) standardised output -> (B, 7) predicted next pose (float64)."""
+        return self.normalizer.pose_from_output(batch[K.CURRENT_POSE], output)
+
+    def _shared_step(self, batch: dict[str, Tensor], stage: str) -> Tensor:
+        output = self(batch)  # (B, 7)
+        target = self.normalizer.target(batch[K.CURRENT_POSE], batch[K.NEXT_POSE])  # (B, 7)
+        loss = self.loss_fn(output, target)
+        batch_size = output.shape[0]
+        self.log(f"{stage}/loss", loss, batch_size=batch_size, prog_bar=stage != "test")
+        if stage in self.metrics:
+            self.update_metrics(stage, batch, self.predict_pose(batch, output))
+        return loss
+
+    def update_metrics(self, stage: str, batch: dict[str, Tensor], pred_pose: Tensor) -> None:
+        """Score the model's poses and both baselines' on the same batch."""
+        true = batch[K.NEXT_POSE]
+        true_z = self.normalizer.pose_z(true)
+        preds = {"model": pred_pose}
+        preds.update(
+            {name: fn(batch[K.CURRENT_POSE], batch[K.PREVIOUS_POSE]) for name, fn in BASELINES.items()}
+        )
+        for name, pose in preds.items():
+            self.metrics[stage][name].update(self.normalizer.pose_z(pose), true_z, pose, true)
+
+    def training_step(self, batch: dict[str, Tensor], batch_idx: int) -> Tensor:
+        """One optimisation step's loss."""
+        return self._shared_step(batch, "train")
+
+    def validation_step(self, batch: dict[str, Tensor], batch_idx: int) -> None:
+        """Loss and metrics on validation trials."""
+        self._shared_step(batch, "val")
+
+    def test_step(self, batch: dict[str, Tensor], batch_idx: int) -> None:
+        """Loss and metrics on test trials."""
+        self._shared_step(batch, "test")
+
+    def predict_step(self, batch: dict[str, Tensor], batch_idx: int) -> dict[str, Tensor]:
+        """Predicted next pose of every window, with its trial and sample index."""
+        pose = self.predict_pose(batch, self(batch))
+        return {K.TRIAL: batch[K.TRIAL], K.TIME: batch[K.TIME], "pose": pose}
+
+    def on_validation_epoch_end(self) -> None:
+        """Log validation metrics of the model and the baselines."""
+        self._log_metrics("val")
+
+    def on_test_epoch_end(self) -> None:
+        """Log test metrics and print them as a table, model beside the baselines."""
+        table = self._log_metrics("test")
+        rank_zero_info(format_table(table, title="test trials"))
+        if self.trainer.log_dir and self.trainer.is_global_zero:
+            path = Path(self.trainer.log_dir) / "test_metrics.json"
+            path.parent.mkdir(parents=True, exist_ok=True)
+            path.write_text(json.dumps(table, indent=2))
+
+    def _log_metrics(self, stage: str) -> dict[str, dict[str, float]]:
+        table: dict[str, dict[str, float]] = {}
+        for name, metric in self.metrics[stage].items():
+            values = metric.compute()
+            metric.reset()
+            table[name] = {k: float(v) for k, v in values.items()}
+            for key, value in values.items():
+                self.log(f"{stage}/{name}/{key}", value.float(), sync_dist=False)
+        return table
+
+
+def format_table(table: dict[str, dict[str, float]], title: str = "") -> str:
+    """Render {predictor: {metric: value}} as a fixed-width text table."""
+    header = f"{'predictor':<18}" + "".join(f"{m:>10}" for m in METRIC_NAMES)
+    lines = [f"{title}: paper metrics in label z-units over 7 outputs; pos in mm, rot in degrees", header]
+    for name, values in table.items():
+        lines.append(f"{name:<18}" + "".join(f"{values[m]:>10.4g}" for m in METRIC_NAMES))
+    return "\n".join(lines)

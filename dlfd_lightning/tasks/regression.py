@@ -1,0 +1,105 @@
+"""Feed-forward CNN models (the F-CNN family of the paper's Table 1), trained with Adam."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import torch
+from lightning.pytorch.cli import OptimizerCallable
+from torch import Tensor
+
+from dlfd_lightning import constants as K
+from dlfd_lightning.models.fusion import Fusion
+from dlfd_lightning.models.heads import DenseHead
+from dlfd_lightning.models.policy import ViewEncoder
+from dlfd_lightning.tasks.base import PoseTask
+
+
+def adam(params: Any) -> torch.optim.Optimizer:
+    """The default optimiser: Adam with the paper's learning rate."""
+    return torch.optim.Adam(params, lr=1e-3)
+
+
+class CNNRegressionTask(PoseTask):
+    """Per-frame CNN encoder, AUG fusion with the robot state (and calibration), dense head.
+
+    Args:
+        backbone: encoder name (``fcnn``, ``lenet``, ``alexnet``, ``vgg19``, ``resnet18``, ``googlenet``
+            or any timm model name); built without downloaded weights.
+        backbone_kwargs: constructor arguments of the backbone (e.g. F-CNN ``widths``).
+        backbone_weights: optional local weights file for the backbone.
+        shared_encoder: one encoder for all views (default) or one per view.
+        image_features: width of the projected image features per step.
+        state_features: width of the robot-state branch.
+        calibration_features: width of the calibration branch (0 drops it).
+        head_hidden: hidden widths of the dense head.
+        l1_penalty: weight of an L1 (Lasso) penalty on the weights, added to the loss.
+        optimizer: optimiser factory (default Adam, lr 1e-3).
+        num_views: see :class:`PoseTask` (linked from the data).
+        in_chans: see :class:`PoseTask`.
+        state_dim: see :class:`PoseTask`.
+        calibration_dim: see :class:`PoseTask`.
+        window: see :class:`PoseTask`.
+        views: see :class:`PoseTask`.
+        image_size: see :class:`PoseTask`.
+    """
+
+    def __init__(
+        self,
+        backbone: str = "fcnn",
+        backbone_kwargs: Mapping[str, Any] | None = None,
+        backbone_weights: str | None = None,
+        shared_encoder: bool = True,
+        image_features: int = 30,
+        state_features: int = 25,
+        calibration_features: int = 25,
+        head_hidden: Sequence[int] = (20,),
+        l1_penalty: float = 0.0,
+        optimizer: OptimizerCallable = adam,
+        num_views: int = 2,
+        in_chans: int = 3,
+        state_dim: int = 13,
+        calibration_dim: int = 24,
+        window: int = 1,
+        views: Sequence[str] = ("p1_left", "p2_left"),
+        image_size: Sequence[int] = (61, 78),
+    ) -> None:
+        super().__init__(num_views, in_chans, state_dim, calibration_dim, window, views, image_size)
+        self.save_hyperparameters(ignore=["optimizer"])
+        self.optimizer = optimizer
+        self.l1_penalty = l1_penalty
+        self.encoder = ViewEncoder(
+            num_views, in_chans, backbone, backbone_kwargs, backbone_weights, shared=shared_encoder
+        )
+        self.fusion = Fusion(
+            self.encoder.out_features,
+            state_dim,
+            num_views * calibration_dim,
+            image_features,
+            state_features,
+            calibration_features,
+        )
+        self.head = DenseHead(self.fusion.out_features, window, head_hidden)
+
+    def forward(self, batch: dict[str, Tensor]) -> Tensor:
+        """(batch dict) -> (B, 7) standardised delta."""
+        features = self.encoder(batch[K.IMAGES])  # (B, N, V*F)
+        fused = self.fusion(
+            features,
+            self.normalizer.state(batch[K.STATE]),  # (B, N, D)
+            self.normalizer.calibration(batch[K.CALIBRATION]),  # (B, V, C)
+        )  # (B, N, L)
+        return self.head(fused, batch[K.PAD_MASK])
+
+    def training_step(self, batch: dict[str, Tensor], batch_idx: int) -> Tensor:
+        """Loss plus the optional L1 weight penalty."""
+        loss = self._shared_step(batch, "train")
+        if self.l1_penalty > 0:
+            penalty = sum(p.abs().sum() for name, p in self.named_parameters() if name.endswith("weight"))
+            loss = loss + self.l1_penalty * penalty
+        return loss
+
+    def configure_optimizers(self) -> torch.optim.Optimizer:
+        """The injected optimiser over all parameters."""
+        return self.optimizer(self.parameters())
