@@ -30,7 +30,7 @@ class TrialSequence:
         state: (T, D) robot state.
         current_pose: (T, 7) pose of Arm 2 at t (field d).
         next_pose: (T, 7) commanded pose of Arm 2 (field f), the label.
-        frames: one array per view, (T, H, W, C) uint8 frames or (T, F) float features, indexable
+        frames: one array per view, (T, C, H, W) uint8 frames or (T, F) float features, indexable
             lazily (memory-maps are fine and are not loaded).
     """
 
@@ -115,26 +115,48 @@ class WindowDataset(Dataset[dict[str, torch.Tensor]]):
         return len(self.index)
 
     def __getitem__(self, item: int) -> dict[str, torch.Tensor]:
-        i, t = (int(v) for v in self.index[item])
-        seq = self.sequences[i]
-        steps = np.arange(t - self.window + 1, t + 1)  # (N,) may start before 0
+        return {key: value[0] for key, value in self.__getitems__([item]).items()}
+
+    def __getitems__(self, items: Sequence[int]) -> dict[str, torch.Tensor]:
+        """A whole batch at once (the DataLoader calls this when it exists; see :func:`collate_windows`).
+
+        Fetching a batch in one go copies each frame once, straight from the memory-map into the batch, and
+        vectorises the rest; per-item fetching and stacking would copy every frame three times.
+        """
+        index = self.index[np.asarray(items, dtype=np.int64)]  # (B, 2)
+        b, n = len(index), self.window
+        steps = index[:, 1:2] + np.arange(1 - n, 1)  # (B, N), may start before 0
         pad = steps < 0
         steps = np.maximum(steps, 0)  # repeat the first sample where the window starts before the trial
 
-        frames = np.stack([view[steps] for view in seq.frames], axis=1)  # (N, V, H, W, C) or (N, V, F)
-        images = torch.from_numpy(frames)
-        if images.ndim == 5:
-            images = images.permute(0, 1, 4, 2, 3).contiguous()  # (N, V, C, H, W)
+        first = self.sequences[int(index[0, 0])].frames
+        images = np.empty((b, n, len(first), *first[0].shape[1:]), dtype=first[0].dtype)  # (B, N, V, ...)
+        state = np.empty((b, n, self.sequences[0].state.shape[1]), dtype=np.float32)  # (B, N, D)
+        poses = np.empty((3, b, 7), dtype=np.float64)  # current, previous, next
+        for i, (seq_pos, t) in enumerate(index):
+            seq = self.sequences[int(seq_pos)]
+            if not self.blank_images:
+                for v, view in enumerate(seq.frames):
+                    images[i, :, v] = view[steps[i]]
+            state[i] = seq.state[steps[i]]
+            poses[:, i] = seq.current_pose[t], seq.current_pose[max(t - 1, 0)], seq.next_pose[t]
         if self.blank_images:
-            images = torch.zeros_like(images)
+            images.fill(0)
         return {
-            K.IMAGES: images,
-            K.STATE: torch.from_numpy(seq.state[steps]).float(),  # (N, D)
-            K.CALIBRATION: self.calibration,  # (V, C)
-            K.PAD_MASK: torch.from_numpy(pad),  # (N,)
-            K.CURRENT_POSE: torch.from_numpy(seq.current_pose[t]),  # (7,) float64: mm-level deltas
-            K.PREVIOUS_POSE: torch.from_numpy(seq.current_pose[max(t - 1, 0)]),  # (7,)
-            K.NEXT_POSE: torch.from_numpy(seq.next_pose[t]),  # (7,)
-            K.TRIAL: torch.tensor(seq.number),
-            K.TIME: torch.tensor(t),
+            K.IMAGES: torch.from_numpy(images),  # (B, N, V, C, H, W) uint8 or (B, N, V, F) features
+            K.STATE: torch.from_numpy(state),  # (B, N, D)
+            K.CALIBRATION: self.calibration.expand(b, -1, -1),  # (B, V, C)
+            K.PAD_MASK: torch.from_numpy(pad),  # (B, N)
+            K.CURRENT_POSE: torch.from_numpy(poses[0]),  # (B, 7) float64: deltas are hundredths of a mm
+            K.PREVIOUS_POSE: torch.from_numpy(poses[1]),  # (B, 7)
+            K.NEXT_POSE: torch.from_numpy(poses[2]),  # (B, 7)
+            K.TRIAL: torch.from_numpy(np.array([self.sequences[int(p)].number for p in index[:, 0]])),  # (B,)
+            K.TIME: torch.from_numpy(index[:, 1].copy()),  # (B,)
         }
+
+
+def collate_windows(batch: dict[str, torch.Tensor] | list[dict[str, torch.Tensor]]) -> dict[str, torch.Tensor]:
+    """DataLoader ``collate_fn`` for :class:`WindowDataset`: its batches arrive already collated."""
+    if isinstance(batch, dict):
+        return batch
+    return {key: torch.stack([item[key] for item in batch]) for key in batch[0]}

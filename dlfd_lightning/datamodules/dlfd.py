@@ -16,7 +16,7 @@ from dlfd_lightning.data.dlfd import Trial, available_trials, check_trials, read
 from dlfd_lightning.data.errors import DatasetError
 from dlfd_lightning.data.frames import FrameCache, FrameSpec, VideoJob
 from dlfd_lightning.data.stats import fit_stats
-from dlfd_lightning.data.windows import TrialSequence, WindowDataset, robot_state, state_dim
+from dlfd_lightning.data.windows import TrialSequence, WindowDataset, collate_windows, robot_state, state_dim
 
 log = logging.getLogger(__name__)
 
@@ -217,6 +217,7 @@ class DLfDDataModule(pl.LightningDataModule):
             shuffle=shuffle,
             num_workers=self.num_workers,
             persistent_workers=self.num_workers > 0,
+            collate_fn=collate_windows,
         )
 
     def _ensure_root(self) -> None:

@@ -1,0 +1,113 @@
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from dlfd_lightning import constants as K
+from dlfd_lightning.data.windows import TrialSequence, WindowDataset, collate_windows
+
+
+def _sequence(number: int, length: int, offset: float) -> TrialSequence:
+    """A trial whose every value encodes (trial, sample), so a window's contents reveal where they came from."""
+    t = np.arange(length, dtype=np.float64)
+    pose = np.zeros((length, 7))
+    pose[:, 3] = 1.0
+    pose[:, 4] = offset + t
+    frames = np.zeros((length, 3, 4, 5), dtype=np.uint8)  # (T, C, H, W)
+    frames[:, 0, 0, 0] = number
+    frames[:, 1, 0, 0] = np.arange(length)
+    state = np.stack([np.full(length, number), t], axis=1)
+    nxt = pose.copy()
+    nxt[:, 4] += 0.5
+    return TrialSequence(number, state, pose, nxt, [frames, frames + 100])
+
+
+@pytest.fixture
+def dataset() -> WindowDataset:
+    seqs = [_sequence(7, 5, 1000.0), _sequence(9, 3, 2000.0)]
+    return WindowDataset(seqs, np.zeros((2, 24)), window=3)
+
+
+def test_every_sample_is_an_item_and_shapes(dataset: WindowDataset) -> None:
+    assert len(dataset) == 8
+    item = dataset[0]
+    assert item[K.IMAGES].shape == (3, 2, 3, 4, 5) and item[K.IMAGES].dtype == torch.uint8
+    assert item[K.STATE].shape == (3, 2) and item[K.CALIBRATION].shape == (2, 24)
+    assert item[K.CURRENT_POSE].dtype == torch.float64
+
+
+def test_first_steps_are_padded_with_the_first_sample(dataset: WindowDataset) -> None:
+    item = dataset[0]  # trial 7, t = 0
+    assert item[K.PAD_MASK].tolist() == [True, True, False]
+    assert item[K.STATE][:, 1].tolist() == [0, 0, 0]
+    item = dataset[1]  # t = 1
+    assert item[K.PAD_MASK].tolist() == [True, False, False]
+    assert item[K.IMAGES][:, 0, 1, 0, 0].tolist() == [0, 0, 1]
+
+
+def test_window_ends_at_t_and_never_sees_the_future(dataset: WindowDataset) -> None:
+    for i in range(len(dataset)):
+        item = dataset[i]
+        t = int(item[K.TIME])
+        steps = item[K.STATE][:, 1]
+        assert steps.max() == t  # the last step is the labelled one ...
+        assert (item[K.IMAGES][:, :, 1, 0, 0].long() % 100 <= t).all()  # ... and no frame after it
+        assert float(item[K.NEXT_POSE][4]) == float(item[K.CURRENT_POSE][4]) + 0.5
+        prev = float(item[K.PREVIOUS_POSE][4])
+        assert prev == float(item[K.CURRENT_POSE][4]) - (1 if t > 0 else 0)
+
+
+def test_windows_never_cross_trials(dataset: WindowDataset) -> None:
+    for i in range(len(dataset)):
+        item = dataset[i]
+        trial = int(item[K.TRIAL])
+        assert (item[K.STATE][:, 0] == trial).all()
+        assert (item[K.IMAGES][:, 0, 0, 0, 0] == trial).all()
+    first_of_second = dataset[5]
+    assert int(first_of_second[K.TRIAL]) == 9 and int(first_of_second[K.TIME]) == 0
+    assert first_of_second[K.PAD_MASK].tolist() == [True, True, False]
+
+
+def test_last_step_of_a_trial(dataset: WindowDataset) -> None:
+    item = dataset[4]
+    assert int(item[K.TIME]) == 4 and item[K.STATE][:, 1].tolist() == [2, 3, 4]
+    assert not item[K.PAD_MASK].any()
+
+
+def test_a_batch_fetch_equals_single_fetches(dataset: WindowDataset) -> None:
+    batch = collate_windows(dataset.__getitems__([6, 0, 3]))
+    singles = collate_windows([dataset[6], dataset[0], dataset[3]])
+    assert batch.keys() == singles.keys()
+    for key in batch:
+        assert torch.equal(batch[key], singles[key]), key
+
+
+def test_views_keep_their_order(dataset: WindowDataset) -> None:
+    images = dataset[3][K.IMAGES]
+    assert (images[:, 1] == images[:, 0] + 100).all()
+
+
+def test_stride_and_blank_images() -> None:
+    seqs = [_sequence(1, 10, 0.0)]
+    thinned = WindowDataset(seqs, np.zeros((2, 24)), window=2, sample_stride=4)
+    assert [int(thinned[i][K.TIME]) for i in range(len(thinned))] == [0, 4, 8]
+    blank = WindowDataset(seqs, np.zeros((2, 24)), window=2, blank_images=True)
+    assert blank[3][K.IMAGES].abs().sum() == 0 and blank[3][K.STATE].abs().sum() > 0
+
+
+def test_feature_arrays_are_served_as_they_are() -> None:
+    seq = _sequence(1, 4, 0.0)
+    feats = [np.random.default_rng(0).normal(size=(4, 8)).astype(np.float32) for _ in range(2)]
+    seq = TrialSequence(1, seq.state, seq.current_pose, seq.next_pose, feats)
+    item = WindowDataset([seq], np.zeros((2, 24)), window=2)[3]
+    assert item[K.IMAGES].shape == (2, 2, 8)
+    np.testing.assert_array_equal(item[K.IMAGES][1, 0].numpy(), feats[0][3])
+
+
+def test_bad_arguments() -> None:
+    with pytest.raises(ValueError, match="window must be >= 1"):
+        WindowDataset([_sequence(1, 3, 0.0)], np.zeros((2, 24)), window=0)
+    seq = _sequence(1, 3, 0.0)
+    with pytest.raises(ValueError, match="unequal lengths"):
+        TrialSequence(1, seq.state[:2], seq.current_pose, seq.next_pose, seq.frames)
