@@ -41,8 +41,7 @@ def synth_main(args: Sequence[str]) -> None:
     parser.add_argument("--seed", type=int, default=0, help="random seed (the output is deterministic)")
     parser.add_argument("--workers", type=int, default=2, help="processes that render trials in parallel")
     ns = parser.parse_args(list(args))
-    path = write_synthetic_dataset(ns.out, trials=ns.trials, seed=ns.seed, workers=ns.workers, progress=True)
-    print(f"wrote {ns.trials} synthetic trials to {path}")
+    write_synthetic_dataset(ns.out, trials=ns.trials, seed=ns.seed, workers=ns.workers, progress=True)
 
 
 def main(args: Sequence[str] | None = None) -> None:

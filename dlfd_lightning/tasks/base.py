@@ -24,6 +24,14 @@ from dlfd_lightning.metrics import METRIC_NAMES, PoseErrors
 log = logging.getLogger(__name__)
 
 CHECKPOINT_FORMAT = 1
+DATA_KEYS = ("views", "window", "image_size", "in_chans", "state_dim")  # what a checkpoint must match
+
+
+def list_or_value(value: Any) -> Any:
+    """Tuples and lists compare alike (YAML gives lists, Python code tuples)."""
+    return list(value) if isinstance(value, (list, tuple)) else value
+
+
 PREDICTORS = ("model", *BASELINES)
 
 
@@ -77,16 +85,18 @@ class PoseTask(pl.LightningModule):
 
     def check_data_compatible(self, datamodule: Any) -> None:
         """Refuse data that differs from what the model was built for (views, window, image size)."""
-        expected = {"views": list(self.hparams["views"]), "window": int(self.hparams["window"])}
-        actual = {"views": list(datamodule.views), "window": int(datamodule.window)}
-        if "image_size" in self.hparams and hasattr(datamodule, "image_size"):
-            expected["image_size"] = list(self.hparams["image_size"])
-            actual["image_size"] = list(datamodule.image_size)
-        diff = {k: (expected[k], actual[k]) for k in expected if expected[k] != actual[k]}
+        self._refuse_mismatch(
+            self.hparams, {k: getattr(datamodule, k) for k in DATA_KEYS if hasattr(datamodule, k)}, "data"
+        )
+
+    def _refuse_mismatch(self, expected: Any, actual: Any, what: str) -> None:
+        diff = []
+        for key in DATA_KEYS:
+            if key in expected and key in actual and list_or_value(expected[key]) != list_or_value(actual[key]):
+                diff.append(f"{key}: model {list_or_value(expected[key])}, {what} {list_or_value(actual[key])}")
         if diff:
-            details = "; ".join(f"{k}: model {m}, data {d}" for k, (m, d) in diff.items())
             raise ValueError(
-                f"the model was built for other data ({details}); configure the data to match, "
+                f"the model was built for other data ({'; '.join(diff)}); configure the data to match, "
                 "or adapt the model to new views with dlfd_lightning.transfer"
             )
 
@@ -99,6 +109,8 @@ class PoseTask(pl.LightningModule):
         version = checkpoint.get("dlfd_format")
         if version != CHECKPOINT_FORMAT:
             raise ValueError(f"checkpoint format {version!r} is not supported (expected {CHECKPOINT_FORMAT})")
+        # the model may have been built from the current data's links: the checkpoint's own record decides
+        self._refuse_mismatch(checkpoint.get("hyper_parameters", {}), self.hparams, "data")
 
     def predict_pose(self, batch: dict[str, Tensor], output: Tensor) -> Tensor:
         """(B, 7) standardised output -> (B, 7) predicted next pose (float64)."""
@@ -119,9 +131,7 @@ class PoseTask(pl.LightningModule):
         true = batch[K.NEXT_POSE]
         true_z = self.normalizer.pose_z(true)
         preds = {"model": pred_pose}
-        preds.update(
-            {name: fn(batch[K.CURRENT_POSE], batch[K.PREVIOUS_POSE]) for name, fn in BASELINES.items()}
-        )
+        preds.update({name: fn(batch[K.CURRENT_POSE], batch[K.PREVIOUS_POSE]) for name, fn in BASELINES.items()})
         for name, pose in preds.items():
             self.metrics[stage][name].update(self.normalizer.pose_z(pose), true_z, pose, true)
 

@@ -1,0 +1,207 @@
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import scipy.io
+
+from dlfd_lightning.data.dlfd import (
+    available_trials,
+    packaged_sync_offsets,
+    read_calibration,
+    read_dataset_sizes,
+    read_sync_offsets,
+    read_trial,
+    sync_frame_indices,
+)
+from dlfd_lightning.data.errors import DatasetError
+
+TINY_VIEWS = ("p1_left", "p2_left")  # the views of the tiny_root fixture
+
+
+def _unit_quaternions_continuous(pose: np.ndarray) -> None:
+    np.testing.assert_allclose(np.linalg.norm(pose[:, :4], axis=1), 1.0, atol=1e-9)
+    assert (np.einsum("nk,nk->n", pose[1:, :4], pose[:-1, :4]) > 0).all()
+
+
+# The real files ---------------------------------------------------------------------------------------
+
+
+@pytest.mark.real_data
+def test_real_trial_matches_the_documented_facts(real_root: Path) -> None:
+    assert available_trials(real_root) == list(range(1, 51))
+    trial = read_trial(real_root, 1, ["p1_left", "p2_right"])
+    assert trial.num_samples == read_dataset_sizes(real_root)[0] == 160
+    for pose in (trial.arm1_pose, trial.arm2_pose, trial.arm1_next, trial.arm2_next):
+        _unit_quaternions_continuous(pose)
+    # positions in mm, Arm 2 of trial 1 sits about 80 mm in y of its base (FORMAT.md quaternion CSV: m)
+    assert 70 < trial.arm2_pose[0, 5] < 90
+    # the rotation of f equals the rotation of d at every sample: only the position moves
+    np.testing.assert_allclose(trial.arm2_next[:, :4], trial.arm2_pose[:, :4], atol=1e-6)
+    # Arm 2 moves a few hundredths of a mm per sample, and f leads d by about one sample
+    step = np.linalg.norm(np.diff(trial.arm2_pose[:, 4:], axis=0), axis=1).mean()
+    assert 0.005 < step < 0.2
+    lead = np.linalg.norm(trial.arm2_next[:-1, 4:] - trial.arm2_pose[1:, 4:], axis=1).mean()
+    assert lead < np.linalg.norm(trial.arm2_next[:, 4:] - trial.arm2_pose[:, 4:], axis=1).mean()
+    assert trial.cross_px.shape == (160, 6, 2) and trial.target_cam3.shape == (160, 3)
+    # the sync rule: start 3.7 s at 25 fps, 249 frames
+    assert trial.num_frames == 249 and trial.start_s == pytest.approx(3.7)
+    assert trial.frame_index[0] == 92 and trial.frame_index[-1] == 248
+    assert (np.diff(trial.frame_index) >= 0).all()
+
+
+@pytest.mark.real_data
+def test_real_calibration_and_offsets(real_root: Path) -> None:
+    calib = read_calibration(real_root, ["p1_left", "p1_right", "p2_left"])
+    assert calib.shape == (3, 24)
+    y = scipy.io.loadmat(str(real_root / "Data" / "Eye2HandResult_R1_P1.mat"))["Y_"]
+    np.testing.assert_allclose(calib[0, :9].reshape(3, 3), y[:3, :3], atol=1e-3)
+    np.testing.assert_allclose(calib[0, 9:12], y[:3, 3], atol=1e-2)
+    # the packaged copy of the published offsets agrees with the dataset's own file
+    published = packaged_sync_offsets()
+    assert read_sync_offsets(real_root / "sync_start_s.csv") == {k: published[k] for k in range(1, 61)}
+    # the upstream release has no sync_start_s.csv: the packaged offsets give the same frames
+    assert np.array_equal(
+        read_trial(real_root, 7, ["p1_left"], sync="dlfd").frame_index,
+        read_trial(real_root, 7, ["p1_left"]).frame_index,
+    )
+
+
+@pytest.mark.real_data
+def test_real_missing_trial_and_view_are_named(real_root: Path) -> None:
+    with pytest.raises(DatasetError, match=r"trials \[55\] are not in .*trials 1-50"):
+        read_trial(real_root, 55)
+    with pytest.raises(DatasetError, match=r"views \['p3_left'\] have no video .* 'p2_right'\]"):
+        read_trial(real_root, 1, ["p1_left", "p3_left"])
+
+
+# Generated files ----------------------------------------------------------------------------------------
+
+
+def test_synthetic_trial_reads_like_the_real_one(tiny_root: Path) -> None:
+    assert available_trials(tiny_root) == [1, 2, 3, 4, 5, 6]
+    trial = read_trial(tiny_root, 2, TINY_VIEWS)
+    assert trial.num_samples == read_dataset_sizes(tiny_root)[1]
+    _unit_quaternions_continuous(trial.arm2_pose)
+    np.testing.assert_allclose(trial.arm2_next[:, :4], trial.arm2_pose[:, :4], atol=1e-9)
+    cap = cv2.VideoCapture(str(trial.videos["p1_left"]))
+    assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == trial.num_frames
+    assert trial.num_frames - 3 <= trial.frame_index[-1] <= trial.num_frames - 1
+    assert read_calibration(tiny_root, TINY_VIEWS).shape == (2, 24)
+
+
+def test_sync_rule_spreads_samples_to_the_end_of_the_video() -> None:
+    idx = sync_frame_indices(num_samples=4, num_frames=12, fps=2.0, start_s=2.0)
+    # duration 6 s, samples at 2, 3, 4, 5 s -> frames 4, 6, 8, 10
+    assert idx.tolist() == [4, 6, 8, 10]
+    assert sync_frame_indices(100, 100, 25.0, 0.0).tolist() == list(range(100))
+
+
+def test_sync_sources(tiny_copy: Path) -> None:
+    (tiny_copy / "sync_start_s.csv").unlink()
+    with pytest.raises(DatasetError, match="no sync_start_s.csv; pass sync='dlfd'"):
+        read_trial(tiny_copy, 1, TINY_VIEWS)
+    derived = read_trial(tiny_copy, 1, TINY_VIEWS, sync="derive")
+    assert derived.frame_index[-1] == derived.num_frames - 1
+    assert read_trial(tiny_copy, 1, TINY_VIEWS, sync={1: 0.5}).start_s == 0.5
+    with pytest.raises(DatasetError, match="no entry for trial 1"):
+        read_trial(tiny_copy, 1, TINY_VIEWS, sync={2: 0.5})
+
+
+# Bad input: each names the file and what is wrong ---------------------------------------------------------
+
+
+def _rewrite_cells(root: Path, trial: int, edit) -> Path:  # type: ignore[no-untyped-def]
+    path = root / "Data" / str(trial) / "Data.mat"
+    cells = scipy.io.loadmat(str(path))["Data"]
+    scipy.io.savemat(str(path), {"Data": edit(cells)})
+    return path
+
+
+def test_missing_root() -> None:
+    with pytest.raises(DatasetError, match="does not exist"):
+        available_trials("/nonexistent/d-lfd")
+
+
+def test_nan_is_refused(tiny_copy: Path) -> None:
+    def edit(cells: np.ndarray) -> np.ndarray:
+        cells[0, 3][0, 3][0, 3] = np.nan
+        return cells
+
+    path = _rewrite_cells(tiny_copy, 1, edit)
+    with pytest.raises(DatasetError, match=rf"{path}: field d of sample 4 holds NaN or inf"):
+        read_trial(tiny_copy, 1)
+
+
+def test_non_orthonormal_rotation_is_refused(tiny_copy: Path) -> None:
+    def edit(cells: np.ndarray) -> np.ndarray:
+        cells[0, 2][0, 5][0, 0] *= 1.5
+        return cells
+
+    _rewrite_cells(tiny_copy, 1, edit)
+    with pytest.raises(DatasetError, match="field f of sample 3 is not a rotation"):
+        read_trial(tiny_copy, 1)
+
+
+def test_unexpected_mat_structure_is_refused(tiny_copy: Path) -> None:
+    _rewrite_cells(tiny_copy, 2, lambda cells: np.zeros((3, 3)))
+    with pytest.raises(DatasetError, match="expected a variable 'Data' that is a 1 x N cell array"):
+        read_trial(tiny_copy, 2)
+
+    def drop_field(cells: np.ndarray) -> np.ndarray:
+        short = np.empty((1, 7), dtype=object)
+        short[0, :] = cells[0, 0][0, :7]
+        cells[0, 0] = short
+        return cells
+
+    _rewrite_cells(tiny_copy, 3, drop_field)
+    with pytest.raises(DatasetError, match="sample 1 is not a 1 x 8 cell"):
+        read_trial(tiny_copy, 3)
+
+    def bad_shape(cells: np.ndarray) -> np.ndarray:
+        cells[0, 1][0, 0] = np.zeros((5, 1))
+        return cells
+
+    _rewrite_cells(tiny_copy, 4, bad_shape)
+    with pytest.raises(DatasetError, match=r"field a of sample 2 has shape \(5, 1\), expected \(6, 1\)"):
+        read_trial(tiny_copy, 4)
+    (tiny_copy / "Data" / "5" / "Data.mat").write_bytes(b"not a mat file")
+    with pytest.raises(DatasetError, match="not a readable MATLAB 5 MAT file"):
+        read_trial(tiny_copy, 5)
+
+
+def test_sample_count_must_match_dataset_size(tiny_copy: Path) -> None:
+    sizes = read_dataset_sizes(tiny_copy)
+    sizes[0] += 1
+    (tiny_copy / "Data" / "DatasetSize.csv").write_text(",".join(f"{s}.0" for s in sizes))
+    with pytest.raises(DatasetError, match=f"but DatasetSize.csv says trial 1 has {sizes[0]}"):
+        read_trial(tiny_copy, 1)
+
+
+def _write_video(path: Path, frames: int) -> None:
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), 25.0, (310, 244))
+    for _ in range(frames):
+        writer.write(np.zeros((244, 310, 3), np.uint8))
+    writer.release()
+
+
+def test_video_problems_are_named(tiny_copy: Path) -> None:
+    folder = tiny_copy / "Data" / "1"
+    frames = read_trial(tiny_copy, 1, TINY_VIEWS).num_frames
+    _write_video(folder / "p2_left.mp4", frames - 3)
+    with pytest.raises(DatasetError, match="unequal frame counts"):
+        read_trial(tiny_copy, 1, TINY_VIEWS)
+    _write_video(folder / "p1_left.mp4", 5)
+    _write_video(folder / "p2_left.mp4", 5)
+    with pytest.raises(DatasetError, match=r"p1_left.mp4: 5 frames at 25 fps leave"):
+        read_trial(tiny_copy, 1, TINY_VIEWS)
+    (folder / "p1_left.mp4").write_bytes(b"\x00" * 100)
+    with pytest.raises(DatasetError, match="p1_left.mp4: OpenCV cannot open this video"):
+        read_trial(tiny_copy, 1, TINY_VIEWS)
+
+
+def test_unknown_view_name(tiny_root: Path) -> None:
+    with pytest.raises(DatasetError, match="unknown camera views"):
+        read_trial(tiny_root, 1, ["p9_left"])

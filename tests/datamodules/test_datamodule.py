@@ -1,0 +1,95 @@
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from dlfd_lightning import constants as K
+from dlfd_lightning.data.errors import DatasetError
+from dlfd_lightning.datamodules.dlfd import DLfDDataModule, split_trials
+
+
+def _dm(root: Path, tmp_path: Path, **kwargs: object) -> DLfDDataModule:
+    args: dict[str, object] = {
+        "root": str(root),
+        "views": ["p1_left", "p2_left"],
+        "window": 3,
+        "image_size": (24, 32),
+        "batch_size": 4,
+        "cache_dir": str(tmp_path / "cache"),
+        "cache_workers": 0,
+        "test_fraction": 0.2,
+        "val_fraction": 0.3,
+    }
+    args.update(kwargs)
+    return DLfDDataModule(**args)  # type: ignore[arg-type]
+
+
+def test_split_is_by_trial_seeded_and_disjoint() -> None:
+    train, val, test = split_trials(list(range(1, 51)), 0.2, 0.3, seed=0)
+    assert (len(train), len(val), len(test)) == (28, 12, 10)
+    assert sorted(train + val + test) == list(range(1, 51))
+    assert split_trials(list(range(1, 51)), 0.2, 0.3, seed=0) == (train, val, test)
+    assert split_trials(list(range(1, 51)), 0.2, 0.3, seed=1) != (train, val, test)
+
+
+def test_items_batches_and_trial_split(tiny_root: Path, tmp_path: Path) -> None:
+    dm = _dm(tiny_root, tmp_path)
+    dm.prepare_data()
+    dm.setup("fit")
+    trials = {name: {int(ds[i][K.TRIAL]) for i in range(len(ds))} for name, ds in dm.datasets.items()}
+    assert trials["train"] == set(dm.splits["train"])
+    assert not (trials["train"] & trials["val"]) and not (trials["train"] & trials["test"])
+    batch = next(iter(dm.train_dataloader()))
+    assert batch[K.IMAGES].shape == (4, 3, 2, 3, 24, 32)
+    assert batch[K.STATE].shape == (4, 3, dm.state_dim) and batch[K.CALIBRATION].shape == (4, 2, 24)
+
+
+def test_stats_come_from_training_trials_only(tiny_root: Path, tmp_path: Path) -> None:
+    dm = _dm(tiny_root, tmp_path, train_trials=[1, 2, 3], val_trials=[4], test_trials=[5, 6])
+    dm.setup("fit")
+    states = np.concatenate([s.state for s in dm.datasets["train"].sequences])
+    np.testing.assert_allclose(dm.stats["state_mean"], states.mean(0))
+    other = _dm(tiny_root, tmp_path, train_trials=[4, 5, 6], val_trials=[1], test_trials=[2, 3])
+    other.setup("fit")
+    assert not np.allclose(other.stats["state_mean"], dm.stats["state_mean"])
+    # the test trials do not move the statistics
+    same_train = _dm(tiny_root, tmp_path, train_trials=[1, 2, 3], val_trials=[5], test_trials=[4])
+    same_train.setup("fit")
+    np.testing.assert_array_equal(same_train.stats["pose_mean"], dm.stats["pose_mean"])
+
+
+def test_frames_come_from_the_cache_as_memory_maps(tiny_root: Path, tmp_path: Path) -> None:
+    dm = _dm(tiny_root, tmp_path)
+    dm.prepare_data()
+    dm.setup("fit")
+    frames = dm.datasets["train"].sequences[0].frames[0]
+    assert isinstance(frames, np.memmap)
+    assert len(list((tmp_path / "cache").rglob("*.npy"))) == 6 * 2
+
+
+def test_bad_configuration_is_refused_with_the_reason(tiny_root: Path, tmp_path: Path) -> None:
+    with pytest.raises(DatasetError, match="views must be distinct names"):
+        _dm(tiny_root, tmp_path, views=["p1_left", "p1_left"])
+    with pytest.raises(DatasetError, match="give all three"):
+        _dm(tiny_root, tmp_path, train_trials=[1])
+    with pytest.raises(DatasetError, match=r"trials \[2\] appear in more than one"):
+        _dm(tiny_root, tmp_path, train_trials=[1, 2], val_trials=[2], test_trials=[3]).setup("fit")
+    with pytest.raises(DatasetError, match=r"trials \[9\] are not in"):
+        _dm(tiny_root, tmp_path, train_trials=[1, 2], val_trials=[9], test_trials=[3]).setup("fit")
+    with pytest.raises(DatasetError, match=r"views \['p3_left'\] have no video"):
+        _dm(tiny_root, tmp_path, views=["p1_left", "p3_left"]).setup("fit")
+    with pytest.raises(DatasetError, match="does not exist"):
+        _dm(tmp_path / "missing", tmp_path).setup("fit")
+    with pytest.raises(DatasetError, match="the val split is empty"):
+        _dm(tiny_root, tmp_path, trials=[1, 2], test_fraction=0.5, val_fraction=0.0).setup("fit")
+
+
+def test_synthetic_data_is_written_on_first_use(tmp_path: Path) -> None:
+    root = tmp_path / "made"
+    dm = _dm(root, tmp_path, synthetic_trials=5, synthetic_samples=(12, 15), window=1)
+    dm.prepare_data()
+    dm.setup("fit")
+    assert (root / "Data" / "5" / "Data.mat").is_file()
+    assert len(dm.datasets["test"]) > 0

@@ -1,0 +1,92 @@
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from dlfd_lightning.main import main
+
+REPO = Path(__file__).resolve().parents[1]
+QUICKSTART = str(REPO / "configs" / "quickstart.yaml")
+
+
+def _args(sub: str, root: Path, tmp_path: Path, *extra: str) -> list[str]:
+    return [
+        sub,
+        "--config",
+        QUICKSTART,
+        "--data.root",
+        str(root),
+        "--data.cache_dir",
+        str(tmp_path / "cache"),
+        "--data.cache_workers",
+        "0",
+        "--data.image_size",
+        "[24, 32]",
+        "--data.batch_size",
+        "8",
+        "--trainer.default_root_dir",
+        str(tmp_path / "out"),
+        "--trainer.enable_progress_bar",
+        "false",
+        *extra,
+    ]
+
+
+def test_help_runs_as_a_module() -> None:
+    out = subprocess.run(
+        [sys.executable, "-m", "dlfd_lightning", "--help"], capture_output=True, text=True, check=True, cwd=REPO
+    )
+    for sub in ("fit", "validate", "test", "predict"):
+        assert sub in out.stdout
+    synth = subprocess.run(
+        [sys.executable, "-m", "dlfd_lightning", "synth", "--help"], capture_output=True, text=True, check=True
+    )
+    assert "--trials" in synth.stdout
+
+
+def test_fit_then_test_prints_the_model_beside_the_baselines(
+    tiny_root: Path, tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    main(_args("fit", tiny_root, tmp_path, "--trainer.max_epochs", "1"))
+    ckpt = next((tmp_path / "out").rglob("last.ckpt"))
+    saved = torch.load(ckpt, map_location="cpu", weights_only=False)
+    # the checkpoint carries what rebuilds and runs the model
+    assert saved["dlfd_format"] == 1
+    assert bool(saved["state_dict"]["normalizer.fitted"])
+    assert saved["hyper_parameters"]["views"] == ["p1_left", "p2_left"]
+    assert list(saved["hyper_parameters"]["image_size"]) == [24, 32]
+    with caplog.at_level("INFO"):
+        main(_args("test", tiny_root, tmp_path, "--ckpt_path", str(ckpt)))
+    assert "persistence" in caplog.text and "constant_velocity" in caplog.text
+    metrics = json.loads(next((tmp_path / "out").rglob("test_metrics.json")).read_text())
+    assert set(metrics) == {"model", "persistence", "constant_velocity"}
+    assert metrics["persistence"]["pos_mm"] > 0
+
+
+def test_a_checkpoint_refuses_other_views(tiny_root: Path, tmp_path: Path) -> None:
+    main(_args("fit", tiny_root, tmp_path, "--trainer.max_epochs", "1"))
+    ckpt = next((tmp_path / "out").rglob("last.ckpt"))
+    with pytest.raises(ValueError, match=r"views: model \['p1_left', 'p2_left'\], data \['p2_left', 'p1_left'\]"):
+        main(_args("test", tiny_root, tmp_path, "--data.views", "[p2_left, p1_left]", "--ckpt_path", str(ckpt)))
+
+
+def test_user_mistakes_get_one_clear_message(
+    tiny_root: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    with pytest.raises(SystemExit) as exc:
+        main(_args("fit", tmp_path / "nowhere", tmp_path, "--data.synthetic_trials", "0"))
+    assert exc.value.code == 2
+    assert "does not exist" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exc:
+        main(_args("fit", tiny_root, tmp_path, "--data.views", "[p1_left, p3_left]"))
+    assert exc.value.code == 2
+    assert "views ['p3_left'] have no video" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exc:
+        main(_args("fit", tiny_root, tmp_path, "--model.init_args.no_such_option", "3"))
+    assert exc.value.code != 0
+    assert "no_such_option" in capsys.readouterr().err
