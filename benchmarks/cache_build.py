@@ -14,7 +14,6 @@ that all three runs find them in the page cache.
 from __future__ import annotations
 
 import argparse
-import csv
 import os
 import tempfile
 import time
@@ -24,6 +23,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from dlfd_lightning.data.dlfd import read_trial
 from dlfd_lightning.data.frames import FrameCache, FrameSpec, VideoJob
 
 DEFAULT_ROOT = Path(__file__).resolve().parents[1].parent / "shared" / "d-lfd"
@@ -57,18 +57,9 @@ def bare_decode(paths: Sequence[Path], threads: int = 0) -> list[int]:
     return counts
 
 
-def sample_frames(root: Path, trial: int, n_frames: int, fps: float) -> tuple[int, ...]:
-    """The video frame of each robot sample, by the sync rule of FORMAT.md.
-
-    Sample k goes with time start_s + k * (duration - start_s) / N; its frame is the one shown at that time.
-    """
-    sizes = np.loadtxt(root / "Data" / "DatasetSize.csv", delimiter=",")
-    n_samples = int(sizes[trial - 1])
-    with (root / "sync_start_s.csv").open() as file:
-        start_s = {int(row["trial"]): float(row["start_s"]) for row in csv.DictReader(file)}[trial]
-    duration = n_frames / fps
-    times = start_s + np.arange(n_samples) * (duration - start_s) / n_samples
-    return tuple(np.minimum(np.floor(times * fps).astype(int), n_frames - 1).tolist())
+def sample_frames(root: Path, trial: int, views: Sequence[str]) -> tuple[int, ...]:
+    """The video frame of each robot sample, from the reader (the sync rule of FORMAT.md)."""
+    return tuple(read_trial(root, trial, views).frame_index.tolist())
 
 
 def cpu_seconds() -> float:
@@ -134,14 +125,10 @@ def main(argv: Sequence[str] | None = None) -> None:
         path.read_bytes()
 
     counts = bare_decode(paths)
-    fps = [cv2.VideoCapture(str(p)).get(cv2.CAP_PROP_FPS) for p in paths]
     if args.indices == "all":
         jobs = [VideoJob(p, tuple(range(n))) for p, n in zip(paths, counts, strict=True)]
     else:
-        jobs = [
-            VideoJob(p, sample_frames(args.root, int(p.parent.name), n, f))
-            for p, n, f in zip(paths, counts, fps, strict=True)
-        ]
+        jobs = [VideoJob(p, sample_frames(args.root, int(p.parent.name), args.views)) for p in paths]
     spec = FrameSpec(image_size=(args.size[0], args.size[1]), grayscale=args.grayscale)
     stored = sum(len(j.frame_indices) for j in jobs)
     print(

@@ -35,6 +35,15 @@ class PoseErrors(Metric):
 
     full_state_update = False
     higher_is_better = False
+    # states, registered by add_state; declared here for the type checker
+    max_abs: Tensor
+    sum_abs: Tensor
+    sum_sq: Tensor
+    above: Tensor
+    elements: Tensor
+    sum_pos_mm: Tensor
+    sum_rot_deg: Tensor
+    samples: Tensor
 
     def __init__(self) -> None:
         super().__init__()

@@ -9,8 +9,10 @@
 # (122, 155), sample_stride to 1 and max_epochs to 50.
 #
 #   python -m dlfd_lightning fit --config configs/dlfd/fcnn.yaml --data.root ../shared/d-lfd
-#   python -m dlfd_lightning test --config configs/dlfd/fcnn.yaml --data.root ../shared/d-lfd --ckpt_path best
+#   python -m dlfd_lightning test --config configs/dlfd/fcnn.yaml --data.root ../shared/d-lfd --ckpt_path CKPT
+# (fit already ends with the test table of its best checkpoint: test_after_fit)
 seed_everything: 0
+test_after_fit: true
 trainer:
   max_epochs: 10
   accelerator: auto

@@ -415,9 +415,9 @@ def read_calibration(root: str | Path, views: Sequence[str]) -> np.ndarray:
         np.arange(12)[:, None, None] % 2 == 0, rows[:, :9].reshape(12, 3, 3), rows.reshape(12, 3, 4)[:, :, :3]
     )  # (12, 3, 3)
     trans = np.where(np.arange(12)[:, None] % 2 == 0, rows[:, 9:], rows.reshape(12, 3, 4)[:, :, 3])  # (12, 3)
-    err = np.abs(rot @ rot.transpose(0, 2, 1) - np.eye(3)).max(axis=(1, 2))
-    if (err > 1e-2).any():  # the CSV keeps 4-5 digits, so orthonormality holds only to about 1e-3
-        row = int(np.argmax(err))
+    deviation = np.abs(rot @ rot.transpose(0, 2, 1) - np.eye(3)).max(axis=(1, 2))
+    if (deviation > 1e-2).any():  # the CSV keeps 4-5 digits, so orthonormality holds only to about 1e-3
+        row = int(np.argmax(deviation))
         layout = "[R row-major, t]" if row % 2 == 0 else "3x4 [R|t] row-major"
         raise DatasetError(f"{path}: row {row + 1} ({layout}) does not hold an orthonormal rotation")
     rows = np.concatenate([rot.reshape(12, 9), trans], axis=1)  # (12, 12) all as [R, t]

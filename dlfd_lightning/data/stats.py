@@ -55,6 +55,17 @@ class Normalizer(nn.Module):
         calibration_dim: length C of a view's calibration vector.
     """
 
+    # buffers, registered in __init__; declared here for the type checker
+    state_mean: Tensor
+    state_std: Tensor
+    delta_mean: Tensor
+    delta_std: Tensor
+    pose_mean: Tensor
+    pose_std: Tensor
+    calibration_mean: Tensor
+    calibration_std: Tensor
+    fitted: Tensor
+
     def __init__(self, state_dim: int, calibration_dim: int) -> None:
         super().__init__()
         sizes = {"state": state_dim, "delta": POSE_DIM, "pose": POSE_DIM, "calibration": calibration_dim}

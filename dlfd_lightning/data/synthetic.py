@@ -5,7 +5,7 @@ so the needle enters the block's top face at a fixed world point and would leave
 ``X_exit``. The desired exit is a mark on the tissue (the red cross in the videos) at a per-trial random place.
 Arm 2's controller pulls the tissue so that the mark moves onto ``X_exit``:
 
-    f_t = d_t + k_t * (X_exit - M_t),        d_{t+1} = f_t + w_t,        w_t ~ N(0, 0.08 mm) per axis,
+    f_t = d_t + k_t * (X_exit - M_t),        d_{t+1} = f_t + w_t,        w_t ~ N(0, 0.03 mm) per axis,
 
 where ``M_t`` is the mark's current world position. The label f therefore depends on where the mark is, which
 only the images (and the derived fields g, h) show; from kinematics alone the step is predictable only up to
@@ -76,9 +76,9 @@ TISSUE_YAW: Final = math.radians(4.0)  # uniform half-range of the block's initi
 MARK_REGION: Final = (8.0, 6.0)  # mm, uniform half-ranges of the mark around the nominal exit (tissue x, y)
 BUMP_AMPLITUDE: Final = (0.5, 1.5)  # mm, surface displacement near the needle at full insertion depth
 BUMP_SIGMA: Final = 5.0  # mm, width of the Gaussian bump around the needle tip
-GAIN: Final = (0.03, 0.05)  # controller gain k per sample
+GAIN: Final = (0.010, 0.012)  # controller gain k per sample (one controller): the mark nears the exit over a trial
 RAMP: Final = (15, 35)  # samples over which the gain ramps up smoothly from zero
-SERVO_NOISE: Final = 0.08  # mm, std of the white realisation noise w per axis
+SERVO_NOISE: Final = 0.03  # mm, std of the white realisation noise w per axis (real steps: ~0.04 mm)
 START_S: Final = (2.9, 7.1)  # s, range of the logging start, drawn on a 0.05 s grid
 ARM2_ROLL: Final = 0.4  # rad, half-range of Arm 2's random roll about its tool axis
 ARM2_TILT: Final = 0.15  # rad, half-range of Arm 2's random wrist tilt
@@ -329,7 +329,12 @@ def joints_from_poses(poses: FloatArray) -> FloatArray:
     wrist_pitch = np.arcsin(np.clip(w[:, 2, 1], -1.0, 1.0))
     wrist_yaw = np.arctan2(-w[:, 2, 0], w[:, 2, 2])
     joints = np.stack([yaw, pitch, insertion, roll, wrist_pitch, wrist_yaw], axis=1)  # (T, 6)
-    joints[:, [0, 1, 3, 4, 5]] = np.unwrap(joints[:, [0, 1, 3, 4, 5]], axis=0)
+    angles = np.unwrap(joints[:, [0, 1, 3, 4, 5]], axis=0)  # (T, 5)
+    # Like absolute joint encoders, every trial must report the same branch: this rig's wrist angles sit near
+    # +-pi, where arctan2 would give -pi in one trial and +pi in the next. Shift each trajectory by whole
+    # turns so that it starts in [-pi/2, 3pi/2), a range whose edge is far from every joint of the rig.
+    turns = np.floor((angles[:1] + np.pi / 2) / (2 * np.pi))  # (1, 5)
+    joints[:, [0, 1, 3, 4, 5]] = angles - 2 * np.pi * turns
     return joints
 
 

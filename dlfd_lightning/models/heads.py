@@ -75,10 +75,10 @@ class RecurrentHead(nn.Module):
     def forward(self, x: Tensor, pad_mask: Tensor) -> Tensor:
         """(B, N, L), (B, N) bool -> (B, out_features)."""
         for layer in self.layers:
-            x = self._run_layer(layer, x, pad_mask)  # (B, N, H)
+            x = self._run_layer(layer, x, pad_mask)  # type: ignore[arg-type]  # (B, N, H)
         return self.dense(x[:, -1])
 
-    def _run_layer(self, layer: nn.Module, x: Tensor, pad_mask: Tensor) -> Tensor:
+    def _run_layer(self, layer: nn.RNNBase, x: Tensor, pad_mask: Tensor) -> Tensor:
         if not pad_mask.any():
             return layer(x)[0]  # the common case: one fused call over the whole window
         b, n, _ = x.shape

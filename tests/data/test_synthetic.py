@@ -277,7 +277,8 @@ def test_f_keeps_d_rotation_and_leads_d_by_one_sample(root: Path) -> None:
         np.testing.assert_array_equal(d[:, :3, :3], np.broadcast_to(d[0, :3, :3], d[:, :3, :3].shape))
         residuals.append((d[1:, :3, 3] - f[:-1, :3, 3]) * 1000)  # (N - 1, 3) mm: the servo noise w
     w = np.concatenate(residuals)
-    assert abs(w.mean()) < 0.03 and 0.05 < w.std() < 0.11, "d_{t+1} = f_t + w with w ~ 0.08 mm per axis"
+    noise = synthetic.SERVO_NOISE
+    assert abs(w.mean()) < noise / 3 and 0.6 * noise < w.std() < 1.4 * noise, "d_{t+1} = f_t + w, w ~ SERVO_NOISE"
 
 
 def test_label_is_the_gain_times_the_mark_error(root: Path) -> None:
@@ -292,7 +293,7 @@ def test_label_is_the_gain_times_the_mark_error(root: Path) -> None:
         exit_point = base_from_world[:3, :3] @ traj.exit_point + base_from_world[:3, 3]
         step = (field(cells, 5)[:, :3, 3] - field(cells, 3)[:, :3, 3]) * 1000  # (N, 3) mm
         np.testing.assert_allclose(step, traj.gain[:, None] * (exit_point - mark), atol=1e-5)
-        assert traj.gain[0] == 0.0 and 0.03 <= traj.gain.max() <= 0.05
+        assert traj.gain[0] == 0.0 and synthetic.GAIN[0] <= traj.gain.max() <= synthetic.GAIN[1]
 
 
 def test_command_direction_follows_the_mark_offset_across_trials() -> None:
@@ -319,7 +320,7 @@ def test_kinematics_alone_cannot_beat_the_servo_noise() -> None:
         errors.append(label - (d[1:] - d[:-1]))  # constant velocity: repeat the last realised step
         np.testing.assert_allclose(label, traj.gain[1:, None] * (traj.exit_point - traj.mark[1:-1]), atol=1e-12)
     rmse = float(np.sqrt(np.mean(np.concatenate(errors) ** 2)))
-    assert rmse > 0.06
+    assert rmse > 0.75 * synthetic.SERVO_NOISE
 
 
 def test_arm2_moves_millimetres_over_a_trial() -> None:
@@ -371,3 +372,14 @@ def test_a_failure_leaves_no_half_dataset(tmp_path: Path, monkeypatch: pytest.Mo
         write_synthetic_dataset(tmp_path / "out", trials=2, samples=SAMPLES, views=["p1_left"])
     assert calls["n"] > 40
     assert list(tmp_path.iterdir()) == []
+
+
+def test_joint_angles_stay_on_one_branch_across_trials() -> None:
+    """Like absolute encoders: no trial reports a wrist angle a whole turn away from the others."""
+    rig = synthetic.build_rig()
+    first = []
+    for n in range(1, 31):
+        cells = synthetic.data_cells(simulate_trial(sample_trial_params(0, n, (20, 20))), rig)
+        first.append(np.concatenate([cells[0, 0][0, 0].ravel(), cells[0, 0][0, 1].ravel()]))
+    spread = np.ptp(np.array(first), axis=0)  # (12,) range of each joint's first value over trials
+    assert spread.max() < np.pi, spread
