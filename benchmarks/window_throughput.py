@@ -55,7 +55,7 @@ def main() -> None:
         def served() -> tuple[float, int]:
             seen, start = 0, time.perf_counter()
             while seen < args.batches:
-                for batch in loader:
+                for _ in loader:
                     seen += 1
                     if seen == args.batches:
                         break

@@ -1,6 +1,6 @@
 # Quickstart: a small F-CNN on embedded synthetic needle-insertion data, on 2 CPU cores in a few minutes.
 #
-# On first use the data module writes 30 synthetic trials (the d-lfd layout: Data.mat, six camera videos,
+# On first use the data module writes 40 synthetic trials (the d-lfd layout: Data.mat, six camera videos,
 # calibration) to data/synthetic, decodes two views into the frame cache, trains, and `test` prints the
 # model beside the persistence and constant-velocity baselines on the held-out test trials.
 #
@@ -36,7 +36,7 @@ model:
         lr: 0.001
 data:
   root: data/synthetic
-  synthetic_trials: 30
+  synthetic_trials: 40
   synthetic_samples: [60, 90]
   views: [p1_left, p2_left]
   window: 1

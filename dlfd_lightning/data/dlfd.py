@@ -315,9 +315,7 @@ def _common_frame_count(videos: Mapping[str, Path]) -> tuple[int, float]:
         raise DatasetError(f"{folder}: the views have unequal frame counts {counts}; every view must match")
     rates = [info[1] for info in infos.values()]
     if max(rates) - min(rates) > FPS_TOLERANCE:
-        raise DatasetError(
-            f"{next(iter(videos.values())).parent}: the views have unequal frame rates {rates}"
-        )
+        raise DatasetError(f"{next(iter(videos.values())).parent}: the views have unequal frame rates {rates}")
     return next(iter(counts.values())), rates[0]
 
 
@@ -342,9 +340,7 @@ def _read_cells(path: Path) -> dict[str, np.ndarray]:
             if name == "g" and value.ndim == 2 and value.shape[0] >= 6 and value.shape[1] == 2:
                 value = value[:6]  # extra rows repeat the last camera's row
             if value.shape != want:
-                raise DatasetError(
-                    f"{path}: field {name} of sample {k + 1} has shape {value.shape}, expected {want}"
-                )
+                raise DatasetError(f"{path}: field {name} of sample {k + 1} has shape {value.shape}, expected {want}")
             if not np.isfinite(value).all():
                 raise DatasetError(f"{path}: field {name} of sample {k + 1} holds NaN or inf")
             stacked[name].append(value)

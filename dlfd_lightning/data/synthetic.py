@@ -66,9 +66,11 @@ FPS: Final = 25  # video frame rate, as in d-lfd
 G_ROWS: Final = 8  # rows of g: cameras 1..6, then the last row repeated, like the real trial 1
 
 # Physics constants (mm, rad, samples) --------------------------------------------------------------------
-NEEDLE_RADIUS: Final = (8.0, 11.0)  # mm; at most 11 so that every exit mark stays on the 40 mm top face
-CENTRE_HEIGHT: Final = (0.30, 0.45)  # needle-circle centre above the top face, as a fraction of the radius
-NEEDLE_JITTER: Final = 1.5  # mm, uniform half-range of the circle centre in x and y
+# Arm 1 drives the needle along one fixed path in every trial (as in d-lfd), so the exit point is the same
+# up to the arm's repeatability; what varies, and only the images show, is where the exit mark sits.
+NEEDLE_RADIUS: Final = (10.0, 10.0)  # mm; at most 11 so that every exit mark stays on the 40 mm top face
+CENTRE_HEIGHT: Final = (0.38, 0.38)  # needle-circle centre above the top face, as a fraction of the radius
+NEEDLE_JITTER: Final = 0.3  # mm, uniform half-range of the circle centre in x and y (repeatability)
 APPROACH: Final = 0.3  # rad of needle turn before the tip touches the tissue
 GRASP_FROM_TAIL: Final = 0.25  # rad along the needle from its tail to the holder's jaws
 TISSUE_JITTER: Final = 4.0  # mm, uniform half-range of the block's initial x, y placement

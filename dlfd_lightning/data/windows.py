@@ -103,11 +103,7 @@ class WindowDataset(Dataset[dict[str, torch.Tensor]]):
         self.blank_images = blank_images
         # (item, 2): the sequence position and the labelled sample t of every item
         self.index = np.array(
-            [
-                (i, t)
-                for i, seq in enumerate(self.sequences)
-                for t in range(0, seq.num_samples, sample_stride)
-            ],
+            [(i, t) for i, seq in enumerate(self.sequences) for t in range(0, seq.num_samples, sample_stride)],
             dtype=np.int64,
         ).reshape(-1, 2)
 

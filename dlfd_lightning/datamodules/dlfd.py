@@ -14,6 +14,7 @@ from torch.utils.data import DataLoader
 from dlfd_lightning.constants import ALL_VIEWS
 from dlfd_lightning.data.dlfd import Trial, available_trials, check_trials, read_calibration, read_trial
 from dlfd_lightning.data.errors import DatasetError
+from dlfd_lightning.data.features import FeatureCache, FeatureJob
 from dlfd_lightning.data.frames import FrameCache, FrameSpec, VideoJob
 from dlfd_lightning.data.stats import fit_stats
 from dlfd_lightning.data.windows import TrialSequence, WindowDataset, collate_windows, robot_state, state_dim
@@ -54,6 +55,11 @@ class DLfDDataModule(pl.LightningDataModule):
     pose of Arm 2, and the trial number and sample index t. Normalisation statistics are fitted on the
     training trials in :meth:`setup` and handed to the model, which keeps them in its checkpoint.
 
+    Two-stage training: with ``encoder_ckpt`` set, :meth:`prepare_data` also runs the frozen encoder of that
+    checkpoint once over every cached frame (:class:`~dlfd_lightning.data.features.FeatureCache`) and
+    ``images`` holds its features (N, V, F) float32 instead of pixels; :attr:`feature_dim` and
+    :attr:`encoder_hash` tell the model which features it meets.
+
     Args:
         root: dataset root in the d-lfd layout (the folder that holds ``Data/``).
         views: camera views, in the order the model sees them.
@@ -80,6 +86,10 @@ class DLfDDataModule(pl.LightningDataModule):
             (0: never; the quickstart makes its data on first use this way).
         synthetic_seed: seed of that synthetic data.
         synthetic_samples: inclusive range of samples per synthetic trial.
+        encoder_ckpt: checkpoint of a trained task with an image encoder (e.g. the ``last.ckpt`` of an
+            F-CNN fit): serve its per-frame features instead of frames. ``image_size`` and ``grayscale``
+            must be those it was trained with. Features are cached in ``<cache_dir>/features`` (default
+            ``$DLFD_CACHE_DIR/features``).
     """
 
     def __init__(
@@ -107,6 +117,7 @@ class DLfDDataModule(pl.LightningDataModule):
         synthetic_trials: int = 0,
         synthetic_seed: int = 0,
         synthetic_samples: tuple[int, int] = (129, 220),
+        encoder_ckpt: str | None = None,
     ) -> None:
         super().__init__()
         unknown = [v for v in views if v not in ALL_VIEWS]
@@ -137,6 +148,13 @@ class DLfDDataModule(pl.LightningDataModule):
             FrameSpec(image_size=(image_size[0], image_size[1]), grayscale=grayscale),
             workers=cache_workers,
         )
+        self.features: FeatureCache | None = None
+        if encoder_ckpt is not None:
+            # loaded here, not in prepare_data: the model's feature_dim link needs it, and a mismatch
+            # should stop the run before any video is decoded
+            root_dir = Path(cache_dir) if cache_dir else default_cache_dir()
+            self.features = FeatureCache.from_checkpoint(root_dir / "features", self.cache, encoder_ckpt)
+            self._check_encoder(encoder_ckpt, self.features.hparams)
         self.stats: dict[str, np.ndarray] | None = None
         self.splits: dict[str, list[int]] = {}
         self.datasets: dict[str, WindowDataset] = {}
@@ -163,12 +181,29 @@ class DLfDDataModule(pl.LightningDataModule):
         """Length of a view's calibration vector."""
         return CALIBRATION_DIM
 
+    @property
+    def feature_dim(self) -> int:
+        """Features F per view served in ``images``; 0 when frames are served."""
+        return self.features.feature_dim if self.features is not None else 0
+
+    @property
+    def encoder_hash(self) -> str:
+        """Identity of the encoder whose features are served (:func:`.features.encoder_hash`); empty for frames."""
+        return self.features.identity if self.features is not None else ""
+
     # Lightning hooks -----------------------------------------------------------------------------------
     def prepare_data(self) -> None:
-        """Write synthetic data if asked and absent, then decode every needed video into the cache."""
+        """Write synthetic data if asked and absent, decode every needed video into the cache, then encode it.
+
+        The encoding (only with ``encoder_ckpt``) runs after all videos are decoded, so the decoding keeps
+        its worker processes and the encoder its threads.
+        """
         self._ensure_root()
         train, val, test = self._split()
-        self.cache.build([job for t in [*train, *val, *test] for job in self._jobs(self._trial(t))])
+        trials = [self._trial(t) for t in [*train, *val, *test]]
+        self.cache.build([job for trial in trials for job in self._jobs(trial)])
+        if self.features is not None:
+            self.features.build([job for trial in trials for job in self._feature_jobs(trial)])
 
     def setup(self, stage: str | None = None) -> None:
         """Split by trial, fit statistics on the training trials, and build the window datasets."""
@@ -230,16 +265,14 @@ class DLfDDataModule(pl.LightningDataModule):
                 self.root,
                 trials=n,
                 seed=int(self.hparams["synthetic_seed"]),
-                samples=tuple(self.hparams["synthetic_samples"]),  # type: ignore[arg-type]
+                samples=(int(self.hparams["synthetic_samples"][0]), int(self.hparams["synthetic_samples"][1])),
                 workers=int(self.hparams["cache_workers"]) or 1,
             )
 
     def _split(self) -> tuple[list[int], list[int], list[int]]:
         hp = self.hparams
         if hp["train_trials"] is not None:
-            train, val, test = (
-                sorted(int(t) for t in hp[k]) for k in ("train_trials", "val_trials", "test_trials")
-            )
+            train, val, test = (sorted(int(t) for t in hp[k]) for k in ("train_trials", "val_trials", "test_trials"))
             overlap = (set(train) & set(val)) | (set(train) & set(test)) | (set(val) & set(test))
             if overlap:
                 raise DatasetError(f"trials {sorted(overlap)} appear in more than one of train/val/test")
@@ -250,9 +283,7 @@ class DLfDDataModule(pl.LightningDataModule):
             train, val, test = split_trials(pool, hp["test_fraction"], hp["val_fraction"], hp["split_seed"])
         for name, numbers in (("train", train), ("val", val), ("test", test)):
             if not numbers:
-                raise DatasetError(
-                    f"the {name} split is empty; give more trials or change test_fraction/val_fraction"
-                )
+                raise DatasetError(f"the {name} split is empty; give more trials or change test_fraction/val_fraction")
         return train, val, test
 
     def _trial(self, number: int) -> Trial:
@@ -263,12 +294,31 @@ class DLfDDataModule(pl.LightningDataModule):
     def _jobs(self, trial: Trial) -> list[VideoJob]:
         return [VideoJob(trial.videos[v], tuple(int(i) for i in trial.frame_index)) for v in self.views]
 
+    def _feature_jobs(self, trial: Trial) -> list[FeatureJob]:
+        return [FeatureJob(job, view) for view, job in zip(self.views, self._jobs(trial), strict=True)]
+
     def _sequence(self, number: int) -> TrialSequence:
         trial = self._trial(number)
+        if self.features is not None:
+            frames = [self.features.open(job) for job in self._feature_jobs(trial)]  # V x (T, F) float32
+        else:
+            frames = [self.cache.open(job) for job in self._jobs(trial)]  # V x (T, C, H, W) uint8
         return TrialSequence(
             number=number,
             state=robot_state(trial, self.include_arm1),
             current_pose=trial.arm2_pose,
             next_pose=trial.arm2_next,
-            frames=[self.cache.open(job) for job in self._jobs(trial)],
+            frames=frames,
         )
+
+    def _check_encoder(self, path: str, hparams: dict[str, object]) -> None:
+        """Refuse an encoder trained on frames of another size or colour than this data module decodes."""
+        size = hparams.get("image_size")
+        trained = [int(v) for v in size] if isinstance(size, (list, tuple)) else size
+        grey = hparams.get("in_chans") == 1
+        if trained != self.image_size or grey != bool(self.hparams["grayscale"]):
+            raise DatasetError(
+                f"encoder_ckpt {path} was trained on frames of image_size {trained}, grayscale {grey}, but the "
+                f"data is set to image_size {self.image_size}, grayscale {bool(self.hparams['grayscale'])}; "
+                f"set --data.image_size '{trained}' --data.grayscale {str(grey).lower()} to match the encoder"
+            )

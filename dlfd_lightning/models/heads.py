@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Sequence
 
 import torch
@@ -68,7 +69,7 @@ class RecurrentHead(nn.Module):
         sizes = [in_features, *hidden]
         # one module per layer: the layers may have different widths
         self.layers = nn.ModuleList(
-            RNN_TYPES[kind](n_in, n_out, batch_first=True) for n_in, n_out in zip(sizes[:-1], sizes[1:], strict=True)
+            RNN_TYPES[kind](n_in, n_out, batch_first=True) for n_in, n_out in itertools.pairwise(sizes)
         )
         self.dense = mlp([hidden[-1], *dense, out_features], final_activation=False)
 

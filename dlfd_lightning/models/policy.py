@@ -44,7 +44,7 @@ class ViewEncoder(nn.Module):
             build_backbone(backbone, in_chans=in_chans, weights=weights, **kwargs) for _ in range(count)
         )
         self.num_views = num_views
-        self.features_per_view: int = int(getattr(self.backbones[0], "num_features"))
+        self.features_per_view: int = int(self.backbones[0].num_features)  # type: ignore[arg-type]
         self.out_features = self.features_per_view * num_views
 
     def forward(self, images: Tensor) -> Tensor:

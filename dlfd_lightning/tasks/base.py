@@ -10,7 +10,7 @@ import json
 import logging
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import lightning.pytorch as pl
 from lightning.pytorch.utilities import rank_zero_info
@@ -24,7 +24,11 @@ from dlfd_lightning.metrics import METRIC_NAMES, PoseErrors
 log = logging.getLogger(__name__)
 
 CHECKPOINT_FORMAT = 1
-DATA_KEYS = ("views", "window", "image_size", "in_chans", "state_dim")  # what a checkpoint must match
+# What a checkpoint must match. feature_dim and encoder_hash are hyperparameters of the tasks that read cached
+# features (RecurrentTask): a head must never meet features of another encoder than it was trained on.
+DATA_KEYS = ("views", "window", "image_size", "in_chans", "state_dim", "feature_dim", "encoder_hash")
+# A task without a feature_dim hyperparameter (CNNRegressionTask) takes frames: it is refused feature data.
+IMAGE_TASK_DEFAULTS = {"feature_dim": 0}
 
 
 def list_or_value(value: Any) -> Any:
@@ -84,9 +88,11 @@ class PoseTask(pl.LightningModule):
             self.normalizer.load_stats(datamodule.stats)
 
     def check_data_compatible(self, datamodule: Any) -> None:
-        """Refuse data that differs from what the model was built for (views, window, image size)."""
+        """Refuse data that differs from what the model was built for (views, window, image size, encoder)."""
         self._refuse_mismatch(
-            self.hparams, {k: getattr(datamodule, k) for k in DATA_KEYS if hasattr(datamodule, k)}, "data"
+            {**IMAGE_TASK_DEFAULTS, **self.hparams},
+            {k: getattr(datamodule, k) for k in DATA_KEYS if hasattr(datamodule, k)},
+            "data",
         )
 
     def _refuse_mismatch(self, expected: Any, actual: Any, what: str) -> None:
@@ -95,9 +101,14 @@ class PoseTask(pl.LightningModule):
             if key in expected and key in actual and list_or_value(expected[key]) != list_or_value(actual[key]):
                 diff.append(f"{key}: model {list_or_value(expected[key])}, {what} {list_or_value(actual[key])}")
         if diff:
+            hint = (
+                "serve what the model was trained on: frames (no data.encoder_ckpt) for feature_dim 0, else the "
+                "features of its encoder (data.encoder_ckpt = that encoder's checkpoint)"
+                if any(d.startswith(("encoder_hash", "feature_dim")) for d in diff)
+                else "adapt the model to new views with dlfd_lightning.transfer"
+            )
             raise ValueError(
-                f"the model was built for other data ({'; '.join(diff)}); configure the data to match, "
-                "or adapt the model to new views with dlfd_lightning.transfer"
+                f"the model was built for other data ({'; '.join(diff)}); configure the data to match, or {hint}"
             )
 
     def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
@@ -133,7 +144,7 @@ class PoseTask(pl.LightningModule):
         preds = {"model": pred_pose}
         preds.update({name: fn(batch[K.CURRENT_POSE], batch[K.PREVIOUS_POSE]) for name, fn in BASELINES.items()})
         for name, pose in preds.items():
-            self.metrics[stage][name].update(self.normalizer.pose_z(pose), true_z, pose, true)
+            self._metric(stage, name).update(self.normalizer.pose_z(pose), true_z, pose, true)
 
     def training_step(self, batch: dict[str, Tensor], batch_idx: int) -> Tensor:
         """One optimisation step's loss."""
@@ -165,9 +176,13 @@ class PoseTask(pl.LightningModule):
             path.parent.mkdir(parents=True, exist_ok=True)
             path.write_text(json.dumps(table, indent=2))
 
+    def _metric(self, stage: str, predictor: str) -> PoseErrors:
+        return cast(PoseErrors, self.metrics[stage][predictor])  # type: ignore[index]
+
     def _log_metrics(self, stage: str) -> dict[str, dict[str, float]]:
         table: dict[str, dict[str, float]] = {}
-        for name, metric in self.metrics[stage].items():
+        for name in PREDICTORS:
+            metric = self._metric(stage, name)
             values = metric.compute()
             metric.reset()
             table[name] = {k: float(v) for k, v in values.items()}

@@ -101,7 +101,7 @@ def test_sync_rule_spreads_samples_to_the_end_of_the_video() -> None:
 
 def test_sync_sources(tiny_copy: Path) -> None:
     (tiny_copy / "sync_start_s.csv").unlink()
-    with pytest.raises(DatasetError, match="no sync_start_s.csv; pass sync='dlfd'"):
+    with pytest.raises(DatasetError, match=r"no sync_start_s\.csv; pass sync='dlfd'"):
         read_trial(tiny_copy, 1, TINY_VIEWS)
     derived = read_trial(tiny_copy, 1, TINY_VIEWS, sync="derive")
     assert derived.frame_index[-1] == derived.num_frames - 1
@@ -198,7 +198,7 @@ def test_video_problems_are_named(tiny_copy: Path) -> None:
     with pytest.raises(DatasetError, match=r"p1_left.mp4: 5 frames at 25 fps leave"):
         read_trial(tiny_copy, 1, TINY_VIEWS)
     (folder / "p1_left.mp4").write_bytes(b"\x00" * 100)
-    with pytest.raises(DatasetError, match="p1_left.mp4: OpenCV cannot open this video"):
+    with pytest.raises(DatasetError, match=r"p1_left\.mp4: OpenCV cannot open this video"):
         read_trial(tiny_copy, 1, TINY_VIEWS)
 
 

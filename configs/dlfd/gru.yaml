@@ -1,0 +1,52 @@
+# GRU head on frozen F-CNN features of the real d-lfd data (the paper's two-stage recipe, CPU-sized).
+#
+# Reproduces: the released recurrent head (two gru layers of 150 and 100 units, dense 50 -> 40 -> 7) over
+# windows of 10 steps of per-frame features, fused (AUG) with the robot state and calibration, predicting
+# the next commanded pose of Arm 2 as a delta from its current pose. Stage 1 is configs/dlfd/fcnn.yaml: its
+# checkpoint is the frozen encoder, given on the command line as --data.encoder_ckpt; the features of every
+# frame are written once to the feature cache ($DLFD_CACHE_DIR/features) and reused by every head.
+# Split: the same as fcnn.yaml (by trial within trials 1-50, seed 0), so no test trial trained the encoder.
+# Views, image size and grayscale must be the encoder's (fcnn.yaml's values; a mismatch is refused).
+# Budget (2 CPU cores): encoding the frames once takes about a minute, then a few seconds an epoch; an
+# estimate, not a benchmark.
+#
+#   python -m dlfd_lightning fit --config configs/dlfd/fcnn.yaml --data.root ../shared/d-lfd
+#   python -m dlfd_lightning fit --config configs/dlfd/gru.yaml --data.root ../shared/d-lfd \
+#       --data.encoder_ckpt outputs/dlfd/fcnn/lightning_logs/version_0/checkpoints/last.ckpt
+#   python -m dlfd_lightning test --config configs/dlfd/gru.yaml --data.root ../shared/d-lfd \
+#       --data.encoder_ckpt ENCODER.ckpt --ckpt_path HEAD.ckpt
+seed_everything: 0
+trainer:
+  max_epochs: 30
+  accelerator: auto
+  devices: 1
+  log_every_n_steps: 20
+  default_root_dir: outputs/dlfd/gru
+  callbacks:
+    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
+      init_args:
+        monitor: val/model/AE
+        mode: min
+        save_last: true
+model:
+  class_path: dlfd_lightning.tasks.sequence.RecurrentTask
+  init_args:
+    head: gru
+    hidden: [150, 100]
+    dense: [50, 40]
+    image_features: 30
+    state_features: 25
+    calibration_features: 25
+    optimizer:
+      class_path: torch.optim.Adam
+      init_args:
+        lr: 0.001
+data:
+  root: ../shared/d-lfd
+  views: [p1_left, p2_left]
+  window: 10
+  image_size: [61, 78]
+  sample_stride: 1
+  batch_size: 32
+  num_workers: 1
+  sync: auto

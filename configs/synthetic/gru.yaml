@@ -1,0 +1,53 @@
+# Two-stage training on the quickstart's synthetic data: a GRU head on the frozen features of its F-CNN.
+#
+# Reproduces the paper's recipe in miniature: the feed-forward F-CNN trained by configs/quickstart.yaml is
+# frozen, its latent vector of every frame is written once to the feature cache, and the released recurrent
+# head (two GRU layers of 150 and 100 units, dense 50 -> 40 -> 7) learns from windows of 10 steps of those
+# features, fused (AUG) with the robot state and camera calibration.
+# Budget (2 CPU cores, after the quickstart): about a minute, of which encoding the 20 trials' frames once is
+# a few seconds; an estimate from tiny-data runs, not a benchmark.
+#
+# The encoder checkpoint is given on the command line (the quickstart's last.ckpt; the version folder is the
+# one its fit printed). image_size and grayscale must be those of the encoder (they are: quickstart values):
+#
+#   python -m dlfd_lightning fit --config configs/quickstart.yaml
+#   python -m dlfd_lightning fit --config configs/synthetic/gru.yaml \
+#       --data.encoder_ckpt outputs/quickstart/lightning_logs/version_0/checkpoints/last.ckpt
+#   python -m dlfd_lightning test --config configs/synthetic/gru.yaml \
+#       --data.encoder_ckpt outputs/quickstart/lightning_logs/version_0/checkpoints/last.ckpt --ckpt_path HEAD.ckpt
+#
+# For LSTM or simple-RNN heads: --model.init_args.head lstm (or rnn); for the dense head: dense.
+seed_everything: 0
+trainer:
+  max_epochs: 20
+  accelerator: cpu
+  devices: 1
+  log_every_n_steps: 10
+  default_root_dir: outputs/synthetic/gru
+  callbacks:
+    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
+      init_args:
+        monitor: val/model/AE
+        mode: min
+        save_last: true
+model:
+  class_path: dlfd_lightning.tasks.sequence.RecurrentTask
+  init_args:
+    head: gru
+    hidden: [150, 100]
+    dense: [50, 40]
+    image_features: 30
+    state_features: 25
+    calibration_features: 25
+    optimizer:
+      class_path: torch.optim.Adam
+      init_args:
+        lr: 0.001
+data:
+  root: data/synthetic
+  synthetic_trials: 20
+  synthetic_samples: [80, 120]
+  views: [p1_left, p2_left]
+  window: 10
+  image_size: [61, 78]
+  batch_size: 32

@@ -1,0 +1,126 @@
+"""Recurrent heads over windows of per-frame features: the second stage of the paper's two-stage training."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import torch
+from lightning.pytorch.cli import OptimizerCallable
+from torch import Tensor, nn
+
+from dlfd_lightning import constants as K
+from dlfd_lightning.models.fusion import Fusion
+from dlfd_lightning.models.heads import RNN_TYPES, DenseHead, RecurrentHead
+from dlfd_lightning.models.policy import ViewEncoder
+from dlfd_lightning.tasks.base import PoseTask
+from dlfd_lightning.tasks.regression import adam
+
+HEADS = (*RNN_TYPES, "dense")
+
+
+class RecurrentTask(PoseTask):
+    """AUG fusion of V per-view feature vectors, robot state and calibration per step, then an RNN head.
+
+    Without a backbone (the default) the inputs are windows of cached features ``(B, N, V, F)`` of a frozen
+    encoder, served by ``DLfDDataModule(encoder_ckpt=...)``; the CLI links the data's ``feature_dim`` and
+    ``encoder_hash`` here, so the checkpoint records whose features the head learnt on and refuses others.
+    With a ``backbone`` the task owns a :class:`ViewEncoder` and trains CNN and head end-to-end on frames.
+
+    Args:
+        head: ``lstm``, ``gru``, ``rnn`` (a :class:`RecurrentHead`) or ``dense`` (a :class:`DenseHead` over
+            the flattened window).
+        hidden: units of each recurrent layer (unused by ``dense``).
+        dense: hidden widths of the dense layers after the last recurrent step, or of the dense head.
+        image_features: width of the projected per-step image features.
+        state_features: width of the robot-state branch.
+        calibration_features: width of the calibration branch (0 drops it).
+        backbone: None to read cached features; an encoder name (see CNNRegressionTask) to learn from frames.
+        backbone_kwargs: constructor arguments of the backbone.
+        backbone_weights: optional local weights file for the backbone.
+        shared_encoder: one backbone for all views (default) or one per view.
+        optimizer: optimiser factory (default Adam, lr 1e-3).
+        feature_dim: features F per view in the data (linked from the data; 0 when it serves frames).
+        encoder_hash: identity of the encoder that wrote the features (linked from the data).
+        num_views: see :class:`PoseTask` (linked from the data, like the rest).
+        in_chans: see :class:`PoseTask`.
+        state_dim: see :class:`PoseTask`.
+        calibration_dim: see :class:`PoseTask`.
+        window: see :class:`PoseTask`.
+        views: see :class:`PoseTask`.
+        image_size: see :class:`PoseTask`.
+
+    Raises:
+        ValueError: For an unknown head, or unless exactly one of ``backbone`` and ``feature_dim`` is given.
+    """
+
+    def __init__(
+        self,
+        head: str = "gru",
+        hidden: Sequence[int] = (150, 100),
+        dense: Sequence[int] = (50, 40),
+        image_features: int = 30,
+        state_features: int = 25,
+        calibration_features: int = 25,
+        backbone: str | None = None,
+        backbone_kwargs: Mapping[str, Any] | None = None,
+        backbone_weights: str | None = None,
+        shared_encoder: bool = True,
+        optimizer: OptimizerCallable = adam,
+        feature_dim: int = 0,
+        encoder_hash: str = "",
+        num_views: int = 2,
+        in_chans: int = 3,
+        state_dim: int = 13,
+        calibration_dim: int = 24,
+        window: int = 1,
+        views: Sequence[str] = ("p1_left", "p2_left"),
+        image_size: Sequence[int] = (61, 78),
+    ) -> None:
+        super().__init__(num_views, in_chans, state_dim, calibration_dim, window, views, image_size)
+        if head not in HEADS:
+            raise ValueError(f"RecurrentTask head must be one of {list(HEADS)}, got {head!r}")
+        if backbone is None and feature_dim < 1:
+            raise ValueError(
+                "RecurrentTask has no inputs: give --data.encoder_ckpt ENCODER.ckpt (a trained CNN, whose cached "
+                "features it then reads; feature_dim links from it), or a backbone to learn from frames end-to-end"
+            )
+        if backbone is not None and feature_dim > 0:
+            raise ValueError(
+                f"RecurrentTask got backbone={backbone!r} (learn from frames) but feature_dim={feature_dim} (the data "
+                "serves cached features: data.encoder_ckpt is set); drop one of them"
+            )
+        self.save_hyperparameters(ignore=["optimizer"])
+        self.optimizer = optimizer
+        self.encoder: ViewEncoder | None = None
+        if backbone is not None:
+            self.encoder = ViewEncoder(num_views, in_chans, backbone, backbone_kwargs, backbone_weights, shared_encoder)
+            feature_dim = self.encoder.features_per_view
+        self.fusion = Fusion(
+            num_views * feature_dim,
+            state_dim,
+            num_views * calibration_dim,
+            image_features,
+            state_features,
+            calibration_features,
+        )
+        self.head: nn.Module = (
+            DenseHead(self.fusion.out_features, window, dense)
+            if head == "dense"
+            else RecurrentHead(head, self.fusion.out_features, hidden, dense)
+        )
+
+    def forward(self, batch: dict[str, Tensor]) -> Tensor:
+        """(batch dict) -> (B, 7) standardised delta."""
+        images = batch[K.IMAGES]  # (B, N, V, F) features, or (B, N, V, C, H, W) frames with a backbone
+        features = self.encoder(images) if self.encoder is not None else images.flatten(2).float()  # (B, N, V*F)
+        fused = self.fusion(
+            features,
+            self.normalizer.state(batch[K.STATE]),  # (B, N, D)
+            self.normalizer.calibration(batch[K.CALIBRATION]),  # (B, V, C)
+        )  # (B, N, L)
+        return self.head(fused, batch[K.PAD_MASK])  # (B, 7)
+
+    def configure_optimizers(self) -> torch.optim.Optimizer:
+        """The injected optimiser over all parameters."""
+        return self.optimizer(self.parameters())

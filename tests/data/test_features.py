@@ -1,0 +1,189 @@
+"""Tests of the feature cache: per-frame features of a frozen encoder, keyed by its weights, written atomically."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from dlfd_lightning import constants as K
+from dlfd_lightning.data.dlfd import read_trial
+from dlfd_lightning.data.errors import DatasetError
+from dlfd_lightning.data.features import FeatureCache, FeatureJob, encoder_hash, load_encoder
+from dlfd_lightning.data.frames import TEMP_MARKER, FrameCache, FrameSpec, VideoJob
+from dlfd_lightning.datamodules.dlfd import DLfDDataModule
+from dlfd_lightning.tasks.regression import CNNRegressionTask
+
+VIEWS = ("p1_left", "p2_left")
+SIZE = (24, 32)
+
+
+def make_encoder_task(shared: bool = True, seed: int = 0) -> CNNRegressionTask:
+    """A tiny F-CNN task whose BatchNorm running statistics are not the defaults (so eval mode shows)."""
+    torch.manual_seed(seed)
+    task = CNNRegressionTask(
+        backbone="fcnn", backbone_kwargs={"widths": [4, 8]}, shared_encoder=shared, views=VIEWS, image_size=SIZE
+    )
+    for name, buffer in task.encoder.named_buffers():
+        if name.endswith("running_mean"):
+            buffer.normal_()
+    return task
+
+
+def save_checkpoint(task: CNNRegressionTask, path: Path) -> Path:
+    """The two parts of a Lightning checkpoint that the feature cache reads."""
+    torch.save({"state_dict": task.state_dict(), "hyper_parameters": dict(task.hparams), "dlfd_format": 1}, path)
+    return path
+
+
+def feature_jobs(root: Path, trial: int = 1) -> list[FeatureJob]:
+    t = read_trial(root, trial, VIEWS)
+    return [FeatureJob(VideoJob(t.videos[v], tuple(int(i) for i in t.frame_index)), v) for v in VIEWS]
+
+
+@pytest.fixture
+def frame_cache(tmp_path: Path) -> FrameCache:
+    return FrameCache(tmp_path / "frames", FrameSpec(image_size=SIZE), progress=False)
+
+
+@pytest.mark.parametrize("shared", [True, False])
+def test_features_are_the_encoder_run_on_the_cached_frames(
+    tiny_root: Path, tmp_path: Path, frame_cache: FrameCache, shared: bool
+) -> None:
+    task = make_encoder_task(shared)
+    ckpt = save_checkpoint(task, tmp_path / "enc.ckpt")
+    cache = FeatureCache.from_checkpoint(tmp_path / "features", frame_cache, ckpt, batch_size=7, progress=False)
+    jobs = feature_jobs(tiny_root)
+    cache.build(jobs)
+    features = [cache.open(job) for job in jobs]  # V x (K, F)
+    frames = torch.from_numpy(np.stack([np.array(frame_cache.open(job.video)) for job in jobs], axis=1))
+    with torch.no_grad():
+        expected = task.encoder.eval()(frames[None])[0]  # (K, V*F) from (1, K, V, C, H, W)
+    f = cache.feature_dim
+    assert f == task.encoder.features_per_view
+    for v, values in enumerate(features):
+        assert isinstance(values, np.memmap) and values.dtype == np.float32 and values.shape == (frames.shape[0], f)
+        np.testing.assert_allclose(values, expected[:, v * f : (v + 1) * f].numpy(), rtol=1e-5, atol=1e-5)
+    assert cache.identity == encoder_hash(task)  # the live task and its checkpoint are one encoder
+
+
+def test_a_second_build_does_no_work(
+    tiny_root: Path, tmp_path: Path, frame_cache: FrameCache, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    ckpt = save_checkpoint(make_encoder_task(), tmp_path / "enc.ckpt")
+    jobs = feature_jobs(tiny_root)
+    FeatureCache.from_checkpoint(tmp_path / "features", frame_cache, ckpt, progress=False).build(jobs)
+
+    def no_work(*args: object) -> None:
+        raise AssertionError("the second build encoded frames again")
+
+    monkeypatch.setattr(FeatureCache, "_encode", no_work)
+    again = FeatureCache.from_checkpoint(tmp_path / "features", frame_cache, ckpt, progress=False)
+    again.build(jobs)
+    assert again.open(jobs[0]).shape[0] == len(jobs[0].video.frame_indices)
+
+
+def test_other_weights_make_other_entries(tiny_root: Path, tmp_path: Path, frame_cache: FrameCache) -> None:
+    task = make_encoder_task()
+    job = feature_jobs(tiny_root)[0]
+    first = FeatureCache.from_checkpoint(tmp_path / "f", frame_cache, save_checkpoint(task, tmp_path / "a.ckpt"))
+    same = FeatureCache.from_checkpoint(tmp_path / "f", frame_cache, save_checkpoint(task, tmp_path / "b.ckpt"))
+    assert same.path_for(job) == first.path_for(job)
+    with torch.no_grad():
+        next(task.encoder.parameters()).view(-1)[0] += 1e-3
+    changed = FeatureCache.from_checkpoint(tmp_path / "f", frame_cache, save_checkpoint(task, tmp_path / "c.ckpt"))
+    assert changed.identity != first.identity and changed.path_for(job) != first.path_for(job)
+    # the architecture is part of the identity too, not only the weights
+    encoder, hparams = load_encoder(tmp_path / "a.ckpt")
+    assert encoder_hash(encoder, {**hparams, "backbone_kwargs": {"widths": [4, 8], "pool_size": [1, 1]}}) != (
+        first.identity
+    )
+
+
+def test_a_failed_build_leaves_no_entry(
+    tiny_root: Path, tmp_path: Path, frame_cache: FrameCache, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    ckpt = save_checkpoint(make_encoder_task(), tmp_path / "enc.ckpt")
+    cache = FeatureCache.from_checkpoint(tmp_path / "features", frame_cache, ckpt, batch_size=4, progress=False)
+    jobs = feature_jobs(tiny_root)
+    frame_cache.build([job.video for job in jobs])  # before np.save breaks: the frame cache uses it too
+    real_save = np.save
+
+    def half_save(file: object, array: np.ndarray, **kwargs: object) -> None:
+        real_save(file, array[: len(array) // 2], **kwargs)  # type: ignore[arg-type]
+        raise OSError("disk full")
+
+    monkeypatch.setattr(np, "save", half_save)
+    with pytest.raises(OSError, match="disk full"):
+        cache.build(jobs)
+    monkeypatch.undo()
+    # an error in the middle of encoding leaves nothing either
+    calls = {"n": 0}
+    backbone = cache.encoder.backbones[0]
+    forward = backbone.forward
+
+    def failing_forward(x: torch.Tensor) -> torch.Tensor:
+        calls["n"] += 1
+        if calls["n"] == 3:
+            raise RuntimeError("killed")
+        return forward(x)
+
+    monkeypatch.setattr(backbone, "forward", failing_forward)
+    with pytest.raises(RuntimeError, match="killed"):
+        cache.build(jobs)
+    assert not list((tmp_path / "features").glob("*.npy")) and not list(
+        (tmp_path / "features").glob(f"*{TEMP_MARKER}*")
+    )
+    monkeypatch.undo()
+    cache.build(jobs)
+    assert len(list((tmp_path / "features").glob("*.npy"))) == len(jobs)
+
+
+def _dm(root: Path, tmp_path: Path, ckpt: Path, **kwargs: object) -> DLfDDataModule:
+    args: dict[str, object] = {
+        "root": str(root),
+        "views": list(VIEWS),
+        "window": 3,
+        "image_size": SIZE,
+        "batch_size": 4,
+        "cache_dir": str(tmp_path / "cache"),
+        "cache_workers": 0,
+        "encoder_ckpt": str(ckpt),
+    }
+    args.update(kwargs)
+    return DLfDDataModule(**args)  # type: ignore[arg-type]
+
+
+def test_the_datamodule_serves_windows_of_features(tiny_root: Path, tmp_path: Path) -> None:
+    task = make_encoder_task()
+    dm = _dm(tiny_root, tmp_path, save_checkpoint(task, tmp_path / "enc.ckpt"))
+    f = task.encoder.features_per_view
+    assert (dm.feature_dim, dm.encoder_hash) == (f, encoder_hash(task))
+    dm.prepare_data()
+    assert len(list((tmp_path / "cache" / "features").glob("*.npy"))) == 6 * 2  # every trial and view, once
+    dm.setup("fit")
+    assert dm.datasets["train"].sequences[0].frames[0].shape[1:] == (f,)
+    batch = next(iter(dm.train_dataloader()))
+    assert batch[K.IMAGES].shape == (4, 3, 2, f) and batch[K.IMAGES].dtype == torch.float32
+    frames_only = _dm(tiny_root, tmp_path, tmp_path / "unused", encoder_ckpt=None)
+    assert (frames_only.feature_dim, frames_only.encoder_hash) == (0, "")
+
+
+def test_bad_encoders_are_refused_with_the_reason(tiny_root: Path, tmp_path: Path) -> None:
+    ckpt = save_checkpoint(make_encoder_task(), tmp_path / "enc.ckpt")
+    with pytest.raises(DatasetError, match=r"image_size \[24, 32\], grayscale False, but .* image_size \[20, 32\]"):
+        _dm(tiny_root, tmp_path, ckpt, image_size=(20, 32))
+    with pytest.raises(DatasetError, match=r"grayscale False, but .* grayscale True"):
+        _dm(tiny_root, tmp_path, ckpt, grayscale=True)
+    with pytest.raises(DatasetError, match="is not a file"):
+        _dm(tiny_root, tmp_path, tmp_path / "missing.ckpt")
+    (tmp_path / "junk.ckpt").write_bytes(b"not a checkpoint")
+    with pytest.raises(DatasetError, match="cannot be read as a checkpoint"):
+        _dm(tiny_root, tmp_path, tmp_path / "junk.ckpt")
+    per_view = save_checkpoint(make_encoder_task(shared=False), tmp_path / "per_view.ckpt")
+    with pytest.raises(DatasetError, match=r"one backbone per view, trained for \['p1_left', 'p2_left'\]"):
+        FeatureCache.from_checkpoint(tmp_path / "f", FrameCache(tmp_path, FrameSpec(SIZE)), per_view).backbone_index(
+            "p3_left"
+        )

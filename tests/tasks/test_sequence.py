@@ -1,0 +1,133 @@
+"""Tests of RecurrentTask: heads on cached features, end-to-end on frames, and the two-stage CLI run."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import torch
+
+from dlfd_lightning import constants as K
+from dlfd_lightning.data.features import FeatureCache, encoder_hash, load_encoder
+from dlfd_lightning.main import main
+from dlfd_lightning.tasks.sequence import RecurrentTask
+
+REPO = Path(__file__).resolve().parents[2]
+QUICKSTART = str(REPO / "configs" / "quickstart.yaml")
+GRU = str(REPO / "configs" / "synthetic" / "gru.yaml")
+B, N, V, F = 3, 4, 2, 5
+ONE_SHORT_EPOCH = (
+    "--trainer.max_epochs",
+    "1",
+    "--trainer.limit_train_batches",
+    "2",
+    "--trainer.limit_val_batches",
+    "1",
+)
+
+
+def _batch(images: torch.Tensor) -> dict[str, torch.Tensor]:
+    pad = torch.zeros(B, N, dtype=torch.bool)
+    pad[0, :2] = True  # the first window starts before its trial
+    return {
+        K.IMAGES: images,
+        K.STATE: torch.randn(B, N, 13),
+        K.CALIBRATION: torch.randn(B, V, 24),
+        K.PAD_MASK: pad,
+        K.CURRENT_POSE: torch.randn(B, 7, dtype=torch.float64),
+        K.NEXT_POSE: torch.randn(B, 7, dtype=torch.float64),
+    }
+
+
+@pytest.mark.parametrize("head", ["lstm", "gru", "rnn", "dense"])
+def test_heads_learn_from_windows_of_features(head: str) -> None:
+    task = RecurrentTask(head=head, hidden=(6, 4), dense=(3,), feature_dim=F, encoder_hash="abc", window=N)
+    out = task(_batch(torch.randn(B, N, V, F)))  # (B, N, V, F) features
+    assert out.shape == (B, 7)
+    out.sum().backward()
+    assert task.fusion.image[0].weight.shape == (30, V * F)
+    assert task.hparams["encoder_hash"] == "abc" and task.encoder is None
+
+
+def test_cnn_and_head_train_end_to_end_on_frames() -> None:
+    task = RecurrentTask(backbone="fcnn", backbone_kwargs={"widths": [4]}, hidden=(6,), dense=(3,), window=N)
+    images = torch.randint(0, 256, (B, N, V, 3, 24, 32), dtype=torch.uint8)  # (B, N, V, C, H, W)
+    task(_batch(images)).sum().backward()
+    assert task.encoder is not None
+    assert next(task.encoder.parameters()).grad is not None  # the CNN learns with the head
+    assert task.hparams["feature_dim"] == 0  # it takes frames: data serving features is refused
+
+
+def test_features_or_frames_must_be_chosen() -> None:
+    with pytest.raises(ValueError, match=r"no inputs: give --data\.encoder_ckpt"):
+        RecurrentTask()  # no backbone and no features: data.encoder_ckpt is missing
+    with pytest.raises(ValueError, match="drop one of them"):
+        RecurrentTask(backbone="fcnn", feature_dim=F)
+    with pytest.raises(ValueError, match="head must be one of"):
+        RecurrentTask(head="transformer", feature_dim=F)
+
+
+def _args(sub: str, config: str, root: Path, tmp_path: Path, out: str, *extra: str) -> list[str]:
+    return [
+        sub,
+        "--config",
+        config,
+        "--data.root",
+        str(root),
+        "--data.cache_dir",
+        str(tmp_path / "cache"),
+        "--data.cache_workers",
+        "0",
+        "--data.image_size",
+        "[24, 32]",
+        "--data.batch_size",
+        "8",
+        "--trainer.default_root_dir",
+        str(tmp_path / out),
+        "--trainer.enable_progress_bar",
+        "false",
+        *extra,
+    ]
+
+
+@pytest.fixture(scope="module")
+def encoder(tiny_root: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    """A 1-epoch quickstart F-CNN fit on tiny data: its last.ckpt is the encoder. Returns (ckpt, work dir)."""
+    tmp_path = tmp_path_factory.mktemp("two_stage")
+    main(_args("fit", QUICKSTART, tiny_root, tmp_path, "fcnn", *ONE_SHORT_EPOCH))
+    return next((tmp_path / "fcnn").rglob("last.ckpt")), tmp_path
+
+
+def test_features_then_a_gru_fit_on_them(
+    encoder: tuple[Path, Path], tiny_root: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    ckpt, tmp_path = encoder
+    # links into arguments a task lacks leave no trace in its checkpoint (else `test --ckpt_path` breaks)
+    assert "feature_dim" not in torch.load(ckpt, map_location="cpu", weights_only=True)["hyper_parameters"]
+    args = ("--data.encoder_ckpt", str(ckpt), "--data.window", "3")
+    main(_args("features", GRU, tiny_root, tmp_path, "gru", *args))
+    assert len(list((tmp_path / "cache" / "features").glob("*.npy"))) == 6 * 2
+
+    def no_work(*_: object) -> None:
+        raise AssertionError("fit encoded frames again instead of reading the feature cache")
+
+    monkeypatch.setattr(FeatureCache, "_encode", no_work)
+    main(_args("fit", GRU, tiny_root, tmp_path, "gru", *args, "--trainer.fast_dev_run", "true"))
+
+
+def test_a_head_refuses_features_of_another_encoder(encoder: tuple[Path, Path], tiny_root: Path) -> None:
+    ckpt, tmp_path = encoder
+    own_args = ("--data.encoder_ckpt", str(ckpt), "--data.window", "3")
+    main(_args("fit", GRU, tiny_root, tmp_path, "head", *own_args, *ONE_SHORT_EPOCH))
+    head = next((tmp_path / "head").rglob("last.ckpt"))
+    saved = torch.load(head, map_location="cpu", weights_only=True)
+    own, hparams = load_encoder(ckpt)
+    assert saved["hyper_parameters"]["encoder_hash"] == encoder_hash(own, hparams)
+
+    other = torch.load(ckpt, map_location="cpu", weights_only=True)  # the same CNN, one weight changed
+    key = next(k for k in other["state_dict"] if k.startswith("encoder.") and k.endswith("weight"))
+    other["state_dict"][key] = other["state_dict"][key] + 1e-3
+    torch.save(other, tmp_path / "other.ckpt")
+    other_args = ("--data.encoder_ckpt", str(tmp_path / "other.ckpt"), "--data.window", "3")
+    with pytest.raises(ValueError, match=r"encoder_hash: model [0-9a-f]{64}, data [0-9a-f]{64}"):
+        main(_args("test", GRU, tiny_root, tmp_path, "head", *other_args, "--ckpt_path", str(head)))
