@@ -25,7 +25,8 @@ model:
   init_args:
     backbone: fcnn
     backbone_kwargs:
-      widths: [16, 32, 64, 128]
+      widths: [16, 32, 64]
+      spatial_softmax: true
     image_features: 30
     state_features: 25
     calibration_features: 25

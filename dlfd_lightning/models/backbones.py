@@ -69,6 +69,11 @@ class FCNN(nn.Module):
         convs_per_block: Number of 3x3 convolutions in each block.
         pool_size: Output grid ``(height, width)`` of the final adaptive average pooling.
         batch_norm: Put a BatchNorm after every convolution (the convolutions then have no bias).
+        spatial_softmax: End with a :class:`SpatialSoftmax` instead of the pooled grid: each channel of the
+            last block becomes the expected image position (x, y) of its activation, so
+            ``num_features = 2 * widths[-1]``. The keypoint pooling of deep visuomotor policies: where a
+            thing is in the image becomes a number directly, which generalises from few demonstrations
+            where a pooled grid tends to be memorised.
     """
 
     num_features: int
@@ -81,6 +86,7 @@ class FCNN(nn.Module):
         pool_size: tuple[int, int] = (2, 3),
         *,
         batch_norm: bool = True,
+        spatial_softmax: bool = False,
     ) -> None:
         super().__init__()
         _positive_int(in_chans, "in_chans")
@@ -107,8 +113,13 @@ class FCNN(nn.Module):
                 channels = width
             layers.append(nn.MaxPool2d(kernel_size=2, stride=2, ceil_mode=True))
         self.features = nn.Sequential(*layers)
-        self.pool = nn.AdaptiveAvgPool2d(pool_size)
-        self.num_features = widths[-1] * pool_size[0] * pool_size[1]
+        self.pool: nn.Module
+        if spatial_softmax:
+            self.pool = SpatialSoftmax()
+            self.num_features = 2 * widths[-1]
+        else:
+            self.pool = nn.AdaptiveAvgPool2d(pool_size)
+            self.num_features = widths[-1] * pool_size[0] * pool_size[1]
 
         for module in self.modules():
             if isinstance(module, nn.Conv2d):
@@ -127,8 +138,29 @@ class FCNN(nn.Module):
             Features ``(B, num_features)``, channel-major: ``(B, C, h, w)`` flattened.
         """
         x = self.features(x)  # (B, widths[-1], ceil(H / 2**n), ceil(W / 2**n))
-        x = self.pool(x)  # (B, widths[-1], *pool_size)
+        x = self.pool(x)  # (B, widths[-1], *pool_size) or (B, 2 * widths[-1])
         return torch.flatten(x, 1)  # (B, num_features)
+
+
+class SpatialSoftmax(nn.Module):
+    """Per-channel softmax over the image, then the expected (x, y) position: (B, C, H, W) -> (B, 2C).
+
+    Positions run from -1 to 1 across the feature map; a learnt temperature sets how peaked the softmax is.
+    """
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.log_temperature = nn.Parameter(torch.zeros(()))
+
+    def forward(self, x: Tensor) -> Tensor:
+        """(B, C, H, W) -> (B, 2C): expected x of every channel, then expected y of every channel."""
+        b, c, h, w = x.shape
+        attention = torch.softmax(x.flatten(2) / self.log_temperature.exp(), dim=-1).view(b, c, h, w)
+        xs = torch.linspace(-1.0, 1.0, w, device=x.device, dtype=x.dtype)  # (W,)
+        ys = torch.linspace(-1.0, 1.0, h, device=x.device, dtype=x.dtype)  # (H,)
+        expected_x = (attention.sum(dim=2) * xs).sum(dim=-1)  # (B, C)
+        expected_y = (attention.sum(dim=3) * ys).sum(dim=-1)  # (B, C)
+        return torch.cat([expected_x, expected_y], dim=1)
 
 
 class LeNet(nn.Module):

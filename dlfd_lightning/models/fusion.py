@@ -22,15 +22,15 @@ class Fusion(nn.Module):
     """Concatenate, per step, projected image features, an MLP of the state and one of the calibration.
 
     The paper's AUG block: the CNN features of every view, a 15 -> 25 branch for the robot state and a
-    15 -> 25 branch for the camera calibration; branch widths are arguments here, and the calibration
-    branch is dropped with ``calibration_features=0``.
+    15 -> 25 branch for the camera calibration; branch widths are arguments here, and the state or the
+    calibration branch is dropped with a width of 0.
 
     Args:
         image_in: length of the per-step image features (all views concatenated).
         state_in: length D of a state vector.
         calibration_in: V * C, all views' calibration flattened.
         image_features: width of the image projection.
-        state_features: width of the state branch.
+        state_features: width of the state branch (0 disables it: images alone).
         calibration_features: width of the calibration branch (0 disables it).
     """
 
@@ -45,13 +45,15 @@ class Fusion(nn.Module):
     ) -> None:
         super().__init__()
         self.image = mlp([image_in, image_features])
-        self.state = mlp([state_in, state_features])
+        self.state = mlp([state_in, state_features]) if state_features > 0 else None
         self.calibration = mlp([calibration_in, calibration_features]) if calibration_features > 0 else None
         self.out_features = image_features + state_features + calibration_features
 
     def forward(self, image: Tensor, state: Tensor, calibration: Tensor) -> Tensor:
         """(B, N, Fi), (B, N, D), (B, V, C) -> (B, N, out_features)."""
-        parts = [self.image(image), self.state(state)]
+        parts = [self.image(image)]
+        if self.state is not None:
+            parts.append(self.state(state))
         if self.calibration is not None:
             calib = self.calibration(calibration.flatten(1))  # (B, Fc): the same for every step
             parts.append(calib[:, None, :].expand(-1, image.shape[1], -1))
