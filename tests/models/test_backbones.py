@@ -275,3 +275,17 @@ def test_googlenet_transform_input_needs_rgb() -> None:
 def test_lenet_parameter_count_is_classic() -> None:
     # conv1 + conv2 + fc 400->120 + fc 120->84: LeNet-5 on 32x32 grey, without its 10-way output layer.
     assert sum(math.prod(p.shape) for p in LeNet(in_chans=1).parameters()) == 156 + 2416 + 48120 + 10164
+
+
+def test_spatial_softmax_returns_where_the_activation_is() -> None:
+    from dlfd_lightning.models.backbones import SpatialSoftmax
+
+    pool = SpatialSoftmax()
+    x = torch.full((1, 2, 5, 9), -50.0)
+    x[0, 0, 0, 8] = 50.0  # channel 0 peaks top-right
+    x[0, 1, 4, 0] = 50.0  # channel 1 peaks bottom-left
+    out = pool(x)
+    assert out.shape == (1, 4)
+    torch.testing.assert_close(out[0], torch.tensor([1.0, -1.0, -1.0, 1.0]), atol=1e-4, rtol=0)
+    fcnn = build_backbone("fcnn", widths=(8, 16), spatial_softmax=True)
+    assert fcnn.num_features == 32 and fcnn(torch.randn(2, 3, 40, 50)).shape == (2, 32)
