@@ -1,11 +1,16 @@
 # Two-stage training on the quickstart's synthetic data: a GRU head on the frozen features of its F-CNN.
 #
-# Reproduces the paper's recipe in miniature: the feed-forward F-CNN trained by configs/quickstart.yaml is
-# frozen, its latent vector of every frame is written once to the feature cache, and the released recurrent
-# head (two GRU layers of 150 and 100 units, dense 50 -> 40 -> 7) learns from windows of 10 steps of those
-# features, fused (AUG) with the robot state and camera calibration.
-# Budget (2 CPU cores, after the quickstart): about a minute, of which encoding the 20 trials' frames once is
-# a few seconds; an estimate from tiny-data runs, not a benchmark.
+# Reproduces in miniature the GRU row of the paper's Table 2 (recurrent heads on CNN features) and its two-stage
+# recipe: the feed-forward F-CNN trained by configs/quickstart.yaml is frozen, its latent vector of every frame
+# is written once to the feature cache, and the released recurrent head (two GRU layers of 150 and 100 units,
+# dense 50 -> 40 -> 7) learns from windows of 10 steps of those features, fused (AUG) with the robot state and
+# camera calibration.
+# Data: the quickstart's 40 synthetic trials in data/synthetic, with the quickstart's synthetic settings, so
+# whichever of them runs first writes the same data (split by trial: 22 train, 10 validation, 8 test; seed 0).
+# Budget (2 CPU cores, after the quickstart): about a minute, of which encoding the 40 trials' frames once is
+# about 15 s; an estimate from tiny-data runs, not a benchmark.
+# On a GPU (full variant): --trainer.accelerator gpu --trainer.max_epochs 50; the head is small, so the GPU
+# mostly speeds up the one-off encoding.
 #
 # The encoder checkpoint is given on the command line (the quickstart's last.ckpt; the version folder is the
 # one its fit printed). image_size and grayscale must be those of the encoder (they are: quickstart values):
@@ -45,8 +50,8 @@ model:
         lr: 0.001
 data:
   root: data/synthetic
-  synthetic_trials: 20
-  synthetic_samples: [80, 120]
+  synthetic_trials: 40
+  synthetic_samples: [60, 90]
   views: [p1_left, p2_left]
   window: 10
   image_size: [61, 78]

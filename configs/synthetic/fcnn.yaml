@@ -1,0 +1,59 @@
+# F-CNN on the quickstart's synthetic data: the synthetic counterpart of configs/dlfd/fcnn.yaml.
+#
+# Reproduces in miniature the F-CNN row of the paper's Table 1 (feed-forward CNNs): the paper's F-CNN (CPU-sized
+# widths 16, 32, 64, 128) encodes each frame, with the AUG block (image features + robot-state MLP + calibration
+# MLP) and dense 80 -> 20 -> 7 head of configs/dlfd/fcnn.yaml, predicting the next commanded pose of Arm 2 as a
+# delta from its current pose. configs/quickstart.yaml trains an F-CNN on the same data (window 1), the
+# encoder the synthetic recurrent heads (gru.yaml, lstm.yaml, rnn.yaml) name; this config's last.ckpt serves as
+# their encoder as well (same image size and colour).
+# Data: the quickstart's 40 synthetic trials in data/synthetic (written on first use by whichever synthetic config
+# runs first, with the same settings, so all of them share the data and the frame cache), split by trial (22 train,
+# 10 validation, 8 test; seed 0); views, window 2 and image size as configs/dlfd/fcnn.yaml.
+# Budget (2 CPU cores; an estimate from measured rates, not a benchmark): 10 epochs of 1,643 training windows
+# (4 frames each) and 780 validation windows, about 52 s an epoch, and 5 s of test: about 9 minutes. Rates measured
+# on 2 cores at 122x155, forward+backward: 0.3M-param CNN 42 images/s, ResNet18 41, AlexNet 25, GoogLeNet 24,
+# VGG19 2; assumed 3.5x faster at 61x78 (4x fewer pixels) and 3x faster forward-only (validation, test). The first
+# synthetic run also writes the data (see configs/quickstart.yaml); later runs reuse it and its frame cache.
+# trainer.max_time stops the fit after 12 minutes should this machine be slower.
+# On a GPU: --trainer.accelerator gpu --trainer.max_time null (and for more epochs --trainer.max_epochs 50).
+#
+#   python -m dlfd_lightning fit --config configs/synthetic/fcnn.yaml
+#   python -m dlfd_lightning test --config configs/synthetic/fcnn.yaml --ckpt_path CKPT
+# (fit already ends with the test table of its best checkpoint: test_after_fit)
+seed_everything: 0
+test_after_fit: true
+trainer:
+  max_epochs: 10
+  max_time: "00:00:12:00"
+  accelerator: cpu
+  devices: 1
+  log_every_n_steps: 10
+  default_root_dir: outputs/synthetic/fcnn
+  callbacks:
+    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
+      init_args:
+        monitor: val/model/AE
+        mode: min
+        save_last: true
+model:
+  class_path: dlfd_lightning.tasks.regression.CNNRegressionTask
+  init_args:
+    backbone: fcnn
+    backbone_kwargs:
+      widths: [16, 32, 64, 128]
+    image_features: 30
+    state_features: 25
+    calibration_features: 25
+    head_hidden: [20]
+    optimizer:
+      class_path: torch.optim.Adam
+      init_args:
+        lr: 0.001
+data:
+  root: data/synthetic
+  synthetic_trials: 40
+  synthetic_samples: [60, 90]
+  views: [p1_left, p2_left]
+  window: 2
+  image_size: [61, 78]
+  batch_size: 32
