@@ -77,6 +77,21 @@ class PoseTask(pl.LightningModule):
         """(batch dict) -> (B, 7) predicted delta in standardised units."""
         raise NotImplementedError
 
+    def extra_metrics(self, stage: str) -> dict[str, float]:
+        """Hook: further metrics of the model for the end of a ``val`` or ``test`` epoch; none by default.
+
+        For what only some models can measure (e.g. how often a confidence band holds the label). The task
+        accumulates them itself and resets them here; each value is logged as ``{stage}/model/{name}`` and
+        joins the model's row of the printed table and of ``test_metrics.json`` (baselines show ``-``).
+
+        Args:
+            stage: ``val`` or ``test``.
+
+        Returns:
+            ``{name: value}`` for the epoch just ended.
+        """
+        return {}
+
     # Shared machinery ----------------------------------------------------------------------------------
     def setup(self, stage: str) -> None:
         """Take normalisation statistics from the DataModule unless a checkpoint brought them."""
@@ -188,13 +203,23 @@ class PoseTask(pl.LightningModule):
             table[name] = {k: float(v) for k, v in values.items()}
             for key, value in values.items():
                 self.log(f"{stage}/{name}/{key}", value.float(), sync_dist=False)
+        for key, extra in self.extra_metrics(stage).items():
+            table["model"][key] = float(extra)
+            self.log(f"{stage}/model/{key}", float(extra), sync_dist=False)
         return table
 
 
 def format_table(table: dict[str, dict[str, float]], title: str = "") -> str:
-    """Render {predictor: {metric: value}} as a fixed-width text table."""
-    header = f"{'predictor':<18}" + "".join(f"{m:>10}" for m in METRIC_NAMES)
+    """Render {predictor: {metric: value}} as a fixed-width text table.
+
+    The columns are :data:`METRIC_NAMES`, then any further metric a row has (see
+    :meth:`PoseTask.extra_metrics`); a row without one shows ``-`` there.
+    """
+    extra = [m for values in table.values() for m in values if m not in METRIC_NAMES]
+    columns = {m: max(10, len(m) + 2) for m in [*METRIC_NAMES, *extra]}  # name -> width, in order
+    header = f"{'predictor':<18}" + "".join(f"{m:>{w}}" for m, w in columns.items())
     lines = [f"{title}: paper metrics in label z-units over 7 outputs; pos in mm, rot in degrees", header]
     for name, values in table.items():
-        lines.append(f"{name:<18}" + "".join(f"{values[m]:>10.4g}" for m in METRIC_NAMES))
+        cells = (f"{values[m]:>{w}.4g}" if m in values else f"{'-':>{w}}" for m, w in columns.items())
+        lines.append(f"{name:<18}" + "".join(cells))
     return "\n".join(lines)

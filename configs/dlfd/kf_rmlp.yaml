@@ -1,0 +1,67 @@
+# KF-RMLP on frozen F-CNN features of the real d-lfd data: the paper's EKF-trained self-recurrent MLP.
+#
+# Reproduces: the KF-RMLP of the paper, two-stage. Stage 1 is configs/dlfd/fcnn.yaml; its checkpoint is the
+# frozen encoder, given on the command line as --data.encoder_ckpt. Its backbone's features of every frame
+# are written once to the feature cache ($DLFD_CACHE_DIR/features) and its trained AUG fusion (30 image + 25
+# state + 25 calibration features: the 80-D latent) is copied into this model and kept fixed. A RecurrentMLP
+# (one hidden layer of 20 self-recurrent tanh neurons, 7 outputs: n = 1787 weights) reads windows of 10
+# steps of that latent and is trained by the global extended Kalman filter (P: 1787 x 1787 float64, 26 MB),
+# one multi-stream update per batch of 32 windows (224 scalar measurements), predicting the next commanded
+# pose of Arm 2 as a delta from its current pose. Every prediction gets a 95% band from P; `test` prints the
+# usual table (model beside the persistence and constant-velocity baselines) plus coverage95, the fraction of
+# label positions inside the band.
+# Filter settings: P0 = I, R annealed 1 -> 0.1 and Q 1e-3 -> 1e-6 over the run's ~3000 updates; chosen on
+# tiny synthetic runs, not tuned on d-lfd (the test trials stay unseen).
+# Split: the same as fcnn.yaml (by trial within trials 1-50, seed 0), so no test trial trained the encoder,
+# and the fusion meets inputs standardised with the statistics it was trained with.
+# Views, image size and grayscale must be the encoder's (fcnn.yaml's values; a mismatch is refused).
+# Budget (2 CPU cores): encoding the frames once takes about a minute (shared with the other heads), then
+# about 145 EKF updates an epoch (28 training trials, batch 32) of 0.2-0.3 s each on a busy 2-core machine:
+# under a minute an epoch with validation, about 15 minutes for the 20 epochs; an estimate from tiny-data
+# timings (benchmarks/kf_rmlp_vs_gru.py), not a benchmark.
+#
+#   python -m dlfd_lightning fit --config configs/dlfd/fcnn.yaml --data.root ../shared/d-lfd
+#   python -m dlfd_lightning fit --config configs/dlfd/kf_rmlp.yaml --data.root ../shared/d-lfd \
+#       --data.encoder_ckpt outputs/dlfd/fcnn/lightning_logs/version_0/checkpoints/last.ckpt
+#   python -m dlfd_lightning test --config configs/dlfd/kf_rmlp.yaml --data.root ../shared/d-lfd \
+#       --data.encoder_ckpt ENCODER.ckpt --ckpt_path KF.ckpt
+#
+# Node-decoupled EKF (one 82- or 21-weight block per neuron, far cheaper per update): --model.init_args.mode neuron.
+seed_everything: 0
+test_after_fit: true
+trainer:
+  max_epochs: 20
+  accelerator: cpu  # the update is a few dense float64 products; the filter runs on one process
+  devices: 1
+  log_every_n_steps: 20
+  default_root_dir: outputs/dlfd/kf_rmlp
+  callbacks:
+    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
+      init_args:
+        monitor: val/model/AE
+        mode: min
+        save_last: true
+model:
+  class_path: dlfd_lightning.tasks.ekf.KFRMLPTask
+  init_args:
+    hidden_sizes: [20]
+    activation: tanh
+    image_features: 30
+    state_features: 25
+    calibration_features: 25
+    p0: 1.0
+    r: 1.0
+    r_min: 0.1
+    q: 0.001
+    q_min: 1.0e-06
+    anneal_steps: 3000
+    mode: global
+data:
+  root: ../shared/d-lfd
+  views: [p1_left, p2_left]
+  window: 10
+  image_size: [61, 78]
+  sample_stride: 1
+  batch_size: 32
+  num_workers: 1
+  sync: auto

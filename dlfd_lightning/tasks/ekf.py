@@ -1,0 +1,387 @@
+"""KF-RMLP: a self-recurrent MLP trained by an extended Kalman filter on windows of a frozen CNN's latent.
+
+The paper's second stage: the feed-forward CNN is trained first and frozen, its 80-D latent of every step is
+the input, and a :class:`~dlfd_lightning.models.rmlp.RecurrentMLP` (one hidden layer of 20 self-recurrent
+neurons, 7 outputs) is trained by the :class:`~dlfd_lightning.optim.ekf.ExtendedKalmanFilter` instead of by
+gradient descent. The filter's weight covariance ``P`` also gives every prediction a confidence band.
+
+Which weights the filter trains:
+    Only the RMLP's. In this package the 80-D latent is the output of the encoder task's AUG
+    :class:`~dlfd_lightning.models.fusion.Fusion` (30 image + 25 state + 25 calibration features), so
+    :meth:`KFRMLPTask.setup` copies that trained fusion from the checkpoint named by ``data.encoder_ckpt``
+    (the checkpoint whose backbone wrote the cached features) and freezes it: the filter sees exactly the
+    paper's fixed latent. Training the fusion by EKF as well is no real option: its image projection alone
+    has ``V * F * 30`` weights (46 080 for the quickstart F-CNN's 2 x 768 features), whose covariance would
+    not fit even node-decoupled (30 blocks of 1537^2 float64 are 570 MB). A random projection instead would
+    throw away what the encoder learnt. With the defaults the filter has ``80 * 20 + 2 * 20`` hidden plus
+    ``20 * 7 + 7`` output weights, ``n = 1787``, so the global (full-covariance) EKF is the default: ``P``
+    is 26 MB of float64.
+
+One training step is one multi-stream update over the batch: the closure runs the RMLP on the batch's fixed
+latents, takes the per-window Jacobians with :func:`~dlfd_lightning.models.jacobian.batched_jacobian` in
+the filter's weight order, and returns the innovation (standardised target delta minus output) with them;
+``self.optimizers().step(closure=closure)`` applies it through Lightning, so its optimizer hooks fire and
+the filter's state (``P`` in float64, step and skip counters) is checkpointed and resumed as optimizer state.
+
+Confidence: the predictive variance of output ``i`` is ``diag(G P G^T)_i + r`` (the linearised variance of
+the mean plus the measurement noise the filter would use next: the band of a new label, not only of the
+mean), in standardised delta units; times the delta's training spread it is the variance in pose units.
+Validation and test are scored by :class:`~dlfd_lightning.tasks.base.PoseTask` unchanged; the test also
+reports ``coverage95``, the fraction of label position elements inside the 95% band.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any, Final, cast
+
+import torch
+from lightning.pytorch.core.optimizer import LightningOptimizer
+from lightning.pytorch.trainer.states import TrainerFn
+from lightning.pytorch.utilities import rank_zero_info, rank_zero_warn
+from torch import Tensor
+from torchmetrics.aggregation import MeanMetric
+
+from dlfd_lightning import constants as K
+from dlfd_lightning.data.stats import MIN_STD
+from dlfd_lightning.models.fusion import Fusion
+from dlfd_lightning.models.jacobian import batched_jacobian
+from dlfd_lightning.models.rmlp import Activation, RecurrentMLP
+from dlfd_lightning.optim.ekf import EKFMeasurement, EKFMode, EKFStepResult, ExtendedKalmanFilter
+from dlfd_lightning.tasks.base import PoseTask
+
+Z95: Final = 1.959963984540054
+"""The two-sided 95% quantile of the standard normal: the band is ``mean +- Z95 * std``."""
+
+FUSION_WIDTHS: Final = ("image_features", "state_features", "calibration_features")
+"""Hyperparameters of the encoder's task that shape its fusion; this task's must equal them."""
+
+_FUSION_PREFIX: Final = "fusion."  # where a task keeps its Fusion in its state dict
+
+
+class KFRMLPTask(PoseTask):
+    """Self-recurrent MLP trained by an extended Kalman filter on the frozen latent of a CNN encoder.
+
+    Reads windows of cached features ``(B, N, V, F)`` (``DLfDDataModule(encoder_ckpt=...)``); the CLI links
+    ``feature_dim`` and ``encoder_hash`` from the data, as for
+    :class:`~dlfd_lightning.tasks.sequence.RecurrentTask`. The fusion of features, state and calibration is
+    copied from the encoder's checkpoint at :meth:`setup` and kept fixed; the filter trains the RMLP alone
+    (see the module docstring for why). ``predict`` returns each window's mean pose and its standard
+    deviation.
+
+    Args:
+        hidden_sizes: neurons of each self-recurrent hidden layer (the paper: one layer of 20).
+        activation: nonlinearity of the hidden neurons.
+        image_features: width of the fusion's image projection; must be the encoder task's.
+        state_features: width of the fusion's state branch; must be the encoder task's.
+        calibration_features: width of the fusion's calibration branch (0: none); must be the encoder task's.
+        p0: initial weight covariance ``P0 = p0 I``. The filter defaults suit targets of unit variance (the
+            standardised delta) and were chosen on tiny synthetic runs; the literature's ``p0 = 100`` learnt
+            as fast there but generalised worse and left bands at the prior's width.
+        r: measurement noise variance at the first update, in standardised target units.
+        r_min: floor ``r`` is annealed to over ``anneal_steps`` updates; also the noise term of the
+            confidence band once annealed.
+        q: process noise variance at the first update.
+        q_min: floor ``q`` is annealed to.
+        anneal_steps: updates over which ``q`` and ``r`` decay exponentially to their floors (about the
+            run's number of batches).
+        mode: block structure of ``P``: ``global`` (full EKF), ``group`` (one block per layer), ``layer``
+            (one per tensor) or ``neuron`` (node-decoupled: one per neuron).
+        feature_dim: features F per view in the data (linked from the data).
+        encoder_hash: identity of the encoder that wrote the features (linked from the data).
+        num_views: see :class:`PoseTask` (linked from the data, like the rest).
+        in_chans: see :class:`PoseTask`.
+        state_dim: see :class:`PoseTask`.
+        calibration_dim: see :class:`PoseTask`.
+        window: see :class:`PoseTask`.
+        views: see :class:`PoseTask`.
+        image_size: see :class:`PoseTask`.
+
+    Raises:
+        ValueError: If the data serves no features (``feature_dim < 1``), or on invalid RMLP sizes or filter
+            settings.
+    """
+
+    fusion_loaded: Tensor  # buffer: whether the fusion holds the encoder's trained weights
+
+    def __init__(
+        self,
+        hidden_sizes: Sequence[int] = (20,),
+        activation: Activation = "tanh",
+        image_features: int = 30,
+        state_features: int = 25,
+        calibration_features: int = 25,
+        p0: float = 1.0,
+        r: float = 1.0,
+        r_min: float = 0.1,
+        q: float = 1e-3,
+        q_min: float = 1e-6,
+        anneal_steps: int = 3000,
+        mode: EKFMode = "global",
+        feature_dim: int = 0,
+        encoder_hash: str = "",
+        num_views: int = 2,
+        in_chans: int = 3,
+        state_dim: int = 13,
+        calibration_dim: int = 24,
+        window: int = 1,
+        views: Sequence[str] = ("p1_left", "p2_left"),
+        image_size: Sequence[int] = (61, 78),
+    ) -> None:
+        super().__init__(num_views, in_chans, state_dim, calibration_dim, window, views, image_size)
+        if feature_dim < 1:
+            raise ValueError(
+                "KFRMLPTask reads cached features: give --data.encoder_ckpt ENCODER.ckpt (the trained CNN whose "
+                "features and fusion it uses; feature_dim links from it)"
+            )
+        self.save_hyperparameters()
+        self.automatic_optimization = False  # the filter updates the weights itself, from the closure's Jacobian
+        self.fusion = Fusion(
+            num_views * feature_dim,
+            state_dim,
+            num_views * calibration_dim,
+            image_features,
+            state_features,
+            calibration_features,
+        ).requires_grad_(False)
+        self.register_buffer("fusion_loaded", torch.tensor(False))
+        self.rmlp = RecurrentMLP(self.fusion.out_features, hidden_sizes, K.POSE_DIM, activation)
+        self._new_filter()  # validates the filter settings now rather than when fit starts
+        # The optimizer state that goes with the weights held outside fit (from a checkpoint or the end of
+        # fit): test and predict have no optimizer, but their confidence bands need its P.
+        self._filter_state: dict[str, Any] | None = None
+        self._eval_filter: ExtendedKalmanFilter | None = None
+        self.coverage = MeanMetric()  # fraction of test label elements inside the 95% band
+
+    # Model -------------------------------------------------------------------------------------------------
+    def latent(self, batch: dict[str, Tensor]) -> Tensor:
+        """(batch dict) -> (B, N, L) the fixed per-step latent the RMLP reads (L = 80 with the defaults)."""
+        return self.fusion(
+            batch[K.IMAGES].flatten(2).float(),  # (B, N, V*F) cached features
+            self.normalizer.state(batch[K.STATE]),  # (B, N, D)
+            self.normalizer.calibration(batch[K.CALIBRATION]),  # (B, V, C)
+        )
+
+    def forward(self, batch: dict[str, Tensor]) -> Tensor:
+        """(batch dict) -> (B, 7) standardised delta."""
+        return self.rmlp(self.latent(batch), batch[K.PAD_MASK])
+
+    def load_fusion(self, checkpoint: str | Path) -> None:
+        """Copy the trained fusion of an encoder task's checkpoint into this task, frozen.
+
+        :meth:`setup` calls this with the data's ``encoder_ckpt`` unless the fusion is loaded already (a
+        checkpoint of this task carries it).
+
+        Args:
+            checkpoint: a Lightning checkpoint of a task with an image encoder and a fusion (e.g. the
+                ``last.ckpt`` of an F-CNN fit).
+
+        Raises:
+            ValueError: If the file holds no fusion, or one of other widths or input sizes than this task's.
+        """
+        saved = torch.load(checkpoint, map_location="cpu", weights_only=True)
+        hparams = saved.get("hyper_parameters", {})
+        state = {k[len(_FUSION_PREFIX) :]: v for k, v in saved.get("state_dict", {}).items() if k.startswith("fusion.")}
+        if not state:
+            raise ValueError(f"encoder_ckpt {checkpoint} holds no fusion weights (fusion.*); give the CNN's checkpoint")
+        theirs = {k: hparams.get(k) for k in FUSION_WIDTHS}
+        ours = {k: self.hparams[k] for k in FUSION_WIDTHS}
+        if theirs != ours:
+            fix = " ".join(f"--model.init_args.{k} {v}" for k, v in theirs.items())
+            raise ValueError(
+                f"encoder_ckpt {checkpoint} has a fusion of widths {theirs}, this KFRMLPTask {ours}; the RMLP reads "
+                f"the encoder's latent, so set {fix}"
+            )
+        try:
+            self.fusion.load_state_dict(state, strict=True)
+        except RuntimeError as err:  # same widths, other inputs: state_dim (include_arm1) or calibration size
+            raise ValueError(
+                f"encoder_ckpt {checkpoint}: its fusion does not fit this data's inputs (state_dim "
+                f"{self.hparams['state_dim']}, calibration {self.hparams['num_views']} x "
+                f"{self.hparams['calibration_dim']}); serve the data the encoder was trained on ({err})"
+            ) from err
+        self.fusion_loaded.fill_(True)
+        self._warn_other_statistics(checkpoint, saved.get("state_dict", {}))
+
+    def _warn_other_statistics(self, checkpoint: str | Path, state: dict[str, Tensor]) -> None:
+        """Warn when the encoder's fusion learnt on inputs standardised otherwise than this task's data."""
+        if not bool(self.normalizer.fitted):
+            return
+        names = ("state_mean", "state_std", "calibration_mean", "calibration_std")
+        for name in names:
+            theirs = state.get(f"normalizer.{name}")
+            ours = getattr(self.normalizer, name)
+            if theirs is None or theirs.shape != ours.shape or not torch.allclose(theirs.to(ours), ours):
+                rank_zero_warn(
+                    f"encoder_ckpt {checkpoint} standardised its inputs with other statistics ({name}) than this "
+                    "data's training trials: the latent is not exactly the encoder's. Use the encoder's split."
+                )
+                return
+
+    # Filter ------------------------------------------------------------------------------------------------
+    def _new_filter(self) -> ExtendedKalmanFilter:
+        """A fresh filter over the RMLP (one group per layer, so every mode applies), at ``P0 = p0 I``."""
+        hp = self.hparams
+        return ExtendedKalmanFilter(
+            self.rmlp.layer_param_groups(),
+            p0=hp["p0"],
+            r=hp["r"],
+            r_min=hp["r_min"],
+            q=hp["q"],
+            q_min=hp["q_min"],
+            anneal_steps=hp["anneal_steps"],
+            mode=hp["mode"],
+        )
+
+    def configure_optimizers(self) -> ExtendedKalmanFilter:
+        """The extended Kalman filter over the RMLP's weights (the fusion is fixed)."""
+        ekf = self._new_filter()
+        n = ekf.num_weights
+        size = f"; P is {n * n * 8e-6:.0f} MB of float64" if ekf.mode == "global" else ""
+        rank_zero_info(f"KF-RMLP: EKF mode {ekf.mode!r} over n = {n} weights{size}")
+        return ekf
+
+    def _live_filter(self) -> ExtendedKalmanFilter:
+        optimizer = cast(LightningOptimizer, self.optimizers())
+        return cast(ExtendedKalmanFilter, optimizer.optimizer)
+
+    def covariance_filter(self) -> ExtendedKalmanFilter:
+        """The filter whose ``P`` belongs to the weights the model holds now.
+
+        During fit the trainer's optimizer; otherwise the filter state of the checkpoint the model was last
+        loaded from, or of the end of its last fit, whichever came later; a model that has neither gets the
+        prior ``P0`` (wide bands: it has learnt nothing).
+
+        Returns:
+            The filter; use its :meth:`~ExtendedKalmanFilter.predictive_variance`.
+        """
+        trainer = self._trainer
+        if trainer is not None and trainer.state.fn == TrainerFn.FITTING:
+            return self._live_filter()
+        if self._eval_filter is None:
+            self._eval_filter = self._new_filter()
+            if self._filter_state is not None:
+                self._eval_filter.load_state_dict(self._filter_state)
+        return self._eval_filter
+
+    def predictive_std(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
+        """Outputs and their predictive standard deviations, ``sqrt(diag(G P G^T) + r)``.
+
+        Args:
+            batch: a batch dict of feature windows.
+
+        Returns:
+            ``(output, std)``, both ``(B, 7)`` in standardised delta units (``std`` float64).
+        """
+        ekf = self.covariance_filter()
+        latent = self.latent(batch)  # (B, N, L)
+        # Lightning evaluates under inference mode, whose tensors torch.func cannot differentiate through:
+        # leave it and clone the inputs into ordinary tensors.
+        with torch.inference_mode(False), torch.enable_grad():
+            output, jacobian = batched_jacobian(
+                self.rmlp, latent.clone(), batch[K.PAD_MASK].clone(), params=ekf.params
+            )  # (B, 7), (B, 7, n)
+        variance = ekf.predictive_variance(jacobian)  # (B, 7) float64
+        return output, variance.sqrt()
+
+    def pose_std(self, std: Tensor) -> Tensor:
+        """(B, 7) std in standardised delta units -> (B, 7) in pose units (mm for the position).
+
+        Linear in the position; for the quaternion it is the spread before re-normalisation (zero where the
+        delta is constant in training, as the orientation is).
+        """
+        scale = self.normalizer.delta_std
+        scale = torch.where(scale > MIN_STD, scale, torch.zeros_like(scale))  # (7,), as pose_from_output
+        return std.to(torch.float64) * scale
+
+    # Steps -------------------------------------------------------------------------------------------------
+    def on_fit_start(self) -> None:
+        """Refuse a fusion that is not the encoder's (the latent would be random) and several processes."""
+        if self.trainer.world_size > 1:
+            raise ValueError(
+                f"KFRMLPTask: the extended Kalman filter keeps one P and must run on one process, got world size "
+                f"{self.trainer.world_size}; set --trainer.devices 1 --trainer.num_nodes 1"
+            )
+        if not bool(self.fusion_loaded):
+            raise ValueError(
+                "KFRMLPTask: the fusion holds no trained weights; fit with DLfDDataModule(encoder_ckpt=...) (it "
+                "copies the encoder's fusion at setup) or call load_fusion(ENCODER.ckpt) first"
+            )
+
+    def setup(self, stage: str) -> None:
+        """Normalisation statistics and data checks as for every task, then the encoder's fusion."""
+        super().setup(stage)
+        datamodule = getattr(self.trainer, "datamodule", None) if self._trainer is not None else None
+        path = getattr(datamodule, "hparams", {}).get("encoder_ckpt") if datamodule is not None else None
+        if path is not None and not bool(self.fusion_loaded):
+            # before a checkpoint (if any) is restored: its own fusion, the same weights, then replaces these
+            self.load_fusion(path)
+
+    def training_step(self, batch: dict[str, Tensor], batch_idx: int) -> Tensor:
+        """One multi-stream EKF update on the batch; logs the a-priori loss and the filter's diagnostics."""
+        optimizer = cast(LightningOptimizer, self.optimizers())
+        ekf = cast(ExtendedKalmanFilter, optimizer.optimizer)
+        with torch.no_grad():
+            latent = self.latent(batch)  # (B, N, L): fixed, so computed once, outside the Jacobian
+            target = self.normalizer.target(batch[K.CURRENT_POSE], batch[K.NEXT_POSE])  # (B, 7)
+        pad_mask = batch[K.PAD_MASK]  # (B, N)
+
+        def closure() -> EKFMeasurement:
+            output, jacobian = batched_jacobian(self.rmlp, latent, pad_mask, params=ekf.params)  # (B, 7), (B, 7, n)
+            innovation = target - output  # (B, 7)
+            return EKFMeasurement(innovation, jacobian, loss=innovation.square().mean())
+
+        result = cast(EKFStepResult, optimizer.step(closure=closure))
+        batch_size = target.shape[0]
+        state = ekf.state[ekf.params[0]]
+        self.log("train/skipped", float(state["skipped"]), batch_size=batch_size)  # updates skipped so far
+        self.log("train/trace_p", result.trace_p.float(), batch_size=batch_size)
+        loss = cast(Tensor, result.loss)
+        if not result.skipped:  # a skipped batch's values are NaN and would poison the epoch means
+            self.log("train/loss", loss, batch_size=batch_size, prog_bar=True)
+            self.log("train/innovation_norm", result.innovation_norm.float(), batch_size=batch_size)
+            # per scalar measurement: 1 on average when P and r are consistent with the errors
+            self.log("train/nis", (result.nis / result.num_outputs).float(), batch_size=batch_size)
+        return loss
+
+    def on_train_end(self) -> None:
+        """Keep the final filter state: a test or predict of these weights without a checkpoint needs its P."""
+        self._filter_state = self._live_filter().state_dict()
+        self._eval_filter = None
+
+    def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        """Checks of every task; keep the checkpoint's filter state for confidence bands outside fit."""
+        super().on_load_checkpoint(checkpoint)
+        states = checkpoint.get("optimizer_states") or []
+        if states:
+            self._filter_state = states[0]
+            self._eval_filter = None
+
+    def test_step(self, batch: dict[str, Tensor], batch_idx: int) -> None:
+        """Metrics and baselines as for every task, plus the coverage of the 95% band.
+
+        The RMLP runs twice on the batch (once for the shared metrics, once with its Jacobian for the band):
+        a small price beside duplicating the shared step.
+        """
+        super().test_step(batch, batch_idx)
+        output, std = self.predictive_std(batch)  # (B, 7), (B, 7)
+        pose = self.predict_pose(batch, output)  # (B, 7) float64
+        band = Z95 * self.pose_std(std)[:, K.POS_SLICE]  # (B, 3) mm
+        inside = (batch[K.NEXT_POSE][:, K.POS_SLICE].to(torch.float64) - pose[:, K.POS_SLICE]).abs() <= band
+        varies = self.normalizer.delta_std[K.POS_SLICE] > MIN_STD  # (3,): a constant dim has no band
+        self.coverage.update(inside[:, varies].to(torch.float64).flatten())
+
+    def extra_metrics(self, stage: str) -> dict[str, float]:
+        """``coverage95`` at test: fraction of label position elements inside ``mean +- 1.96 std``."""
+        if stage != "test":
+            return {}
+        value = float(self.coverage.compute())
+        self.coverage.reset()
+        return {"coverage95": value}
+
+    def predict_step(self, batch: dict[str, Tensor], batch_idx: int) -> dict[str, Tensor]:
+        """Each window's predicted next pose and its standard deviation (pose units), trial and sample index."""
+        output, std = self.predictive_std(batch)  # (B, 7), (B, 7)
+        pose = self.predict_pose(batch, output)  # (B, 7) float64
+        return {K.TRIAL: batch[K.TRIAL], K.TIME: batch[K.TIME], "pose": pose, "std": self.pose_std(std)}

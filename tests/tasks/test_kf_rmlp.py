@@ -1,0 +1,256 @@
+"""Tests of KFRMLPTask: the EKF-trained self-recurrent MLP on cached features, its bands, and its checkpoints."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any, cast
+
+import lightning.pytorch as pl
+import pytest
+import torch
+from lightning.pytorch.callbacks import ModelCheckpoint
+from torch.utils.data import DataLoader
+
+from dlfd_lightning import constants as K
+from dlfd_lightning.datamodules.dlfd import DLfDDataModule
+from dlfd_lightning.main import main
+from dlfd_lightning.optim.ekf import ExtendedKalmanFilter
+from dlfd_lightning.tasks.ekf import KFRMLPTask
+
+REPO = Path(__file__).resolve().parents[2]
+QUICKSTART = str(REPO / "configs" / "quickstart.yaml")
+CONFIGS = [str(REPO / "configs" / "synthetic" / "kf_rmlp.yaml"), str(REPO / "configs" / "dlfd" / "kf_rmlp.yaml")]
+ONE_SHORT_EPOCH = (
+    "--trainer.max_epochs",
+    "1",
+    "--trainer.limit_train_batches",
+    "2",
+    "--trainer.limit_val_batches",
+    "1",
+)
+
+
+def _args(sub: str, config: str, root: Path, tmp_path: Path, out: str, *extra: str) -> list[str]:
+    return [
+        sub,
+        "--config",
+        config,
+        "--data.root",
+        str(root),
+        "--data.cache_dir",
+        str(tmp_path / "cache"),
+        "--data.cache_workers",
+        "0",
+        "--data.image_size",
+        "[24, 32]",
+        "--data.batch_size",
+        "8",
+        "--trainer.default_root_dir",
+        str(tmp_path / out),
+        "--trainer.enable_progress_bar",
+        "false",
+        *extra,
+    ]
+
+
+@pytest.fixture(scope="module")
+def encoder(tiny_root: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    """A 2-batch quickstart F-CNN fit on tiny data (as in test_sequence.py). Returns (its last.ckpt, work dir)."""
+    tmp_path = tmp_path_factory.mktemp("kf_rmlp")
+    main(_args("fit", QUICKSTART, tiny_root, tmp_path, "fcnn", *ONE_SHORT_EPOCH, "--test_after_fit", "false"))
+    return next((tmp_path / "fcnn").rglob("last.ckpt")), tmp_path
+
+
+def _datamodule(
+    encoder: tuple[Path, Path], tiny_root: Path, kind: type[DLfDDataModule] = DLfDDataModule
+) -> DLfDDataModule:
+    ckpt, tmp_path = encoder
+    return kind(
+        root=str(tiny_root),
+        cache_dir=str(tmp_path / "cache"),
+        cache_workers=0,
+        image_size=(24, 32),
+        batch_size=8,
+        window=3,
+        encoder_ckpt=str(ckpt),
+    )
+
+
+def _task(dm: DLfDDataModule, **kwargs: Any) -> KFRMLPTask:
+    pl.seed_everything(0, verbose=False)
+    return KFRMLPTask(
+        feature_dim=dm.feature_dim,
+        encoder_hash=dm.encoder_hash,
+        window=dm.window,
+        image_size=dm.image_size,
+        **kwargs,
+    )
+
+
+def _trainer(max_epochs: int, **kwargs: Any) -> pl.Trainer:
+    kwargs.setdefault("enable_checkpointing", False)
+    return pl.Trainer(
+        max_epochs=max_epochs,
+        accelerator="cpu",
+        logger=False,
+        enable_progress_bar=False,
+        enable_model_summary=False,
+        limit_val_batches=0,  # validation does not change the filter
+        deterministic=True,
+        **kwargs,
+    )
+
+
+class EpochLosses(pl.Callback):
+    """Mean a-priori training loss of every epoch."""
+
+    def __init__(self) -> None:
+        self.epochs: list[float] = []
+        self._batches: list[float] = []
+
+    def on_train_batch_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule, outputs: Any, *_: Any) -> None:
+        self._batches.append(float(outputs["loss"]))
+
+    def on_train_epoch_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
+        self.epochs.append(sum(self._batches) / len(self._batches))
+        self._batches = []
+
+
+class InOrder(DLfDDataModule):
+    """Training windows unshuffled: the test is about the filter's state, not about resuming a shuffle."""
+
+    def train_dataloader(self) -> DataLoader:  # type: ignore[type-arg]
+        return self._loader("train", shuffle=False)
+
+
+@pytest.mark.parametrize("config", CONFIGS, ids=["synthetic", "dlfd"])
+def test_configs_fit_and_test_with_fast_dev_run(
+    config: str, encoder: tuple[Path, Path], tiny_root: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    ckpt, tmp_path = encoder
+    with caplog.at_level("INFO"):
+        main(
+            _args(
+                "fit",
+                config,
+                tiny_root,
+                tmp_path,
+                "fast",
+                "--data.encoder_ckpt",
+                str(ckpt),
+                "--trainer.fast_dev_run",
+                "true",
+            )
+        )
+    assert "coverage95" in caplog.text  # test_after_fit printed the table with the band's coverage
+    assert "mode 'global' over n = 1787 weights" in caplog.text  # the paper's 80 -> 20 -> 7 RMLP
+
+
+def test_a_fit_then_test_logs_the_coverage_of_the_band(
+    encoder: tuple[Path, Path], tiny_root: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    ckpt, tmp_path = encoder
+    args = ("--data.encoder_ckpt", str(ckpt), "--data.window", "3")
+    main(_args("fit", CONFIGS[0], tiny_root, tmp_path, "kf", *args, *ONE_SHORT_EPOCH, "--test_after_fit", "false"))
+    head = next((tmp_path / "kf").rglob("last.ckpt"))
+    saved = torch.load(head, map_location="cpu", weights_only=True)
+    assert bool(saved["state_dict"]["fusion_loaded"])  # the encoder's fusion travels in the checkpoint
+    assert not any(k.startswith("encoder.") for k in saved["state_dict"])
+    with caplog.at_level("INFO"):
+        main(_args("test", CONFIGS[0], tiny_root, tmp_path, "kf", *args, "--ckpt_path", str(head)))
+    assert "coverage95" in caplog.text
+    metrics = json.loads(next((tmp_path / "kf").rglob("test_metrics.json")).read_text())
+    assert 0.0 <= metrics["model"]["coverage95"] <= 1.0
+    assert "coverage95" not in metrics["persistence"]
+
+
+def test_training_reduces_the_loss_and_predict_gives_mean_and_std(encoder: tuple[Path, Path], tiny_root: Path) -> None:
+    dm = _datamodule(encoder, tiny_root)
+    model = _task(dm)
+    losses = EpochLosses()
+    trainer = _trainer(3, callbacks=[losses])
+    trainer.fit(model, datamodule=dm)
+    assert losses.epochs[-1] < 0.5 * losses.epochs[0], losses.epochs
+
+    preds = cast(list[dict[str, torch.Tensor]], trainer.predict(model, datamodule=dm))
+    pose = torch.cat([p["pose"] for p in preds])  # (S, 7)
+    std = torch.cat([p["std"] for p in preds])  # (S, 7)
+    assert pose.shape == std.shape == (len(dm.datasets["test"]), 7)
+    assert torch.isfinite(pose).all() and torch.isfinite(std).all()
+    moves = model.normalizer.delta_std > 1e-9  # the position; the orientation delta is constant
+    assert moves[K.POS_SLICE].all() and (std[:, moves] > 0).all()
+
+    untrained = _task(dm)  # the prior P0: it has learnt nothing, so its bands must be wider
+    prior_preds = cast(list[dict[str, torch.Tensor]], _trainer(1).predict(untrained, datamodule=dm))
+    prior = torch.cat([p["std"] for p in prior_preds])
+    assert (std[:, moves].mean() < prior[:, moves].mean()).item()
+
+
+def test_resuming_gives_the_weights_and_covariance_of_an_uninterrupted_run(
+    encoder: tuple[Path, Path], tiny_root: Path, tmp_path: Path
+) -> None:
+    dm = _datamodule(encoder, tiny_root, InOrder)
+    straight = _task(dm)
+    straight_trainer = _trainer(2, limit_train_batches=3)
+    straight_trainer.fit(straight, datamodule=dm)
+
+    first = _task(dm)
+    saver = ModelCheckpoint(dirpath=tmp_path, save_last=True)
+    _trainer(1, enable_checkpointing=True, limit_train_batches=3, callbacks=[saver]).fit(first, datamodule=dm)
+    last = tmp_path / "last.ckpt"
+    cov_on_disk = torch.load(last, map_location="cpu", weights_only=True)["optimizer_states"][0]["state"][0]
+    assert cov_on_disk["covariance"].dtype == torch.float64
+    resumed = _task(dm)
+    resumed_trainer = _trainer(2, limit_train_batches=3)
+    resumed_trainer.fit(resumed, datamodule=dm, ckpt_path=last)
+
+    for (name, a), b in zip(straight.state_dict().items(), resumed.state_dict().values(), strict=True):
+        assert torch.equal(a, b), name
+    ekf_a, ekf_b = straight_trainer.optimizers[0], resumed_trainer.optimizers[0]
+    assert isinstance(ekf_a, ExtendedKalmanFilter) and isinstance(ekf_b, ExtendedKalmanFilter)
+    assert ekf_b.state[ekf_b.params[0]]["step"] == 6
+    p_a, p_b = ekf_a.dense_covariance(), ekf_b.dense_covariance()
+    assert p_b.dtype == torch.float64
+    assert torch.equal(p_a, p_b)
+
+
+class PoisonOneBatch(pl.Callback):
+    """Put a NaN into the features of batch 1 and record the RMLP weights and P around its step."""
+
+    def __init__(self) -> None:
+        self.before: dict[str, torch.Tensor] = {}
+        self.after: dict[str, torch.Tensor] = {}
+
+    def _snapshot(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> dict[str, torch.Tensor]:
+        ekf = trainer.optimizers[0]
+        assert isinstance(ekf, ExtendedKalmanFilter)
+        state = {k: v.clone() for k, v in pl_module.state_dict().items()}
+        return {**state, "P": ekf.dense_covariance()}
+
+    def on_train_batch_start(self, trainer: pl.Trainer, pl_module: pl.LightningModule, batch: Any, idx: int) -> None:
+        if idx == 1:
+            batch[K.IMAGES] = batch[K.IMAGES].clone()
+            batch[K.IMAGES][0, -1, 0, 0] = float("nan")  # the last step of a window is never padding
+            self.before = self._snapshot(trainer, pl_module)
+
+    def on_train_batch_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule, *args: Any) -> None:
+        if args[-1] == 1:
+            self.after = self._snapshot(trainer, pl_module)
+
+
+def test_a_non_finite_batch_is_skipped_and_reported(encoder: tuple[Path, Path], tiny_root: Path) -> None:
+    dm = _datamodule(encoder, tiny_root)
+    model = _task(dm)
+    poison = PoisonOneBatch()
+    trainer = _trainer(1, limit_train_batches=3, callbacks=[poison])
+    with pytest.warns(RuntimeWarning, match="skipped update"):
+        trainer.fit(model, datamodule=dm)
+    for name, value in poison.before.items():
+        assert torch.equal(value, poison.after[name]), name
+    ekf = trainer.optimizers[0]
+    assert isinstance(ekf, ExtendedKalmanFilter)
+    assert ekf.state[ekf.params[0]]["skipped"] == 1 and ekf.state[ekf.params[0]]["step"] == 2
+    assert float(trainer.callback_metrics["train/skipped"]) == 1.0
+    assert all(torch.isfinite(p).all() for p in model.parameters())
+    assert torch.isfinite(trainer.callback_metrics["train/loss"])  # the last (good) batch's, not a NaN

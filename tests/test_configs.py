@@ -1,0 +1,113 @@
+"""Every config under configs/ runs one fast_dev_run fit through the real CLI on the tiny synthetic data.
+
+The configs are globbed, so a new one is covered without touching this file. Only what the tiny data cannot
+satisfy is overridden (root, caches, output folder, trial lists, image size, batch size); everything else, the
+model above all, is the config's own. Configs whose model reads cached features (e.g. a RecurrentTask without
+a backbone) get the encoder checkpoint of a one-epoch F-CNN fit, made once per module.
+"""
+
+from __future__ import annotations
+
+import importlib
+import inspect
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+import torch
+import yaml
+
+from dlfd_lightning.main import main
+
+REPO = Path(__file__).resolve().parents[1]
+CONFIGS = sorted((REPO / "configs").rglob("*.yaml"))
+QUICKSTART = REPO / "configs" / "quickstart.yaml"
+# the smallest size every built-in backbone takes (AlexNet, VGG19 and GoogLeNet need 32x32)
+IMAGE_SIZE = "[32, 40]"
+# the tiny data has 6 trials: explicit lists replace whatever split or trial subset a config sets
+SPLIT = ("--data.train_trials", "[1, 2, 3]", "--data.val_trials", "[4]", "--data.test_trials", "[5, 6]")
+
+
+def reads_features(config: Path) -> bool:
+    """Whether the config's model learns from cached encoder features (it then needs data.encoder_ckpt).
+
+    Such a task takes the linked ``feature_dim`` and has no backbone of its own in the config (RecurrentTask
+    without ``backbone``, KFRMLPTask); a CNN task has no ``feature_dim`` argument.
+    """
+    model: dict[str, Any] = yaml.safe_load(config.read_text())["model"]
+    module, _, name = str(model["class_path"]).rpartition(".")
+    task = getattr(importlib.import_module(module), name)
+    init = model.get("init_args") or {}
+    return "feature_dim" in inspect.signature(task).parameters and init.get("backbone") is None
+
+
+def tiny_args(config: Path, root: Path, cache: Path, out: Path, *extra: str) -> list[str]:
+    return [
+        "fit",
+        "--config",
+        str(config),
+        "--data.root",
+        str(root),
+        "--data.cache_dir",
+        str(cache),
+        "--data.cache_workers",
+        "0",
+        "--data.num_workers",
+        "0",
+        "--data.synthetic_trials",
+        "0",
+        "--data.image_size",
+        IMAGE_SIZE,
+        "--data.batch_size",
+        "2",
+        *SPLIT,
+        "--trainer.default_root_dir",
+        str(out),
+        "--trainer.enable_progress_bar",
+        "false",
+        "--test_after_fit",
+        "false",
+        *extra,
+    ]
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_thread() -> Iterator[None]:
+    """One torch thread: on tensors this small a second one only adds synchronisation (and, on a busy
+    machine, oversubscription that slows every step many-fold)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """One frame and feature cache for the module: every config decodes the same tiny videos at one size."""
+    return tmp_path_factory.mktemp("config_cache")
+
+
+@pytest.fixture(scope="module")
+def encoder_ckpt(tiny_root: Path, cache: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The last.ckpt of a one-epoch quickstart F-CNN fit on the tiny data at IMAGE_SIZE."""
+    out = tmp_path_factory.mktemp("config_encoder")
+    short = ("--trainer.max_epochs", "1", "--trainer.limit_train_batches", "2", "--trainer.limit_val_batches", "1")
+    main(tiny_args(QUICKSTART, tiny_root, cache, out, *short))
+    return next(out.rglob("last.ckpt"))
+
+
+def test_configs_are_found() -> None:
+    names = {str(p.relative_to(REPO / "configs")) for p in CONFIGS}
+    assert {"quickstart.yaml", "dlfd/fcnn.yaml", "dlfd/vgg19.yaml", "synthetic/gru.yaml"} <= names
+
+
+@pytest.mark.parametrize("config", CONFIGS, ids=[str(p.relative_to(REPO / "configs")) for p in CONFIGS])
+def test_config_runs_a_fast_dev_run_fit(
+    config: Path, tiny_root: Path, cache: Path, request: pytest.FixtureRequest, tmp_path: Path
+) -> None:
+    extra: tuple[str, ...] = ("--trainer.fast_dev_run", "true")
+    if reads_features(config):
+        # requested only here, so a run of the CNN configs alone trains no encoder
+        extra += ("--data.encoder_ckpt", str(request.getfixturevalue("encoder_ckpt")))
+    main(tiny_args(config, tiny_root, cache, tmp_path / "out", *extra))
