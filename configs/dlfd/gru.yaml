@@ -43,6 +43,8 @@ model:
         lr: 0.001
 data:
   root: ../shared/d-lfd
+  # tune on the public trials only: 51-60 are the held-out test trials of the release
+  trials: [1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, 16, 17, 18, 19, 20, 21, 22, 23, 24, 25, 26, 27, 28, 29, 30, 31, 32, 33, 34, 35, 36, 37, 38, 39, 40, 41, 42, 43, 44, 45, 46, 47, 48, 49, 50]
   views: [p1_left, p2_left]
   window: 10
   image_size: [61, 78]
