@@ -50,6 +50,8 @@ def _args(sub: str, config: str, root: Path, tmp_path: Path, out: str, *extra: s
         str(tmp_path / out),
         "--trainer.enable_progress_bar",
         "false",
+        "--data.trials",
+        "null",  # the real-data config pins trials 1-50; the tiny data has six
         *extra,
     ]
 
