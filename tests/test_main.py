@@ -1,5 +1,6 @@
 from __future__ import annotations
 
+import csv
 import json
 import subprocess
 import sys
@@ -90,3 +91,26 @@ def test_user_mistakes_get_one_clear_message(
         main(_args("fit", tiny_root, tmp_path, "--model.init_args.no_such_option", "3"))
     assert exc.value.code != 0
     assert "no_such_option" in capsys.readouterr().err
+
+
+def test_predict_writes_a_table_of_poses(tiny_root: Path, tmp_path: Path) -> None:
+    main(_args("fit", tiny_root, tmp_path, "--trainer.max_epochs", "1", "--test_after_fit", "false"))
+    ckpt = next((tmp_path / "out").rglob("last.ckpt"))
+    out = tmp_path / "pred.csv"
+    main(
+        _args(
+            "predict",
+            tiny_root,
+            tmp_path,
+            "--ckpt_path",
+            str(ckpt),
+            "--trainer.callbacks+=dlfd_lightning.callbacks.PredictionWriter",
+            f"--trainer.callbacks.path={out}",
+        )
+    )
+    rows = list(csv.reader(out.open()))
+    assert rows[0] == ["trial", "t", "qx", "qy", "qz", "qw", "x", "y", "z"]
+    body = [[float(v) for v in r] for r in rows[1:]]
+    assert len(body) > 0 and [r[:2] for r in body] == sorted(r[:2] for r in body)
+    # predicted quaternions are unit length
+    assert all(abs(sum(v * v for v in r[2:6]) - 1) < 1e-6 for r in body)

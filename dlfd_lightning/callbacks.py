@@ -1,0 +1,56 @@
+"""Callbacks shared by every task."""
+
+from __future__ import annotations
+
+import csv
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import lightning.pytorch as pl
+from lightning.pytorch.callbacks import BasePredictionWriter
+
+from dlfd_lightning import constants as K
+from dlfd_lightning.data.frames import atomic_path
+
+
+class PredictionWriter(BasePredictionWriter):
+    """Write ``predict`` results to one CSV: trial, t, the predicted pose (and its std when the task gives one).
+
+    Use it from the command line with
+    ``python -m dlfd_lightning predict --config FILE --ckpt_path CKPT --trainer.callbacks+=dlfd_lightning.callbacks.PredictionWriter``.
+    The file is written under a temporary name and renamed, so an interrupted run leaves no half table.
+
+    Args:
+        path: the CSV to write (default ``<log dir>/predictions.csv``).
+    """
+
+    def __init__(self, path: str | None = None) -> None:
+        super().__init__(write_interval="epoch")
+        self.path = path
+
+    def write_on_epoch_end(
+        self,
+        trainer: pl.Trainer,
+        pl_module: pl.LightningModule,
+        predictions: Sequence[Any],
+        batch_indices: Sequence[Any],
+    ) -> None:
+        """Gather every batch's rows and write them in trial and sample order."""
+        batches = predictions[0] if predictions and isinstance(predictions[0], list) else predictions
+        rows: list[list[float | int]] = []
+        has_std = bool(batches) and "std" in batches[0]
+        for out in batches:
+            for i in range(len(out[K.TRIAL])):
+                row: list[float | int] = [int(out[K.TRIAL][i]), int(out[K.TIME][i]), *out["pose"][i].tolist()]
+                if has_std:
+                    row += out["std"][i].tolist()
+                rows.append(row)
+        rows.sort(key=lambda r: (r[0], r[1]))
+        header = [K.TRIAL, K.TIME, *K.POSE_NAMES] + ([f"std_{n}" for n in K.POSE_NAMES] if has_std else [])
+        target = Path(self.path or Path(trainer.log_dir or ".") / "predictions.csv")
+        target.parent.mkdir(parents=True, exist_ok=True)
+        with atomic_path(target) as tmp, tmp.open("w", newline="") as file:
+            writer = csv.writer(file)
+            writer.writerow(header)
+            writer.writerows(rows)
