@@ -17,8 +17,8 @@ from dlfd_lightning.data.frames import atomic_path
 class PredictionWriter(BasePredictionWriter):
     """Write ``predict`` results to one CSV: trial, t, the predicted pose (and its std when the task gives one).
 
-    Use it from the command line with
-    ``python -m dlfd_lightning predict --config FILE --ckpt_path CKPT --trainer.callbacks+=dlfd_lightning.callbacks.PredictionWriter``.
+    Use it from the command line by adding
+    ``--trainer.callbacks+=dlfd_lightning.callbacks.PredictionWriter`` to ``python -m dlfd_lightning predict``.
     The file is written under a temporary name and renamed, so an interrupted run leaves no half table.
 
     Args:
