@@ -131,9 +131,11 @@ class WindowDataset(Dataset[dict[str, torch.Tensor]]):
         poses = np.empty((3, b, 7), dtype=np.float64)  # current, previous, next
         for i, (seq_pos, t) in enumerate(index):
             seq = self.sequences[int(seq_pos)]
+            # an unpadded window is a slice: copied once, straight from the memory-map into the batch
+            rows = slice(t - n + 1, t + 1) if not pad[i, 0] else steps[i]
             if not self.blank_images:
                 for v, view in enumerate(seq.frames):
-                    images[i, :, v] = view[steps[i]]
+                    images[i, :, v] = view[rows]
             state[i] = seq.state[steps[i]]
             poses[:, i] = seq.current_pose[t], seq.current_pose[max(t - 1, 0)], seq.next_pose[t]
         if self.blank_images:
