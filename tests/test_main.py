@@ -8,34 +8,15 @@ from pathlib import Path
 
 import pytest
 import torch
+from helpers import QUICKSTART, cli_args
 
 from dlfd_lightning.main import main
 
 REPO = Path(__file__).resolve().parents[1]
-QUICKSTART = str(REPO / "configs" / "quickstart.yaml")
 
 
 def _args(sub: str, root: Path, tmp_path: Path, *extra: str) -> list[str]:
-    return [
-        sub,
-        "--config",
-        QUICKSTART,
-        "--data.root",
-        str(root),
-        "--data.cache_dir",
-        str(tmp_path / "cache"),
-        "--data.cache_workers",
-        "0",
-        "--data.image_size",
-        "[24, 32]",
-        "--data.batch_size",
-        "8",
-        "--trainer.default_root_dir",
-        str(tmp_path / "out"),
-        "--trainer.enable_progress_bar",
-        "false",
-        *extra,
-    ]
+    return cli_args(sub, QUICKSTART, root, tmp_path, "out", *extra)
 
 
 def test_help_runs_as_a_module() -> None:

@@ -9,6 +9,7 @@ from typing import Any, cast
 import lightning.pytorch as pl
 import pytest
 import torch
+from helpers import QUICKSTART, cli_args
 from lightning.pytorch.callbacks import ModelCheckpoint
 from torch.utils.data import DataLoader
 
@@ -19,7 +20,6 @@ from dlfd_lightning.optim.ekf import ExtendedKalmanFilter
 from dlfd_lightning.tasks.ekf import KFRMLPTask
 
 REPO = Path(__file__).resolve().parents[2]
-QUICKSTART = str(REPO / "configs" / "quickstart.yaml")
 CONFIGS = [str(REPO / "configs" / "synthetic" / "kf_rmlp.yaml"), str(REPO / "configs" / "dlfd" / "kf_rmlp.yaml")]
 ONE_SHORT_EPOCH = (
     "--trainer.max_epochs",
@@ -31,36 +31,11 @@ ONE_SHORT_EPOCH = (
 )
 
 
-def _args(sub: str, config: str, root: Path, tmp_path: Path, out: str, *extra: str) -> list[str]:
-    return [
-        sub,
-        "--config",
-        config,
-        "--data.root",
-        str(root),
-        "--data.cache_dir",
-        str(tmp_path / "cache"),
-        "--data.cache_workers",
-        "0",
-        "--data.image_size",
-        "[24, 32]",
-        "--data.batch_size",
-        "8",
-        "--trainer.default_root_dir",
-        str(tmp_path / out),
-        "--trainer.enable_progress_bar",
-        "false",
-        "--data.trials",
-        "null",  # the real-data config pins trials 1-50; the tiny data has six
-        *extra,
-    ]
-
-
 @pytest.fixture(scope="module")
 def encoder(tiny_root: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
     """A 2-batch quickstart F-CNN fit on tiny data (as in test_sequence.py). Returns (its last.ckpt, work dir)."""
     tmp_path = tmp_path_factory.mktemp("kf_rmlp")
-    main(_args("fit", QUICKSTART, tiny_root, tmp_path, "fcnn", *ONE_SHORT_EPOCH, "--test_after_fit", "false"))
+    main(cli_args("fit", QUICKSTART, tiny_root, tmp_path, "fcnn", *ONE_SHORT_EPOCH, "--test_after_fit", "false"))
     return next((tmp_path / "fcnn").rglob("last.ckpt")), tmp_path
 
 
@@ -133,7 +108,7 @@ def test_configs_fit_and_test_with_fast_dev_run(
     ckpt, tmp_path = encoder
     with caplog.at_level("INFO"):
         main(
-            _args(
+            cli_args(
                 "fit",
                 config,
                 tiny_root,
@@ -154,13 +129,13 @@ def test_a_fit_then_test_logs_the_coverage_of_the_band(
 ) -> None:
     ckpt, tmp_path = encoder
     args = ("--data.encoder_ckpt", str(ckpt), "--data.window", "3")
-    main(_args("fit", CONFIGS[0], tiny_root, tmp_path, "kf", *args, *ONE_SHORT_EPOCH, "--test_after_fit", "false"))
+    main(cli_args("fit", CONFIGS[0], tiny_root, tmp_path, "kf", *args, *ONE_SHORT_EPOCH, "--test_after_fit", "false"))
     head = next((tmp_path / "kf").rglob("last.ckpt"))
     saved = torch.load(head, map_location="cpu", weights_only=True)
     assert bool(saved["state_dict"]["fusion_loaded"])  # the encoder's fusion travels in the checkpoint
     assert not any(k.startswith("encoder.") for k in saved["state_dict"])
     with caplog.at_level("INFO"):
-        main(_args("test", CONFIGS[0], tiny_root, tmp_path, "kf", *args, "--ckpt_path", str(head)))
+        main(cli_args("test", CONFIGS[0], tiny_root, tmp_path, "kf", *args, "--ckpt_path", str(head)))
     assert "coverage95" in caplog.text
     metrics = json.loads(next((tmp_path / "kf").rglob("test_metrics.json")).read_text())
     assert 0.0 <= metrics["model"]["coverage95"] <= 1.0

@@ -6,6 +6,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from helpers import QUICKSTART, cli_args
 
 from dlfd_lightning import constants as K
 from dlfd_lightning.data.features import FeatureCache, encoder_hash, load_encoder
@@ -13,7 +14,6 @@ from dlfd_lightning.main import main
 from dlfd_lightning.tasks.sequence import RecurrentTask
 
 REPO = Path(__file__).resolve().parents[2]
-QUICKSTART = str(REPO / "configs" / "quickstart.yaml")
 GRU = str(REPO / "configs" / "synthetic" / "gru.yaml")
 B, N, V, F = 3, 4, 2, 5
 ONE_SHORT_EPOCH = (
@@ -67,34 +67,11 @@ def test_features_or_frames_must_be_chosen() -> None:
         RecurrentTask(head="transformer", feature_dim=F)
 
 
-def _args(sub: str, config: str, root: Path, tmp_path: Path, out: str, *extra: str) -> list[str]:
-    return [
-        sub,
-        "--config",
-        config,
-        "--data.root",
-        str(root),
-        "--data.cache_dir",
-        str(tmp_path / "cache"),
-        "--data.cache_workers",
-        "0",
-        "--data.image_size",
-        "[24, 32]",
-        "--data.batch_size",
-        "8",
-        "--trainer.default_root_dir",
-        str(tmp_path / out),
-        "--trainer.enable_progress_bar",
-        "false",
-        *extra,
-    ]
-
-
 @pytest.fixture(scope="module")
 def encoder(tiny_root: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
     """A 1-epoch quickstart F-CNN fit on tiny data: its last.ckpt is the encoder. Returns (ckpt, work dir)."""
     tmp_path = tmp_path_factory.mktemp("two_stage")
-    main(_args("fit", QUICKSTART, tiny_root, tmp_path, "fcnn", *ONE_SHORT_EPOCH))
+    main(cli_args("fit", QUICKSTART, tiny_root, tmp_path, "fcnn", *ONE_SHORT_EPOCH))
     return next((tmp_path / "fcnn").rglob("last.ckpt")), tmp_path
 
 
@@ -105,20 +82,20 @@ def test_features_then_a_gru_fit_on_them(
     # links into arguments a task lacks leave no trace in its checkpoint (else `test --ckpt_path` breaks)
     assert "feature_dim" not in torch.load(ckpt, map_location="cpu", weights_only=True)["hyper_parameters"]
     args = ("--data.encoder_ckpt", str(ckpt), "--data.window", "3")
-    main(_args("features", GRU, tiny_root, tmp_path, "gru", *args))
+    main(cli_args("features", GRU, tiny_root, tmp_path, "gru", *args))
     assert len(list((tmp_path / "cache" / "features").glob("*.npy"))) == 6 * 2
 
     def no_work(*_: object) -> None:
         raise AssertionError("fit encoded frames again instead of reading the feature cache")
 
     monkeypatch.setattr(FeatureCache, "_encode", no_work)
-    main(_args("fit", GRU, tiny_root, tmp_path, "gru", *args, "--trainer.fast_dev_run", "true"))
+    main(cli_args("fit", GRU, tiny_root, tmp_path, "gru", *args, "--trainer.fast_dev_run", "true"))
 
 
 def test_a_head_refuses_features_of_another_encoder(encoder: tuple[Path, Path], tiny_root: Path) -> None:
     ckpt, tmp_path = encoder
     own_args = ("--data.encoder_ckpt", str(ckpt), "--data.window", "3")
-    main(_args("fit", GRU, tiny_root, tmp_path, "head", *own_args, *ONE_SHORT_EPOCH))
+    main(cli_args("fit", GRU, tiny_root, tmp_path, "head", *own_args, *ONE_SHORT_EPOCH))
     head = next((tmp_path / "head").rglob("last.ckpt"))
     saved = torch.load(head, map_location="cpu", weights_only=True)
     own, hparams = load_encoder(ckpt)
@@ -130,4 +107,4 @@ def test_a_head_refuses_features_of_another_encoder(encoder: tuple[Path, Path], 
     torch.save(other, tmp_path / "other.ckpt")
     other_args = ("--data.encoder_ckpt", str(tmp_path / "other.ckpt"), "--data.window", "3")
     with pytest.raises(ValueError, match=r"encoder_hash: model [0-9a-f]{64}, data [0-9a-f]{64}"):
-        main(_args("test", GRU, tiny_root, tmp_path, "head", *other_args, "--ckpt_path", str(head)))
+        main(cli_args("test", GRU, tiny_root, tmp_path, "head", *other_args, "--ckpt_path", str(head)))

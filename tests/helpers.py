@@ -1,0 +1,34 @@
+"""Helpers shared by the tests that drive the real command line on tiny data."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+QUICKSTART = str(REPO / "configs" / "quickstart.yaml")
+
+
+def cli_args(sub: str, config: str, root: Path, work: Path, out: str, *extra: str) -> list[str]:
+    """Arguments of ``main`` for ``sub`` with ``config`` on the tiny data at ``root``, writing under ``work``."""
+    return [
+        sub,
+        "--config",
+        config,
+        "--data.root",
+        str(root),
+        "--data.cache_dir",
+        str(work / "cache"),
+        "--data.cache_workers",
+        "0",
+        "--data.image_size",
+        "[24, 32]",
+        "--data.batch_size",
+        "8",
+        "--data.trials",
+        "null",  # real-data configs pin trials 1-50; the tiny data has six
+        "--trainer.default_root_dir",
+        str(work / out),
+        "--trainer.enable_progress_bar",
+        "false",
+        *extra,
+    ]
