@@ -18,32 +18,18 @@ from __future__ import annotations
 import argparse
 import logging
 import statistics
-import time
 import warnings
 from typing import Any
 
 import lightning.pytorch as pl
 import torch
+from _common import EpochTimer
 from torch import Tensor
 from torch.utils.data import DataLoader
 
 from dlfd_lightning import constants as K
 from dlfd_lightning.tasks.ekf import KFRMLPTask
 from dlfd_lightning.tasks.sequence import RecurrentTask
-
-
-class EpochTimer(pl.Callback):
-    """Wall time of every training epoch."""
-
-    def __init__(self) -> None:
-        self.seconds: list[float] = []
-        self._start = 0.0
-
-    def on_train_epoch_start(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
-        self._start = time.perf_counter()
-
-    def on_train_epoch_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
-        self.seconds.append(time.perf_counter() - self._start)
 
 
 def feature_batches(windows: int, batch: int, window: int, views: int, features: int) -> list[dict[str, Tensor]]:

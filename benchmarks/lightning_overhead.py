@@ -28,6 +28,7 @@ from typing import Any
 
 import lightning.pytorch as pl
 import torch
+from _common import DEFAULT_ROOT, EpochTimer, dataset_root, parse_trials
 from torch import Tensor
 from torch.utils.data import DataLoader
 
@@ -35,42 +36,8 @@ from dlfd_lightning import constants as K
 from dlfd_lightning.data.dlfd import read_calibration, read_trial
 from dlfd_lightning.data.frames import FrameCache, FrameSpec, VideoJob
 from dlfd_lightning.data.stats import fit_stats
-from dlfd_lightning.data.synthetic import write_synthetic_dataset
 from dlfd_lightning.data.windows import TrialSequence, WindowDataset, collate_windows, robot_state
 from dlfd_lightning.tasks.regression import CNNRegressionTask
-
-DEFAULT_ROOT = Path(__file__).resolve().parents[1].parent / "shared" / "d-lfd"
-
-
-def parse_trials(text: str) -> list[int]:
-    """'1-6' or '1,4,7' or '3'."""
-    trials: list[int] = []
-    for part in text.split(","):
-        first, _, last = part.partition("-")
-        trials.extend(range(int(first), int(last or first) + 1))
-    return trials
-
-
-def dataset_root(root: Path, trials: list[int], views: list[str], tmp: Path) -> Path:
-    """``root`` when it holds a d-lfd layout, else a small synthetic dataset written under ``tmp``."""
-    if (root / "Data").is_dir():
-        return root
-    print(f"no d-lfd data at {root}: writing {max(trials)} synthetic trials to a temporary folder")
-    return write_synthetic_dataset(tmp / "synthetic", trials=max(trials), seed=0, views=views, samples=(60, 90))
-
-
-class EpochTimer(pl.Callback):
-    """Wall time of every training epoch, from its first batch to its end (validation is off)."""
-
-    def __init__(self) -> None:
-        self.seconds: list[float] = []
-        self._start = 0.0
-
-    def on_train_epoch_start(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
-        self._start = time.perf_counter()
-
-    def on_train_epoch_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
-        self.seconds.append(time.perf_counter() - self._start)
 
 
 def lightning_epochs(model: CNNRegressionTask, loader: DataLoader, epochs: int) -> list[float]:  # type: ignore[type-arg]
