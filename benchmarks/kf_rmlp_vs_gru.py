@@ -23,7 +23,7 @@ from typing import Any
 
 import lightning.pytorch as pl
 import torch
-from _common import EpochTimer
+from _common import EpochTimer, bare_trainer
 from torch import Tensor
 from torch.utils.data import DataLoader
 
@@ -60,17 +60,7 @@ def feature_batches(windows: int, batch: int, window: int, views: int, features:
 def epoch_seconds(model: pl.LightningModule, batches: list[dict[str, Tensor]], epochs: int) -> float:
     """Median training epoch time after a warm-up epoch."""
     timer = EpochTimer()
-    trainer = pl.Trainer(
-        max_epochs=epochs,
-        accelerator="cpu",
-        devices=1,
-        logger=False,
-        enable_checkpointing=False,
-        enable_progress_bar=False,
-        enable_model_summary=False,
-        limit_val_batches=0,
-        callbacks=[timer],
-    )
+    trainer = bare_trainer(epochs, timer)
     loader: DataLoader[Any] = DataLoader(batches, batch_size=None)  # type: ignore[arg-type]  # pre-collated dicts
     trainer.fit(model, train_dataloaders=loader)
     return statistics.median(timer.seconds[1:] or timer.seconds)

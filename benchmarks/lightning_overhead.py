@@ -26,9 +26,8 @@ import warnings
 from pathlib import Path
 from typing import Any
 
-import lightning.pytorch as pl
 import torch
-from _common import DEFAULT_ROOT, EpochTimer, dataset_root, parse_trials
+from _common import DEFAULT_ROOT, EpochTimer, bare_trainer, dataset_root, parse_trials
 from torch import Tensor
 from torch.utils.data import DataLoader
 
@@ -43,18 +42,7 @@ from dlfd_lightning.tasks.regression import CNNRegressionTask
 def lightning_epochs(model: CNNRegressionTask, loader: DataLoader, epochs: int) -> list[float]:  # type: ignore[type-arg]
     """Epoch times of ``Trainer.fit`` with everything off that the loop below does not do either."""
     timer = EpochTimer()
-    trainer = pl.Trainer(
-        max_epochs=epochs,
-        accelerator="cpu",
-        devices=1,
-        logger=False,
-        enable_checkpointing=False,
-        enable_progress_bar=False,
-        enable_model_summary=False,
-        num_sanity_val_steps=0,
-        limit_val_batches=0,
-        callbacks=[timer],
-    )
+    trainer = bare_trainer(epochs, timer)
     trainer.fit(model, train_dataloaders=loader)
     return timer.seconds
 

@@ -4,9 +4,10 @@
 # (image features + robot-state MLP + calibration MLP) and the dense 80 -> 20 -> 7 head, predicting the
 # next commanded pose of Arm 2 as a delta from its current pose.
 # Split: by trial within trials 1-50 (80/20 train/test, 30% of training trials for validation, seed 0).
-# Budget: 2 views at 61x78, every 2nd sample, 10 epochs: about 10 minutes on 2 CPU cores after the frame
-# cache is built once (about 1 minute). For a GPU, raise widths to (64, 128, 256, 512), the image size to
-# (122, 155), sample_stride to 1 and max_epochs to 50.
+# Budget: 2 views at 61x78, every 2nd sample, 10 epochs: measured 16 min 54 s on 2 CPU cores including the
+# frame-cache build and the final test, with other jobs sharing the cores (expect less on an idle machine).
+# For a GPU, raise widths to (64, 128, 256, 512), the image size to (122, 155), sample_stride to 1 and
+# max_epochs to 50.
 #
 #   python -m dlfd_lightning fit --config configs/dlfd/fcnn.yaml --data.root ../shared/d-lfd
 #   python -m dlfd_lightning test --config configs/dlfd/fcnn.yaml --data.root ../shared/d-lfd --ckpt_path CKPT

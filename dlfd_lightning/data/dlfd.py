@@ -9,7 +9,7 @@ raises :class:`~dlfd_lightning.data.errors.DatasetError` naming the file and wha
 from __future__ import annotations
 
 import csv
-import math
+import itertools
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from importlib import resources
@@ -428,12 +428,9 @@ def read_calibration(root: str | Path, views: Sequence[str]) -> np.ndarray:
 
 
 def _ranges(values: list[int]) -> str:
-    """Format [1, 2, 3, 7] as '1-3, 7'."""
+    """Format sorted [1, 2, 3, 7] as 'trials 1-3, 7'."""
     if not values:
         return "no trials"
-    parts, start = [], values[0]
-    for prev, cur in zip(values, [*values[1:], math.inf], strict=True):
-        if cur != prev + 1:
-            parts.append(f"{start}-{prev}" if prev != start else f"{start}")
-            start = int(cur) if cur != math.inf else 0
-    return "trials " + ", ".join(parts)
+    # consecutive numbers share value - position, so each run is one group
+    runs = [[v for _, v in group] for _, group in itertools.groupby(enumerate(values), lambda p: p[1] - p[0])]
+    return "trials " + ", ".join(f"{r[0]}-{r[-1]}" if len(r) > 1 else f"{r[0]}" for r in runs)

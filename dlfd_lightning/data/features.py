@@ -47,7 +47,7 @@ from dlfd_lightning.data.frames import (
     clean_stale_temps,
     open_npy,
 )
-from dlfd_lightning.models.policy import PIXEL_MEAN, PIXEL_STD, ViewEncoder
+from dlfd_lightning.models.policy import ViewEncoder, pixels_to_input
 
 __all__ = [
     "ENCODER_HPARAMS",
@@ -331,8 +331,7 @@ class FeatureCache:
         with torch.inference_mode():
             for start in range(0, len(frames), self.batch_size):
                 chunk = torch.from_numpy(np.array(frames[start : start + self.batch_size]))  # (b, C, H, W) uint8
-                # the pixel scaling of ViewEncoder.forward, which the tests hold this to
-                x = (chunk.to(self.device).float() / 255.0 - PIXEL_MEAN) / PIXEL_STD
+                x = pixels_to_input(chunk.to(self.device))  # the scaling ViewEncoder.forward applies
                 out[start : start + len(chunk)] = backbone(x).float().cpu().numpy()  # (b, F)
                 bar.update(len(chunk))
         return out

@@ -16,6 +16,13 @@ PIXEL_MEAN = 0.5
 PIXEL_STD = 0.25
 
 
+def pixels_to_input(images: Tensor) -> Tensor:
+    """uint8 pixels -> the float input every encoder is trained on; float inputs pass through unchanged."""
+    if images.dtype == torch.uint8:
+        return (images.float() / 255.0 - PIXEL_MEAN) / PIXEL_STD
+    return images.float()
+
+
 class ViewEncoder(nn.Module):
     """Encode every frame of every view: one backbone shared by all views, or one per view.
 
@@ -50,9 +57,7 @@ class ViewEncoder(nn.Module):
     def forward(self, images: Tensor) -> Tensor:
         """(B, N, V, C, H, W) uint8 or float -> (B, N, V * F) float features."""
         b, n, v = images.shape[:3]
-        x = images.float()
-        if images.dtype == torch.uint8:
-            x = (x / 255.0 - PIXEL_MEAN) / PIXEL_STD
+        x = pixels_to_input(images)
         if len(self.backbones) == 1:
             feats = self.backbones[0](x.flatten(0, 2))  # (B*N*V, F)
             return feats.reshape(b, n, v * self.features_per_view)
