@@ -52,15 +52,19 @@ class DLfDCLI(LightningCLI):
             "--test_after_fit",
             type=bool,
             default=False,
-            help="after fit, test the best checkpoint and print it beside the baselines",
+            help="after fit, score the best checkpoint on the validation and the test trials, beside the baselines",
         )
 
     def after_fit(self) -> None:
-        """Test the best (else the last) weights on the test trials when ``test_after_fit`` is set."""
+        """Score the best (else the last) weights on the validation, then the test trials (``test_after_fit``).
+
+        Both tables are printed and written beside the logs (``val_metrics.json``, ``test_metrics.json``).
+        """
         if not self.config["fit"].get("test_after_fit"):
             return
         callback = self.trainer.checkpoint_callback
         best = getattr(callback, "best_model_path", "") if callback is not None else ""
+        self.trainer.validate(self.model, datamodule=self.datamodule, ckpt_path=best or None)
         self.trainer.test(self.model, datamodule=self.datamodule, ckpt_path=best or None)
 
 

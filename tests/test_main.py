@@ -34,7 +34,14 @@ def test_help_runs_as_a_module() -> None:
 def test_fit_then_test_prints_the_model_beside_the_baselines(
     tiny_root: Path, tmp_path: Path, caplog: pytest.LogCaptureFixture
 ) -> None:
-    main(_args("fit", tiny_root, tmp_path, "--trainer.max_epochs", "1"))
+    with caplog.at_level("INFO"):
+        main(_args("fit", tiny_root, tmp_path, "--trainer.max_epochs", "1"))
+    # test_after_fit scored the best checkpoint on the validation trials too, and printed that table once
+    assert caplog.text.count("validation trials: paper metrics") == 1
+    val = json.loads(next((tmp_path / "out").rglob("val_metrics.json")).read_text())
+    assert set(val) == {"model", "persistence", "constant_velocity"}
+    assert val["model"]["AE"] > 0
+    caplog.clear()
     ckpt = next((tmp_path / "out").rglob("last.ckpt"))
     saved = torch.load(ckpt, map_location="cpu", weights_only=False)
     # the checkpoint carries what rebuilds and runs the model

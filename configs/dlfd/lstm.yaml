@@ -16,6 +16,7 @@
 #   python -m dlfd_lightning test --config configs/dlfd/lstm.yaml --data.root ../shared/d-lfd \
 #       --data.encoder_ckpt ENCODER.ckpt --ckpt_path HEAD.ckpt
 seed_everything: 0
+test_after_fit: true
 trainer:
   max_epochs: 30
   accelerator: auto

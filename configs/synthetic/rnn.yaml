@@ -23,6 +23,7 @@
 #
 # For LSTM or GRU heads: --model.init_args.head lstm (or gru); for the dense head: dense.
 seed_everything: 0
+test_after_fit: true
 trainer:
   max_epochs: 20
   accelerator: cpu

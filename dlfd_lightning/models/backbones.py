@@ -73,7 +73,8 @@ class FCNN(nn.Module):
             last block becomes the expected image position (x, y) of its activation, so
             ``num_features = 2 * widths[-1]``. The keypoint pooling of deep visuomotor policies: where a
             thing is in the image becomes a number directly, which generalises from few demonstrations
-            where a pooled grid tends to be memorised.
+            where a pooled grid tends to be memorised. The last block's max pool is then left out: the
+            softmax reads the block's full-resolution map, twice as fine in each direction at no extra cost.
     """
 
     num_features: int
@@ -104,14 +105,15 @@ class FCNN(nn.Module):
 
         layers: list[nn.Module] = []
         channels = in_chans
-        for width in widths:
+        for index, width in enumerate(widths):
             for _ in range(convs_per_block):
                 layers.append(nn.Conv2d(channels, width, kernel_size=3, padding=1, bias=not batch_norm))
                 if batch_norm:
                     layers.append(nn.BatchNorm2d(width))
                 layers.append(nn.ReLU(inplace=True))
                 channels = width
-            layers.append(nn.MaxPool2d(kernel_size=2, stride=2, ceil_mode=True))
+            if not (spatial_softmax and index == len(widths) - 1):
+                layers.append(nn.MaxPool2d(kernel_size=2, stride=2, ceil_mode=True))
         self.features = nn.Sequential(*layers)
         self.pool: nn.Module
         if spatial_softmax:
@@ -137,7 +139,7 @@ class FCNN(nn.Module):
         Returns:
             Features ``(B, num_features)``, channel-major: ``(B, C, h, w)`` flattened.
         """
-        x = self.features(x)  # (B, widths[-1], ceil(H / 2**n), ceil(W / 2**n))
+        x = self.features(x)  # (B, widths[-1], ceil(H / 2**n), ceil(W / 2**n)); n - 1 pools with spatial_softmax
         x = self.pool(x)  # (B, widths[-1], *pool_size) or (B, 2 * widths[-1])
         return torch.flatten(x, 1)  # (B, num_features)
 

@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Any, cast
 
 import lightning.pytorch as pl
+from lightning.pytorch.trainer.states import TrainerFn
 from lightning.pytorch.utilities import rank_zero_info
 from torch import Tensor, nn
 
@@ -37,6 +38,8 @@ def list_or_value(value: Any) -> Any:
 
 
 PREDICTORS = ("model", *BASELINES)
+# Title of the printed table of each stage.
+STAGE_TITLES = {"val": "validation", "test": "test"}
 
 
 class PoseTask(pl.LightningModule):
@@ -179,15 +182,24 @@ class PoseTask(pl.LightningModule):
         return {K.TRIAL: batch[K.TRIAL], K.TIME: batch[K.TIME], "pose": pose}
 
     def on_validation_epoch_end(self) -> None:
-        """Log validation metrics of the model and the baselines."""
-        self._log_metrics("val")
+        """Log validation metrics of the model and the baselines; print them after ``validate``.
+
+        Inside ``fit`` the table would repeat every epoch, so only the ``validate`` entry point prints it
+        (and writes ``val_metrics.json``).
+        """
+        table = self._log_metrics("val")
+        if self.trainer.state.fn == TrainerFn.VALIDATING:
+            self._report(table, "val")
 
     def on_test_epoch_end(self) -> None:
         """Log test metrics and print them as a table, model beside the baselines."""
-        table = self._log_metrics("test")
-        rank_zero_info(format_table(table, title="test trials"))
+        self._report(self._log_metrics("test"), "test")
+
+    def _report(self, table: dict[str, dict[str, float]], stage: str) -> None:
+        """Print ``table`` and write it to ``<log_dir>/<stage>_metrics.json``."""
+        rank_zero_info(format_table(table, title=f"{STAGE_TITLES[stage]} trials"))
         if self.trainer.log_dir and self.trainer.is_global_zero:
-            path = Path(self.trainer.log_dir) / "test_metrics.json"
+            path = Path(self.trainer.log_dir) / f"{stage}_metrics.json"
             path.parent.mkdir(parents=True, exist_ok=True)
             path.write_text(json.dumps(table, indent=2))
 

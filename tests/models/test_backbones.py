@@ -289,3 +289,6 @@ def test_spatial_softmax_returns_where_the_activation_is() -> None:
     torch.testing.assert_close(out[0], torch.tensor([1.0, -1.0, -1.0, 1.0]), atol=1e-4, rtol=0)
     fcnn = build_backbone("fcnn", widths=(8, 16), spatial_softmax=True)
     assert fcnn.num_features == 32 and fcnn(torch.randn(2, 3, 40, 50)).shape == (2, 32)
+    # the softmax reads the last block before its pool: one pool for two blocks, a 20x25 map of 40x50 input
+    assert sum(isinstance(m, torch.nn.MaxPool2d) for m in fcnn.modules()) == 1
+    assert fcnn.features(torch.randn(1, 3, 40, 50)).shape == (1, 16, 20, 25)
