@@ -14,6 +14,7 @@ PAD_MASK: Final = "pad_mask"  # (N,) bool, True where the window reaches before 
 CURRENT_POSE: Final = "current_pose"  # (7,) float64 pose of Arm 2 at t (quaternion xyzw, position mm)
 PREVIOUS_POSE: Final = "previous_pose"  # (7,) float64 pose of Arm 2 at t-1 (at t for the first sample)
 NEXT_POSE: Final = "next_pose"  # (7,) float64 commanded pose of Arm 2 at t (field f): the label
+CROSS: Final = "cross"  # (V, 2) float red-cross position at t in each view, x and y in [-1, 1] (from g)
 TRIAL: Final = "trial"  # () int trial number
 TIME: Final = "t"  # () int sample index within the trial
 
@@ -22,6 +23,7 @@ CAMERA_PAIRS: Final = ("p1", "p2", "p3")
 ALL_VIEWS: Final = ("p1_left", "p1_right", "p2_left", "p2_right", "p3_left", "p3_right")
 
 # Pose layout -----------------------------------------------------------------------------------------------
+G_FRAME_SIZE: Final = (640.0, 480.0)  # (width, height) px of the original recording that g's positions refer to
 POSE_DIM: Final = 7  # quaternion (x, y, z, w) then position (x, y, z) in mm
 QUAT_SLICE: Final = slice(0, 4)
 POS_SLICE: Final = slice(4, 7)

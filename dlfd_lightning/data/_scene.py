@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from dlfd_lightning.constants import ALL_VIEWS
+from dlfd_lightning.constants import ALL_VIEWS, G_FRAME_SIZE
 
 FloatArray = NDArray[np.float64]
 ImageArray = NDArray[np.uint8]
@@ -25,7 +25,7 @@ ImageArray = NDArray[np.uint8]
 WIDTH: Final = 310  # video width in px, as in d-lfd
 HEIGHT: Final = 244  # video height in px
 # g of Data.mat is in the cameras' original ~640x480 pixels; video pixel * scale = g
-ORIGINAL_SCALE: Final = (640.0 / WIDTH, 480.0 / HEIGHT)
+ORIGINAL_SCALE: Final = (G_FRAME_SIZE[0] / WIDTH, G_FRAME_SIZE[1] / HEIGHT)
 
 TISSUE_SIZE: Final = (40.0, 30.0, 15.0)  # mm along tissue x, y, z
 # tissue frame: origin at the centre of the top face, x along the 40 mm side, z up; at rest it sits here

@@ -20,7 +20,7 @@ import numpy as np
 import scipy.io
 from scipy.spatial.transform import Rotation
 
-from dlfd_lightning.constants import ALL_VIEWS, CAMERA_PAIRS
+from dlfd_lightning.constants import ALL_VIEWS, CAMERA_PAIRS, G_FRAME_SIZE
 from dlfd_lightning.data.errors import DatasetError
 
 FPS_TOLERANCE = 0.01
@@ -383,6 +383,19 @@ def align_quaternions(pose: np.ndarray, reference: np.ndarray) -> np.ndarray:
     flip = np.einsum("nk,nk->n", pose[:, :4], reference[:, :4]) < 0  # (N,)
     pose[flip, :4] *= -1
     return pose
+
+
+def cross_position(trial: Trial, views: Sequence[str]) -> np.ndarray:
+    """The red cross in each view at every sample, as image coordinates x and y in [-1, 1].
+
+    g holds pixel positions in the original ~640x480 recording; dividing by that size makes them
+    independent of the video's resolution and of the size frames are resized to.
+
+    Returns:
+        (N, V, 2) float32: x (left to right) then y (top to bottom), -1 and 1 at the image borders.
+    """
+    pixels = trial.cross_px[:, [ALL_VIEWS.index(v) for v in views]]  # (N, V, 2)
+    return (pixels / np.array(G_FRAME_SIZE) * 2.0 - 1.0).astype(np.float32)
 
 
 def read_calibration(root: str | Path, views: Sequence[str]) -> np.ndarray:

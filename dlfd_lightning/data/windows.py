@@ -32,6 +32,8 @@ class TrialSequence:
         next_pose: (T, 7) commanded pose of Arm 2 (field f), the label.
         frames: one array per view, (T, C, H, W) uint8 frames or (T, F) float features, indexable
             lazily (memory-maps are fine and are not loaded).
+        cross: (T, V, 2) red-cross position in each view, x and y in [-1, 1] (see
+            :func:`~dlfd_lightning.data.dlfd.cross_position`); zeros when not given.
     """
 
     number: int
@@ -39,13 +41,20 @@ class TrialSequence:
     current_pose: np.ndarray
     next_pose: np.ndarray
     frames: Sequence[np.ndarray]
+    cross: np.ndarray | None = None
 
     def __post_init__(self) -> None:
+        if self.cross is not None and self.cross.shape[1:] != (len(self.frames), 2):
+            raise ValueError(
+                f"trial {self.number}: cross must be (T, {len(self.frames)}, 2) for {len(self.frames)} views, "
+                f"got {self.cross.shape}"
+            )
         lengths = {
             len(self.state),
             len(self.current_pose),
             len(self.next_pose),
             *(len(f) for f in self.frames),
+            *([len(self.cross)] if self.cross is not None else []),
         }
         if len(lengths) != 1:
             raise ValueError(f"trial {self.number}: per-sample arrays have unequal lengths {sorted(lengths)}")
@@ -56,21 +65,32 @@ class TrialSequence:
         return len(self.state)
 
 
-def robot_state(trial: Trial, include_arm1: bool = False) -> np.ndarray:
-    """The state vector of every sample: Arm 2 pose (7) and joints (6), optionally then Arm 1's.
+def robot_state(trial: Trial, include_arm1: bool = False, include_velocity: bool = False) -> np.ndarray:
+    """The state vector of every sample: Arm 2 pose (7) and joints (6), optionally its velocity and Arm 1's.
+
+    Args:
+        trial: the trial.
+        include_arm1: then Arm 1's pose (7) and joints (6).
+        include_velocity: then Arm 2's pose change since the previous sample (7; zero at the first sample),
+            the quantity the constant-velocity baseline extrapolates. Given explicitly because a network
+            recovers it poorly from two nearly equal standardised poses: a step is about 1% of a pose's
+            spread across trials.
 
     Returns:
-        (T, 13) or (T, 26) float64.
+        (T, D) float64, D = :func:`state_dim`.
     """
     parts = [trial.arm2_pose, trial.arm2_joints]
+    if include_velocity:
+        pose = trial.arm2_pose  # (T, 7)
+        parts.append(np.concatenate([np.zeros((1, pose.shape[1])), np.diff(pose, axis=0)]))  # (T, 7)
     if include_arm1:
         parts += [trial.arm1_pose, trial.arm1_joints]
     return np.concatenate(parts, axis=1)
 
 
-def state_dim(include_arm1: bool) -> int:
+def state_dim(include_arm1: bool = False, include_velocity: bool = False) -> int:
     """Length of :func:`robot_state` vectors."""
-    return 26 if include_arm1 else 13
+    return 13 + (7 if include_velocity else 0) + (13 if include_arm1 else 0)
 
 
 class WindowDataset(Dataset[dict[str, torch.Tensor]]):
@@ -129,6 +149,7 @@ class WindowDataset(Dataset[dict[str, torch.Tensor]]):
         images = np.empty((b, n, len(first), *first[0].shape[1:]), dtype=first[0].dtype)  # (B, N, V, ...)
         state = np.empty((b, n, self.sequences[0].state.shape[1]), dtype=np.float32)  # (B, N, D)
         poses = np.empty((3, b, 7), dtype=np.float64)  # current, previous, next
+        cross = np.zeros((b, len(first), 2), dtype=np.float32)  # (B, V, 2)
         for i, (seq_pos, t) in enumerate(index):
             seq = self.sequences[int(seq_pos)]
             # an unpadded window is a slice: copied once, straight from the memory-map into the batch
@@ -138,6 +159,8 @@ class WindowDataset(Dataset[dict[str, torch.Tensor]]):
                     images[i, :, v] = view[rows]
             state[i] = seq.state[steps[i]]
             poses[:, i] = seq.current_pose[t], seq.current_pose[max(t - 1, 0)], seq.next_pose[t]
+            if seq.cross is not None:
+                cross[i] = seq.cross[t]
         if self.blank_images:
             images.fill(0)
         return {
@@ -148,6 +171,7 @@ class WindowDataset(Dataset[dict[str, torch.Tensor]]):
             K.CURRENT_POSE: torch.from_numpy(poses[0]),  # (B, 7) float64: deltas are hundredths of a mm
             K.PREVIOUS_POSE: torch.from_numpy(poses[1]),  # (B, 7)
             K.NEXT_POSE: torch.from_numpy(poses[2]),  # (B, 7)
+            K.CROSS: torch.from_numpy(cross),  # (B, V, 2)
             K.TRIAL: torch.from_numpy(np.array([self.sequences[int(p)].number for p in index[:, 0]])),  # (B,)
             K.TIME: torch.from_numpy(index[:, 1].copy()),  # (B,)
         }

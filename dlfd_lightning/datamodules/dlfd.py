@@ -12,7 +12,14 @@ import numpy as np
 from torch.utils.data import DataLoader
 
 from dlfd_lightning.constants import ALL_VIEWS
-from dlfd_lightning.data.dlfd import Trial, available_trials, check_trials, read_calibration, read_trial
+from dlfd_lightning.data.dlfd import (
+    Trial,
+    available_trials,
+    check_trials,
+    cross_position,
+    read_calibration,
+    read_trial,
+)
 from dlfd_lightning.data.errors import DatasetError
 from dlfd_lightning.data.features import FeatureCache, FeatureJob
 from dlfd_lightning.data.frames import FrameCache, FrameSpec, VideoJob
@@ -76,6 +83,7 @@ class DLfDDataModule(pl.LightningDataModule):
         split_seed: seed of the split.
         sample_stride: label every k-th sample (thins the items; windows stay contiguous).
         include_arm1: add Arm 1's pose and joints to the state.
+        include_velocity: add Arm 2's pose change since the previous sample to the state.
         blank_images: serve zero images (the ablation that measures what the images add).
         sync: where video sync offsets come from: ``auto``, ``dlfd``, ``derive`` or a CSV path.
         batch_size: windows per batch.
@@ -108,6 +116,7 @@ class DLfDDataModule(pl.LightningDataModule):
         split_seed: int = 0,
         sample_stride: int = 1,
         include_arm1: bool = False,
+        include_velocity: bool = False,
         blank_images: bool = False,
         sync: str = "auto",
         batch_size: int = 32,
@@ -141,6 +150,7 @@ class DLfDDataModule(pl.LightningDataModule):
         self.window = window
         self.image_size = image_size
         self.include_arm1 = include_arm1
+        self.include_velocity = include_velocity
         self.batch_size = batch_size
         self.num_workers = num_workers
         self.cache = FrameCache(
@@ -174,7 +184,7 @@ class DLfDDataModule(pl.LightningDataModule):
     @property
     def state_dim(self) -> int:
         """Length D of a state vector."""
-        return state_dim(self.include_arm1)
+        return state_dim(self.include_arm1, self.include_velocity)
 
     @property
     def calibration_dim(self) -> int:
@@ -305,10 +315,11 @@ class DLfDDataModule(pl.LightningDataModule):
             frames = [self.cache.open(job) for job in self._jobs(trial)]  # V x (T, C, H, W) uint8
         return TrialSequence(
             number=number,
-            state=robot_state(trial, self.include_arm1),
+            state=robot_state(trial, self.include_arm1, self.include_velocity),
             current_pose=trial.arm2_pose,
             next_pose=trial.arm2_next,
             frames=frames,
+            cross=cross_position(trial, self.views),
         )
 
     def _check_encoder(self, path: str, hparams: dict[str, object]) -> None:

@@ -145,12 +145,24 @@ class PoseTask(pl.LightningModule):
         """(B, 7) standardised output -> (B, 7) predicted next pose (float64)."""
         return self.normalizer.pose_from_output(batch[K.CURRENT_POSE], output)
 
+    def output_and_auxiliary_losses(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict[str, Tensor]]:
+        """The (B, 7) standardised output and any weighted auxiliary losses by name (none here).
+
+        A task with an auxiliary target overrides this to compute both from one pass of its encoder;
+        the step adds the auxiliary losses to the pose loss it optimises and logs each of them.
+        """
+        return self(batch), {}
+
     def _shared_step(self, batch: dict[str, Tensor], stage: str) -> Tensor:
-        output = self(batch)  # (B, 7)
+        output, auxiliary = self.output_and_auxiliary_losses(batch)  # (B, 7), {name: ()}
         target = self.normalizer.target(batch[K.CURRENT_POSE], batch[K.NEXT_POSE])  # (B, 7)
         loss = self.loss_fn(output, target)
         batch_size = output.shape[0]
+        # {stage}/loss stays the pose loss alone, comparable across tasks with and without auxiliary targets
         self.log(f"{stage}/loss", loss, batch_size=batch_size, prog_bar=stage != "test")
+        for name, value in auxiliary.items():
+            self.log(f"{stage}/{name}", value, batch_size=batch_size)
+            loss = loss + value
         if stage in self.metrics:
             self.update_metrics(stage, batch, self.predict_pose(batch, output))
         return loss

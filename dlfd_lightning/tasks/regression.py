@@ -7,7 +7,8 @@ from typing import Any
 
 import torch
 from lightning.pytorch.cli import OptimizerCallable
-from torch import Tensor
+from torch import Tensor, nn
+from torch.nn import functional as F
 
 from dlfd_lightning import constants as K
 from dlfd_lightning.models.fusion import Fusion
@@ -35,6 +36,11 @@ class CNNRegressionTask(PoseTask):
         calibration_features: width of the calibration branch (0 drops it).
         head_hidden: hidden widths of the dense head.
         l1_penalty: weight of an L1 (Lasso) penalty on the weights, added to the loss.
+        cross_weight: weight of an auxiliary loss (0: none) that asks a linear map of each view's image
+            features of step t to give the red cross's position in that view (x, y in [-1, 1], from the
+            recorded track g). The pose target says only indirectly where the cross is; this says it
+            directly, so the encoder learns to find the cross instead of recognising the training trials
+            (the pose-regression pretraining of deep visuomotor policies). g is needed for training only.
         optimizer: optimiser factory (default Adam, lr 1e-3).
         num_views: see :class:`PoseTask` (linked from the data).
         in_chans: see :class:`PoseTask`.
@@ -56,6 +62,7 @@ class CNNRegressionTask(PoseTask):
         calibration_features: int = 25,
         head_hidden: Sequence[int] = (20,),
         l1_penalty: float = 0.0,
+        cross_weight: float = 0.0,
         optimizer: OptimizerCallable = adam,
         num_views: int = 2,
         in_chans: int = 3,
@@ -69,6 +76,9 @@ class CNNRegressionTask(PoseTask):
         self.save_hyperparameters(ignore=["optimizer"])
         self.optimizer = optimizer
         self.l1_penalty = l1_penalty
+        if cross_weight < 0:
+            raise ValueError(f"cross_weight must be >= 0, got {cross_weight}")
+        self.cross_weight = cross_weight
         self.encoder = ViewEncoder(
             num_views, in_chans, backbone, backbone_kwargs, backbone_weights, shared=shared_encoder
         )
@@ -81,16 +91,27 @@ class CNNRegressionTask(PoseTask):
             calibration_features,
         )
         self.head = DenseHead(self.fusion.out_features, window, head_hidden)
+        # built only when used, so checkpoints without the auxiliary target keep their exact keys
+        self.cross_head = nn.Linear(self.encoder.features_per_view, 2) if cross_weight > 0 else None
 
     def forward(self, batch: dict[str, Tensor]) -> Tensor:
         """(batch dict) -> (B, 7) standardised delta."""
+        return self.output_and_auxiliary_losses(batch)[0]
+
+    def output_and_auxiliary_losses(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict[str, Tensor]]:
+        """The (B, 7) standardised delta and, with ``cross_weight``, the weighted cross loss."""
         features = self.encoder(batch[K.IMAGES])  # (B, N, V*F)
         fused = self.fusion(
             features,
             self.normalizer.state(batch[K.STATE]),  # (B, N, D)
             self.normalizer.calibration(batch[K.CALIBRATION]),  # (B, V, C)
         )  # (B, N, L)
-        return self.head(fused, batch[K.PAD_MASK])
+        output = self.head(fused, batch[K.PAD_MASK])  # (B, 7)
+        if self.cross_head is None or K.CROSS not in batch:
+            return output, {}
+        last = features[:, -1].unflatten(-1, (self.encoder.num_views, -1))  # (B, V, F): the frames of step t
+        cross = self.cross_head(last)  # (B, V, 2)
+        return output, {"cross_loss": self.cross_weight * F.mse_loss(cross, batch[K.CROSS].to(cross.dtype))}
 
     def training_step(self, batch: dict[str, Tensor], batch_idx: int) -> Tensor:
         """Loss plus the optional L1 weight penalty."""

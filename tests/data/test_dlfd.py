@@ -8,7 +8,9 @@ import pytest
 import scipy.io
 
 from dlfd_lightning.data.dlfd import (
+    Trial,
     available_trials,
+    cross_position,
     packaged_sync_offsets,
     read_calibration,
     read_dataset_sizes,
@@ -19,6 +21,24 @@ from dlfd_lightning.data.dlfd import (
 from dlfd_lightning.data.errors import DatasetError
 
 TINY_VIEWS = ("p1_left", "p2_left")  # the views of the tiny_root fixture
+
+
+def _red_centroid(trial: Trial, view: str, sample: int, near: np.ndarray, box: int) -> np.ndarray:
+    """Centroid (x, y in [-1, 1]) of the strongly red pixels of ``view`` at ``sample`` within ``box`` px of
+    ``near`` (x, y in [-1, 1]); the decoded frame is the one the sync rule assigns to the sample."""
+    cap = cv2.VideoCapture(str(trial.videos[view]))
+    cap.set(cv2.CAP_PROP_POS_FRAMES, int(trial.frame_index[sample]))
+    ok, frame = cap.read()
+    assert ok
+    height, width = frame.shape[:2]
+    centre = (near + 1) / 2 * np.array([width, height])  # (2,) video px
+    ys, xs = np.mgrid[0:height, 0:width]
+    blue, green, red = (frame[..., i].astype(int) for i in range(3))
+    red_enough = red - np.maximum(green, blue) > 100
+    close = (np.abs(xs - centre[0]) <= box) & (np.abs(ys - centre[1]) <= box)
+    mask = red_enough & close
+    assert mask.sum() >= 5, f"no red cross within {box} px of g in {view} at sample {sample}"
+    return np.array([xs[mask].mean() / width * 2 - 1, ys[mask].mean() / height * 2 - 1])
 
 
 def _unit_quaternions_continuous(pose: np.ndarray) -> None:
@@ -53,6 +73,17 @@ def test_real_trial_matches_the_documented_facts(real_root: Path) -> None:
 
 
 @pytest.mark.real_data
+@pytest.mark.real_data
+def test_real_cross_track_points_at_the_red_cross_of_each_view(real_root: Path) -> None:
+    views = ("p1_left", "p1_right", "p2_left", "p2_right")
+    trial = read_trial(real_root, 1, views)
+    cross = cross_position(trial, views)  # (N, 4, 2)
+    assert cross.shape == (trial.num_samples, 4, 2)
+    for v, view in enumerate(views):
+        found = _red_centroid(trial, view, 80, cross[80, v], box=12)
+        np.testing.assert_allclose(found, cross[80, v], atol=0.03)  # within about 4 px
+
+
 def test_real_calibration_and_offsets(real_root: Path) -> None:
     calib = read_calibration(real_root, ["p1_left", "p1_right", "p2_left"])
     assert calib.shape == (3, 24)
@@ -90,6 +121,17 @@ def test_synthetic_trial_reads_like_the_real_one(tiny_root: Path) -> None:
     assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == trial.num_frames
     assert trial.num_frames - 3 <= trial.frame_index[-1] <= trial.num_frames - 1
     assert read_calibration(tiny_root, TINY_VIEWS).shape == (2, 24)
+
+
+def test_synthetic_cross_track_is_where_the_red_cross_is_drawn(tiny_root: Path) -> None:
+    trial = read_trial(tiny_root, 3, TINY_VIEWS)
+    cross = cross_position(trial, TINY_VIEWS)
+    assert (np.abs(cross) < 1).all()
+    for sample in (0, trial.num_samples - 1):
+        for v, view in enumerate(TINY_VIEWS):
+            # the whole frame: the cross is the only red in the synthetic scene
+            found = _red_centroid(trial, view, sample, cross[sample, v], box=400)
+            np.testing.assert_allclose(found, cross[sample, v], atol=0.01)  # within about 1.5 px
 
 
 def test_sync_rule_spreads_samples_to_the_end_of_the_video() -> None:

@@ -93,3 +93,16 @@ def test_synthetic_data_is_written_on_first_use(tmp_path: Path) -> None:
     dm.setup("fit")
     assert (root / "Data" / "5" / "Data.mat").is_file()
     assert len(dm.datasets["test"]) > 0
+
+
+def test_velocity_state_is_the_pose_change_constant_velocity_extrapolates(tiny_root: Path, tmp_path: Path) -> None:
+    dm = _dm(tiny_root, tmp_path, include_velocity=True, include_arm1=True)
+    assert dm.state_dim == 33  # Arm 2 pose + joints, Arm 2 pose change, Arm 1 pose + joints
+    dm.prepare_data()
+    dm.setup("fit")
+    for index in (0, 10):  # the first sample of a trial (no previous one: zero) and a later one
+        item = dm.datasets["train"][index]
+        assert item[K.STATE].shape == (3, 33)
+        change = (item[K.CURRENT_POSE] - item[K.PREVIOUS_POSE]).double()  # (7,)
+        np.testing.assert_allclose(item[K.STATE][-1, 13:20].double(), change, atol=1e-6)
+    assert float(dm.datasets["train"][10][K.STATE][-1, 17:20].abs().max()) > 0  # Arm 2 moves (position: last 3)
