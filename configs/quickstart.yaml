@@ -1,8 +1,12 @@
 # Quickstart: a small F-CNN on embedded synthetic needle-insertion data, on 2 CPU cores in a few minutes.
 #
-# On first use the data module writes 40 synthetic trials (the d-lfd layout: Data.mat, six camera videos,
-# calibration) to data/synthetic, decodes two views into the frame cache, trains, and `test` prints the
-# model beside the persistence and constant-velocity baselines on the held-out test trials.
+# On first use the data module writes 80 synthetic trials (the d-lfd layout: Data.mat, six camera videos,
+# calibration) to data/synthetic, decodes two views into the frame cache, trains, and prints the best
+# checkpoint's validation and test tables beside the persistence and constant-velocity baselines.
+# Every 2nd sample is a training item: neighbouring samples differ little, while more trials (more distinct
+# cross positions) are what keeps the encoder from memorising the training trials. The red-cross track g
+# of Data.mat is an auxiliary target (cross_weight; its positions spread about 0.05 in [-1, 1] units, so a
+# weight of 100 puts its loss on the scale of the pose loss): it teaches the encoder where the cross is.
 #
 #   python -m dlfd_lightning fit --config configs/quickstart.yaml
 #   python -m dlfd_lightning test --config configs/quickstart.yaml --ckpt_path outputs/quickstart/lightning_logs/version_0/checkpoints/last.ckpt
@@ -27,6 +31,7 @@ model:
     backbone_kwargs:
       widths: [16, 32, 64]
       spatial_softmax: true
+    cross_weight: 100.0
     image_features: 30
     state_features: 25
     calibration_features: 25
@@ -37,9 +42,10 @@ model:
         lr: 0.001
 data:
   root: data/synthetic
-  synthetic_trials: 40
+  synthetic_trials: 80
   synthetic_samples: [60, 90]
   views: [p1_left, p2_left]
   window: 1
+  sample_stride: 2
   image_size: [61, 78]
   batch_size: 32

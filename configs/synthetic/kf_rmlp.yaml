@@ -8,13 +8,13 @@
 # reads windows of 10 steps of that latent and is trained by the global EKF, one multi-stream update per
 # batch (no gradients, no learning rate). `test` prints the usual table plus coverage95, the fraction of
 # label positions inside the predicted 95% band.
-# Data: the quickstart's 40 synthetic trials in data/synthetic, with the quickstart's synthetic settings, so
-# whichever of them runs first writes the same data (split by trial: 22 train, 10 validation, 8 test; seed 0),
+# Data: the quickstart's 80 synthetic trials in data/synthetic, with the quickstart's synthetic settings, so
+# whichever of them runs first writes the same data (split by trial: 45 train, 19 validation, 16 test; seed 0),
 # and the copied fusion meets inputs standardised with the statistics it was trained with.
 # Filter settings: P0 = I, R annealed 1 -> 0.1 and Q 1e-3 -> 1e-6 over the run's ~500 updates (chosen on
 # tiny synthetic runs).
-# Budget (2 CPU cores, after the quickstart): about 50 EKF updates an epoch (22 training trials, batch 32)
-# of 0.2-0.3 s each on a busy 2-core machine: 15-20 s an epoch with validation, about 3 minutes for the
+# Budget (2 CPU cores, after the quickstart): about 50 EKF updates an epoch (45 training trials, every 2nd
+# sample, batch 32) of 0.2-0.3 s each on a busy 2-core machine: 15-20 s an epoch with validation, about 3 minutes for the
 # 10 epochs; an estimate from tiny-data timings (benchmarks/kf_rmlp_vs_gru.py), not a benchmark.
 #
 # The encoder checkpoint is given on the command line (the quickstart's last.ckpt; the version folder is the
@@ -58,9 +58,10 @@ model:
     mode: global
 data:
   root: data/synthetic
-  synthetic_trials: 40
+  synthetic_trials: 80
   synthetic_samples: [60, 90]
   views: [p1_left, p2_left]
   window: 10
+  sample_stride: 2  # as the quickstart: neighbouring samples differ little, distinct trials matter more
   image_size: [61, 78]
   batch_size: 32

@@ -4,11 +4,11 @@
 # conv 5x5 16 -> fc 120 -> fc 84) encodes each frame, with the AUG block (image features + robot-state MLP +
 # calibration MLP) and dense 80 -> 20 -> 7 head of configs/dlfd/fcnn.yaml, predicting the next commanded pose of
 # Arm 2 as a delta from its current pose.
-# Data: the quickstart's 40 synthetic trials in data/synthetic (written on first use by whichever synthetic config
-# runs first, with the same settings, so all of them share the data and the frame cache), split by trial (22 train,
-# 10 validation, 8 test; seed 0); views, window 2 and image size as configs/dlfd/fcnn.yaml.
-# Budget (2 CPU cores; an estimate from measured rates, not a benchmark): 10 epochs of 1,643 training windows
-# (4 frames each) and 780 validation windows, at most about 52 s an epoch (the 0.3M-param CNN's rate; LeNet costs
+# Data: the quickstart's 80 synthetic trials in data/synthetic (written on first use by whichever synthetic config
+# runs first, with the same settings, so all of them share the data and the frame cache), split by trial (45 train,
+# 19 validation, 16 test; seed 0); views, window 2 and image size as configs/dlfd/fcnn.yaml.
+# Budget (2 CPU cores; an estimate from measured rates, not a benchmark): 10 epochs of 1,674 training windows
+# (4 frames each) and 704 validation windows, at most about 52 s an epoch (the 0.3M-param CNN's rate; LeNet costs
 # less), and 5 s of test: about 9 minutes at most. Rates measured on 2 cores at 122x155, forward+backward:
 # 0.3M-param CNN 42 images/s, ResNet18 41, AlexNet 25, GoogLeNet 24, VGG19 2; assumed 3.5x faster at 61x78 (4x fewer
 # pixels) and 3x faster forward-only (validation, test). The first synthetic run also writes the data (see
@@ -48,9 +48,10 @@ model:
         lr: 0.001
 data:
   root: data/synthetic
-  synthetic_trials: 40
+  synthetic_trials: 80
   synthetic_samples: [60, 90]
   views: [p1_left, p2_left]
   window: 2
+  sample_stride: 2  # as the quickstart: neighbouring samples differ little, distinct trials matter more
   image_size: [61, 78]
   batch_size: 32

@@ -5,9 +5,9 @@
 # is written once to the feature cache, and the released recurrent head (two simple-RNN (Elman, tanh) layers of
 # 150 and 100 units, dense 50 -> 40 -> 7) learns from windows of 10 steps of those features, fused (AUG) with
 # the robot state and camera calibration.
-# Data: the quickstart's 40 synthetic trials in data/synthetic, with the quickstart's synthetic settings, so
-# whichever of them runs first writes the same data (split by trial: 22 train, 10 validation, 8 test; seed 0).
-# Budget (2 CPU cores, after the quickstart): about a minute, of which encoding the 40 trials' frames once is
+# Data: the quickstart's 80 synthetic trials in data/synthetic, with the quickstart's synthetic settings, so
+# whichever of them runs first writes the same data (split by trial: 45 train, 19 validation, 16 test; seed 0).
+# Budget (2 CPU cores, after the quickstart): about a minute, of which encoding the 80 trials' frames once is
 # about 15 s; an estimate from tiny-data runs, not a benchmark.
 # On a GPU (full variant): --trainer.accelerator gpu --trainer.max_epochs 50; the head is small, so the GPU
 # mostly speeds up the one-off encoding.
@@ -51,9 +51,10 @@ model:
         lr: 0.001
 data:
   root: data/synthetic
-  synthetic_trials: 40
+  synthetic_trials: 80
   synthetic_samples: [60, 90]
   views: [p1_left, p2_left]
   window: 10
+  sample_stride: 2  # as the quickstart: neighbouring samples differ little, distinct trials matter more
   image_size: [61, 78]
   batch_size: 32

@@ -4,12 +4,12 @@
 # (no BatchNorm, globally pooled to 512 features) encodes each frame, with the AUG block (image features +
 # robot-state MLP + calibration MLP) and dense 80 -> 20 -> 7 head of configs/dlfd/fcnn.yaml, predicting the next
 # commanded pose of Arm 2 as a delta from its current pose.
-# Data: the quickstart's 40 synthetic trials in data/synthetic (written on first use by whichever synthetic config
-# runs first, with the same settings, so all of them share the data and the frame cache), split by trial (22 train,
-# 10 validation, 8 test; seed 0); views, window 2 and image size as configs/dlfd/fcnn.yaml; every 4th sample only.
+# Data: the quickstart's 80 synthetic trials in data/synthetic (written on first use by whichever synthetic config
+# runs first, with the same settings, so all of them share the data and the frame cache), split by trial (45 train,
+# 19 validation, 16 test; seed 0); views, window 2 and image size as configs/dlfd/fcnn.yaml; every 8th sample only.
 # Budget (2 CPU cores; an estimate from measured rates, not a benchmark): VGG19 is about 20x slower than the other
-# backbones, so every 4th sample and 2 epochs: 418 training windows (4 frames each, about 239 s an epoch), 198
-# validation windows (38 s), the sanity check (12 s) and 150 test windows (29 s): about 10 minutes. Rates measured
+# backbones, so every 8th sample and 2 epochs: 436 training windows (4 frames each, about 239 s an epoch), 181
+# validation windows (38 s), the sanity check (12 s) and 155 test windows (29 s): about 10 minutes. Rates measured
 # on 2 cores at 122x155, forward+backward: 0.3M-param CNN 42 images/s, ResNet18 41, AlexNet 25, GoogLeNet 24,
 # VGG19 2; assumed 3.5x faster at 61x78 (4x fewer pixels) and 3x faster forward-only (validation, test). The first
 # synthetic run also writes the data (see configs/quickstart.yaml); later runs reuse it and its frame cache.
@@ -48,10 +48,10 @@ model:
         lr: 0.001
 data:
   root: data/synthetic
-  synthetic_trials: 40
+  synthetic_trials: 80
   synthetic_samples: [60, 90]
   views: [p1_left, p2_left]
   window: 2
   image_size: [61, 78]
-  sample_stride: 4
+  sample_stride: 8
   batch_size: 32

@@ -267,6 +267,16 @@ class DLfDDataModule(pl.LightningDataModule):
 
     def _ensure_root(self) -> None:
         n = int(self.hparams["synthetic_trials"])
+        if n > 0 and self.root.exists():
+            found = len(available_trials(self.root)) if (self.root / "Data").is_dir() else 0
+            if found != n:
+                log.warning(
+                    "%s already holds %d trials; synthetic_trials=%d applies only when the root does not exist "
+                    "(delete it to write the configured dataset)",
+                    self.root,
+                    found,
+                    n,
+                )
         if n > 0 and not self.root.exists():
             from dlfd_lightning.data.synthetic import write_synthetic_dataset
 

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from dlfd_lightning import constants as K
+from dlfd_lightning.data.dlfd import available_trials
 from dlfd_lightning.data.errors import DatasetError
 from dlfd_lightning.datamodules.dlfd import DLfDDataModule, split_trials
 
@@ -106,3 +107,13 @@ def test_velocity_state_is_the_pose_change_constant_velocity_extrapolates(tiny_r
         change = (item[K.CURRENT_POSE] - item[K.PREVIOUS_POSE]).double()  # (7,)
         np.testing.assert_allclose(item[K.STATE][-1, 13:20].double(), change, atol=1e-6)
     assert float(dm.datasets["train"][10][K.STATE][-1, 17:20].abs().max()) > 0  # Arm 2 moves (position: last 3)
+
+
+def test_an_existing_root_with_other_trials_is_used_with_a_warning(
+    tiny_root: Path, tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    dm = _dm(tiny_root, tmp_path, synthetic_trials=40)
+    with caplog.at_level("WARNING"):
+        dm.prepare_data()
+    assert f"{tiny_root} already holds 6 trials; synthetic_trials=40" in caplog.text
+    assert len(available_trials(tiny_root)) == 6  # nothing written over it

@@ -58,7 +58,7 @@ def test_cross_loss_is_a_linear_map_of_the_last_steps_features_per_view() -> Non
 
 
 def test_fit_with_the_cross_target_logs_its_loss(tiny_root: Path, tmp_path: Path) -> None:
-    args = ["--model.init_args.cross_weight", "1.0", "--trainer.max_epochs", "1", "--test_after_fit", "false"]
+    args = ["--model.init_args.cross_weight", "1.0", "--trainer.max_epochs", "1", "--trainer.log_every_n_steps", "1"]
     logger = (
         f'{{"class_path": "lightning.pytorch.loggers.CSVLogger", "init_args": {{"save_dir": "{tmp_path / "out"}"}}}}'
     )
