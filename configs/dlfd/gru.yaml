@@ -7,8 +7,9 @@
 # frame are written once to the feature cache ($DLFD_CACHE_DIR/features) and reused by every head.
 # Split: the same as fcnn.yaml (by trial within trials 1-50, seed 0), so no test trial trained the encoder.
 # Views, image size and grayscale must be the encoder's (fcnn.yaml's values; a mismatch is refused).
-# Budget (2 CPU cores): encoding the frames once takes about a minute, then a few seconds an epoch; an
-# estimate, not a benchmark.
+# Budget (2 CPU cores), measured: 30 epochs of 145 batches, 6-7 s an epoch alone on the cores; the whole fit
+# with its validation and test tables took 9 min 2 s, including 43 s to encode the 16,748 frames of the 50
+# trials once into the feature cache and about 6 minutes of sharing the cores with another job.
 #
 #   python -m dlfd_lightning fit --config configs/dlfd/fcnn.yaml --data.root ../shared/d-lfd
 #   python -m dlfd_lightning fit --config configs/dlfd/gru.yaml --data.root ../shared/d-lfd \

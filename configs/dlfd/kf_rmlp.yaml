@@ -15,10 +15,8 @@
 # Split: the same as fcnn.yaml (by trial within trials 1-50, seed 0), so no test trial trained the encoder,
 # and the fusion meets inputs standardised with the statistics it was trained with.
 # Views, image size and grayscale must be the encoder's (fcnn.yaml's values; a mismatch is refused).
-# Budget (2 CPU cores): encoding the frames once takes about a minute (shared with the other heads), then
-# about 145 EKF updates an epoch (28 training trials, batch 32) of 0.2-0.3 s each on a busy 2-core machine:
-# under a minute an epoch with validation, about 15 minutes for the 20 epochs; an estimate from tiny-data
-# timings (benchmarks/kf_rmlp_vs_gru.py), not a benchmark.
+# Budget (2 CPU cores), measured: 3 min 44 s for the whole fit (20 epochs of 145 global-EKF updates,
+# validation, test with the 95% band) with the feature cache already built (43 s in the GRU's run).
 #
 #   python -m dlfd_lightning fit --config configs/dlfd/fcnn.yaml --data.root ../shared/d-lfd
 #   python -m dlfd_lightning fit --config configs/dlfd/kf_rmlp.yaml --data.root ../shared/d-lfd \

@@ -7,8 +7,8 @@
 # frame are written once to the feature cache ($DLFD_CACHE_DIR/features) and reused by every head.
 # Split: the same as fcnn.yaml (by trial within trials 1-50, seed 0), so no test trial trained the encoder.
 # Views, image size and grayscale must be the encoder's (fcnn.yaml's values; a mismatch is refused).
-# Budget (2 CPU cores): encoding the frames once takes about a minute, then a few seconds an epoch; an
-# estimate, not a benchmark.
+# Budget (2 CPU cores), measured: 3 min 0 s for the whole fit (30 epochs, validation and test tables) with
+# the feature cache already built (encoding the frames once took 43 s in the GRU's run).
 #
 #   python -m dlfd_lightning fit --config configs/dlfd/fcnn.yaml --data.root ../shared/d-lfd
 #   python -m dlfd_lightning fit --config configs/dlfd/rnn.yaml --data.root ../shared/d-lfd \
