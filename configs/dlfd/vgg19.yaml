@@ -16,6 +16,8 @@
 # AlexNet 25, GoogLeNet 24, VGG19 2; assumed 3.5x faster at 61x78 (4x fewer pixels) and 3x faster forward-only
 # (validation, test). trainer.max_time stops the fit after 16 minutes should this machine be slower (the last
 # validation and the test still run), so the whole run stays within about 20 minutes.
+# Measured (2 CPU cores, frame cache already built): 5 min 56 s for the whole run, 2 epochs of about 2 min 20 s of
+# training each, then the validation and test tables; 2.53 GB peak resident memory.
 # Full (GPU) variant: frames at half the video size, every sample, 50 epochs, no time limit:
 #   python -m dlfd_lightning fit --config configs/dlfd/vgg19.yaml --data.root ../shared/d-lfd \
 #       --data.image_size '[122, 155]' --data.sample_stride 1 --trainer.max_epochs 50 --trainer.max_time null \

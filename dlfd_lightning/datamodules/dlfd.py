@@ -59,7 +59,8 @@ class DLfDDataModule(pl.LightningDataModule):
 
     Each item is a dict (keys in :mod:`dlfd_lightning.constants`): ``images`` (N, V, C, H, W) uint8,
     ``state`` (N, D), ``calibration`` (V, 24), ``pad_mask`` (N,), the current, previous and next (label)
-    pose of Arm 2, and the trial number and sample index t. Normalisation statistics are fitted on the
+    pose of Arm 2, the red cross's position at t in each view (``cross`` (V, 2), from g; an optional
+    auxiliary target), and the trial number and sample index t. Normalisation statistics are fitted on the
     training trials in :meth:`setup` and handed to the model, which keeps them in its checkpoint.
 
     Two-stage training: with ``encoder_ckpt`` set, :meth:`prepare_data` also runs the frozen encoder of that
