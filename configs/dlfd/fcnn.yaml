@@ -6,6 +6,7 @@
 # Split: by trial within trials 1-50 (80/20 train/test, 30% of training trials for validation, seed 0).
 # Budget: 2 views at 61x78, every 2nd sample, 10 epochs: measured 16 min 54 s on 2 CPU cores including the
 # frame-cache build and the final test, with other jobs sharing the cores (expect less on an idle machine).
+# Alone on the cores with the frame cache built, the same fit (plus the cross target) took 10 min 7 s.
 # For a GPU, raise widths to (64, 128, 256, 512), the image size to (122, 155), sample_stride to 1 and
 # max_epochs to 50.
 #
