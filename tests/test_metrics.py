@@ -35,7 +35,7 @@ def test_metrics_match_a_direct_computation() -> None:
 def test_rotation_error_is_the_relative_angle_and_sign_invariant() -> None:
     q1 = Rotation.from_euler("z", 10, degrees=True).as_quat()
     q2 = Rotation.from_euler("z", 40, degrees=True).as_quat()
-    angle = rotation_error_deg(torch.tensor([q1]), torch.tensor([-q2]))
+    angle = rotation_error_deg(torch.from_numpy(q1[None]), torch.from_numpy(-q2[None]))  # (1, 4) each
     assert float(angle) == pytest.approx(30.0, abs=1e-6)
 
 
