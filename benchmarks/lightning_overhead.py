@@ -75,7 +75,8 @@ def main() -> None:
     parser.add_argument("--batch", type=int, default=32)
     parser.add_argument("--batches", type=int, default=20, help="batches per epoch, held in memory")
     parser.add_argument("--epochs", type=int, default=3, help="epochs per side and round (the first warms up)")
-    parser.add_argument("--repeat", type=int, default=1, help="rounds in which the sides take turns")
+    # one round is noisy on 2 cores (0.86-1.13 seen for the same code): the fastest of three is the figure
+    parser.add_argument("--repeat", type=int, default=3, help="rounds in which the sides take turns")
     parser.add_argument("--threads", type=int, default=2)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
