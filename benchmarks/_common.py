@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import time
 from pathlib import Path
 
@@ -19,6 +20,17 @@ def parse_trials(text: str) -> list[int]:
         first, _, last = part.partition("-")
         trials.extend(range(int(first), int(last or first) + 1))
     return trials
+
+
+def add_window_arguments(parser: argparse.ArgumentParser, window: int) -> None:
+    """The data and encoder options of the benchmarks that train on windows of d-lfd trials."""
+    parser.add_argument("--root", type=Path, default=DEFAULT_ROOT, help="d-lfd root (default: %(default)s)")
+    parser.add_argument("--trials", type=parse_trials, default=list(range(1, 7)), help="e.g. 1-6 or 1,5,9")
+    parser.add_argument("--views", nargs="+", default=["p1_left", "p2_left"])
+    parser.add_argument("--size", type=int, nargs=2, default=[61, 78], metavar=("H", "W"))
+    parser.add_argument("--widths", type=int, nargs="+", default=[16, 32, 64, 128], help="F-CNN block widths")
+    parser.add_argument("--window", type=int, default=window)
+    parser.add_argument("--batch", type=int, default=32)
 
 
 def dataset_root(root: Path, trials: list[int], views: list[str], tmp: Path) -> Path:

@@ -22,21 +22,12 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from _common import DEFAULT_ROOT, parse_trials
 
 from dlfd_lightning.data.dlfd import read_trial
 from dlfd_lightning.data.frames import FrameCache, FrameSpec, VideoJob
 
-DEFAULT_ROOT = Path(__file__).resolve().parents[1].parent / "shared" / "d-lfd"
 DEFAULT_VIEWS = ("p1_left", "p1_right", "p2_left", "p2_right")
-
-
-def parse_trials(text: str) -> list[int]:
-    """'1-10' or '1,4,7' or '3'."""
-    trials: list[int] = []
-    for part in text.split(","):
-        first, _, last = part.partition("-")
-        trials.extend(range(int(first), int(last or first) + 1))
-    return trials
 
 
 def bare_decode(paths: Sequence[Path], threads: int = 0) -> list[int]:

@@ -27,7 +27,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 import torch
-from _common import DEFAULT_ROOT, dataset_root, parse_trials
+from _common import add_window_arguments, dataset_root
 from torch import Tensor
 from torch.utils.data import DataLoader
 
@@ -70,13 +70,7 @@ def train_epoch(
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--root", type=Path, default=DEFAULT_ROOT, help="d-lfd root (default: %(default)s)")
-    parser.add_argument("--trials", type=parse_trials, default=list(range(1, 7)), help="e.g. 1-6 or 1,5,9")
-    parser.add_argument("--views", nargs="+", default=["p1_left", "p2_left"])
-    parser.add_argument("--size", type=int, nargs=2, default=[61, 78], metavar=("H", "W"))
-    parser.add_argument("--widths", type=int, nargs="+", default=[16, 32, 64, 128], help="F-CNN block widths")
-    parser.add_argument("--window", type=int, default=10)
-    parser.add_argument("--batch", type=int, default=32)
+    add_window_arguments(parser, window=10)
     parser.add_argument("--batches", type=int, default=None, help="batches per epoch (default: the whole epoch)")
     parser.add_argument("--repeat", type=int, default=1, help="timed epochs of each path; the fastest counts")
     parser.add_argument("--threads", type=int, default=2)

@@ -27,7 +27,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from _common import DEFAULT_ROOT, EpochTimer, bare_trainer, dataset_root, parse_trials
+from _common import EpochTimer, add_window_arguments, bare_trainer, dataset_root
 from torch import Tensor
 from torch.utils.data import DataLoader
 
@@ -66,13 +66,7 @@ def loop_epochs(model: CNNRegressionTask, loader: DataLoader, epochs: int) -> li
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--root", type=Path, default=DEFAULT_ROOT, help="d-lfd root (default: %(default)s)")
-    parser.add_argument("--trials", type=parse_trials, default=list(range(1, 7)), help="e.g. 1-6 or 1,5,9")
-    parser.add_argument("--views", nargs="+", default=["p1_left", "p2_left"])
-    parser.add_argument("--size", type=int, nargs=2, default=[61, 78], metavar=("H", "W"))
-    parser.add_argument("--widths", type=int, nargs="+", default=[16, 32, 64, 128], help="F-CNN block widths")
-    parser.add_argument("--window", type=int, default=2)
-    parser.add_argument("--batch", type=int, default=32)
+    add_window_arguments(parser, window=2)
     parser.add_argument("--batches", type=int, default=20, help="batches per epoch, held in memory")
     parser.add_argument("--epochs", type=int, default=3, help="epochs per side and round (the first warms up)")
     # one round is noisy on 2 cores (0.86-1.13 seen for the same code): the fastest of three is the figure

@@ -6,6 +6,15 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 QUICKSTART = str(REPO / "configs" / "quickstart.yaml")
+# trainer arguments of a fit that only has to run: one epoch of two training and one validation batch
+ONE_SHORT_EPOCH = (
+    "--trainer.max_epochs",
+    "1",
+    "--trainer.limit_train_batches",
+    "2",
+    "--trainer.limit_val_batches",
+    "1",
+)
 
 
 def cli_args(sub: str, config: str, root: Path, work: Path, out: str, *extra: str) -> list[str]:

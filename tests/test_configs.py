@@ -17,12 +17,11 @@ from typing import Any
 import pytest
 import torch
 import yaml
+from helpers import ONE_SHORT_EPOCH, QUICKSTART, REPO
 
 from dlfd_lightning.main import main
 
-REPO = Path(__file__).resolve().parents[1]
 CONFIGS = sorted((REPO / "configs").rglob("*.yaml"))
-QUICKSTART = REPO / "configs" / "quickstart.yaml"
 # the smallest size every built-in backbone takes (AlexNet, VGG19 and GoogLeNet need 32x32)
 IMAGE_SIZE = "[32, 40]"
 # the tiny data has 6 trials: explicit lists replace whatever split or trial subset a config sets
@@ -42,7 +41,7 @@ def reads_features(config: Path) -> bool:
     return "feature_dim" in inspect.signature(task).parameters and init.get("backbone") is None
 
 
-def tiny_args(config: Path, root: Path, cache: Path, out: Path, *extra: str) -> list[str]:
+def tiny_args(config: Path | str, root: Path, cache: Path, out: Path, *extra: str) -> list[str]:
     return [
         "fit",
         "--config",
@@ -92,8 +91,7 @@ def cache(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def encoder_ckpt(tiny_root: Path, cache: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
     """The last.ckpt of a one-epoch quickstart F-CNN fit on the tiny data at IMAGE_SIZE."""
     out = tmp_path_factory.mktemp("config_encoder")
-    short = ("--trainer.max_epochs", "1", "--trainer.limit_train_batches", "2", "--trainer.limit_val_batches", "1")
-    main(tiny_args(QUICKSTART, tiny_root, cache, out, *short))
+    main(tiny_args(QUICKSTART, tiny_root, cache, out, *ONE_SHORT_EPOCH))
     return next(out.rglob("last.ckpt"))
 
 

@@ -96,22 +96,28 @@ class CNNRegressionTask(PoseTask):
 
     def forward(self, batch: dict[str, Tensor]) -> Tensor:
         """(batch dict) -> (B, 7) standardised delta."""
-        return self.output_and_auxiliary_losses(batch)[0]
+        return self._encode(batch)[0]
 
     def output_and_auxiliary_losses(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict[str, Tensor]]:
         """The (B, 7) standardised delta and, with ``cross_weight``, the weighted cross loss."""
+        output, features = self._encode(batch)
+        if self.cross_head is None:
+            return output, {}
+        if K.CROSS not in batch:
+            raise KeyError(f"cross_weight is {self.cross_weight} but the batch has no {K.CROSS!r} (the cross track g)")
+        last = features[:, -1].unflatten(-1, (self.encoder.num_views, -1))  # (B, V, F): the frames of step t
+        cross = self.cross_head(last)  # (B, V, 2)
+        return output, {"cross_loss": self.cross_weight * F.mse_loss(cross, batch[K.CROSS].to(cross.dtype))}
+
+    def _encode(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
+        """(batch dict) -> the (B, 7) standardised delta and the (B, N, V*F) image features it came from."""
         features = self.encoder(batch[K.IMAGES])  # (B, N, V*F)
         fused = self.fusion(
             features,
             self.normalizer.state(batch[K.STATE]),  # (B, N, D)
             self.normalizer.calibration(batch[K.CALIBRATION]),  # (B, V, C)
         )  # (B, N, L)
-        output = self.head(fused, batch[K.PAD_MASK])  # (B, 7)
-        if self.cross_head is None or K.CROSS not in batch:
-            return output, {}
-        last = features[:, -1].unflatten(-1, (self.encoder.num_views, -1))  # (B, V, F): the frames of step t
-        cross = self.cross_head(last)  # (B, V, 2)
-        return output, {"cross_loss": self.cross_weight * F.mse_loss(cross, batch[K.CROSS].to(cross.dtype))}
+        return self.head(fused, batch[K.PAD_MASK]), features
 
     def training_step(self, batch: dict[str, Tensor], batch_idx: int) -> Tensor:
         """Loss plus the optional L1 weight penalty."""

@@ -9,7 +9,7 @@ from typing import Any, cast
 import lightning.pytorch as pl
 import pytest
 import torch
-from helpers import QUICKSTART, cli_args
+from helpers import ONE_SHORT_EPOCH, QUICKSTART, cli_args
 from lightning.pytorch.callbacks import ModelCheckpoint
 from torch.utils.data import DataLoader
 
@@ -21,14 +21,6 @@ from dlfd_lightning.tasks.ekf import KFRMLPTask
 
 REPO = Path(__file__).resolve().parents[2]
 CONFIGS = [str(REPO / "configs" / "synthetic" / "kf_rmlp.yaml"), str(REPO / "configs" / "dlfd" / "kf_rmlp.yaml")]
-ONE_SHORT_EPOCH = (
-    "--trainer.max_epochs",
-    "1",
-    "--trainer.limit_train_batches",
-    "2",
-    "--trainer.limit_val_batches",
-    "1",
-)
 
 
 @pytest.fixture(scope="module")

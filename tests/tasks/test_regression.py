@@ -51,6 +51,11 @@ def test_cross_loss_is_a_linear_map_of_the_last_steps_features_per_view() -> Non
         last = features[:, -1].reshape(B, V, -1)  # (B, V, F): view-major, the frames of step t
         expected = 0.5 * F.mse_loss(task.cross_head(last), batch[K.CROSS])  # type: ignore[misc]
     torch.testing.assert_close(auxiliary["cross_loss"], expected)
+    # prediction needs no cross track; training without one is refused rather than silently unsupervised
+    without = {k: v for k, v in batch.items() if k != K.CROSS}
+    torch.testing.assert_close(task(without), output)
+    with pytest.raises(KeyError, match=r"cross_weight is 0\.5 but the batch has no 'cross'"):
+        task.output_and_auxiliary_losses(without)
     # the cross loss trains the encoder, not only its own linear map
     auxiliary["cross_loss"].backward()
     first_conv = next(p for name, p in task.encoder.named_parameters() if name.endswith("weight"))

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from helpers import QUICKSTART, cli_args
+from helpers import ONE_SHORT_EPOCH, QUICKSTART, cli_args
 
 from dlfd_lightning import constants as K
 from dlfd_lightning.data.features import FeatureCache, encoder_hash, load_encoder
@@ -16,14 +16,6 @@ from dlfd_lightning.tasks.sequence import RecurrentTask
 REPO = Path(__file__).resolve().parents[2]
 GRU = str(REPO / "configs" / "synthetic" / "gru.yaml")
 B, N, V, F = 3, 4, 2, 5
-ONE_SHORT_EPOCH = (
-    "--trainer.max_epochs",
-    "1",
-    "--trainer.limit_train_batches",
-    "2",
-    "--trainer.limit_val_batches",
-    "1",
-)
 
 
 def _batch(images: torch.Tensor) -> dict[str, torch.Tensor]:
