@@ -32,9 +32,9 @@ from torch import Tensor
 from torch.utils.data import DataLoader
 
 from dlfd_lightning import constants as K
-from dlfd_lightning.data.dlfd import read_calibration, read_trial
 from dlfd_lightning.data.features import FeatureCache, FeatureJob
 from dlfd_lightning.data.frames import FrameCache, FrameSpec, VideoJob
+from dlfd_lightning.data.reader import read_calibration, read_trial
 from dlfd_lightning.data.stats import fit_stats
 from dlfd_lightning.data.windows import TrialSequence, WindowDataset, collate_windows, robot_state
 from dlfd_lightning.tasks.regression import CNNRegressionTask

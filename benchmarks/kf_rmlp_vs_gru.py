@@ -4,7 +4,7 @@ Both models read the same batches of feature windows: ``(B, N, V, F)`` features 
 poses, random and held in memory, so the measurement is the models' and optimisers' cost, not the feature
 cache's (a real cache serves windows of the same shapes; the values do not change the cost). The GRU is
 :class:`~dlfd_lightning.tasks.sequence.RecurrentTask` with the released head (GRU 150 -> 100, dense 50 -> 40,
-Adam); the KF-RMLP is :class:`~dlfd_lightning.tasks.ekf.KFRMLPTask` (20 self-recurrent neurons, global EKF by
+Adam); the KF-RMLP is :class:`~dlfd_lightning.tasks.kf_rmlp.KFRMLPTask` (20 self-recurrent neurons, global EKF by
 default), whose frozen fusion is here the GRU task's initial one (in a real run it is the encoder's). Each runs
 ``--epochs`` epochs under a Lightning Trainer without validation, logging or checkpoints; the first epoch is a
 warm-up and the median of the others is reported, with the ratio KF-RMLP / GRU.
@@ -28,7 +28,7 @@ from torch import Tensor
 from torch.utils.data import DataLoader
 
 from dlfd_lightning import constants as K
-from dlfd_lightning.tasks.ekf import KFRMLPTask
+from dlfd_lightning.tasks.kf_rmlp import KFRMLPTask
 from dlfd_lightning.tasks.sequence import RecurrentTask
 
 

@@ -17,8 +17,8 @@ import torch
 from torch.utils.data import DataLoader
 
 from dlfd_lightning import constants as K
-from dlfd_lightning.data.dlfd import read_calibration, read_trial
 from dlfd_lightning.data.frames import FrameCache, FrameSpec, VideoJob
+from dlfd_lightning.data.reader import read_calibration, read_trial
 from dlfd_lightning.data.windows import TrialSequence, WindowDataset, collate_windows, robot_state
 
 REPO = Path(__file__).resolve().parents[1]

@@ -1,7 +1,68 @@
 """dlfd_lightning: deep robot learning from demonstrations with PyTorch Lightning.
 
-The model zoo of the da Vinci needle-insertion study: per-frame CNN encoders, recurrent heads, an
-extended-Kalman-filter trained recurrent MLP and bagging ensembles, with an honest evaluation protocol.
+The models of the da Vinci needle-insertion study: per-frame CNN encoders, recurrent heads and an
+extended-Kalman-filter trained recurrent MLP, on windows of multi-view video and robot kinematics, scored
+beside the trivial predictors with a leakage-free protocol.
+
+The public names are imported on first use, so ``import dlfd_lightning.data.frames`` (in a cache-building
+thread or a generator process, say) does not pay for torch and Lightning::
+
+    from dlfd_lightning import DLfDDataModule, CNNRegressionTask
 """
 
-__version__ = "0.1.0"
+from __future__ import annotations
+
+import importlib
+from typing import TYPE_CHECKING, Any
+
+__version__ = "0.2.0"
+
+# public name -> the module that defines it
+_EXPORTS = {
+    "DataSpec": "dlfd_lightning.spec",
+    "DLfDDataModule": "dlfd_lightning.datamodules.dlfd",
+    "PoseTask": "dlfd_lightning.tasks.base",
+    "CNNRegressionTask": "dlfd_lightning.tasks.regression",
+    "RecurrentTask": "dlfd_lightning.tasks.sequence",
+    "KFRMLPTask": "dlfd_lightning.tasks.kf_rmlp",
+    "ExtendedKalmanFilter": "dlfd_lightning.optim.ekf",
+    "PoseErrors": "dlfd_lightning.metrics",
+    "CheckpointError": "dlfd_lightning.errors",
+    "DatasetError": "dlfd_lightning.errors",
+}
+
+__all__ = [
+    "CNNRegressionTask",
+    "CheckpointError",
+    "DLfDDataModule",
+    "DataSpec",
+    "DatasetError",
+    "ExtendedKalmanFilter",
+    "KFRMLPTask",
+    "PoseErrors",
+    "PoseTask",
+    "RecurrentTask",
+    "__version__",
+]
+
+if TYPE_CHECKING:
+    from dlfd_lightning.datamodules.dlfd import DLfDDataModule
+    from dlfd_lightning.errors import CheckpointError, DatasetError
+    from dlfd_lightning.metrics import PoseErrors
+    from dlfd_lightning.optim.ekf import ExtendedKalmanFilter
+    from dlfd_lightning.spec import DataSpec
+    from dlfd_lightning.tasks.base import PoseTask
+    from dlfd_lightning.tasks.kf_rmlp import KFRMLPTask
+    from dlfd_lightning.tasks.regression import CNNRegressionTask
+    from dlfd_lightning.tasks.sequence import RecurrentTask
+
+
+def __getattr__(name: str) -> Any:
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module 'dlfd_lightning' has no attribute {name!r}")
+    return getattr(importlib.import_module(module), name)
+
+
+def __dir__() -> list[str]:
+    return sorted(__all__)

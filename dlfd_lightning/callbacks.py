@@ -11,7 +11,7 @@ import lightning.pytorch as pl
 from lightning.pytorch.callbacks import BasePredictionWriter
 
 from dlfd_lightning import constants as K
-from dlfd_lightning.data.frames import atomic_path
+from dlfd_lightning.files import atomic_path
 
 
 class PredictionWriter(BasePredictionWriter):

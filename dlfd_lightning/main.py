@@ -1,59 +1,48 @@
-"""Command-line entry point: ``python -m dlfd_lightning fit|validate|test|predict|synth|features ...``."""
+"""Command-line entry point: ``python -m dlfd_lightning fit|validate|test|predict|synth|features|convert ...``."""
 
 from __future__ import annotations
 
 import argparse
 import logging
 import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 from lightning.pytorch.cli import LightningArgumentParser, LightningCLI
 
-from dlfd_lightning.data.errors import DatasetError
-from dlfd_lightning.data.features import checkpoint_features
+from dlfd_lightning.checkpoints import convert_checkpoint, read_checkpoint
 from dlfd_lightning.datamodules.dlfd import DLfDDataModule
+from dlfd_lightning.errors import CheckpointError, DatasetError
 from dlfd_lightning.tasks.base import PoseTask
 
-# What the data decides flows into the model, so a config never repeats it (and cannot contradict it).
-LINKED = ("num_views", "in_chans", "state_dim", "calibration_dim", "window", "views", "image_size")
-
-
-def linked_feature_dim(encoder_ckpt: str | None) -> int:
-    """Features per view that data with this ``encoder_ckpt`` serves (0: frames)."""
-    return checkpoint_features(encoder_ckpt)[0]
-
-
-def linked_encoder_hash(encoder_ckpt: str | None) -> str:
-    """Identity of the encoder whose features data with this ``encoder_ckpt`` serves ("" : frames)."""
-    return checkpoint_features(encoder_ckpt)[1]
-
-
-# Which encoder's features the data serves (two-stage training), computed from data.encoder_ckpt. Only tasks
-# that read features take these (RecurrentTask); jsonargparse skips a link whose target the chosen model class
-# lacks. They are parse-time links on purpose: LightningCLI writes every *instantiation* link into the model's
-# saved hyperparameters, skipped or not, and a CNNRegressionTask checkpoint holding feature_dim would no longer
-# load (`test --ckpt_path`, load_from_checkpoint).
-FEATURE_LINKED: dict[str, Callable[[str | None], object]] = {
-    "feature_dim": linked_feature_dim,
-    "encoder_hash": linked_encoder_hash,
-}
+LIGHTNING_CKPT_NAMES = ("best", "last", "hpc", "registry")
+"""Values of ``--ckpt_path`` that Lightning resolves itself rather than naming a file."""
 
 
 class DLfDCLI(LightningCLI):
-    """LightningCLI with the data -> model links of this package."""
+    """LightningCLI whose model is built for the data's :class:`~dlfd_lightning.spec.DataSpec`."""
 
     def add_arguments_to_parser(self, parser: LightningArgumentParser) -> None:
-        """Link the DataModule's shapes into the model's constructor; add ``--test_after_fit``."""
-        for name in LINKED:
-            parser.link_arguments(f"data.{name}", f"model.init_args.{name}", apply_on="instantiate")
-        for name, compute in FEATURE_LINKED.items():
-            parser.link_arguments("data.encoder_ckpt", f"model.init_args.{name}", compute_fn=compute, apply_on="parse")
+        """Link the DataModule's spec into the model (a config never repeats a shape); add ``--test_after_fit``."""
+        parser.link_arguments("data.spec", "model.init_args.spec", apply_on="instantiate")
         parser.add_argument(
             "--test_after_fit",
             type=bool,
             default=False,
             help="after fit, score the best checkpoint on the validation and the test trials, beside the baselines",
         )
+
+    def parse_arguments(self, parser: LightningArgumentParser, args: Any) -> None:
+        """Parse, then read ``--ckpt_path`` once here, so a bad file is one clear message, not a traceback.
+
+        Lightning reads the file next (for its hyperparameters, then its weights); a damaged, foreign or
+        old checkpoint would fail there with an unpickling or argument error.
+        """
+        super().parse_arguments(parser, args)
+        subcommand = self.config.get("subcommand")
+        ckpt_path = self.config[subcommand].get("ckpt_path") if subcommand else None
+        if ckpt_path and ckpt_path not in LIGHTNING_CKPT_NAMES:
+            read_checkpoint(ckpt_path, "ckpt_path")
 
     def after_fit(self) -> None:
         """Score the best (else the last) weights on the validation, then the test trials (``test_after_fit``).
@@ -94,16 +83,28 @@ def features_main(args: Sequence[str]) -> None:
     cli.datamodule.prepare_data()
 
 
+def convert_main(args: Sequence[str]) -> None:
+    """``convert``: rewrite a checkpoint of an older format in the current one."""
+    parser = argparse.ArgumentParser(
+        prog="python -m dlfd_lightning convert",
+        description="Rewrite a dlfd_lightning checkpoint of format 1 in the current format (weights unchanged).",
+    )
+    parser.add_argument("source", help="the old checkpoint (kept)")
+    parser.add_argument("target", help="the new checkpoint to write (must not exist)")
+    ns = parser.parse_args(list(args))
+    print(f"wrote {convert_checkpoint(ns.source, ns.target)}")
+
+
+SUBCOMMANDS = {"synth": synth_main, "features": features_main, "convert": convert_main}
+
+
 def main(args: Sequence[str] | None = None) -> None:
     """Run the command line; ``args`` defaults to ``sys.argv[1:]``."""
     argv = list(sys.argv[1:] if args is None else args)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     try:
-        if argv and argv[0] == "synth":
-            synth_main(argv[1:])
-            return
-        if argv and argv[0] == "features":
-            features_main(argv[1:])
+        if argv and argv[0] in SUBCOMMANDS:
+            SUBCOMMANDS[argv[0]](argv[1:])
             return
         DLfDCLI(
             PoseTask,
@@ -112,7 +113,7 @@ def main(args: Sequence[str] | None = None) -> None:
             args=argv,
             save_config_kwargs={"overwrite": True},
         )
-    except DatasetError as err:
+    except (DatasetError, CheckpointError) as err:
         # bad input is the user's to fix: one clear paragraph, no traceback
         print(f"error: {err}", file=sys.stderr)
         raise SystemExit(2) from None

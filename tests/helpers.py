@@ -4,6 +4,11 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import torch
+from lightning.pytorch import LightningModule
+
+from dlfd_lightning.checkpoints import CHECKPOINT_FORMAT, FORMAT_KEY
+
 REPO = Path(__file__).resolve().parents[1]
 QUICKSTART = str(REPO / "configs" / "quickstart.yaml")
 # trainer arguments of a fit that only has to run: one epoch of two training and one validation batch
@@ -41,3 +46,11 @@ def cli_args(sub: str, config: str, root: Path, work: Path, out: str, *extra: st
         "false",
         *extra,
     ]
+
+
+def save_task_checkpoint(task: LightningModule, path: Path) -> Path:
+    """The parts of a Lightning checkpoint that this package reads: weights, hyperparameters, format."""
+    torch.save(
+        {"state_dict": task.state_dict(), "hyper_parameters": dict(task.hparams), FORMAT_KEY: CHECKPOINT_FORMAT}, path
+    )
+    return path

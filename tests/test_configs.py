@@ -31,14 +31,15 @@ SPLIT = ("--data.train_trials", "[1, 2, 3]", "--data.val_trials", "[4]", "--data
 def reads_features(config: Path) -> bool:
     """Whether the config's model learns from cached encoder features (it then needs data.encoder_ckpt).
 
-    Such a task takes the linked ``feature_dim`` and has no backbone of its own in the config (RecurrentTask
-    without ``backbone``, KFRMLPTask); a CNN task has no ``feature_dim`` argument.
+    Such a task has no image backbone of its own: RecurrentTask without ``backbone``, KFRMLPTask (which
+    has no such argument); a CNN task's backbone defaults to the F-CNN.
     """
     model: dict[str, Any] = yaml.safe_load(config.read_text())["model"]
     module, _, name = str(model["class_path"]).rpartition(".")
     task = getattr(importlib.import_module(module), name)
     init = model.get("init_args") or {}
-    return "feature_dim" in inspect.signature(task).parameters and init.get("backbone") is None
+    declared = inspect.signature(task).parameters.get("backbone")
+    return init.get("backbone", declared.default if declared is not None else None) is None
 
 
 def tiny_args(config: Path | str, root: Path, cache: Path, out: Path, *extra: str) -> list[str]:

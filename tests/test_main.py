@@ -10,6 +10,7 @@ import pytest
 import torch
 from helpers import QUICKSTART, cli_args
 
+from dlfd_lightning.checkpoints import CHECKPOINT_FORMAT
 from dlfd_lightning.main import main
 
 REPO = Path(__file__).resolve().parents[1]
@@ -45,10 +46,10 @@ def test_fit_then_test_prints_the_model_beside_the_baselines(
     ckpt = next((tmp_path / "out").rglob("last.ckpt"))
     saved = torch.load(ckpt, map_location="cpu", weights_only=False)
     # the checkpoint carries what rebuilds and runs the model
-    assert saved["dlfd_format"] == 1
+    assert saved["dlfd_format"] == CHECKPOINT_FORMAT
     assert bool(saved["state_dict"]["normalizer.fitted"])
-    assert saved["hyper_parameters"]["views"] == ["p1_left", "p2_left"]
-    assert list(saved["hyper_parameters"]["image_size"]) == [24, 32]
+    assert saved["hyper_parameters"]["spec"]["views"] == ["p1_left", "p2_left"]
+    assert saved["hyper_parameters"]["spec"]["image_size"] == [24, 32]
     with caplog.at_level("INFO"):
         main(_args("test", tiny_root, tmp_path, "--ckpt_path", str(ckpt)))
     assert "persistence" in caplog.text and "constant_velocity" in caplog.text
@@ -57,11 +58,15 @@ def test_fit_then_test_prints_the_model_beside_the_baselines(
     assert metrics["persistence"]["pos_mm"] > 0
 
 
-def test_a_checkpoint_refuses_other_views(tiny_root: Path, tmp_path: Path) -> None:
+def test_a_checkpoint_refuses_other_views(tiny_root: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     main(_args("fit", tiny_root, tmp_path, "--trainer.max_epochs", "1"))
     ckpt = next((tmp_path / "out").rglob("last.ckpt"))
-    with pytest.raises(ValueError, match=r"views: model \['p1_left', 'p2_left'\], data \['p2_left', 'p1_left'\]"):
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as exc:
         main(_args("test", tiny_root, tmp_path, "--data.views", "[p2_left, p1_left]", "--ckpt_path", str(ckpt)))
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert "views: model ['p1_left', 'p2_left'], data ['p2_left', 'p1_left']" in err and "Traceback" not in err
 
 
 def test_user_mistakes_get_one_clear_message(

@@ -6,9 +6,10 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from dlfd_lightning.baselines import constant_velocity, persistence
-from dlfd_lightning.data.stats import Normalizer, fit_stats
+from dlfd_lightning.data.stats import fit_stats
 from dlfd_lightning.data.windows import TrialSequence
 from dlfd_lightning.metrics import PoseErrors, rotation_error_deg
+from dlfd_lightning.models.normalizer import Normalizer
 
 
 def test_metrics_match_a_direct_computation() -> None:

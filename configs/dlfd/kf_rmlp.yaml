@@ -40,7 +40,7 @@ trainer:
         mode: min
         save_last: true
 model:
-  class_path: dlfd_lightning.tasks.ekf.KFRMLPTask
+  class_path: dlfd_lightning.tasks.kf_rmlp.KFRMLPTask
   init_args:
     hidden_sizes: [20]
     activation: tanh

@@ -1,1 +1,65 @@
-"""data subpackage."""
+"""Data: the d-lfd reader, the synthetic generator, the keyed caches of frames and features, windows, statistics.
+
+Nothing here imports models or tasks: the feature cache gets its encoder as a function from its caller.
+The names are imported on first use, so a generator process that imports ``dlfd_lightning.data.synthetic``
+does not also load torch.
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import TYPE_CHECKING, Any
+
+_EXPORTS = {
+    "Trial": "dlfd_lightning.data.reader",
+    "read_trial": "dlfd_lightning.data.reader",
+    "read_calibration": "dlfd_lightning.data.reader",
+    "available_trials": "dlfd_lightning.data.reader",
+    "write_synthetic_dataset": "dlfd_lightning.data.synthetic",
+    "ArrayStore": "dlfd_lightning.data.store",
+    "FrameCache": "dlfd_lightning.data.frames",
+    "FrameSpec": "dlfd_lightning.data.frames",
+    "VideoJob": "dlfd_lightning.data.frames",
+    "FeatureCache": "dlfd_lightning.data.features",
+    "FeatureJob": "dlfd_lightning.data.features",
+    "TrialSequence": "dlfd_lightning.data.windows",
+    "WindowDataset": "dlfd_lightning.data.windows",
+    "fit_stats": "dlfd_lightning.data.stats",
+}
+
+__all__ = [
+    "ArrayStore",
+    "FeatureCache",
+    "FeatureJob",
+    "FrameCache",
+    "FrameSpec",
+    "Trial",
+    "TrialSequence",
+    "VideoJob",
+    "WindowDataset",
+    "available_trials",
+    "fit_stats",
+    "read_calibration",
+    "read_trial",
+    "write_synthetic_dataset",
+]
+
+if TYPE_CHECKING:
+    from dlfd_lightning.data.features import FeatureCache, FeatureJob
+    from dlfd_lightning.data.frames import FrameCache, FrameSpec, VideoJob
+    from dlfd_lightning.data.reader import Trial, available_trials, read_calibration, read_trial
+    from dlfd_lightning.data.stats import fit_stats
+    from dlfd_lightning.data.store import ArrayStore
+    from dlfd_lightning.data.synthetic import write_synthetic_dataset
+    from dlfd_lightning.data.windows import TrialSequence, WindowDataset
+
+
+def __getattr__(name: str) -> Any:
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module 'dlfd_lightning.data' has no attribute {name!r}")
+    return getattr(importlib.import_module(module), name)
+
+
+def __dir__() -> list[str]:
+    return sorted(__all__)

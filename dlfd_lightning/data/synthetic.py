@@ -42,7 +42,7 @@ from tqdm.auto import tqdm
 from dlfd_lightning.constants import ALL_VIEWS
 from dlfd_lightning.data import _scene
 from dlfd_lightning.data._scene import ORIGINAL_SCALE, FloatArray, Rig, SceneState, build_rig
-from dlfd_lightning.data.errors import DatasetError
+from dlfd_lightning.errors import DatasetError
 
 __all__ = [
     "FPS",

@@ -18,7 +18,7 @@ import torch
 from torch.utils.data import Dataset
 
 from dlfd_lightning import constants as K
-from dlfd_lightning.data.dlfd import Trial
+from dlfd_lightning.data.reader import Trial
 
 
 @dataclass(frozen=True)
@@ -33,7 +33,7 @@ class TrialSequence:
         frames: one array per view, (T, C, H, W) uint8 frames or (T, F) float features, indexable
             lazily (memory-maps are fine and are not loaded).
         cross: (T, V, 2) red-cross position in each view, x and y in [-1, 1] (see
-            :func:`~dlfd_lightning.data.dlfd.cross_position`); zeros when not given.
+            :func:`~dlfd_lightning.data.reader.cross_position`); zeros when not given.
     """
 
     number: int
@@ -65,8 +65,22 @@ class TrialSequence:
         return len(self.state)
 
 
+def state_fields(include_arm1: bool = False, include_velocity: bool = False) -> tuple[tuple[str, int], ...]:
+    """``(name, size)`` of each part of the :func:`robot_state` vector, in order.
+
+    Arm 2's pose (7) and joints (6); then, if asked, Arm 2's pose change since the previous sample (7) and
+    Arm 1's pose (7) and joints (6).
+    """
+    parts = [("arm2_pose", K.POSE_DIM), ("arm2_joints", 6)]
+    if include_velocity:
+        parts.append(("arm2_velocity", K.POSE_DIM))
+    if include_arm1:
+        parts += [("arm1_pose", K.POSE_DIM), ("arm1_joints", 6)]
+    return tuple(parts)
+
+
 def robot_state(trial: Trial, include_arm1: bool = False, include_velocity: bool = False) -> np.ndarray:
-    """The state vector of every sample: Arm 2 pose (7) and joints (6), optionally its velocity and Arm 1's.
+    """The state vector of every sample, laid out as :func:`state_fields` says.
 
     Args:
         trial: the trial.
@@ -77,20 +91,17 @@ def robot_state(trial: Trial, include_arm1: bool = False, include_velocity: bool
             spread across trials.
 
     Returns:
-        (T, D) float64, D = :func:`state_dim`.
+        (T, D) float64, D the sum of the :func:`state_fields` sizes.
     """
-    parts = [trial.arm2_pose, trial.arm2_joints]
-    if include_velocity:
-        pose = trial.arm2_pose  # (T, 7)
-        parts.append(np.concatenate([np.zeros((1, pose.shape[1])), np.diff(pose, axis=0)]))  # (T, 7)
-    if include_arm1:
-        parts += [trial.arm1_pose, trial.arm1_joints]
-    return np.concatenate(parts, axis=1)
-
-
-def state_dim(include_arm1: bool = False, include_velocity: bool = False) -> int:
-    """Length of :func:`robot_state` vectors."""
-    return 13 + (7 if include_velocity else 0) + (13 if include_arm1 else 0)
+    pose = trial.arm2_pose  # (T, 7)
+    columns = {
+        "arm2_pose": pose,
+        "arm2_joints": trial.arm2_joints,
+        "arm2_velocity": np.concatenate([np.zeros((1, pose.shape[1])), np.diff(pose, axis=0)]),  # (T, 7)
+        "arm1_pose": trial.arm1_pose,
+        "arm1_joints": trial.arm1_joints,
+    }
+    return np.concatenate([columns[name] for name, _ in state_fields(include_arm1, include_velocity)], axis=1)
 
 
 class WindowDataset(Dataset[dict[str, torch.Tensor]]):

@@ -11,8 +11,11 @@ import lightning.pytorch as pl
 import numpy as np
 from torch.utils.data import DataLoader
 
+from dlfd_lightning.checkpoints import load_encoder
 from dlfd_lightning.constants import ALL_VIEWS
-from dlfd_lightning.data.dlfd import (
+from dlfd_lightning.data.features import FeatureCache, FeatureJob
+from dlfd_lightning.data.frames import FrameCache, FrameSpec, VideoJob
+from dlfd_lightning.data.reader import (
     Trial,
     available_trials,
     check_trials,
@@ -20,11 +23,10 @@ from dlfd_lightning.data.dlfd import (
     read_calibration,
     read_trial,
 )
-from dlfd_lightning.data.errors import DatasetError
-from dlfd_lightning.data.features import FeatureCache, FeatureJob
-from dlfd_lightning.data.frames import FrameCache, FrameSpec, VideoJob
 from dlfd_lightning.data.stats import fit_stats
-from dlfd_lightning.data.windows import TrialSequence, WindowDataset, collate_windows, robot_state, state_dim
+from dlfd_lightning.data.windows import TrialSequence, WindowDataset, collate_windows, robot_state, state_fields
+from dlfd_lightning.errors import CheckpointError, DatasetError
+from dlfd_lightning.spec import DataSpec
 
 log = logging.getLogger(__name__)
 
@@ -65,8 +67,10 @@ class DLfDDataModule(pl.LightningDataModule):
 
     Two-stage training: with ``encoder_ckpt`` set, :meth:`prepare_data` also runs the frozen encoder of that
     checkpoint once over every cached frame (:class:`~dlfd_lightning.data.features.FeatureCache`) and
-    ``images`` holds its features (N, V, F) float32 instead of pixels; :attr:`feature_dim` and
-    :attr:`encoder_hash` tell the model which features it meets.
+    ``images`` holds its features (N, V, F) float32 instead of pixels.
+
+    :attr:`spec` (a :class:`~dlfd_lightning.spec.DataSpec`) is all a model learns of the data: views, window,
+    image size and channels, the state fields, calibration size, and which encoder's features it serves.
 
     Args:
         root: dataset root in the d-lfd layout (the folder that holds ``Data/``).
@@ -90,7 +94,8 @@ class DLfDDataModule(pl.LightningDataModule):
         batch_size: windows per batch.
         num_workers: DataLoader worker processes.
         cache_dir: folder of the frame cache (default ``$DLFD_CACHE_DIR`` or ``~/.cache/dlfd_lightning``).
-        cache_workers: processes that decode videos when the cache is built.
+        cache_workers: videos decoded at once when the cache is built (threads), and processes that write
+            synthetic data.
         synthetic_trials: when ``root`` does not exist, write this many synthetic trials there first
             (0: never; the quickstart makes its data on first use this way).
         synthetic_seed: seed of that synthetic data.
@@ -150,6 +155,7 @@ class DLfDDataModule(pl.LightningDataModule):
         self.views = views
         self.window = window
         self.image_size = image_size
+        self.state_fields = state_fields(include_arm1, include_velocity)
         self.include_arm1 = include_arm1
         self.include_velocity = include_velocity
         self.batch_size = batch_size
@@ -161,46 +167,38 @@ class DLfDDataModule(pl.LightningDataModule):
         )
         self.features: FeatureCache | None = None
         if encoder_ckpt is not None:
-            # loaded here, not in prepare_data: the model's feature_dim link needs it, and a mismatch
+            # loaded here, not in prepare_data: the spec the model is built from needs it, and a mismatch
             # should stop the run before any video is decoded
-            root_dir = Path(cache_dir) if cache_dir else default_cache_dir()
-            self.features = FeatureCache.from_checkpoint(root_dir / "features", self.cache, encoder_ckpt)
-            self._check_encoder(encoder_ckpt, self.features.hparams)
+            encoder, trained_on = load_encoder(encoder_ckpt)
+            self._check_encoder(encoder_ckpt, trained_on)
+            for view in views:
+                encoder.backbone_index(view)  # refuses a view a per-view encoder has no backbone for
+            self.features = FeatureCache(
+                (Path(cache_dir) if cache_dir else default_cache_dir()) / "features",
+                self.cache,
+                encoder,
+                encoder.identity,
+                encoder.feature_dim,
+                source=f"encoder_ckpt {encoder_ckpt}",
+            )
         self.stats: dict[str, np.ndarray] | None = None
         self.splits: dict[str, list[int]] = {}
         self.datasets: dict[str, WindowDataset] = {}
         self._trials: dict[int, Trial] = {}
 
-    # Shapes the model needs before any data is read (linked into the model by the CLI) -----------------
     @property
-    def num_views(self) -> int:
-        """Number of camera views V."""
-        return len(self.views)
-
-    @property
-    def in_chans(self) -> int:
-        """Image channels C."""
-        return 1 if self.hparams["grayscale"] else 3
-
-    @property
-    def state_dim(self) -> int:
-        """Length D of a state vector."""
-        return state_dim(self.include_arm1, self.include_velocity)
-
-    @property
-    def calibration_dim(self) -> int:
-        """Length of a view's calibration vector."""
-        return CALIBRATION_DIM
-
-    @property
-    def feature_dim(self) -> int:
-        """Features F per view served in ``images``; 0 when frames are served."""
-        return self.features.feature_dim if self.features is not None else 0
-
-    @property
-    def encoder_hash(self) -> str:
-        """Identity of the encoder whose features are served (:func:`.features.encoder_hash`); empty for frames."""
-        return self.features.identity if self.features is not None else ""
+    def spec(self) -> DataSpec:
+        """What a model reads from this data (the CLI links it into the task's ``spec``)."""
+        return DataSpec(
+            views=tuple(self.views),
+            window=self.window,
+            image_size=(self.image_size[0], self.image_size[1]),
+            in_chans=self.cache.spec.channels,
+            state_fields=self.state_fields,
+            calibration_dim=CALIBRATION_DIM,
+            feature_dim=self.features.feature_dim if self.features is not None else 0,
+            encoder_hash=self.features.identity if self.features is not None else "",
+        )
 
     # Lightning hooks -----------------------------------------------------------------------------------
     def prepare_data(self) -> None:
@@ -333,14 +331,13 @@ class DLfDDataModule(pl.LightningDataModule):
             cross=cross_position(trial, self.views),
         )
 
-    def _check_encoder(self, path: str, hparams: dict[str, object]) -> None:
+    def _check_encoder(self, path: str, trained_on: DataSpec) -> None:
         """Refuse an encoder trained on frames of another size or colour than this data module decodes."""
-        size = hparams.get("image_size")
-        trained = [int(v) for v in size] if isinstance(size, (list, tuple)) else size
-        grey = hparams.get("in_chans") == 1
-        if trained != self.image_size or grey != bool(self.hparams["grayscale"]):
-            raise DatasetError(
-                f"encoder_ckpt {path} was trained on frames of image_size {trained}, grayscale {grey}, but the "
+        grey = trained_on.in_chans == 1
+        if list(trained_on.image_size) != self.image_size or grey != bool(self.hparams["grayscale"]):
+            size = list(trained_on.image_size)
+            raise CheckpointError(
+                f"encoder_ckpt {path} was trained on frames of image_size {size}, grayscale {grey}, but the "
                 f"data is set to image_size {self.image_size}, grayscale {bool(self.hparams['grayscale'])}; "
-                f"set --data.image_size '{trained}' --data.grayscale {str(grey).lower()} to match the encoder"
+                f"set --data.image_size '{size}' --data.grayscale {str(grey).lower()} to match the encoder"
             )

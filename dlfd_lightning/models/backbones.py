@@ -21,26 +21,20 @@ fcnn        C x h x w     :class:`FCNN`, the paper's feature CNN, pooled to a sm
 ==========  ============  =================================================================================
 
 Any other name is passed to ``timm.create_model(name, pretrained=False, num_classes=0, ...)``.
-Nothing is ever downloaded: weights come only from a local file given as ``weights``.
+Nothing is ever downloaded: trained weights come only from a local file
+(:func:`dlfd_lightning.checkpoints.load_backbone_weights`).
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping, Sequence
-from pathlib import Path
+from collections.abc import Callable, Sequence
 from typing import Any, cast
 
 import torch
 from torch import Tensor, nn
 from torchvision.models import alexnet, googlenet, resnet18, vgg19
 
-__all__ = ["BACKBONES", "FCNN", "LeNet", "build_backbone", "load_backbone_weights"]
-
-# Leading key prefixes added by wrappers (DataParallel, LightningModule attributes); stripped when loading.
-_WRAPPER_PREFIXES = ("module.", "model.", "backbone.")
-# Top-level names of classification heads the backbones here no longer have; their keys in a weights file
-# (e.g. a torchvision ImageNet checkpoint) are ignored rather than reported as unexpected.
-_HEAD_NAMES = frozenset({"fc", "classifier", "head", "head_drop", "last_linear", "aux1", "aux2"})
+__all__ = ["BACKBONES", "FCNN", "LeNet", "build_backbone"]
 
 
 def _positive_int(value: Any, name: str) -> int:
@@ -321,15 +315,14 @@ _BUILDERS: dict[str, Callable[..., nn.Module]] = {
 BACKBONES: tuple[str, ...] = tuple(_BUILDERS)
 
 
-def build_backbone(name: str, in_chans: int = 3, weights: str | Path | None = None, **kwargs: Any) -> nn.Module:
-    """Build a feature extractor by name, optionally with weights from a local file.
+def build_backbone(name: str, in_chans: int = 3, **kwargs: Any) -> nn.Module:
+    """Build a feature extractor by name, with fresh weights (never downloaded).
 
     Args:
         name: One of :data:`BACKBONES` (case-insensitive) or any timm model name (see
             ``timm.list_models()``); built-in names take precedence over timm's models of the same name.
         in_chans: Number of input channels (3 for RGB, 1 for grey). For torchvision models the first
             convolution is replaced by a freshly initialised one of the same geometry.
-        weights: Optional local weights file, see :func:`load_backbone_weights`. Never downloaded.
         **kwargs: Extra constructor arguments: :class:`FCNN` or :class:`LeNet` arguments for ``fcnn`` and
             ``lenet``, torchvision constructor arguments (e.g. ``zero_init_residual``) for the torchvision
             models, ``timm.create_model`` arguments (e.g. ``drop_path_rate``) for timm models.
@@ -339,22 +332,19 @@ def build_backbone(name: str, in_chans: int = 3, weights: str | Path | None = No
         ``(B, num_features)``.
 
     Raises:
-        ValueError: Unknown name, a ``pretrained`` argument, or weights that do not fit the model.
-        FileNotFoundError: ``weights`` names no file.
+        ValueError: Unknown name or a ``pretrained`` argument.
     """
     _positive_int(in_chans, "in_chans")
     if "pretrained" in kwargs:
         raise ValueError(
-            "build_backbone never downloads weights; drop pretrained= and pass weights='path/to/file' "
-            "(a state dict, Lightning checkpoint or .safetensors file) instead"
+            "build_backbone never downloads weights; drop pretrained= and load a local file with "
+            "dlfd_lightning.checkpoints.load_backbone_weights (a state dict, Lightning checkpoint or .safetensors)"
         )
     builder = _BUILDERS.get(name.lower())
     if builder is not None:
         model = builder(in_chans, **kwargs)
     else:
         model = _build_timm(name, in_chans, **kwargs)
-    if weights is not None:
-        load_backbone_weights(model, weights)
     return model
 
 
@@ -375,116 +365,3 @@ def _build_timm(name: str, in_chans: int, **kwargs: Any) -> nn.Module:
     if isinstance(width, int) and width != model.num_features:
         model.num_features = width  # type: ignore[assignment]  # torch types setattr for tensors/modules
     return model
-
-
-def load_backbone_weights(model: nn.Module, path: str | Path) -> None:
-    """Load a local weights file into ``model`` in place, strictly except for dropped classifier heads.
-
-    Accepted formats: a plain state dict saved with ``torch.save`` (read with ``weights_only=True``, so no
-    arbitrary objects are unpickled), a Lightning-style checkpoint dict with a ``state_dict`` key, or a
-    ``.safetensors`` file (recognised by its header, whatever its suffix). The leading prefixes
-    ``module.``, ``model.`` and ``backbone.`` are stripped where the model has no key with them, and keys
-    of classification heads the backbone no longer has (``fc.*``, ``classifier.*``, ``head.*``,
-    ``aux1.*``, ...) are ignored, so a torchvision or timm classification checkpoint loads as is.
-
-    Args:
-        model: The backbone to fill.
-        path: The weights file.
-
-    Raises:
-        FileNotFoundError: ``path`` is not a file.
-        ValueError: The file cannot be read as weights, or a parameter is missing, unexpected or has
-            another shape than in the model; the message names the file and the parameter(s).
-    """
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"backbone weights file not found: {path}")
-    state = _read_state_dict(path)
-    target = model.state_dict()
-    head_names = set(_HEAD_NAMES)
-    # timm names each model's head in its pretrained config (e.g. 'head.fc'); trust it over the list above.
-    # A str, or a tuple for distilled models (levit: 'head.linear', 'head_dist.linear').
-    classifier = getattr(model, "pretrained_cfg", {}).get("classifier")
-    classifiers = (classifier,) if isinstance(classifier, str) else classifier
-    if isinstance(classifiers, (tuple, list)):
-        head_names.update(str(name).split(".")[0] for name in classifiers)
-
-    loaded: dict[str, Tensor] = {}
-    unexpected: list[str] = []
-    for key, value in state.items():
-        stripped = _strip_prefixes(key, target)
-        if stripped in target:
-            loaded[stripped] = value
-        elif stripped.split(".")[0] not in head_names:
-            unexpected.append(key)
-    for key, value in loaded.items():
-        if value.shape != target[key].shape:
-            raise ValueError(
-                f"weights file {path}: parameter {key!r} has shape {tuple(value.shape)} in the file but "
-                f"{tuple(target[key].shape)} in the model; build the backbone with the arguments the "
-                f"weights were trained with (in_chans, widths, ...)"
-            )
-    missing = [key for key in target if key not in loaded]
-    if missing or unexpected:
-        raise ValueError(
-            f"weights file {path} does not fit the {type(model).__name__} backbone: "
-            f"missing parameters {_preview(missing)}, unexpected parameters {_preview(unexpected)}; "
-            f"check the backbone name and arguments"
-        )
-    model.load_state_dict(loaded, strict=True)
-
-
-def _read_state_dict(path: Path) -> Mapping[str, Tensor]:
-    """Read a state dict from a torch or safetensors file without unpickling arbitrary objects."""
-    if _is_safetensors(path):
-        from safetensors.torch import load_file  # optional dependency, only needed for this format
-
-        try:
-            return load_file(str(path), device="cpu")
-        except Exception as error:  # safetensors raises its own error types for corrupt files
-            raise ValueError(f"weights file {path} is not a valid safetensors file: {error}") from error
-    try:
-        obj = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as error:  # UnpicklingError, RuntimeError, EOFError, ... depending on the damage
-        raise ValueError(
-            f"weights file {path} cannot be read as a torch state dict with weights_only=True ({error}); "
-            f"save model.state_dict() with torch.save or as .safetensors"
-        ) from error
-    if isinstance(obj, Mapping) and isinstance(obj.get("state_dict"), Mapping):
-        obj = obj["state_dict"]
-    if not isinstance(obj, Mapping) or not all(isinstance(value, Tensor) for value in obj.values()):
-        raise ValueError(
-            f"weights file {path} holds no state dict: expected a mapping of names to tensors, or a "
-            f"checkpoint dict with a 'state_dict' key"
-        )
-    return obj
-
-
-def _is_safetensors(path: Path) -> bool:
-    """Return whether ``path`` starts like a safetensors file: an 8-byte header length, then a JSON object."""
-    with path.open("rb") as file:
-        head = file.read(9)
-    if len(head) < 9 or head[8:9] != b"{":
-        return False
-    return 8 + int.from_bytes(head[:8], "little") <= path.stat().st_size
-
-
-def _strip_prefixes(key: str, target: Mapping[str, Tensor]) -> str:
-    """Strip wrapper prefixes from ``key`` until it names a model key or has no such prefix left."""
-    while key not in target:
-        for prefix in _WRAPPER_PREFIXES:
-            if key.startswith(prefix):
-                key = key[len(prefix) :]
-                break
-        else:
-            break
-    return key
-
-
-def _preview(keys: Sequence[str], limit: int = 5) -> str:
-    """Return up to ``limit`` keys for an error message, with a count of the rest."""
-    if not keys:
-        return "none"
-    shown = ", ".join(repr(key) for key in keys[:limit])
-    rest = len(keys) - limit
-    return f"{shown} and {rest} more" if rest > 0 else shown

@@ -1,79 +1,155 @@
-"""The LightningModule base every model shares: normalisation, loss, metrics, baselines, prediction.
+"""The LightningModule base every task shares: data contract, normalisation, loss, metrics, baselines, predict.
 
-A concrete task implements :meth:`PoseTask.forward` (a batch dict -> (B, 7) standardised pose delta) and
-its optimisers; everything that decides how a result is measured lives here, once.
+A concrete task builds its model from :attr:`PoseTask.spec` (helpers: :meth:`PoseTask.make_encoder`,
+:meth:`PoseTask.make_fusion`, :meth:`PoseTask.fuse`) and implements :meth:`PoseTask.forward` (a batch dict ->
+(B, 7) standardised pose delta); everything that decides how a result is measured lives here, once.
 """
 
 from __future__ import annotations
 
+import inspect
 import json
 import logging
-from collections.abc import Sequence
+from collections.abc import Mapping, MutableMapping, Sequence
 from pathlib import Path
+from types import FrameType
 from typing import Any, cast
 
 import lightning.pytorch as pl
+import torch
+from lightning.pytorch.cli import OptimizerCallable
 from lightning.pytorch.trainer.states import TrainerFn
 from lightning.pytorch.utilities import rank_zero_info
 from torch import Tensor, nn
 
 from dlfd_lightning import constants as K
 from dlfd_lightning.baselines import BASELINES
-from dlfd_lightning.data.stats import Normalizer
+from dlfd_lightning.checkpoints import (
+    CHECKPOINT_FORMAT,
+    FORMAT_KEY,
+    check_format,
+    checkpoint_spec,
+    load_backbone_weights,
+    read_checkpoint,
+)
+from dlfd_lightning.errors import CheckpointError
 from dlfd_lightning.metrics import METRIC_NAMES, PoseErrors
+from dlfd_lightning.models.encoder import ViewEncoder
+from dlfd_lightning.models.fusion import Fusion
+from dlfd_lightning.models.normalizer import Normalizer
+from dlfd_lightning.spec import DataSpec, SpecLike
 
 log = logging.getLogger(__name__)
-
-CHECKPOINT_FORMAT = 1
-# What a checkpoint must match. feature_dim and encoder_hash are hyperparameters of the tasks that read cached
-# features (RecurrentTask): a head must never meet features of another encoder than it was trained on.
-DATA_KEYS = ("views", "window", "image_size", "in_chans", "state_dim", "feature_dim", "encoder_hash")
-# A task without a feature_dim hyperparameter (CNNRegressionTask) takes frames: it is refused feature data.
-IMAGE_TASK_DEFAULTS = {"feature_dim": 0}
-
-
-def list_or_value(value: Any) -> Any:
-    """Tuples and lists compare alike (YAML gives lists, Python code tuples)."""
-    return list(value) if isinstance(value, (list, tuple)) else value
-
 
 PREDICTORS = ("model", *BASELINES)
 # Title of the printed table of each stage.
 STAGE_TITLES = {"val": "validation", "test": "test"}
 
 
+def adam(params: Any) -> torch.optim.Optimizer:
+    """The default optimiser of the gradient-trained tasks: Adam with the paper's learning rate."""
+    return torch.optim.Adam(params, lr=1e-3)
+
+
 class PoseTask(pl.LightningModule):
     """Predict the next commanded pose of Arm 2 from a window of views and robot state.
 
-    The arguments describe the data the model is built for; the CLI links them from the DataModule, and
-    they are saved in every checkpoint so that a mismatch is refused when the model meets other data.
-
     Args:
-        num_views: number of camera views V.
-        in_chans: image channels (3 colour, 1 grey).
-        state_dim: length of a robot-state vector.
-        calibration_dim: length of a view's calibration vector.
-        window: steps N per window.
-        views: names of the views, in order.
-        image_size: (height, width) of the frames.
+        spec: The data the model is built for (views, window, image size, state fields, feature size and
+            encoder, ...): a :class:`~dlfd_lightning.spec.DataSpec` or its dict; None takes the default
+            spec. The CLI links it from the DataModule; it is saved in every checkpoint as plain data, so a
+            mismatch is refused when the model meets other data.
     """
 
-    def __init__(
-        self,
-        num_views: int = 2,
-        in_chans: int = 3,
-        state_dim: int = 13,
-        calibration_dim: int = 24,
-        window: int = 1,
-        views: Sequence[str] = ("p1_left", "p2_left"),
-        image_size: Sequence[int] = (61, 78),
-    ) -> None:
+    fusion: Fusion
+    """The AUG fusion of a task (set by the subclass, usually with :meth:`make_fusion`)."""
+    optimizer: OptimizerCallable | None = None
+    """The optimiser factory of a gradient-trained task (see :meth:`configure_optimizers`)."""
+
+    def __init__(self, spec: SpecLike | None = None) -> None:
         super().__init__()
-        self.normalizer = Normalizer(state_dim, calibration_dim)
+        self.spec = DataSpec.coerce(spec)
+        self.normalizer = Normalizer(self.spec.state_dim, self.spec.calibration_dim)
         self.metrics = nn.ModuleDict(
             {stage: nn.ModuleDict({p: PoseErrors() for p in PREDICTORS}) for stage in ("val", "test")}
         )
         self.loss_fn = nn.MSELoss()
+
+    def save_hyperparameters(
+        self,
+        *args: Any,
+        ignore: Sequence[str] | str | None = None,
+        frame: FrameType | None = None,
+        logger: bool = True,
+    ) -> None:
+        """Lightning's ``save_hyperparameters``, with the spec stored as the plain dict of :attr:`spec`.
+
+        Plain data, so ``torch.load(checkpoint, weights_only=True)`` needs no class of this package.
+        """
+        current = inspect.currentframe()
+        super().save_hyperparameters(
+            *args, ignore=ignore, frame=frame or (current.f_back if current else None), logger=logger
+        )
+        stores = (self._hparams, self._hparams_initial)
+        for hparams in cast(tuple[MutableMapping[str, Any], ...], stores):
+            if "spec" in hparams:
+                hparams["spec"] = self.spec.to_dict()
+
+    @classmethod
+    def load_from_checkpoint(cls, checkpoint_path: Any, *args: Any, **kwargs: Any) -> Any:
+        """Lightning's ``load_from_checkpoint``, once :func:`~dlfd_lightning.checkpoints.read_checkpoint` passed it.
+
+        Raises:
+            CheckpointError: For a missing, damaged or old checkpoint, before Lightning reads it.
+        """
+        if isinstance(checkpoint_path, (str, Path)):
+            read_checkpoint(checkpoint_path)
+        return super().load_from_checkpoint(checkpoint_path, *args, **kwargs)
+
+    # Parts a task builds from its spec -----------------------------------------------------------------
+    def make_encoder(
+        self,
+        backbone: str,
+        backbone_kwargs: Mapping[str, Any] | None = None,
+        backbone_weights: str | None = None,
+        shared: bool = True,
+    ) -> ViewEncoder:
+        """A per-view CNN encoder for the spec's views and channels, optionally from a local weights file."""
+        encoder = ViewEncoder(self.spec.num_views, self.spec.in_chans, backbone, backbone_kwargs, shared=shared)
+        if backbone_weights is not None:
+            for module in encoder.backbones:
+                load_backbone_weights(module, backbone_weights)
+        return encoder
+
+    def make_fusion(
+        self, features_per_view: int, image_features: int, state_features: int, calibration_features: int
+    ) -> Fusion:
+        """The AUG fusion of V views' features, the robot state and the calibration, sized from the spec."""
+        spec = self.spec
+        return Fusion(
+            spec.num_views * features_per_view,
+            spec.state_dim,
+            spec.num_views * spec.calibration_dim,
+            image_features,
+            state_features,
+            calibration_features,
+        )
+
+    def fuse(self, features: Tensor, batch: dict[str, Tensor]) -> Tensor:
+        """(B, N, V*F) image features and the batch's state and calibration -> (B, N, L) fused, standardised."""
+        return self.fusion(
+            features,
+            self.normalizer.state(batch[K.STATE]),  # (B, N, D)
+            self.normalizer.calibration(batch[K.CALIBRATION]),  # (B, V, C)
+        )
+
+    def configure_optimizers(self) -> torch.optim.Optimizer:
+        """The injected optimiser factory over all parameters."""
+        if self.optimizer is None:
+            raise NotImplementedError(
+                f"{type(self).__name__} sets no optimizer and does not override configure_optimizers"
+            )
+        return self.optimizer(self.parameters())
 
     # What a concrete task provides ---------------------------------------------------------------------
     def forward(self, batch: dict[str, Tensor]) -> Tensor:
@@ -106,40 +182,40 @@ class PoseTask(pl.LightningModule):
             self.normalizer.load_stats(datamodule.stats)
 
     def check_data_compatible(self, datamodule: Any) -> None:
-        """Refuse data that differs from what the model was built for (views, window, image size, encoder)."""
-        self._refuse_mismatch(
-            {**IMAGE_TASK_DEFAULTS, **self.hparams},
-            {k: getattr(datamodule, k) for k in DATA_KEYS if hasattr(datamodule, k)},
-            "data",
-        )
+        """Refuse a DataModule whose spec differs from the one the model was built for.
 
-    def _refuse_mismatch(self, expected: Any, actual: Any, what: str) -> None:
-        diff = []
-        for key in DATA_KEYS:
-            if key in expected and key in actual and list_or_value(expected[key]) != list_or_value(actual[key]):
-                diff.append(f"{key}: model {list_or_value(expected[key])}, {what} {list_or_value(actual[key])}")
-        if diff:
-            hint = (
-                "serve what the model was trained on: frames (no data.encoder_ckpt) for feature_dim 0, else the "
-                "features of its encoder (data.encoder_ckpt = that encoder's checkpoint)"
-                if any(d.startswith(("encoder_hash", "feature_dim")) for d in diff)
-                else "adapt the model to new views with dlfd_lightning.transfer"
-            )
-            raise ValueError(
-                f"the model was built for other data ({'; '.join(diff)}); configure the data to match, or {hint}"
-            )
+        Raises:
+            CheckpointError: Naming every field that differs.
+        """
+        spec = getattr(datamodule, "spec", None)
+        if isinstance(spec, DataSpec):
+            self._refuse_mismatch(self.spec, spec, "data")
+
+    @staticmethod
+    def _refuse_mismatch(model: DataSpec, data: DataSpec, what: str) -> None:
+        """Raise naming each field in which ``data`` (of ``what``) differs from the ``model``'s spec."""
+        diff = model.differences(data)
+        if not diff:
+            return
+        fields = [name for name, _, _ in diff]
+        hint = (
+            "serve what the model was trained on: frames (no data.encoder_ckpt) for feature_dim 0, else the "
+            "features of its encoder (data.encoder_ckpt = that encoder's checkpoint)"
+            if {"encoder_hash", "feature_dim"} & set(fields)
+            else "configure the data as the model was trained"
+        )
+        listed = "; ".join(f"{name}: model {mine}, {what} {theirs}" for name, mine, theirs in diff)
+        raise CheckpointError(f"the model was built for other data ({listed}); {hint}")
 
     def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         """Stamp the checkpoint format, so later versions can refuse or convert old files."""
-        checkpoint["dlfd_format"] = CHECKPOINT_FORMAT
+        checkpoint[FORMAT_KEY] = CHECKPOINT_FORMAT
 
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
-        """Refuse checkpoints of an unknown format."""
-        version = checkpoint.get("dlfd_format")
-        if version != CHECKPOINT_FORMAT:
-            raise ValueError(f"checkpoint format {version!r} is not supported (expected {CHECKPOINT_FORMAT})")
-        # the model may have been built from the current data's links: the checkpoint's own record decides
-        self._refuse_mismatch(checkpoint.get("hyper_parameters", {}), self.hparams, "data")
+        """Refuse checkpoints of another format, or built for other data than this model's spec."""
+        check_format(checkpoint, "the checkpoint")
+        # the model may have been built from the current data's spec: the checkpoint's own record decides
+        self._refuse_mismatch(checkpoint_spec(checkpoint, "the checkpoint"), self.spec, "data")
 
     def predict_pose(self, batch: dict[str, Tensor], output: Tensor) -> Tensor:
         """(B, 7) standardised output -> (B, 7) predicted next pose (float64)."""

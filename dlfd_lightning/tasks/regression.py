@@ -5,21 +5,14 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from typing import Any
 
-import torch
 from lightning.pytorch.cli import OptimizerCallable
 from torch import Tensor, nn
 from torch.nn import functional as F
 
 from dlfd_lightning import constants as K
-from dlfd_lightning.models.fusion import Fusion
 from dlfd_lightning.models.heads import DenseHead
-from dlfd_lightning.models.policy import ViewEncoder
-from dlfd_lightning.tasks.base import PoseTask
-
-
-def adam(params: Any) -> torch.optim.Optimizer:
-    """The default optimiser: Adam with the paper's learning rate."""
-    return torch.optim.Adam(params, lr=1e-3)
+from dlfd_lightning.spec import SpecLike
+from dlfd_lightning.tasks.base import PoseTask, adam
 
 
 class CNNRegressionTask(PoseTask):
@@ -42,13 +35,10 @@ class CNNRegressionTask(PoseTask):
             directly, so the encoder learns to find the cross instead of recognising the training trials
             (the pose-regression pretraining of deep visuomotor policies). g is needed for training only.
         optimizer: optimiser factory (default Adam, lr 1e-3).
-        num_views: see :class:`PoseTask` (linked from the data).
-        in_chans: see :class:`PoseTask`.
-        state_dim: see :class:`PoseTask`.
-        calibration_dim: see :class:`PoseTask`.
-        window: see :class:`PoseTask`.
-        views: see :class:`PoseTask`.
-        image_size: see :class:`PoseTask`.
+        spec: the data the model is built for (see :class:`PoseTask`; linked from the data).
+
+    Raises:
+        ValueError: If the spec serves cached features (this task reads frames) or ``cross_weight`` < 0.
     """
 
     def __init__(
@@ -64,33 +54,25 @@ class CNNRegressionTask(PoseTask):
         l1_penalty: float = 0.0,
         cross_weight: float = 0.0,
         optimizer: OptimizerCallable = adam,
-        num_views: int = 2,
-        in_chans: int = 3,
-        state_dim: int = 13,
-        calibration_dim: int = 24,
-        window: int = 1,
-        views: Sequence[str] = ("p1_left", "p2_left"),
-        image_size: Sequence[int] = (61, 78),
+        spec: SpecLike | None = None,
     ) -> None:
-        super().__init__(num_views, in_chans, state_dim, calibration_dim, window, views, image_size)
+        super().__init__(spec)
+        if self.spec.serves_features:
+            raise ValueError(
+                "CNNRegressionTask learns from frames, but the data serves cached features (data.encoder_ckpt is "
+                "set); drop data.encoder_ckpt, or train a RecurrentTask on the features"
+            )
+        if cross_weight < 0:
+            raise ValueError(f"cross_weight must be >= 0, got {cross_weight}")
         self.save_hyperparameters(ignore=["optimizer"])
         self.optimizer = optimizer
         self.l1_penalty = l1_penalty
-        if cross_weight < 0:
-            raise ValueError(f"cross_weight must be >= 0, got {cross_weight}")
         self.cross_weight = cross_weight
-        self.encoder = ViewEncoder(
-            num_views, in_chans, backbone, backbone_kwargs, backbone_weights, shared=shared_encoder
+        self.encoder = self.make_encoder(backbone, backbone_kwargs, backbone_weights, shared_encoder)
+        self.fusion = self.make_fusion(
+            self.encoder.features_per_view, image_features, state_features, calibration_features
         )
-        self.fusion = Fusion(
-            self.encoder.out_features,
-            state_dim,
-            num_views * calibration_dim,
-            image_features,
-            state_features,
-            calibration_features,
-        )
-        self.head = DenseHead(self.fusion.out_features, window, head_hidden)
+        self.head = DenseHead(self.fusion.out_features, self.spec.window, head_hidden)
         # built only when used, so checkpoints without the auxiliary target keep their exact keys
         self.cross_head = nn.Linear(self.encoder.features_per_view, 2) if cross_weight > 0 else None
 
@@ -112,11 +94,7 @@ class CNNRegressionTask(PoseTask):
     def _encode(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
         """(batch dict) -> the (B, 7) standardised delta and the (B, N, V*F) image features it came from."""
         features = self.encoder(batch[K.IMAGES])  # (B, N, V*F)
-        fused = self.fusion(
-            features,
-            self.normalizer.state(batch[K.STATE]),  # (B, N, D)
-            self.normalizer.calibration(batch[K.CALIBRATION]),  # (B, V, C)
-        )  # (B, N, L)
+        fused = self.fuse(features, batch)  # (B, N, L)
         return self.head(fused, batch[K.PAD_MASK]), features
 
     def training_step(self, batch: dict[str, Tensor], batch_idx: int) -> Tensor:
@@ -126,7 +104,3 @@ class CNNRegressionTask(PoseTask):
             penalty = sum(p.abs().sum() for name, p in self.named_parameters() if name.endswith("weight"))
             loss = loss + self.l1_penalty * penalty
         return loss
-
-    def configure_optimizers(self) -> torch.optim.Optimizer:
-        """The injected optimiser over all parameters."""
-        return self.optimizer(self.parameters())

@@ -5,16 +5,14 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from typing import Any
 
-import torch
 from lightning.pytorch.cli import OptimizerCallable
 from torch import Tensor, nn
 
 from dlfd_lightning import constants as K
-from dlfd_lightning.models.fusion import Fusion
+from dlfd_lightning.models.encoder import ViewEncoder
 from dlfd_lightning.models.heads import RNN_TYPES, DenseHead, RecurrentHead
-from dlfd_lightning.models.policy import ViewEncoder
-from dlfd_lightning.tasks.base import PoseTask
-from dlfd_lightning.tasks.regression import adam
+from dlfd_lightning.spec import SpecLike
+from dlfd_lightning.tasks.base import PoseTask, adam
 
 HEADS = (*RNN_TYPES, "dense")
 
@@ -23,8 +21,8 @@ class RecurrentTask(PoseTask):
     """AUG fusion of V per-view feature vectors, robot state and calibration per step, then an RNN head.
 
     Without a backbone (the default) the inputs are windows of cached features ``(B, N, V, F)`` of a frozen
-    encoder, served by ``DLfDDataModule(encoder_ckpt=...)``; the CLI links the data's ``feature_dim`` and
-    ``encoder_hash`` here, so the checkpoint records whose features the head learnt on and refuses others.
+    encoder, served by ``DLfDDataModule(encoder_ckpt=...)``; the data's spec holds their ``feature_dim`` and
+    ``encoder_hash``, so the checkpoint records whose features the head learnt on and refuses others.
     With a ``backbone`` the task owns a :class:`ViewEncoder` and trains CNN and head end-to-end on frames.
 
     Args:
@@ -40,18 +38,10 @@ class RecurrentTask(PoseTask):
         backbone_weights: optional local weights file for the backbone.
         shared_encoder: one backbone for all views (default) or one per view.
         optimizer: optimiser factory (default Adam, lr 1e-3).
-        feature_dim: features F per view in the data (linked from the data; 0 when it serves frames).
-        encoder_hash: identity of the encoder that wrote the features (linked from the data).
-        num_views: see :class:`PoseTask` (linked from the data, like the rest).
-        in_chans: see :class:`PoseTask`.
-        state_dim: see :class:`PoseTask`.
-        calibration_dim: see :class:`PoseTask`.
-        window: see :class:`PoseTask`.
-        views: see :class:`PoseTask`.
-        image_size: see :class:`PoseTask`.
+        spec: the data the model is built for (see :class:`PoseTask`; linked from the data).
 
     Raises:
-        ValueError: For an unknown head, or unless exactly one of ``backbone`` and ``feature_dim`` is given.
+        ValueError: For an unknown head, or unless exactly one of ``backbone`` and the spec's features is given.
     """
 
     def __init__(
@@ -67,23 +57,16 @@ class RecurrentTask(PoseTask):
         backbone_weights: str | None = None,
         shared_encoder: bool = True,
         optimizer: OptimizerCallable = adam,
-        feature_dim: int = 0,
-        encoder_hash: str = "",
-        num_views: int = 2,
-        in_chans: int = 3,
-        state_dim: int = 13,
-        calibration_dim: int = 24,
-        window: int = 1,
-        views: Sequence[str] = ("p1_left", "p2_left"),
-        image_size: Sequence[int] = (61, 78),
+        spec: SpecLike | None = None,
     ) -> None:
-        super().__init__(num_views, in_chans, state_dim, calibration_dim, window, views, image_size)
+        super().__init__(spec)
+        feature_dim = self.spec.feature_dim
         if head not in HEADS:
             raise ValueError(f"RecurrentTask head must be one of {list(HEADS)}, got {head!r}")
         if backbone is None and feature_dim < 1:
             raise ValueError(
                 "RecurrentTask has no inputs: give --data.encoder_ckpt ENCODER.ckpt (a trained CNN, whose cached "
-                "features it then reads; feature_dim links from it), or a backbone to learn from frames end-to-end"
+                "features it then reads), or a backbone to learn from frames end-to-end"
             )
         if backbone is not None and feature_dim > 0:
             raise ValueError(
@@ -94,18 +77,11 @@ class RecurrentTask(PoseTask):
         self.optimizer = optimizer
         self.encoder: ViewEncoder | None = None
         if backbone is not None:
-            self.encoder = ViewEncoder(num_views, in_chans, backbone, backbone_kwargs, backbone_weights, shared_encoder)
+            self.encoder = self.make_encoder(backbone, backbone_kwargs, backbone_weights, shared_encoder)
             feature_dim = self.encoder.features_per_view
-        self.fusion = Fusion(
-            num_views * feature_dim,
-            state_dim,
-            num_views * calibration_dim,
-            image_features,
-            state_features,
-            calibration_features,
-        )
+        self.fusion = self.make_fusion(feature_dim, image_features, state_features, calibration_features)
         self.head: nn.Module = (
-            DenseHead(self.fusion.out_features, window, dense)
+            DenseHead(self.fusion.out_features, self.spec.window, dense)
             if head == "dense"
             else RecurrentHead(head, self.fusion.out_features, hidden, dense)
         )
@@ -114,13 +90,4 @@ class RecurrentTask(PoseTask):
         """(batch dict) -> (B, 7) standardised delta."""
         images = batch[K.IMAGES]  # (B, N, V, F) features, or (B, N, V, C, H, W) frames with a backbone
         features = self.encoder(images) if self.encoder is not None else images.flatten(2).float()  # (B, N, V*F)
-        fused = self.fusion(
-            features,
-            self.normalizer.state(batch[K.STATE]),  # (B, N, D)
-            self.normalizer.calibration(batch[K.CALIBRATION]),  # (B, V, C)
-        )  # (B, N, L)
-        return self.head(fused, batch[K.PAD_MASK])  # (B, 7)
-
-    def configure_optimizers(self) -> torch.optim.Optimizer:
-        """The injected optimiser over all parameters."""
-        return self.optimizer(self.parameters())
+        return self.head(self.fuse(features, batch), batch[K.PAD_MASK])  # (B, 7)

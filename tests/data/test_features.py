@@ -7,13 +7,17 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from helpers import save_task_checkpoint
 
 from dlfd_lightning import constants as K
-from dlfd_lightning.data.dlfd import read_trial
-from dlfd_lightning.data.errors import DatasetError
-from dlfd_lightning.data.features import FeatureCache, FeatureJob, encoder_hash, load_encoder
-from dlfd_lightning.data.frames import TEMP_MARKER, FrameCache, FrameSpec, VideoJob
+from dlfd_lightning.checkpoints import encoder_hash, load_encoder
+from dlfd_lightning.data.features import FeatureCache, FeatureJob
+from dlfd_lightning.data.frames import FrameCache, FrameSpec, VideoJob
+from dlfd_lightning.data.reader import read_trial
 from dlfd_lightning.datamodules.dlfd import DLfDDataModule
+from dlfd_lightning.errors import CheckpointError
+from dlfd_lightning.files import TEMP_MARKER
+from dlfd_lightning.spec import DataSpec
 from dlfd_lightning.tasks.regression import CNNRegressionTask
 
 VIEWS = ("p1_left", "p2_left")
@@ -24,7 +28,10 @@ def make_encoder_task(shared: bool = True, seed: int = 0) -> CNNRegressionTask:
     """A tiny F-CNN task whose BatchNorm running statistics are not the defaults (so eval mode shows)."""
     torch.manual_seed(seed)
     task = CNNRegressionTask(
-        backbone="fcnn", backbone_kwargs={"widths": [4, 8]}, shared_encoder=shared, views=VIEWS, image_size=SIZE
+        backbone="fcnn",
+        backbone_kwargs={"widths": [4, 8]},
+        shared_encoder=shared,
+        spec=DataSpec(views=VIEWS, image_size=SIZE),
     )
     for name, buffer in task.encoder.named_buffers():
         if name.endswith("running_mean"):
@@ -32,10 +39,13 @@ def make_encoder_task(shared: bool = True, seed: int = 0) -> CNNRegressionTask:
     return task
 
 
-def save_checkpoint(task: CNNRegressionTask, path: Path) -> Path:
-    """The two parts of a Lightning checkpoint that the feature cache reads."""
-    torch.save({"state_dict": task.state_dict(), "hyper_parameters": dict(task.hparams), "dlfd_format": 1}, path)
-    return path
+save_checkpoint = save_task_checkpoint
+
+
+def checkpoint_cache(root: Path, frames: FrameCache, ckpt: Path, batch_size: int = 256) -> FeatureCache:
+    """The feature cache of the encoder in ``ckpt``, as the DataModule builds it."""
+    encoder, _ = load_encoder(ckpt, batch_size=batch_size)
+    return FeatureCache(root, frames, encoder, encoder.identity, encoder.feature_dim, progress=False)
 
 
 def feature_jobs(root: Path, trial: int = 1) -> list[FeatureJob]:
@@ -54,7 +64,7 @@ def test_features_are_the_encoder_run_on_the_cached_frames(
 ) -> None:
     task = make_encoder_task(shared)
     ckpt = save_checkpoint(task, tmp_path / "enc.ckpt")
-    cache = FeatureCache.from_checkpoint(tmp_path / "features", frame_cache, ckpt, batch_size=7, progress=False)
+    cache = checkpoint_cache(tmp_path / "features", frame_cache, ckpt, batch_size=7)
     jobs = feature_jobs(tiny_root)
     cache.build(jobs)
     features = [cache.open(job) for job in jobs]  # V x (K, F)
@@ -74,13 +84,13 @@ def test_a_second_build_does_no_work(
 ) -> None:
     ckpt = save_checkpoint(make_encoder_task(), tmp_path / "enc.ckpt")
     jobs = feature_jobs(tiny_root)
-    FeatureCache.from_checkpoint(tmp_path / "features", frame_cache, ckpt, progress=False).build(jobs)
+    checkpoint_cache(tmp_path / "features", frame_cache, ckpt).build(jobs)
 
     def no_work(*args: object) -> None:
         raise AssertionError("the second build encoded frames again")
 
-    monkeypatch.setattr(FeatureCache, "_encode", no_work)
-    again = FeatureCache.from_checkpoint(tmp_path / "features", frame_cache, ckpt, progress=False)
+    monkeypatch.setattr(FeatureCache, "fill", no_work)
+    again = checkpoint_cache(tmp_path / "features", frame_cache, ckpt)
     again.build(jobs)
     assert again.open(jobs[0]).shape[0] == len(jobs[0].video.frame_indices)
 
@@ -88,40 +98,44 @@ def test_a_second_build_does_no_work(
 def test_other_weights_make_other_entries(tiny_root: Path, tmp_path: Path, frame_cache: FrameCache) -> None:
     task = make_encoder_task()
     job = feature_jobs(tiny_root)[0]
-    first = FeatureCache.from_checkpoint(tmp_path / "f", frame_cache, save_checkpoint(task, tmp_path / "a.ckpt"))
-    same = FeatureCache.from_checkpoint(tmp_path / "f", frame_cache, save_checkpoint(task, tmp_path / "b.ckpt"))
+    first = checkpoint_cache(tmp_path / "f", frame_cache, save_checkpoint(task, tmp_path / "a.ckpt"))
+    same = checkpoint_cache(tmp_path / "f", frame_cache, save_checkpoint(task, tmp_path / "b.ckpt"))
     assert same.path_for(job) == first.path_for(job)
     with torch.no_grad():
         next(task.encoder.parameters()).view(-1)[0] += 1e-3
-    changed = FeatureCache.from_checkpoint(tmp_path / "f", frame_cache, save_checkpoint(task, tmp_path / "c.ckpt"))
+    changed = checkpoint_cache(tmp_path / "f", frame_cache, save_checkpoint(task, tmp_path / "c.ckpt"))
     assert changed.identity != first.identity and changed.path_for(job) != first.path_for(job)
     # the architecture is part of the identity too, not only the weights
-    encoder, hparams = load_encoder(tmp_path / "a.ckpt")
+    encoder = load_encoder(tmp_path / "a.ckpt")[0].encoder
+    hparams = dict(task.hparams)
+    assert encoder_hash(encoder, hparams) == first.identity
     assert encoder_hash(encoder, {**hparams, "backbone_kwargs": {"widths": [4, 8], "pool_size": [1, 1]}}) != (
         first.identity
     )
+    assert encoder_hash(encoder, {**hparams, "spec": {**hparams["spec"], "in_chans": 1}}) != first.identity
 
 
 def test_a_failed_build_leaves_no_entry(
     tiny_root: Path, tmp_path: Path, frame_cache: FrameCache, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     ckpt = save_checkpoint(make_encoder_task(), tmp_path / "enc.ckpt")
-    cache = FeatureCache.from_checkpoint(tmp_path / "features", frame_cache, ckpt, batch_size=4, progress=False)
+    cache = checkpoint_cache(tmp_path / "features", frame_cache, ckpt, batch_size=4)
     jobs = feature_jobs(tiny_root)
-    frame_cache.build([job.video for job in jobs])  # before np.save breaks: the frame cache uses it too
-    real_save = np.save
+    frame_cache.build([job.video for job in jobs])  # before the write breaks: the frame cache writes too
+    real_flush = np.memmap.flush
 
-    def half_save(file: object, array: np.ndarray, **kwargs: object) -> None:
-        real_save(file, array[: len(array) // 2], **kwargs)  # type: ignore[arg-type]
+    def full_disk(self: np.memmap) -> None:  # type: ignore[type-arg]
+        real_flush(self)
         raise OSError("disk full")
 
-    monkeypatch.setattr(np, "save", half_save)
+    monkeypatch.setattr(np.memmap, "flush", full_disk)
     with pytest.raises(OSError, match="disk full"):
         cache.build(jobs)
     monkeypatch.undo()
+    assert not list((tmp_path / "features").glob("*.npy"))
     # an error in the middle of encoding leaves nothing either
     calls = {"n": 0}
-    backbone = cache.encoder.backbones[0]
+    backbone = cache.encode.encoder.backbones[0]  # type: ignore[attr-defined]
     forward = backbone.forward
 
     def failing_forward(x: torch.Tensor) -> torch.Tensor:
@@ -160,7 +174,7 @@ def test_the_datamodule_serves_windows_of_features(tiny_root: Path, tmp_path: Pa
     task = make_encoder_task()
     dm = _dm(tiny_root, tmp_path, save_checkpoint(task, tmp_path / "enc.ckpt"))
     f = task.encoder.features_per_view
-    assert (dm.feature_dim, dm.encoder_hash) == (f, encoder_hash(task))
+    assert (dm.spec.feature_dim, dm.spec.encoder_hash) == (f, encoder_hash(task))
     dm.prepare_data()
     assert len(list((tmp_path / "cache" / "features").glob("*.npy"))) == 6 * 2  # every trial and view, once
     dm.setup("fit")
@@ -168,22 +182,20 @@ def test_the_datamodule_serves_windows_of_features(tiny_root: Path, tmp_path: Pa
     batch = next(iter(dm.train_dataloader()))
     assert batch[K.IMAGES].shape == (4, 3, 2, f) and batch[K.IMAGES].dtype == torch.float32
     frames_only = _dm(tiny_root, tmp_path, tmp_path / "unused", encoder_ckpt=None)
-    assert (frames_only.feature_dim, frames_only.encoder_hash) == (0, "")
+    assert (frames_only.spec.feature_dim, frames_only.spec.encoder_hash) == (0, "")
 
 
 def test_bad_encoders_are_refused_with_the_reason(tiny_root: Path, tmp_path: Path) -> None:
     ckpt = save_checkpoint(make_encoder_task(), tmp_path / "enc.ckpt")
-    with pytest.raises(DatasetError, match=r"image_size \[24, 32\], grayscale False, but .* image_size \[20, 32\]"):
+    with pytest.raises(CheckpointError, match=r"image_size \[24, 32\], grayscale False, but .* image_size \[20, 32\]"):
         _dm(tiny_root, tmp_path, ckpt, image_size=(20, 32))
-    with pytest.raises(DatasetError, match=r"grayscale False, but .* grayscale True"):
+    with pytest.raises(CheckpointError, match=r"grayscale False, but .* grayscale True"):
         _dm(tiny_root, tmp_path, ckpt, grayscale=True)
-    with pytest.raises(DatasetError, match="is not a file"):
+    with pytest.raises(CheckpointError, match="is not a file"):
         _dm(tiny_root, tmp_path, tmp_path / "missing.ckpt")
     (tmp_path / "junk.ckpt").write_bytes(b"not a checkpoint")
-    with pytest.raises(DatasetError, match="cannot be read as a checkpoint"):
+    with pytest.raises(CheckpointError, match="cannot be read as a checkpoint"):
         _dm(tiny_root, tmp_path, tmp_path / "junk.ckpt")
     per_view = save_checkpoint(make_encoder_task(shared=False), tmp_path / "per_view.ckpt")
-    with pytest.raises(DatasetError, match=r"one backbone per view, trained for \['p1_left', 'p2_left'\]"):
-        FeatureCache.from_checkpoint(tmp_path / "f", FrameCache(tmp_path, FrameSpec(SIZE)), per_view).backbone_index(
-            "p3_left"
-        )
+    with pytest.raises(CheckpointError, match=r"one backbone per view, trained for \['p1_left', 'p2_left'\]"):
+        _dm(tiny_root, tmp_path, per_view, views=["p1_left", "p3_left"])

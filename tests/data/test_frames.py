@@ -11,18 +11,12 @@ import cv2
 import numpy as np
 import pytest
 
-from dlfd_lightning.data import frames
-from dlfd_lightning.data.errors import DatasetError
-from dlfd_lightning.data.frames import (
-    TEMP_MARKER,
-    FrameCache,
-    FrameSpec,
-    VideoJob,
-    atomic_save_npy,
-    cache_key,
-    clean_stale_temps,
-    decode_frames,
-)
+from dlfd_lightning import files
+from dlfd_lightning.data import frames, store
+from dlfd_lightning.data.frames import FrameCache, FrameSpec, VideoJob, decode_frames
+from dlfd_lightning.data.store import cache_key
+from dlfd_lightning.errors import DatasetError
+from dlfd_lightning.files import TEMP_MARKER, clean_stale_temps
 
 WIDTH, HEIGHT, N_FRAMES = 64, 48, 30
 STEP = 8  # colour step between frames: far above the codec's error of a few levels
@@ -193,7 +187,7 @@ def test_open_builds_then_hits(video: Path, tmp_path: Path, monkeypatch: pytest.
     assert entry.parent == tmp_path / "cache" and entry.name.startswith("7_p1_left-")
     sidecar = json.loads(entry.with_suffix(".json").read_text())
     assert sidecar["shape"] == [4, 3, 24, 32] and sidecar["parts"]["source"]["path"] == str(video.resolve())
-    assert sidecar["key"] == cache_key(cache.key_parts(job))
+    assert entry.stem.endswith(cache_key(cache.key_parts(job))) and sidecar["dtype"] == "uint8"
 
     monkeypatch.setattr(frames, "decode_frames", no_decode)
     mtime = entry.stat().st_mtime_ns
@@ -235,7 +229,7 @@ def test_format_version_is_in_the_key(video: Path, tmp_path: Path, monkeypatch: 
 def test_cache_key_is_canonical() -> None:
     a = cache_key({"x": (1, 2), "y": {"b": 1, "a": Path("/p")}})
     b = cache_key({"y": {"a": "/p", "b": 1}, "x": np.array([1, 2])})
-    assert a == b and len(a) == frames.KEY_LENGTH
+    assert a == b and len(a) == store.KEY_LENGTH
     assert cache_key({"x": [1, 2]}) != cache_key({"x": [2, 1]})
     with pytest.raises(TypeError, match="stable JSON"):
         cache_key({"x": object()})
@@ -246,13 +240,15 @@ def test_crash_mid_write_leaves_nothing(video: Path, tmp_path: Path, monkeypatch
     job = VideoJob(video, (0, 1))
     temps: list[Path] = []
 
-    def crash_half_way(file, array, **kwargs):  # type: ignore[no-untyped-def]
-        temps.append(Path(file.name))
-        file.write(b"\x93NUMPY half an entry")
+    real_decode = frames.decode_frames
+
+    def crash_half_way(path, indices, spec, out):  # type: ignore[no-untyped-def]
+        temps.append(Path(out.filename))
+        real_decode(path, indices[:1], spec, out=out[:1])  # half the entry is on disk
         raise KeyboardInterrupt  # like a Ctrl-C or kill in the middle of the write
 
     with monkeypatch.context() as patch, pytest.raises(KeyboardInterrupt):
-        patch.setattr(np, "save", crash_half_way)
+        patch.setattr(frames, "decode_frames", crash_half_way)
         FrameCache(root, SPEC, progress=False).build([job])
 
     assert len(temps) == 1 and TEMP_MARKER in temps[0].name and temps[0].parent == root
@@ -273,7 +269,7 @@ def test_killed_build_leftovers_are_ignored_then_cleaned(video: Path, tmp_path: 
     recent = entry.with_name(f"{entry.name}{TEMP_MARKER}999998-cafef00d")
     for leftover in (stale, recent):
         leftover.write_bytes(b"\x93NUMPY partial")
-    old = time.time() - 2 * frames.STALE_TEMP_AGE_S
+    old = time.time() - 2 * files.STALE_TEMP_AGE_S
     os.utime(stale, (old, old))
 
     np.testing.assert_array_equal(cache.open(job), decode_frames(video, [3], SPEC))
@@ -286,7 +282,7 @@ def test_damaged_entry_is_reported(video: Path, tmp_path: Path) -> None:
     cache = FrameCache(tmp_path, SPEC, progress=False)
     job = VideoJob(video, (0, 1))
     entry = cache.path_for(job)
-    atomic_save_npy(entry, np.zeros((2, 1, 24, 32), np.uint8))  # wrong shape under the right name
+    np.save(entry, np.zeros((2, 1, 24, 32), np.uint8))  # wrong shape under the right name
     with pytest.raises(DatasetError, match=rf"{entry.name}.*expected uint8 \(2, 3, 24, 32\)"):
         cache.open(job)
     entry.write_bytes(b"not a numpy file")

@@ -14,7 +14,6 @@ import scipy.io
 
 from dlfd_lightning.constants import ALL_VIEWS
 from dlfd_lightning.data import _scene, synthetic
-from dlfd_lightning.data.errors import DatasetError
 from dlfd_lightning.data.synthetic import (
     frame_of_sample,
     joints_from_poses,
@@ -22,6 +21,7 @@ from dlfd_lightning.data.synthetic import (
     simulate_trial,
     write_synthetic_dataset,
 )
+from dlfd_lightning.errors import DatasetError
 
 SEED = 7
 TRIALS = 3

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 from dlfd_lightning import constants as K
-from dlfd_lightning.data.dlfd import available_trials
-from dlfd_lightning.data.errors import DatasetError
+from dlfd_lightning.data.reader import available_trials
 from dlfd_lightning.datamodules.dlfd import DLfDDataModule, split_trials
+from dlfd_lightning.errors import DatasetError
 
 
 def _dm(root: Path, tmp_path: Path, **kwargs: object) -> DLfDDataModule:
@@ -44,7 +44,7 @@ def test_items_batches_and_trial_split(tiny_root: Path, tmp_path: Path) -> None:
     assert not (trials["train"] & trials["val"]) and not (trials["train"] & trials["test"])
     batch = next(iter(dm.train_dataloader()))
     assert batch[K.IMAGES].shape == (4, 3, 2, 3, 24, 32)
-    assert batch[K.STATE].shape == (4, 3, dm.state_dim) and batch[K.CALIBRATION].shape == (4, 2, 24)
+    assert batch[K.STATE].shape == (4, 3, dm.spec.state_dim) and batch[K.CALIBRATION].shape == (4, 2, 24)
 
 
 def test_stats_come_from_training_trials_only(tiny_root: Path, tmp_path: Path) -> None:
@@ -98,7 +98,7 @@ def test_synthetic_data_is_written_on_first_use(tmp_path: Path) -> None:
 
 def test_velocity_state_is_the_pose_change_constant_velocity_extrapolates(tiny_root: Path, tmp_path: Path) -> None:
     dm = _dm(tiny_root, tmp_path, include_velocity=True, include_arm1=True)
-    assert dm.state_dim == 33  # Arm 2 pose + joints, Arm 2 pose change, Arm 1 pose + joints
+    assert dm.spec.state_dim == 33  # Arm 2 pose + joints, Arm 2 pose change, Arm 1 pose + joints
     dm.prepare_data()
     dm.setup("fit")
     for index in (0, 10):  # the first sample of a trial (no previous one: zero) and a later one

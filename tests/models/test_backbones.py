@@ -2,12 +2,15 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
+from typing import Any
 
 import pytest
 import torch
 import torchvision
 from torch import nn
 
+from dlfd_lightning.checkpoints import load_backbone_weights
+from dlfd_lightning.errors import CheckpointError
 from dlfd_lightning.models.backbones import BACKBONES, FCNN, LeNet, build_backbone
 
 # The big torchvision nets are slow on CPU: batch 1 at the smallest size they accept (32x32) and a
@@ -150,6 +153,12 @@ def test_fcnn_keeps_spatial_layout() -> None:
     assert _layout_ratio(grid) > 2 * _layout_ratio(pooled)
 
 
+def build_with_weights(name: str, path: Path | str, **kwargs: Any) -> nn.Module:
+    model = build_backbone(name, **kwargs)
+    load_backbone_weights(model, path)
+    return model
+
+
 def _assert_same_outputs(a: nn.Module, b: nn.Module, in_chans: int = 3) -> None:
     x = torch.randn(2, in_chans, 40, 48)
     with torch.no_grad():
@@ -168,7 +177,7 @@ def test_weights_round_trip_plain_state_dict(tmp_path: Path) -> None:
     source = _trained_small_fcnn()
     path = tmp_path / "fcnn.pt"
     torch.save(source.state_dict(), path)
-    loaded = build_backbone("fcnn", in_chans=1, weights=path, **SMALL_FCNN)
+    loaded = build_with_weights("fcnn", path, in_chans=1, **SMALL_FCNN)
     _assert_same_outputs(source, loaded, in_chans=1)
 
 
@@ -177,7 +186,7 @@ def test_weights_lightning_checkpoint_with_prefix(tmp_path: Path) -> None:
     state = {f"model.backbone.{key}": value for key, value in source.state_dict().items()}
     path = tmp_path / "epoch=3.ckpt"
     torch.save({"state_dict": state, "epoch": 3, "hyper_parameters": {"lr": 1e-3}}, path)
-    loaded = build_backbone("fcnn", in_chans=1, weights=str(path), **SMALL_FCNN)
+    loaded = build_with_weights("fcnn", str(path), in_chans=1, **SMALL_FCNN)
     _assert_same_outputs(source, loaded, in_chans=1)
 
 
@@ -187,7 +196,7 @@ def test_weights_safetensors(tmp_path: Path) -> None:
     source = _trained_small_fcnn()
     path = tmp_path / "fcnn.safetensors"
     save_file({f"module.{key}": value for key, value in source.state_dict().items()}, str(path))
-    loaded = build_backbone("fcnn", in_chans=1, weights=path, **SMALL_FCNN)
+    loaded = build_with_weights("fcnn", path, in_chans=1, **SMALL_FCNN)
     _assert_same_outputs(source, loaded, in_chans=1)
 
 
@@ -197,7 +206,7 @@ def test_weights_torchvision_classification_checkpoint(tmp_path: Path) -> None:
     reference = torchvision.models.resnet18(weights=None)
     path = tmp_path / "resnet18.pth"
     torch.save(reference.state_dict(), path)
-    loaded = build_backbone("resnet18", weights=path)
+    loaded = build_with_weights("resnet18", path)
     reference.fc = nn.Identity()
     _assert_same_outputs(reference, loaded)
 
@@ -208,7 +217,7 @@ def test_weights_timm_classification_checkpoint(tmp_path: Path) -> None:
     reference = timm.create_model("resnet10t", pretrained=False, num_classes=10)
     path = tmp_path / "resnet10t.pth"
     torch.save(reference.state_dict(), path)
-    loaded = build_backbone("resnet10t", weights=path)
+    loaded = build_with_weights("resnet10t", path)
     reference.fc = nn.Identity()  # what num_classes=0 gives a timm ResNet
     _assert_same_outputs(reference, loaded)
 
@@ -217,7 +226,7 @@ def test_weights_shape_mismatch_names_parameter_and_shapes(tmp_path: Path) -> No
     path = tmp_path / "fcnn.pt"
     torch.save(FCNN(in_chans=3, **SMALL_FCNN).state_dict(), path)  # type: ignore[arg-type]
     with pytest.raises(ValueError, match=r"fcnn\.pt.*'features\.0\.weight'.*\(8, 3, 3, 3\).*\(8, 1, 3, 3\)"):
-        build_backbone("fcnn", in_chans=1, weights=path, **SMALL_FCNN)
+        build_with_weights("fcnn", path, in_chans=1, **SMALL_FCNN)
 
 
 def test_weights_missing_and_unexpected_keys(tmp_path: Path) -> None:
@@ -226,17 +235,17 @@ def test_weights_missing_and_unexpected_keys(tmp_path: Path) -> None:
     path = tmp_path / "partial.pt"
     torch.save(state, path)
     with pytest.raises(ValueError, match=r"partial\.pt.*missing parameters 'features\.1\.running_mean'"):
-        build_backbone("fcnn", in_chans=1, weights=path, **SMALL_FCNN)
+        build_with_weights("fcnn", path, in_chans=1, **SMALL_FCNN)
     state = {**_trained_small_fcnn().state_dict(), "decoder.weight": torch.zeros(1)}
     torch.save(state, path)
     with pytest.raises(ValueError, match=r"unexpected parameters 'decoder\.weight'"):
-        build_backbone("fcnn", in_chans=1, weights=path, **SMALL_FCNN)
+        build_with_weights("fcnn", path, in_chans=1, **SMALL_FCNN)
 
 
 def test_weights_missing_file(tmp_path: Path) -> None:
     path = tmp_path / "nowhere.pt"
-    with pytest.raises(FileNotFoundError, match=r"nowhere\.pt"):
-        build_backbone("lenet", weights=path)
+    with pytest.raises(CheckpointError, match=r"nowhere\.pt"):
+        build_with_weights("lenet", path)
 
 
 class _Pickled:
@@ -247,14 +256,14 @@ def test_weights_refuses_arbitrary_pickles(tmp_path: Path) -> None:
     path = tmp_path / "unsafe.ckpt"
     torch.save({"state_dict": LeNet().state_dict(), "extra": _Pickled()}, path)
     with pytest.raises(ValueError, match=r"unsafe\.ckpt.*weights_only"):
-        build_backbone("lenet", weights=path)
+        build_with_weights("lenet", path)
 
 
 def test_weights_file_without_state_dict(tmp_path: Path) -> None:
     path = tmp_path / "list.pt"
     torch.save([torch.zeros(1)], path)
     with pytest.raises(ValueError, match=r"list\.pt holds no state dict"):
-        build_backbone("lenet", weights=path)
+        build_with_weights("lenet", path)
 
 
 def test_unknown_name() -> None:

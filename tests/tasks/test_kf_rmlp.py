@@ -17,7 +17,7 @@ from dlfd_lightning import constants as K
 from dlfd_lightning.datamodules.dlfd import DLfDDataModule
 from dlfd_lightning.main import main
 from dlfd_lightning.optim.ekf import ExtendedKalmanFilter
-from dlfd_lightning.tasks.ekf import KFRMLPTask
+from dlfd_lightning.tasks.kf_rmlp import KFRMLPTask
 
 REPO = Path(__file__).resolve().parents[2]
 CONFIGS = [str(REPO / "configs" / "synthetic" / "kf_rmlp.yaml"), str(REPO / "configs" / "dlfd" / "kf_rmlp.yaml")]
@@ -48,13 +48,7 @@ def _datamodule(
 
 def _task(dm: DLfDDataModule, **kwargs: Any) -> KFRMLPTask:
     pl.seed_everything(0, verbose=False)
-    return KFRMLPTask(
-        feature_dim=dm.feature_dim,
-        encoder_hash=dm.encoder_hash,
-        window=dm.window,
-        image_size=dm.image_size,
-        **kwargs,
-    )
+    return KFRMLPTask(spec=dm.spec, **kwargs)
 
 
 def _trainer(max_epochs: int, **kwargs: Any) -> pl.Trainer:

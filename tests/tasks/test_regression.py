@@ -12,10 +12,11 @@ from torch.nn import functional as F
 
 from dlfd_lightning import constants as K
 from dlfd_lightning.main import main
+from dlfd_lightning.spec import DataSpec
 from dlfd_lightning.tasks.regression import CNNRegressionTask
 
 B, N, V, H, W = 4, 2, 2, 24, 32
-SMALL = {"backbone": "fcnn", "backbone_kwargs": {"widths": [4, 8], "spatial_softmax": True}, "window": N}
+SMALL = {"backbone": "fcnn", "backbone_kwargs": {"widths": [4, 8], "spatial_softmax": True}, "spec": DataSpec(window=N)}
 
 
 def _batch() -> dict[str, torch.Tensor]:

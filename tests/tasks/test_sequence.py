@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import pytest
@@ -9,13 +10,16 @@ import torch
 from helpers import ONE_SHORT_EPOCH, QUICKSTART, cli_args
 
 from dlfd_lightning import constants as K
-from dlfd_lightning.data.features import FeatureCache, encoder_hash, load_encoder
+from dlfd_lightning.checkpoints import load_encoder
+from dlfd_lightning.data.features import FeatureCache
 from dlfd_lightning.main import main
+from dlfd_lightning.spec import DataSpec
 from dlfd_lightning.tasks.sequence import RecurrentTask
 
 REPO = Path(__file__).resolve().parents[2]
 GRU = str(REPO / "configs" / "synthetic" / "gru.yaml")
 B, N, V, F = 3, 4, 2, 5
+FEATURES = DataSpec(window=N, feature_dim=F, encoder_hash="abc")  # windows of N steps of F cached features
 
 
 def _batch(images: torch.Tensor) -> dict[str, torch.Tensor]:
@@ -33,30 +37,32 @@ def _batch(images: torch.Tensor) -> dict[str, torch.Tensor]:
 
 @pytest.mark.parametrize("head", ["lstm", "gru", "rnn", "dense"])
 def test_heads_learn_from_windows_of_features(head: str) -> None:
-    task = RecurrentTask(head=head, hidden=(6, 4), dense=(3,), feature_dim=F, encoder_hash="abc", window=N)
+    task = RecurrentTask(head=head, hidden=(6, 4), dense=(3,), spec=FEATURES)
     out = task(_batch(torch.randn(B, N, V, F)))  # (B, N, V, F) features
     assert out.shape == (B, 7)
     out.sum().backward()
     assert task.fusion.image[0].weight.shape == (30, V * F)
-    assert task.hparams["encoder_hash"] == "abc" and task.encoder is None
+    assert task.hparams["spec"]["encoder_hash"] == "abc" and task.encoder is None
 
 
 def test_cnn_and_head_train_end_to_end_on_frames() -> None:
-    task = RecurrentTask(backbone="fcnn", backbone_kwargs={"widths": [4]}, hidden=(6,), dense=(3,), window=N)
+    task = RecurrentTask(
+        backbone="fcnn", backbone_kwargs={"widths": [4]}, hidden=(6,), dense=(3,), spec=DataSpec(window=N)
+    )
     images = torch.randint(0, 256, (B, N, V, 3, 24, 32), dtype=torch.uint8)  # (B, N, V, C, H, W)
     task(_batch(images)).sum().backward()
     assert task.encoder is not None
     assert next(task.encoder.parameters()).grad is not None  # the CNN learns with the head
-    assert task.hparams["feature_dim"] == 0  # it takes frames: data serving features is refused
+    assert task.hparams["spec"]["feature_dim"] == 0  # it takes frames: data serving features is refused
 
 
 def test_features_or_frames_must_be_chosen() -> None:
     with pytest.raises(ValueError, match=r"no inputs: give --data\.encoder_ckpt"):
         RecurrentTask()  # no backbone and no features: data.encoder_ckpt is missing
     with pytest.raises(ValueError, match="drop one of them"):
-        RecurrentTask(backbone="fcnn", feature_dim=F)
+        RecurrentTask(backbone="fcnn", spec=FEATURES)
     with pytest.raises(ValueError, match="head must be one of"):
-        RecurrentTask(head="transformer", feature_dim=F)
+        RecurrentTask(head="transformer", spec=FEATURES)
 
 
 @pytest.fixture(scope="module")
@@ -71,8 +77,8 @@ def test_features_then_a_gru_fit_on_them(
     encoder: tuple[Path, Path], tiny_root: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     ckpt, tmp_path = encoder
-    # links into arguments a task lacks leave no trace in its checkpoint (else `test --ckpt_path` breaks)
-    assert "feature_dim" not in torch.load(ckpt, map_location="cpu", weights_only=True)["hyper_parameters"]
+    # the encoder's own spec says it read frames
+    assert torch.load(ckpt, map_location="cpu", weights_only=True)["hyper_parameters"]["spec"]["feature_dim"] == 0
     args = ("--data.encoder_ckpt", str(ckpt), "--data.window", "3")
     main(cli_args("features", GRU, tiny_root, tmp_path, "gru", *args))
     assert len(list((tmp_path / "cache" / "features").glob("*.npy"))) == 6 * 2
@@ -80,23 +86,25 @@ def test_features_then_a_gru_fit_on_them(
     def no_work(*_: object) -> None:
         raise AssertionError("fit encoded frames again instead of reading the feature cache")
 
-    monkeypatch.setattr(FeatureCache, "_encode", no_work)
+    monkeypatch.setattr(FeatureCache, "fill", no_work)
     main(cli_args("fit", GRU, tiny_root, tmp_path, "gru", *args, "--trainer.fast_dev_run", "true"))
 
 
-def test_a_head_refuses_features_of_another_encoder(encoder: tuple[Path, Path], tiny_root: Path) -> None:
+def test_a_head_refuses_features_of_another_encoder(
+    encoder: tuple[Path, Path], tiny_root: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     ckpt, tmp_path = encoder
     own_args = ("--data.encoder_ckpt", str(ckpt), "--data.window", "3")
     main(cli_args("fit", GRU, tiny_root, tmp_path, "head", *own_args, *ONE_SHORT_EPOCH))
     head = next((tmp_path / "head").rglob("last.ckpt"))
     saved = torch.load(head, map_location="cpu", weights_only=True)
-    own, hparams = load_encoder(ckpt)
-    assert saved["hyper_parameters"]["encoder_hash"] == encoder_hash(own, hparams)
+    assert saved["hyper_parameters"]["spec"]["encoder_hash"] == load_encoder(ckpt)[0].identity
 
     other = torch.load(ckpt, map_location="cpu", weights_only=True)  # the same CNN, one weight changed
     key = next(k for k in other["state_dict"] if k.startswith("encoder.") and k.endswith("weight"))
     other["state_dict"][key] = other["state_dict"][key] + 1e-3
     torch.save(other, tmp_path / "other.ckpt")
     other_args = ("--data.encoder_ckpt", str(tmp_path / "other.ckpt"), "--data.window", "3")
-    with pytest.raises(ValueError, match=r"encoder_hash: model [0-9a-f]{64}, data [0-9a-f]{64}"):
+    with pytest.raises(SystemExit):
         main(cli_args("test", GRU, tiny_root, tmp_path, "head", *other_args, "--ckpt_path", str(head)))
+    assert re.search(r"encoder_hash: model [0-9a-f]{64}, data [0-9a-f]{64}", capsys.readouterr().err)

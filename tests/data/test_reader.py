@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import scipy.io
 
-from dlfd_lightning.data.dlfd import (
+from dlfd_lightning.data.reader import (
     Trial,
     available_trials,
     cross_position,
@@ -18,7 +18,7 @@ from dlfd_lightning.data.dlfd import (
     read_trial,
     sync_frame_indices,
 )
-from dlfd_lightning.data.errors import DatasetError
+from dlfd_lightning.errors import DatasetError
 
 TINY_VIEWS = ("p1_left", "p2_left")  # the views of the tiny_root fixture
 

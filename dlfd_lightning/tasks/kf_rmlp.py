@@ -44,11 +44,13 @@ from torch import Tensor
 from torchmetrics.aggregation import MeanMetric
 
 from dlfd_lightning import constants as K
-from dlfd_lightning.data.stats import MIN_STD
-from dlfd_lightning.models.fusion import Fusion
+from dlfd_lightning.checkpoints import read_fusion
+from dlfd_lightning.errors import CheckpointError
 from dlfd_lightning.models.jacobian import batched_jacobian
+from dlfd_lightning.models.normalizer import MIN_STD
 from dlfd_lightning.models.rmlp import Activation, RecurrentMLP
 from dlfd_lightning.optim.ekf import EKFMeasurement, EKFMode, EKFStepResult, ExtendedKalmanFilter
+from dlfd_lightning.spec import SpecLike
 from dlfd_lightning.tasks.base import PoseTask
 
 Z95: Final = 1.959963984540054
@@ -57,18 +59,15 @@ Z95: Final = 1.959963984540054
 FUSION_WIDTHS: Final = ("image_features", "state_features", "calibration_features")
 """Hyperparameters of the encoder's task that shape its fusion; this task's must equal them."""
 
-_FUSION_PREFIX: Final = "fusion."  # where a task keeps its Fusion in its state dict
-
 
 class KFRMLPTask(PoseTask):
     """Self-recurrent MLP trained by an extended Kalman filter on the frozen latent of a CNN encoder.
 
-    Reads windows of cached features ``(B, N, V, F)`` (``DLfDDataModule(encoder_ckpt=...)``); the CLI links
-    ``feature_dim`` and ``encoder_hash`` from the data, as for
-    :class:`~dlfd_lightning.tasks.sequence.RecurrentTask`. The fusion of features, state and calibration is
-    copied from the encoder's checkpoint at :meth:`setup` and kept fixed; the filter trains the RMLP alone
-    (see the module docstring for why). ``predict`` returns each window's mean pose and its standard
-    deviation.
+    Reads windows of cached features ``(B, N, V, F)`` (``DLfDDataModule(encoder_ckpt=...)``, whose spec names
+    their ``feature_dim`` and ``encoder_hash``, as for :class:`~dlfd_lightning.tasks.sequence.RecurrentTask`).
+    The fusion of features, state and calibration is copied from the encoder's checkpoint at :meth:`setup`
+    and kept fixed; the filter trains the RMLP alone (see the module docstring for why). ``predict``
+    returns each window's mean pose and its standard deviation.
 
     Args:
         hidden_sizes: neurons of each self-recurrent hidden layer (the paper: one layer of 20).
@@ -88,15 +87,8 @@ class KFRMLPTask(PoseTask):
             run's number of batches).
         mode: block structure of ``P``: ``global`` (full EKF), ``group`` (one block per layer), ``layer``
             (one per tensor) or ``neuron`` (node-decoupled: one per neuron).
-        feature_dim: features F per view in the data (linked from the data).
-        encoder_hash: identity of the encoder that wrote the features (linked from the data).
-        num_views: see :class:`PoseTask` (linked from the data, like the rest).
-        in_chans: see :class:`PoseTask`.
-        state_dim: see :class:`PoseTask`.
-        calibration_dim: see :class:`PoseTask`.
-        window: see :class:`PoseTask`.
-        views: see :class:`PoseTask`.
-        image_size: see :class:`PoseTask`.
+        spec: the data the model is built for (see :class:`PoseTask`; linked from the data); it must serve
+            cached features.
 
     Raises:
         ValueError: If the data serves no features (``feature_dim < 1``), or on invalid RMLP sizes or filter
@@ -119,31 +111,18 @@ class KFRMLPTask(PoseTask):
         q_min: float = 1e-6,
         anneal_steps: int = 3000,
         mode: EKFMode = "global",
-        feature_dim: int = 0,
-        encoder_hash: str = "",
-        num_views: int = 2,
-        in_chans: int = 3,
-        state_dim: int = 13,
-        calibration_dim: int = 24,
-        window: int = 1,
-        views: Sequence[str] = ("p1_left", "p2_left"),
-        image_size: Sequence[int] = (61, 78),
+        spec: SpecLike | None = None,
     ) -> None:
-        super().__init__(num_views, in_chans, state_dim, calibration_dim, window, views, image_size)
-        if feature_dim < 1:
+        super().__init__(spec)
+        if not self.spec.serves_features:
             raise ValueError(
                 "KFRMLPTask reads cached features: give --data.encoder_ckpt ENCODER.ckpt (the trained CNN whose "
-                "features and fusion it uses; feature_dim links from it)"
+                "features and fusion it uses)"
             )
         self.save_hyperparameters()
         self.automatic_optimization = False  # the filter updates the weights itself, from the closure's Jacobian
-        self.fusion = Fusion(
-            num_views * feature_dim,
-            state_dim,
-            num_views * calibration_dim,
-            image_features,
-            state_features,
-            calibration_features,
+        self.fusion = self.make_fusion(
+            self.spec.feature_dim, image_features, state_features, calibration_features
         ).requires_grad_(False)
         self.register_buffer("fusion_loaded", torch.tensor(False))
         self.rmlp = RecurrentMLP(self.fusion.out_features, hidden_sizes, K.POSE_DIM, activation)
@@ -157,11 +136,7 @@ class KFRMLPTask(PoseTask):
     # Model -------------------------------------------------------------------------------------------------
     def latent(self, batch: dict[str, Tensor]) -> Tensor:
         """(batch dict) -> (B, N, L) the fixed per-step latent the RMLP reads (L = 80 with the defaults)."""
-        return self.fusion(
-            batch[K.IMAGES].flatten(2).float(),  # (B, N, V*F) cached features
-            self.normalizer.state(batch[K.STATE]),  # (B, N, D)
-            self.normalizer.calibration(batch[K.CALIBRATION]),  # (B, V, C)
-        )
+        return self.fuse(batch[K.IMAGES].flatten(2).float(), batch)  # (B, N, V*F) cached features -> (B, N, L)
 
     def forward(self, batch: dict[str, Tensor]) -> Tensor:
         """(batch dict) -> (B, 7) standardised delta."""
@@ -178,39 +153,36 @@ class KFRMLPTask(PoseTask):
                 ``last.ckpt`` of an F-CNN fit).
 
         Raises:
-            ValueError: If the file holds no fusion, or one of other widths or input sizes than this task's.
+            CheckpointError: If the file is unreadable (see :func:`~dlfd_lightning.checkpoints.read_checkpoint`),
+                holds no fusion, or one of other widths or input sizes than this task's.
         """
-        saved = torch.load(checkpoint, map_location="cpu", weights_only=True)
-        hparams = saved.get("hyper_parameters", {})
-        state = {k[len(_FUSION_PREFIX) :]: v for k, v in saved.get("state_dict", {}).items() if k.startswith("fusion.")}
-        if not state:
-            raise ValueError(f"encoder_ckpt {checkpoint} holds no fusion weights (fusion.*); give the CNN's checkpoint")
+        state, statistics, hparams = read_fusion(checkpoint)
         theirs = {k: hparams.get(k) for k in FUSION_WIDTHS}
         ours = {k: self.hparams[k] for k in FUSION_WIDTHS}
         if theirs != ours:
             fix = " ".join(f"--model.init_args.{k} {v}" for k, v in theirs.items())
-            raise ValueError(
+            raise CheckpointError(
                 f"encoder_ckpt {checkpoint} has a fusion of widths {theirs}, this KFRMLPTask {ours}; the RMLP reads "
                 f"the encoder's latent, so set {fix}"
             )
         try:
             self.fusion.load_state_dict(state, strict=True)
         except RuntimeError as err:  # same widths, other inputs: state_dim (include_arm1) or calibration size
-            raise ValueError(
+            raise CheckpointError(
                 f"encoder_ckpt {checkpoint}: its fusion does not fit this data's inputs (state_dim "
-                f"{self.hparams['state_dim']}, calibration {self.hparams['num_views']} x "
-                f"{self.hparams['calibration_dim']}); serve the data the encoder was trained on ({err})"
+                f"{self.spec.state_dim}, calibration {self.spec.num_views} x {self.spec.calibration_dim}); serve "
+                f"the data the encoder was trained on ({err})"
             ) from err
         self.fusion_loaded.fill_(True)
-        self._warn_other_statistics(checkpoint, saved.get("state_dict", {}))
+        self._warn_other_statistics(checkpoint, statistics)
 
-    def _warn_other_statistics(self, checkpoint: str | Path, state: dict[str, Tensor]) -> None:
+    def _warn_other_statistics(self, checkpoint: str | Path, statistics: dict[str, Tensor]) -> None:
         """Warn when the encoder's fusion learnt on inputs standardised otherwise than this task's data."""
         if not bool(self.normalizer.fitted):
             return
         names = ("state_mean", "state_std", "calibration_mean", "calibration_std")
         for name in names:
-            theirs = state.get(f"normalizer.{name}")
+            theirs = statistics.get(name)
             ours = getattr(self.normalizer, name)
             if theirs is None or theirs.shape != ours.shape or not torch.allclose(theirs.to(ours), ours):
                 rank_zero_warn(

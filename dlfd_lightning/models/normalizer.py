@@ -1,0 +1,96 @@
+"""The model part that standardises inputs and targets with the training statistics and maps outputs back.
+
+Its buffers hold the statistics of :func:`~dlfd_lightning.data.stats.fit_stats`, so they travel inside every
+checkpoint and a loaded model normalises exactly as it did in training.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Final
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from dlfd_lightning.constants import POSE_DIM
+
+__all__ = ["MIN_STD", "Normalizer"]
+
+MIN_STD: Final = 1e-9
+"""A dimension whose training spread is below this is constant (the orientation part of the target is: the
+commanded rotation equals the current one). Its standardised value is 0 and its reconstruction the mean."""
+
+
+class Normalizer(nn.Module):
+    """Standardises inputs and targets and maps model outputs back to poses.
+
+    Buffers hold the statistics (float64 for the pose and delta, whose interesting digits sit far behind
+    the decimal point in mm), plus a flag that says whether they were fitted.
+
+    Args:
+        state_dim: length D of a state vector.
+        calibration_dim: length C of a view's calibration vector.
+    """
+
+    # buffers, registered in __init__; declared here for the type checker
+    state_mean: Tensor
+    state_std: Tensor
+    delta_mean: Tensor
+    delta_std: Tensor
+    pose_mean: Tensor
+    pose_std: Tensor
+    calibration_mean: Tensor
+    calibration_std: Tensor
+    fitted: Tensor
+
+    def __init__(self, state_dim: int, calibration_dim: int) -> None:
+        super().__init__()
+        sizes = {"state": state_dim, "delta": POSE_DIM, "pose": POSE_DIM, "calibration": calibration_dim}
+        for name, size in sizes.items():
+            self.register_buffer(f"{name}_mean", torch.zeros(size, dtype=torch.float64))
+            self.register_buffer(f"{name}_std", torch.ones(size, dtype=torch.float64))
+        self.register_buffer("fitted", torch.tensor(False))
+
+    def load_stats(self, stats: Mapping[str, np.ndarray]) -> None:
+        """Copy fitted statistics into the buffers (shapes must match)."""
+        for name in ("state", "delta", "pose", "calibration"):
+            for part in ("mean", "std"):
+                key = f"{name}_{part}"
+                buffer: Tensor = getattr(self, key)
+                value = torch.as_tensor(stats[key], dtype=torch.float64)
+                if value.shape != buffer.shape:
+                    raise ValueError(
+                        f"statistic {key} has shape {tuple(value.shape)}, the model expects {tuple(buffer.shape)}"
+                    )
+                buffer.copy_(value)
+        self.fitted.fill_(True)
+
+    @staticmethod
+    def _standardise(x: Tensor, mean: Tensor, std: Tensor) -> Tensor:
+        safe = torch.where(std > MIN_STD, std, torch.ones_like(std))
+        z = (x.to(mean.dtype) - mean) / safe
+        return torch.where(std > MIN_STD, z, torch.zeros_like(z))
+
+    def state(self, state: Tensor) -> Tensor:
+        """(..., D) raw state -> standardised float32."""
+        return self._standardise(state, self.state_mean, self.state_std).float()
+
+    def calibration(self, calibration: Tensor) -> Tensor:
+        """(..., C) raw calibration -> standardised float32."""
+        return self._standardise(calibration, self.calibration_mean, self.calibration_std).float()
+
+    def target(self, current_pose: Tensor, next_pose: Tensor) -> Tensor:
+        """(B, 7) raw poses -> (B, 7) standardised delta, the regression target (float32)."""
+        return self._standardise(next_pose - current_pose, self.delta_mean, self.delta_std).float()
+
+    def pose_from_output(self, current_pose: Tensor, output: Tensor) -> Tensor:
+        """(B, 7) current pose and standardised delta -> (B, 7) predicted pose (float64, unit quaternion)."""
+        std = torch.where(self.delta_std > MIN_STD, self.delta_std, torch.zeros_like(self.delta_std))
+        pose = current_pose.to(torch.float64) + self.delta_mean + output.to(torch.float64) * std
+        quat = nn.functional.normalize(pose[..., :4], dim=-1)
+        return torch.cat([quat, pose[..., 4:]], dim=-1)
+
+    def pose_z(self, pose: Tensor) -> Tensor:
+        """(B, 7) pose -> (B, 7) in the z-units of the training labels (the paper's reporting units)."""
+        return self._standardise(pose, self.pose_mean, self.pose_std)
