@@ -3,9 +3,9 @@
 (a) bare loop: one process, cv2.VideoCapture(...).read() of every frame, nothing resized or stored
     (also shown as (a1) with a single-threaded decoder, the decoder the cache uses);
 (b) FrameCache.build with workers=0 (decode, resize, write, in this process);
-(c) FrameCache.build with --workers processes (their start-up included).
-Goals: (b)/(a) <= 1.2 (the cache adds little to the decode it cannot avoid) and (c)/(a) < 1 (parallel workers
-beat even the bare loop). Each build writes into a fresh temporary folder; the videos are read once first so
+(c) FrameCache.build with --workers threads, each decoding one video straight into its entry's memory map.
+Goals: (b)/(a) <= 1.2 (the cache adds little to the decode it cannot avoid), (c)/(b) < 1 (the parallel build
+beats the single-process one) and (c)/(a) < 1 (it beats even the bare loop). Each build writes into a fresh temporary folder; the videos are read once first so
 that all three runs find them in the page cache.
 
     python benchmarks/cache_build.py --trials 1-10 --repeat 3
@@ -54,7 +54,7 @@ def sample_frames(root: Path, trial: int, views: Sequence[str]) -> tuple[int, ..
 
 
 def cpu_seconds() -> float:
-    """CPU time of this process and of its finished children (the pool's workers), user plus system."""
+    """CPU time of this process (all its threads) and of its finished children, user plus system."""
     t = os.times()
     return t.user + t.system + t.children_user + t.children_system
 
@@ -98,7 +98,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--views", nargs="+", default=list(DEFAULT_VIEWS))
     parser.add_argument("--size", type=int, nargs=2, default=[122, 155], metavar=("H", "W"))
     parser.add_argument("--grayscale", action="store_true")
-    parser.add_argument("--workers", type=int, default=2, help="worker processes of run (c)")
+    parser.add_argument("--workers", type=int, default=2, help="decoding threads of run (c)")
     parser.add_argument(
         "--indices",
         choices=("samples", "all"),
@@ -160,6 +160,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         print(f"{label:<26}{wall:7.2f} s  {total / wall:8.0f}  {cpu:7.2f} s")
     for name, wall, cpu, goal, met in (
         ("(b)/(a)", t_serial / t_bare, c_serial / c_bare, "<= 1.2", t_serial / t_bare <= 1.2),
+        ("(c)/(b)", t_parallel / t_serial, c_parallel / c_serial, "<  1.0", t_parallel / t_serial < 1.0),
         ("(c)/(a)", t_parallel / t_bare, c_parallel / c_bare, "<  1.0", t_parallel / t_bare < 1.0),
     ):
         print(f"{name} = {wall:.2f} wall, {cpu:.2f} CPU  (goal {goal}: {'met' if met else 'MISSED'})")

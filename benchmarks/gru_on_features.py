@@ -32,11 +32,14 @@ from torch import Tensor
 from torch.utils.data import DataLoader
 
 from dlfd_lightning import constants as K
+from dlfd_lightning.checkpoints import encoder_hash
 from dlfd_lightning.data.features import FeatureCache, FeatureJob
 from dlfd_lightning.data.frames import FrameCache, FrameSpec, VideoJob
 from dlfd_lightning.data.reader import read_calibration, read_trial
 from dlfd_lightning.data.stats import fit_stats
 from dlfd_lightning.data.windows import TrialSequence, WindowDataset, collate_windows, robot_state
+from dlfd_lightning.models.encoder import FrozenEncoder
+from dlfd_lightning.spec import DataSpec
 from dlfd_lightning.tasks.regression import CNNRegressionTask
 from dlfd_lightning.tasks.sequence import RecurrentTask
 
@@ -87,13 +90,11 @@ def main() -> None:
         cnn = CNNRegressionTask(
             backbone="fcnn",
             backbone_kwargs={"widths": args.widths},
-            num_views=len(args.views),
-            window=args.window,
-            views=args.views,
-            image_size=size,
+            spec=DataSpec(views=tuple(args.views), window=args.window, image_size=size),
         )
+        encode = FrozenEncoder(cnn.encoder, args.views, encoder_hash(cnn), device="cpu")
         features = FeatureCache(
-            cache_dir / "features", frames, cnn.encoder, dict(cnn.hparams), device="cpu", progress=False
+            cache_dir / "features", frames, encode, encode.identity, encode.feature_dim, progress=False
         )
         trials = [read_trial(root, n, args.views) for n in args.trials]
         jobs = {
@@ -127,12 +128,13 @@ def main() -> None:
             head="gru",
             hidden=(150, 100),
             dense=(50, 40),
-            feature_dim=features.feature_dim,
-            encoder_hash=features.identity,
-            num_views=len(args.views),
-            window=args.window,
-            views=args.views,
-            image_size=size,
+            spec=DataSpec(
+                views=tuple(args.views),
+                window=args.window,
+                image_size=size,
+                feature_dim=features.feature_dim,
+                encoder_hash=features.identity,
+            ),
         )
         head.normalizer.load_stats(fit_stats(frame_seqs, calibration))
         encoder = cnn.encoder.eval().requires_grad_(False)

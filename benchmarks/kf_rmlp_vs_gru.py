@@ -28,6 +28,7 @@ from torch import Tensor
 from torch.utils.data import DataLoader
 
 from dlfd_lightning import constants as K
+from dlfd_lightning.spec import DataSpec
 from dlfd_lightning.tasks.kf_rmlp import KFRMLPTask
 from dlfd_lightning.tasks.sequence import RecurrentTask
 
@@ -84,10 +85,11 @@ def main() -> None:
     warnings.filterwarnings("ignore", message=".*isinstance.treespec, LeafSpec.*")
 
     batches = feature_batches(args.windows, args.batch, args.window, args.views, args.features)
-    shapes = {"feature_dim": args.features, "encoder_hash": "benchmark", "num_views": args.views}
+    views = tuple(f"p{1 + i // 2}_{('left', 'right')[i % 2]}" for i in range(args.views))
+    spec = DataSpec(views=views, window=args.window, feature_dim=args.features, encoder_hash="benchmark")
     pl.seed_everything(0, verbose=False)
-    gru = RecurrentTask(head="gru", hidden=(150, 100), dense=(50, 40), window=args.window, **shapes)
-    kf = KFRMLPTask(hidden_sizes=(20,), mode=args.mode, window=args.window, **shapes)
+    gru = RecurrentTask(head="gru", hidden=(150, 100), dense=(50, 40), spec=spec)
+    kf = KFRMLPTask(hidden_sizes=(20,), mode=args.mode, spec=spec)
     kf.fusion.load_state_dict(gru.fusion.state_dict())  # any fixed fusion costs the same
     kf.fusion_loaded.fill_(True)
     n = kf.configure_optimizers().num_weights

@@ -36,6 +36,7 @@ from dlfd_lightning.data.frames import FrameCache, FrameSpec, VideoJob
 from dlfd_lightning.data.reader import read_calibration, read_trial
 from dlfd_lightning.data.stats import fit_stats
 from dlfd_lightning.data.windows import TrialSequence, WindowDataset, collate_windows, robot_state
+from dlfd_lightning.spec import DataSpec
 from dlfd_lightning.tasks.regression import CNNRegressionTask
 
 
@@ -109,10 +110,7 @@ def main() -> None:
     model = CNNRegressionTask(
         backbone="fcnn",
         backbone_kwargs={"widths": args.widths},
-        num_views=len(args.views),
-        window=args.window,
-        views=args.views,
-        image_size=size,
+        spec=DataSpec(views=tuple(args.views), window=args.window, image_size=size),
     )
     model.normalizer.load_stats(stats)
     best = {"hand-written loop": float("inf"), "Lightning Trainer": float("inf")}

@@ -1,7 +1,7 @@
 """Normalisation statistics, fitted on training trials only.
 
 :func:`fit_stats` reads the training sequences; the model's
-:class:`~dlfd_lightning.models.normalizer.Normalizer` keeps the result as buffers, so the statistics travel
+``Normalizer`` (a model part) keeps the result as buffers, so the statistics travel
 inside every checkpoint and a loaded model normalises exactly as it did in training.
 """
 

@@ -1,0 +1,177 @@
+"""Tests of the checkpoints module: plain-data checkpoints, one clear message for a bad file at every entry
+point that reads one, format checks and the format-1 converter."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import torch
+from helpers import ONE_SHORT_EPOCH, QUICKSTART, REPO, cli_args, save_task_checkpoint
+
+from dlfd_lightning import CNNRegressionTask, DataSpec, KFRMLPTask
+from dlfd_lightning.checkpoints import (
+    CHECKPOINT_FORMAT,
+    FORMAT_KEY,
+    convert_checkpoint,
+    encoder_hash,
+    load_encoder,
+    read_checkpoint,
+)
+from dlfd_lightning.errors import CheckpointError
+from dlfd_lightning.main import main
+
+KF_RMLP = str(REPO / "configs" / "synthetic" / "kf_rmlp.yaml")
+UNREADABLE = "cannot be read as a checkpoint with weights_only=True"
+
+
+@pytest.fixture(scope="module")
+def fitted(tiny_root: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    """A one-short-epoch quickstart fit on tiny data: (its last.ckpt, the work folder)."""
+    work = tmp_path_factory.mktemp("checkpoints")
+    main(cli_args("fit", QUICKSTART, tiny_root, work, "fit", *ONE_SHORT_EPOCH))
+    return next((work / "fit").rglob("last.ckpt")), work
+
+
+@pytest.fixture
+def corrupted(fitted: tuple[Path, Path], tmp_path: Path) -> Path:
+    """The fitted checkpoint cut in half, as an interrupted copy leaves it."""
+    data = fitted[0].read_bytes()
+    path = tmp_path / "corrupted.ckpt"
+    path.write_bytes(data[: len(data) // 2])
+    return path
+
+
+def test_a_task_checkpoint_loads_with_weights_only(fitted: tuple[Path, Path]) -> None:
+    ckpt, _ = fitted
+    saved = torch.load(ckpt, map_location="cpu", weights_only=True)  # raises if any object needs unpickling
+    assert saved[FORMAT_KEY] == CHECKPOINT_FORMAT
+    spec = DataSpec.from_dict(saved["hyper_parameters"]["spec"])
+    assert spec.views == ("p1_left", "p2_left") and spec.image_size == (24, 32) and spec.state_dim == 13
+    task = CNNRegressionTask.load_from_checkpoint(ckpt, map_location="cpu")
+    assert task.spec == spec and bool(task.normalizer.fitted)
+    for key, value in saved["state_dict"].items():
+        torch.testing.assert_close(task.state_dict()[key], value, rtol=0, atol=0)
+
+
+def test_spec_is_stored_as_plain_data_whatever_the_caller_passes() -> None:
+    spec = DataSpec(views=("p2_left",), window=3, image_size=(32, 40))
+    task = CNNRegressionTask(backbone="fcnn", backbone_kwargs={"widths": [4]}, spec=spec)
+    assert task.hparams["spec"] == spec.to_dict() and isinstance(task.hparams["spec"]["views"], list)
+    assert CNNRegressionTask(backbone="fcnn", backbone_kwargs={"widths": [4]}, spec=spec.to_dict()).spec == spec
+
+
+def _clean_exit(capsys: pytest.CaptureFixture[str], args: list[str]) -> str:
+    """Run the CLI, expect the one-paragraph error exit, return what it printed."""
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as exc:
+        main(args)
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert "Traceback" not in err
+    return err
+
+
+def test_a_corrupted_checkpoint_gets_the_same_clear_message_at_every_entry_point(
+    fitted: tuple[Path, Path], corrupted: Path, tiny_root: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    _, work = fitted
+    # fit with --data.encoder_ckpt: the data module reads it for the feature cache
+    err = _clean_exit(capsys, cli_args("fit", KF_RMLP, tiny_root, work, "kf", "--data.encoder_ckpt", str(corrupted)))
+    assert f"encoder_ckpt {corrupted} {UNREADABLE}" in err
+    # test --ckpt_path: read before Lightning's own weights_only load would fail with an UnpicklingError
+    err = _clean_exit(capsys, cli_args("test", QUICKSTART, tiny_root, work, "test", "--ckpt_path", str(corrupted)))
+    assert f"ckpt_path {corrupted} {UNREADABLE}" in err
+    # the KF-RMLP set-up copies the encoder's fusion from its checkpoint
+    kf = KFRMLPTask(spec=DataSpec(feature_dim=8, encoder_hash="x"))
+    with pytest.raises(CheckpointError, match=f"encoder_ckpt {corrupted} {UNREADABLE}"):
+        kf.load_fusion(corrupted)
+    # and from Python
+    with pytest.raises(CheckpointError, match=f"checkpoint {corrupted} {UNREADABLE}"):
+        CNNRegressionTask.load_from_checkpoint(corrupted)
+
+
+def test_missing_and_foreign_files_are_named(tmp_path: Path) -> None:
+    with pytest.raises(CheckpointError, match=r"ckpt_path .*nowhere\.ckpt is not a file"):
+        read_checkpoint(tmp_path / "nowhere.ckpt", "ckpt_path")
+    torch.save({"state_dict": {}, "hyper_parameters": {}}, tmp_path / "foreign.ckpt")
+    with pytest.raises(CheckpointError, match="not written by a dlfd_lightning task"):
+        read_checkpoint(tmp_path / "foreign.ckpt")
+    torch.save({"weights": torch.zeros(1)}, tmp_path / "bare.ckpt")
+    with pytest.raises(CheckpointError, match="not a Lightning checkpoint"):
+        read_checkpoint(tmp_path / "bare.ckpt")
+    torch.save({"state_dict": {}, "hyper_parameters": {}, FORMAT_KEY: 99}, tmp_path / "future.ckpt")
+    with pytest.raises(CheckpointError, match="format 99"):
+        read_checkpoint(tmp_path / "future.ckpt")
+
+
+def _as_format_1(ckpt: Path, target: Path, **extra: object) -> Path:
+    """What dlfd_lightning 0.1 wrote for the same model: the spec's fields as separate hyperparameters."""
+    saved = torch.load(ckpt, map_location="cpu", weights_only=True)
+    spec = saved["hyper_parameters"].pop("spec")
+    saved["hyper_parameters"].update(
+        num_views=len(spec["views"]),
+        in_chans=spec["in_chans"],
+        state_dim=sum(size for _, size in spec["state_fields"]),
+        calibration_dim=spec["calibration_dim"],
+        window=spec["window"],
+        views=spec["views"],
+        image_size=spec["image_size"],
+        **extra,
+    )
+    saved[FORMAT_KEY] = 1
+    torch.save(saved, target)
+    return target
+
+
+def test_an_old_checkpoint_is_refused_with_the_converter_named_and_converts(
+    fitted: tuple[Path, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str], tiny_root: Path
+) -> None:
+    ckpt, work = fitted
+    old = _as_format_1(ckpt, tmp_path / "old.ckpt")
+    with pytest.raises(CheckpointError, match=r"format 1 .*python -m dlfd_lightning convert OLD\.ckpt NEW\.ckpt"):
+        CNNRegressionTask.load_from_checkpoint(old)
+    err = _clean_exit(capsys, cli_args("test", QUICKSTART, tiny_root, work, "old", "--ckpt_path", str(old)))
+    assert "format 1" in err
+
+    main(["convert", str(old), str(tmp_path / "new.ckpt")])
+    new = torch.load(tmp_path / "new.ckpt", map_location="cpu", weights_only=True)
+    original = torch.load(ckpt, map_location="cpu", weights_only=True)
+    assert new["hyper_parameters"]["spec"] == original["hyper_parameters"]["spec"]
+    assert new[FORMAT_KEY] == CHECKPOINT_FORMAT and old.exists()
+    assert encoder_hash(load_encoder(tmp_path / "new.ckpt")[0].encoder, new["hyper_parameters"]) == (
+        load_encoder(ckpt)[0].identity
+    )
+    with pytest.raises(CheckpointError, match="exists"):
+        convert_checkpoint(old, tmp_path / "new.ckpt")
+    with pytest.raises(CheckpointError, match="of format 2 already"):
+        convert_checkpoint(tmp_path / "new.ckpt", tmp_path / "newer.ckpt")
+
+
+def test_convert_maps_old_state_sizes_to_named_fields(fitted: tuple[Path, Path], tmp_path: Path) -> None:
+    ckpt, _ = fitted
+    old = _as_format_1(ckpt, tmp_path / "old.ckpt")
+    saved = torch.load(old, weights_only=True)
+    saved["hyper_parameters"]["state_dim"] = 33
+    torch.save(saved, old)
+    convert_checkpoint(old, tmp_path / "new.ckpt")
+    spec = DataSpec.from_dict(torch.load(tmp_path / "new.ckpt", weights_only=True)["hyper_parameters"]["spec"])
+    assert [name for name, _ in spec.state_fields] == [
+        "arm2_pose",
+        "arm2_joints",
+        "arm2_velocity",
+        "arm1_pose",
+        "arm1_joints",
+    ]
+    saved["hyper_parameters"]["state_dim"] = 14
+    torch.save(saved, old)
+    with pytest.raises(CheckpointError, match="state_dim 14"):
+        convert_checkpoint(old, tmp_path / "other.ckpt")
+
+
+def test_a_checkpoint_for_other_data_is_refused_by_name(tmp_path: Path) -> None:
+    task = CNNRegressionTask(backbone="fcnn", backbone_kwargs={"widths": [4]}, spec=DataSpec(window=2))
+    path = save_task_checkpoint(task, tmp_path / "w2.ckpt")
+    other = CNNRegressionTask(backbone="fcnn", backbone_kwargs={"widths": [4]}, spec=DataSpec(window=3))
+    with pytest.raises(CheckpointError, match=r"window: model 2, data 3"):
+        other.on_load_checkpoint(torch.load(path, weights_only=True))
