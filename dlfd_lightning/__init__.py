@@ -12,8 +12,9 @@ thread or a generator process, say) does not pay for torch and Lightning::
 
 from __future__ import annotations
 
-import importlib
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
+
+from dlfd_lightning._exports import lazy_exports
 
 __version__ = "0.2.0"
 
@@ -57,12 +58,4 @@ if TYPE_CHECKING:
     from dlfd_lightning.tasks.sequence import RecurrentTask
 
 
-def __getattr__(name: str) -> Any:
-    module = _EXPORTS.get(name)
-    if module is None:
-        raise AttributeError(f"module 'dlfd_lightning' has no attribute {name!r}")
-    return getattr(importlib.import_module(module), name)
-
-
-def __dir__() -> list[str]:
-    return sorted(__all__)
+__getattr__, __dir__ = lazy_exports("dlfd_lightning", _EXPORTS)

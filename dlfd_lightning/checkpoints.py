@@ -85,13 +85,7 @@ def read_checkpoint(path: str | Path, role: str = "checkpoint") -> dict[str, Any
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"{role} {path} is not a file; give the .ckpt of a trained task (e.g. last.ckpt)")
-    try:
-        checkpoint = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as err:  # UnpicklingError, RuntimeError, EOFError, ... depending on the damage
-        raise CheckpointError(
-            f"{role} {path} cannot be read as a checkpoint with weights_only=True: the file is damaged, "
-            f"truncated or not a torch checkpoint ({type(err).__name__}: {_first_line(err)})"
-        ) from err
+    checkpoint = _load_weights_only(path, f"{role} {path} cannot be read as a checkpoint with weights_only=True")
     hparams = checkpoint.get("hyper_parameters") if isinstance(checkpoint, Mapping) else None
     state = checkpoint.get("state_dict") if isinstance(checkpoint, Mapping) else None
     if not isinstance(hparams, Mapping) or not isinstance(state, Mapping):
@@ -391,13 +385,7 @@ def _read_state_dict(path: Path) -> Mapping[str, Tensor]:
             return load_file(str(path), device="cpu")
         except Exception as error:  # safetensors raises its own error types for corrupt files
             raise CheckpointError(f"weights file {path} is not a valid safetensors file: {error}") from error
-    try:
-        obj = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as error:  # UnpicklingError, RuntimeError, EOFError, ... depending on the damage
-        raise CheckpointError(
-            f"weights file {path} cannot be read as a torch state dict with weights_only=True ({error}); "
-            f"save model.state_dict() with torch.save or as .safetensors"
-        ) from error
+    obj = _load_weights_only(path, f"weights file {path} cannot be read as a torch state dict with weights_only=True")
     if isinstance(obj, Mapping) and isinstance(obj.get("state_dict"), Mapping):
         obj = obj["state_dict"]
     if not isinstance(obj, Mapping) or not all(isinstance(value, Tensor) for value in obj.values()):
@@ -436,6 +424,18 @@ def _preview(keys: Sequence[str], limit: int = 5) -> str:
     shown = ", ".join(repr(key) for key in keys[:limit])
     rest = len(keys) - limit
     return f"{shown} and {rest} more" if rest > 0 else shown
+
+
+def _load_weights_only(path: Path, failure: str) -> Any:
+    """``torch.load(path, weights_only=True)`` on the CPU; any failure is a CheckpointError starting ``failure``."""
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:  # UnpicklingError, RuntimeError, EOFError, ... depending on the damage
+        raise CheckpointError(
+            f"{failure}: the file is damaged, truncated, holds objects other than tensors and plain data, or is "
+            f"no torch file ({type(err).__name__}: {_first_line(err)}); save a state dict with torch.save, as "
+            ".safetensors, or a Lightning checkpoint"
+        ) from err
 
 
 def _first_line(err: BaseException) -> str:

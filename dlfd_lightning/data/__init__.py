@@ -7,8 +7,9 @@ does not also load torch.
 
 from __future__ import annotations
 
-import importlib
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
+
+from dlfd_lightning._exports import lazy_exports
 
 _EXPORTS = {
     "Trial": "dlfd_lightning.data.reader",
@@ -54,12 +55,4 @@ if TYPE_CHECKING:
     from dlfd_lightning.data.windows import TrialSequence, WindowDataset
 
 
-def __getattr__(name: str) -> Any:
-    module = _EXPORTS.get(name)
-    if module is None:
-        raise AttributeError(f"module 'dlfd_lightning.data' has no attribute {name!r}")
-    return getattr(importlib.import_module(module), name)
-
-
-def __dir__() -> list[str]:
-    return sorted(__all__)
+__getattr__, __dir__ = lazy_exports("dlfd_lightning.data", _EXPORTS)
