@@ -5,8 +5,8 @@
 (b) FrameCache.build with workers=0 (decode, resize, write, in this process);
 (c) FrameCache.build with --workers threads, each decoding one video straight into its entry's memory map.
 Goals: (b)/(a) <= 1.2 (the cache adds little to the decode it cannot avoid), (c)/(b) < 1 (the parallel build
-beats the single-process one) and (c)/(a) < 1 (it beats even the bare loop). Each build writes into a fresh temporary folder; the videos are read once first so
-that all three runs find them in the page cache.
+beats the single-process one) and (c)/(a) < 1 (it beats even the bare loop). Each build writes into a fresh
+temporary folder; the videos are read once first so that all runs find them in the page cache.
 
     python benchmarks/cache_build.py --trials 1-10 --repeat 3
 """

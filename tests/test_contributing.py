@@ -1,0 +1,43 @@
+"""The task that CONTRIBUTING.md shows as the way to add one runs as written."""
+
+from __future__ import annotations
+
+import re
+import textwrap
+from collections.abc import Sequence
+
+import torch
+from helpers import REPO
+from lightning.pytorch.cli import OptimizerCallable
+from torch import Tensor
+
+from dlfd_lightning import constants as K
+from dlfd_lightning.models.heads import DenseHead
+from dlfd_lightning.spec import DataSpec, SpecLike
+from dlfd_lightning.tasks.base import PoseTask, adam
+
+
+def test_the_documented_task_builds_trains_and_keeps_its_spec() -> None:
+    text = (REPO / "CONTRIBUTING.md").read_text()
+    block = re.search(r"\n( {6}class StateOnlyTask.*?)\n\n- ", text, re.S)
+    assert block is not None, "CONTRIBUTING.md no longer shows StateOnlyTask"
+    names = {
+        "PoseTask": PoseTask,
+        "adam": adam,
+        "DenseHead": DenseHead,
+        "K": K,
+        "Sequence": Sequence,
+        "OptimizerCallable": OptimizerCallable,
+        "SpecLike": SpecLike,
+        "Tensor": Tensor,
+    }
+    exec(textwrap.dedent(block.group(1)), names)
+    spec = DataSpec(window=3, state_fields=(("arm2_pose", 7), ("arm2_joints", 6), ("arm2_velocity", 7)))
+    task = names["StateOnlyTask"](spec=spec)
+    batch = {K.STATE: torch.randn(5, 3, 20), K.PAD_MASK: torch.zeros(5, 3, dtype=torch.bool)}
+    out = task(batch)
+    assert out.shape == (5, 7)
+    optimizer = task.configure_optimizers()
+    out.square().mean().backward()
+    optimizer.step()
+    assert task.hparams["spec"] == spec.to_dict()
