@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import importlib
 import inspect
+import math
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -103,10 +104,24 @@ def test_configs_are_found() -> None:
 
 @pytest.mark.parametrize("config", CONFIGS, ids=[str(p.relative_to(REPO / "configs")) for p in CONFIGS])
 def test_config_runs_a_fast_dev_run_fit(
-    config: Path, tiny_root: Path, cache: Path, request: pytest.FixtureRequest, tmp_path: Path
+    config: Path,
+    tiny_root: Path,
+    cache: Path,
+    request: pytest.FixtureRequest,
+    tmp_path: Path,
+    caplog: pytest.LogCaptureFixture,
 ) -> None:
-    extra: tuple[str, ...] = ("--trainer.fast_dev_run", "true")
+    # one training, validation and test batch each; the config's own test_after_fit prints the test table
+    extra: tuple[str, ...] = ("--trainer.fast_dev_run", "true", "--test_after_fit", "true")
     if reads_features(config):
         # requested only here, so a run of the CNN configs alone trains no encoder
         extra += ("--data.encoder_ckpt", str(request.getfixturevalue("encoder_ckpt")))
-    main(tiny_args(config, tiny_root, cache, tmp_path / "out", *extra))
+    with caplog.at_level("INFO"):
+        main(tiny_args(config, tiny_root, cache, tmp_path / "out", *extra))
+    table = caplog.text[caplog.text.index("test trials: paper metrics") :].splitlines()
+    rows = {line.split()[0]: line.split()[1:] for line in table[2:5]}
+    assert list(rows) == ["model", "persistence", "constant_velocity"]
+    for name, cells in rows.items():
+        values = [float(c) for c in cells[:6]]  # MAE, AE, MSE, E>0.01, mm, degrees
+        assert all(math.isfinite(v) and v >= 0 for v in values), (name, cells)
+        assert values[0] >= values[1] > 0, (name, cells)  # the largest error bounds the mean one

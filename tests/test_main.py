@@ -6,12 +6,15 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 from helpers import QUICKSTART, cli_args
 
 from dlfd_lightning.checkpoints import CHECKPOINT_FORMAT
+from dlfd_lightning.datamodules.dlfd import DLfDDataModule
 from dlfd_lightning.main import main
+from dlfd_lightning.tasks.regression import CNNRegressionTask
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -104,6 +107,19 @@ def test_predict_writes_a_table_of_poses(tiny_root: Path, tmp_path: Path) -> Non
     rows = list(csv.reader(out.open()))
     assert rows[0] == ["trial", "t", "qx", "qy", "qz", "qw", "x", "y", "z"]
     body = [[float(v) for v in r] for r in rows[1:]]
-    assert len(body) > 0 and [r[:2] for r in body] == sorted(r[:2] for r in body)
-    # predicted quaternions are unit length
-    assert all(abs(sum(v * v for v in r[2:6]) - 1) < 1e-6 for r in body)
+    assert [r[:2] for r in body] == sorted(r[:2] for r in body)
+    # one row per test window, in trial and sample order, each the model's pose for that window
+    task = CNNRegressionTask.load_from_checkpoint(ckpt, map_location="cpu").eval()
+    dm = DLfDDataModule(
+        root=str(tiny_root), image_size=(24, 32), sample_stride=2, cache_dir=str(tmp_path / "cache"), cache_workers=0
+    )
+    dm.setup("predict")
+    windows = dm.datasets["test"]
+    assert len(body) == len(windows)
+    batch = windows.__getitems__(list(range(len(windows))))
+    with torch.no_grad():
+        expected = task.predict_pose(batch, task(batch))  # (S, 7)
+    order = sorted(range(len(windows)), key=lambda i: (int(batch["trial"][i]), int(batch["t"][i])))
+    assert [r[:2] for r in body] == [[float(batch["trial"][i]), float(batch["t"][i])] for i in order]
+    np.testing.assert_allclose([r[2:] for r in body], expected[order].numpy(), rtol=1e-6, atol=1e-9)
+    assert all(abs(sum(v * v for v in r[2:6]) - 1) < 1e-6 for r in body)  # unit quaternions

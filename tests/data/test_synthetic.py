@@ -348,11 +348,18 @@ def test_refuses_a_non_empty_out(tmp_path: Path) -> None:
 
 
 @pytest.mark.parametrize(
-    "kwargs",
-    [{"trials": 0}, {"samples": (30, 20)}, {"samples": (1, 5)}, {"views": ["p4_left"]}, {"workers": 0}, {"seed": -1}],
+    ("kwargs", "message"),
+    [
+        ({"trials": 0}, r"trials=0: need a whole number >= 1"),
+        ({"samples": (30, 20)}, r"samples"),
+        ({"samples": (1, 5)}, r"samples"),
+        ({"views": ["p4_left"]}, r"p4_left"),
+        ({"workers": 0}, r"workers=0: need a whole number >= 1"),
+        ({"seed": -1}, r"seed=-1"),
+    ],
 )
-def test_rejects_bad_arguments(tmp_path: Path, kwargs: dict[str, object]) -> None:
-    with pytest.raises(DatasetError):
+def test_rejects_bad_arguments(tmp_path: Path, kwargs: dict[str, object], message: str) -> None:
+    with pytest.raises(DatasetError, match=message):
         write_synthetic_dataset(tmp_path / "out", **kwargs)  # type: ignore[arg-type]
     assert not (tmp_path / "out").exists()
 

@@ -50,9 +50,12 @@ def test_window_ends_at_t_and_never_sees_the_future(dataset: WindowDataset) -> N
     for i in range(len(dataset)):
         item = dataset[i]
         t = int(item[K.TIME])
-        steps = item[K.STATE][:, 1]
-        assert steps.max() == t  # the last step is the labelled one ...
-        assert (item[K.IMAGES][:, :, 1, 0, 0].long() % 100 <= t).all()  # ... and no frame after it
+        trial = int(item[K.TRIAL])
+        expected = [max(t - 2 + k, 0) for k in range(3)]  # t-N+1 .. t, the first sample repeated before 0
+        assert item[K.STATE][:, 1].tolist() == expected  # the last step is the labelled one ...
+        assert item[K.IMAGES][:, 0, 1, 0, 0].tolist() == expected  # ... and no frame after it, nor before
+        assert item[K.IMAGES][:, 1, 1, 0, 0].tolist() == [e + 100 for e in expected]  # the second view alike
+        assert (item[K.IMAGES][:, :, 0, 0, 0] % 100 == trial).all() and (item[K.STATE][:, 0] == trial).all()
         assert float(item[K.NEXT_POSE][4]) == float(item[K.CURRENT_POSE][4]) + 0.5
         prev = float(item[K.PREVIOUS_POSE][4])
         assert prev == float(item[K.CURRENT_POSE][4]) - (1 if t > 0 else 0)

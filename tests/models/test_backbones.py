@@ -58,8 +58,12 @@ def test_train_mode_returns_features_that_backpropagate(name: str) -> None:
     out = model(torch.randn(2, 1, 32, 32))
     assert isinstance(out, torch.Tensor)
     assert out.shape == (2, model.num_features)
-    out.sum().backward()
-    assert all(p.grad is not None for p in model.parameters())
+    (out * torch.randn_like(out)).sum().backward()  # a random direction: no symmetry cancels the gradient
+    grads = [p.grad for p in model.parameters()]
+    assert all(g is not None for g in grads)
+    first, last = grads[0], grads[-1]
+    assert first is not None and last is not None
+    assert float(first.abs().sum()) > 0 and float(last.abs().sum()) > 0  # from the input end to the output end
 
 
 def test_builtin_names_are_case_insensitive() -> None:

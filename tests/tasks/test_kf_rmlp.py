@@ -217,3 +217,44 @@ def test_a_non_finite_batch_is_skipped_and_reported(encoder: tuple[Path, Path], 
     assert float(trainer.callback_metrics["train/skipped"]) == 1.0
     assert all(torch.isfinite(p).all() for p in model.parameters())
     assert torch.isfinite(trainer.callback_metrics["train/loss"])  # the last (good) batch's, not a NaN
+
+
+def test_bands_after_loading_a_checkpoint_are_those_of_the_trained_filter(
+    encoder: tuple[Path, Path], tiny_root: Path, tmp_path: Path
+) -> None:
+    dm = _datamodule(encoder, tiny_root, InOrder)
+    trained = _task(dm)
+    saver = ModelCheckpoint(dirpath=tmp_path, save_last=True)
+    _trainer(2, enable_checkpointing=True, limit_train_batches=3, callbacks=[saver]).fit(trained, datamodule=dm)
+
+    def stds(model: KFRMLPTask, **kwargs: Any) -> torch.Tensor:
+        preds = cast(list[dict[str, torch.Tensor]], _trainer(1).predict(model, datamodule=dm, **kwargs))
+        return torch.cat([p["std"] for p in preds])  # (S, 7)
+
+    live = stds(trained)  # the weights and P held at the end of fit
+    restored = stds(_task(dm), ckpt_path=str(tmp_path / "last.ckpt"))  # what `predict --ckpt_path` does
+    loaded = stds(KFRMLPTask.load_from_checkpoint(tmp_path / "last.ckpt"))
+    prior = stds(_task(dm))  # P0: what a model that lost its filter state would show
+    moves = trained.normalizer.delta_std > 1e-9
+    torch.testing.assert_close(restored, live, rtol=1e-9, atol=0)
+    torch.testing.assert_close(loaded, live, rtol=1e-9, atol=0)
+    assert not torch.allclose(prior[:, moves], live[:, moves], rtol=1e-3)
+
+
+def test_coverage_is_the_share_of_label_positions_inside_the_predicted_band(
+    encoder: tuple[Path, Path], tiny_root: Path
+) -> None:
+    dm = _datamodule(encoder, tiny_root)
+    model = _task(dm)
+    _trainer(1, limit_train_batches=3).fit(model, datamodule=dm)
+    trainer = _trainer(1)
+    coverage = trainer.test(model, datamodule=dm, verbose=False)[0]["test/model/coverage95"]
+    preds = cast(list[dict[str, torch.Tensor]], trainer.predict(model, datamodule=dm))  # test windows, in order
+    pose, std = torch.cat([p["pose"] for p in preds]), torch.cat([p["std"] for p in preds])  # (S, 7) each
+    windows = dm.datasets["test"]
+    label = windows.__getitems__(list(range(len(windows))))[K.NEXT_POSE]  # (S, 7)
+    moves = model.normalizer.delta_std[K.POS_SLICE] > 1e-9
+    inside = (label - pose)[:, K.POS_SLICE].abs() <= 1.959963984540054 * std[:, K.POS_SLICE]  # (S, 3)
+    expected = inside[:, moves].double().mean().item()
+    assert expected > 0.0  # a band that holds no label at all would be a broken band
+    assert coverage == pytest.approx(expected, abs=1e-6)

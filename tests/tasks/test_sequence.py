@@ -37,12 +37,25 @@ def _batch(images: torch.Tensor) -> dict[str, torch.Tensor]:
 
 @pytest.mark.parametrize("head", ["lstm", "gru", "rnn", "dense"])
 def test_heads_learn_from_windows_of_features(head: str) -> None:
-    task = RecurrentTask(head=head, hidden=(6, 4), dense=(3,), spec=FEATURES)
-    out = task(_batch(torch.randn(B, N, V, F)))  # (B, N, V, F) features
-    assert out.shape == (B, 7)
-    out.sum().backward()
+    torch.manual_seed(0)
+    task = RecurrentTask(
+        head=head, hidden=(6, 4), dense=(3,), spec=FEATURES, optimizer=lambda p: torch.optim.Adam(p, lr=1e-2)
+    )
+    batch = _batch(torch.randn(B, N, V, F))  # (B, N, V, F) features
+    assert task(batch).shape == (B, 7)
     assert task.fusion.image[0].weight.shape == (30, V * F)
     assert task.hparams["spec"]["encoder_hash"] == "abc" and task.encoder is None
+    # it learns: 100 Adam steps on one batch at least halve the loss against its standardised target
+    target = task.normalizer.target(batch[K.CURRENT_POSE], batch[K.NEXT_POSE])
+    optimizer = task.configure_optimizers()
+    losses = []
+    for _ in range(100):
+        loss = task.loss_fn(task(batch), target)
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+        losses.append(float(loss))
+    assert losses[-1] < 0.5 * losses[0], (losses[0], losses[-1])
 
 
 def test_cnn_and_head_train_end_to_end_on_frames() -> None:
@@ -50,9 +63,11 @@ def test_cnn_and_head_train_end_to_end_on_frames() -> None:
         backbone="fcnn", backbone_kwargs={"widths": [4]}, hidden=(6,), dense=(3,), spec=DataSpec(window=N)
     )
     images = torch.randint(0, 256, (B, N, V, 3, 24, 32), dtype=torch.uint8)  # (B, N, V, C, H, W)
-    task(_batch(images)).sum().backward()
+    out = task(_batch(images))
+    (out * torch.randn_like(out)).sum().backward()
     assert task.encoder is not None
-    assert next(task.encoder.parameters()).grad is not None  # the CNN learns with the head
+    grad = next(task.encoder.parameters()).grad  # the first convolution: the CNN learns with the head
+    assert grad is not None and float(grad.abs().sum()) > 0
     assert task.hparams["spec"]["feature_dim"] == 0  # it takes frames: data serving features is refused
 
 

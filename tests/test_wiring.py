@@ -1,0 +1,140 @@
+"""Wiring tests: a task's metrics and baselines against a direct computation, the metric's reduction across
+processes, the reader's rotation check, and the checkpoint's state winning over the data's at test time."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from helpers import QUICKSTART, cli_args
+
+from dlfd_lightning import constants as K
+from dlfd_lightning.data.reader import pose_from_matrices
+from dlfd_lightning.datamodules.dlfd import DLfDDataModule
+from dlfd_lightning.errors import DatasetError
+from dlfd_lightning.main import DLfDCLI
+from dlfd_lightning.metrics import PoseErrors
+from dlfd_lightning.spec import DataSpec
+from dlfd_lightning.tasks.base import PoseTask
+from dlfd_lightning.tasks.regression import CNNRegressionTask
+
+# label statistics far from (0, 1), so a metric computed in raw units instead of z-units shows
+POSE_MEAN = np.array([0.1, -0.2, 0.3, 0.9, 40.0, -25.0, 60.0])
+POSE_STD = np.array([0.5, 0.5, 0.5, 0.5, 2.0, 4.0, 8.0])
+
+
+def _task() -> CNNRegressionTask:
+    task = CNNRegressionTask(backbone="fcnn", backbone_kwargs={"widths": [4]}, spec=DataSpec())
+    stats = {f"{n}_{p}": np.zeros(7) if p == "mean" else np.ones(7) for n in ("delta", "pose") for p in ("mean", "std")}
+    stats.update(pose_mean=POSE_MEAN, pose_std=POSE_STD)
+    stats.update(state_mean=np.zeros(13), state_std=np.ones(13), calibration_mean=np.zeros(24))
+    stats.update(calibration_std=np.ones(24))
+    task.normalizer.load_stats(stats)
+    return task
+
+
+def _poses(rng: np.random.Generator, b: int) -> torch.Tensor:
+    quat = rng.normal(size=(b, 4))
+    quat /= np.linalg.norm(quat, axis=1, keepdims=True)
+    return torch.from_numpy(np.concatenate([quat, rng.normal(size=(b, 3)) * 5 + POSE_MEAN[4:]], axis=1))
+
+
+def _z(pose: np.ndarray) -> np.ndarray:
+    return (pose - POSE_MEAN) / POSE_STD
+
+
+def _constant_velocity(current: np.ndarray, previous: np.ndarray) -> np.ndarray:
+    pose = 2 * current - previous
+    pose[:, :4] /= np.linalg.norm(pose[:, :4], axis=1, keepdims=True)
+    return pose
+
+
+def test_task_scores_model_and_baselines_in_label_z_units_over_every_batch() -> None:
+    rng = np.random.default_rng(0)
+    task = _task()
+    batches, preds = [], []
+    for b in (5, 7):
+        batches.append({K.CURRENT_POSE: _poses(rng, b), K.PREVIOUS_POSE: _poses(rng, b), K.NEXT_POSE: _poses(rng, b)})
+        preds.append(batches[-1][K.NEXT_POSE] + torch.from_numpy(rng.normal(size=(b, 7)) * 0.01))
+    preds[0][0, 5] += 3.0  # the largest model error of all lies in the FIRST batch
+    for batch, pred in zip(batches, preds, strict=True):
+        task.update_metrics("test", batch, pred)
+
+    cat = {key: np.concatenate([b[key].numpy() for b in batches]) for key in batches[0]}
+    expected_pose = {
+        "model": np.concatenate([p.numpy() for p in preds]),
+        "persistence": cat[K.CURRENT_POSE],
+        "constant_velocity": _constant_velocity(cat[K.CURRENT_POSE], cat[K.PREVIOUS_POSE]),
+    }
+    for name, pose in expected_pose.items():
+        err = np.abs(_z(pose) - _z(cat[K.NEXT_POSE]))  # (S, 7) in label z-units
+        got = {k: float(v) for k, v in task._metric("test", name).compute().items()}
+        assert got["MAE"] == pytest.approx(err.max(), rel=1e-9), name
+        assert got["AE"] == pytest.approx(err.mean(), rel=1e-9), name
+        assert got["MSE"] == pytest.approx((err**2).mean(), rel=1e-9), name
+        assert got["E>0.01"] == pytest.approx(100 * (err > 0.01).mean(), rel=1e-9), name
+        mm = np.linalg.norm(pose[:, 4:] - cat[K.NEXT_POSE][:, 4:], axis=1).mean()
+        assert got["pos_mm"] == pytest.approx(mm, rel=1e-9), name
+
+
+def test_the_largest_error_survives_the_merge_of_two_processes_states() -> None:
+    # what DDP's reduction does to the states of two ranks: MAE must be the max of both, the rest sums
+    def metric(errors: list[float]) -> PoseErrors:
+        m = PoseErrors()
+        e = torch.tensor(errors, dtype=torch.float64)[:, None].expand(-1, 7)
+        pose = torch.zeros(len(errors), 7, dtype=torch.float64)
+        pose[:, 3] = 1
+        m.update(e, torch.zeros_like(e), pose, pose)
+        return m
+
+    rank0, rank1 = metric([0.5, 0.1]), metric([0.3, 0.2, 0.2])
+    rank0.merge_state(rank1)
+    out = rank0.compute()
+    assert float(out["MAE"]) == pytest.approx(0.5)
+    assert float(out["AE"]) == pytest.approx((0.5 + 0.1 + 0.3 + 0.2 + 0.2) / 5)
+    assert float(out["E>0.01"]) == pytest.approx(100.0)
+
+
+def test_a_reflection_is_not_a_rotation() -> None:
+    matrices = np.tile(np.eye(4), (3, 1, 1))
+    matrices[1, :3, :3] = np.diag([1.0, 1.0, -1.0])  # orthonormal, det -1: a mirror, not a pose
+    with pytest.raises(DatasetError, match=r"Data\.mat: field d of sample 2 is not a rotation .*det = -1"):
+        pose_from_matrices(matrices, "Data.mat", "d")
+    matrices[1, :3, :3] = np.eye(3)
+    assert pose_from_matrices(matrices).shape == (3, 7)
+
+
+def test_the_checkpoints_statistics_win_at_test_time(tiny_root: Path, tmp_path: Path) -> None:
+    fit_split = ("--data.train_trials", "[1, 2, 3]", "--data.val_trials", "[4]", "--data.test_trials", "[5, 6]")
+    test_split = ("--data.train_trials", "[4, 5, 6]", "--data.val_trials", "[1]", "--data.test_trials", "[2, 3]")
+    epoch = ("--trainer.max_epochs", "1", "--trainer.limit_train_batches", "2", "--test_after_fit", "false")
+    fit_args = cli_args("fit", QUICKSTART, tiny_root, tmp_path, "a", *fit_split, *epoch)
+    DLfDCLI(PoseTask, DLfDDataModule, subclass_mode_model=True, args=fit_args)
+    ckpt = next((tmp_path / "a").rglob("last.ckpt"))
+    saved = torch.load(ckpt, map_location="cpu", weights_only=True)["state_dict"]
+
+    cli = DLfDCLI(
+        PoseTask,
+        DLfDDataModule,
+        subclass_mode_model=True,
+        args=cli_args("test", QUICKSTART, tiny_root, tmp_path, "b", *test_split, "--ckpt_path", str(ckpt)),
+    )
+    data_stats = cli.datamodule.stats
+    assert data_stats is not None
+    for name in ("pose_mean", "pose_std", "state_mean", "delta_std"):
+        ours = getattr(cli.model.normalizer, name)
+        torch.testing.assert_close(ours, saved[f"normalizer.{name}"], rtol=0, atol=0)
+        assert not np.allclose(ours.numpy(), data_stats[name]), name  # the other split's would differ
+
+    # the printed persistence row: this split's test windows in the CHECKPOINT's label z-units
+    table = json.loads(next((tmp_path / "b").rglob("test_metrics.json")).read_text())
+    windows = cli.datamodule.datasets["test"]
+    batch = windows.__getitems__(list(range(len(windows))))
+    mean, std = saved["normalizer.pose_mean"].numpy(), saved["normalizer.pose_std"].numpy()
+    safe = np.where(std > 1e-9, std, 1.0)
+    z = lambda pose: np.where(std > 1e-9, (pose.numpy() - mean) / safe, 0.0)  # noqa: E731
+    expected = np.abs(z(batch[K.CURRENT_POSE]) - z(batch[K.NEXT_POSE])).mean()
+    assert table["persistence"]["AE"] == pytest.approx(expected, rel=1e-6)
