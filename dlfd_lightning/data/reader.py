@@ -259,7 +259,12 @@ def read_trial(
     n = fields["d"].shape[0]
     if sizes is None:
         sizes = read_dataset_sizes(root)
-    if sizes is not None and trial <= len(sizes) and sizes[trial - 1] != n:
+    if sizes is not None and trial > len(sizes):
+        raise DatasetError(
+            f"{data_dir(root) / 'DatasetSize.csv'}: lists the sample counts of {len(sizes)} trials, but trial "
+            f"{trial} exists; give one count per trial (trial 1 first), or remove the file to skip the check"
+        )
+    if sizes is not None and sizes[trial - 1] != n:
         raise DatasetError(
             f"{mat_path}: holds {n} samples but DatasetSize.csv says trial {trial} has {sizes[trial - 1]}"
         )

@@ -222,8 +222,59 @@ def test_sample_count_must_match_dataset_size(tiny_copy: Path) -> None:
         read_trial(tiny_copy, 1)
 
 
-def _write_video(path: Path, frames: int) -> None:
-    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), 25.0, (310, 244))
+def test_inf_is_refused(tiny_copy: Path) -> None:
+    def edit(cells: np.ndarray) -> np.ndarray:
+        cells[0, 1][0, 1][2, 0] = -np.inf  # a joint of Arm 2 at sample 2
+        return cells
+
+    path = _rewrite_cells(tiny_copy, 1, edit)
+    with pytest.raises(DatasetError, match=rf"{path}: field b of sample 2 holds NaN or inf"):
+        read_trial(tiny_copy, 1)
+
+
+def test_a_short_or_malformed_dataset_size_is_named(tiny_copy: Path) -> None:
+    path = tiny_copy / "Data" / "DatasetSize.csv"
+    sizes = read_dataset_sizes(tiny_copy)
+    path.write_text(",".join(str(s) for s in sizes[:3]))  # trials 4-6 have no count
+    read_trial(tiny_copy, 3)
+    with pytest.raises(DatasetError, match=r"DatasetSize\.csv: lists the sample counts of 3 trials, but trial 4"):
+        read_trial(tiny_copy, 4)
+    path.write_text("160,abc,170")
+    with pytest.raises(DatasetError, match=r"DatasetSize\.csv: expected one line of comma-separated sample counts"):
+        read_dataset_sizes(tiny_copy)
+    path.write_text("160,-3,170")
+    with pytest.raises(DatasetError, match=r"sample counts must be positive integers"):
+        read_dataset_sizes(tiny_copy)
+
+
+@pytest.mark.parametrize(
+    ("edit", "message"),
+    [
+        (lambda rows: rows.__setitem__((3, 4), np.nan), "holds NaN or inf"),
+        (lambda rows: rows.__setitem__((0, 11), np.inf), "holds NaN or inf"),
+        (lambda rows: rows[:11], "expected 12 rows x 12 values, found 11 x 12"),
+        (lambda rows: rows[:, :10], "expected 12 rows x 12 values, found 12 x 10"),
+        (lambda rows: rows.__setitem__((2, 0), 3.0), r"row 3 \(\[R row-major, t\]\) does not hold an orthonormal"),
+    ],
+)
+def test_bad_calibration_is_named(tiny_copy: Path, edit: object, message: str) -> None:
+    path = tiny_copy / "Data" / "calibrationData.csv"
+    rows = np.loadtxt(path, delimiter=",", ndmin=2)
+    edited = edit(rows)  # type: ignore[operator]
+    np.savetxt(path, rows if edited is None else edited, delimiter=",")
+    with pytest.raises(DatasetError, match=rf"{path}: {message}"):
+        read_calibration(tiny_copy, TINY_VIEWS)
+
+
+def test_a_missing_calibration_file_is_named(tiny_copy: Path) -> None:
+    path = tiny_copy / "Data" / "calibrationData.csv"
+    path.unlink()
+    with pytest.raises(DatasetError, match=rf"{path} is missing"):
+        read_calibration(tiny_copy, TINY_VIEWS)
+
+
+def _write_video(path: Path, frames: int, fps: float = 25.0) -> None:
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (310, 244))
     for _ in range(frames):
         writer.write(np.zeros((244, 310, 3), np.uint8))
     writer.release()
@@ -238,6 +289,10 @@ def test_video_problems_are_named(tiny_copy: Path) -> None:
     _write_video(folder / "p1_left.mp4", 5)
     _write_video(folder / "p2_left.mp4", 5)
     with pytest.raises(DatasetError, match=r"p1_left.mp4: 5 frames at 25 fps leave"):
+        read_trial(tiny_copy, 1, TINY_VIEWS)
+    _write_video(folder / "p1_left.mp4", frames, fps=25.0)
+    _write_video(folder / "p2_left.mp4", frames, fps=30.0)
+    with pytest.raises(DatasetError, match=rf"{folder}: the views have unequal frame rates \[25\.0, 30\.0\]"):
         read_trial(tiny_copy, 1, TINY_VIEWS)
     (folder / "p1_left.mp4").write_bytes(b"\x00" * 100)
     with pytest.raises(DatasetError, match=r"p1_left\.mp4: OpenCV cannot open this video"):

@@ -3,6 +3,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from dlfd_lightning import constants as K
 from dlfd_lightning.data.windows import TrialSequence, WindowDataset, collate_windows
@@ -114,3 +116,37 @@ def test_bad_arguments() -> None:
     seq = _sequence(1, 3, 0.0)
     with pytest.raises(ValueError, match="unequal lengths"):
         TrialSequence(1, seq.state[:2], seq.current_pose, seq.next_pose, seq.frames)
+
+
+# Properties over random trials, windows and strides ----------------------------------------------------
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    lengths=st.lists(st.integers(1, 12), min_size=1, max_size=4),
+    window=st.integers(1, 6),
+    stride=st.integers(1, 4),
+    data=st.data(),
+)
+def test_every_window_is_the_past_of_its_own_trial(
+    lengths: list[int], window: int, stride: int, data: st.DataObject
+) -> None:
+    seqs = [_sequence(number, n, 1000.0 * number) for number, n in enumerate(lengths, start=1)]
+    dataset = WindowDataset(seqs, np.zeros((2, 24)), window=window, sample_stride=stride)
+    # every stride-th sample of every trial is an item, once
+    assert len(dataset) == sum(-(-n // stride) for n in lengths)
+    items = data.draw(st.lists(st.integers(0, len(dataset) - 1), min_size=1, max_size=8))
+    batch = dataset.__getitems__(items)
+    for row in range(len(items)):
+        trial, t = int(batch[K.TRIAL][row]), int(batch[K.TIME][row])
+        assert t % stride == 0 and 0 <= t < lengths[trial - 1]
+        wanted = np.arange(t - window + 1, t + 1)  # t-N+1 .. t
+        pad = wanted < 0
+        assert batch[K.PAD_MASK][row].numpy().tolist() == pad.tolist()  # padding exactly before the trial
+        served = np.maximum(wanted, 0)  # padded steps repeat the trial's first sample
+        images = batch[K.IMAGES][row].long().numpy()  # (N, V, C, H, W)
+        assert (images[:, :, 0, 0, 0] % 100 == trial).all()  # never another trial's frame
+        assert images[:, 0, 1, 0, 0].tolist() == served.tolist()  # never a frame after t
+        assert batch[K.STATE][row][:, 1].numpy().tolist() == served.tolist()  # nor a state after t
+        assert float(batch[K.CURRENT_POSE][row][4]) == 1000.0 * trial + t  # the label is that of t
+        assert float(batch[K.NEXT_POSE][row][4]) == 1000.0 * trial + t + 0.5
