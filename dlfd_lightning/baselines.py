@@ -13,12 +13,12 @@ from torch import Tensor
 
 
 def persistence(current_pose: Tensor, previous_pose: Tensor) -> Tensor:
-    """(B, 7) -> (B, 7): the next commanded pose is the current pose."""
+    """(..., 7) -> (..., 7): the next commanded pose is the current pose."""
     return current_pose
 
 
 def constant_velocity(current_pose: Tensor, previous_pose: Tensor) -> Tensor:
-    """(B, 7) -> (B, 7): extrapolate the last step (quaternion re-normalised); persistence at t = 0."""
+    """(..., 7) -> (..., 7): extrapolate the last step (quaternion re-normalised); persistence at t = 0."""
     pose = 2 * current_pose - previous_pose
     quat = torch.nn.functional.normalize(pose[..., :4], dim=-1)
     return torch.cat([quat, pose[..., 4:]], dim=-1)

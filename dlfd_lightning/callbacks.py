@@ -39,12 +39,12 @@ class PredictionWriter(BasePredictionWriter):
         """Gather every batch's rows and write them in trial and sample order."""
         batches = predictions[0] if predictions and isinstance(predictions[0], list) else predictions
         rows: list[list[float | int]] = []
-        has_std = bool(batches) and "std" in batches[0]
+        has_std = bool(batches) and K.PRED_STD in batches[0]
         for out in batches:
             for i in range(len(out[K.TRIAL])):
-                row: list[float | int] = [int(out[K.TRIAL][i]), int(out[K.TIME][i]), *out["pose"][i].tolist()]
+                row: list[float | int] = [int(out[K.TRIAL][i]), int(out[K.TIME][i]), *out[K.PRED_POSE][i].tolist()]
                 if has_std:
-                    row += out["std"][i].tolist()
+                    row += out[K.PRED_STD][i].tolist()
                 rows.append(row)
         rows.sort(key=lambda r: (r[0], r[1]))
         header = [K.TRIAL, K.TIME, *K.POSE_NAMES] + ([f"std_{n}" for n in K.POSE_NAMES] if has_std else [])

@@ -18,6 +18,10 @@ CROSS: Final = "cross"  # (V, 2) float red-cross position at t in each view, x a
 TRIAL: Final = "trial"  # () int trial number
 TIME: Final = "t"  # () int sample index within the trial
 
+# Prediction keys (what predict_step returns beside TRIAL and TIME) ---------------------------------------
+PRED_POSE: Final = "pose"  # (B, 7) float64 predicted next commanded pose of Arm 2
+PRED_STD: Final = "std"  # (B, 7) float64 its predictive standard deviation, pose units (tasks with bands)
+
 # Cameras ---------------------------------------------------------------------------------------------------
 CAMERA_PAIRS: Final = ("p1", "p2", "p3")
 ALL_VIEWS: Final = ("p1_left", "p1_right", "p2_left", "p2_right", "p3_left", "p3_right")

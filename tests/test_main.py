@@ -11,9 +11,11 @@ import pytest
 import torch
 from helpers import QUICKSTART, cli_args
 
+from dlfd_lightning import constants as K
 from dlfd_lightning.checkpoints import CHECKPOINT_FORMAT
 from dlfd_lightning.datamodules.dlfd import DLfDDataModule
-from dlfd_lightning.main import main
+from dlfd_lightning.main import DLfDCLI, main
+from dlfd_lightning.tasks.base import PoseTask
 from dlfd_lightning.tasks.regression import CNNRegressionTask
 
 REPO = Path(__file__).resolve().parents[1]
@@ -123,3 +125,36 @@ def test_predict_writes_a_table_of_poses(tiny_root: Path, tmp_path: Path) -> Non
     assert [r[:2] for r in body] == [[float(batch["trial"][i]), float(batch["t"][i])] for i in order]
     np.testing.assert_allclose([r[2:] for r in body], expected[order].numpy(), rtol=1e-6, atol=1e-9)
     assert all(abs(sum(v * v for v in r[2:6]) - 1) < 1e-6 for r in body)  # unit quaternions
+
+
+def test_the_checkpoints_statistics_win_at_test_time(tiny_root: Path, tmp_path: Path) -> None:
+    fit_split = ("--data.train_trials", "[1, 2, 3]", "--data.val_trials", "[4]", "--data.test_trials", "[5, 6]")
+    test_split = ("--data.train_trials", "[4, 5, 6]", "--data.val_trials", "[1]", "--data.test_trials", "[2, 3]")
+    epoch = ("--trainer.max_epochs", "1", "--trainer.limit_train_batches", "2", "--test_after_fit", "false")
+    fit_args = cli_args("fit", QUICKSTART, tiny_root, tmp_path, "a", *fit_split, *epoch)
+    DLfDCLI(PoseTask, DLfDDataModule, subclass_mode_model=True, args=fit_args)
+    ckpt = next((tmp_path / "a").rglob("last.ckpt"))
+    saved = torch.load(ckpt, map_location="cpu", weights_only=True)["state_dict"]
+
+    cli = DLfDCLI(
+        PoseTask,
+        DLfDDataModule,
+        subclass_mode_model=True,
+        args=cli_args("test", QUICKSTART, tiny_root, tmp_path, "b", *test_split, "--ckpt_path", str(ckpt)),
+    )
+    data_stats = cli.datamodule.stats
+    assert data_stats is not None
+    for name in ("pose_mean", "pose_std", "state_mean", "delta_std"):
+        ours = getattr(cli.model.normalizer, name)
+        torch.testing.assert_close(ours, saved[f"normalizer.{name}"], rtol=0, atol=0)
+        assert not np.allclose(ours.numpy(), data_stats[name]), name  # the other split's would differ
+
+    # the printed persistence row: this split's test windows in the CHECKPOINT's label z-units
+    table = json.loads(next((tmp_path / "b").rglob("test_metrics.json")).read_text())
+    windows = cli.datamodule.datasets["test"]
+    batch = windows.__getitems__(list(range(len(windows))))
+    mean, std = saved["normalizer.pose_mean"].numpy(), saved["normalizer.pose_std"].numpy()
+    safe = np.where(std > 1e-9, std, 1.0)
+    z = lambda pose: np.where(std > 1e-9, (pose.numpy() - mean) / safe, 0.0)  # noqa: E731
+    expected = np.abs(z(batch[K.CURRENT_POSE]) - z(batch[K.NEXT_POSE])).mean()
+    assert table["persistence"]["AE"] == pytest.approx(expected, rel=1e-6)

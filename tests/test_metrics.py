@@ -61,6 +61,9 @@ def _seq(n: int, shift: float) -> TrialSequence:
 def test_normalizer_round_trips_and_keeps_constant_dims_exact() -> None:
     stats = fit_stats([_seq(10, 0.0), _seq(10, 5.0)], np.ones((2, 24)))
     assert stats["delta_std"][:4].max() == 0  # the orientation never changes
+    # the delta is the command minus the pose: +0.04 mm in x at every sample
+    np.testing.assert_allclose(stats["delta_mean"], [0, 0, 0, 0, 0.04, 0, 0], atol=1e-12)
+    np.testing.assert_allclose(stats["delta_std"], 0.0, atol=1e-12)
     norm = Normalizer(13, 24)
     norm.load_stats(stats)
     seq = _seq(4, 2.0)
@@ -80,7 +83,7 @@ def test_stats_come_from_the_sequences_given() -> None:
     a = fit_stats([_seq(10, 0.0)], np.zeros((1, 24)))
     b = fit_stats([_seq(10, 0.0), _seq(10, 100.0)], np.zeros((1, 24)))
     assert a["pose_mean"][4] < b["pose_mean"][4]
-    with pytest.raises(ValueError, match="empty set of training trials"):
+    with pytest.raises(ValueError, match=r"^cannot fit normalisation statistics on an empty set of training trials$"):
         fit_stats([], np.zeros((1, 24)))
 
 
@@ -88,3 +91,52 @@ def test_normalizer_refuses_stats_of_another_shape() -> None:
     stats = fit_stats([_seq(5, 0.0)], np.zeros((1, 24)))
     with pytest.raises(ValueError, match="statistic state_mean has shape"):
         Normalizer(26, 24).load_stats(stats)
+
+
+def _about_z(degrees: list[float]) -> torch.Tensor:
+    """(B, 7) poses at the origin turned about z by each angle."""
+    quat = Rotation.from_euler("z", np.asarray(degrees)[:, None], degrees=True).as_quat()  # (B, 4) xyzw
+    return torch.from_numpy(np.concatenate([quat, np.zeros((len(degrees), 3))], axis=1))
+
+
+def test_rotation_error_is_per_sample_and_zero_for_equal_rotations() -> None:
+    angles = rotation_error_deg(_about_z([30.0, 10.0])[:, :4], _about_z([0.0, 0.0])[:, :4])
+    np.testing.assert_allclose(angles.numpy(), [30.0, 10.0], atol=1e-6)  # one angle per sample, not a sum
+    quats = torch.from_numpy(np.random.default_rng(1).normal(size=(500, 4)))  # unnormalised on purpose
+    same = rotation_error_deg(quats, quats.clone())
+    assert torch.isfinite(same).all() and float(same.max()) < 1e-5  # rounding never pushes cos past 1
+
+
+def test_metric_edge_cases() -> None:
+    metric = PoseErrors()
+    # a single sample is its own mean; an error of exactly 0.01 is not above 0.01
+    err = torch.zeros(1, 7, dtype=torch.float64)
+    err[0, 0], err[0, 1] = 0.01, 0.1 + 1e-12  # the max keeps float64 digits
+    true = _about_z([0.0])
+    pred = _about_z([30.0])
+    pred[0, 4] = 3.0
+    metric.update(err, torch.zeros_like(err), pred, true)
+    out = {k: float(v) for k, v in metric.compute().items()}
+    assert out["E>0.01"] == pytest.approx(100 / 7)  # only the 0.1 counts
+    assert out["MAE"] == pytest.approx(0.1 + 1e-12, rel=1e-13, abs=0)
+    assert out["pos_mm"] == pytest.approx(3.0) and out["rot_deg"] == pytest.approx(30.0)
+    # a second batch adds to the sums, it does not replace them
+    metric.update(
+        torch.zeros(2, 7, dtype=torch.float64),
+        torch.zeros(2, 7, dtype=torch.float64),
+        _about_z([10.0, 10.0]),
+        _about_z([0.0, 0.0]),
+    )
+    out = {k: float(v) for k, v in metric.compute().items()}
+    assert out["rot_deg"] == pytest.approx((30.0 + 10.0 + 10.0) / 3)
+    assert out["pos_mm"] == pytest.approx(3.0 / 3)
+
+
+def test_constant_velocity_takes_any_leading_dimensions() -> None:
+    rng = np.random.default_rng(2)
+    cur, prev = (torch.from_numpy(rng.normal(size=(2, 3, 7))) for _ in range(2))  # (B, H, 7)
+    batched = constant_velocity(cur, prev)
+    rows = torch.stack([constant_velocity(cur[i], prev[i]) for i in range(2)])  # (B, H, 7) row by row
+    torch.testing.assert_close(batched, rows)
+    np.testing.assert_allclose(batched[..., :4].norm(dim=-1).numpy(), 1.0)
+    assert batched.shape == (2, 3, 7)

@@ -1,24 +1,17 @@
 """Wiring tests: a task's metrics and baselines against a direct computation, the metric's reduction across
-processes, the reader's rotation check, and the checkpoint's state winning over the data's at test time."""
+processes and the reader's rotation check (fast: the mutation runs of metrics.py and baselines.py use them)."""
 
 from __future__ import annotations
-
-import json
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
-from helpers import QUICKSTART, cli_args
 
 from dlfd_lightning import constants as K
 from dlfd_lightning.data.reader import pose_from_matrices
-from dlfd_lightning.datamodules.dlfd import DLfDDataModule
 from dlfd_lightning.errors import DatasetError
-from dlfd_lightning.main import DLfDCLI
 from dlfd_lightning.metrics import PoseErrors
 from dlfd_lightning.spec import DataSpec
-from dlfd_lightning.tasks.base import PoseTask
 from dlfd_lightning.tasks.regression import CNNRegressionTask
 
 # label statistics far from (0, 1), so a metric computed in raw units instead of z-units shows
@@ -105,36 +98,3 @@ def test_a_reflection_is_not_a_rotation() -> None:
         pose_from_matrices(matrices, "Data.mat", "d")
     matrices[1, :3, :3] = np.eye(3)
     assert pose_from_matrices(matrices).shape == (3, 7)
-
-
-def test_the_checkpoints_statistics_win_at_test_time(tiny_root: Path, tmp_path: Path) -> None:
-    fit_split = ("--data.train_trials", "[1, 2, 3]", "--data.val_trials", "[4]", "--data.test_trials", "[5, 6]")
-    test_split = ("--data.train_trials", "[4, 5, 6]", "--data.val_trials", "[1]", "--data.test_trials", "[2, 3]")
-    epoch = ("--trainer.max_epochs", "1", "--trainer.limit_train_batches", "2", "--test_after_fit", "false")
-    fit_args = cli_args("fit", QUICKSTART, tiny_root, tmp_path, "a", *fit_split, *epoch)
-    DLfDCLI(PoseTask, DLfDDataModule, subclass_mode_model=True, args=fit_args)
-    ckpt = next((tmp_path / "a").rglob("last.ckpt"))
-    saved = torch.load(ckpt, map_location="cpu", weights_only=True)["state_dict"]
-
-    cli = DLfDCLI(
-        PoseTask,
-        DLfDDataModule,
-        subclass_mode_model=True,
-        args=cli_args("test", QUICKSTART, tiny_root, tmp_path, "b", *test_split, "--ckpt_path", str(ckpt)),
-    )
-    data_stats = cli.datamodule.stats
-    assert data_stats is not None
-    for name in ("pose_mean", "pose_std", "state_mean", "delta_std"):
-        ours = getattr(cli.model.normalizer, name)
-        torch.testing.assert_close(ours, saved[f"normalizer.{name}"], rtol=0, atol=0)
-        assert not np.allclose(ours.numpy(), data_stats[name]), name  # the other split's would differ
-
-    # the printed persistence row: this split's test windows in the CHECKPOINT's label z-units
-    table = json.loads(next((tmp_path / "b").rglob("test_metrics.json")).read_text())
-    windows = cli.datamodule.datasets["test"]
-    batch = windows.__getitems__(list(range(len(windows))))
-    mean, std = saved["normalizer.pose_mean"].numpy(), saved["normalizer.pose_std"].numpy()
-    safe = np.where(std > 1e-9, std, 1.0)
-    z = lambda pose: np.where(std > 1e-9, (pose.numpy() - mean) / safe, 0.0)  # noqa: E731
-    expected = np.abs(z(batch[K.CURRENT_POSE]) - z(batch[K.NEXT_POSE])).mean()
-    assert table["persistence"]["AE"] == pytest.approx(expected, rel=1e-6)

@@ -267,7 +267,7 @@ class PoseTask(pl.LightningModule):
     def predict_step(self, batch: dict[str, Tensor], batch_idx: int) -> dict[str, Tensor]:
         """Predicted next pose of every window, with its trial and sample index."""
         pose = self.predict_pose(batch, self(batch))
-        return {K.TRIAL: batch[K.TRIAL], K.TIME: batch[K.TIME], "pose": pose}
+        return {K.TRIAL: batch[K.TRIAL], K.TIME: batch[K.TIME], K.PRED_POSE: pose}
 
     def on_validation_epoch_end(self) -> None:
         """Log validation metrics of the model and the baselines; print them after ``validate``.

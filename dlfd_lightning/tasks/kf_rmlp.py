@@ -356,4 +356,4 @@ class KFRMLPTask(PoseTask):
         """Each window's predicted next pose and its standard deviation (pose units), trial and sample index."""
         output, std = self.predictive_std(batch)  # (B, 7), (B, 7)
         pose = self.predict_pose(batch, output)  # (B, 7) float64
-        return {K.TRIAL: batch[K.TRIAL], K.TIME: batch[K.TIME], "pose": pose, "std": self.pose_std(std)}
+        return {K.TRIAL: batch[K.TRIAL], K.TIME: batch[K.TIME], K.PRED_POSE: pose, K.PRED_STD: self.pose_std(std)}
