@@ -1,5 +1,7 @@
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -7,7 +9,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from dlfd_lightning import constants as K
-from dlfd_lightning.data.windows import TrialSequence, WindowDataset, collate_windows
+from dlfd_lightning.data.reader import read_trial
+from dlfd_lightning.data.windows import TrialSequence, WindowDataset, collate_windows, robot_state, state_fields
 
 
 def _sequence(number: int, length: int, offset: float) -> TrialSequence:
@@ -111,11 +114,36 @@ def test_feature_arrays_are_served_as_they_are() -> None:
 
 
 def test_bad_arguments() -> None:
-    with pytest.raises(ValueError, match="window must be >= 1"):
+    with pytest.raises(ValueError, match="window must be >= 1 step, got 0"):
         WindowDataset([_sequence(1, 3, 0.0)], np.zeros((2, 24)), window=0)
+    with pytest.raises(ValueError, match="sample_stride must be >= 1, got 0"):
+        WindowDataset([_sequence(1, 3, 0.0)], np.zeros((2, 24)), sample_stride=0)
     seq = _sequence(1, 3, 0.0)
-    with pytest.raises(ValueError, match="unequal lengths"):
+    with pytest.raises(ValueError, match=r"trial 1: per-sample arrays have unequal lengths \[2, 3\]"):
         TrialSequence(1, seq.state[:2], seq.current_pose, seq.next_pose, seq.frames)
+    with pytest.raises(ValueError, match=r"trial 1: cross must be \(T, 2, 2\) for 2 views, got \(3, 3, 2\)"):
+        TrialSequence(1, seq.state, seq.current_pose, seq.next_pose, seq.frames, cross=np.zeros((3, 3, 2)))
+    with pytest.raises(ValueError, match=r"trial 1: cross must be \(T, 2, 2\) for 2 views, got \(3, 2, 3\)"):
+        TrialSequence(1, seq.state, seq.current_pose, seq.next_pose, seq.frames, cross=np.zeros((3, 2, 3)))
+    with pytest.raises(ValueError, match=r"unequal lengths \[3, 4\]"):
+        TrialSequence(1, seq.state, seq.current_pose, seq.next_pose, seq.frames, cross=np.zeros((4, 2, 2)))
+    TrialSequence(1, seq.state, seq.current_pose, seq.next_pose, seq.frames, cross=np.zeros((3, 2, 2)))
+
+
+def test_batches_have_the_documented_dtypes_and_serve_the_cross_of_t() -> None:
+    seq = _sequence(4, 6, 0.0)
+    cross = np.arange(6 * 2 * 2, dtype=np.float64).reshape(6, 2, 2)  # (T, V, 2), a value per sample
+    seqs = [TrialSequence(4, seq.state, seq.current_pose, seq.next_pose, seq.frames, cross=cross)]
+    dataset = WindowDataset(seqs, np.ones((2, 24)))  # the default window is 1 step
+    batch = dataset.__getitems__([5, 2])
+    assert batch[K.IMAGES].shape[:3] == (2, 1, 2) and batch[K.PAD_MASK].shape == (2, 1)
+    assert batch[K.STATE].dtype == batch[K.CALIBRATION].dtype == batch[K.CROSS].dtype == torch.float32
+    for key in (K.CURRENT_POSE, K.PREVIOUS_POSE, K.NEXT_POSE):
+        assert batch[key].dtype == torch.float64  # hundredths of a mm would drown in float32 at 100 mm
+    assert batch[K.TIME].dtype == batch[K.TRIAL].dtype == torch.int64
+    np.testing.assert_array_equal(batch[K.CROSS].numpy(), cross[[5, 2]])  # the cross at t, not later
+    one = collate_windows([dataset[3]])  # the per-item path of a DataLoader without __getitems__
+    assert one[K.TIME].tolist() == [3] and one[K.CROSS].shape == (1, 2, 2)
 
 
 # Properties over random trials, windows and strides ----------------------------------------------------
@@ -150,3 +178,27 @@ def test_every_window_is_the_past_of_its_own_trial(
         assert batch[K.STATE][row][:, 1].numpy().tolist() == served.tolist()  # nor a state after t
         assert float(batch[K.CURRENT_POSE][row][4]) == 1000.0 * trial + t  # the label is that of t
         assert float(batch[K.NEXT_POSE][row][4]) == 1000.0 * trial + t + 0.5
+
+
+@pytest.mark.parametrize("arm1", [False, True])
+@pytest.mark.parametrize("velocity", [False, True])
+def test_robot_state_is_laid_out_as_its_fields_say(tiny_root: Path, arm1: bool, velocity: bool) -> None:
+    trial = read_trial(tiny_root, 2)
+    fields = state_fields(arm1, velocity)
+    state = robot_state(trial, arm1, velocity)  # (T, D)
+    assert state.shape == (trial.num_samples, sum(size for _, size in fields))
+    pose = trial.arm2_pose
+    expected = {
+        "arm2_pose": pose,
+        "arm2_joints": trial.arm2_joints,
+        "arm2_velocity": np.concatenate([np.zeros((1, 7)), pose[1:] - pose[:-1]]),  # the step into t
+        "arm1_pose": trial.arm1_pose,
+        "arm1_joints": trial.arm1_joints,
+    }
+    names = [name for name, _ in fields]
+    assert names == ["arm2_pose", "arm2_joints"] + ["arm2_velocity"] * velocity + ["arm1_pose", "arm1_joints"] * arm1
+    start = 0
+    for name, size in fields:
+        assert size == expected[name].shape[1], name
+        np.testing.assert_array_equal(state[:, start : start + size], expected[name], err_msg=name)
+        start += size
