@@ -286,7 +286,8 @@ class PoseTask(pl.LightningModule):
     def _report(self, table: dict[str, dict[str, float]], stage: str) -> None:
         """Print ``table`` and write it to ``<log_dir>/<stage>_metrics.json``."""
         rank_zero_info(format_table(table, title=f"{STAGE_TITLES[stage]} trials"))
-        if self.trainer.log_dir and self.trainer.is_global_zero:
+        # beside the logs: a run without a logger has no log folder, and the table is not strewn in the cwd
+        if self.trainer.loggers and self.trainer.log_dir and self.trainer.is_global_zero:
             path = Path(self.trainer.log_dir) / f"{stage}_metrics.json"
             path.parent.mkdir(parents=True, exist_ok=True)
             path.write_text(json.dumps(table, indent=2))

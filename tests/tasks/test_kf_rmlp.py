@@ -242,12 +242,12 @@ def test_bands_after_loading_a_checkpoint_are_those_of_the_trained_filter(
 
 
 def test_coverage_is_the_share_of_label_positions_inside_the_predicted_band(
-    encoder: tuple[Path, Path], tiny_root: Path
+    encoder: tuple[Path, Path], tiny_root: Path, tmp_path: Path
 ) -> None:
     dm = _datamodule(encoder, tiny_root)
     model = _task(dm)
     _trainer(1, limit_train_batches=3).fit(model, datamodule=dm)
-    trainer = _trainer(1)
+    trainer = _trainer(1, default_root_dir=tmp_path)  # where test writes test_metrics.json
     coverage = trainer.test(model, datamodule=dm, verbose=False)[0]["test/model/coverage95"]
     preds = cast(list[dict[str, torch.Tensor]], trainer.predict(model, datamodule=dm))  # test windows, in order
     pose, std = torch.cat([p["pose"] for p in preds]), torch.cat([p["std"] for p in preds])  # (S, 7) each
