@@ -6,10 +6,13 @@ import cv2
 import numpy as np
 import pytest
 import scipy.io
+from scipy.spatial.transform import Rotation
 
 from dlfd_lightning.data.reader import (
     Trial,
+    _ranges,
     available_trials,
+    check_trials,
     cross_position,
     packaged_sync_offsets,
     read_calibration,
@@ -302,3 +305,84 @@ def test_video_problems_are_named(tiny_copy: Path) -> None:
 def test_unknown_view_name(tiny_root: Path) -> None:
     with pytest.raises(DatasetError, match="unknown camera views"):
         read_trial(tiny_root, 1, ["p9_left"])
+
+
+# Every field, every message, every row ----------------------------------------------------------------
+
+
+def test_every_field_of_a_trial_is_read_from_its_cell(tiny_root: Path) -> None:
+    path = tiny_root / "Data" / "2" / "Data.mat"
+    cells = scipy.io.loadmat(str(path))["Data"]
+    n = cells.shape[1]
+
+    def field(k: int) -> np.ndarray:
+        return np.stack([np.asarray(cells[0, i][0, k], dtype=np.float64) for i in range(n)])
+
+    trial = read_trial(tiny_root, 2)
+    assert trial.number == 2 and trial.num_samples == n
+    np.testing.assert_array_equal(trial.arm1_joints, field(0)[:, :, 0])
+    np.testing.assert_array_equal(trial.arm2_joints, field(1)[:, :, 0])
+    for k, pose in ((2, trial.arm1_pose), (3, trial.arm2_pose), (4, trial.arm1_next), (5, trial.arm2_next)):
+        matrices = field(k)  # (N, 4, 4), translation in m
+        np.testing.assert_allclose(pose[:, 4:], matrices[:, :3, 3] * 1000.0, atol=1e-9)
+        np.testing.assert_allclose(Rotation.from_quat(pose[:, :4]).as_matrix(), matrices[:, :3, :3], atol=1e-9)
+    np.testing.assert_array_equal(trial.cross_px, field(6)[:, :6])
+    np.testing.assert_array_equal(trial.target_cam3, field(7)[:, 0, :])
+    # without views there is no video: no frames, no offset, every sample on frame 0
+    assert trial.videos == {} and trial.num_frames == 0 and trial.start_s == 0.0
+    assert trial.frame_index.dtype == np.int64 and not trial.frame_index.any()
+
+
+@pytest.mark.parametrize(("k", "name"), [(2, "c"), (3, "d"), (4, "e"), (5, "f")])
+def test_a_bad_rotation_names_the_file_the_field_and_the_sample(tiny_copy: Path, k: int, name: str) -> None:
+    def edit(cells: np.ndarray) -> np.ndarray:
+        cells[0, 1][0, k][0, 0] *= 1.5
+        return cells
+
+    path = _rewrite_cells(tiny_copy, 1, edit)
+    with pytest.raises(DatasetError, match=rf"^{path}: field {name} of sample 2 is not a rotation"):
+        read_trial(tiny_copy, 1)
+
+
+def test_extra_rows_of_g_are_dropped(tiny_copy: Path) -> None:
+    before = read_trial(tiny_copy, 1).cross_px
+
+    def edit(cells: np.ndarray) -> np.ndarray:
+        g = np.asarray(cells[0, 0][0, 6], dtype=np.float64)
+        cells[0, 0][0, 6] = np.vstack([g, g[-1:], g[-1:], g[-1:]])  # the release repeats rows up to 9
+        return cells
+
+    _rewrite_cells(tiny_copy, 1, edit)
+    np.testing.assert_array_equal(read_trial(tiny_copy, 1).cross_px, before)
+
+
+def test_every_view_gets_its_own_calibration_rows(tiny_copy: Path) -> None:
+    # identity rotations and a translation that names its row, in both of the file's row layouts
+    rows = np.zeros((12, 12))
+    for r in range(12):
+        t = np.array([r, r + 0.5, r + 0.25])
+        if r % 2 == 0:
+            rows[r] = np.concatenate([np.eye(3).ravel(), t])  # [R row-major, t]
+        else:
+            rows[r] = np.concatenate([np.eye(3), t[:, None]], axis=1).ravel()  # 3x4 [R|t] row-major
+    path = tiny_copy / "Data" / "calibrationData.csv"
+    np.savetxt(path, rows, delimiter=",")
+    views = ["p1_left", "p1_right", "p2_left", "p2_right", "p3_left", "p3_right"]
+    calibration = read_calibration(tiny_copy, views)  # (6, 24)
+    for v, view in enumerate(views):
+        row = v  # p1_left -> 0, p1_right -> 1, ...: R1 rows 0-5, then R2 rows 6-11
+        for arm, offset in ((0, 0), (1, 12)):
+            r = row + 6 * arm
+            np.testing.assert_allclose(calibration[v, offset : offset + 9], np.eye(3).ravel(), err_msg=view)
+            np.testing.assert_allclose(calibration[v, offset + 9 : offset + 12], [r, r + 0.5, r + 0.25], err_msg=view)
+    path.write_text("1,2,3\n4,5\n")
+    with pytest.raises(DatasetError, match=rf"^{path}: expected 12 rows of 12 comma-separated numbers"):
+        read_calibration(tiny_copy, views)
+
+
+def test_trial_ranges_are_spelled_compactly(tiny_root: Path) -> None:
+    assert _ranges([1, 2, 3, 7]) == "trials 1-3, 7"
+    assert _ranges([4]) == "trials 4" and _ranges([]) == "no trials"
+    assert _ranges([1, 3, 4, 5, 9, 10]) == "trials 1, 3-5, 9-10"
+    with pytest.raises(DatasetError, match=r"trials \[7, 9\] are not in .* \(it holds trials 1-6\)"):
+        check_trials(tiny_root, [7, 9])
