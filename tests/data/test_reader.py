@@ -11,15 +11,19 @@ from scipy.spatial.transform import Rotation
 from dlfd_lightning.data.reader import (
     Trial,
     _ranges,
+    align_quaternions,
     available_trials,
     check_trials,
+    continuous_quaternions,
     cross_position,
     packaged_sync_offsets,
     read_calibration,
     read_dataset_sizes,
     read_sync_offsets,
     read_trial,
+    resolve_sync,
     sync_frame_indices,
+    video_info,
 )
 from dlfd_lightning.errors import DatasetError
 
@@ -386,3 +390,55 @@ def test_trial_ranges_are_spelled_compactly(tiny_root: Path) -> None:
     assert _ranges([1, 3, 4, 5, 9, 10]) == "trials 1, 3-5, 9-10"
     with pytest.raises(DatasetError, match=r"trials \[7, 9\] are not in .* \(it holds trials 1-6\)"):
         check_trials(tiny_root, [7, 9])
+
+
+def test_quaternion_signs_follow_the_sequence_and_the_reference() -> None:
+    q = Rotation.from_euler("z", np.array([[0], [10], [20], [30], [40]]), degrees=True).as_quat()  # (5, 4)
+    flipped = q.copy()
+    flipped[[1, 3]] *= -1  # the same rotations, written with the other sign
+    np.testing.assert_allclose(continuous_quaternions(flipped), q)  # k = 1 and k = 3 flipped back
+    np.testing.assert_allclose(continuous_quaternions(q), q)  # nothing to flip: untouched
+    assert continuous_quaternions(q[:1]).tolist() == q[:1].tolist()
+    assert (flipped[[1, 3]] < 0).any() and not np.shares_memory(continuous_quaternions(flipped), flipped)
+
+    pose = np.concatenate([flipped, np.arange(15.0).reshape(5, 3)], axis=1)  # (5, 7)
+    reference = np.concatenate([q, np.zeros((5, 3))], axis=1)
+    aligned = align_quaternions(pose, reference)
+    np.testing.assert_allclose(aligned[:, :4], q)  # into the reference's hemisphere, row by row
+    np.testing.assert_array_equal(aligned[:, 4:], pose[:, 4:])  # the position is not touched
+    np.testing.assert_array_equal(align_quaternions(reference, reference), reference)
+
+
+def test_video_info_reads_the_container(tmp_path: Path) -> None:
+    path = tmp_path / "p1_left.mp4"
+    _write_video(path, 12, fps=30.0)
+    assert video_info(path) == (12, 30.0, (244, 310))
+    path.write_bytes(b"")
+    with pytest.raises(DatasetError, match=rf"^{path}: OpenCV cannot open this video"):
+        video_info(path)
+
+
+def test_sync_dlfd_takes_the_published_offsets_and_auto_needs_the_csv(tiny_copy: Path) -> None:
+    assert resolve_sync(tiny_copy, "dlfd") == packaged_sync_offsets()
+    assert resolve_sync(tiny_copy, "derive") is None
+    (tiny_copy / "sync_start_s.csv").unlink()
+    with pytest.raises(DatasetError, match=rf"^'{tiny_copy}' has no sync_start_s\.csv; pass sync='dlfd'"):
+        resolve_sync(tiny_copy, "auto")
+
+
+def test_a_mat_file_without_a_1_by_n_data_cell_array_names_what_it_found(tiny_copy: Path) -> None:
+    path = tiny_copy / "Data" / "1" / "Data.mat"
+    scipy.io.savemat(str(path), {"Other": np.zeros(3)})
+    with pytest.raises(
+        DatasetError, match=rf"^{path}: expected a variable 'Data' that is a 1 x N cell array, found None"
+    ):
+        read_trial(tiny_copy, 1)
+    cells = np.empty((2, 3), dtype=object)
+    for index in np.ndindex(cells.shape):
+        cells[index] = np.zeros(1)
+    scipy.io.savemat(str(path), {"Data": cells})
+    with pytest.raises(DatasetError, match=r"cell array, found \(2, 3\)"):
+        read_trial(tiny_copy, 1)
+    scipy.io.savemat(str(path), {"Data": np.zeros((1, 4))})  # 1 x N, but numbers, not cells
+    with pytest.raises(DatasetError, match=r"cell array, found \(1, 4\)"):
+        read_trial(tiny_copy, 1)
