@@ -25,13 +25,14 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 
-# module -> the test files that own its behaviour (fast ones: each mutant runs them)
+# module -> the pytest arguments that select the tests owning its behaviour (fast ones: each mutant runs them)
 CORE: dict[str, tuple[str, ...]] = {
     "dlfd_lightning/metrics.py": ("tests/test_metrics.py", "tests/test_wiring.py"),
     "dlfd_lightning/baselines.py": ("tests/test_metrics.py", "tests/test_wiring.py"),
     "dlfd_lightning/data/windows.py": ("tests/data/test_windows.py",),
     "dlfd_lightning/data/stats.py": ("tests/test_metrics.py",),
-    "dlfd_lightning/optim/ekf.py": ("tests/optim/test_ekf.py",),
+    # the filter's own tests; its run through Lightning's Trainer belongs to the task, and costs 2 s a mutant
+    "dlfd_lightning/optim/ekf.py": ("tests/optim/test_ekf.py", "-k", "not lightning_manual_optimisation"),
     "dlfd_lightning/data/reader.py": ("tests/data/test_reader.py",),
 }
 GOAL = 0.9
