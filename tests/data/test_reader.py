@@ -442,3 +442,44 @@ def test_a_mat_file_without_a_1_by_n_data_cell_array_names_what_it_found(tiny_co
     scipy.io.savemat(str(path), {"Data": np.zeros((1, 4))})  # 1 x N, but numbers, not cells
     with pytest.raises(DatasetError, match=r"cell array, found \(1, 4\)"):
         read_trial(tiny_copy, 1)
+
+
+def test_layout_problems_name_the_folder(tmp_path: Path, tiny_root: Path) -> None:
+    with pytest.raises(DatasetError, match=rf"^dataset root '{tmp_path / 'nowhere'}' does not exist; give the folder"):
+        available_trials(tmp_path / "nowhere")
+    with pytest.raises(DatasetError, match=rf"^dataset root '{tmp_path}' has no Data/ folder"):
+        available_trials(tmp_path)
+    folder = tiny_root / "Data" / "1"
+    with pytest.raises(
+        DatasetError, match=rf"^views \['p3_left'\] have no video in '{folder}' \(it holds \['p1_left', 'p2_left'\]\)"
+    ):
+        read_trial(tiny_root, 1, ["p1_left", "p3_left"])
+    with pytest.raises(DatasetError, match=r"^unknown camera view 'p9_left'; views are named \['p1_left'"):
+        read_calibration(tiny_root, ["p9_left"])
+
+
+def test_sync_csv_problems_name_the_file_and_line(tmp_path: Path) -> None:
+    path = tmp_path / "offsets.csv"
+    with pytest.raises(DatasetError, match=rf"^sync offsets file '{path}' does not exist"):
+        read_sync_offsets(path)
+    path.write_text("trial,offset\n1,0.5\n")
+    with pytest.raises(DatasetError, match=rf"^{path}: expected a header 'trial,start_s'"):
+        read_sync_offsets(path)
+    path.write_text("trial,start_s\n1,0.5\n2,late\n")
+    with pytest.raises(DatasetError, match=rf"^{path}, line 3: expected 'trial,start_s', got \['2', 'late'\]"):
+        read_sync_offsets(path)
+    path.write_text("trial,start_s\n1,0.5\n2,1.25\n")
+    assert read_sync_offsets(path) == {1: 0.5, 2: 1.25}
+
+
+def test_zero_counts_and_odd_calibration_rows_are_named(tiny_copy: Path) -> None:
+    sizes = tiny_copy / "Data" / "DatasetSize.csv"
+    sizes.write_text("160\n0\n170\n")  # one count per line is read too
+    with pytest.raises(DatasetError, match=r"sample counts must be positive integers, got \[160\.0, 0\.0, 170\.0\]"):
+        read_dataset_sizes(tiny_copy)
+    path = tiny_copy / "Data" / "calibrationData.csv"
+    rows = np.loadtxt(path, delimiter=",", ndmin=2)
+    rows[3, 0] = 3.0  # an odd row (3x4 [R|t] row-major) whose rotation is not orthonormal
+    np.savetxt(path, rows, delimiter=",")
+    with pytest.raises(DatasetError, match=r"row 4 \(3x4 \[R\|t\] row-major\) does not hold an orthonormal rotation"):
+        read_calibration(tiny_copy, TINY_VIEWS)
