@@ -104,9 +104,9 @@ def main() -> None:
     for module in args.modules:
         print(f"mutating {module} against {' '.join(CORE[module])} ...", flush=True)
         rows.append((module, run_module(module, CORE[module], keep)))
-    print(f"\n{'module':<34}{'mutants':>8}{'killed':>8}{'timeout':>8}{'survived':>9}{'kill rate':>10}")
+    print(f"\n{'module':<34}{'mutants':>8}{'killed':>8}{'timeout':>8}{'survived':>9}{'no test':>8}{'kill rate':>10}")
     for module, s in rows:
-        total = int(s["total"]) - int(s["skipped"]) - int(s["no_tests"])  # type: ignore[call-overload]
+        total = int(s["total"]) - int(s["skipped"])  # type: ignore[call-overload]  # a mutant no test runs counts
         caught = int(s["killed"]) + int(s["timeout"]) + int(s["segfault"])  # type: ignore[call-overload]
         rate = caught / total if total else float("nan")
         mark = "" if rate >= GOAL else f"  (goal {GOAL:.0%})"
