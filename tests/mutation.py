@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -80,7 +81,10 @@ def run_module(module: str, tests: tuple[str, ...], keep: Path) -> dict[str, obj
     copy.mkdir(parents=True)
     tracked_copy(copy)
     configure(copy, module, tests)
-    subprocess.run([sys.executable, "-m", "mutmut", "run"], cwd=copy, check=False, capture_output=True)
+    # one thread per test process: mutmut forks a process per mutant, and torch's OpenMP pool spins in a
+    # forked child until mutmut's CPU limit kills it (every EKF mutant ended in SIGXCPU that way)
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    subprocess.run([sys.executable, "-m", "mutmut", "run"], cwd=copy, check=False, capture_output=True, env=env)
     subprocess.run([sys.executable, "-m", "mutmut", "export-cicd-stats"], cwd=copy, check=True, capture_output=True)
     stats = json.loads((copy / "mutants" / "mutmut-cicd-stats.json").read_text())
     listing = subprocess.run(
