@@ -114,7 +114,8 @@ def main() -> None:
         caught = int(s["killed"]) + int(s["timeout"]) + int(s["segfault"])  # type: ignore[call-overload]
         rate = caught / total if total else float("nan")
         mark = "" if rate >= GOAL else f"  (goal {GOAL:.0%})"
-        print(f"{module:<34}{s['total']:>8}{s['killed']:>8}{s['timeout']:>8}{s['survived']:>9}{rate:>10.1%}{mark}")
+        counts = f"{s['total']:>8}{s['killed']:>8}{s['timeout']:>8}{s['survived']:>9}{s['no_tests']:>8}"
+        print(f"{module:<34}{counts}{rate:>10.1%}{mark}")
     for module, s in rows:
         if s["survivors"]:
             print(f"\nsurvivors of {module} (in {s['folder']}):")
