@@ -82,7 +82,13 @@ def read_checkpoint(path: str | Path, role: str = "checkpoint") -> dict[str, Any
             truncated, not a checkpoint), not a Lightning checkpoint, not written by dlfd_lightning, or of
             another format (format 1 names the converter).
     """
-    path = Path(path)
+    checkpoint = _read_lightning_checkpoint(Path(path), role)
+    check_format(checkpoint, f"{role} {path}")
+    return checkpoint
+
+
+def _read_lightning_checkpoint(path: Path, role: str) -> dict[str, Any]:
+    """A Lightning checkpoint's dict, read with ``weights_only=True``, whatever its format."""
     if not path.is_file():
         raise CheckpointError(f"{role} {path} is not a file; give the .ckpt of a trained task (e.g. last.ckpt)")
     checkpoint = _load_weights_only(path, f"{role} {path} cannot be read as a checkpoint with weights_only=True")
@@ -92,7 +98,6 @@ def read_checkpoint(path: str | Path, role: str = "checkpoint") -> dict[str, Any
         raise CheckpointError(
             f"{role} {path} is not a Lightning checkpoint (it has no hyper_parameters and state_dict)"
         )
-    check_format(checkpoint, f"{role} {path}")
     return dict(checkpoint)
 
 
@@ -282,26 +287,26 @@ def convert_checkpoint(source: str | Path, target: str | Path) -> Path:
     name = f"checkpoint {source}"
     if target.exists() or target.resolve() == source.resolve():
         raise CheckpointError(f"convert: target {target} exists; give a new file name (the source is kept)")
-    try:
-        checkpoint = read_checkpoint(source)
-    except CheckpointError as err:
-        if "format 1" not in str(err):
-            raise
-        checkpoint = torch.load(source, map_location="cpu", weights_only=True)
-    else:
+    checkpoint = _read_lightning_checkpoint(source, "checkpoint")
+    if checkpoint.get(FORMAT_KEY) != 1:
+        check_format(checkpoint, name)  # names a missing or newer format
         raise CheckpointError(f"convert: {name} is of format {CHECKPOINT_FORMAT} already")
     hparams = dict(checkpoint["hyper_parameters"])
+    missing = [key for key in _V1_SPEC_KEYS if key not in hparams]
+    if missing:
+        raise CheckpointError(f"convert: {name} lacks the format-1 hyperparameters {missing}; it is no task checkpoint")
     old = {key: hparams.pop(key) for key in (*_V1_SPEC_KEYS, *_V1_FEATURE_KEYS) if key in hparams}
-    state_dim = int(old.get("state_dim", 13))
+    state_dim = int(old["state_dim"])
     if state_dim not in _V1_STATE_FIELDS:
         raise CheckpointError(f"convert: {name} has state_dim {state_dim}, which no format-1 data served")
     spec = DataSpec(
-        views=tuple(old.get("views", ("p1_left", "p2_left"))),
-        window=int(old.get("window", 1)),
-        image_size=tuple(old.get("image_size", (61, 78))),
-        in_chans=int(old.get("in_chans", 3)),
+        views=tuple(old["views"]),
+        window=int(old["window"]),
+        image_size=tuple(old["image_size"]),
+        in_chans=int(old["in_chans"]),
         state_fields=_V1_STATE_FIELDS[state_dim],
-        calibration_dim=int(old.get("calibration_dim", 24)),
+        calibration_dim=int(old["calibration_dim"]),
+        # only the tasks that read cached features had these two
         feature_dim=int(old.get("feature_dim", 0)),
         encoder_hash=str(old.get("encoder_hash", "")),
     )

@@ -167,6 +167,10 @@ def test_convert_maps_old_state_sizes_to_named_fields(fitted: tuple[Path, Path],
     torch.save(saved, old)
     with pytest.raises(CheckpointError, match="state_dim 14"):
         convert_checkpoint(old, tmp_path / "other.ckpt")
+    del saved["hyper_parameters"]["views"]
+    torch.save(saved, old)
+    with pytest.raises(CheckpointError, match=r"lacks the format-1 hyperparameters \['views'\]"):
+        convert_checkpoint(old, tmp_path / "third.ckpt")
 
 
 def test_a_checkpoint_for_other_data_is_refused_by_name(tmp_path: Path) -> None:
