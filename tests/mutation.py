@@ -33,7 +33,12 @@ CORE: dict[str, tuple[str, ...]] = {
     "dlfd_lightning/data/windows.py": ("tests/data/test_windows.py",),
     "dlfd_lightning/data/stats.py": ("tests/test_metrics.py",),
     # the filter's own tests; its run through Lightning's Trainer belongs to the task, and costs 2 s a mutant
-    "dlfd_lightning/optim/ekf.py": ("tests/optim/test_ekf.py", "-k", "not lightning_manual_optimisation"),
+    "dlfd_lightning/optim/ekf.py": (
+        "tests/optim/test_ekf.py",
+        "tests/optim/test_ekf_contract.py",
+        "-k",
+        "not lightning_manual_optimisation",
+    ),
     "dlfd_lightning/data/reader.py": ("tests/data/test_reader.py",),
 }
 GOAL = 0.9
