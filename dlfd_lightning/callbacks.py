@@ -15,7 +15,9 @@ from dlfd_lightning.files import atomic_path
 
 
 class PredictionWriter(BasePredictionWriter):
-    """Write ``predict`` results to one CSV: trial, t, the predicted pose (and its std when the task gives one).
+    """Write ``predict`` results to one CSV: one row per window and horizon step.
+
+    Columns: trial, t, step (1: the command of t), the predicted pose, and its std when the task gives one.
 
     Use it from the command line by adding
     ``--trainer.callbacks+=dlfd_lightning.callbacks.PredictionWriter`` to ``python -m dlfd_lightning predict``.
@@ -41,13 +43,15 @@ class PredictionWriter(BasePredictionWriter):
         rows: list[list[float | int]] = []
         has_std = bool(batches) and K.PRED_STD in batches[0]
         for out in batches:
+            poses = out[K.PRED_POSE]  # (B, H, 7)
             for i in range(len(out[K.TRIAL])):
-                row: list[float | int] = [int(out[K.TRIAL][i]), int(out[K.TIME][i]), *out[K.PRED_POSE][i].tolist()]
-                if has_std:
-                    row += out[K.PRED_STD][i].tolist()
-                rows.append(row)
-        rows.sort(key=lambda r: (r[0], r[1]))
-        header = [K.TRIAL, K.TIME, *K.POSE_NAMES] + ([f"std_{n}" for n in K.POSE_NAMES] if has_std else [])
+                for h in range(poses.shape[1]):  # one row per horizon step: the command of sample t + h
+                    row: list[float | int] = [int(out[K.TRIAL][i]), int(out[K.TIME][i]), h + 1, *poses[i, h].tolist()]
+                    if has_std:
+                        row += out[K.PRED_STD][i, h].tolist()
+                    rows.append(row)
+        rows.sort(key=lambda r: (r[0], r[1], r[2]))
+        header = [K.TRIAL, K.TIME, "step", *K.POSE_NAMES] + ([f"std_{n}" for n in K.POSE_NAMES] if has_std else [])
         target = Path(self.path or Path(trainer.log_dir or ".") / "predictions.csv")
         target.parent.mkdir(parents=True, exist_ok=True)
         with atomic_path(target) as tmp, tmp.open("w", newline="") as file:

@@ -13,7 +13,7 @@ argument it came from and what is wrong, which the CLI prints without a tracebac
 - :func:`encoder_hash`: the identity of an encoder (weights and architecture).
 - :func:`load_backbone_weights`: a local weights file (state dict, Lightning checkpoint, safetensors) into
   a backbone.
-- :func:`convert_checkpoint`: a checkpoint of format 1 rewritten as the current format.
+- :func:`convert_checkpoint`: a checkpoint of format 1 or 2 rewritten as the current format.
 """
 
 from __future__ import annotations
@@ -46,9 +46,11 @@ __all__ = [
     "strip_prefix",
 ]
 
-CHECKPOINT_FORMAT: Final = 2
-"""The checkpoint format this version writes and reads. 2: the data shapes live in one ``spec`` hyperparameter
-(a :class:`~dlfd_lightning.spec.DataSpec` as a dict); 1 had them as separate hyperparameters."""
+CHECKPOINT_FORMAT: Final = 3
+"""The checkpoint format this version writes and reads. 3: the output is the standardised residual of H poses to
+a baseline (``residual_to``, normaliser buffer ``residual_std`` (H, 7)); 2 predicted one pose as a delta to the
+current pose with a mean (``delta_mean``, ``delta_std``); 2 and 3 keep the data shapes in one ``spec``
+hyperparameter (a :class:`~dlfd_lightning.spec.DataSpec` as a dict), 1 had them as separate hyperparameters."""
 
 FORMAT_KEY: Final = "dlfd_format"
 """Where a checkpoint records its format."""
@@ -116,6 +118,13 @@ def check_format(checkpoint: Mapping[str, Any], source: str) -> None:
         raise CheckpointError(
             f"{source} is of checkpoint format 1 (dlfd_lightning 0.1), this version reads format {CHECKPOINT_FORMAT}; "
             "convert it with `python -m dlfd_lightning convert OLD.ckpt NEW.ckpt`, or train again"
+        )
+    if version == 2:
+        raise CheckpointError(
+            f"{source} is of checkpoint format 2 (dlfd_lightning 0.2), this version reads format {CHECKPOINT_FORMAT}: "
+            "its model predicted a delta to the current pose, this version's a residual to a baseline over a "
+            "horizon; convert it with `python -m dlfd_lightning convert OLD.ckpt NEW.ckpt` (it predicts the same "
+            "poses), or train again"
         )
     raise CheckpointError(
         f"{source} is of checkpoint format {version!r}, this version reads format {CHECKPOINT_FORMAT}; "
@@ -272,26 +281,48 @@ _V1_STATE_FIELDS: Final = {
 
 
 def convert_checkpoint(source: str | Path, target: str | Path) -> Path:
-    """Rewrite a format-1 checkpoint in the current format (the data shapes gathered into ``spec``).
+    """Rewrite a checkpoint of format 1 or 2 in the current format, predicting exactly what it predicted.
 
-    The weights, the optimizer state and the normalisation statistics are kept as they are; only the
-    hyperparameters are regrouped. The target is written atomically and never overwrites the source.
+    Format 1 had the data shapes as separate hyperparameters: they are gathered into ``spec``. Formats 1 and 2
+    predicted ``current pose + delta_mean + output * delta_std``; format 3 predicts a baseline plus
+    ``output * residual_std``. With ``residual_to="persistence"`` (the current pose) and ``residual_std =
+    delta_std``, adding ``delta_mean / delta_std`` to the output layer's bias gives the same poses. The other
+    weights, the optimizer state and the statistics are kept. The target is written atomically and never
+    overwrites the source.
 
     Returns:
         The target path.
 
     Raises:
-        CheckpointError: If the source is unreadable, not of format 1, or the target exists.
+        CheckpointError: If the source is unreadable or of the current format, the target exists, or the old
+            model had a mean delta on a dimension without spread (no bias can carry it).
     """
     source, target = Path(source), Path(target)
     name = f"checkpoint {source}"
     if target.exists() or target.resolve() == source.resolve():
         raise CheckpointError(f"convert: target {target} exists; give a new file name (the source is kept)")
     checkpoint = _read_lightning_checkpoint(source, "checkpoint")
-    if checkpoint.get(FORMAT_KEY) != 1:
+    version = checkpoint.get(FORMAT_KEY)
+    if version not in (1, 2):
         check_format(checkpoint, name)  # names a missing or newer format
         raise CheckpointError(f"convert: {name} is of format {CHECKPOINT_FORMAT} already")
     hparams = dict(checkpoint["hyper_parameters"])
+    if version == 1:
+        hparams = _v1_spec(hparams, name)
+    if hparams.get("_class_path") in _V1_CLASS_PATHS:
+        hparams["_class_path"] = _V1_CLASS_PATHS[hparams["_class_path"]]
+    hparams["residual_to"] = "persistence"
+    checkpoint["state_dict"] = _delta_as_residual(dict(checkpoint["state_dict"]), name)
+    checkpoint["hyper_parameters"] = hparams
+    checkpoint[FORMAT_KEY] = CHECKPOINT_FORMAT
+    target.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_path(target) as tmp, tmp.open("xb") as file:
+        torch.save(checkpoint, file)
+    return target
+
+
+def _v1_spec(hparams: dict[str, Any], name: str) -> dict[str, Any]:
+    """Format-1 hyperparameters with their data shapes gathered into ``spec``."""
     missing = [key for key in _V1_SPEC_KEYS if key not in hparams]
     if missing:
         raise CheckpointError(f"convert: {name} lacks the format-1 hyperparameters {missing}; it is no task checkpoint")
@@ -311,14 +342,38 @@ def convert_checkpoint(source: str | Path, target: str | Path) -> Path:
         encoder_hash=str(old.get("encoder_hash", "")),
     )
     hparams["spec"] = spec.to_dict()
-    if hparams.get("_class_path") in _V1_CLASS_PATHS:
-        hparams["_class_path"] = _V1_CLASS_PATHS[hparams["_class_path"]]
-    checkpoint["hyper_parameters"] = hparams
-    checkpoint[FORMAT_KEY] = CHECKPOINT_FORMAT
-    target.parent.mkdir(parents=True, exist_ok=True)
-    with atomic_path(target) as tmp, tmp.open("xb") as file:
-        torch.save(checkpoint, file)
-    return target
+    return hparams
+
+
+# the spread below which a normaliser treats a dimension as constant (models/normalizer.py MIN_STD)
+_MIN_STD: Final = 1e-9
+
+
+def _delta_as_residual(state: dict[str, Tensor], name: str) -> dict[str, Tensor]:
+    """The state dict of a delta model (formats 1, 2) as that of a residual-to-persistence model (format 3)."""
+    mean_key, std_key = f"{NORMALIZER_PREFIX}delta_mean", f"{NORMALIZER_PREFIX}delta_std"
+    if mean_key not in state or std_key not in state:
+        raise CheckpointError(f"convert: {name} has no {mean_key} and {std_key}; it is no task checkpoint")
+    mean, std = state.pop(mean_key).to(torch.float64), state.pop(std_key).to(torch.float64)  # (7,) each
+    varies = std > _MIN_STD
+    if bool((~varies & (mean.abs() > 1e-12)).any()):
+        raise CheckpointError(
+            f"convert: {name} adds a constant delta {mean.tolist()} on dimensions without spread {std.tolist()}; "
+            "no output bias can carry it: train the model again"
+        )
+    # the output layer: the last bias of 7 of the head (CNN and recurrent tasks) or the RMLP (KF-RMLP)
+    outputs = [
+        k for k, v in state.items() if k.startswith(("head.", "rmlp.")) and k.endswith(".bias") and v.shape == (7,)
+    ]
+    if not outputs:
+        raise CheckpointError(
+            f"convert: {name} has no output layer of 7 (a head. or rmlp. bias); it is no task checkpoint"
+        )
+    bias = state[outputs[-1]]
+    shift = torch.where(varies, mean / torch.where(varies, std, torch.ones_like(std)), torch.zeros_like(mean))
+    state[outputs[-1]] = (bias.to(torch.float64) + shift).to(bias.dtype)
+    state[f"{NORMALIZER_PREFIX}residual_std"] = std[None, :]  # (H = 1, 7)
+    return state
 
 
 # Weights files ---------------------------------------------------------------------------------------------

@@ -13,14 +13,16 @@ CALIBRATION: Final = "calibration"  # (V, C) float camera calibration of each vi
 PAD_MASK: Final = "pad_mask"  # (N,) bool, True where the window reaches before the trial's first sample
 CURRENT_POSE: Final = "current_pose"  # (7,) float64 pose of Arm 2 at t (quaternion xyzw, position mm)
 PREVIOUS_POSE: Final = "previous_pose"  # (7,) float64 pose of Arm 2 at t-1 (at t for the first sample)
-NEXT_POSE: Final = "next_pose"  # (7,) float64 commanded pose of Arm 2 at t (field f): the label
+LAST_COMMAND: Final = "last_command"  # (7,) float64 commanded pose of Arm 2 at t-1 (f; at t = 0 the pose at 0)
+NEXT_POSE: Final = "next_pose"  # (H, 7) float64 commanded poses of Arm 2 at t .. t+H-1 (field f): the label
+TARGET_MASK: Final = "target_mask"  # (H,) bool, True where t+h lies inside the trial (the label exists)
 CROSS: Final = "cross"  # (V, 2) float red-cross position at t in each view, x and y in [-1, 1] (from g)
 TRIAL: Final = "trial"  # () int trial number
 TIME: Final = "t"  # () int sample index within the trial
 
 # Prediction keys (what predict_step returns beside TRIAL and TIME) ---------------------------------------
-PRED_POSE: Final = "pose"  # (B, 7) float64 predicted next commanded pose of Arm 2
-PRED_STD: Final = "std"  # (B, 7) float64 its predictive standard deviation, pose units (tasks with bands)
+PRED_POSE: Final = "pose"  # (B, H, 7) float64 predicted commanded poses of Arm 2 at t .. t+H-1
+PRED_STD: Final = "std"  # (B, H, 7) float64 their predictive standard deviation, pose units (tasks with bands)
 
 # Cameras ---------------------------------------------------------------------------------------------------
 CAMERA_PAIRS: Final = ("p1", "p2", "p3")

@@ -3,7 +3,8 @@
 In z-units of the training labels (the units of the published tables), over all 7 pose elements:
 MAE = maximum absolute error, AE = mean absolute error, MSE = mean squared error, E>0.01 = % of elements
 whose absolute error exceeds 0.01. In physical units: mean position error (mm, Euclidean) and mean rotation
-error (degrees, the angle of the relative rotation).
+error (degrees, the angle of the relative rotation). Every metric is kept per step of the horizon: step h
+scores the predictions of ``f[t+h-1]``, over the labels that exist (a window near a trial's end has fewer).
 """
 
 from __future__ import annotations
@@ -16,10 +17,28 @@ from dlfd_lightning.constants import POS_SLICE, QUAT_SLICE
 
 THRESHOLD = 0.01
 METRIC_NAMES = ("MAE", "AE", "MSE", "E>0.01", "pos_mm", "rot_deg")
+REPORTED_STEPS = (1, 5, 10, 25)
+"""Horizon steps the tables and JSON files show (those within the horizon, and always its last step)."""
+
+
+def reported_steps(horizon: int) -> list[int]:
+    """The 1-based horizon steps a report shows for a target of ``horizon`` steps."""
+    return sorted({s for s in REPORTED_STEPS if s <= horizon} | {horizon})
+
+
+def step_key(metric: str, step: int) -> str:
+    """The name of ``metric`` at horizon ``step`` in tables and logs: ``pos_mm`` at step 1, ``pos_mm@5`` at 5."""
+    return metric if step == 1 else f"{metric}@{step}"
+
+
+def split_step_key(key: str) -> tuple[str, int]:
+    """The inverse of :func:`step_key`: ``pos_mm@5`` -> (``pos_mm``, 5), ``MAE`` -> (``MAE``, 1)."""
+    metric, _, step = key.partition("@")
+    return metric, int(step) if step else 1
 
 
 def rotation_error_deg(pred_quat: Tensor, true_quat: Tensor) -> Tensor:
-    """(B, 4), (B, 4) quaternions -> (B,) angle of the rotation between them, degrees (sign-invariant)."""
+    """(..., 4), (..., 4) quaternions -> (...) angle of the rotation between them, degrees (sign-invariant)."""
     pred = torch.nn.functional.normalize(pred_quat, dim=-1)
     true = torch.nn.functional.normalize(true_quat, dim=-1)
     cos_half = (pred * true).sum(-1).abs().clamp(max=1.0)
@@ -27,10 +46,13 @@ def rotation_error_deg(pred_quat: Tensor, true_quat: Tensor) -> Tensor:
 
 
 class PoseErrors(Metric):
-    """Accumulates the paper's metrics and physical pose errors over batches.
+    """Accumulates the paper's metrics and physical pose errors over batches, per horizon step.
 
-    ``update(pred_z, true_z, pred_pose, true_pose)`` takes (B, 7) poses both in label z-units (for the
-    paper's metrics) and raw (for mm and degrees).
+    ``update(pred_z, true_z, pred_pose, true_pose, mask)`` takes (B, H, 7) poses both in label z-units (for
+    the paper's metrics) and raw (for mm and degrees), and the (B, H) mask of the labels that exist.
+
+    Args:
+        horizon: steps H.
     """
 
     full_state_update = False
@@ -45,27 +67,38 @@ class PoseErrors(Metric):
     sum_rot_deg: Tensor
     samples: Tensor
 
-    def __init__(self) -> None:
+    def __init__(self, horizon: int = 1) -> None:
         super().__init__()
-        self.add_state("max_abs", torch.tensor(0.0, dtype=torch.float64), dist_reduce_fx="max")
+        self.horizon = horizon
+        zeros = torch.zeros(horizon, dtype=torch.float64)  # (H,): one accumulator per step
+        self.add_state("max_abs", zeros.clone(), dist_reduce_fx="max")
         for name in ("sum_abs", "sum_sq", "above", "elements", "sum_pos_mm", "sum_rot_deg", "samples"):
-            self.add_state(name, torch.tensor(0.0, dtype=torch.float64), dist_reduce_fx="sum")
+            self.add_state(name, zeros.clone(), dist_reduce_fx="sum")
 
-    def update(self, pred_z: Tensor, true_z: Tensor, pred_pose: Tensor, true_pose: Tensor) -> None:
-        """Add a batch of (B, 7) predictions and labels."""
-        err = (pred_z - true_z).abs().to(torch.float64)  # (B, 7)
-        self.max_abs = torch.maximum(self.max_abs, err.max())
-        self.sum_abs += err.sum()
-        self.sum_sq += (err**2).sum()
-        self.above += (err > THRESHOLD).sum()
-        self.elements += err.numel()
+    def update(self, pred_z: Tensor, true_z: Tensor, pred_pose: Tensor, true_pose: Tensor, mask: Tensor) -> None:
+        """Add a batch of (B, H, 7) predictions and labels; only the (B, H) ``mask``ed labels count."""
+        if pred_z.shape[1:] != (self.horizon, 7) or mask.shape != pred_z.shape[:2]:
+            raise ValueError(
+                f"PoseErrors(horizon={self.horizon}) takes (B, {self.horizon}, 7) poses and a (B, {self.horizon}) "
+                f"mask, got {tuple(pred_z.shape)} and {tuple(mask.shape)}"
+            )
+        keep = mask.to(torch.float64)  # (B, H)
+        # where, not a product: whatever was predicted for a label that does not exist must not count
+        err = torch.where(mask[..., None], (pred_z - true_z).abs().to(torch.float64), 0.0)  # (B, H, 7)
+        self.max_abs = torch.maximum(self.max_abs, err.amax(dim=(0, 2)))
+        self.sum_abs += err.sum(dim=(0, 2))
+        self.sum_sq += (err**2).sum(dim=(0, 2))
+        self.above += (err > THRESHOLD).sum(dim=(0, 2))
+        self.elements += 7 * keep.sum(dim=0)
         pred_pose, true_pose = pred_pose.to(torch.float64), true_pose.to(torch.float64)
-        self.sum_pos_mm += (pred_pose[:, POS_SLICE] - true_pose[:, POS_SLICE]).norm(dim=-1).sum()
-        self.sum_rot_deg += rotation_error_deg(pred_pose[:, QUAT_SLICE], true_pose[:, QUAT_SLICE]).sum()
-        self.samples += err.shape[0]
+        pos = (pred_pose[..., POS_SLICE] - true_pose[..., POS_SLICE]).norm(dim=-1)  # (B, H)
+        rot = rotation_error_deg(pred_pose[..., QUAT_SLICE], true_pose[..., QUAT_SLICE])  # (B, H)
+        self.sum_pos_mm += torch.where(mask, pos, 0.0).sum(dim=0)
+        self.sum_rot_deg += torch.where(mask, rot, 0.0).sum(dim=0)
+        self.samples += keep.sum(dim=0)
 
     def compute(self) -> dict[str, Tensor]:
-        """The metrics of :data:`METRIC_NAMES` over everything seen since the last reset."""
+        """The metrics of :data:`METRIC_NAMES` over everything seen since the last reset, each (H,)."""
         elements = self.elements.clamp(min=1)
         samples = self.samples.clamp(min=1)
         return {

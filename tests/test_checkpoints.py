@@ -4,12 +4,14 @@ point that reads one, format checks and the format-1 converter."""
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import pytest
 import torch
 from helpers import ONE_SHORT_EPOCH, QUICKSTART, REPO, cli_args, save_task_checkpoint
 
-from dlfd_lightning import CNNRegressionTask, DataSpec, KFRMLPTask
+from dlfd_lightning import CNNRegressionTask, DataSpec, DLfDDataModule, KFRMLPTask
+from dlfd_lightning import constants as K
 from dlfd_lightning.checkpoints import (
     CHECKPOINT_FORMAT,
     FORMAT_KEY,
@@ -105,9 +107,26 @@ def test_missing_and_foreign_files_are_named(tmp_path: Path) -> None:
         read_checkpoint(tmp_path / "future.ckpt")
 
 
+DELTA_MEAN = torch.tensor([0.0, 0, 0, 0, 0.01, -0.02, 0.005], dtype=torch.float64)
+
+
+def _as_delta_model(saved: dict[str, Any]) -> None:
+    """Make ``saved`` a format-2 delta model (pose = current + delta_mean + output * delta_std) that predicts
+    what the residual model predicts with a zero output bias shift: its bias is lowered by delta_mean / std."""
+    state = saved["state_dict"]
+    std = state.pop("normalizer.residual_std")[0]  # (7,)
+    state["normalizer.delta_mean"], state["normalizer.delta_std"] = DELTA_MEAN.clone(), std
+    bias = [k for k in state if k.startswith("head.") and k.endswith(".bias")][-1]
+    varies = std > 1e-9
+    state[bias] = state[bias] - torch.where(varies, DELTA_MEAN / torch.where(varies, std, 1.0), 0.0).float()
+    saved["hyper_parameters"].pop("residual_to")
+    saved[FORMAT_KEY] = 2
+
+
 def _as_format_1(ckpt: Path, target: Path, **extra: object) -> Path:
     """What dlfd_lightning 0.1 wrote for the same model: the spec's fields as separate hyperparameters."""
     saved = torch.load(ckpt, map_location="cpu", weights_only=True)
+    _as_delta_model(saved)
     spec = saved["hyper_parameters"].pop("spec")
     saved["hyper_parameters"].update(
         num_views=len(spec["views"]),
@@ -144,8 +163,56 @@ def test_an_old_checkpoint_is_refused_with_the_converter_named_and_converts(
     )
     with pytest.raises(CheckpointError, match="exists"):
         convert_checkpoint(old, tmp_path / "new.ckpt")
-    with pytest.raises(CheckpointError, match="of format 2 already"):
+    with pytest.raises(CheckpointError, match="of format 3 already"):
         convert_checkpoint(tmp_path / "new.ckpt", tmp_path / "newer.ckpt")
+
+
+def test_a_converted_delta_model_predicts_the_poses_the_old_formula_gave(
+    fitted: tuple[Path, Path], tmp_path: Path, tiny_root: Path
+) -> None:
+    ckpt, _ = fitted
+    saved = torch.load(ckpt, map_location="cpu", weights_only=True)
+    saved["hyper_parameters"]["residual_to"] = "persistence"
+    torch.save(saved, tmp_path / "persistence.ckpt")  # the same weights as a residual-to-persistence model
+    _as_delta_model(saved)
+    torch.save(saved, tmp_path / "old.ckpt")
+    with pytest.raises(CheckpointError, match=r"format 2 .*python -m dlfd_lightning convert OLD\.ckpt NEW\.ckpt"):
+        CNNRegressionTask.load_from_checkpoint(tmp_path / "old.ckpt")
+    convert_checkpoint(tmp_path / "old.ckpt", tmp_path / "new.ckpt")
+    converted = CNNRegressionTask.load_from_checkpoint(tmp_path / "new.ckpt").eval()
+    assert converted.residual_to == "persistence"
+    batch = _test_batch(tiny_root, tmp_path)
+    with torch.no_grad():
+        output = converted(batch)  # (B, 1, 7)
+        old_formula = (
+            batch[K.CURRENT_POSE]
+            + DELTA_MEAN
+            + (output[:, 0] - _shift(saved)) * saved["state_dict"]["normalizer.delta_std"]
+        )
+        old_formula[:, :4] = torch.nn.functional.normalize(old_formula[:, :4], dim=-1)
+        torch.testing.assert_close(converted.predict_pose(batch, output)[:, 0], old_formula, rtol=0, atol=1e-6)
+        # and it is the model the delta checkpoint was made from, shifted only by the folded mean
+        unshifted = CNNRegressionTask.load_from_checkpoint(tmp_path / "persistence.ckpt").eval()
+        torch.testing.assert_close(converted(batch), unshifted(batch), rtol=0, atol=1e-5)
+    saved["state_dict"]["normalizer.delta_std"][5] = 0.0  # a constant delta on a dimension without spread
+    torch.save(saved, tmp_path / "lossy.ckpt")
+    with pytest.raises(CheckpointError, match="no output bias can carry it"):
+        convert_checkpoint(tmp_path / "lossy.ckpt", tmp_path / "lossy-new.ckpt")
+
+
+def _shift(saved: dict[str, Any]) -> torch.Tensor:
+    std = saved["state_dict"]["normalizer.delta_std"]
+    return torch.where(std > 1e-9, DELTA_MEAN / torch.where(std > 1e-9, std, 1.0), 0.0)
+
+
+def _test_batch(tiny_root: Path, tmp_path: Path) -> dict[str, torch.Tensor]:
+    dm = DLfDDataModule(
+        root=str(tiny_root), image_size=(24, 32), sample_stride=4, cache_dir=str(tmp_path / "cache"), cache_workers=0
+    )
+    dm.prepare_data()
+    dm.setup("test")
+    windows = dm.datasets["test"]
+    return windows.__getitems__(list(range(min(len(windows), 8))))
 
 
 def test_convert_maps_old_state_sizes_to_named_fields(fitted: tuple[Path, Path], tmp_path: Path) -> None:

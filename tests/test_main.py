@@ -45,7 +45,7 @@ def test_fit_then_test_prints_the_model_beside_the_baselines(
     # test_after_fit scored the best checkpoint on the validation trials too, and printed that table once
     assert caplog.text.count("validation trials: paper metrics") == 1
     val = json.loads(next((tmp_path / "out").rglob("val_metrics.json")).read_text())
-    assert set(val) == {"model", "persistence", "constant_velocity"}
+    assert set(val) == {"model", "persistence", "constant_velocity", "last_command"}
     assert val["model"]["AE"] > 0
     caplog.clear()
     ckpt = next((tmp_path / "out").rglob("last.ckpt"))
@@ -57,9 +57,9 @@ def test_fit_then_test_prints_the_model_beside_the_baselines(
     assert saved["hyper_parameters"]["spec"]["image_size"] == [24, 32]
     with caplog.at_level("INFO"):
         main(_args("test", tiny_root, tmp_path, "--ckpt_path", str(ckpt)))
-    assert "persistence" in caplog.text and "constant_velocity" in caplog.text
+    assert all(name in caplog.text for name in ("persistence", "constant_velocity", "last_command"))
     metrics = json.loads(next((tmp_path / "out").rglob("test_metrics.json")).read_text())
-    assert set(metrics) == {"model", "persistence", "constant_velocity"}
+    assert set(metrics) == {"model", "persistence", "constant_velocity", "last_command"}
     assert metrics["persistence"]["pos_mm"] > 0
 
 
@@ -107,9 +107,9 @@ def test_predict_writes_a_table_of_poses(tiny_root: Path, tmp_path: Path) -> Non
         )
     )
     rows = list(csv.reader(out.open()))
-    assert rows[0] == ["trial", "t", "qx", "qy", "qz", "qw", "x", "y", "z"]
+    assert rows[0] == ["trial", "t", "step", "qx", "qy", "qz", "qw", "x", "y", "z"]
     body = [[float(v) for v in r] for r in rows[1:]]
-    assert [r[:2] for r in body] == sorted(r[:2] for r in body)
+    assert [r[:3] for r in body] == sorted(r[:3] for r in body) and {r[2] for r in body} == {1.0}
     # one row per test window, in trial and sample order, each the model's pose for that window
     task = CNNRegressionTask.load_from_checkpoint(ckpt, map_location="cpu").eval()
     dm = DLfDDataModule(
@@ -120,11 +120,11 @@ def test_predict_writes_a_table_of_poses(tiny_root: Path, tmp_path: Path) -> Non
     assert len(body) == len(windows)
     batch = windows.__getitems__(list(range(len(windows))))
     with torch.no_grad():
-        expected = task.predict_pose(batch, task(batch))  # (S, 7)
+        expected = task.predict_pose(batch, task(batch))[:, 0]  # (S, 7): the one horizon step
     order = sorted(range(len(windows)), key=lambda i: (int(batch["trial"][i]), int(batch["t"][i])))
     assert [r[:2] for r in body] == [[float(batch["trial"][i]), float(batch["t"][i])] for i in order]
-    np.testing.assert_allclose([r[2:] for r in body], expected[order].numpy(), rtol=1e-6, atol=1e-9)
-    assert all(abs(sum(v * v for v in r[2:6]) - 1) < 1e-6 for r in body)  # unit quaternions
+    np.testing.assert_allclose([r[3:] for r in body], expected[order].numpy(), rtol=1e-6, atol=1e-9)
+    assert all(abs(sum(v * v for v in r[3:7]) - 1) < 1e-6 for r in body)  # unit quaternions
 
 
 def test_the_checkpoints_statistics_win_at_test_time(tiny_root: Path, tmp_path: Path) -> None:
@@ -142,9 +142,8 @@ def test_the_checkpoints_statistics_win_at_test_time(tiny_root: Path, tmp_path: 
         subclass_mode_model=True,
         args=cli_args("test", QUICKSTART, tiny_root, tmp_path, "b", *test_split, "--ckpt_path", str(ckpt)),
     )
-    data_stats = cli.datamodule.stats
-    assert data_stats is not None
-    for name in ("pose_mean", "pose_std", "state_mean", "delta_std"):
+    data_stats = cli.datamodule.statistics(cli.model.residual_to)
+    for name in ("pose_mean", "pose_std", "state_mean", "residual_std"):
         ours = getattr(cli.model.normalizer, name)
         torch.testing.assert_close(ours, saved[f"normalizer.{name}"], rtol=0, atol=0)
         assert not np.allclose(ours.numpy(), data_stats[name]), name  # the other split's would differ
@@ -156,5 +155,5 @@ def test_the_checkpoints_statistics_win_at_test_time(tiny_root: Path, tmp_path: 
     mean, std = saved["normalizer.pose_mean"].numpy(), saved["normalizer.pose_std"].numpy()
     safe = np.where(std > 1e-9, std, 1.0)
     z = lambda pose: np.where(std > 1e-9, (pose.numpy() - mean) / safe, 0.0)  # noqa: E731
-    expected = np.abs(z(batch[K.CURRENT_POSE]) - z(batch[K.NEXT_POSE])).mean()
+    expected = np.abs(z(batch[K.CURRENT_POSE]) - z(batch[K.NEXT_POSE][:, 0])).mean()
     assert table["persistence"]["AE"] == pytest.approx(expected, rel=1e-6)

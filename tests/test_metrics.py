@@ -5,11 +5,16 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from dlfd_lightning.baselines import constant_velocity, persistence
+from dlfd_lightning.baselines import BASELINES, constant_velocity, last_command, persistence
 from dlfd_lightning.data.stats import fit_stats
 from dlfd_lightning.data.windows import TrialSequence
 from dlfd_lightning.metrics import PoseErrors, rotation_error_deg
 from dlfd_lightning.models.normalizer import Normalizer
+
+
+def _one_step(x: np.ndarray) -> torch.Tensor:
+    """(B, 7) -> (B, 1, 7): a horizon of one step."""
+    return torch.tensor(x)[:, None, :]
 
 
 def test_metrics_match_a_direct_computation() -> None:
@@ -20,9 +25,8 @@ def test_metrics_match_a_direct_computation() -> None:
     moved[:, 4] += 3.0  # 3 mm off in x
     metric = PoseErrors()
     for half in (slice(0, 20), slice(20, 50)):  # two batches accumulate like one
-        metric.update(
-            torch.tensor(pred_z[half]), torch.tensor(true_z[half]), torch.tensor(moved[half]), torch.tensor(pose[half])
-        )
+        args = (_one_step(a[half]) for a in (pred_z, true_z, moved, pose))
+        metric.update(*args, torch.ones(len(pose[half]), 1, dtype=torch.bool))
     out = metric.compute()
     err = np.abs(pred_z - true_z)
     assert float(out["MAE"]) == pytest.approx(err.max())
@@ -33,6 +37,29 @@ def test_metrics_match_a_direct_computation() -> None:
     assert float(out["rot_deg"]) == pytest.approx(0.0, abs=1e-6)
 
 
+def test_metrics_are_per_horizon_step_over_the_labels_that_exist() -> None:
+    rng = np.random.default_rng(3)
+    pred_z, true_z = (torch.from_numpy(rng.normal(size=(6, 3, 7)) * 0.02) for _ in range(2))  # (B, H, 7)
+    pose = torch.zeros(6, 3, 7, dtype=torch.float64)
+    pose[..., 3] = 1.0
+    moved = pose.clone()
+    moved[..., 4] = torch.arange(1.0, 4.0)  # step h is h mm off
+    mask = torch.ones(6, 3, dtype=torch.bool)
+    mask[4:, 1:] = False  # the last two windows are near the trial's end: steps 2 and 3 have no label ...
+    pred_z[4:, 1:] = 1e6  # ... and whatever was predicted there must not count
+    moved[4:, 1:, 4] = 1e6
+    metric = PoseErrors(horizon=3)
+    metric.update(pred_z, true_z, moved, pose, mask)
+    out = metric.compute()
+    assert out["pos_mm"].tolist() == pytest.approx([1.0, 2.0, 3.0])
+    for h, rows in ((0, slice(0, 6)), (1, slice(0, 4)), (2, slice(0, 4))):
+        err = (pred_z[rows, h] - true_z[rows, h]).abs()
+        assert float(out["MAE"][h]) == pytest.approx(float(err.max()))
+        assert float(out["AE"][h]) == pytest.approx(float(err.mean()))
+    with pytest.raises(ValueError, match=r"PoseErrors\(horizon=3\) takes \(B, 3, 7\) poses and a \(B, 3\) mask"):
+        metric.update(pred_z[:, :1], true_z[:, :1], moved[:, :1], pose[:, :1], mask[:, :1])
+
+
 def test_rotation_error_is_the_relative_angle_and_sign_invariant() -> None:
     q1 = Rotation.from_euler("z", 10, degrees=True).as_quat()
     q2 = Rotation.from_euler("z", 40, degrees=True).as_quat()
@@ -40,13 +67,27 @@ def test_rotation_error_is_the_relative_angle_and_sign_invariant() -> None:
     assert float(angle) == pytest.approx(30.0, abs=1e-6)
 
 
-def test_baselines() -> None:
+def test_baselines_by_hand_at_every_horizon_step() -> None:
     prev = torch.tensor([[0.0, 0, 0, 1, 1, 2, 3]], dtype=torch.float64)
-    cur = torch.tensor([[0.0, 0, 0, 1, 1.5, 2, 2]], dtype=torch.float64)
-    assert torch.equal(persistence(cur, prev), cur)
-    cv = constant_velocity(cur, prev)
-    assert cv[0, 4:].tolist() == [2.0, 2.0, 1.0] and cv[0, 3] == 1.0
-    assert torch.equal(constant_velocity(cur, cur), cur)  # first sample: no step to repeat
+    cur = torch.tensor([[0.0, 0, 0, 1, 1.5, 2, 2]], dtype=torch.float64)  # the last step: +0.5, 0, -1
+    sent = torch.tensor([[0.0, 0, 0, 1, 1.7, 2.1, 1.9]], dtype=torch.float64)  # the command of t-1
+    assert persistence(cur, prev, sent, 3)[0].tolist() == [cur[0].tolist()] * 3
+    cv = constant_velocity(cur, prev, sent, 3)[0]  # (H, 7): h steps of the last measured step
+    assert cv[:, 4:].tolist() == [[2.0, 2.0, 1.0], [2.5, 2.0, 0.0], [3.0, 2.0, -1.0]]
+    lc = last_command(cur, prev, sent, 2)[0]
+    torch.testing.assert_close(lc[:, 4:], torch.tensor([[2.2, 2.1, 0.9], [2.7, 2.1, -0.1]], dtype=torch.float64))
+    assert (lc[:, 3] == 1.0).all() and (cv[:, 3] == 1.0).all()
+    # at a trial's first sample the window gives the pose as previous pose and last command: persistence
+    assert torch.equal(constant_velocity(cur, cur, cur, 2), persistence(cur, cur, cur, 2))
+    assert torch.equal(last_command(cur, cur, cur, 2), persistence(cur, cur, cur, 2))
+    assert list(BASELINES) == ["persistence", "constant_velocity", "last_command"]
+
+
+def test_extrapolated_quaternions_are_renormalised() -> None:
+    turn = _about_z([0.0, 20.0])  # (2, 7): the pose at t-1 and t
+    poses = last_command(turn[1:], turn[:1], turn[1:], 4)[0]  # (H, 7)
+    np.testing.assert_allclose(poses[:, :4].norm(dim=-1).numpy(), 1.0)
+    assert rotation_error_deg(poses[:1, :4], turn[1:, :4]).item() > 15  # it turned on
 
 
 def _seq(n: int, shift: float) -> TrialSequence:
@@ -58,23 +99,39 @@ def _seq(n: int, shift: float) -> TrialSequence:
     return TrialSequence(1, state, pose, nxt, [np.zeros((n, 2))])
 
 
+def _residuals(stats_horizon: int, reference: str) -> np.ndarray:
+    stats = fit_stats([_seq(10, 0.0), _seq(10, 5.0)], np.ones((2, 24)), reference, stats_horizon)
+    return stats["residual_std"]
+
+
+def test_residual_spread_is_fitted_per_step_and_reference() -> None:
+    # the command leads the pose by +0.04 mm in x, which also moves by 0.04 mm a sample
+    persistence_std = _residuals(2, "persistence")  # residuals 0.04 (step 1) and 0.08 (step 2), never 0 ...
+    np.testing.assert_allclose(persistence_std[:, 4], [0.04, 0.08], atol=1e-12)  # ... rms, not centred
+    assert persistence_std[:, :4].max() == 0 and persistence_std[:, 5:].max() == 0  # nothing else moves
+    # last command + step: exact after the first sample, where it falls back to persistence (0.04 off)
+    np.testing.assert_allclose(_residuals(1, "last_command")[0, 4], np.sqrt(2 * 0.04**2 / 20), atol=1e-12)
+    with pytest.raises(ValueError, match="reference must be one of"):
+        _residuals(1, "oracle")
+
+
 def test_normalizer_round_trips_and_keeps_constant_dims_exact() -> None:
-    stats = fit_stats([_seq(10, 0.0), _seq(10, 5.0)], np.ones((2, 24)))
-    assert stats["delta_std"][:4].max() == 0  # the orientation never changes
-    # the delta is the command minus the pose: +0.04 mm in x at every sample
-    np.testing.assert_allclose(stats["delta_mean"], [0, 0, 0, 0, 0.04, 0, 0], atol=1e-12)
-    np.testing.assert_allclose(stats["delta_std"], 0.0, atol=1e-12)
-    norm = Normalizer(13, 24)
+    stats = fit_stats([_seq(10, 0.0), _seq(10, 5.0)], np.ones((2, 24)), "persistence", 2)
+    norm = Normalizer(13, 24, horizon=2)
     norm.load_stats(stats)
     seq = _seq(4, 2.0)
-    cur, nxt = torch.tensor(seq.current_pose), torch.tensor(seq.next_pose)
-    target = norm.target(cur, nxt)
-    assert torch.isfinite(target).all() and (target[:, :4] == 0).all()
-    np.testing.assert_allclose(norm.pose_from_output(cur, target).numpy(), seq.next_pose, atol=1e-6)
+    cur = torch.tensor(seq.current_pose)  # (T, 7)
+    reference = persistence(cur, cur, cur, 2)  # (T, H, 7)
+    labels = torch.stack([torch.tensor(seq.next_pose), torch.tensor(seq.next_pose) + 0.04 * (torch.arange(7) == 4)], 1)
+    target = norm.target(reference, labels)  # (T, H, 7)
+    assert torch.isfinite(target).all() and (target[..., :4] == 0).all()
+    torch.testing.assert_close(target[..., 4], torch.ones(4, 2))  # 0.04 and 0.08 mm: one spread each
+    np.testing.assert_allclose(norm.pose_from_output(reference, target).numpy(), labels.numpy(), atol=1e-12)
+    assert torch.equal(norm.pose_from_output(reference, torch.zeros_like(target)), reference)  # zero: the reference
     # an output on a constant dimension cannot move the pose there
     noisy = target.clone()
-    noisy[:, :4] += 5.0
-    np.testing.assert_allclose(norm.pose_from_output(cur, noisy)[:, :4].numpy(), seq.next_pose[:, :4])
+    noisy[..., 5:] += 5.0
+    np.testing.assert_allclose(norm.pose_from_output(reference, noisy)[..., 5:].numpy(), labels[..., 5:].numpy())
     calib = norm.calibration(torch.ones(2, 24))
     assert (calib == 0).all()
 
@@ -115,28 +172,31 @@ def test_metric_edge_cases() -> None:
     true = _about_z([0.0])
     pred = _about_z([30.0])
     pred[0, 4] = 3.0
-    metric.update(err, torch.zeros_like(err), pred, true)
+    one = torch.ones(1, 1, dtype=torch.bool)
+    metric.update(err[:, None], torch.zeros_like(err)[:, None], pred[:, None], true[:, None], one)
     out = {k: float(v) for k, v in metric.compute().items()}
     assert out["E>0.01"] == pytest.approx(100 / 7)  # only the 0.1 counts
     assert out["MAE"] == pytest.approx(0.1 + 1e-12, rel=1e-13, abs=0)
     assert out["pos_mm"] == pytest.approx(3.0) and out["rot_deg"] == pytest.approx(30.0)
     # a second batch adds to the sums, it does not replace them
     metric.update(
-        torch.zeros(2, 7, dtype=torch.float64),
-        torch.zeros(2, 7, dtype=torch.float64),
-        _about_z([10.0, 10.0]),
-        _about_z([0.0, 0.0]),
+        torch.zeros(2, 1, 7, dtype=torch.float64),
+        torch.zeros(2, 1, 7, dtype=torch.float64),
+        _about_z([10.0, 10.0])[:, None],
+        _about_z([0.0, 0.0])[:, None],
+        torch.ones(2, 1, dtype=torch.bool),
     )
     out = {k: float(v) for k, v in metric.compute().items()}
     assert out["rot_deg"] == pytest.approx((30.0 + 10.0 + 10.0) / 3)
     assert out["pos_mm"] == pytest.approx(3.0 / 3)
 
 
-def test_constant_velocity_takes_any_leading_dimensions() -> None:
+@pytest.mark.parametrize("name", ["persistence", "constant_velocity", "last_command"])
+def test_baselines_take_any_leading_dimensions(name: str) -> None:
     rng = np.random.default_rng(2)
-    cur, prev = (torch.from_numpy(rng.normal(size=(2, 3, 7))) for _ in range(2))  # (B, H, 7)
-    batched = constant_velocity(cur, prev)
-    rows = torch.stack([constant_velocity(cur[i], prev[i]) for i in range(2)])  # (B, H, 7) row by row
+    cur, prev, sent = (torch.from_numpy(rng.normal(size=(2, 3, 7))) for _ in range(3))  # (B, S, 7)
+    fn = BASELINES[name]
+    batched = fn(cur, prev, sent, 4)  # (B, S, H, 7)
+    rows = torch.stack([fn(cur[i], prev[i], sent[i], 4) for i in range(2)])  # row by row
     torch.testing.assert_close(batched, rows)
-    np.testing.assert_allclose(batched[..., :4].norm(dim=-1).numpy(), 1.0)
-    assert batched.shape == (2, 3, 7)
+    assert batched.shape == (2, 3, 4, 7)

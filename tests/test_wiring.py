@@ -21,8 +21,7 @@ POSE_STD = np.array([0.5, 0.5, 0.5, 0.5, 2.0, 4.0, 8.0])
 
 def _task() -> CNNRegressionTask:
     task = CNNRegressionTask(backbone="fcnn", backbone_kwargs={"widths": [4]}, spec=DataSpec())
-    stats = {f"{n}_{p}": np.zeros(7) if p == "mean" else np.ones(7) for n in ("delta", "pose") for p in ("mean", "std")}
-    stats.update(pose_mean=POSE_MEAN, pose_std=POSE_STD)
+    stats = {"residual_std": np.ones((1, 7)), "pose_mean": POSE_MEAN, "pose_std": POSE_STD}
     stats.update(state_mean=np.zeros(13), state_std=np.ones(13), calibration_mean=np.zeros(24))
     stats.update(calibration_std=np.ones(24))
     task.normalizer.load_stats(stats)
@@ -39,8 +38,8 @@ def _z(pose: np.ndarray) -> np.ndarray:
     return (pose - POSE_MEAN) / POSE_STD
 
 
-def _constant_velocity(current: np.ndarray, previous: np.ndarray) -> np.ndarray:
-    pose = 2 * current - previous
+def _plus_last_step(start: np.ndarray, current: np.ndarray, previous: np.ndarray) -> np.ndarray:
+    pose = start + current - previous
     pose[:, :4] /= np.linalg.norm(pose[:, :4], axis=1, keepdims=True)
     return pose
 
@@ -50,18 +49,25 @@ def test_task_scores_model_and_baselines_in_label_z_units_over_every_batch() -> 
     task = _task()
     batches, preds = [], []
     for b in (5, 7):
-        batches.append({K.CURRENT_POSE: _poses(rng, b), K.PREVIOUS_POSE: _poses(rng, b), K.NEXT_POSE: _poses(rng, b)})
+        keys = (K.CURRENT_POSE, K.PREVIOUS_POSE, K.LAST_COMMAND, K.NEXT_POSE)
+        batches.append({key: _poses(rng, b) for key in keys})
         preds.append(batches[-1][K.NEXT_POSE] + torch.from_numpy(rng.normal(size=(b, 7)) * 0.01))
     preds[0][0, 5] += 3.0  # the largest model error of all lies in the FIRST batch
     for batch, pred in zip(batches, preds, strict=True):
-        task.update_metrics("test", batch, pred)
+        batch[K.NEXT_POSE] = batch[K.NEXT_POSE][:, None]  # (B, 1, 7): a horizon of one step
+        batch[K.TARGET_MASK] = torch.ones(len(pred), 1, dtype=torch.bool)
+        task.update_metrics("test", batch, pred[:, None])
 
     cat = {key: np.concatenate([b[key].numpy() for b in batches]) for key in batches[0]}
+    cat[K.NEXT_POSE] = cat[K.NEXT_POSE][:, 0]
+    current, previous = cat[K.CURRENT_POSE], cat[K.PREVIOUS_POSE]
     expected_pose = {
         "model": np.concatenate([p.numpy() for p in preds]),
-        "persistence": cat[K.CURRENT_POSE],
-        "constant_velocity": _constant_velocity(cat[K.CURRENT_POSE], cat[K.PREVIOUS_POSE]),
+        "persistence": current,
+        "constant_velocity": _plus_last_step(current, current, previous),
+        "last_command": _plus_last_step(cat[K.LAST_COMMAND], current, previous),
     }
+    assert set(expected_pose) == set(task.metrics["test"])  # type: ignore[arg-type]  # every predictor checked
     for name, pose in expected_pose.items():
         err = np.abs(_z(pose) - _z(cat[K.NEXT_POSE]))  # (S, 7) in label z-units
         got = {k: float(v) for k, v in task._metric("test", name).compute().items()}
@@ -77,10 +83,10 @@ def test_the_largest_error_survives_the_merge_of_two_processes_states() -> None:
     # what DDP's reduction does to the states of two ranks: MAE must be the max of both, the rest sums
     def metric(errors: list[float]) -> PoseErrors:
         m = PoseErrors()
-        e = torch.tensor(errors, dtype=torch.float64)[:, None].expand(-1, 7)
-        pose = torch.zeros(len(errors), 7, dtype=torch.float64)
-        pose[:, 3] = 1
-        m.update(e, torch.zeros_like(e), pose, pose)
+        e = torch.tensor(errors, dtype=torch.float64)[:, None, None].expand(-1, 1, 7)  # (B, 1, 7)
+        pose = torch.zeros(len(errors), 1, 7, dtype=torch.float64)
+        pose[..., 3] = 1
+        m.update(e, torch.zeros_like(e), pose, pose, torch.ones(len(errors), 1, dtype=torch.bool))
         return m
 
     rank0, rank1 = metric([0.5, 0.1]), metric([0.3, 0.2, 0.2])

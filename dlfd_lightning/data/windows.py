@@ -1,8 +1,10 @@
 """Windows of the N past steps of a trial, as dict samples for a DataLoader.
 
-Item ``(trial, t)`` holds the samples ``t-N+1 .. t`` of one trial and the label of ``t``: no frame after the
-labelled one enters the input, and a window never reaches into another trial. Where it would start before
-the trial, the first sample is repeated and the pad mask marks those steps.
+Item ``(trial, t)`` holds the samples ``t-N+1 .. t`` of one trial and the labels of ``t .. t+H-1`` (the
+commands of the next H steps): no frame after ``t`` and no command from ``t`` on enters the input, and a window
+never reaches into another trial. Where it would start before the trial, the first sample is repeated and the
+pad mask marks those steps; where the labels would run past the trial's end, the last one is repeated and the
+target mask marks those that exist.
 
 Values are raw (physical units, uint8 pixels): normalisation lives in the model, next to the statistics
 that its checkpoint carries, so a checkpoint can never meet data normalised with other statistics.
@@ -65,22 +67,72 @@ class TrialSequence:
         return len(self.state)
 
 
-def state_fields(include_arm1: bool = False, include_velocity: bool = False) -> tuple[tuple[str, int], ...]:
+def last_commands(pose: np.ndarray, command: np.ndarray) -> np.ndarray:
+    """(T, 7) measured poses d and commands f -> (T, 7) the command sent before each t, f[t-1].
+
+    At t = 0 the pose d[0] (nothing was sent yet), so the last-command baseline falls back to persistence there.
+    """
+    return np.concatenate([pose[:1], command[:-1]])
+
+
+def future_samples(t: np.ndarray, horizon: int, length: int) -> tuple[np.ndarray, np.ndarray]:
+    """The samples whose commands are the labels of each t, and whether they exist.
+
+    Args:
+        t: (...) labelled sample indices.
+        horizon: labels per sample H (t .. t+H-1).
+        length: samples T of the trial.
+
+    Returns:
+        ``(index, exists)``, both (..., H): past the trial's end the index is the last sample (the label
+        repeated) and ``exists`` is False.
+    """
+    ahead = t[..., None] + np.arange(horizon)  # (..., H)
+    return np.minimum(ahead, length - 1), ahead < length
+
+
+def command_offsets(pose: np.ndarray, command: np.ndarray, history: int) -> np.ndarray:
+    """The last ``history`` commands relative to the current pose: ``f[t-k] - d[t]`` for k = 1 .. history.
+
+    Before the trial's start the command is taken as the first pose (nothing was sent yet). Relative rather
+    than absolute: an offset is a few hundredths of a mm, about 1% of a pose's spread across trials, so a
+    network would recover it poorly from two standardised absolute poses.
+
+    Returns:
+        (T, 7 * history) float64, the k = 1 offset first.
+    """
+    padded = np.concatenate([np.repeat(pose[:1], history, axis=0), command])  # (history + T, 7): s -> s + history
+    t = np.arange(len(pose))
+    return np.concatenate([padded[t + history - k] - pose for k in range(1, history + 1)], axis=1)
+
+
+def state_fields(
+    include_arm1: bool = False, include_velocity: bool = False, command_history: int = 0
+) -> tuple[tuple[str, int], ...]:
     """``(name, size)`` of each part of the :func:`robot_state` vector, in order.
 
-    Arm 2's pose (7) and joints (6); then, if asked, Arm 2's pose change since the previous sample (7) and
-    Arm 1's pose (7) and joints (6).
+    Arm 2's pose (7) and joints (6); then, if asked, Arm 2's pose change since the previous sample (7), the
+    offsets of its last ``command_history`` commands from its pose (7 each), and Arm 1's pose (7) and joints (6).
     """
+    if command_history < 0:
+        raise ValueError(f"command_history must be >= 0 commands, got {command_history}")
     parts = [("arm2_pose", K.POSE_DIM), ("arm2_joints", 6)]
     if include_velocity:
         parts.append(("arm2_velocity", K.POSE_DIM))
+    if command_history:
+        parts.append(("arm2_command_offsets", K.POSE_DIM * command_history))
     if include_arm1:
         parts += [("arm1_pose", K.POSE_DIM), ("arm1_joints", 6)]
     return tuple(parts)
 
 
-def robot_state(trial: Trial, include_arm1: bool = False, include_velocity: bool = False) -> np.ndarray:
+def robot_state(
+    trial: Trial, include_arm1: bool = False, include_velocity: bool = False, command_history: int = 0
+) -> np.ndarray:
     """The state vector of every sample, laid out as :func:`state_fields` says.
+
+    Everything in it is known to the controller at t: measured poses and joints up to t, and the commands it
+    sent up to t-1 (never f[t] or later: f[t] is the label).
 
     Args:
         trial: the trial.
@@ -89,19 +141,23 @@ def robot_state(trial: Trial, include_arm1: bool = False, include_velocity: bool
             the quantity the constant-velocity baseline extrapolates. Given explicitly because a network
             recovers it poorly from two nearly equal standardised poses: a step is about 1% of a pose's
             spread across trials.
+        command_history: then the last K commands f[t-1] .. f[t-K], each as its offset from the pose at t
+            (see :func:`command_offsets`): what the last-command baseline builds on.
 
     Returns:
         (T, D) float64, D the sum of the :func:`state_fields` sizes.
     """
     pose = trial.arm2_pose  # (T, 7)
+    fields = state_fields(include_arm1, include_velocity, command_history)
     columns = {
-        "arm2_pose": pose,
-        "arm2_joints": trial.arm2_joints,
-        "arm2_velocity": np.concatenate([np.zeros((1, pose.shape[1])), np.diff(pose, axis=0)]),  # (T, 7)
-        "arm1_pose": trial.arm1_pose,
-        "arm1_joints": trial.arm1_joints,
+        "arm2_pose": lambda: pose,
+        "arm2_joints": lambda: trial.arm2_joints,
+        "arm2_velocity": lambda: np.concatenate([np.zeros((1, pose.shape[1])), np.diff(pose, axis=0)]),  # (T, 7)
+        "arm2_command_offsets": lambda: command_offsets(pose, trial.arm2_next, command_history),  # (T, 7K)
+        "arm1_pose": lambda: trial.arm1_pose,
+        "arm1_joints": lambda: trial.arm1_joints,
     }
-    return np.concatenate([columns[name] for name, _ in state_fields(include_arm1, include_velocity)], axis=1)
+    return np.concatenate([columns[name]() for name, _ in fields], axis=1)
 
 
 class WindowDataset(Dataset[dict[str, torch.Tensor]]):
@@ -114,6 +170,7 @@ class WindowDataset(Dataset[dict[str, torch.Tensor]]):
         sample_stride: label every ``sample_stride``-th sample (windows stay contiguous; this only thins
             the items, e.g. to fit a CPU budget).
         blank_images: serve zero images of the same shape (the ablation that shows what images add).
+        horizon: future commands H in the target (``f[t] .. f[t+H-1]``; 1: the next command).
     """
 
     def __init__(
@@ -123,14 +180,18 @@ class WindowDataset(Dataset[dict[str, torch.Tensor]]):
         window: int = 1,
         sample_stride: int = 1,
         blank_images: bool = False,
+        horizon: int = 1,
     ) -> None:
         if window < 1:
             raise ValueError(f"window must be >= 1 step, got {window}")
+        if horizon < 1:
+            raise ValueError(f"horizon must be >= 1 step, got {horizon}")
         if sample_stride < 1:
             raise ValueError(f"sample_stride must be >= 1, got {sample_stride}")
         self.sequences = list(sequences)
         self.calibration = torch.as_tensor(calibration, dtype=torch.float32)  # (V, C)
         self.window = window
+        self.horizon = horizon
         self.blank_images = blank_images
         # (item, 2): the sequence position and the labelled sample t of every item
         self.index = np.array(
@@ -159,7 +220,9 @@ class WindowDataset(Dataset[dict[str, torch.Tensor]]):
         first = self.sequences[int(index[0, 0])].frames
         images = np.empty((b, n, len(first), *first[0].shape[1:]), dtype=first[0].dtype)  # (B, N, V, ...)
         state = np.empty((b, n, self.sequences[0].state.shape[1]), dtype=np.float32)  # (B, N, D)
-        poses = np.empty((3, b, 7), dtype=np.float64)  # current, previous, next
+        poses = np.empty((3, b, 7), dtype=np.float64)  # current, previous, last command
+        target = np.empty((b, self.horizon, 7), dtype=np.float64)  # (B, H, 7): f[t .. t+H-1]
+        target_mask = np.empty((b, self.horizon), dtype=bool)  # (B, H)
         cross = np.zeros((b, len(first), 2), dtype=np.float32)  # (B, V, 2)
         for i, (seq_pos, t) in enumerate(index):
             seq = self.sequences[int(seq_pos)]
@@ -169,7 +232,11 @@ class WindowDataset(Dataset[dict[str, torch.Tensor]]):
                 for v, view in enumerate(seq.frames):
                     images[i, :, v] = view[rows]
             state[i] = seq.state[steps[i]]
-            poses[:, i] = seq.current_pose[t], seq.current_pose[max(t - 1, 0)], seq.next_pose[t]
+            previous = max(t - 1, 0)
+            last_command = seq.next_pose[t - 1] if t > 0 else seq.current_pose[0]  # as last_commands() says
+            poses[:, i] = seq.current_pose[t], seq.current_pose[previous], last_command
+            ahead, target_mask[i] = future_samples(np.array(t), self.horizon, seq.num_samples)  # (H,), (H,)
+            target[i] = seq.next_pose[ahead]
             if seq.cross is not None:
                 cross[i] = seq.cross[t]
         if self.blank_images:
@@ -181,7 +248,9 @@ class WindowDataset(Dataset[dict[str, torch.Tensor]]):
             K.PAD_MASK: torch.from_numpy(pad),  # (B, N)
             K.CURRENT_POSE: torch.from_numpy(poses[0]),  # (B, 7) float64: deltas are hundredths of a mm
             K.PREVIOUS_POSE: torch.from_numpy(poses[1]),  # (B, 7)
-            K.NEXT_POSE: torch.from_numpy(poses[2]),  # (B, 7)
+            K.LAST_COMMAND: torch.from_numpy(poses[2]),  # (B, 7)
+            K.NEXT_POSE: torch.from_numpy(target),  # (B, H, 7)
+            K.TARGET_MASK: torch.from_numpy(target_mask),  # (B, H)
             K.CROSS: torch.from_numpy(cross),  # (B, V, 2)
             K.TRIAL: torch.from_numpy(np.array([self.sequences[int(p)].number for p in index[:, 0]])),  # (B,)
             K.TIME: torch.from_numpy(index[:, 1].copy()),  # (B,)

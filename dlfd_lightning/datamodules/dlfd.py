@@ -60,10 +60,11 @@ class DLfDDataModule(pl.LightningDataModule):
     """Windows of N past steps of V camera views plus robot state, split by trial.
 
     Each item is a dict (keys in :mod:`dlfd_lightning.constants`): ``images`` (N, V, C, H, W) uint8,
-    ``state`` (N, D), ``calibration`` (V, 24), ``pad_mask`` (N,), the current, previous and next (label)
-    pose of Arm 2, the red cross's position at t in each view (``cross`` (V, 2), from g; an optional
-    auxiliary target), and the trial number and sample index t. Normalisation statistics are fitted on the
-    training trials in :meth:`setup` and handed to the model, which keeps them in its checkpoint.
+    ``state`` (N, D), ``calibration`` (V, 24), ``pad_mask`` (N,), the current and previous pose of Arm 2 and
+    the command sent at t-1, the labels (the next H commands, (H, 7), with their ``target_mask`` (H,)), the
+    red cross's position at t in each view (``cross`` (V, 2), from g; an optional auxiliary target), and the
+    trial number and sample index t. Normalisation statistics are fitted on the training trials
+    (:meth:`statistics`) and handed to the model, which keeps them in its checkpoint.
 
     Two-stage training: with ``encoder_ckpt`` set, :meth:`prepare_data` also runs the frozen encoder of that
     checkpoint once over every cached frame (:class:`~dlfd_lightning.data.features.FeatureCache`) and
@@ -89,6 +90,10 @@ class DLfDDataModule(pl.LightningDataModule):
         sample_stride: label every k-th sample (thins the items; windows stay contiguous).
         include_arm1: add Arm 1's pose and joints to the state.
         include_velocity: add Arm 2's pose change since the previous sample to the state.
+        command_history: add the last K commands of Arm 2 (f[t-1] .. f[t-K], as offsets from its pose at t)
+            to the state: what the controller sent, known at t.
+        horizon: future commands H of the target, f[t] .. f[t+H-1] (1: the paper's next command); labels past
+            a trial's end are masked.
         blank_images: serve zero images (the ablation that measures what the images add).
         sync: where video sync offsets come from: ``auto``, ``dlfd``, ``derive`` or a CSV path.
         batch_size: windows per batch.
@@ -123,6 +128,8 @@ class DLfDDataModule(pl.LightningDataModule):
         sample_stride: int = 1,
         include_arm1: bool = False,
         include_velocity: bool = False,
+        command_history: int = 0,
+        horizon: int = 1,
         blank_images: bool = False,
         sync: str = "auto",
         batch_size: int = 32,
@@ -138,9 +145,10 @@ class DLfDDataModule(pl.LightningDataModule):
         unknown = [v for v in views if v not in ALL_VIEWS]
         if not views or unknown or len(set(views)) != len(views):
             raise DatasetError(f"views must be distinct names from {list(ALL_VIEWS)}, got {list(views)}")
-        if window < 1 or sample_stride < 1 or batch_size < 1:
+        if min(window, sample_stride, batch_size, horizon) < 1 or command_history < 0:
             raise DatasetError(
-                f"window, sample_stride and batch_size must be >= 1 (got {window}, {sample_stride}, {batch_size})"
+                f"window, sample_stride, batch_size and horizon must be >= 1 and command_history >= 0 (got "
+                f"{window}, {sample_stride}, {batch_size}, {horizon}, {command_history})"
             )
         if len(image_size) != 2 or min(image_size) < 8:
             raise DatasetError(f"image_size must be (height, width) of at least 8 px, got {image_size}")
@@ -155,9 +163,11 @@ class DLfDDataModule(pl.LightningDataModule):
         self.views = views
         self.window = window
         self.image_size = image_size
-        self.state_fields = state_fields(include_arm1, include_velocity)
+        self.state_fields = state_fields(include_arm1, include_velocity, command_history)
         self.include_arm1 = include_arm1
         self.include_velocity = include_velocity
+        self.command_history = command_history
+        self.horizon = horizon
         self.batch_size = batch_size
         self.num_workers = num_workers
         self.cache = FrameCache(
@@ -181,7 +191,8 @@ class DLfDDataModule(pl.LightningDataModule):
                 encoder.feature_dim,
                 source=f"encoder_ckpt {encoder_ckpt}",
             )
-        self.stats: dict[str, np.ndarray] | None = None
+        self._statistics: dict[str, dict[str, np.ndarray]] = {}
+        self._calibration: np.ndarray | None = None
         self.splits: dict[str, list[int]] = {}
         self.datasets: dict[str, WindowDataset] = {}
         self._trials: dict[int, Trial] = {}
@@ -198,6 +209,7 @@ class DLfDDataModule(pl.LightningDataModule):
             calibration_dim=CALIBRATION_DIM,
             feature_dim=self.features.feature_dim if self.features is not None else 0,
             encoder_hash=self.features.identity if self.features is not None else "",
+            horizon=self.horizon,
         )
 
     # Lightning hooks -----------------------------------------------------------------------------------
@@ -215,18 +227,19 @@ class DLfDDataModule(pl.LightningDataModule):
             self.features.build([job for trial in trials for job in self._feature_jobs(trial)])
 
     def setup(self, stage: str | None = None) -> None:
-        """Split by trial, fit statistics on the training trials, and build the window datasets."""
+        """Split by trial and build the window datasets (statistics: :meth:`statistics`)."""
         self._ensure_root()
         train, val, test = self._split()
         self.splits = {"train": train, "val": val, "test": test}
         calibration = read_calibration(self.root, self.views)  # (V, 24)
+        self._calibration = calibration
+        self._statistics = {}
         train_sequences = [self._sequence(t) for t in train]
-        self.stats = fit_stats(train_sequences, calibration)
         stride = int(self.hparams["sample_stride"])
         blank = bool(self.hparams["blank_images"])
         for name, numbers in self.splits.items():
             sequences = train_sequences if name == "train" else [self._sequence(t) for t in numbers]
-            self.datasets[name] = WindowDataset(sequences, calibration, self.window, stride, blank)
+            self.datasets[name] = WindowDataset(sequences, calibration, self.window, stride, blank, self.horizon)
         log.info(
             "trials: train %s, val %s, test %s; windows: %s",
             train,
@@ -234,6 +247,24 @@ class DLfDDataModule(pl.LightningDataModule):
             test,
             {k: len(v) for k, v in self.datasets.items()},
         )
+
+    def statistics(self, reference: str = "last_command") -> dict[str, np.ndarray]:
+        """Normalisation statistics of the training trials, for a target that is the residual to ``reference``.
+
+        Fitted on the training trials only, once per reference (see
+        :func:`~dlfd_lightning.data.stats.fit_stats`); a task takes them at its setup unless its checkpoint
+        brought its own.
+
+        Raises:
+            RuntimeError: Before :meth:`setup`.
+        """
+        if "train" not in self.datasets or self._calibration is None:
+            raise RuntimeError("DLfDDataModule.setup() must run before its statistics are asked for")
+        if reference not in self._statistics:
+            self._statistics[reference] = fit_stats(
+                self.datasets["train"].sequences, self._calibration, reference, self.horizon
+            )
+        return self._statistics[reference]
 
     def train_dataloader(self) -> DataLoader:  # type: ignore[type-arg]
         """Shuffled training windows."""
@@ -324,7 +355,7 @@ class DLfDDataModule(pl.LightningDataModule):
             frames = [self.cache.open(job) for job in self._jobs(trial)]  # V x (T, C, H, W) uint8
         return TrialSequence(
             number=number,
-            state=robot_state(trial, self.include_arm1, self.include_velocity),
+            state=robot_state(trial, self.include_arm1, self.include_velocity, self.command_history),
             current_pose=trial.arm2_pose,
             next_pose=trial.arm2_next,
             frames=frames,

@@ -19,7 +19,7 @@ class DenseHead(nn.Module):
         in_features: length L of a fused per-step vector.
         window: steps N per window.
         hidden: widths of the hidden layers.
-        out_features: outputs (7: the pose delta).
+        out_features: outputs (H * 7: the standardised residual of H poses).
     """
 
     def __init__(
@@ -49,7 +49,7 @@ class RecurrentHead(nn.Module):
         in_features: length L of a fused per-step vector.
         hidden: units of each recurrent layer.
         dense: hidden widths of the dense layers after the last recurrent step.
-        out_features: outputs (7: the pose delta).
+        out_features: outputs (H * 7: the standardised residual of H poses).
     """
 
     def __init__(
@@ -95,3 +95,24 @@ class RecurrentHead(nn.Module):
                 state = torch.where(keep, state, new_state)  # type: ignore[arg-type]
             outputs.append(torch.where(keep.view(b, 1, 1), torch.zeros_like(out), out))
         return torch.cat(outputs, dim=1)
+
+
+def zero_output_layer(module: nn.Module) -> nn.Linear:
+    """Zero the weight and bias of the last :class:`~torch.nn.Linear` registered in ``module`` (its output layer).
+
+    A model whose output is a correction to a baseline then starts as that baseline, exactly; the layers
+    before it keep their random initialisation, so gradients reach them once the output layer moves.
+
+    Returns:
+        The layer zeroed.
+
+    Raises:
+        ValueError: If ``module`` has no linear layer.
+    """
+    linears = [m for m in module.modules() if isinstance(m, nn.Linear)]
+    if not linears:
+        raise ValueError(f"{type(module).__name__} has no nn.Linear output layer to start at zero")
+    with torch.no_grad():
+        linears[-1].weight.zero_()
+        linears[-1].bias.zero_()
+    return linears[-1]

@@ -19,51 +19,57 @@ __all__ = ["MIN_STD", "Normalizer"]
 
 MIN_STD: Final = 1e-9
 """A dimension whose training spread is below this is constant (the orientation part of the target is: the
-commanded rotation equals the current one). Its standardised value is 0 and its reconstruction the mean."""
+commanded rotation equals the current one). Its standardised value is 0, and a residual there is 0: the
+reconstruction is the baseline's."""
 
 
 class Normalizer(nn.Module):
     """Standardises inputs and targets and maps model outputs back to poses.
 
-    Buffers hold the statistics (float64 for the pose and delta, whose interesting digits sit far behind
+    The target is the labels' residual to a reference prediction (a baseline's, see
+    :func:`~dlfd_lightning.data.stats.fit_stats`) divided by its training spread, per horizon step and element;
+    an output of zero maps back to the reference exactly.
+
+    Buffers hold the statistics (float64 for the pose and residual, whose interesting digits sit far behind
     the decimal point in mm), plus a flag that says whether they were fitted.
 
     Args:
         state_dim: length D of a state vector.
         calibration_dim: length C of a view's calibration vector.
+        horizon: steps H of the target.
     """
 
     # buffers, registered in __init__; declared here for the type checker
     state_mean: Tensor
     state_std: Tensor
-    delta_mean: Tensor
-    delta_std: Tensor
+    residual_std: Tensor
     pose_mean: Tensor
     pose_std: Tensor
     calibration_mean: Tensor
     calibration_std: Tensor
     fitted: Tensor
 
-    def __init__(self, state_dim: int, calibration_dim: int) -> None:
+    def __init__(self, state_dim: int, calibration_dim: int, horizon: int = 1) -> None:
         super().__init__()
-        sizes = {"state": state_dim, "delta": POSE_DIM, "pose": POSE_DIM, "calibration": calibration_dim}
+        sizes = {"state": state_dim, "pose": POSE_DIM, "calibration": calibration_dim}
         for name, size in sizes.items():
             self.register_buffer(f"{name}_mean", torch.zeros(size, dtype=torch.float64))
             self.register_buffer(f"{name}_std", torch.ones(size, dtype=torch.float64))
+        self.register_buffer("residual_std", torch.ones(horizon, POSE_DIM, dtype=torch.float64))
         self.register_buffer("fitted", torch.tensor(False))
 
     def load_stats(self, stats: Mapping[str, np.ndarray]) -> None:
         """Copy fitted statistics into the buffers (shapes must match)."""
-        for name in ("state", "delta", "pose", "calibration"):
-            for part in ("mean", "std"):
-                key = f"{name}_{part}"
-                buffer: Tensor = getattr(self, key)
-                value = torch.as_tensor(stats[key], dtype=torch.float64)
-                if value.shape != buffer.shape:
-                    raise ValueError(
-                        f"statistic {key} has shape {tuple(value.shape)}, the model expects {tuple(buffer.shape)}"
-                    )
-                buffer.copy_(value)
+        keys = [f"{name}_{part}" for name in ("state", "pose", "calibration") for part in ("mean", "std")]
+        keys.append("residual_std")
+        for key in keys:
+            buffer: Tensor = getattr(self, key)
+            value = torch.as_tensor(stats[key], dtype=torch.float64)
+            if value.shape != buffer.shape:
+                raise ValueError(
+                    f"statistic {key} has shape {tuple(value.shape)}, the model expects {tuple(buffer.shape)}"
+                )
+            buffer.copy_(value)
         self.fitted.fill_(True)
 
     @staticmethod
@@ -80,14 +86,17 @@ class Normalizer(nn.Module):
         """(..., C) raw calibration -> standardised float32."""
         return self._standardise(calibration, self.calibration_mean, self.calibration_std).float()
 
-    def target(self, current_pose: Tensor, next_pose: Tensor) -> Tensor:
-        """(B, 7) raw poses -> (B, 7) standardised delta, the regression target (float32)."""
-        return self._standardise(next_pose - current_pose, self.delta_mean, self.delta_std).float()
+    def target(self, reference: Tensor, next_pose: Tensor) -> Tensor:
+        """(B, H, 7) reference and label poses -> (B, H, 7) standardised residual, the regression target (float32)."""
+        return self._standardise(next_pose - reference, torch.zeros_like(self.residual_std), self.residual_std).float()
 
-    def pose_from_output(self, current_pose: Tensor, output: Tensor) -> Tensor:
-        """(B, 7) current pose and standardised delta -> (B, 7) predicted pose (float64, unit quaternion)."""
-        std = torch.where(self.delta_std > MIN_STD, self.delta_std, torch.zeros_like(self.delta_std))
-        pose = current_pose.to(torch.float64) + self.delta_mean + output.to(torch.float64) * std
+    def residual_scale(self) -> Tensor:
+        """(H, 7) the residual's training spread, 0 where it is constant (no residual is predicted there)."""
+        return torch.where(self.residual_std > MIN_STD, self.residual_std, torch.zeros_like(self.residual_std))
+
+    def pose_from_output(self, reference: Tensor, output: Tensor) -> Tensor:
+        """(B, H, 7) reference and standardised residual -> (B, H, 7) predicted poses (float64, unit quaternion)."""
+        pose = reference.to(torch.float64) + output.to(torch.float64) * self.residual_scale()
         quat = nn.functional.normalize(pose[..., :4], dim=-1)
         return torch.cat([quat, pose[..., 4:]], dim=-1)
 

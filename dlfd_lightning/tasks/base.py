@@ -1,8 +1,9 @@
 """The LightningModule base every task shares: data contract, normalisation, loss, metrics, baselines, predict.
 
 A concrete task builds its model from :attr:`PoseTask.spec` (helpers: :meth:`PoseTask.make_encoder`,
-:meth:`PoseTask.make_fusion`, :meth:`PoseTask.fuse`) and implements :meth:`PoseTask.forward` (a batch dict ->
-(B, 7) standardised pose delta); everything that decides how a result is measured lives here, once.
+:meth:`PoseTask.make_fusion`, :meth:`PoseTask.fuse`, :meth:`PoseTask.start_at_reference`) and implements
+:meth:`PoseTask.forward` (a batch dict -> (B, H, 7) standardised residual to the reference baseline);
+everything that decides how a result is measured lives here, once.
 """
 
 from __future__ import annotations
@@ -33,10 +34,12 @@ from dlfd_lightning.checkpoints import (
     read_checkpoint,
 )
 from dlfd_lightning.errors import CheckpointError
-from dlfd_lightning.metrics import METRIC_NAMES, PoseErrors
+from dlfd_lightning.metrics import METRIC_NAMES, PoseErrors, reported_steps, split_step_key, step_key
 from dlfd_lightning.models.encoder import ViewEncoder
 from dlfd_lightning.models.fusion import Fusion
+from dlfd_lightning.models.heads import zero_output_layer
 from dlfd_lightning.models.normalizer import Normalizer
+from dlfd_lightning.plots import plot_error_by_horizon
 from dlfd_lightning.spec import DataSpec, SpecLike
 
 log = logging.getLogger(__name__)
@@ -52,13 +55,23 @@ def adam(params: Any) -> torch.optim.Optimizer:
 
 
 class PoseTask(pl.LightningModule):
-    """Predict the next commanded pose of Arm 2 from a window of views and robot state.
+    """Predict the next H commanded poses of Arm 2 from a window of views and robot state.
+
+    The model's output is its correction to a baseline (``residual_to``), divided by the correction's spread
+    on the training trials; its last layer starts at zero (:meth:`start_at_reference`), so the untrained
+    model is that baseline exactly and training can only start from the bar it has to clear.
 
     Args:
         spec: The data the model is built for (views, window, image size, state fields, feature size and
-            encoder, ...): a :class:`~dlfd_lightning.spec.DataSpec` or its dict; None takes the default
-            spec. The CLI links it from the DataModule; it is saved in every checkpoint as plain data, so a
-            mismatch is refused when the model meets other data.
+            encoder, horizon, ...): a :class:`~dlfd_lightning.spec.DataSpec` or its dict; None takes the
+            default spec. The CLI links it from the DataModule; it is saved in every checkpoint as plain data,
+            so a mismatch is refused when the model meets other data.
+        residual_to: The baseline the model corrects, a name of :data:`~dlfd_lightning.baselines.BASELINES`:
+            ``last_command`` (the default and the strongest: the command sent at t-1 plus the last measured
+            step), ``constant_velocity`` or ``persistence``.
+
+    Raises:
+        ValueError: For an unknown ``residual_to``.
     """
 
     fusion: Fusion
@@ -66,14 +79,24 @@ class PoseTask(pl.LightningModule):
     optimizer: OptimizerCallable | None = None
     """The optimiser factory of a gradient-trained task (see :meth:`configure_optimizers`)."""
 
-    def __init__(self, spec: SpecLike | None = None) -> None:
+    def __init__(self, spec: SpecLike | None = None, residual_to: str = "last_command") -> None:
         super().__init__()
+        if residual_to not in BASELINES:
+            raise ValueError(f"residual_to must be one of {list(BASELINES)}, got {residual_to!r}")
         self.spec = DataSpec.coerce(spec)
-        self.normalizer = Normalizer(self.spec.state_dim, self.spec.calibration_dim)
+        self.residual_to = residual_to
+        horizon = self.spec.horizon
+        self.normalizer = Normalizer(self.spec.state_dim, self.spec.calibration_dim, horizon)
         self.metrics = nn.ModuleDict(
-            {stage: nn.ModuleDict({p: PoseErrors() for p in PREDICTORS}) for stage in ("val", "test")}
+            {stage: nn.ModuleDict({p: PoseErrors(horizon) for p in PREDICTORS}) for stage in ("val", "test")}
         )
-        self.loss_fn = nn.MSELoss()
+        # the per-step curves of the last epoch of each stage, for the error-by-horizon plot
+        self._curves: dict[str, dict[str, dict[str, list[float]]]] = {}
+
+    @property
+    def num_outputs(self) -> int:
+        """Outputs of the model: H steps of 7 pose elements."""
+        return self.spec.horizon * K.POSE_DIM
 
     def save_hyperparameters(
         self,
@@ -143,6 +166,17 @@ class PoseTask(pl.LightningModule):
             self.normalizer.calibration(batch[K.CALIBRATION]),  # (B, V, C)
         )
 
+    def start_at_reference(self, head: nn.Module) -> None:
+        """Zero the last linear layer of ``head``: the untrained model then predicts the reference exactly.
+
+        Every task calls this on the module that produces its outputs, once built.
+        """
+        zero_output_layer(head)
+
+    def as_steps(self, flat: Tensor) -> Tensor:
+        """(B, H * 7) head output -> (B, H, 7)."""
+        return flat.unflatten(-1, (self.spec.horizon, K.POSE_DIM))
+
     def configure_optimizers(self) -> torch.optim.Optimizer:
         """The injected optimiser factory over all parameters."""
         if self.optimizer is None:
@@ -153,7 +187,7 @@ class PoseTask(pl.LightningModule):
 
     # What a concrete task provides ---------------------------------------------------------------------
     def forward(self, batch: dict[str, Tensor]) -> Tensor:
-        """(batch dict) -> (B, 7) predicted delta in standardised units."""
+        """(batch dict) -> (B, H, 7) predicted residual to the reference, standardised."""
         raise NotImplementedError
 
     def extra_metrics(self, stage: str) -> dict[str, float]:
@@ -178,8 +212,9 @@ class PoseTask(pl.LightningModule):
         if datamodule is None:
             return
         self.check_data_compatible(datamodule)
-        if not bool(self.normalizer.fitted) and getattr(datamodule, "stats", None) is not None:
-            self.normalizer.load_stats(datamodule.stats)
+        statistics = getattr(datamodule, "statistics", None)
+        if not bool(self.normalizer.fitted) and callable(statistics):
+            self.normalizer.load_stats(statistics(self.residual_to))
 
     def check_data_compatible(self, datamodule: Any) -> None:
         """Refuse a DataModule whose spec differs from the one the model was built for.
@@ -217,12 +252,28 @@ class PoseTask(pl.LightningModule):
         # the model may have been built from the current data's spec: the checkpoint's own record decides
         self._refuse_mismatch(checkpoint_spec(checkpoint, "the checkpoint"), self.spec, "data")
 
+    def reference(self, batch: dict[str, Tensor]) -> Tensor:
+        """(B, H, 7) the ``residual_to`` baseline's poses for the batch: what a zero output predicts."""
+        return BASELINES[self.residual_to](
+            batch[K.CURRENT_POSE], batch[K.PREVIOUS_POSE], batch[K.LAST_COMMAND], self.spec.horizon
+        )
+
     def predict_pose(self, batch: dict[str, Tensor], output: Tensor) -> Tensor:
-        """(B, 7) standardised output -> (B, 7) predicted next pose (float64)."""
-        return self.normalizer.pose_from_output(batch[K.CURRENT_POSE], output)
+        """(B, H, 7) standardised output -> (B, H, 7) predicted poses (float64)."""
+        return self.normalizer.pose_from_output(self.reference(batch), output)
+
+    def target(self, batch: dict[str, Tensor]) -> Tensor:
+        """(B, H, 7) the standardised residual of the batch's labels to the reference: the regression target."""
+        return self.normalizer.target(self.reference(batch), batch[K.NEXT_POSE])
+
+    def pose_loss(self, output: Tensor, batch: dict[str, Tensor]) -> Tensor:
+        """Mean squared error of the (B, H, 7) output over the labels that exist (those inside the trial)."""
+        mask = batch[K.TARGET_MASK][..., None].to(output.dtype)  # (B, H, 1)
+        squared = (output - self.target(batch)).square() * mask  # (B, H, 7)
+        return squared.sum() / (mask.sum() * K.POSE_DIM).clamp(min=1)
 
     def output_and_auxiliary_losses(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict[str, Tensor]]:
-        """The (B, 7) standardised output and any weighted auxiliary losses by name (none here).
+        """The (B, H, 7) standardised output and any weighted auxiliary losses by name (none here).
 
         A task with an auxiliary target overrides this to compute both from one pass of its encoder;
         the step adds the auxiliary losses to the pose loss it optimises and logs each of them.
@@ -230,9 +281,8 @@ class PoseTask(pl.LightningModule):
         return self(batch), {}
 
     def _shared_step(self, batch: dict[str, Tensor], stage: str) -> Tensor:
-        output, auxiliary = self.output_and_auxiliary_losses(batch)  # (B, 7), {name: ()}
-        target = self.normalizer.target(batch[K.CURRENT_POSE], batch[K.NEXT_POSE])  # (B, 7)
-        loss = self.loss_fn(output, target)
+        output, auxiliary = self.output_and_auxiliary_losses(batch)  # (B, H, 7), {name: ()}
+        loss = self.pose_loss(output, batch)
         batch_size = output.shape[0]
         # {stage}/loss stays the pose loss alone, comparable across tasks with and without auxiliary targets
         self.log(f"{stage}/loss", loss, batch_size=batch_size, prog_bar=stage != "test")
@@ -244,13 +294,15 @@ class PoseTask(pl.LightningModule):
         return loss
 
     def update_metrics(self, stage: str, batch: dict[str, Tensor], pred_pose: Tensor) -> None:
-        """Score the model's poses and both baselines' on the same batch."""
-        true = batch[K.NEXT_POSE]
+        """Score the model's (B, H, 7) poses and every baseline's on the same batch and labels."""
+        true = batch[K.NEXT_POSE]  # (B, H, 7)
+        mask = batch[K.TARGET_MASK]  # (B, H)
         true_z = self.normalizer.pose_z(true)
+        known = (batch[K.CURRENT_POSE], batch[K.PREVIOUS_POSE], batch[K.LAST_COMMAND])
         preds = {"model": pred_pose}
-        preds.update({name: fn(batch[K.CURRENT_POSE], batch[K.PREVIOUS_POSE]) for name, fn in BASELINES.items()})
+        preds.update({name: fn(*known, self.spec.horizon) for name, fn in BASELINES.items()})
         for name, pose in preds.items():
-            self._metric(stage, name).update(self.normalizer.pose_z(pose), true_z, pose, true)
+            self._metric(stage, name).update(self.normalizer.pose_z(pose), true_z, pose, true, mask)
 
     def training_step(self, batch: dict[str, Tensor], batch_idx: int) -> Tensor:
         """One optimisation step's loss."""
@@ -265,7 +317,7 @@ class PoseTask(pl.LightningModule):
         self._shared_step(batch, "test")
 
     def predict_step(self, batch: dict[str, Tensor], batch_idx: int) -> dict[str, Tensor]:
-        """Predicted next pose of every window, with its trial and sample index."""
+        """The predicted (B, H, 7) poses of every window, with its trial and sample index."""
         pose = self.predict_pose(batch, self(batch))
         return {K.TRIAL: batch[K.TRIAL], K.TIME: batch[K.TIME], K.PRED_POSE: pose}
 
@@ -284,26 +336,36 @@ class PoseTask(pl.LightningModule):
         self._report(self._log_metrics("test"), "test")
 
     def _report(self, table: dict[str, dict[str, float]], stage: str) -> None:
-        """Print ``table`` and write it to ``<log_dir>/<stage>_metrics.json``."""
+        """Print ``table``; write it to ``<log_dir>/<stage>_metrics.json`` and, for H > 1, the error-by-horizon PNG."""
         rank_zero_info(format_table(table, title=f"{STAGE_TITLES[stage]} trials"))
         # beside the logs: a run without a logger has no log folder, and the table is not strewn in the cwd
         if self.trainer.loggers and self.trainer.log_dir and self.trainer.is_global_zero:
-            path = Path(self.trainer.log_dir) / f"{stage}_metrics.json"
-            path.parent.mkdir(parents=True, exist_ok=True)
-            path.write_text(json.dumps(table, indent=2))
+            folder = Path(self.trainer.log_dir)
+            folder.mkdir(parents=True, exist_ok=True)
+            (folder / f"{stage}_metrics.json").write_text(json.dumps(table, indent=2))
+            if self.spec.horizon > 1:
+                curves = {name: values["pos_mm"] for name, values in self._curves[stage].items()}
+                plot_error_by_horizon(
+                    curves, folder / f"{stage}_error_by_horizon.png", title=f"{STAGE_TITLES[stage]} trials"
+                )
 
     def _metric(self, stage: str, predictor: str) -> PoseErrors:
         return cast(PoseErrors, self.metrics[stage][predictor])  # type: ignore[index]
 
     def _log_metrics(self, stage: str) -> dict[str, dict[str, float]]:
+        """Compute, reset and log every predictor's metrics at the reported horizon steps; keep the curves."""
         table: dict[str, dict[str, float]] = {}
+        steps = reported_steps(self.spec.horizon)
+        self._curves[stage] = {}
         for name in PREDICTORS:
             metric = self._metric(stage, name)
-            values = metric.compute()
+            # torchmetrics squeezes a one-element result to a scalar: back to (H,)
+            values = {k: v.reshape(-1) for k, v in metric.compute().items()}  # {metric: (H,)}
             metric.reset()
-            table[name] = {k: float(v) for k, v in values.items()}
-            for key, value in values.items():
-                self.log(f"{stage}/{name}/{key}", value.float(), sync_dist=False)
+            self._curves[stage][name] = {k: v.tolist() for k, v in values.items()}
+            table[name] = {step_key(k, s): float(v[s - 1]) for s in steps for k, v in values.items()}
+            for key, value in table[name].items():
+                self.log(f"{stage}/{name}/{key}", float(value), sync_dist=False)
         for key, extra in self.extra_metrics(stage).items():
             table["model"][key] = float(extra)
             self.log(f"{stage}/model/{key}", float(extra), sync_dist=False)
@@ -311,16 +373,26 @@ class PoseTask(pl.LightningModule):
 
 
 def format_table(table: dict[str, dict[str, float]], title: str = "") -> str:
-    """Render {predictor: {metric: value}} as a fixed-width text table.
+    """Render {predictor: {metric: value}} as fixed-width text tables, one per horizon step.
 
+    Keys are metric names at step 1 and ``name@h`` at step h (see :func:`~dlfd_lightning.metrics.step_key`).
     The columns are :data:`METRIC_NAMES`, then any further metric a row has (see
     :meth:`PoseTask.extra_metrics`); a row without one shows ``-`` there.
     """
-    extra = [m for values in table.values() for m in values if m not in METRIC_NAMES]
-    columns = {m: max(10, len(m) + 2) for m in [*METRIC_NAMES, *extra]}  # name -> width, in order
-    header = f"{'predictor':<18}" + "".join(f"{m:>{w}}" for m, w in columns.items())
-    lines = [f"{title}: paper metrics in label z-units over 7 outputs; pos in mm, rot in degrees", header]
-    for name, values in table.items():
-        cells = (f"{values[m]:>{w}.4g}" if m in values else f"{'-':>{w}}" for m, w in columns.items())
-        lines.append(f"{name:<18}" + "".join(cells))
-    return "\n".join(lines)
+    keys = [split_step_key(k) for values in table.values() for k in values]  # (metric, step)
+    steps = sorted({step for _, step in keys})
+    blocks = []
+    for step in steps:
+        extra = list(dict.fromkeys(m for m, s in keys if s == step and m not in METRIC_NAMES))
+        columns = {m: max(10, len(m) + 2) for m in [*METRIC_NAMES, *extra]}  # name -> width, in order
+        header = f"{'predictor':<18}" + "".join(f"{m:>{w}}" for m, w in columns.items())
+        ahead = "" if len(steps) == 1 else f", horizon step {step}"
+        lines = [f"{title}{ahead}: paper metrics in label z-units over 7 outputs; pos in mm, rot in degrees", header]
+        for name, values in table.items():
+            at_step = {m: step_key(m, step) for m in columns}
+            cells = (
+                f"{values[at_step[m]]:>{w}.4g}" if at_step[m] in values else f"{'-':>{w}}" for m, w in columns.items()
+            )
+            lines.append(f"{name:<18}" + "".join(cells))
+        blocks.append("\n".join(lines))
+    return "\n\n".join(blocks)

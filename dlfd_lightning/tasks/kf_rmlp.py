@@ -19,13 +19,13 @@ Which weights the filter trains:
 
 One training step is one multi-stream update over the batch: the closure runs the RMLP on the batch's fixed
 latents, takes the per-window Jacobians with :func:`~dlfd_lightning.models.jacobian.batched_jacobian` in
-the filter's weight order, and returns the innovation (standardised target delta minus output) with them;
+the filter's weight order, and returns the innovation (standardised target residual minus output) with them;
 ``self.optimizers().step(closure=closure)`` applies it through Lightning, so its optimizer hooks fire and
 the filter's state (``P`` in float64, step and skip counters) is checkpointed and resumed as optimizer state.
 
 Confidence: the predictive variance of output ``i`` is ``diag(G P G^T)_i + r`` (the linearised variance of
 the mean plus the measurement noise the filter would use next: the band of a new label, not only of the
-mean), in standardised delta units; times the delta's training spread it is the variance in pose units.
+mean), in standardised residual units; times the residual's training spread it is the variance in pose units.
 Validation and test are scored by :class:`~dlfd_lightning.tasks.base.PoseTask` unchanged; the test also
 reports ``coverage95``, the fraction of label position elements inside the 95% band.
 """
@@ -47,7 +47,6 @@ from dlfd_lightning import constants as K
 from dlfd_lightning.checkpoints import read_fusion
 from dlfd_lightning.errors import CheckpointError
 from dlfd_lightning.models.jacobian import batched_jacobian
-from dlfd_lightning.models.normalizer import MIN_STD
 from dlfd_lightning.models.rmlp import Activation, RecurrentMLP
 from dlfd_lightning.optim.ekf import EKFMeasurement, EKFMode, EKFStepResult, ExtendedKalmanFilter
 from dlfd_lightning.spec import SpecLike
@@ -76,7 +75,7 @@ class KFRMLPTask(PoseTask):
         state_features: width of the fusion's state branch; must be the encoder task's.
         calibration_features: width of the fusion's calibration branch (0: none); must be the encoder task's.
         p0: initial weight covariance ``P0 = p0 I``. The filter defaults suit targets of unit variance (the
-            standardised delta) and were chosen on tiny synthetic runs; the literature's ``p0 = 100`` learnt
+            standardised residual) and were chosen on tiny synthetic runs; the literature's ``p0 = 100`` learnt
             as fast there but generalised worse and left bands at the prior's width.
         r: measurement noise variance at the first update, in standardised target units.
         r_min: floor ``r`` is annealed to over ``anneal_steps`` updates; also the noise term of the
@@ -89,6 +88,7 @@ class KFRMLPTask(PoseTask):
             (one per tensor) or ``neuron`` (node-decoupled: one per neuron).
         spec: the data the model is built for (see :class:`PoseTask`; linked from the data); it must serve
             cached features.
+        residual_to: the baseline the model corrects (see :class:`PoseTask`).
 
     Raises:
         ValueError: If the data serves no features (``feature_dim < 1``), or on invalid RMLP sizes or filter
@@ -112,8 +112,9 @@ class KFRMLPTask(PoseTask):
         anneal_steps: int = 3000,
         mode: EKFMode = "global",
         spec: SpecLike | None = None,
+        residual_to: str = "last_command",
     ) -> None:
-        super().__init__(spec)
+        super().__init__(spec, residual_to)
         if not self.spec.serves_features:
             raise ValueError(
                 "KFRMLPTask reads cached features: give --data.encoder_ckpt ENCODER.ckpt (the trained CNN whose "
@@ -125,7 +126,8 @@ class KFRMLPTask(PoseTask):
             self.spec.feature_dim, image_features, state_features, calibration_features
         ).requires_grad_(False)
         self.register_buffer("fusion_loaded", torch.tensor(False))
-        self.rmlp = RecurrentMLP(self.fusion.out_features, hidden_sizes, K.POSE_DIM, activation)
+        self.rmlp = RecurrentMLP(self.fusion.out_features, hidden_sizes, self.num_outputs, activation)
+        self.start_at_reference(self.rmlp)
         self._new_filter()  # validates the filter settings now rather than when fit starts
         # The optimizer state that goes with the weights held outside fit (from a checkpoint or the end of
         # fit): test and predict have no optimizer, but their confidence bands need its P.
@@ -139,8 +141,8 @@ class KFRMLPTask(PoseTask):
         return self.fuse(batch[K.IMAGES].flatten(2).float(), batch)  # (B, N, V*F) cached features -> (B, N, L)
 
     def forward(self, batch: dict[str, Tensor]) -> Tensor:
-        """(batch dict) -> (B, 7) standardised delta."""
-        return self.rmlp(self.latent(batch), batch[K.PAD_MASK])
+        """(batch dict) -> (B, H, 7) standardised residual."""
+        return self.as_steps(self.rmlp(self.latent(batch), batch[K.PAD_MASK]))
 
     def load_fusion(self, checkpoint: str | Path) -> None:
         """Copy the trained fusion of an encoder task's checkpoint into this task, frozen.
@@ -244,7 +246,7 @@ class KFRMLPTask(PoseTask):
             batch: a batch dict of feature windows.
 
         Returns:
-            ``(output, std)``, both ``(B, 7)`` in standardised delta units (``std`` float64).
+            ``(output, std)``, both ``(B, H, 7)`` in standardised residual units (``std`` float64).
         """
         ekf = self.covariance_filter()
         latent = self.latent(batch)  # (B, N, L)
@@ -253,19 +255,17 @@ class KFRMLPTask(PoseTask):
         with torch.inference_mode(False), torch.enable_grad():
             output, jacobian = batched_jacobian(
                 self.rmlp, latent.clone(), batch[K.PAD_MASK].clone(), params=ekf.params
-            )  # (B, 7), (B, 7, n)
-        variance = ekf.predictive_variance(jacobian)  # (B, 7) float64
-        return output, variance.sqrt()
+            )  # (B, H*7), (B, H*7, n)
+        variance = ekf.predictive_variance(jacobian)  # (B, H*7) float64
+        return self.as_steps(output), self.as_steps(variance.sqrt())
 
     def pose_std(self, std: Tensor) -> Tensor:
-        """(B, 7) std in standardised delta units -> (B, 7) in pose units (mm for the position).
+        """(B, H, 7) std in standardised residual units -> (B, H, 7) in pose units (mm for the position).
 
         Linear in the position; for the quaternion it is the spread before re-normalisation (zero where the
-        delta is constant in training, as the orientation is).
+        residual is constant in training, as the orientation's is).
         """
-        scale = self.normalizer.delta_std
-        scale = torch.where(scale > MIN_STD, scale, torch.zeros_like(scale))  # (7,), as pose_from_output
-        return std.to(torch.float64) * scale
+        return std.to(torch.float64) * self.normalizer.residual_scale()  # (H, 7), as pose_from_output
 
     # Steps -------------------------------------------------------------------------------------------------
     def on_fit_start(self) -> None:
@@ -296,13 +296,18 @@ class KFRMLPTask(PoseTask):
         ekf = cast(ExtendedKalmanFilter, optimizer.optimizer)
         with torch.no_grad():
             latent = self.latent(batch)  # (B, N, L): fixed, so computed once, outside the Jacobian
-            target = self.normalizer.target(batch[K.CURRENT_POSE], batch[K.NEXT_POSE])  # (B, 7)
+            target = self.target(batch).flatten(1)  # (B, H*7)
+            # a label past the trial's end is no measurement: a zero Jacobian row and innovation leave P and
+            # the weights as they are (its row of S is r alone, uncoupled from the others)
+            exists = batch[K.TARGET_MASK].repeat_interleave(K.POSE_DIM, dim=1)  # (B, H*7)
         pad_mask = batch[K.PAD_MASK]  # (B, N)
 
         def closure() -> EKFMeasurement:
-            output, jacobian = batched_jacobian(self.rmlp, latent, pad_mask, params=ekf.params)  # (B, 7), (B, 7, n)
-            innovation = target - output  # (B, 7)
-            return EKFMeasurement(innovation, jacobian, loss=innovation.square().mean())
+            output, jacobian = batched_jacobian(self.rmlp, latent, pad_mask, params=ekf.params)  # (B, H*7), (B, H*7, n)
+            innovation = torch.where(exists, target - output, 0.0)  # (B, H*7)
+            jacobian = torch.where(exists[..., None], jacobian, 0.0)
+            loss = innovation.square().sum() / exists.sum().clamp(min=1)
+            return EKFMeasurement(innovation, jacobian, loss=loss)
 
         result = cast(EKFStepResult, optimizer.step(closure=closure))
         batch_size = target.shape[0]
@@ -337,12 +342,13 @@ class KFRMLPTask(PoseTask):
         a small price beside duplicating the shared step.
         """
         super().test_step(batch, batch_idx)
-        output, std = self.predictive_std(batch)  # (B, 7), (B, 7)
-        pose = self.predict_pose(batch, output)  # (B, 7) float64
-        band = Z95 * self.pose_std(std)[:, K.POS_SLICE]  # (B, 3) mm
-        inside = (batch[K.NEXT_POSE][:, K.POS_SLICE].to(torch.float64) - pose[:, K.POS_SLICE]).abs() <= band
-        varies = self.normalizer.delta_std[K.POS_SLICE] > MIN_STD  # (3,): a constant dim has no band
-        self.coverage.update(inside[:, varies].to(torch.float64).flatten())
+        output, std = self.predictive_std(batch)  # (B, H, 7), (B, H, 7)
+        pose = self.predict_pose(batch, output)  # (B, H, 7) float64
+        band = Z95 * self.pose_std(std)[..., K.POS_SLICE]  # (B, H, 3) mm
+        error = (batch[K.NEXT_POSE][..., K.POS_SLICE].to(torch.float64) - pose[..., K.POS_SLICE]).abs()
+        # the labels that exist, in the dimensions that vary (a constant one has no band)
+        counted = batch[K.TARGET_MASK][..., None] & (self.normalizer.residual_scale()[:, K.POS_SLICE] > 0)
+        self.coverage.update((error <= band)[counted].to(torch.float64))
 
     def extra_metrics(self, stage: str) -> dict[str, float]:
         """``coverage95`` at test: fraction of label position elements inside ``mean +- 1.96 std``."""
@@ -354,6 +360,6 @@ class KFRMLPTask(PoseTask):
 
     def predict_step(self, batch: dict[str, Tensor], batch_idx: int) -> dict[str, Tensor]:
         """Each window's predicted next pose and its standard deviation (pose units), trial and sample index."""
-        output, std = self.predictive_std(batch)  # (B, 7), (B, 7)
-        pose = self.predict_pose(batch, output)  # (B, 7) float64
+        output, std = self.predictive_std(batch)  # (B, H, 7), (B, H, 7)
+        pose = self.predict_pose(batch, output)  # (B, H, 7) float64
         return {K.TRIAL: batch[K.TRIAL], K.TIME: batch[K.TIME], K.PRED_POSE: pose, K.PRED_STD: self.pose_std(std)}

@@ -36,6 +36,7 @@ class CNNRegressionTask(PoseTask):
             (the pose-regression pretraining of deep visuomotor policies). g is needed for training only.
         optimizer: optimiser factory (default Adam, lr 1e-3).
         spec: the data the model is built for (see :class:`PoseTask`; linked from the data).
+        residual_to: the baseline the model corrects (see :class:`PoseTask`).
 
     Raises:
         ValueError: If the spec serves cached features (this task reads frames) or ``cross_weight`` < 0.
@@ -55,8 +56,9 @@ class CNNRegressionTask(PoseTask):
         cross_weight: float = 0.0,
         optimizer: OptimizerCallable = adam,
         spec: SpecLike | None = None,
+        residual_to: str = "last_command",
     ) -> None:
-        super().__init__(spec)
+        super().__init__(spec, residual_to)
         if self.spec.serves_features:
             raise ValueError(
                 "CNNRegressionTask learns from frames, but the data serves cached features (data.encoder_ckpt is "
@@ -72,16 +74,17 @@ class CNNRegressionTask(PoseTask):
         self.fusion = self.make_fusion(
             self.encoder.features_per_view, image_features, state_features, calibration_features
         )
-        self.head = DenseHead(self.fusion.out_features, self.spec.window, head_hidden)
+        self.head = DenseHead(self.fusion.out_features, self.spec.window, head_hidden, self.num_outputs)
+        self.start_at_reference(self.head)
         # built only when used, so checkpoints without the auxiliary target keep their exact keys
         self.cross_head = nn.Linear(self.encoder.features_per_view, 2) if cross_weight > 0 else None
 
     def forward(self, batch: dict[str, Tensor]) -> Tensor:
-        """(batch dict) -> (B, 7) standardised delta."""
+        """(batch dict) -> (B, H, 7) standardised residual."""
         return self._encode(batch)[0]
 
     def output_and_auxiliary_losses(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict[str, Tensor]]:
-        """The (B, 7) standardised delta and, with ``cross_weight``, the weighted cross loss."""
+        """The (B, H, 7) standardised residual and, with ``cross_weight``, the weighted cross loss."""
         output, features = self._encode(batch)
         if self.cross_head is None:
             return output, {}
@@ -92,10 +95,10 @@ class CNNRegressionTask(PoseTask):
         return output, {"cross_loss": self.cross_weight * F.mse_loss(cross, batch[K.CROSS].to(cross.dtype))}
 
     def _encode(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
-        """(batch dict) -> the (B, 7) standardised delta and the (B, N, V*F) image features it came from."""
+        """(batch dict) -> the (B, H, 7) standardised residual and the (B, N, V*F) image features it came from."""
         features = self.encoder(batch[K.IMAGES])  # (B, N, V*F)
         fused = self.fuse(features, batch)  # (B, N, L)
-        return self.head(fused, batch[K.PAD_MASK]), features
+        return self.as_steps(self.head(fused, batch[K.PAD_MASK])), features
 
     def training_step(self, batch: dict[str, Tensor], batch_idx: int) -> Tensor:
         """Loss plus the optional L1 weight penalty."""

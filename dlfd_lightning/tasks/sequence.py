@@ -39,6 +39,7 @@ class RecurrentTask(PoseTask):
         shared_encoder: one backbone for all views (default) or one per view.
         optimizer: optimiser factory (default Adam, lr 1e-3).
         spec: the data the model is built for (see :class:`PoseTask`; linked from the data).
+        residual_to: the baseline the model corrects (see :class:`PoseTask`).
 
     Raises:
         ValueError: For an unknown head, or unless exactly one of ``backbone`` and the spec's features is given.
@@ -58,8 +59,9 @@ class RecurrentTask(PoseTask):
         shared_encoder: bool = True,
         optimizer: OptimizerCallable = adam,
         spec: SpecLike | None = None,
+        residual_to: str = "last_command",
     ) -> None:
-        super().__init__(spec)
+        super().__init__(spec, residual_to)
         feature_dim = self.spec.feature_dim
         if head not in HEADS:
             raise ValueError(f"RecurrentTask head must be one of {list(HEADS)}, got {head!r}")
@@ -81,13 +83,14 @@ class RecurrentTask(PoseTask):
             feature_dim = self.encoder.features_per_view
         self.fusion = self.make_fusion(feature_dim, image_features, state_features, calibration_features)
         self.head: nn.Module = (
-            DenseHead(self.fusion.out_features, self.spec.window, dense)
+            DenseHead(self.fusion.out_features, self.spec.window, dense, self.num_outputs)
             if head == "dense"
-            else RecurrentHead(head, self.fusion.out_features, hidden, dense)
+            else RecurrentHead(head, self.fusion.out_features, hidden, dense, self.num_outputs)
         )
+        self.start_at_reference(self.head)
 
     def forward(self, batch: dict[str, Tensor]) -> Tensor:
-        """(batch dict) -> (B, 7) standardised delta."""
+        """(batch dict) -> (B, H, 7) standardised residual."""
         images = batch[K.IMAGES]  # (B, N, V, F) features, or (B, N, V, C, H, W) frames with a backbone
         features = self.encoder(images) if self.encoder is not None else images.flatten(2).float()  # (B, N, V*F)
-        return self.head(self.fuse(features, batch), batch[K.PAD_MASK])  # (B, 7)
+        return self.as_steps(self.head(self.fuse(features, batch), batch[K.PAD_MASK]))  # (B, H, 7)

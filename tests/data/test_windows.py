@@ -1,5 +1,6 @@
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -61,7 +62,7 @@ def test_window_ends_at_t_and_never_sees_the_future(dataset: WindowDataset) -> N
         assert item[K.IMAGES][:, 0, 1, 0, 0].tolist() == expected  # ... and no frame after it, nor before
         assert item[K.IMAGES][:, 1, 1, 0, 0].tolist() == [e + 100 for e in expected]  # the second view alike
         assert (item[K.IMAGES][:, :, 0, 0, 0] % 100 == trial).all() and (item[K.STATE][:, 0] == trial).all()
-        assert float(item[K.NEXT_POSE][4]) == float(item[K.CURRENT_POSE][4]) + 0.5
+        assert float(item[K.NEXT_POSE][0, 4]) == float(item[K.CURRENT_POSE][4]) + 0.5
         prev = float(item[K.PREVIOUS_POSE][4])
         assert prev == float(item[K.CURRENT_POSE][4]) - (1 if t > 0 else 0)
 
@@ -154,13 +155,14 @@ def test_batches_have_the_documented_dtypes_and_serve_the_cross_of_t() -> None:
     lengths=st.lists(st.integers(1, 12), min_size=1, max_size=4),
     window=st.integers(1, 6),
     stride=st.integers(1, 4),
+    horizon=st.integers(1, 5),
     data=st.data(),
 )
 def test_every_window_is_the_past_of_its_own_trial(
-    lengths: list[int], window: int, stride: int, data: st.DataObject
+    lengths: list[int], window: int, stride: int, horizon: int, data: st.DataObject
 ) -> None:
     seqs = [_sequence(number, n, 1000.0 * number) for number, n in enumerate(lengths, start=1)]
-    dataset = WindowDataset(seqs, np.zeros((2, 24)), window=window, sample_stride=stride)
+    dataset = WindowDataset(seqs, np.zeros((2, 24)), window=window, sample_stride=stride, horizon=horizon)
     # every stride-th sample of every trial is an item, once
     assert len(dataset) == sum(-(-n // stride) for n in lengths)
     items = data.draw(st.lists(st.integers(0, len(dataset) - 1), min_size=1, max_size=8))
@@ -176,29 +178,76 @@ def test_every_window_is_the_past_of_its_own_trial(
         assert (images[:, :, 0, 0, 0] % 100 == trial).all()  # never another trial's frame
         assert images[:, 0, 1, 0, 0].tolist() == served.tolist()  # never a frame after t
         assert batch[K.STATE][row][:, 1].numpy().tolist() == served.tolist()  # nor a state after t
-        assert float(batch[K.CURRENT_POSE][row][4]) == 1000.0 * trial + t  # the label is that of t
-        assert float(batch[K.NEXT_POSE][row][4]) == 1000.0 * trial + t + 0.5
+        base = 1000.0 * trial
+        assert float(batch[K.CURRENT_POSE][row][4]) == base + t  # the pose of t ...
+        # ... the command sent before t (at t = 0 none was: the pose at 0), never the command of t
+        assert float(batch[K.LAST_COMMAND][row][4]) == (base + t - 1 + 0.5 if t > 0 else base)
+        ahead = np.arange(t, t + horizon)  # the labels are the commands of t .. t+H-1 ...
+        exists = ahead < lengths[trial - 1]
+        assert batch[K.TARGET_MASK][row].numpy().tolist() == exists.tolist()  # ... masked past the trial's end
+        served_ahead = np.minimum(ahead, lengths[trial - 1] - 1)  # where the last label is repeated
+        assert batch[K.NEXT_POSE][row][:, 4].numpy().tolist() == (base + served_ahead + 0.5).tolist()
 
 
 @pytest.mark.parametrize("arm1", [False, True])
 @pytest.mark.parametrize("velocity", [False, True])
-def test_robot_state_is_laid_out_as_its_fields_say(tiny_root: Path, arm1: bool, velocity: bool) -> None:
+@pytest.mark.parametrize("history", [0, 2])
+def test_robot_state_is_laid_out_as_its_fields_say(tiny_root: Path, arm1: bool, velocity: bool, history: int) -> None:
     trial = read_trial(tiny_root, 2)
-    fields = state_fields(arm1, velocity)
-    state = robot_state(trial, arm1, velocity)  # (T, D)
+    fields = state_fields(arm1, velocity, history)
+    state = robot_state(trial, arm1, velocity, history)  # (T, D)
     assert state.shape == (trial.num_samples, sum(size for _, size in fields))
-    pose = trial.arm2_pose
+    pose, command = trial.arm2_pose, trial.arm2_next
+    before = np.concatenate([pose[:1], pose[:1], command])  # f extended back in time: the first pose
     expected = {
         "arm2_pose": pose,
         "arm2_joints": trial.arm2_joints,
         "arm2_velocity": np.concatenate([np.zeros((1, 7)), pose[1:] - pose[:-1]]),  # the step into t
+        # f[t-1] - d[t], then f[t-2] - d[t]: written out by hand from the padded command sequence
+        "arm2_command_offsets": np.concatenate([before[1:-1] - pose, before[:-2] - pose], axis=1),
         "arm1_pose": trial.arm1_pose,
         "arm1_joints": trial.arm1_joints,
     }
     names = [name for name, _ in fields]
-    assert names == ["arm2_pose", "arm2_joints"] + ["arm2_velocity"] * velocity + ["arm1_pose", "arm1_joints"] * arm1
+    assert names == (
+        ["arm2_pose", "arm2_joints"]
+        + ["arm2_velocity"] * velocity
+        + ["arm2_command_offsets"] * bool(history)
+        + ["arm1_pose", "arm1_joints"] * arm1
+    )
     start = 0
     for name, size in fields:
         assert size == expected[name].shape[1], name
         np.testing.assert_array_equal(state[:, start : start + size], expected[name], err_msg=name)
         start += size
+
+
+def test_no_input_of_window_t_sees_a_command_from_t_on(tiny_root: Path) -> None:
+    trial = read_trial(tiny_root, 2)
+    frames = [np.arange(trial.num_samples, dtype=np.float32)[:, None]]  # (T, 1): one feature, the sample index
+
+    def items(command: np.ndarray) -> dict[str, torch.Tensor]:
+        changed = dataclasses.replace(trial, arm2_next=command)
+        state = robot_state(changed, include_velocity=True, command_history=3)
+        sequence = TrialSequence(2, state, changed.arm2_pose, command, frames)
+        return WindowDataset([sequence], np.zeros((1, 24)), window=4, horizon=3).__getitems__(range(trial.num_samples))
+
+    original = items(trial.arm2_next)
+    for t in (0, 1, 5, trial.num_samples - 1):
+        command = trial.arm2_next.copy()
+        command[t:, 4:] += 50.0  # every command from t on moves by 5 cm
+        changed = items(command)
+        for key in (K.IMAGES, K.STATE, K.CURRENT_POSE, K.PREVIOUS_POSE, K.LAST_COMMAND, K.PAD_MASK):
+            for u in range(t + 1):  # windows up to t: no input changes ...
+                assert torch.equal(changed[key][u], original[key][u]), (key, t, u)
+        assert not torch.equal(changed[K.NEXT_POSE][t], original[K.NEXT_POSE][t])  # ... only the labels do
+        if t + 1 < trial.num_samples:  # the window after t does see the command of t
+            assert not torch.equal(changed[K.LAST_COMMAND][t + 1], original[K.LAST_COMMAND][t + 1])
+            assert not torch.equal(changed[K.STATE][t + 1], original[K.STATE][t + 1])
+
+
+def test_bad_horizon_and_history() -> None:
+    with pytest.raises(ValueError, match="horizon must be >= 1 step, got 0"):
+        WindowDataset([_sequence(1, 3, 0.0)], np.zeros((2, 24)), horizon=0)
+    with pytest.raises(ValueError, match="command_history must be >= 0 commands, got -1"):
+        state_fields(command_history=-1)

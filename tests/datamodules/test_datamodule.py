@@ -51,14 +51,14 @@ def test_stats_come_from_training_trials_only(tiny_root: Path, tmp_path: Path) -
     dm = _dm(tiny_root, tmp_path, train_trials=[1, 2, 3], val_trials=[4], test_trials=[5, 6])
     dm.setup("fit")
     states = np.concatenate([s.state for s in dm.datasets["train"].sequences])
-    np.testing.assert_allclose(dm.stats["state_mean"], states.mean(0))
+    np.testing.assert_allclose(dm.statistics()["state_mean"], states.mean(0))
     other = _dm(tiny_root, tmp_path, train_trials=[4, 5, 6], val_trials=[1], test_trials=[2, 3])
     other.setup("fit")
-    assert not np.allclose(other.stats["state_mean"], dm.stats["state_mean"])
+    assert not np.allclose(other.statistics()["state_mean"], dm.statistics()["state_mean"])
     # the test trials do not move the statistics
     same_train = _dm(tiny_root, tmp_path, train_trials=[1, 2, 3], val_trials=[5], test_trials=[4])
     same_train.setup("fit")
-    np.testing.assert_array_equal(same_train.stats["pose_mean"], dm.stats["pose_mean"])
+    np.testing.assert_array_equal(same_train.statistics()["pose_mean"], dm.statistics()["pose_mean"])
 
 
 def test_frames_come_from_the_cache_as_memory_maps(tiny_root: Path, tmp_path: Path) -> None:

@@ -137,16 +137,18 @@ def test_training_reduces_the_loss_and_predict_gives_mean_and_std(encoder: tuple
     assert losses.epochs[-1] < 0.5 * losses.epochs[0], losses.epochs
 
     preds = cast(list[dict[str, torch.Tensor]], trainer.predict(model, datamodule=dm))
-    pose = torch.cat([p["pose"] for p in preds])  # (S, 7)
-    std = torch.cat([p["std"] for p in preds])  # (S, 7)
-    assert pose.shape == std.shape == (len(dm.datasets["test"]), 7)
+    pose = torch.cat([p["pose"] for p in preds])  # (S, H, 7)
+    std = torch.cat([p["std"] for p in preds])[:, 0]  # (S, 7): the one horizon step
+    assert pose.shape == (len(dm.datasets["test"]), 1, 7) and std.shape == (len(dm.datasets["test"]), 7)
     assert torch.isfinite(pose).all() and torch.isfinite(std).all()
-    moves = model.normalizer.delta_std > 1e-9  # the position; the orientation delta is constant
+    moves = model.normalizer.residual_scale()[0] > 0  # the position; the orientation residual is constant
     assert moves[K.POS_SLICE].all() and (std[:, moves] > 0).all()
 
-    untrained = _task(dm)  # the prior P0: it has learnt nothing, so its bands must be wider
-    prior_preds = cast(list[dict[str, torch.Tensor]], _trainer(1).predict(untrained, datamodule=dm))
-    prior = torch.cat([p["std"] for p in prior_preds])
+    # the same weights under the prior P0 (the filter's state forgotten): the data narrowed the bands. Not an
+    # untrained model: its output layer starts at zero, so its linearised band sees no hidden-weight spread
+    model._filter_state, model._eval_filter = None, None
+    prior_preds = cast(list[dict[str, torch.Tensor]], _trainer(1).predict(model, datamodule=dm))
+    prior = torch.cat([p["std"] for p in prior_preds])[:, 0]
     assert (std[:, moves].mean() < prior[:, moves].mean()).item()
 
 
@@ -229,13 +231,13 @@ def test_bands_after_loading_a_checkpoint_are_those_of_the_trained_filter(
 
     def stds(model: KFRMLPTask, **kwargs: Any) -> torch.Tensor:
         preds = cast(list[dict[str, torch.Tensor]], _trainer(1).predict(model, datamodule=dm, **kwargs))
-        return torch.cat([p["std"] for p in preds])  # (S, 7)
+        return torch.cat([p["std"] for p in preds])[:, 0]  # (S, 7)
 
     live = stds(trained)  # the weights and P held at the end of fit
     restored = stds(_task(dm), ckpt_path=str(tmp_path / "last.ckpt"))  # what `predict --ckpt_path` does
     loaded = stds(KFRMLPTask.load_from_checkpoint(tmp_path / "last.ckpt"))
     prior = stds(_task(dm))  # P0: what a model that lost its filter state would show
-    moves = trained.normalizer.delta_std > 1e-9
+    moves = trained.normalizer.residual_scale()[0] > 0
     torch.testing.assert_close(restored, live, rtol=1e-9, atol=0)
     torch.testing.assert_close(loaded, live, rtol=1e-9, atol=0)
     assert not torch.allclose(prior[:, moves], live[:, moves], rtol=1e-3)
@@ -250,10 +252,10 @@ def test_coverage_is_the_share_of_label_positions_inside_the_predicted_band(
     trainer = _trainer(1, default_root_dir=tmp_path)  # where test writes test_metrics.json
     coverage = trainer.test(model, datamodule=dm, verbose=False)[0]["test/model/coverage95"]
     preds = cast(list[dict[str, torch.Tensor]], trainer.predict(model, datamodule=dm))  # test windows, in order
-    pose, std = torch.cat([p["pose"] for p in preds]), torch.cat([p["std"] for p in preds])  # (S, 7) each
+    pose, std = (torch.cat([p[key] for p in preds])[:, 0] for key in ("pose", "std"))  # (S, 7) each
     windows = dm.datasets["test"]
-    label = windows.__getitems__(list(range(len(windows))))[K.NEXT_POSE]  # (S, 7)
-    moves = model.normalizer.delta_std[K.POS_SLICE] > 1e-9
+    label = windows.__getitems__(list(range(len(windows))))[K.NEXT_POSE][:, 0]  # (S, 7)
+    moves = model.normalizer.residual_scale()[0, K.POS_SLICE] > 0
     inside = (label - pose)[:, K.POS_SLICE].abs() <= 1.959963984540054 * std[:, K.POS_SLICE]  # (S, 3)
     expected = inside[:, moves].double().mean().item()
     assert expected > 0.0  # a band that holds no label at all would be a broken band

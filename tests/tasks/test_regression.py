@@ -46,7 +46,7 @@ def test_cross_loss_is_a_linear_map_of_the_last_steps_features_per_view() -> Non
     task = CNNRegressionTask(cross_weight=0.5, **SMALL).eval()  # type: ignore[arg-type]
     batch = _batch()
     output, auxiliary = task.output_and_auxiliary_losses(batch)
-    assert output.shape == (B, 7) and set(auxiliary) == {"cross_loss"}
+    assert output.shape == (B, 1, 7) and set(auxiliary) == {"cross_loss"}
     with torch.no_grad():
         features = task.encoder(batch[K.IMAGES])  # (B, N, V*F)
         last = features[:, -1].reshape(B, V, -1)  # (B, V, F): view-major, the frames of step t

@@ -31,7 +31,10 @@ def _batch(images: torch.Tensor) -> dict[str, torch.Tensor]:
         K.CALIBRATION: torch.randn(B, V, 24),
         K.PAD_MASK: pad,
         K.CURRENT_POSE: torch.randn(B, 7, dtype=torch.float64),
-        K.NEXT_POSE: torch.randn(B, 7, dtype=torch.float64),
+        K.PREVIOUS_POSE: torch.randn(B, 7, dtype=torch.float64),
+        K.LAST_COMMAND: torch.randn(B, 7, dtype=torch.float64),
+        K.NEXT_POSE: torch.randn(B, 1, 7, dtype=torch.float64),
+        K.TARGET_MASK: torch.ones(B, 1, dtype=torch.bool),
     }
 
 
@@ -42,15 +45,14 @@ def test_heads_learn_from_windows_of_features(head: str) -> None:
         head=head, hidden=(6, 4), dense=(3,), spec=FEATURES, optimizer=lambda p: torch.optim.Adam(p, lr=1e-2)
     )
     batch = _batch(torch.randn(B, N, V, F))  # (B, N, V, F) features
-    assert task(batch).shape == (B, 7)
+    assert task(batch).shape == (B, 1, 7)
     assert task.fusion.image[0].weight.shape == (30, V * F)
     assert task.hparams["spec"]["encoder_hash"] == "abc" and task.encoder is None
     # it learns: 100 Adam steps on one batch at least halve the loss against its standardised target
-    target = task.normalizer.target(batch[K.CURRENT_POSE], batch[K.NEXT_POSE])
     optimizer = task.configure_optimizers()
     losses = []
     for _ in range(100):
-        loss = task.loss_fn(task(batch), target)
+        loss = task.pose_loss(task(batch), batch)
         optimizer.zero_grad()
         loss.backward()
         optimizer.step()
@@ -63,7 +65,13 @@ def test_cnn_and_head_train_end_to_end_on_frames() -> None:
         backbone="fcnn", backbone_kwargs={"widths": [4]}, hidden=(6,), dense=(3,), spec=DataSpec(window=N)
     )
     images = torch.randint(0, 256, (B, N, V, 3, 24, 32), dtype=torch.uint8)  # (B, N, V, C, H, W)
-    out = task(_batch(images))
+    batch = _batch(images)
+    # the output layer starts at zero (the untrained model is the baseline), so one step moves it first
+    optimizer = torch.optim.SGD(task.parameters(), lr=0.1)
+    task.pose_loss(task(batch), batch).backward()
+    optimizer.step()
+    optimizer.zero_grad()
+    out = task(batch)
     (out * torch.randn_like(out)).sum().backward()
     assert task.encoder is not None
     grad = next(task.encoder.parameters()).grad  # the first convolution: the CNN learns with the head
