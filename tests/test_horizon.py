@@ -1,0 +1,137 @@
+"""Targets of several future commands: every task starts at its baseline, losses and metrics count only the
+labels inside a trial, and the command line reports every horizon step with its plot and prediction rows."""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from helpers import ONE_SHORT_EPOCH, QUICKSTART, cli_args
+
+from dlfd_lightning import CNNRegressionTask, KFRMLPTask, RecurrentTask
+from dlfd_lightning import constants as K
+from dlfd_lightning.baselines import BASELINES
+from dlfd_lightning.main import main
+from dlfd_lightning.spec import DataSpec
+from dlfd_lightning.tasks.base import PoseTask
+
+H, B, N, V = 3, 5, 2, 2
+FRAMES = DataSpec(window=N, image_size=(24, 32), horizon=H)
+FEATURES = DataSpec(window=N, feature_dim=6, encoder_hash="abc", horizon=H)
+
+
+def _batch(spec: DataSpec, seed: int = 0) -> dict[str, torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+
+    def pose() -> torch.Tensor:
+        p = torch.randn(B, 7, generator=g, dtype=torch.float64)
+        p[:, :4] = torch.nn.functional.normalize(p[:, :4], dim=-1)
+        return p
+
+    images = (
+        torch.randn(B, N, V, spec.feature_dim, generator=g)
+        if spec.serves_features
+        else torch.randint(0, 256, (B, N, V, 3, *spec.image_size), generator=g, dtype=torch.uint8)
+    )
+    mask = torch.ones(B, H, dtype=torch.bool)
+    mask[-1, 1:] = False  # the last window is near its trial's end
+    return {
+        K.IMAGES: images,
+        K.STATE: torch.randn(B, N, spec.state_dim, generator=g),
+        K.CALIBRATION: torch.randn(B, V, spec.calibration_dim, generator=g),
+        K.PAD_MASK: torch.zeros(B, N, dtype=torch.bool),
+        K.CURRENT_POSE: pose(),
+        K.PREVIOUS_POSE: pose(),
+        K.LAST_COMMAND: pose(),
+        K.NEXT_POSE: torch.stack([pose() for _ in range(H)], dim=1),  # (B, H, 7)
+        K.TARGET_MASK: mask,
+    }
+
+
+def _fitted_stats(task: PoseTask) -> None:
+    """Statistics far from (0, 1), so an output that is not exactly zero would show in the pose."""
+    spec = task.spec
+    task.normalizer.load_stats(
+        {
+            "state_mean": np.full(spec.state_dim, 0.3),
+            "state_std": np.full(spec.state_dim, 2.0),
+            "pose_mean": np.zeros(7),
+            "pose_std": np.ones(7),
+            "calibration_mean": np.zeros(spec.calibration_dim),
+            "calibration_std": np.ones(spec.calibration_dim),
+            "residual_std": np.linspace(0.5, 3.0, H * 7).reshape(H, 7),
+        }
+    )
+
+
+TASKS = {
+    "cnn": lambda residual: CNNRegressionTask(backbone_kwargs={"widths": [4]}, spec=FRAMES, residual_to=residual),
+    "gru": lambda residual: RecurrentTask(hidden=(6,), dense=(4,), spec=FEATURES, residual_to=residual),
+    "dense": lambda residual: RecurrentTask(head="dense", dense=(4,), spec=FEATURES, residual_to=residual),
+    "kf_rmlp": lambda residual: KFRMLPTask(hidden_sizes=(5,), spec=FEATURES, residual_to=residual),
+}
+
+
+@pytest.mark.parametrize("residual", list(BASELINES))
+@pytest.mark.parametrize("kind", list(TASKS))
+def test_an_untrained_model_is_its_baseline_exactly(kind: str, residual: str) -> None:
+    task = TASKS[kind](residual).eval()
+    _fitted_stats(task)
+    batch = _batch(task.spec)
+    with torch.no_grad():
+        output = task(batch)  # (B, H, 7)
+        pose = task.predict_pose(batch, output)
+    assert output.shape == (B, H, 7) and torch.equal(output, torch.zeros_like(output))
+    known = (batch[K.CURRENT_POSE], batch[K.PREVIOUS_POSE], batch[K.LAST_COMMAND])
+    torch.testing.assert_close(pose, BASELINES[residual](*known, H), rtol=0, atol=1e-12)
+    # the predicted poses are not the baseline's once the output moves: the zero is not hard-wired
+    other = task.predict_pose(batch, torch.ones_like(output))
+    assert (other[..., 4:] - pose[..., 4:]).abs().min() > 0.1
+
+
+def test_an_unknown_reference_is_refused() -> None:
+    with pytest.raises(ValueError, match=r"residual_to must be one of \['persistence', 'constant_velocity', 'last"):
+        CNNRegressionTask(spec=FRAMES, residual_to="oracle")
+
+
+def test_the_loss_counts_only_labels_inside_the_trial() -> None:
+    task = TASKS["cnn"]("last_command")
+    _fitted_stats(task)
+    batch = _batch(task.spec)
+    output = torch.randn(B, H, 7)
+    loss = task.pose_loss(output, batch)
+    moved = dict(batch, **{K.NEXT_POSE: batch[K.NEXT_POSE].clone()})
+    moved[K.NEXT_POSE][-1, 1:] += 1e3  # labels past the end (masked) change: the loss does not
+    assert float(task.pose_loss(output, moved)) == pytest.approx(float(loss), rel=1e-12)
+    moved[K.NEXT_POSE][-1, 0] += 1e3  # a label that exists changes: it does
+    assert float(task.pose_loss(output, moved)) > 10 * float(loss)
+    expected = (output - task.target(batch))[batch[K.TARGET_MASK]].square().mean()  # the 13 existing labels
+    assert float(loss) == pytest.approx(float(expected), rel=1e-6)
+
+
+def test_fit_test_and_predict_report_every_horizon_step(tiny_root: Path, tmp_path: Path) -> None:
+    horizon = ("--data.horizon", "6", "--data.command_history", "2")
+    main(cli_args("fit", QUICKSTART, tiny_root, tmp_path, "out", *ONE_SHORT_EPOCH, *horizon))
+    table = json.loads(next((tmp_path / "out").rglob("test_metrics.json")).read_text())
+    assert set(table) == {"model", "persistence", "constant_velocity", "last_command"}
+    for row in table.values():
+        assert {"pos_mm", "AE", "pos_mm@5", "MAE@5", "pos_mm@6"} <= set(row) and "pos_mm@2" not in row
+    # the baselines fade with the horizon; an untrained-ish model near last_command fades alike
+    for name in ("persistence", "constant_velocity", "last_command"):
+        assert table[name]["pos_mm"] < table[name]["pos_mm@5"] < table[name]["pos_mm@6"], name
+    png = next((tmp_path / "out").rglob("test_error_by_horizon.png"))
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    ckpt = next((tmp_path / "out").rglob("last.ckpt"))
+    assert torch.load(ckpt, weights_only=True)["hyper_parameters"]["spec"]["horizon"] == 6
+
+    out = tmp_path / "pred.csv"
+    writer = ("--trainer.callbacks+=dlfd_lightning.callbacks.PredictionWriter", f"--trainer.callbacks.path={out}")
+    main(cli_args("predict", QUICKSTART, tiny_root, tmp_path, "pred", *horizon, "--ckpt_path", str(ckpt), *writer))
+    rows = list(csv.DictReader(out.open()))
+    windows = {(r["trial"], r["t"]) for r in rows}
+    assert len(rows) == 6 * len(windows)  # one row per window and horizon step
+    assert [r["step"] for r in rows[:6]] == ["1", "2", "3", "4", "5", "6"]
