@@ -107,12 +107,14 @@ def command_offsets(pose: np.ndarray, command: np.ndarray, history: int) -> np.n
 
 
 def state_fields(
-    include_arm1: bool = False, include_velocity: bool = False, command_history: int = 0
+    include_arm1: bool = False, include_velocity: bool = False, command_history: int = 0, include_progress: bool = False
 ) -> tuple[tuple[str, int], ...]:
     """``(name, size)`` of each part of the :func:`robot_state` vector, in order.
 
     Arm 2's pose (7) and joints (6); then, if asked, Arm 2's pose change since the previous sample (7), the
-    offsets of its last ``command_history`` commands from its pose (7 each), and Arm 1's pose (7) and joints (6).
+    offsets of its last ``command_history`` commands from its pose (7 each), Arm 1's pose (7) and joints (6),
+    and the task's progress: both arms' displacement since the trial's first sample (7 each) and the samples
+    elapsed (1).
     """
     if command_history < 0:
         raise ValueError(f"command_history must be >= 0 commands, got {command_history}")
@@ -123,11 +125,17 @@ def state_fields(
         parts.append(("arm2_command_offsets", K.POSE_DIM * command_history))
     if include_arm1:
         parts += [("arm1_pose", K.POSE_DIM), ("arm1_joints", 6)]
+    if include_progress:
+        parts += [("arm2_displacement", K.POSE_DIM), ("arm1_displacement", K.POSE_DIM), ("elapsed_samples", 1)]
     return tuple(parts)
 
 
 def robot_state(
-    trial: Trial, include_arm1: bool = False, include_velocity: bool = False, command_history: int = 0
+    trial: Trial,
+    include_arm1: bool = False,
+    include_velocity: bool = False,
+    command_history: int = 0,
+    include_progress: bool = False,
 ) -> np.ndarray:
     """The state vector of every sample, laid out as :func:`state_fields` says.
 
@@ -143,12 +151,15 @@ def robot_state(
             spread across trials.
         command_history: then the last K commands f[t-1] .. f[t-K], each as its offset from the pose at t
             (see :func:`command_offsets`): what the last-command baseline builds on.
+        include_progress: then Arm 2's and Arm 1's pose minus their pose at the trial's first sample and the
+            samples elapsed since it: how far the insertion has come, which absolute poses (that differ
+            between trials by more than a trial's motion) do not tell.
 
     Returns:
         (T, D) float64, D the sum of the :func:`state_fields` sizes.
     """
     pose = trial.arm2_pose  # (T, 7)
-    fields = state_fields(include_arm1, include_velocity, command_history)
+    fields = state_fields(include_arm1, include_velocity, command_history, include_progress)
     columns = {
         "arm2_pose": lambda: pose,
         "arm2_joints": lambda: trial.arm2_joints,
@@ -156,6 +167,9 @@ def robot_state(
         "arm2_command_offsets": lambda: command_offsets(pose, trial.arm2_next, command_history),  # (T, 7K)
         "arm1_pose": lambda: trial.arm1_pose,
         "arm1_joints": lambda: trial.arm1_joints,
+        "arm2_displacement": lambda: pose - pose[:1],
+        "arm1_displacement": lambda: trial.arm1_pose - trial.arm1_pose[:1],
+        "elapsed_samples": lambda: np.arange(len(pose), dtype=np.float64)[:, None],
     }
     return np.concatenate([columns[name]() for name, _ in fields], axis=1)
 

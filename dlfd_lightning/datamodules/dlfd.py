@@ -92,6 +92,7 @@ class DLfDDataModule(pl.LightningDataModule):
         include_velocity: add Arm 2's pose change since the previous sample to the state.
         command_history: add the last K commands of Arm 2 (f[t-1] .. f[t-K], as offsets from its pose at t)
             to the state: what the controller sent, known at t.
+        include_progress: add both arms' displacement since the trial's first sample and the samples elapsed.
         horizon: future commands H of the target, f[t] .. f[t+H-1] (1: the paper's next command); labels past
             a trial's end are masked.
         blank_images: serve zero images (the ablation that measures what the images add).
@@ -129,6 +130,7 @@ class DLfDDataModule(pl.LightningDataModule):
         include_arm1: bool = False,
         include_velocity: bool = False,
         command_history: int = 0,
+        include_progress: bool = False,
         horizon: int = 1,
         blank_images: bool = False,
         sync: str = "auto",
@@ -163,10 +165,11 @@ class DLfDDataModule(pl.LightningDataModule):
         self.views = views
         self.window = window
         self.image_size = image_size
-        self.state_fields = state_fields(include_arm1, include_velocity, command_history)
+        self.state_fields = state_fields(include_arm1, include_velocity, command_history, include_progress)
         self.include_arm1 = include_arm1
         self.include_velocity = include_velocity
         self.command_history = command_history
+        self.include_progress = include_progress
         self.horizon = horizon
         self.batch_size = batch_size
         self.num_workers = num_workers
@@ -355,7 +358,9 @@ class DLfDDataModule(pl.LightningDataModule):
             frames = [self.cache.open(job) for job in self._jobs(trial)]  # V x (T, C, H, W) uint8
         return TrialSequence(
             number=number,
-            state=robot_state(trial, self.include_arm1, self.include_velocity, self.command_history),
+            state=robot_state(
+                trial, self.include_arm1, self.include_velocity, self.command_history, self.include_progress
+            ),
             current_pose=trial.arm2_pose,
             next_pose=trial.arm2_next,
             frames=frames,

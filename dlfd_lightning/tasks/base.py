@@ -35,6 +35,7 @@ from dlfd_lightning.checkpoints import (
 )
 from dlfd_lightning.errors import CheckpointError
 from dlfd_lightning.metrics import METRIC_NAMES, PoseErrors, reported_steps, split_step_key, step_key
+from dlfd_lightning.models.augment import FrameAugment
 from dlfd_lightning.models.encoder import ViewEncoder
 from dlfd_lightning.models.fusion import Fusion
 from dlfd_lightning.models.heads import zero_output_layer
@@ -85,6 +86,9 @@ class PoseTask(pl.LightningModule):
             raise ValueError(f"residual_to must be one of {list(BASELINES)}, got {residual_to!r}")
         self.spec = DataSpec.coerce(spec)
         self.residual_to = residual_to
+        # training-time frame augmentation of a task that reads frames (see make_augment); an instance
+        # attribute, not a class one: a class default would shadow the submodule a task registers here
+        self.augment: FrameAugment | None = None
         horizon = self.spec.horizon
         self.normalizer = Normalizer(self.spec.state_dim, self.spec.calibration_dim, horizon)
         self.metrics = nn.ModuleDict(
@@ -165,6 +169,22 @@ class PoseTask(pl.LightningModule):
             self.normalizer.state(batch[K.STATE]),  # (B, N, D)
             self.normalizer.calibration(batch[K.CALIBRATION]),  # (B, V, C)
         )
+
+    def make_augment(self, shift: int, jitter: float) -> FrameAugment:
+        """Frame augmentation for training batches, applied on the batch's device after transfer.
+
+        Random shifts of up to ``shift`` px, brightness and contrast jitter of up to ``jitter``; validation,
+        test and predict batches are never augmented.
+        """
+        size = self.spec.image_size
+        return FrameAugment((size[0], size[1]), shift, jitter)
+
+    def on_after_batch_transfer(self, batch: dict[str, Tensor], dataloader_idx: int) -> dict[str, Tensor]:
+        """Augment the frames of training batches, on the device they were moved to."""
+        training = self._trainer is not None and self.trainer.training
+        if training and self.augment is not None and self.augment.active and batch[K.IMAGES].dtype == torch.uint8:
+            batch = {**batch, K.IMAGES: self.augment(batch[K.IMAGES])}  # a new dict: the loader's stays as it was
+        return batch
 
     def start_at_reference(self, head: nn.Module) -> None:
         """Zero the last linear layer of ``head``: the untrained model then predicts the reference exactly.

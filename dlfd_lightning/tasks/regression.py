@@ -37,6 +37,8 @@ class CNNRegressionTask(PoseTask):
         optimizer: optimiser factory (default Adam, lr 1e-3).
         spec: the data the model is built for (see :class:`PoseTask`; linked from the data).
         residual_to: the baseline the model corrects (see :class:`PoseTask`).
+        augment_shift: training-time random shift of the frames, up to this many pixels (0: none).
+        augment_jitter: training-time brightness and contrast jitter, factors in ``[1 - j, 1 + j]`` (0: none).
 
     Raises:
         ValueError: If the spec serves cached features (this task reads frames) or ``cross_weight`` < 0.
@@ -57,6 +59,8 @@ class CNNRegressionTask(PoseTask):
         optimizer: OptimizerCallable = adam,
         spec: SpecLike | None = None,
         residual_to: str = "last_command",
+        augment_shift: int = 0,
+        augment_jitter: float = 0.0,
     ) -> None:
         super().__init__(spec, residual_to)
         if self.spec.serves_features:
@@ -71,6 +75,7 @@ class CNNRegressionTask(PoseTask):
         self.l1_penalty = l1_penalty
         self.cross_weight = cross_weight
         self.encoder = self.make_encoder(backbone, backbone_kwargs, backbone_weights, shared_encoder)
+        self.augment = self.make_augment(augment_shift, augment_jitter)
         self.fusion = self.make_fusion(
             self.encoder.features_per_view, image_features, state_features, calibration_features
         )

@@ -40,6 +40,8 @@ class RecurrentTask(PoseTask):
         optimizer: optimiser factory (default Adam, lr 1e-3).
         spec: the data the model is built for (see :class:`PoseTask`; linked from the data).
         residual_to: the baseline the model corrects (see :class:`PoseTask`).
+        augment_shift: training-time random shift of the frames, up to this many pixels (0: none).
+        augment_jitter: training-time brightness and contrast jitter, factors in ``[1 - j, 1 + j]`` (0: none).
 
     Raises:
         ValueError: For an unknown head, or unless exactly one of ``backbone`` and the spec's features is given.
@@ -60,6 +62,8 @@ class RecurrentTask(PoseTask):
         optimizer: OptimizerCallable = adam,
         spec: SpecLike | None = None,
         residual_to: str = "last_command",
+        augment_shift: int = 0,
+        augment_jitter: float = 0.0,
     ) -> None:
         super().__init__(spec, residual_to)
         feature_dim = self.spec.feature_dim
@@ -80,6 +84,7 @@ class RecurrentTask(PoseTask):
         self.encoder: ViewEncoder | None = None
         if backbone is not None:
             self.encoder = self.make_encoder(backbone, backbone_kwargs, backbone_weights, shared_encoder)
+            self.augment = self.make_augment(augment_shift, augment_jitter)
             feature_dim = self.encoder.features_per_view
         self.fusion = self.make_fusion(feature_dim, image_features, state_features, calibration_features)
         self.head: nn.Module = (

@@ -191,11 +191,13 @@ def test_every_window_is_the_past_of_its_own_trial(
 
 @pytest.mark.parametrize("arm1", [False, True])
 @pytest.mark.parametrize("velocity", [False, True])
-@pytest.mark.parametrize("history", [0, 2])
-def test_robot_state_is_laid_out_as_its_fields_say(tiny_root: Path, arm1: bool, velocity: bool, history: int) -> None:
+@pytest.mark.parametrize(("history", "progress"), [(0, False), (2, True)])
+def test_robot_state_is_laid_out_as_its_fields_say(
+    tiny_root: Path, arm1: bool, velocity: bool, history: int, progress: bool
+) -> None:
     trial = read_trial(tiny_root, 2)
-    fields = state_fields(arm1, velocity, history)
-    state = robot_state(trial, arm1, velocity, history)  # (T, D)
+    fields = state_fields(arm1, velocity, history, progress)
+    state = robot_state(trial, arm1, velocity, history, progress)  # (T, D)
     assert state.shape == (trial.num_samples, sum(size for _, size in fields))
     pose, command = trial.arm2_pose, trial.arm2_next
     before = np.concatenate([pose[:1], pose[:1], command])  # f extended back in time: the first pose
@@ -207,6 +209,9 @@ def test_robot_state_is_laid_out_as_its_fields_say(tiny_root: Path, arm1: bool, 
         "arm2_command_offsets": np.concatenate([before[1:-1] - pose, before[:-2] - pose], axis=1),
         "arm1_pose": trial.arm1_pose,
         "arm1_joints": trial.arm1_joints,
+        "arm2_displacement": pose - pose[0],
+        "arm1_displacement": trial.arm1_pose - trial.arm1_pose[0],
+        "elapsed_samples": np.arange(trial.num_samples)[:, None],
     }
     names = [name for name, _ in fields]
     assert names == (
@@ -214,6 +219,7 @@ def test_robot_state_is_laid_out_as_its_fields_say(tiny_root: Path, arm1: bool, 
         + ["arm2_velocity"] * velocity
         + ["arm2_command_offsets"] * bool(history)
         + ["arm1_pose", "arm1_joints"] * arm1
+        + ["arm2_displacement", "arm1_displacement", "elapsed_samples"] * progress
     )
     start = 0
     for name, size in fields:
@@ -228,7 +234,7 @@ def test_no_input_of_window_t_sees_a_command_from_t_on(tiny_root: Path) -> None:
 
     def items(command: np.ndarray) -> dict[str, torch.Tensor]:
         changed = dataclasses.replace(trial, arm2_next=command)
-        state = robot_state(changed, include_velocity=True, command_history=3)
+        state = robot_state(changed, include_velocity=True, command_history=3, include_progress=True)
         sequence = TrialSequence(2, state, changed.arm2_pose, command, frames)
         return WindowDataset([sequence], np.zeros((1, 24)), window=4, horizon=3).__getitems__(range(trial.num_samples))
 

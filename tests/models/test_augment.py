@@ -1,0 +1,71 @@
+"""Training-time frame augmentation: one draw per window and view, none outside training."""
+
+from __future__ import annotations
+
+import lightning.pytorch as pl
+import pytest
+import torch
+
+from dlfd_lightning import CNNRegressionTask
+from dlfd_lightning import constants as K
+from dlfd_lightning.models.augment import FrameAugment
+from dlfd_lightning.spec import DataSpec
+
+
+def _frames(b: int = 6, n: int = 2, v: int = 2) -> torch.Tensor:
+    g = torch.Generator().manual_seed(0)
+    frames = torch.randint(0, 256, (b, n, v, 3, 24, 32), generator=g, dtype=torch.uint8)  # (B, N, V, C, H, W)
+    frames[:, 1] = frames[:, 0]  # both steps of a window show the same frame ...
+    frames[1] = frames[0]  # ... and the first two windows are the same
+    return frames
+
+
+def test_one_draw_per_window_and_view() -> None:
+    torch.manual_seed(0)
+    frames = _frames()
+    out = FrameAugment((24, 32), shift=3, jitter=0.4)(frames)
+    assert out.shape == frames.shape and out.dtype == torch.uint8
+    assert torch.equal(out[:, 0], out[:, 1])  # the steps of a window move together ...
+    assert not torch.equal(out[0], out[1])  # ... a fresh draw for the next window of the same frames
+    assert (out != frames).float().mean() > 0.5
+
+
+def test_shift_only_moves_pixels() -> None:
+    torch.manual_seed(1)
+    frames = _frames()
+    out = FrameAugment((24, 32), shift=2)(frames)
+    # a shift keeps the centre's pixel values, somewhere within 2 px: the centre patch appears in the output
+    centre = frames[0, 0, 0, :, 8:16, 10:20]
+    found = any(
+        torch.equal(out[0, 0, 0, :, 8 + dy : 16 + dy, 10 + dx : 20 + dx], centre)
+        for dy in range(-2, 3)
+        for dx in range(-2, 3)
+    )
+    assert found
+
+
+def test_nothing_to_do_and_bad_arguments() -> None:
+    frames = _frames()
+    none = FrameAugment((24, 32))
+    assert not none.active and none(frames) is frames
+    with pytest.raises(ValueError, match=r"shift >= 0 pixels and jitter in \[0, 1\), got -1 and 0.0"):
+        FrameAugment((24, 32), shift=-1)
+    with pytest.raises(ValueError, match=r"got 0 and 1\.5"):
+        FrameAugment((24, 32), jitter=1.5)
+
+
+def test_a_task_augments_training_batches_only() -> None:
+    spec = DataSpec(window=2, image_size=(24, 32))
+    task = CNNRegressionTask(backbone_kwargs={"widths": [4]}, spec=spec, augment_shift=3, augment_jitter=0.3)
+    task.trainer = pl.Trainer(accelerator="cpu", logger=False, enable_progress_bar=False)
+    batch = {K.IMAGES: _frames(), K.STATE: torch.zeros(6, 2, 13)}
+    task.trainer.training = True
+    torch.manual_seed(0)
+    augmented = task.on_after_batch_transfer(batch, 0)
+    assert not torch.equal(augmented[K.IMAGES], batch[K.IMAGES]) and augmented[K.STATE] is batch[K.STATE]
+    for stage in ("validating", "testing", "predicting"):
+        setattr(task.trainer, stage, True)
+        assert task.on_after_batch_transfer(batch, 0)[K.IMAGES] is batch[K.IMAGES], stage
+    plain = CNNRegressionTask(backbone_kwargs={"widths": [4]}, spec=spec)
+    assert plain.augment is not None and not plain.augment.active
+    assert set(task.state_dict()) == set(plain.state_dict())  # augmentation adds nothing to the checkpoint
