@@ -32,12 +32,14 @@ def test_the_documented_task_builds_trains_and_keeps_its_spec() -> None:
         "Tensor": Tensor,
     }
     exec(textwrap.dedent(block.group(1)), names)
-    spec = DataSpec(window=3, state_fields=(("arm2_pose", 7), ("arm2_joints", 6), ("arm2_velocity", 7)))
+    fields = (("arm2_pose", 7), ("arm2_joints", 6), ("arm2_velocity", 7))
+    spec = DataSpec(window=3, state_fields=fields, horizon=2)
     task = names["StateOnlyTask"](spec=spec)
     batch = {K.STATE: torch.randn(5, 3, 20), K.PAD_MASK: torch.zeros(5, 3, dtype=torch.bool)}
     out = task(batch)
-    assert out.shape == (5, 7)
+    assert out.shape == (5, 2, 7) and not out.any()  # it starts at its baseline
     optimizer = task.configure_optimizers()
-    out.square().mean().backward()
+    (out - 1).square().mean().backward()
     optimizer.step()
+    assert task(batch).any()  # and learns from there
     assert task.hparams["spec"] == spec.to_dict()

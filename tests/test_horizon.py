@@ -111,6 +111,8 @@ def test_the_loss_counts_only_labels_inside_the_trial() -> None:
     assert float(task.pose_loss(output, moved)) > 10 * float(loss)
     expected = (output - task.target(batch))[batch[K.TARGET_MASK]].square().mean()  # the 13 existing labels
     assert float(loss) == pytest.approx(float(expected), rel=1e-6)
+    with pytest.raises(ValueError, match=r"must return \(B, H, 7\) = \(5, 3, 7\), got \(5, 7\)"):
+        task.pose_loss(output[:, 0], batch)  # would broadcast to (B, B, 7) against the target
 
 
 def test_fit_test_and_predict_report_every_horizon_step(tiny_root: Path, tmp_path: Path) -> None:

@@ -287,8 +287,17 @@ class PoseTask(pl.LightningModule):
         return self.normalizer.target(self.reference(batch), batch[K.NEXT_POSE])
 
     def pose_loss(self, output: Tensor, batch: dict[str, Tensor]) -> Tensor:
-        """Mean squared error of the (B, H, 7) output over the labels that exist (those inside the trial)."""
+        """Mean squared error of the (B, H, 7) output over the labels that exist (those inside the trial).
+
+        Raises:
+            ValueError: If the output is not (B, H, 7) (a (B, 7) output would broadcast against the target).
+        """
         mask = batch[K.TARGET_MASK][..., None].to(output.dtype)  # (B, H, 1)
+        if output.shape != (mask.shape[0], self.spec.horizon, K.POSE_DIM):
+            raise ValueError(
+                f"{type(self).__name__}.forward must return (B, H, 7) = ({mask.shape[0]}, {self.spec.horizon}, 7), "
+                f"got {tuple(output.shape)}; reshape the head's (B, H * 7) output with as_steps()"
+            )
         squared = (output - self.target(batch)).square() * mask  # (B, H, 7)
         return squared.sum() / (mask.sum() * K.POSE_DIM).clamp(min=1)
 

@@ -1,0 +1,74 @@
+# The recommended real-data model: an F-CNN with the robot state, correcting the last-command baseline over
+# the next 25 commands of Arm 2 (1 s ahead), trained on trials 1-40.
+#
+# What it is: CNNRegressionTask (F-CNN 16-32-64 with spatial soft-argmax, AUG fusion, dense head) whose
+# output is its standardised correction to `last_command` (the command sent at t-1 plus h times the last
+# measured step) at every horizon step h = 1 .. 25; the output layer starts at zero, so the untrained model
+# is that baseline. The state holds what the controller knows at t: Arm 2's pose, joints and last step, its
+# last 3 commands (as offsets from its pose), Arm 1's pose and joints, and the progress of the trial (both
+# arms' displacement since the first sample, samples elapsed). The red-cross track g is an auxiliary
+# target of the image features (cross_weight), not an input.
+# Generalisation: random shifts of 2 px and brightness/contrast jitter of 0.2 on training frames, AdamW
+# weight decay, early stopping on the validation loss (the best checkpoint is tested).
+# Split: train 1-40, validation 41-45, test 46-50 (51-60, the release's held-out trials, are not used).
+# Ablation: the same command with --data.blank_images true (zero frames) measures what the images add.
+#
+#   python -m dlfd_lightning fit --config configs/dlfd/best.yaml --data.root ../shared/d-lfd
+#   python -m dlfd_lightning fit --config configs/dlfd/best.yaml --data.root ../shared/d-lfd \
+#       --data.blank_images true --trainer.default_root_dir outputs/dlfd/best_blank
+seed_everything: 0
+test_after_fit: true
+trainer:
+  max_epochs: 8
+  accelerator: auto
+  devices: 1
+  log_every_n_steps: 20
+  default_root_dir: outputs/dlfd/best
+  callbacks:
+    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
+      init_args:
+        monitor: val/loss
+        mode: min
+        save_last: true
+    - class_path: lightning.pytorch.callbacks.EarlyStopping
+      init_args:
+        monitor: val/loss
+        mode: min
+        patience: 2
+model:
+  class_path: dlfd_lightning.tasks.regression.CNNRegressionTask
+  init_args:
+    backbone: fcnn
+    backbone_kwargs:
+      widths: [16, 32, 64]
+      spatial_softmax: true
+    cross_weight: 10.0
+    image_features: 30
+    state_features: 25
+    calibration_features: 25
+    head_hidden: [64]
+    residual_to: last_command
+    augment_shift: 2
+    augment_jitter: 0.2
+    optimizer:
+      class_path: torch.optim.AdamW
+      init_args:
+        lr: 0.001
+        weight_decay: 0.0001
+data:
+  root: ../shared/d-lfd
+  train_trials: [1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, 16, 17, 18, 19, 20, 21, 22, 23, 24, 25, 26, 27, 28, 29, 30, 31, 32, 33, 34, 35, 36, 37, 38, 39, 40]
+  val_trials: [41, 42, 43, 44, 45]
+  test_trials: [46, 47, 48, 49, 50]
+  views: [p1_left, p2_left]
+  window: 2
+  image_size: [61, 78]
+  sample_stride: 3
+  horizon: 25
+  command_history: 3
+  include_velocity: true
+  include_arm1: true
+  include_progress: true
+  batch_size: 32
+  num_workers: 1
+  sync: auto
