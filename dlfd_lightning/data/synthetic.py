@@ -3,14 +3,20 @@
 A tissue block sits on a table and is carried by Arm 2; Arm 1 turns a semicircular needle about a fixed axis,
 so the needle enters the block's top face at a fixed world point and would leave it at a fixed exit point
 ``X_exit``. The desired exit is a mark on the tissue (the red cross in the videos) at a per-trial random place.
-Arm 2's controller pulls the tissue so that the mark moves onto ``X_exit``:
+Arm 2's controller pulls the tissue so that the mark moves onto ``X_exit``, and its servo tracks the set-point
+with a lag, as the real robot's does:
 
-    f_t = d_t + k_t * (X_exit - M_t),        d_{t+1} = f_t + w_t,        w_t ~ N(0, 0.03 mm) per axis,
+    f_t = d_t + k_t (X_exit - M_t) / a + r_t,        r_t = b r_{t-1} + e_t,        e_t ~ N(0, 0.009 mm),
+    d_{t+1} = d_t + a (f_t - d_t) + w_t,              w_t ~ N(0, 0.005 mm)           (per axis),
 
-where ``M_t`` is the mark's current world position. The label f therefore depends on where the mark is, which
-only the images (and the derived fields g, h) show; from kinematics alone the step is predictable only up to
-the servo noise ``w``. Everything is drawn from ``numpy.random.default_rng`` streams keyed on (seed, trial), so
-the output is the same for any number of worker processes.
+where ``M_t`` is the mark's current world position, ``a = 0.5`` the servo's tracking per sample and ``r`` a
+slowly forgotten (``b = 0.9``) jitter of the set-point. The command so leads the measured pose by a smooth
+offset whose increments are nearly white, the relation the real recordings show (their offsets f - d have
+increments of about 0.014 mm, their steps are smooth): "the last command plus the last measured step" is
+then the strongest trivial predictor, short of the jitter ``e``. Where the tissue must go depends on where the
+mark is, which only the images (and the derived fields g, h) show. Everything is drawn from
+``numpy.random.default_rng`` streams keyed on (seed, trial), so the output is the same for any number of
+worker processes.
 
 Example:
     >>> from dlfd_lightning.data.synthetic import write_synthetic_dataset
@@ -80,7 +86,10 @@ BUMP_AMPLITUDE: Final = (0.5, 1.5)  # mm, surface displacement near the needle a
 BUMP_SIGMA: Final = 5.0  # mm, width of the Gaussian bump around the needle tip
 GAIN: Final = (0.010, 0.012)  # controller gain k per sample (one controller): the mark nears the exit over a trial
 RAMP: Final = (15, 35)  # samples over which the gain ramps up smoothly from zero
-SERVO_NOISE: Final = 0.03  # mm, std of the white realisation noise w per axis (real steps: ~0.04 mm)
+SERVO_NOISE: Final = 0.005  # mm, std of the white realisation noise w per axis (real steps are smooth)
+TRACKING: Final = 0.5  # the servo closes this share of the set-point's offset per sample (real: 0.5-0.7)
+SETPOINT_JITTER: Final = 0.009  # mm, std of the set-point jitter's white increments e per axis
+SETPOINT_MEMORY: Final = 0.9  # per sample, how much of its jitter r the set-point keeps
 START_S: Final = (2.9, 7.1)  # s, range of the logging start, drawn on a 0.05 s grid
 ARM2_ROLL: Final = 0.4  # rad, half-range of Arm 2's random roll about its tool axis
 ARM2_TILT: Final = 0.15  # rad, half-range of Arm 2's random wrist tilt
@@ -108,6 +117,7 @@ class TrialParams:
         speed: (4,) amplitudes and phases (a1, p1, a2, p2) of the needle's speed profile.
         arm2_rotation: (3, 3) Arm 2's end-effector orientation in the world (constant within the trial).
         noise: (N, 3) realisation noise w_t of Arm 2, mm.
+        jitter: (N, 3) increments e_t of the set-point jitter, mm.
     """
 
     trial: int
@@ -124,6 +134,7 @@ class TrialParams:
     speed: FloatArray
     arm2_rotation: FloatArray
     noise: FloatArray
+    jitter: FloatArray
 
     @property
     def start_s(self) -> float:
@@ -202,6 +213,7 @@ def sample_trial_params(seed: int, trial: int, samples: tuple[int, int] = (129, 
         speed=speed,
         arm2_rotation=rot2,
         noise=rng.normal(0.0, SERVO_NOISE, size=(n, 3)),
+        jitter=rng.normal(0.0, SETPOINT_JITTER, size=(n, 3)),
     )
 
 
@@ -215,6 +227,7 @@ class Trajectory:
         arm1: (N + 1, 4, 4) needle holder pose (Arm 1 end effector).
         arm2: (N + 1, 4, 4) realised grasper pose (Arm 2 end effector), d.
         command: (N, 3) Arm 2's commanded position f_t.
+        setpoint_jitter: (N, 3) the jitter r_t of the set-point, mm.
         mark: (N + 1, 3) the mark's world position M_t, deformation included.
         gain: (N,) controller gain k_t after the ramp-up.
         exit_point: (3,) where the needle leaves the top face of a block at rest, X_exit.
@@ -225,6 +238,7 @@ class Trajectory:
     arm1: FloatArray
     arm2: FloatArray
     command: FloatArray
+    setpoint_jitter: FloatArray
     mark: FloatArray
     gain: FloatArray
     exit_point: FloatArray
@@ -296,6 +310,7 @@ def simulate_trial(params: TrialParams) -> Trajectory:
     gain = params.gain * ramp  # (N,)
     pos = np.empty((n + 1, 3))  # realised Arm 2 positions d
     command = np.empty((n, 3))  # commanded positions f
+    jitter = np.empty((n, 3))  # the set-point's jitter r
     mark = np.empty((n + 1, 3))
     pos[0] = params.tissue_origin + rot_t @ _scene.ARM2_GRASP_LOCAL
     for t in range(n + 1):
@@ -303,10 +318,11 @@ def simulate_trial(params: TrialParams) -> Trajectory:
         rigid = origin + rot_t @ params.mark_local
         mark[t] = rigid + _bump(params, params.needle_point(tip[t]), float(origin[2]), rigid)
         if t < n:
-            command[t] = pos[t] + gain[t] * (exit_point - mark[t])
-            pos[t + 1] = command[t] + params.noise[t]
+            jitter[t] = (SETPOINT_MEMORY * jitter[t - 1] if t else 0.0) + params.jitter[t]
+            command[t] = pos[t] + gain[t] * (exit_point - mark[t]) / TRACKING + jitter[t]
+            pos[t + 1] = pos[t] + TRACKING * (command[t] - pos[t]) + params.noise[t]
     arm2 = _scene.homogeneous(np.broadcast_to(params.arm2_rotation, (n + 1, 3, 3)), pos)
-    return Trajectory(params, tip, arm1, arm2, command, mark, gain, exit_point)
+    return Trajectory(params, tip, arm1, arm2, command, jitter, mark, gain, exit_point)
 
 
 # Robot fields of Data.mat --------------------------------------------------------------------------------

@@ -171,7 +171,7 @@ class PoseTask(pl.LightningModule):
         )
 
     def make_augment(self, shift: int, jitter: float) -> FrameAugment:
-        """Frame augmentation for training batches, applied on the batch's device after transfer.
+        """Frame augmentation for training batches, applied on the batch's device (see :meth:`augmented`).
 
         Random shifts of up to ``shift`` px, brightness and contrast jitter of up to ``jitter``; validation,
         test and predict batches are never augmented.
@@ -179,11 +179,13 @@ class PoseTask(pl.LightningModule):
         size = self.spec.image_size
         return FrameAugment((size[0], size[1]), shift, jitter)
 
-    def on_after_batch_transfer(self, batch: dict[str, Tensor], dataloader_idx: int) -> dict[str, Tensor]:
-        """Augment the frames of training batches, on the device they were moved to."""
-        training = self._trainer is not None and self.trainer.training
-        if training and self.augment is not None and self.augment.active and batch[K.IMAGES].dtype == torch.uint8:
-            batch = {**batch, K.IMAGES: self.augment(batch[K.IMAGES])}  # a new dict: the loader's stays as it was
+    def augmented(self, batch: dict[str, Tensor]) -> dict[str, Tensor]:
+        """The batch with its frames augmented (a new dict; the loader's stays as it was), or the batch itself.
+
+        The training step calls this on the batch already on its device; validation, test and predict never do.
+        """
+        if self.augment is not None and self.augment.active and batch[K.IMAGES].dtype == torch.uint8:
+            return {**batch, K.IMAGES: self.augment(batch[K.IMAGES])}
         return batch
 
     def start_at_reference(self, head: nn.Module) -> None:
@@ -310,6 +312,8 @@ class PoseTask(pl.LightningModule):
         return self(batch), {}
 
     def _shared_step(self, batch: dict[str, Tensor], stage: str) -> Tensor:
+        if stage == "train":
+            batch = self.augmented(batch)
         output, auxiliary = self.output_and_auxiliary_losses(batch)  # (B, H, 7), {name: ()}
         loss = self.pose_loss(output, batch)
         batch_size = output.shape[0]

@@ -268,21 +268,23 @@ def test_workers_do_not_change_the_output(root: Path, tmp_path: Path) -> None:
 # The label ----------------------------------------------------------------------------------------------
 
 
-def test_f_keeps_d_rotation_and_leads_d_by_one_sample(root: Path) -> None:
+def test_f_keeps_d_rotation_and_d_tracks_f_with_a_lag(root: Path) -> None:
     residuals = []
     for n in range(1, TRIALS + 1):
         cells = load_cells(root, n)
         d, f = field(cells, 3), field(cells, 5)  # (N, 4, 4) m
         np.testing.assert_array_equal(f[:, :3, :3], d[:, :3, :3])
         np.testing.assert_array_equal(d[:, :3, :3], np.broadcast_to(d[0, :3, :3], d[:, :3, :3].shape))
-        residuals.append((d[1:, :3, 3] - f[:-1, :3, 3]) * 1000)  # (N - 1, 3) mm: the servo noise w
+        pos, cmd = d[:, :3, 3] * 1000, f[:, :3, 3] * 1000  # (N, 3) mm
+        # the servo closes TRACKING of the offset per sample: what is left is its noise w
+        residuals.append(pos[1:] - pos[:-1] - synthetic.TRACKING * (cmd[:-1] - pos[:-1]))
     w = np.concatenate(residuals)
     noise = synthetic.SERVO_NOISE
-    assert abs(w.mean()) < noise / 3 and 0.6 * noise < w.std() < 1.4 * noise, "d_{t+1} = f_t + w, w ~ SERVO_NOISE"
+    assert abs(w.mean()) < noise / 3 and 0.6 * noise < w.std() < 1.4 * noise, "d_{t+1} = d_t + a (f_t - d_t) + w"
 
 
 def test_label_is_the_gain_times_the_mark_error(root: Path) -> None:
-    """f - d = k_t (X_exit - M_t), with M_t read back from h through the R2_P2 calibration."""
+    """f - d = k_t (X_exit - M_t) / a + r_t, with M_t read back from h through the R2_P2 calibration."""
     camera3_from_base2 = base_to_camera(calibration(root)[8])  # row 9: R2_P2, base of Arm 2 -> P2 left
     for n in range(1, TRIALS + 1):
         cells = load_cells(root, n)
@@ -292,7 +294,9 @@ def test_label_is_the_gain_times_the_mark_error(root: Path) -> None:
         mark = (np.c_[h, np.ones(len(h))] @ np.linalg.inv(camera3_from_base2).T)[:, :3]  # (N, 3) base 2, mm
         exit_point = base_from_world[:3, :3] @ traj.exit_point + base_from_world[:3, 3]
         step = (field(cells, 5)[:, :3, 3] - field(cells, 3)[:, :3, 3]) * 1000  # (N, 3) mm
-        np.testing.assert_allclose(step, traj.gain[:, None] * (exit_point - mark), atol=1e-5)
+        jitter = traj.setpoint_jitter @ base_from_world[:3, :3].T  # (N, 3) in base 2
+        controller = traj.gain[:, None] * (exit_point - mark) / synthetic.TRACKING
+        np.testing.assert_allclose(step, controller + jitter, atol=1e-5)
         assert traj.gain[0] == 0.0 and synthetic.GAIN[0] <= traj.gain.max() <= synthetic.GAIN[1]
 
 
@@ -310,17 +314,24 @@ def test_command_direction_follows_the_mark_offset_across_trials() -> None:
         assert np.corrcoef(p[:, axis], -o[:, axis])[0, 1] > 0.6
 
 
-def test_kinematics_alone_cannot_beat_the_servo_noise() -> None:
-    """Constant velocity misses the label by about the noise; the mark error gives it exactly."""
-    errors = []
+def test_the_last_command_plus_the_last_step_is_the_strongest_rule_short_of_the_jitter() -> None:
+    """As in the real recordings: persistence >> constant velocity > last command + step ~ the jitter e."""
+    errors: dict[str, list[np.ndarray]] = {"persistence": [], "constant_velocity": [], "last_command": []}
     for n in range(1, 9):
         traj = simulate_trial(sample_trial_params(0, n, (200, 200)))
-        d, f = traj.arm2[:-1, :3, 3], traj.command  # (N, 3)
-        label = f[1:] - d[1:]
-        errors.append(label - (d[1:] - d[:-1]))  # constant velocity: repeat the last realised step
-        np.testing.assert_allclose(label, traj.gain[1:, None] * (traj.exit_point - traj.mark[1:-1]), atol=1e-12)
-    rmse = float(np.sqrt(np.mean(np.concatenate(errors) ** 2)))
-    assert rmse > 0.75 * synthetic.SERVO_NOISE
+        d, f = traj.arm2[:-1, :3, 3], traj.command  # (N, 3) mm
+        step = d[1:-1] - d[:-2]  # (N - 2, 3): the step into t, for t = 1 .. N - 2
+        errors["persistence"].append(f[1:-1] - d[1:-1])
+        errors["constant_velocity"].append(f[1:-1] - (d[1:-1] + step))
+        errors["last_command"].append(f[1:-1] - (f[:-2] + step))
+        label = traj.gain[:, None] * (traj.exit_point - traj.mark[:-1]) / synthetic.TRACKING + traj.setpoint_jitter
+        np.testing.assert_allclose(f - d, label, atol=1e-12)  # what only the mark (images) and r explain
+    mean = {k: float(np.linalg.norm(np.concatenate(v), axis=1).mean()) for k, v in errors.items()}
+    assert (
+        mean["persistence"] > 1.5 * mean["constant_velocity"] and mean["constant_velocity"] > 2 * mean["last_command"]
+    )
+    jitter = synthetic.SETPOINT_JITTER * np.sqrt(8 / np.pi)  # the mean norm of 3-D N(0, e^2) noise
+    assert 0.8 * jitter < mean["last_command"] < 1.5 * jitter, mean
 
 
 def test_arm2_moves_millimetres_over_a_trial() -> None:

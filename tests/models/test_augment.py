@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import lightning.pytorch as pl
 import pytest
 import torch
 
@@ -57,15 +56,21 @@ def test_nothing_to_do_and_bad_arguments() -> None:
 def test_a_task_augments_training_batches_only() -> None:
     spec = DataSpec(window=2, image_size=(24, 32))
     task = CNNRegressionTask(backbone_kwargs={"widths": [4]}, spec=spec, augment_shift=3, augment_jitter=0.3)
-    task.trainer = pl.Trainer(accelerator="cpu", logger=False, enable_progress_bar=False)
+    seen: dict[str, torch.Tensor] = {}
+
+    def remember(batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        seen["images"] = batch[K.IMAGES]
+        raise StopIteration  # the step's input is all this test needs
+
+    task.output_and_auxiliary_losses = remember  # type: ignore[method-assign]
     batch = {K.IMAGES: _frames(), K.STATE: torch.zeros(6, 2, 13)}
-    task.trainer.training = True
     torch.manual_seed(0)
-    augmented = task.on_after_batch_transfer(batch, 0)
-    assert not torch.equal(augmented[K.IMAGES], batch[K.IMAGES]) and augmented[K.STATE] is batch[K.STATE]
-    for stage in ("validating", "testing", "predicting"):
-        setattr(task.trainer, stage, True)
-        assert task.on_after_batch_transfer(batch, 0)[K.IMAGES] is batch[K.IMAGES], stage
+    for stage in ("train", "val", "test"):
+        with pytest.raises(StopIteration):
+            task._shared_step(batch, stage)
+        augmented = not torch.equal(seen["images"], batch[K.IMAGES])
+        assert augmented == (stage == "train"), stage
+    assert task.augmented(batch)[K.STATE] is batch[K.STATE]  # only the frames change
     plain = CNNRegressionTask(backbone_kwargs={"widths": [4]}, spec=spec)
-    assert plain.augment is not None and not plain.augment.active
+    assert plain.augment is not None and not plain.augment.active and plain.augmented(batch) is batch
     assert set(task.state_dict()) == set(plain.state_dict())  # augmentation adds nothing to the checkpoint
