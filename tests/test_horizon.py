@@ -12,7 +12,7 @@ import pytest
 import torch
 from helpers import ONE_SHORT_EPOCH, QUICKSTART, cli_args
 
-from dlfd_lightning import CNNRegressionTask, KFRMLPTask, RecurrentTask
+from dlfd_lightning import CNNRegressionTask, DLfDDataModule, KFRMLPTask, RecurrentTask
 from dlfd_lightning import constants as K
 from dlfd_lightning.baselines import BASELINES
 from dlfd_lightning.main import main
@@ -111,6 +111,12 @@ def test_the_loss_counts_only_labels_inside_the_trial() -> None:
     assert float(task.pose_loss(output, moved)) > 10 * float(loss)
     expected = (output - task.target(batch))[batch[K.TARGET_MASK]].square().mean()  # the 13 existing labels
     assert float(loss) == pytest.approx(float(expected), rel=1e-6)
+    constant = task.normalizer.residual_std.clone()
+    constant[:, :4] = 0.0  # the orientation never varies: what the model outputs there cannot count
+    task.normalizer.residual_std.copy_(constant)
+    noisy = output.clone()
+    noisy[..., :4] += 100.0
+    assert float(task.pose_loss(noisy, batch)) == pytest.approx(float(task.pose_loss(output, batch)), rel=1e-12)
     with pytest.raises(ValueError, match=r"must return \(B, H, 7\) = \(5, 3, 7\), got \(5, 7\)"):
         task.pose_loss(output[:, 0], batch)  # would broadcast to (B, B, 7) against the target
 
@@ -137,3 +143,21 @@ def test_fit_test_and_predict_report_every_horizon_step(tiny_root: Path, tmp_pat
     windows = {(r["trial"], r["t"]) for r in rows}
     assert len(rows) == 6 * len(windows)  # one row per window and horizon step
     assert [r["step"] for r in rows[:6]] == ["1", "2", "3", "4", "5", "6"]
+
+
+@pytest.mark.parametrize("residual", list(BASELINES))
+def test_the_baselines_loss_on_the_training_trials_is_one(tiny_root: Path, tmp_path: Path, residual: str) -> None:
+    dm = DLfDDataModule(
+        root=str(tiny_root), image_size=(24, 32), horizon=4, cache_dir=str(tmp_path / "cache"), cache_workers=0
+    )
+    dm.prepare_data()
+    dm.setup("fit")
+    task = CNNRegressionTask(backbone_kwargs={"widths": [4]}, spec=dm.spec, residual_to=residual)
+    task.normalizer.load_stats(dm.statistics(residual))
+    train = dm.datasets["train"]
+    batch = train.__getitems__(list(range(len(train))))  # every training window
+    zero = torch.zeros(len(train), 4, 7)  # what the untrained model outputs: the baseline itself
+    # per step and element the target is divided by its training rms, so the mean square over them is 1
+    assert float(task.pose_loss(zero, batch)) == pytest.approx(1.0, rel=1e-6)
+    val = dm.datasets["val"].__getitems__(list(range(len(dm.datasets["val"]))))
+    assert float(task.pose_loss(torch.zeros(len(dm.datasets["val"]), 4, 7), val)) != pytest.approx(1.0, rel=1e-3)

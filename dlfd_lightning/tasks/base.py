@@ -289,19 +289,26 @@ class PoseTask(pl.LightningModule):
         return self.normalizer.target(self.reference(batch), batch[K.NEXT_POSE])
 
     def pose_loss(self, output: Tensor, batch: dict[str, Tensor]) -> Tensor:
-        """Mean squared error of the (B, H, 7) output over the labels that exist (those inside the trial).
+        """Mean squared error of the (B, H, 7) output over the labels that exist and the elements that vary.
+
+        On the training trials the reference baseline's loss is 1 by construction (the target is divided by
+        its root mean square there), so a loss below 1 is a model better than its baseline.
 
         Raises:
             ValueError: If the output is not (B, H, 7) (a (B, 7) output would broadcast against the target).
         """
-        mask = batch[K.TARGET_MASK][..., None].to(output.dtype)  # (B, H, 1)
-        if output.shape != (mask.shape[0], self.spec.horizon, K.POSE_DIM):
+        b = batch[K.TARGET_MASK].shape[0]
+        if output.shape != (b, self.spec.horizon, K.POSE_DIM):
             raise ValueError(
-                f"{type(self).__name__}.forward must return (B, H, 7) = ({mask.shape[0]}, {self.spec.horizon}, 7), "
+                f"{type(self).__name__}.forward must return (B, H, 7) = ({b}, {self.spec.horizon}, 7), "
                 f"got {tuple(output.shape)}; reshape the head's (B, H * 7) output with as_steps()"
             )
-        squared = (output - self.target(batch)).square() * mask  # (B, H, 7)
-        return squared.sum() / (mask.sum() * K.POSE_DIM).clamp(min=1)
+        # the labels that exist, in the elements whose residual varies in training: a constant one (the
+        # orientation, which the command shares with the pose) has nothing to learn and would dilute the loss
+        mask = batch[K.TARGET_MASK][..., None] & (self.normalizer.residual_scale() > 0)  # (B, H, 7)
+        weight = mask.to(output.dtype)
+        squared = (output - self.target(batch)).square() * weight  # (B, H, 7)
+        return squared.sum() / weight.sum().clamp(min=1)
 
     def output_and_auxiliary_losses(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict[str, Tensor]]:
         """The (B, H, 7) standardised output and any weighted auxiliary losses by name (none here).
