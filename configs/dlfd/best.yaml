@@ -4,10 +4,11 @@
 # What it is: CNNRegressionTask (F-CNN 16-32-64 with spatial soft-argmax, AUG fusion, dense head) whose
 # output is its standardised correction to `last_command` (the command sent at t-1 plus h times the last
 # measured step) at every horizon step h = 1 .. 25; the output layer starts at zero, so the untrained model
-# is that baseline. The state holds what the controller knows at t: Arm 2's pose, joints and last step, its
-# last 3 commands (as offsets from its pose), Arm 1's pose and joints, and the progress of the trial (both
-# arms' displacement since the first sample, samples elapsed). The red-cross track g is an auxiliary
-# target of the image features (cross_weight), not an input.
+# is that baseline. The state holds what the controller knows at t, relative to the trial: Arm 2's last step,
+# its last 3 commands (as offsets from its pose) and the progress of the trial (both arms' displacement since
+# the first sample, samples elapsed); absolute poses are left out (include_pose false): they differ between
+# trials by more than a trial's motion, and a network recognises its training trials by them. The red-cross
+# track g is an auxiliary target of the image features (cross_weight), not an input.
 # Generalisation: random shifts of 2 px and brightness/contrast jitter of 0.2 on training frames, AdamW
 # weight decay, early stopping on the validation loss (the best checkpoint is tested).
 # Split: train 1-40, validation 41-45, test 46-50 (51-60, the release's held-out trials, are not used).
@@ -19,7 +20,7 @@
 seed_everything: 0
 test_after_fit: true
 trainer:
-  max_epochs: 8
+  max_epochs: 10
   accelerator: auto
   devices: 1
   log_every_n_steps: 20
@@ -34,7 +35,7 @@ trainer:
       init_args:
         monitor: val/loss
         mode: min
-        patience: 2
+        patience: 3
 model:
   class_path: dlfd_lightning.tasks.regression.CNNRegressionTask
   init_args:
@@ -53,8 +54,8 @@ model:
     optimizer:
       class_path: torch.optim.AdamW
       init_args:
-        lr: 0.001
-        weight_decay: 0.0001
+        lr: 0.0003
+        weight_decay: 0.01
 data:
   root: ../shared/d-lfd
   train_trials: [1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, 16, 17, 18, 19, 20, 21, 22, 23, 24, 25, 26, 27, 28, 29, 30, 31, 32, 33, 34, 35, 36, 37, 38, 39, 40]
@@ -67,8 +68,8 @@ data:
   horizon: 25
   command_history: 3
   include_velocity: true
-  include_arm1: true
   include_progress: true
+  include_pose: false
   batch_size: 32
   num_workers: 1
   sync: auto

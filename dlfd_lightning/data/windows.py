@@ -107,18 +107,25 @@ def command_offsets(pose: np.ndarray, command: np.ndarray, history: int) -> np.n
 
 
 def state_fields(
-    include_arm1: bool = False, include_velocity: bool = False, command_history: int = 0, include_progress: bool = False
+    include_arm1: bool = False,
+    include_velocity: bool = False,
+    command_history: int = 0,
+    include_progress: bool = False,
+    include_pose: bool = True,
 ) -> tuple[tuple[str, int], ...]:
     """``(name, size)`` of each part of the :func:`robot_state` vector, in order.
 
-    Arm 2's pose (7) and joints (6); then, if asked, Arm 2's pose change since the previous sample (7), the
-    offsets of its last ``command_history`` commands from its pose (7 each), Arm 1's pose (7) and joints (6),
-    and the task's progress: both arms' displacement since the trial's first sample (7 each) and the samples
-    elapsed (1).
+    Arm 2's pose (7) and joints (6) unless ``include_pose`` is False; then, if asked, Arm 2's pose change
+    since the previous sample (7), the offsets of its last ``command_history`` commands from its pose (7
+    each), Arm 1's pose (7) and joints (6), and the task's progress: both arms' displacement since the trial's
+    first sample (7 each) and the samples elapsed (1).
+
+    Raises:
+        ValueError: For a negative ``command_history`` or an empty state.
     """
     if command_history < 0:
         raise ValueError(f"command_history must be >= 0 commands, got {command_history}")
-    parts = [("arm2_pose", K.POSE_DIM), ("arm2_joints", 6)]
+    parts = [("arm2_pose", K.POSE_DIM), ("arm2_joints", 6)] if include_pose else []
     if include_velocity:
         parts.append(("arm2_velocity", K.POSE_DIM))
     if command_history:
@@ -127,6 +134,8 @@ def state_fields(
         parts += [("arm1_pose", K.POSE_DIM), ("arm1_joints", 6)]
     if include_progress:
         parts += [("arm2_displacement", K.POSE_DIM), ("arm1_displacement", K.POSE_DIM), ("elapsed_samples", 1)]
+    if not parts:
+        raise ValueError("the robot state is empty: keep include_pose or add another state field")
     return tuple(parts)
 
 
@@ -136,6 +145,7 @@ def robot_state(
     include_velocity: bool = False,
     command_history: int = 0,
     include_progress: bool = False,
+    include_pose: bool = True,
 ) -> np.ndarray:
     """The state vector of every sample, laid out as :func:`state_fields` says.
 
@@ -154,12 +164,15 @@ def robot_state(
         include_progress: then Arm 2's and Arm 1's pose minus their pose at the trial's first sample and the
             samples elapsed since it: how far the insertion has come, which absolute poses (that differ
             between trials by more than a trial's motion) do not tell.
+        include_pose: start with Arm 2's absolute pose and joints; without them (and without Arm 1) the state
+            is relative to the trial (steps, command offsets, progress), which generalises across trials
+            where absolute poses, different in every trial, let a network recognise the training trials.
 
     Returns:
         (T, D) float64, D the sum of the :func:`state_fields` sizes.
     """
     pose = trial.arm2_pose  # (T, 7)
-    fields = state_fields(include_arm1, include_velocity, command_history, include_progress)
+    fields = state_fields(include_arm1, include_velocity, command_history, include_progress, include_pose)
     columns = {
         "arm2_pose": lambda: pose,
         "arm2_joints": lambda: trial.arm2_joints,

@@ -93,6 +93,8 @@ class DLfDDataModule(pl.LightningDataModule):
         command_history: add the last K commands of Arm 2 (f[t-1] .. f[t-K], as offsets from its pose at t)
             to the state: what the controller sent, known at t.
         include_progress: add both arms' displacement since the trial's first sample and the samples elapsed.
+        include_pose: keep Arm 2's absolute pose and joints in the state (False: a state relative to the trial,
+            which generalises better across trials; it then needs another state field).
         horizon: future commands H of the target, f[t] .. f[t+H-1] (1: the paper's next command); labels past
             a trial's end are masked.
         blank_images: serve zero images (the ablation that measures what the images add).
@@ -131,6 +133,7 @@ class DLfDDataModule(pl.LightningDataModule):
         include_velocity: bool = False,
         command_history: int = 0,
         include_progress: bool = False,
+        include_pose: bool = True,
         horizon: int = 1,
         blank_images: bool = False,
         sync: str = "auto",
@@ -165,11 +168,17 @@ class DLfDDataModule(pl.LightningDataModule):
         self.views = views
         self.window = window
         self.image_size = image_size
-        self.state_fields = state_fields(include_arm1, include_velocity, command_history, include_progress)
+        try:
+            self.state_fields = state_fields(
+                include_arm1, include_velocity, command_history, include_progress, include_pose
+            )
+        except ValueError as err:
+            raise DatasetError(f"the state fields: {err}") from err
         self.include_arm1 = include_arm1
         self.include_velocity = include_velocity
         self.command_history = command_history
         self.include_progress = include_progress
+        self.include_pose = include_pose
         self.horizon = horizon
         self.batch_size = batch_size
         self.num_workers = num_workers
@@ -359,7 +368,12 @@ class DLfDDataModule(pl.LightningDataModule):
         return TrialSequence(
             number=number,
             state=robot_state(
-                trial, self.include_arm1, self.include_velocity, self.command_history, self.include_progress
+                trial,
+                self.include_arm1,
+                self.include_velocity,
+                self.command_history,
+                self.include_progress,
+                self.include_pose,
             ),
             current_pose=trial.arm2_pose,
             next_pose=trial.arm2_next,

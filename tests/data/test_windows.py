@@ -257,3 +257,7 @@ def test_bad_horizon_and_history() -> None:
         WindowDataset([_sequence(1, 3, 0.0)], np.zeros((2, 24)), horizon=0)
     with pytest.raises(ValueError, match="command_history must be >= 0 commands, got -1"):
         state_fields(command_history=-1)
+    with pytest.raises(ValueError, match="the robot state is empty: keep include_pose or add another state field"):
+        state_fields(include_pose=False)
+    relative = state_fields(include_velocity=True, include_pose=False)
+    assert relative == (("arm2_velocity", 7),)
