@@ -115,6 +115,27 @@ def test_residual_spread_is_fitted_per_step_and_reference() -> None:
         _residuals(1, "oracle")
 
 
+def test_residual_scale_is_in_label_z_units_with_one_factor_per_step() -> None:
+    def seq(shift: float) -> TrialSequence:
+        n = 12
+        pose = np.tile([0, 0, 0, 1, 0, 0, 0], (n, 1)).astype(float)
+        pose[:, 4] = shift + np.arange(n) * 0.04
+        pose[:, 5] = 10 * shift  # y differs between trials only: a large label spread
+        nxt = pose.copy()
+        nxt[:, 4] += 0.04  # x: the command leads by 0.04 mm
+        nxt[:, 5] += 1e-6 * (-1) ** np.arange(n)  # y: a residual far below its label spread
+        return TrialSequence(1, np.zeros((n, 1)), pose, nxt, [np.zeros((n, 2))])
+
+    stats = fit_stats([seq(0.0), seq(5.0)], np.ones((2, 24)), "persistence", 1)
+    scale, label = stats["residual_std"][0], stats["pose_std"]
+    assert scale[4] > 0 and scale[5] > 0 and scale[:4].max() == 0 and scale[6] == 0
+    np.testing.assert_allclose(scale[5] / scale[4], label[5] / label[4])  # one z-unit factor for both
+    # in those units the y residual is negligible beside x: it cannot fill the loss with its noise
+    z = np.array([0.04 / scale[4], 1e-6 / scale[5]])
+    assert z[1] < 1e-3 * z[0]
+    np.testing.assert_allclose(np.sqrt((z**2).mean()), 1.0, rtol=0.05)  # the baseline's mean square is 1
+
+
 def test_normalizer_round_trips_and_keeps_constant_dims_exact() -> None:
     stats = fit_stats([_seq(10, 0.0), _seq(10, 5.0)], np.ones((2, 24)), "persistence", 2)
     norm = Normalizer(13, 24, horizon=2)

@@ -16,6 +16,8 @@ from dlfd_lightning.baselines import BASELINES
 from dlfd_lightning.data.windows import TrialSequence, future_samples, last_commands
 
 STAT_NAMES = ("state", "pose", "calibration")
+MIN_SPREAD = 1e-9
+"""A spread below this is none: the element is constant (the normaliser's ``MIN_STD``)."""
 """Statistics with a mean and a standard deviation; the residual has a spread only (see :func:`fit_stats`)."""
 
 
@@ -42,11 +44,12 @@ def baseline_residuals(sequence: TrialSequence, reference: str, horizon: int) ->
 def fit_stats(
     sequences: Sequence[TrialSequence], calibration: np.ndarray, reference: str = "last_command", horizon: int = 1
 ) -> dict[str, np.ndarray]:
-    """Mean and standard deviation of state, label pose and calibration, and the spread of the residual target.
+    """Mean and standard deviation of state, label pose and calibration, and the scale of the residual target.
 
-    The model learns the labels' residual to the ``reference`` baseline, divided by its spread per horizon
-    step and element and not centred: an output of zero is then that baseline exactly (the untrained model
-    starts there), and a systematic offset is the model's to learn.
+    The model learns the labels' residual to the ``reference`` baseline, not centred (an output of zero is
+    then that baseline exactly: the untrained model starts there, and a systematic offset is the model's to
+    learn), in the label z-units of the paper's metrics, divided per horizon step by the baseline's root mean
+    square there: every step weighs alike in the loss, and the baseline's loss is 1 on the training trials.
 
     Args:
         sequences: the TRAINING trials only.
@@ -56,7 +59,8 @@ def fit_stats(
 
     Returns:
         ``{name}_mean`` and ``{name}_std`` float64 arrays for each name of :data:`STAT_NAMES`, and
-        ``residual_std`` (H, 7), the root mean square of the residual over the labels that exist.
+        ``residual_std`` (H, 7): ``pose_std`` times the step's z-unit root mean square of the residual over the
+        labels that exist, 0 for an element whose residual is always 0.
     """
     if not sequences:
         raise ValueError("cannot fit normalisation statistics on an empty set of training trials")
@@ -73,5 +77,13 @@ def fit_stats(
         residual, exists = baseline_residuals(sequence, reference, horizon)  # (T, H, 7), (T, H)
         squares += np.where(exists[..., None], residual**2, 0.0).sum(axis=0)
         counts += exists.sum(axis=0)[:, None]
-    stats["residual_std"] = np.sqrt(squares / np.maximum(counts, 1))
+    rms = np.sqrt(squares / np.maximum(counts, 1))  # (H, 7) per step and element, raw units
+    # In label z-units (each element by its label's spread, as the paper's metrics are), scaled per step so
+    # that the baseline's mean square over the varying elements is 1. Not per element: an element whose
+    # residual is tiny but not zero (a quaternion the baseline extrapolates from a rotation that barely
+    # drifts) would be blown up to the weight of the position and fill the loss with its noise.
+    label_std = np.where(stats["pose_std"] > MIN_SPREAD, stats["pose_std"], 1.0)  # (7,)
+    varies = rms > MIN_SPREAD  # (H, 7)
+    z_rms = np.sqrt(np.where(varies, (rms / label_std) ** 2, 0.0).sum(axis=1) / np.maximum(varies.sum(axis=1), 1))
+    stats["residual_std"] = np.where(varies, label_std * z_rms[:, None], 0.0)  # (H, 7)
     return stats
