@@ -111,6 +111,12 @@ def test_the_loss_counts_only_labels_inside_the_trial() -> None:
     assert float(task.pose_loss(output, moved)) > 10 * float(loss)
     expected = (output - task.target(batch))[batch[K.TARGET_MASK]].square().mean()  # the 13 existing labels
     assert float(loss) == pytest.approx(float(expected), rel=1e-6)
+    task.loss_kind = "l1"
+    absolute = (output - task.target(batch))[batch[K.TARGET_MASK]].abs().mean()
+    assert float(task.pose_loss(output, batch)) == pytest.approx(float(absolute), rel=1e-6)
+    task.loss_kind = "mse"
+    with pytest.raises(ValueError, match="loss must be 'mse' or 'l1', got 'huber'"):
+        CNNRegressionTask(spec=FRAMES, loss="huber")
     constant = task.normalizer.residual_std.clone()
     constant[:, :4] = 0.0  # the orientation never varies: what the model outputs there cannot count
     task.normalizer.residual_std.copy_(constant)

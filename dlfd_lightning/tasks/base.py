@@ -79,6 +79,8 @@ class PoseTask(pl.LightningModule):
     """The AUG fusion of a task (set by the subclass, usually with :meth:`make_fusion`)."""
     optimizer: OptimizerCallable | None = None
     """The optimiser factory of a gradient-trained task (see :meth:`configure_optimizers`)."""
+    loss_kind: str = "mse"
+    """``mse`` or ``l1``: the pose loss of a gradient-trained task (see :meth:`pose_loss`)."""
 
     def __init__(self, spec: SpecLike | None = None, residual_to: str = "last_command") -> None:
         super().__init__()
@@ -289,10 +291,11 @@ class PoseTask(pl.LightningModule):
         return self.normalizer.target(self.reference(batch), batch[K.NEXT_POSE])
 
     def pose_loss(self, output: Tensor, batch: dict[str, Tensor]) -> Tensor:
-        """Mean squared error of the (B, H, 7) output over the labels that exist and the elements that vary.
+        """Mean squared (``loss_kind`` ``l1``: absolute) error of the (B, H, 7) output, over what varies.
 
-        On the training trials the reference baseline's loss is 1 by construction (the target is divided by
-        its root mean square there), so a loss below 1 is a model better than its baseline.
+        Only the labels that exist count, and only the elements whose residual varies in training. With the
+        squared error the reference baseline's loss on the training trials is 1 by construction (the target
+        is divided by its root mean square there), so a loss below 1 is a model better than its baseline.
 
         Raises:
             ValueError: If the output is not (B, H, 7) (a (B, 7) output would broadcast against the target).
@@ -307,8 +310,9 @@ class PoseTask(pl.LightningModule):
         # orientation, which the command shares with the pose) has nothing to learn and would dilute the loss
         mask = batch[K.TARGET_MASK][..., None] & (self.normalizer.residual_scale() > 0)  # (B, H, 7)
         weight = mask.to(output.dtype)
-        squared = (output - self.target(batch)).square() * weight  # (B, H, 7)
-        return squared.sum() / weight.sum().clamp(min=1)
+        error = output - self.target(batch)  # (B, H, 7)
+        per_element = error.abs() if self.loss_kind == "l1" else error.square()
+        return (per_element * weight).sum() / weight.sum().clamp(min=1)
 
     def output_and_auxiliary_losses(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict[str, Tensor]]:
         """The (B, H, 7) standardised output and any weighted auxiliary losses by name (none here).

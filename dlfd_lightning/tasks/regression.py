@@ -39,6 +39,9 @@ class CNNRegressionTask(PoseTask):
         residual_to: the baseline the model corrects (see :class:`PoseTask`).
         augment_shift: training-time random shift of the frames, up to this many pixels (0: none).
         augment_jitter: training-time brightness and contrast jitter, factors in ``[1 - j, 1 + j]`` (0: none).
+        loss: ``mse`` (the default) or ``l1``: the mean absolute error, robust to the sudden changes of motion
+            that dominate a squared loss, and the paper's AE and the position error in mm are means of
+            absolute errors.
 
     Raises:
         ValueError: If the spec serves cached features (this task reads frames) or ``cross_weight`` < 0.
@@ -61,6 +64,7 @@ class CNNRegressionTask(PoseTask):
         residual_to: str = "last_command",
         augment_shift: int = 0,
         augment_jitter: float = 0.0,
+        loss: str = "mse",
     ) -> None:
         super().__init__(spec, residual_to)
         if self.spec.serves_features:
@@ -70,7 +74,10 @@ class CNNRegressionTask(PoseTask):
             )
         if cross_weight < 0:
             raise ValueError(f"cross_weight must be >= 0, got {cross_weight}")
+        if loss not in ("mse", "l1"):
+            raise ValueError(f"loss must be 'mse' or 'l1', got {loss!r}")
         self.save_hyperparameters(ignore=["optimizer"])
+        self.loss_kind = loss
         self.optimizer = optimizer
         self.l1_penalty = l1_penalty
         self.cross_weight = cross_weight

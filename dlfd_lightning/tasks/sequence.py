@@ -42,6 +42,9 @@ class RecurrentTask(PoseTask):
         residual_to: the baseline the model corrects (see :class:`PoseTask`).
         augment_shift: training-time random shift of the frames, up to this many pixels (0: none).
         augment_jitter: training-time brightness and contrast jitter, factors in ``[1 - j, 1 + j]`` (0: none).
+        loss: ``mse`` (the default) or ``l1``: the mean absolute error, robust to the sudden changes of motion
+            that dominate a squared loss, and the paper's AE and the position error in mm are means of
+            absolute errors.
 
     Raises:
         ValueError: For an unknown head, or unless exactly one of ``backbone`` and the spec's features is given.
@@ -64,6 +67,7 @@ class RecurrentTask(PoseTask):
         residual_to: str = "last_command",
         augment_shift: int = 0,
         augment_jitter: float = 0.0,
+        loss: str = "mse",
     ) -> None:
         super().__init__(spec, residual_to)
         feature_dim = self.spec.feature_dim
@@ -79,7 +83,10 @@ class RecurrentTask(PoseTask):
                 f"RecurrentTask got backbone={backbone!r} (learn from frames) but feature_dim={feature_dim} (the data "
                 "serves cached features: data.encoder_ckpt is set); drop one of them"
             )
+        if loss not in ("mse", "l1"):
+            raise ValueError(f"loss must be 'mse' or 'l1', got {loss!r}")
         self.save_hyperparameters(ignore=["optimizer"])
+        self.loss_kind = loss
         self.optimizer = optimizer
         self.encoder: ViewEncoder | None = None
         if backbone is not None:
