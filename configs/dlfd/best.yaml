@@ -9,8 +9,10 @@
 # the first sample, samples elapsed); absolute poses are left out (include_pose false): they differ between
 # trials by more than a trial's motion, and a network recognises its training trials by them. The red-cross
 # track g is an auxiliary target of the image features (cross_weight), not an input.
-# Generalisation: random shifts of 2 px and brightness/contrast jitter of 0.2 on training frames, AdamW
-# weight decay, early stopping on the validation loss (the best checkpoint is tested).
+# Training: the mean absolute error of the standardised correction (loss l1: the error measures are means of
+# absolute errors, and a squared loss chases the few sudden changes of motion), AdamW at a low learning rate
+# with weight decay, random shifts of 2 px and brightness/contrast jitter of 0.2 on training frames, early
+# stopping on the validation loss (the best checkpoint is tested).
 # Split: train 1-40, validation 41-45, test 46-50 (51-60, the release's held-out trials, are not used).
 # Ablation: the same command with --data.blank_images true (zero frames) measures what the images add.
 #
@@ -49,12 +51,13 @@ model:
     calibration_features: 25
     head_hidden: [64]
     residual_to: last_command
+    loss: l1
     augment_shift: 2
     augment_jitter: 0.2
     optimizer:
       class_path: torch.optim.AdamW
       init_args:
-        lr: 0.0003
+        lr: 0.0001
         weight_decay: 0.01
 data:
   root: ../shared/d-lfd
