@@ -53,8 +53,9 @@ class DLfDCLI(LightningCLI):
             return
         callback = self.trainer.checkpoint_callback
         best = getattr(callback, "best_model_path", "") if callback is not None else ""
-        self.trainer.validate(self.model, datamodule=self.datamodule, ckpt_path=best or None)
-        self.trainer.test(self.model, datamodule=self.datamodule, ckpt_path=best or None)
+        # verbose=False: the package prints its own table of every predictor; Lightning's would repeat it
+        self.trainer.validate(self.model, datamodule=self.datamodule, ckpt_path=best or None, verbose=False)
+        self.trainer.test(self.model, datamodule=self.datamodule, ckpt_path=best or None, verbose=False)
 
 
 def synth_main(args: Sequence[str]) -> None:

@@ -23,6 +23,10 @@ the filter's weight order, and returns the innovation (standardised target resid
 ``self.optimizers().step(closure=closure)`` applies it through Lightning, so its optimizer hooks fire and
 the filter's state (``P`` in float64, step and skip counters) is checkpointed and resumed as optimizer state.
 
+Horizon: with ``H`` steps the RMLP has ``7 H`` outputs and one update is a measurement of ``M = 7 H B``
+scalars, whose innovation covariance ``S`` is ``(M, M)`` and factored in ``O(M^3)``: keep ``H * batch_size``
+small (``H = 1`` and batch 32 give ``M = 224``; ``H = 25`` and batch 4 give 700).
+
 Confidence: the predictive variance of output ``i`` is ``diag(G P G^T)_i + r`` (the linearised variance of
 the mean plus the measurement noise the filter would use next: the band of a new label, not only of the
 mean), in standardised residual units; times the residual's training spread it is the variance in pose units.
