@@ -1,4 +1,4 @@
-"""Command-line entry point: ``python -m dlfd_lightning fit|validate|test|predict|synth|features|convert ...``."""
+"""Command-line entry point: ``python -m dlfd_lightning fit|validate|test|predict|synth|features|convert|plot``."""
 
 from __future__ import annotations
 
@@ -6,6 +6,7 @@ import argparse
 import logging
 import sys
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
 from lightning.pytorch.cli import LightningArgumentParser, LightningCLI
@@ -88,7 +89,7 @@ def convert_main(args: Sequence[str]) -> None:
     """``convert``: rewrite a checkpoint of an older format in the current one."""
     parser = argparse.ArgumentParser(
         prog="python -m dlfd_lightning convert",
-        description="Rewrite a dlfd_lightning checkpoint of format 1 in the current format (weights unchanged).",
+        description="Rewrite a dlfd_lightning checkpoint of format 1 or 2 in the current format (same predictions).",
     )
     parser.add_argument("source", help="the old checkpoint (kept)")
     parser.add_argument("target", help="the new checkpoint to write (must not exist)")
@@ -96,7 +97,33 @@ def convert_main(args: Sequence[str]) -> None:
     print(f"wrote {convert_checkpoint(ns.source, ns.target)}")
 
 
-SUBCOMMANDS = {"synth": synth_main, "features": features_main, "convert": convert_main}
+def plot_main(args: Sequence[str]) -> None:
+    """``plot``: the error against horizon of several runs in one PNG (e.g. a model and its image ablation)."""
+    from dlfd_lightning.plots import plot_runs_by_horizon
+
+    parser = argparse.ArgumentParser(
+        prog="python -m dlfd_lightning plot",
+        description=(
+            "Plot the mean position error against horizon step of runs with --data.horizon > 1: the first run's "
+            "model and baselines, and the model of every further run."
+        ),
+    )
+    parser.add_argument("--out", required=True, help="the PNG to write")
+    parser.add_argument(
+        "runs", nargs="+", metavar="NAME=FILE", help="a label and a <stage>_metrics_by_step.json of a run's log folder"
+    )
+    parser.add_argument("--title", default="", help="the figure's title")
+    ns = parser.parse_args(list(args))
+    runs: dict[str, Path] = {}
+    for item in ns.runs:
+        name, sep, path = item.partition("=")
+        if not sep or not name or not path:
+            parser.error(f"runs are NAME=FILE, got {item!r}")
+        runs[name] = Path(path)
+    print(f"wrote {plot_runs_by_horizon(runs, ns.out, title=ns.title)}")
+
+
+SUBCOMMANDS = {"synth": synth_main, "features": features_main, "convert": convert_main, "plot": plot_main}
 
 
 def main(args: Sequence[str] | None = None) -> None:

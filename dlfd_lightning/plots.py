@@ -2,14 +2,17 @@
 
 from __future__ import annotations
 
+import json
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+from dlfd_lightning.errors import DatasetError
 from dlfd_lightning.files import atomic_path
 
 # the learned model drawn boldly, each baseline in its own dashed style
 _STYLES: dict[str, dict[str, Any]] = {
+    # a further run's model (see plot_runs_by_horizon) takes matplotlib's next colour
     "model": {"color": "tab:blue", "linewidth": 2.2},
     "last_command": {"color": "tab:red", "linestyle": "--"},
     "constant_velocity": {"color": "tab:green", "linestyle": "-."},
@@ -52,3 +55,35 @@ def plot_error_by_horizon(
         fig.savefig(tmp, format="png")
     plt.close(fig)
     return target
+
+
+def plot_runs_by_horizon(runs: Mapping[str, str | Path], path: str | Path, title: str = "") -> Path:
+    """One PNG of several runs' position error against horizon.
+
+    The first run's model and baselines, then the model of each further run under its name (e.g. the image
+    ablation of the first).
+
+    Args:
+        runs: name -> a ``<stage>_metrics_by_step.json`` that a run with ``--data.horizon`` > 1 wrote.
+        path: the PNG to write.
+        title: the figure's title.
+
+    Returns:
+        The path written.
+
+    Raises:
+        DatasetError: If a file is missing or is not such a table.
+    """
+    curves: dict[str, Sequence[float]] = {}
+    for i, (name, file) in enumerate(runs.items()):
+        try:
+            table = json.loads(Path(file).read_text())
+            model = table["model"]["pos_mm"]
+        except (OSError, ValueError, KeyError, TypeError) as err:
+            raise DatasetError(
+                f"{file}: not a <stage>_metrics_by_step.json of a run with --data.horizon > 1 ({err})"
+            ) from err
+        curves[name] = model
+        if i == 0:
+            curves.update({p: v["pos_mm"] for p, v in table.items() if p != "model"})
+    return plot_error_by_horizon(curves, path, title=title)

@@ -15,7 +15,9 @@ from helpers import ONE_SHORT_EPOCH, QUICKSTART, cli_args
 from dlfd_lightning import CNNRegressionTask, DLfDDataModule, KFRMLPTask, RecurrentTask
 from dlfd_lightning import constants as K
 from dlfd_lightning.baselines import BASELINES
+from dlfd_lightning.errors import DatasetError
 from dlfd_lightning.main import main
+from dlfd_lightning.plots import plot_runs_by_horizon
 from dlfd_lightning.spec import DataSpec
 from dlfd_lightning.tasks.base import PoseTask
 
@@ -139,6 +141,16 @@ def test_fit_test_and_predict_report_every_horizon_step(tiny_root: Path, tmp_pat
         assert table[name]["pos_mm"] < table[name]["pos_mm@5"] < table[name]["pos_mm@6"], name
     png = next((tmp_path / "out").rglob("test_error_by_horizon.png"))
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    by_step = next((tmp_path / "out").rglob("test_metrics_by_step.json"))
+    steps = json.loads(by_step.read_text())
+    assert set(steps) == set(table) and len(steps["model"]["pos_mm"]) == 6
+    for name in table:  # the reported steps are the curves' values
+        assert steps[name]["pos_mm"][4] == pytest.approx(table[name]["pos_mm@5"], rel=1e-12)
+    both = tmp_path / "both.png"
+    main(["plot", "--out", str(both), f"model={by_step}", f"again={by_step}"])
+    assert both.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    with pytest.raises(DatasetError, match=r"table\.json: not a <stage>_metrics_by_step\.json"):
+        plot_runs_by_horizon({"x": next((tmp_path / "out").rglob("test_metrics.json")).with_name("table.json")}, both)
     ckpt = next((tmp_path / "out").rglob("last.ckpt"))
     assert torch.load(ckpt, weights_only=True)["hyper_parameters"]["spec"]["horizon"] == 6
 

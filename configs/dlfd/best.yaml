@@ -15,6 +15,11 @@
 # stopping on the validation loss (the best checkpoint is tested).
 # Split: train 1-40, validation 41-45, test 46-50 (51-60, the release's held-out trials, are not used).
 # Ablation: the same command with --data.blank_images true (zero frames) measures what the images add.
+# Measured on 2 CPU cores, the frame cache built: 10 min 1 s (10 epochs of 72 batches, best epoch 7, then the
+# validation and test tables). Mean position error (mm) at steps 1 / 10 / 25, model vs last_command:
+# validation 0.01159 / 0.2529 / 0.8194 vs 0.01184 / 0.2700 / 0.9037; test 0.01193 / 0.2230 / 0.8282 vs
+# 0.01240 / 0.2373 / 0.9331 (2-11% better at every step). Blanked images: within 0.2% of the model at every
+# step (10 min 15 s): the images add nothing measurable here.
 #
 #   python -m dlfd_lightning fit --config configs/dlfd/best.yaml --data.root ../shared/d-lfd
 #   python -m dlfd_lightning fit --config configs/dlfd/best.yaml --data.root ../shared/d-lfd \

@@ -380,7 +380,10 @@ class PoseTask(pl.LightningModule):
         self._report(self._log_metrics("test"), "test")
 
     def _report(self, table: dict[str, dict[str, float]], stage: str) -> None:
-        """Print ``table``; write it to ``<log_dir>/<stage>_metrics.json`` and, for H > 1, the error-by-horizon PNG."""
+        """Print ``table`` and write it to ``<log_dir>/<stage>_metrics.json``.
+
+        For H > 1 also every step's metrics (``<stage>_metrics_by_step.json``) and the error-by-horizon PNG.
+        """
         rank_zero_info(format_table(table, title=f"{STAGE_TITLES[stage]} trials"))
         # beside the logs: a run without a logger has no log folder, and the table is not strewn in the cwd
         if self.trainer.loggers and self.trainer.log_dir and self.trainer.is_global_zero:
@@ -388,6 +391,8 @@ class PoseTask(pl.LightningModule):
             folder.mkdir(parents=True, exist_ok=True)
             (folder / f"{stage}_metrics.json").write_text(json.dumps(table, indent=2))
             if self.spec.horizon > 1:
+                # every step of every metric, for `python -m dlfd_lightning plot` to draw beside other runs
+                (folder / f"{stage}_metrics_by_step.json").write_text(json.dumps(self._curves[stage], indent=2))
                 curves = {name: values["pos_mm"] for name, values in self._curves[stage].items()}
                 plot_error_by_horizon(
                     curves, folder / f"{stage}_error_by_horizon.png", title=f"{STAGE_TITLES[stage]} trials"
