@@ -19,9 +19,15 @@ _STYLES: dict[str, dict[str, Any]] = {
     "persistence": {"color": "tab:gray", "linestyle": ":"},
 }
 
+_FURTHER_RUNS = ("tab:orange", "tab:purple", "tab:brown", "tab:olive")  # colours no baseline uses
+
 
 def plot_error_by_horizon(
-    curves: Mapping[str, Sequence[float]], path: str | Path, title: str = "", ylabel: str = "mean position error (mm)"
+    curves: Mapping[str, Sequence[float]],
+    path: str | Path,
+    title: str = "",
+    ylabel: str = "mean position error (mm)",
+    styles: Mapping[str, Mapping[str, Any]] | None = None,
 ) -> Path:
     """Error against horizon step for each predictor, one line each, log-scaled error axis.
 
@@ -30,6 +36,8 @@ def plot_error_by_horizon(
         path: the PNG to write (atomically: an interrupted write leaves no broken file).
         title: the figure's title.
         ylabel: what the curves measure.
+        styles: matplotlib line options by curve name, over the defaults (the model bold, each baseline
+            dashed in its own way; other names take the next colour).
 
     Returns:
         The path written.
@@ -40,9 +48,10 @@ def plot_error_by_horizon(
     from matplotlib import pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6.4, 4.2), dpi=120)
+    chosen = {**_STYLES, **(styles or {})}
     for name, values in curves.items():
         steps = range(1, len(values) + 1)
-        ax.plot(steps, values, label=name, marker="o" if len(values) <= 12 else None, **_STYLES.get(name, {}))
+        ax.plot(steps, values, label=name, marker="o" if len(values) <= 12 else None, **chosen.get(name, {}))
     ax.set_yscale("log")
     ax.set_xlabel("horizon step (samples ahead of t)")
     ax.set_ylabel(ylabel)
@@ -75,6 +84,7 @@ def plot_runs_by_horizon(runs: Mapping[str, str | Path], path: str | Path, title
         DatasetError: If a file is missing or is not such a table.
     """
     curves: dict[str, Sequence[float]] = {}
+    styles: dict[str, Mapping[str, Any]] = {}
     for i, (name, file) in enumerate(runs.items()):
         try:
             table = json.loads(Path(file).read_text())
@@ -85,5 +95,9 @@ def plot_runs_by_horizon(runs: Mapping[str, str | Path], path: str | Path, title
             ) from err
         curves[name] = model
         if i == 0:
+            styles[name] = _STYLES["model"]
             curves.update({p: v["pos_mm"] for p, v in table.items() if p != "model"})
-    return plot_error_by_horizon(curves, path, title=title)
+        else:  # thinner and dotted over the first run's model, which it may hide where they agree
+            colour = _FURTHER_RUNS[(i - 1) % len(_FURTHER_RUNS)]
+            styles[name] = {"color": colour, "linewidth": 1.6, "linestyle": (0, (1, 1.5))}
+    return plot_error_by_horizon(curves, path, title=title, styles=styles)
