@@ -3,10 +3,11 @@
 # On first use the data module writes 80 synthetic trials (the d-lfd layout: Data.mat, six camera videos,
 # calibration) to data/synthetic, decodes two views into the frame cache, trains, and prints the best
 # checkpoint's validation and test tables beside the persistence, constant-velocity and last-command
-# baselines, for the next 10 commands (steps 1, 5 and 10 in the tables; every step in
-# test_error_by_horizon.png). The model corrects the last-command baseline (its output layer starts at
-# zero) from the images and the state, which holds the last 2 commands sent; its loss is the mean absolute
-# error of that correction.
+# baselines. The model corrects the last-command baseline (its output layer starts at zero) from the images
+# and the robot state; its loss is the mean absolute error of that correction. Over the next 10 commands,
+# with the last 2 commands sent in the state: --data.horizon 10 --data.command_history 2 (the tables then
+# show steps 1, 5 and 10, and test_error_by_horizon.png every step). The synthetic configs that read this
+# model's features (configs/synthetic/) expect its default state.
 # Every 2nd sample is a training item: neighbouring samples differ little, while more trials (more distinct
 # cross positions) are what keeps the encoder from memorising the training trials. The red-cross track g
 # of Data.mat is an auxiliary target (cross_weight; its positions spread about 0.05 in [-1, 1] units, so a
@@ -52,8 +53,6 @@ data:
   synthetic_samples: [60, 90]
   views: [p1_left, p2_left]
   window: 1
-  horizon: 10
-  command_history: 2
   sample_stride: 2
   image_size: [61, 78]
   batch_size: 32

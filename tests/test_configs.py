@@ -11,6 +11,7 @@ from __future__ import annotations
 import importlib
 import inspect
 import math
+import re
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -118,9 +119,12 @@ def test_config_runs_a_fast_dev_run_fit(
         extra += ("--data.encoder_ckpt", str(request.getfixturevalue("encoder_ckpt")))
     with caplog.at_level("INFO"):
         main(tiny_args(config, tiny_root, cache, tmp_path / "out", *extra))
-    table = caplog.text[caplog.text.index("test trials: paper metrics") :].splitlines()
-    rows = {line.split()[0]: line.split()[1:] for line in table[2:5]}
-    assert list(rows) == ["model", "persistence", "constant_velocity"]
+    # the table of horizon step 1 (a config with a horizon prints one per reported step)
+    title = re.search(r"test trials(, horizon step 1)?: paper metrics", caplog.text)
+    assert title is not None, "no test table"
+    table = caplog.text[title.start() :].splitlines()
+    rows = {line.split()[0]: line.split()[1:] for line in table[2:6]}
+    assert list(rows) == ["model", "persistence", "constant_velocity", "last_command"]
     for name, cells in rows.items():
         values = [float(c) for c in cells[:6]]  # MAE, AE, MSE, E>0.01, mm, degrees
         assert all(math.isfinite(v) and v >= 0 for v in values), (name, cells)

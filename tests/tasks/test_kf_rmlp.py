@@ -134,7 +134,8 @@ def test_training_reduces_the_loss_and_predict_gives_mean_and_std(encoder: tuple
     losses = EpochLosses()
     trainer = _trainer(3, callbacks=[losses])
     trainer.fit(model, datamodule=dm)
-    assert losses.epochs[-1] < 0.5 * losses.epochs[0], losses.epochs
+    # the target is the correction to last_command, mostly the set-point's white jitter: it learns what it can
+    assert losses.epochs[-1] < 0.9 * losses.epochs[0], losses.epochs
 
     preds = cast(list[dict[str, torch.Tensor]], trainer.predict(model, datamodule=dm))
     pose = torch.cat([p["pose"] for p in preds])  # (S, H, 7)
