@@ -82,20 +82,20 @@ class PoseErrors(Metric):
                 f"PoseErrors(horizon={self.horizon}) takes (B, {self.horizon}, 7) poses and a (B, {self.horizon}) "
                 f"mask, got {tuple(pred_z.shape)} and {tuple(mask.shape)}"
             )
-        keep = mask.to(torch.float64)  # (B, H)
         # where, not a product: whatever was predicted for a label that does not exist must not count
         err = torch.where(mask[..., None], (pred_z - true_z).abs().to(torch.float64), 0.0)  # (B, H, 7)
         self.max_abs = torch.maximum(self.max_abs, err.amax(dim=(0, 2)))
         self.sum_abs += err.sum(dim=(0, 2))
         self.sum_sq += (err**2).sum(dim=(0, 2))
         self.above += (err > THRESHOLD).sum(dim=(0, 2))
-        self.elements += 7 * keep.sum(dim=0)
+        counted = mask.sum(dim=0)  # (H,): the labels that exist at each step
+        self.elements += 7 * counted
         pred_pose, true_pose = pred_pose.to(torch.float64), true_pose.to(torch.float64)
         pos = (pred_pose[..., POS_SLICE] - true_pose[..., POS_SLICE]).norm(dim=-1)  # (B, H)
         rot = rotation_error_deg(pred_pose[..., QUAT_SLICE], true_pose[..., QUAT_SLICE])  # (B, H)
         self.sum_pos_mm += torch.where(mask, pos, 0.0).sum(dim=0)
         self.sum_rot_deg += torch.where(mask, rot, 0.0).sum(dim=0)
-        self.samples += keep.sum(dim=0)
+        self.samples += counted
 
     def compute(self) -> dict[str, Tensor]:
         """The metrics of :data:`METRIC_NAMES` over everything seen since the last reset, each (H,)."""

@@ -8,7 +8,7 @@ from scipy.spatial.transform import Rotation
 from dlfd_lightning.baselines import BASELINES, constant_velocity, last_command, persistence
 from dlfd_lightning.data.stats import fit_stats
 from dlfd_lightning.data.windows import TrialSequence
-from dlfd_lightning.metrics import PoseErrors, rotation_error_deg
+from dlfd_lightning.metrics import PoseErrors, reported_steps, rotation_error_deg, split_step_key, step_key
 from dlfd_lightning.models.normalizer import Normalizer
 
 
@@ -56,6 +56,9 @@ def test_metrics_are_per_horizon_step_over_the_labels_that_exist() -> None:
         err = (pred_z[rows, h] - true_z[rows, h]).abs()
         assert float(out["MAE"][h]) == pytest.approx(float(err.max()))
         assert float(out["AE"][h]) == pytest.approx(float(err.mean()))
+        assert float(out["MSE"][h]) == pytest.approx(float(err.square().mean()))
+        assert float(out["E>0.01"][h]) == pytest.approx(100 * float((err > 0.01).double().mean()))
+    assert out["rot_deg"].tolist() == pytest.approx([0.0, 0.0, 0.0], abs=1e-6)  # nothing from the masked labels
     with pytest.raises(ValueError, match=r"PoseErrors\(horizon=3\) takes \(B, 3, 7\) poses and a \(B, 3\) mask"):
         metric.update(pred_z[:, :1], true_z[:, :1], moved[:, :1], pose[:, :1], mask[:, :1])
 
@@ -113,6 +116,15 @@ def test_residual_spread_is_fitted_per_step_and_reference() -> None:
     np.testing.assert_allclose(_residuals(1, "last_command")[0, 4], np.sqrt(2 * 0.04**2 / 20), atol=1e-12)
     with pytest.raises(ValueError, match="reference must be one of"):
         _residuals(1, "oracle")
+    # the default is the paper's target: one step, the residual to last_command
+    default = fit_stats([_seq(10, 0.0)], np.ones((2, 24)))
+    np.testing.assert_array_equal(
+        default["residual_std"], fit_stats([_seq(10, 0.0)], np.ones((2, 24)), "last_command", 1)["residual_std"]
+    )
+    assert default["residual_std"].shape == (1, 7)
+    # a step that only one label reaches (a 2-sample trial, step 2) is the rms of that one label
+    short = fit_stats([_seq(2, 0.0)], np.ones((2, 24)), "persistence", 2)["residual_std"]
+    np.testing.assert_allclose(short[:, 4], [0.04, 0.08], atol=1e-12)
 
 
 def test_residual_scale_is_in_label_z_units_with_one_factor_per_step() -> None:
@@ -221,3 +233,20 @@ def test_baselines_take_any_leading_dimensions(name: str) -> None:
     rows = torch.stack([fn(cur[i], prev[i], sent[i], 4) for i in range(2)])  # row by row
     torch.testing.assert_close(batched, rows)
     assert batched.shape == (2, 3, 4, 7)
+
+
+def test_reported_steps_and_their_keys() -> None:
+    assert reported_steps(1) == [1]
+    assert reported_steps(7) == [1, 5, 7]  # the steps within the horizon, and always its last
+    assert reported_steps(25) == [1, 5, 10, 25] and reported_steps(40) == [1, 5, 10, 25, 40]
+    assert step_key("pos_mm", 1) == "pos_mm" and step_key("MAE", 10) == "MAE@10"
+    for metric, step in (("pos_mm", 1), ("E>0.01", 5), ("coverage95", 25)):
+        assert split_step_key(step_key(metric, step)) == (metric, step)
+
+
+def test_rotation_error_normalises_each_quaternion_of_a_horizon() -> None:
+    turned = _about_z([0.0, 40.0])[:, :4]  # (2, 4)
+    pred = torch.stack([turned[0], turned[0], turned[0]])[None]  # (1, H=3, 4), unit
+    true = torch.stack([turned[0] * 3.0, turned[1] * 0.5, turned[0] * 2.0])[None]  # (1, 3, 4), not unit
+    angles = rotation_error_deg(pred, true)  # (1, 3)
+    np.testing.assert_allclose(angles[0].numpy(), [0.0, 40.0, 0.0], atol=1e-5)

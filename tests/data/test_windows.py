@@ -11,7 +11,14 @@ from hypothesis import strategies as st
 
 from dlfd_lightning import constants as K
 from dlfd_lightning.data.reader import read_trial
-from dlfd_lightning.data.windows import TrialSequence, WindowDataset, collate_windows, robot_state, state_fields
+from dlfd_lightning.data.windows import (
+    TrialSequence,
+    WindowDataset,
+    collate_windows,
+    last_commands,
+    robot_state,
+    state_fields,
+)
 
 
 def _sequence(number: int, length: int, offset: float) -> TrialSequence:
@@ -139,8 +146,9 @@ def test_batches_have_the_documented_dtypes_and_serve_the_cross_of_t() -> None:
     batch = dataset.__getitems__([5, 2])
     assert batch[K.IMAGES].shape[:3] == (2, 1, 2) and batch[K.PAD_MASK].shape == (2, 1)
     assert batch[K.STATE].dtype == batch[K.CALIBRATION].dtype == batch[K.CROSS].dtype == torch.float32
-    for key in (K.CURRENT_POSE, K.PREVIOUS_POSE, K.NEXT_POSE):
+    for key in (K.CURRENT_POSE, K.PREVIOUS_POSE, K.LAST_COMMAND, K.NEXT_POSE):
         assert batch[key].dtype == torch.float64  # hundredths of a mm would drown in float32 at 100 mm
+    assert batch[K.NEXT_POSE].shape == (2, 1, 7) and batch[K.TARGET_MASK].dtype == torch.bool  # horizon 1
     assert batch[K.TIME].dtype == batch[K.TRIAL].dtype == torch.int64
     np.testing.assert_array_equal(batch[K.CROSS].numpy(), cross[[5, 2]])  # the cross at t, not later
     one = collate_windows([dataset[3]])  # the per-item path of a DataLoader without __getitems__
@@ -257,7 +265,19 @@ def test_bad_horizon_and_history() -> None:
         WindowDataset([_sequence(1, 3, 0.0)], np.zeros((2, 24)), horizon=0)
     with pytest.raises(ValueError, match="command_history must be >= 0 commands, got -1"):
         state_fields(command_history=-1)
-    with pytest.raises(ValueError, match="the robot state is empty: keep include_pose or add another state field"):
+    with pytest.raises(ValueError, match=r"^the robot state is empty: keep include_pose or add another state field$"):
         state_fields(include_pose=False)
     relative = state_fields(include_velocity=True, include_pose=False)
     assert relative == (("arm2_velocity", 7),)
+
+
+def test_last_commands_and_the_default_state_by_hand(tiny_root: Path) -> None:
+    pose = np.arange(3 * 7, dtype=np.float64).reshape(3, 7)
+    command = pose + 100.0
+    sent = last_commands(pose, command)  # (T, 7): nothing was sent before t = 0, then f[t-1]
+    np.testing.assert_array_equal(sent, np.stack([pose[0], command[0], command[1]]))
+    trial = read_trial(tiny_root, 2)
+    default = robot_state(trial)  # Arm 2's pose and joints, nothing else
+    np.testing.assert_array_equal(default, np.concatenate([trial.arm2_pose, trial.arm2_joints], axis=1))
+    relative = robot_state(trial, include_velocity=True, include_pose=False)  # the step alone
+    np.testing.assert_array_equal(relative[1:], np.diff(trial.arm2_pose, axis=0))
