@@ -59,6 +59,11 @@ def test_metrics_are_per_horizon_step_over_the_labels_that_exist() -> None:
         assert float(out["MSE"][h]) == pytest.approx(float(err.square().mean()))
         assert float(out["E>0.01"][h]) == pytest.approx(100 * float((err > 0.01).double().mean()))
     assert out["rot_deg"].tolist() == pytest.approx([0.0, 0.0, 0.0], abs=1e-6)  # nothing from the masked labels
+    turned = PoseErrors(horizon=3)
+    rotated = moved.clone()
+    rotated[:, 0, :4] = _about_z([30.0] * 6)[:, :4]  # the first step only is 30 degrees off
+    turned.update(pred_z, true_z, rotated, pose, mask)
+    assert turned.compute()["rot_deg"].tolist() == pytest.approx([30.0, 0.0, 0.0], abs=1e-5)  # per step
     with pytest.raises(ValueError, match=r"PoseErrors\(horizon=3\) takes \(B, 3, 7\) poses and a \(B, 3\) mask"):
         metric.update(pred_z[:, :1], true_z[:, :1], moved[:, :1], pose[:, :1], mask[:, :1])
 
