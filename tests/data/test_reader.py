@@ -262,6 +262,8 @@ def test_a_short_or_malformed_dataset_size_is_named(tiny_copy: Path) -> None:
         (lambda rows: rows[:11], "expected 12 rows x 12 values, found 11 x 12"),
         (lambda rows: rows[:, :10], "expected 12 rows x 12 values, found 12 x 10"),
         (lambda rows: rows.__setitem__((2, 0), 3.0), r"row 3 \(\[R row-major, t\]\) does not hold an orthonormal"),
+        # a rotation off by 5%: beyond the CSV's rounding (1e-3), far from the gross corruption above
+        (lambda rows: rows.__setitem__((2, 0), rows[2, 0] * 1.05), r"row 3 \(\[R row-major, t\]\) does not hold an"),
     ],
 )
 def test_bad_calibration_is_named(tiny_copy: Path, edit: object, message: str) -> None:
