@@ -27,6 +27,7 @@ from typing import Any, Final
 import torch
 from torch import Tensor, nn
 
+from dlfd_lightning.constants import MIN_STD
 from dlfd_lightning.errors import CheckpointError
 from dlfd_lightning.files import atomic_path
 from dlfd_lightning.models.encoder import FrozenEncoder, ViewEncoder
@@ -345,17 +346,13 @@ def _v1_spec(hparams: dict[str, Any], name: str) -> dict[str, Any]:
     return hparams
 
 
-# the spread below which a normaliser treats a dimension as constant (models/normalizer.py MIN_STD)
-_MIN_STD: Final = 1e-9
-
-
 def _delta_as_residual(state: dict[str, Tensor], name: str) -> dict[str, Tensor]:
     """The state dict of a delta model (formats 1, 2) as that of a residual-to-persistence model (format 3)."""
     mean_key, std_key = f"{NORMALIZER_PREFIX}delta_mean", f"{NORMALIZER_PREFIX}delta_std"
     if mean_key not in state or std_key not in state:
         raise CheckpointError(f"convert: {name} has no {mean_key} and {std_key}; it is no task checkpoint")
     mean, std = state.pop(mean_key).to(torch.float64), state.pop(std_key).to(torch.float64)  # (7,) each
-    varies = std > _MIN_STD
+    varies = std > MIN_STD
     if bool((~varies & (mean.abs() > 1e-12)).any()):
         raise CheckpointError(
             f"convert: {name} adds a constant delta {mean.tolist()} on dimensions without spread {std.tolist()}; "

@@ -34,3 +34,8 @@ POSE_DIM: Final = 7  # quaternion (x, y, z, w) then position (x, y, z) in mm
 QUAT_SLICE: Final = slice(0, 4)
 POS_SLICE: Final = slice(4, 7)
 POSE_NAMES: Final = ("qx", "qy", "qz", "qw", "x", "y", "z")
+
+# Statistics ------------------------------------------------------------------------------------------------
+MIN_STD: Final = 1e-9
+"""A spread below this is none: the element is constant in training (the orientation part of the target is:
+the commanded rotation equals the current one). Its standardised value is 0, and a residual there is 0."""

@@ -12,14 +12,14 @@ from dlfd_lightning.files import atomic_path
 
 # the learned model drawn boldly, each baseline in its own dashed style
 _STYLES: dict[str, dict[str, Any]] = {
-    # a further run's model (see plot_runs_by_horizon) takes matplotlib's next colour
     "model": {"color": "tab:blue", "linewidth": 2.2},
     "last_command": {"color": "tab:red", "linestyle": "--"},
     "constant_velocity": {"color": "tab:green", "linestyle": "-."},
     "persistence": {"color": "tab:gray", "linestyle": ":"},
 }
 
-_FURTHER_RUNS = ("tab:orange", "tab:purple", "tab:brown", "tab:olive")  # colours no baseline uses
+# the models of further runs in plot_runs_by_horizon, dotted, in colours no baseline uses
+_FURTHER_RUNS = ("tab:orange", "tab:purple", "tab:brown", "tab:olive")
 
 
 def plot_error_by_horizon(

@@ -117,8 +117,9 @@ def test_the_loss_counts_only_labels_inside_the_trial() -> None:
     absolute = (output - task.target(batch))[batch[K.TARGET_MASK]].abs().mean()
     assert float(task.pose_loss(output, batch)) == pytest.approx(float(absolute), rel=1e-6)
     task.loss_kind = "mse"
-    with pytest.raises(ValueError, match="loss must be 'mse' or 'l1', got 'huber'"):
-        CNNRegressionTask(spec=FRAMES, loss="huber")
+    for make in (CNNRegressionTask, RecurrentTask):
+        with pytest.raises(ValueError, match=r"loss must be one of \['mse', 'l1'\], got 'huber'"):
+            make(spec=FEATURES if make is RecurrentTask else FRAMES, loss="huber")
     constant = task.normalizer.residual_std.clone()
     constant[:, :4] = 0.0  # the orientation never varies: what the model outputs there cannot count
     task.normalizer.residual_std.copy_(constant)
@@ -136,7 +137,7 @@ def test_fit_test_and_predict_report_every_horizon_step(tiny_root: Path, tmp_pat
     assert set(table) == {"model", "persistence", "constant_velocity", "last_command"}
     for row in table.values():
         assert {"pos_mm", "AE", "pos_mm@5", "MAE@5", "pos_mm@6"} <= set(row) and "pos_mm@2" not in row
-    # the baselines fade with the horizon; an untrained-ish model near last_command fades alike
+    # every baseline fades with the horizon
     for name in ("persistence", "constant_velocity", "last_command"):
         assert table[name]["pos_mm"] < table[name]["pos_mm@5"] < table[name]["pos_mm@6"], name
     png = next((tmp_path / "out").rglob("test_error_by_horizon.png"))

@@ -13,11 +13,10 @@ import numpy as np
 import torch
 
 from dlfd_lightning.baselines import BASELINES
+from dlfd_lightning.constants import MIN_STD
 from dlfd_lightning.data.windows import TrialSequence, future_samples, last_commands
 
 STAT_NAMES = ("state", "pose", "calibration")
-MIN_SPREAD = 1e-9
-"""A spread below this is none: the element is constant (the normaliser's ``MIN_STD``)."""
 """Statistics with a mean and a standard deviation; the residual has a spread only (see :func:`fit_stats`)."""
 
 
@@ -82,8 +81,8 @@ def fit_stats(
     # that the baseline's mean square over the varying elements is 1. Not per element: an element whose
     # residual is tiny but not zero (a quaternion the baseline extrapolates from a rotation that barely
     # drifts) would be blown up to the weight of the position and fill the loss with its noise.
-    label_std = np.where(stats["pose_std"] > MIN_SPREAD, stats["pose_std"], 1.0)  # (7,)
-    varies = rms > MIN_SPREAD  # (H, 7)
+    label_std = np.where(stats["pose_std"] > MIN_STD, stats["pose_std"], 1.0)  # (7,)
+    varies = rms > MIN_STD  # (H, 7)
     z_rms = np.sqrt(np.where(varies, (rms / label_std) ** 2, 0.0).sum(axis=1) / np.maximum(varies.sum(axis=1), 1))
     stats["residual_std"] = np.where(varies, label_std * z_rms[:, None], 0.0)  # (H, 7)
     return stats

@@ -310,7 +310,7 @@ def simulate_trial(params: TrialParams) -> Trajectory:
     gain = params.gain * ramp  # (N,)
     pos = np.empty((n + 1, 3))  # realised Arm 2 positions d
     command = np.empty((n, 3))  # commanded positions f
-    jitter = np.empty((n, 3))  # the set-point's jitter r
+    setpoint_jitter = np.empty((n, 3))  # r, built from the increments e of params.jitter
     mark = np.empty((n + 1, 3))
     pos[0] = params.tissue_origin + rot_t @ _scene.ARM2_GRASP_LOCAL
     for t in range(n + 1):
@@ -318,11 +318,11 @@ def simulate_trial(params: TrialParams) -> Trajectory:
         rigid = origin + rot_t @ params.mark_local
         mark[t] = rigid + _bump(params, params.needle_point(tip[t]), float(origin[2]), rigid)
         if t < n:
-            jitter[t] = (SETPOINT_MEMORY * jitter[t - 1] if t else 0.0) + params.jitter[t]
-            command[t] = pos[t] + gain[t] * (exit_point - mark[t]) / TRACKING + jitter[t]
+            setpoint_jitter[t] = (SETPOINT_MEMORY * setpoint_jitter[t - 1] if t else 0.0) + params.jitter[t]
+            command[t] = pos[t] + gain[t] * (exit_point - mark[t]) / TRACKING + setpoint_jitter[t]
             pos[t + 1] = pos[t] + TRACKING * (command[t] - pos[t]) + params.noise[t]
     arm2 = _scene.homogeneous(np.broadcast_to(params.arm2_rotation, (n + 1, 3, 3)), pos)
-    return Trajectory(params, tip, arm1, arm2, command, jitter, mark, gain, exit_point)
+    return Trajectory(params, tip, arm1, arm2, command, setpoint_jitter, mark, gain, exit_point)
 
 
 # Robot fields of Data.mat --------------------------------------------------------------------------------

@@ -139,52 +139,50 @@ def state_fields(
     return tuple(parts)
 
 
-def robot_state(
-    trial: Trial,
-    include_arm1: bool = False,
-    include_velocity: bool = False,
-    command_history: int = 0,
-    include_progress: bool = False,
-    include_pose: bool = True,
-) -> np.ndarray:
-    """The state vector of every sample, laid out as :func:`state_fields` says.
+def robot_state(trial: Trial, fields: Sequence[tuple[str, int]] | None = None) -> np.ndarray:
+    """The state vector of every sample, laid out as ``fields`` (from :func:`state_fields`) say.
 
     Everything in it is known to the controller at t: measured poses and joints up to t, and the commands it
-    sent up to t-1 (never f[t] or later: f[t] is the label).
+    sent up to t-1 (never f[t] or later: f[t] is the label). The fields:
+
+    * ``arm2_pose`` (7), ``arm2_joints`` (6), ``arm1_pose`` (7), ``arm1_joints`` (6): as measured at t;
+    * ``arm2_velocity`` (7): Arm 2's pose change since the previous sample (zero at the first), the quantity
+      the constant-velocity baseline extrapolates. Given explicitly because a network recovers it poorly from
+      two nearly equal standardised poses: a step is about 1% of a pose's spread across trials;
+    * ``arm2_command_offsets`` (7 K): the last K commands f[t-1] .. f[t-K], each as its offset from the pose
+      at t (see :func:`command_offsets`): what the last-command baseline builds on;
+    * ``arm2_displacement``, ``arm1_displacement`` (7 each), ``elapsed_samples`` (1): both arms' pose minus
+      their pose at the trial's first sample, and the samples since it: how far the insertion has come, which
+      absolute poses (that differ between trials by more than a trial's motion) do not tell.
 
     Args:
         trial: the trial.
-        include_arm1: then Arm 1's pose (7) and joints (6).
-        include_velocity: then Arm 2's pose change since the previous sample (7; zero at the first sample),
-            the quantity the constant-velocity baseline extrapolates. Given explicitly because a network
-            recovers it poorly from two nearly equal standardised poses: a step is about 1% of a pose's
-            spread across trials.
-        command_history: then the last K commands f[t-1] .. f[t-K], each as its offset from the pose at t
-            (see :func:`command_offsets`): what the last-command baseline builds on.
-        include_progress: then Arm 2's and Arm 1's pose minus their pose at the trial's first sample and the
-            samples elapsed since it: how far the insertion has come, which absolute poses (that differ
-            between trials by more than a trial's motion) do not tell.
-        include_pose: start with Arm 2's absolute pose and joints; without them (and without Arm 1) the state
-            is relative to the trial (steps, command offsets, progress), which generalises across trials
-            where absolute poses, different in every trial, let a network recognise the training trials.
+        fields: ``(name, size)`` of each part, in order (default: :func:`state_fields`'s, Arm 2's pose and
+            joints).
 
     Returns:
-        (T, D) float64, D the sum of the :func:`state_fields` sizes.
+        (T, D) float64, D the sum of the field sizes.
+
+    Raises:
+        ValueError: For a field name this function does not know.
     """
     pose = trial.arm2_pose  # (T, 7)
-    fields = state_fields(include_arm1, include_velocity, command_history, include_progress, include_pose)
     columns = {
-        "arm2_pose": lambda: pose,
-        "arm2_joints": lambda: trial.arm2_joints,
-        "arm2_velocity": lambda: np.concatenate([np.zeros((1, pose.shape[1])), np.diff(pose, axis=0)]),  # (T, 7)
-        "arm2_command_offsets": lambda: command_offsets(pose, trial.arm2_next, command_history),  # (T, 7K)
-        "arm1_pose": lambda: trial.arm1_pose,
-        "arm1_joints": lambda: trial.arm1_joints,
-        "arm2_displacement": lambda: pose - pose[:1],
-        "arm1_displacement": lambda: trial.arm1_pose - trial.arm1_pose[:1],
-        "elapsed_samples": lambda: np.arange(len(pose), dtype=np.float64)[:, None],
+        "arm2_pose": lambda size: pose,
+        "arm2_joints": lambda size: trial.arm2_joints,
+        "arm2_velocity": lambda size: np.concatenate([np.zeros((1, pose.shape[1])), np.diff(pose, axis=0)]),
+        "arm2_command_offsets": lambda size: command_offsets(pose, trial.arm2_next, size // K.POSE_DIM),
+        "arm1_pose": lambda size: trial.arm1_pose,
+        "arm1_joints": lambda size: trial.arm1_joints,
+        "arm2_displacement": lambda size: pose - pose[:1],
+        "arm1_displacement": lambda size: trial.arm1_pose - trial.arm1_pose[:1],
+        "elapsed_samples": lambda size: np.arange(len(pose), dtype=np.float64)[:, None],
     }
-    return np.concatenate([columns[name]() for name, _ in fields], axis=1)
+    chosen = state_fields() if fields is None else fields
+    unknown = [name for name, _ in chosen if name not in columns]
+    if unknown:
+        raise ValueError(f"unknown state field(s) {unknown}; known: {list(columns)}")
+    return np.concatenate([columns[name](size) for name, size in chosen], axis=1)  # (T, D)
 
 
 class WindowDataset(Dataset[dict[str, torch.Tensor]]):
@@ -220,6 +218,8 @@ class WindowDataset(Dataset[dict[str, torch.Tensor]]):
         self.window = window
         self.horizon = horizon
         self.blank_images = blank_images
+        # the command sent before each sample, per trial (T, 7): a label shifted by one, kept beside them
+        self._last_commands = [last_commands(seq.current_pose, seq.next_pose) for seq in self.sequences]
         # (item, 2): the sequence position and the labelled sample t of every item
         self.index = np.array(
             [(i, t) for i, seq in enumerate(self.sequences) for t in range(0, seq.num_samples, sample_stride)],
@@ -259,9 +259,8 @@ class WindowDataset(Dataset[dict[str, torch.Tensor]]):
                 for v, view in enumerate(seq.frames):
                     images[i, :, v] = view[rows]
             state[i] = seq.state[steps[i]]
-            previous = max(t - 1, 0)
-            last_command = seq.next_pose[t - 1] if t > 0 else seq.current_pose[0]  # as last_commands() says
-            poses[:, i] = seq.current_pose[t], seq.current_pose[previous], last_command
+            sent = self._last_commands[int(seq_pos)][t]
+            poses[:, i] = seq.current_pose[t], seq.current_pose[max(t - 1, 0)], sent
             ahead, target_mask[i] = future_samples(np.array(t), self.horizon, seq.num_samples)  # (H,), (H,)
             target[i] = seq.next_pose[ahead]
             if seq.cross is not None:

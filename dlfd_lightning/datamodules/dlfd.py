@@ -150,10 +150,10 @@ class DLfDDataModule(pl.LightningDataModule):
         unknown = [v for v in views if v not in ALL_VIEWS]
         if not views or unknown or len(set(views)) != len(views):
             raise DatasetError(f"views must be distinct names from {list(ALL_VIEWS)}, got {list(views)}")
-        if min(window, sample_stride, batch_size, horizon) < 1 or command_history < 0:
+        if min(window, sample_stride, batch_size, horizon) < 1:
             raise DatasetError(
-                f"window, sample_stride, batch_size and horizon must be >= 1 and command_history >= 0 (got "
-                f"{window}, {sample_stride}, {batch_size}, {horizon}, {command_history})"
+                f"window, sample_stride, batch_size and horizon must be >= 1 (got {window}, {sample_stride}, "
+                f"{batch_size}, {horizon})"
             )
         if len(image_size) != 2 or min(image_size) < 8:
             raise DatasetError(f"image_size must be (height, width) of at least 8 px, got {image_size}")
@@ -174,11 +174,6 @@ class DLfDDataModule(pl.LightningDataModule):
             )
         except ValueError as err:
             raise DatasetError(f"the state fields: {err}") from err
-        self.include_arm1 = include_arm1
-        self.include_velocity = include_velocity
-        self.command_history = command_history
-        self.include_progress = include_progress
-        self.include_pose = include_pose
         self.horizon = horizon
         self.batch_size = batch_size
         self.num_workers = num_workers
@@ -367,14 +362,7 @@ class DLfDDataModule(pl.LightningDataModule):
             frames = [self.cache.open(job) for job in self._jobs(trial)]  # V x (T, C, H, W) uint8
         return TrialSequence(
             number=number,
-            state=robot_state(
-                trial,
-                self.include_arm1,
-                self.include_velocity,
-                self.command_history,
-                self.include_progress,
-                self.include_pose,
-            ),
+            state=robot_state(trial, self.state_fields),
             current_pose=trial.arm2_pose,
             next_pose=trial.arm2_next,
             frames=frames,

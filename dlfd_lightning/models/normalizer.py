@@ -7,20 +7,14 @@ checkpoint and a loaded model normalises exactly as it did in training.
 from __future__ import annotations
 
 from collections.abc import Mapping
-from typing import Final
 
 import numpy as np
 import torch
 from torch import Tensor, nn
 
-from dlfd_lightning.constants import POSE_DIM
+from dlfd_lightning.constants import MIN_STD, POSE_DIM
 
 __all__ = ["MIN_STD", "Normalizer"]
-
-MIN_STD: Final = 1e-9
-"""A dimension whose training spread is below this is constant (the orientation part of the target is: the
-commanded rotation equals the current one). Its standardised value is 0, and a residual there is 0: the
-reconstruction is the baseline's."""
 
 
 class Normalizer(nn.Module):

@@ -46,6 +46,8 @@ from dlfd_lightning.spec import DataSpec, SpecLike
 log = logging.getLogger(__name__)
 
 PREDICTORS = ("model", *BASELINES)
+LOSSES = ("mse", "l1")
+"""The pose losses of the gradient-trained tasks: mean squared or mean absolute error of the standardised residual."""
 # Title of the printed table of each stage.
 STAGE_TITLES = {"val": "validation", "test": "test"}
 
@@ -80,7 +82,7 @@ class PoseTask(pl.LightningModule):
     optimizer: OptimizerCallable | None = None
     """The optimiser factory of a gradient-trained task (see :meth:`configure_optimizers`)."""
     loss_kind: str = "mse"
-    """``mse`` or ``l1``: the pose loss of a gradient-trained task (see :meth:`pose_loss`)."""
+    """One of :data:`LOSSES`: the pose loss of a gradient-trained task (see :meth:`use_loss`, :meth:`pose_loss`)."""
 
     def __init__(self, spec: SpecLike | None = None, residual_to: str = "last_command") -> None:
         super().__init__()
@@ -189,6 +191,16 @@ class PoseTask(pl.LightningModule):
         if self.augment is not None and self.augment.active and batch[K.IMAGES].dtype == torch.uint8:
             return {**batch, K.IMAGES: self.augment(batch[K.IMAGES])}
         return batch
+
+    def use_loss(self, loss: str) -> None:
+        """Train with the pose loss ``loss``: ``mse`` or ``l1`` (see :meth:`pose_loss`).
+
+        Raises:
+            ValueError: For another name.
+        """
+        if loss not in LOSSES:
+            raise ValueError(f"loss must be one of {list(LOSSES)}, got {loss!r}")
+        self.loss_kind = loss
 
     def start_at_reference(self, head: nn.Module) -> None:
         """Zero the last linear layer of ``head``: the untrained model then predicts the reference exactly.

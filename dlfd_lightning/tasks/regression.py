@@ -74,10 +74,8 @@ class CNNRegressionTask(PoseTask):
             )
         if cross_weight < 0:
             raise ValueError(f"cross_weight must be >= 0, got {cross_weight}")
-        if loss not in ("mse", "l1"):
-            raise ValueError(f"loss must be 'mse' or 'l1', got {loss!r}")
+        self.use_loss(loss)
         self.save_hyperparameters(ignore=["optimizer"])
-        self.loss_kind = loss
         self.optimizer = optimizer
         self.l1_penalty = l1_penalty
         self.cross_weight = cross_weight

@@ -47,7 +47,8 @@ class RecurrentTask(PoseTask):
             absolute errors.
 
     Raises:
-        ValueError: For an unknown head, or unless exactly one of ``backbone`` and the spec's features is given.
+        ValueError: For an unknown head, unless exactly one of ``backbone`` and the spec's features is given, or
+            for augmentation without a backbone (cached features cannot be augmented).
     """
 
     def __init__(
@@ -83,10 +84,13 @@ class RecurrentTask(PoseTask):
                 f"RecurrentTask got backbone={backbone!r} (learn from frames) but feature_dim={feature_dim} (the data "
                 "serves cached features: data.encoder_ckpt is set); drop one of them"
             )
-        if loss not in ("mse", "l1"):
-            raise ValueError(f"loss must be 'mse' or 'l1', got {loss!r}")
+        if backbone is None and (augment_shift or augment_jitter):
+            raise ValueError(
+                f"RecurrentTask got augment_shift={augment_shift}, augment_jitter={augment_jitter} but reads cached "
+                "features: augmentation needs frames (a backbone); drop the augmentation or give a backbone"
+            )
+        self.use_loss(loss)
         self.save_hyperparameters(ignore=["optimizer"])
-        self.loss_kind = loss
         self.optimizer = optimizer
         self.encoder: ViewEncoder | None = None
         if backbone is not None:

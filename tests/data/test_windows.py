@@ -205,7 +205,7 @@ def test_robot_state_is_laid_out_as_its_fields_say(
 ) -> None:
     trial = read_trial(tiny_root, 2)
     fields = state_fields(arm1, velocity, history, progress)
-    state = robot_state(trial, arm1, velocity, history, progress)  # (T, D)
+    state = robot_state(trial, fields)  # (T, D)
     assert state.shape == (trial.num_samples, sum(size for _, size in fields))
     pose, command = trial.arm2_pose, trial.arm2_next
     before = np.concatenate([pose[:1], pose[:1], command])  # f extended back in time: the first pose
@@ -242,7 +242,8 @@ def test_no_input_of_window_t_sees_a_command_from_t_on(tiny_root: Path) -> None:
 
     def items(command: np.ndarray) -> dict[str, torch.Tensor]:
         changed = dataclasses.replace(trial, arm2_next=command)
-        state = robot_state(changed, include_velocity=True, command_history=3, include_progress=True)
+        fields = state_fields(include_velocity=True, command_history=3, include_progress=True)
+        state = robot_state(changed, fields)
         sequence = TrialSequence(2, state, changed.arm2_pose, command, frames)
         return WindowDataset([sequence], np.zeros((1, 24)), window=4, horizon=3).__getitems__(range(trial.num_samples))
 
@@ -279,5 +280,7 @@ def test_last_commands_and_the_default_state_by_hand(tiny_root: Path) -> None:
     trial = read_trial(tiny_root, 2)
     default = robot_state(trial)  # Arm 2's pose and joints, nothing else
     np.testing.assert_array_equal(default, np.concatenate([trial.arm2_pose, trial.arm2_joints], axis=1))
-    relative = robot_state(trial, include_velocity=True, include_pose=False)  # the step alone
+    relative = robot_state(trial, state_fields(include_velocity=True, include_pose=False))  # the step alone
     np.testing.assert_array_equal(relative[1:], np.diff(trial.arm2_pose, axis=0))
+    with pytest.raises(ValueError, match=r"unknown state field\(s\) \['arm3_pose'\]; known: \['arm2_pose'"):
+        robot_state(trial, (("arm3_pose", 7),))

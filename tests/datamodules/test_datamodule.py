@@ -117,3 +117,33 @@ def test_an_existing_root_with_other_trials_is_used_with_a_warning(
         dm.prepare_data()
     assert f"{tiny_root} already holds 6 trials; synthetic_trials=40" in caplog.text
     assert len(available_trials(tiny_root)) == 6  # nothing written over it
+
+
+def test_the_state_options_reach_the_served_state(tiny_root: Path, tmp_path: Path) -> None:
+    dm = _dm(tiny_root, tmp_path, command_history=2, include_progress=True, include_pose=False)
+    names = [name for name, _ in dm.spec.state_fields]
+    assert names == ["arm2_command_offsets", "arm2_displacement", "arm1_displacement", "elapsed_samples"]
+    dm.prepare_data()
+    dm.setup("fit")
+    train = dm.datasets["train"]
+    sequence = train.sequences[0]
+    item = train[5]  # sample 5 of the first training trial
+    assert int(item[K.TIME]) == 5 and item[K.STATE].shape == (3, dm.spec.state_dim)
+    last = item[K.STATE][-1].double()  # the state of step t
+    # the first offset is the command sent at t-1 relative to the pose at t, what the batch serves as last command
+    np.testing.assert_allclose(last[:7], (item[K.LAST_COMMAND] - item[K.CURRENT_POSE]).double(), atol=1e-5)
+    np.testing.assert_allclose(last[14:21], sequence.current_pose[5] - sequence.current_pose[0], atol=1e-5)
+    assert float(last[-1]) == 5.0  # samples elapsed
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"horizon": 0}, r"window, sample_stride, batch_size and horizon must be >= 1 \(got 3, 1, 4, 0\)"),
+        ({"command_history": -1}, r"the state fields: command_history must be >= 0 commands, got -1"),
+        ({"include_pose": False}, r"the state fields: the robot state is empty"),
+    ],
+)
+def test_bad_horizon_and_state_options_are_named(tiny_root: Path, tmp_path: Path, kwargs: dict, message: str) -> None:
+    with pytest.raises(DatasetError, match=message):
+        _dm(tiny_root, tmp_path, **kwargs)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from dlfd_lightning import CNNRegressionTask
+from dlfd_lightning import CNNRegressionTask, RecurrentTask
 from dlfd_lightning import constants as K
 from dlfd_lightning.models.augment import FrameAugment
 from dlfd_lightning.spec import DataSpec
@@ -74,3 +74,12 @@ def test_a_task_augments_training_batches_only() -> None:
     plain = CNNRegressionTask(backbone_kwargs={"widths": [4]}, spec=spec)
     assert plain.augment is not None and not plain.augment.active and plain.augmented(batch) is batch
     assert set(task.state_dict()) == set(plain.state_dict())  # augmentation adds nothing to the checkpoint
+
+
+def test_augmenting_cached_features_is_refused() -> None:
+    features = DataSpec(window=2, feature_dim=6, encoder_hash="abc")
+    with pytest.raises(ValueError, match=r"augment_shift=2, augment_jitter=0.0 but reads cached features"):
+        RecurrentTask(spec=features, augment_shift=2)
+    frames = DataSpec(window=2, image_size=(24, 32))
+    task = RecurrentTask(backbone="fcnn", backbone_kwargs={"widths": [4]}, spec=frames, augment_shift=2)
+    assert task.augment is not None and task.augment.active  # with frames it augments
