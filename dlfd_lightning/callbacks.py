@@ -19,8 +19,8 @@ class PredictionWriter(BasePredictionWriter):
 
     Columns: trial, t, step (1: the command of t), the predicted pose, and its std when the task gives one.
 
-    Use it from the command line by adding
-    ``--trainer.callbacks+=dlfd_lightning.callbacks.PredictionWriter`` to ``python -m dlfd_lightning predict``.
+    ``python -m dlfd_lightning predict`` adds one unless the config has one (to write elsewhere:
+    ``--trainer.callbacks+=dlfd_lightning.callbacks.PredictionWriter --trainer.callbacks.path FILE``).
     The file is written under a temporary name and renamed, so an interrupted run leaves no half table.
 
     Args:
@@ -30,6 +30,8 @@ class PredictionWriter(BasePredictionWriter):
     def __init__(self, path: str | None = None) -> None:
         super().__init__(write_interval="epoch")
         self.path = path
+        self.written: Path | None = None
+        """The CSV written by the last predict run (None before)."""
 
     def write_on_epoch_end(
         self,
@@ -58,3 +60,4 @@ class PredictionWriter(BasePredictionWriter):
             writer = csv.writer(file)
             writer.writerow(header)
             writer.writerows(rows)
+        self.written = target

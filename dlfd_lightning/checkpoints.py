@@ -14,6 +14,8 @@ argument it came from and what is wrong, which the CLI prints without a tracebac
 - :func:`load_backbone_weights`: a local weights file (state dict, Lightning checkpoint, safetensors) into
   a backbone.
 - :func:`convert_checkpoint`: a checkpoint of format 1 or 2 rewritten as the current format.
+- :func:`write_task_checkpoint`: a task built outside ``Trainer.fit`` (an ensemble) as a Lightning checkpoint.
+- :func:`write_calibrated_checkpoint`: a copy of a checkpoint with a task's calibrated band.
 """
 
 from __future__ import annotations
@@ -45,6 +47,8 @@ __all__ = [
     "read_checkpoint",
     "read_fusion",
     "strip_prefix",
+    "write_calibrated_checkpoint",
+    "write_task_checkpoint",
 ]
 
 CHECKPOINT_FORMAT: Final = 3
@@ -88,6 +92,55 @@ def read_checkpoint(path: str | Path, role: str = "checkpoint") -> dict[str, Any
     checkpoint = _read_lightning_checkpoint(Path(path), role)
     check_format(checkpoint, f"{role} {path}")
     return checkpoint
+
+
+def write_task_checkpoint(task: nn.Module, path: str | Path) -> Path:
+    """Write ``task`` (a LightningModule assembled outside ``Trainer.fit``) as a checkpoint Lightning loads.
+
+    What ``load_from_checkpoint`` and ``Trainer.test(ckpt_path=...)`` read: the state dict, the
+    hyperparameters (plain data) and the format stamp the task's ``on_save_checkpoint`` adds. Written
+    atomically: an interrupted write leaves the previous file, or none.
+
+    Returns:
+        The path written.
+    """
+    import lightning.pytorch as pl
+
+    checkpoint: dict[str, Any] = {
+        "epoch": 0,
+        "global_step": 0,
+        "pytorch-lightning_version": pl.__version__,
+        "state_dict": task.state_dict(),
+        "hyper_parameters": dict(getattr(task, "hparams", {})),
+    }
+    hook = getattr(task, "on_save_checkpoint", None)
+    if callable(hook):
+        hook(checkpoint)
+    target = Path(path)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_path(target) as tmp, tmp.open("wb") as file:
+        torch.save(checkpoint, file)
+    return target
+
+
+def write_calibrated_checkpoint(source: str | Path, bands: nn.Module, prefix: str = "bands.") -> Path:
+    """Copy the checkpoint ``source`` beside itself as ``<stem>-calibrated.ckpt``, with the band calibration.
+
+    Args:
+        source: a banded task's checkpoint (kept as it is).
+        bands: the task's :class:`~dlfd_lightning.bands.Bands`, once calibrated.
+        prefix: where the task keeps it in its state dict.
+
+    Returns:
+        The path written.
+    """
+    source = Path(source)
+    checkpoint = read_checkpoint(source)
+    checkpoint["state_dict"].update({k: v.detach().cpu() for k, v in bands.state_dict(prefix=prefix).items()})
+    target = source.with_name(f"{source.stem}-calibrated{source.suffix}")
+    with atomic_path(target) as tmp, tmp.open("wb") as file:
+        torch.save(checkpoint, file)
+    return target
 
 
 def _read_lightning_checkpoint(path: Path, role: str) -> dict[str, Any]:

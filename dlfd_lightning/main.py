@@ -3,15 +3,19 @@
 from __future__ import annotations
 
 import argparse
+import copy
 import logging
 import sys
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from lightning.pytorch.cli import LightningArgumentParser, LightningCLI
+import lightning.pytorch as pl
+from lightning.pytorch.cli import LightningArgumentParser, LightningCLI, SaveConfigCallback
+from lightning.pytorch.utilities import rank_zero_info
 
-from dlfd_lightning.checkpoints import convert_checkpoint, read_checkpoint
+from dlfd_lightning.callbacks import PredictionWriter
+from dlfd_lightning.checkpoints import convert_checkpoint, read_checkpoint, write_calibrated_checkpoint
 from dlfd_lightning.datamodules.dlfd import DLfDDataModule
 from dlfd_lightning.errors import CheckpointError, DatasetError
 from dlfd_lightning.tasks.base import PoseTask
@@ -21,7 +25,13 @@ LIGHTNING_CKPT_NAMES = ("best", "last", "hpc", "registry")
 
 
 class DLfDCLI(LightningCLI):
-    """LightningCLI whose model is built for the data's :class:`~dlfd_lightning.spec.DataSpec`."""
+    """LightningCLI whose model is built for the data's :class:`~dlfd_lightning.spec.DataSpec`.
+
+    ``fit`` of an :class:`~dlfd_lightning.tasks.ensemble.EnsembleTask` trains its members one after another
+    (see :mod:`~dlfd_lightning.ensemble_training`); ``predict`` writes its CSV unless told where already.
+    """
+
+    _fitted_checkpoint: str = ""
 
     def add_arguments_to_parser(self, parser: LightningArgumentParser) -> None:
         """Link the DataModule's spec into the model (a config never repeats a shape); add ``--test_after_fit``."""
@@ -45,18 +55,73 @@ class DLfDCLI(LightningCLI):
         if ckpt_path and ckpt_path not in LIGHTNING_CKPT_NAMES:
             read_checkpoint(ckpt_path, "ckpt_path")
 
+    def fit(self, model: pl.LightningModule, **kwargs: Any) -> None:
+        """``Trainer.fit``; for an ensemble, its members one by one, then its one checkpoint.
+
+        Raises:
+            CheckpointError: For ``--ckpt_path`` with an ensemble (it resumes member by member by itself).
+        """
+        from dlfd_lightning.tasks.ensemble import EnsembleTask
+
+        if not isinstance(model, EnsembleTask):
+            self.trainer.fit(model, **kwargs)
+            return
+        if kwargs.get("ckpt_path"):
+            raise CheckpointError(
+                "an ensemble resumes member by member from its folder: run the same fit command again, without "
+                "--ckpt_path"
+            )
+        from dlfd_lightning.ensemble_training import train_ensemble
+
+        folder = Path(self.trainer.default_root_dir) / "ensemble"
+        path = train_ensemble(model, self.datamodule, self._member_trainer, folder)
+        self._fitted_checkpoint = str(path)
+        rank_zero_info(f"wrote {path}: the ensemble of {len(model.members)} members")
+
+    def _member_trainer(self, k: int, folder: Path) -> pl.Trainer:
+        """A fresh Trainer of the configured settings for ensemble member ``k``, writing under ``folder``."""
+        settings = dict(self._get(self.config_init, "trainer", default={}))
+        callbacks = settings.get("callbacks") or []
+        callbacks = callbacks if isinstance(callbacks, list) else [callbacks]
+        # copies: a callback (ModelCheckpoint, EarlyStopping) keeps its state, which is one member's
+        settings["callbacks"] = [copy.deepcopy(c) for c in callbacks if not isinstance(c, SaveConfigCallback)]
+        if isinstance(settings.get("logger"), (pl.loggers.Logger, list)):
+            settings["logger"] = copy.deepcopy(settings["logger"])
+        settings["default_root_dir"] = str(folder)
+        return self.trainer_class(**settings)
+
     def after_fit(self) -> None:
         """Score the best (else the last) weights on the validation, then the test trials (``test_after_fit``).
 
-        Both tables are printed and written beside the logs (``val_metrics.json``, ``test_metrics.json``).
+        Both tables are printed and written beside the logs (``val_metrics.json``, ``test_metrics.json``). A
+        model with a band (KF-RMLP, an ensemble) first calibrates it on the validation trials and writes the
+        calibrated copy of the checkpoint (``<name>-calibrated.ckpt``), which the tables then score.
         """
         if not self.config["fit"].get("test_after_fit"):
             return
         callback = self.trainer.checkpoint_callback
-        best = getattr(callback, "best_model_path", "") if callback is not None else ""
+        best = self._fitted_checkpoint or (getattr(callback, "best_model_path", "") if callback is not None else "")
+        model = self.model
+        bands = getattr(model, "bands", None)
         # verbose=False: the package prints its own table of every predictor; Lightning's would repeat it
-        self.trainer.validate(self.model, datamodule=self.datamodule, ckpt_path=best or None, verbose=False)
-        self.trainer.test(self.model, datamodule=self.datamodule, ckpt_path=best or None, verbose=False)
+        if bands is not None and best:
+            bands.fit_on_validation = True
+            self.trainer.validate(model, datamodule=self.datamodule, ckpt_path=best, verbose=False)
+            best = str(write_calibrated_checkpoint(best, bands))
+            rank_zero_info(f"wrote {best}: the band calibrated on the validation trials")
+        self.trainer.validate(model, datamodule=self.datamodule, ckpt_path=best or None, verbose=False)
+        self.trainer.test(model, datamodule=self.datamodule, ckpt_path=best or None, verbose=False)
+
+    def before_predict(self) -> None:
+        """Write the predictions to ``<log dir>/predictions.csv`` unless a PredictionWriter is configured."""
+        if not any(isinstance(c, PredictionWriter) for c in self.trainer.callbacks):
+            self.trainer.callbacks.append(PredictionWriter())
+
+    def after_predict(self) -> None:
+        """Say where the predictions went."""
+        for callback in self.trainer.callbacks:
+            if isinstance(callback, PredictionWriter) and callback.written is not None:
+                rank_zero_info(f"wrote {callback.written}: one row per window and horizon step")
 
 
 def synth_main(args: Sequence[str]) -> None:

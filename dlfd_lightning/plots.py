@@ -101,3 +101,41 @@ def plot_runs_by_horizon(runs: Mapping[str, str | Path], path: str | Path, title
             colour = _FURTHER_RUNS[(i - 1) % len(_FURTHER_RUNS)]
             styles[name] = {"color": colour, "linewidth": 1.6, "linestyle": (0, (1, 1.5))}
     return plot_error_by_horizon(curves, path, title=title, styles=styles)
+
+
+def plot_error_by_size(by_size: Mapping[str, Mapping[str, float]], path: str | Path, title: str = "") -> Path:
+    """Mean position error against ensemble size (the first k members), one line per reported horizon step.
+
+    Args:
+        by_size: ``{k: {metric: value}}`` with metric keys ``pos_mm`` and ``pos_mm@h`` (see
+            :func:`~dlfd_lightning.metrics.step_key`), as an ensemble's test writes them.
+        path: the PNG to write (atomically).
+        title: the figure's title.
+
+    Returns:
+        The path written.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from matplotlib import pyplot as plt
+
+    sizes = [int(k) for k in by_size]
+    keys = [key for key in next(iter(by_size.values())) if key.split("@")[0] == "pos_mm"]
+    fig, ax = plt.subplots(figsize=(6.4, 4.2), dpi=120)
+    for key in keys:
+        step = key.partition("@")[2] or "1"
+        ax.plot(sizes, [by_size[str(k)][key] for k in sizes], marker="o", label=f"horizon step {step}")
+    ax.set_yscale("log")
+    ax.set_xlabel("ensemble size (first k members)")
+    ax.set_ylabel("mean position error (mm)")
+    ax.set_xticks(sizes)
+    ax.set_title(title)
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    target = Path(path)
+    with atomic_path(target) as tmp:
+        fig.savefig(tmp, format="png")
+    plt.close(fig)
+    return target

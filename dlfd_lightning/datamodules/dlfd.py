@@ -9,7 +9,7 @@ from pathlib import Path
 
 import lightning.pytorch as pl
 import numpy as np
-from torch.utils.data import DataLoader
+from torch.utils.data import DataLoader, Dataset, Subset
 
 from dlfd_lightning.checkpoints import load_encoder
 from dlfd_lightning.constants import ALL_VIEWS
@@ -203,6 +203,8 @@ class DLfDDataModule(pl.LightningDataModule):
         self.splits: dict[str, list[int]] = {}
         self.datasets: dict[str, WindowDataset] = {}
         self._trials: dict[int, Trial] = {}
+        # a bagging member's resample of the training windows (see resample_training); None: each once
+        self._train_indices: np.ndarray | None = None
 
     @property
     def spec(self) -> DataSpec:
@@ -273,8 +275,37 @@ class DLfDDataModule(pl.LightningDataModule):
             )
         return self._statistics[reference]
 
+    def train_window_trials(self) -> np.ndarray:
+        """(W,) the trial number of every training window, in the training dataset's order.
+
+        Raises:
+            RuntimeError: Before :meth:`setup`.
+        """
+        if "train" not in self.datasets:
+            raise RuntimeError("DLfDDataModule.setup() must run before its training windows are asked for")
+        dataset = self.datasets["train"]
+        numbers = np.array([seq.number for seq in dataset.sequences], dtype=np.int64)
+        return numbers[dataset.index[:, 0]]
+
+    def resample_training(self, indices: np.ndarray | None) -> None:
+        """Serve these training windows (indices into :meth:`train_window_trials`, repeats allowed) from now on.
+
+        A bagging member's bootstrap resample (see :mod:`~dlfd_lightning.bagging`); None serves every
+        window once again. Only the training loader changes: the normalisation statistics stay those of
+        all training trials, so every member of an ensemble shares them.
+
+        Raises:
+            ValueError: For an index outside the training windows.
+        """
+        if indices is not None:
+            indices = np.asarray(indices, dtype=np.int64)
+            count = len(self.train_window_trials())
+            if indices.size and (indices.min() < 0 or indices.max() >= count):
+                raise ValueError(f"training window indices must lie in [0, {count}), got {indices.min()}..{indices.max()}")
+        self._train_indices = indices
+
     def train_dataloader(self) -> DataLoader:  # type: ignore[type-arg]
-        """Shuffled training windows."""
+        """Shuffled training windows (a bagging member's resample of them, if one is set)."""
         return self._loader("train", shuffle=True)
 
     def val_dataloader(self) -> DataLoader:  # type: ignore[type-arg]
@@ -293,8 +324,11 @@ class DLfDDataModule(pl.LightningDataModule):
     def _loader(self, split: str, shuffle: bool) -> DataLoader:  # type: ignore[type-arg]
         if split not in self.datasets:
             raise RuntimeError("DLfDDataModule.setup() must run before its dataloaders are asked for")
+        dataset: Dataset = self.datasets[split]  # type: ignore[type-arg]
+        if split == "train" and self._train_indices is not None:
+            dataset = Subset(dataset, self._train_indices.tolist())
         return DataLoader(
-            self.datasets[split],
+            dataset,
             batch_size=self.batch_size,
             shuffle=shuffle,
             num_workers=self.num_workers,

@@ -24,6 +24,7 @@ from lightning.pytorch.utilities import rank_zero_info
 from torch import Tensor, nn
 
 from dlfd_lightning import constants as K
+from dlfd_lightning.bands import Bands
 from dlfd_lightning.baselines import BASELINES
 from dlfd_lightning.checkpoints import (
     CHECKPOINT_FORMAT,
@@ -83,6 +84,8 @@ class PoseTask(pl.LightningModule):
     """The optimiser factory of a gradient-trained task (see :meth:`configure_optimizers`)."""
     loss_kind: str = "mse"
     """One of :data:`LOSSES`: the pose loss of a gradient-trained task (see :meth:`use_loss`, :meth:`pose_loss`)."""
+    gives_band: bool = False
+    """Whether the task gives a predictive spread (:meth:`output_and_std`): then it scores and calibrates a band."""
 
     def __init__(self, spec: SpecLike | None = None, residual_to: str = "last_command") -> None:
         super().__init__()
@@ -100,6 +103,8 @@ class PoseTask(pl.LightningModule):
         )
         # the per-step curves of the last epoch of each stage, for the error-by-horizon plot
         self._curves: dict[str, dict[str, dict[str, list[float]]]] = {}
+        # a task with a spread: its band's calibration (saved in the checkpoint) and band metrics
+        self.bands: Bands | None = Bands(horizon) if self.gives_band else None
 
     @property
     def num_outputs(self) -> int:
@@ -226,6 +231,14 @@ class PoseTask(pl.LightningModule):
         """(batch dict) -> (B, H, 7) predicted residual to the reference, standardised."""
         raise NotImplementedError
 
+    def output_and_std(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
+        """A task with :attr:`gives_band`: the (B, H, 7) standardised output and its raw predictive std.
+
+        The std is in pose units (mm for the position) and before calibration; the band is
+        ``pose +- Z95 * scale * std`` (see :mod:`~dlfd_lightning.bands`).
+        """
+        raise NotImplementedError(f"{type(self).__name__} gives no predictive spread")
+
     def extra_metrics(self, stage: str) -> dict[str, float]:
         """Hook: further metrics of the model for the end of a ``val`` or ``test`` epoch; none by default.
 
@@ -283,10 +296,18 @@ class PoseTask(pl.LightningModule):
         checkpoint[FORMAT_KEY] = CHECKPOINT_FORMAT
 
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
-        """Refuse checkpoints of another format, or built for other data than this model's spec."""
+        """Refuse checkpoints of another format, or built for other data than this model's spec.
+
+        A banded task's checkpoint written before bands were calibrated has no ``bands.*`` entries: it loads
+        with the uncalibrated band.
+        """
         check_format(checkpoint, "the checkpoint")
         # the model may have been built from the current data's spec: the checkpoint's own record decides
         self._refuse_mismatch(checkpoint_spec(checkpoint, "the checkpoint"), self.spec, "data")
+        if self.bands is not None:
+            state = checkpoint.setdefault("state_dict", {})
+            for name, value in self.bands.state_dict(prefix="bands.").items():
+                state.setdefault(name, value.clone())
 
     def reference(self, batch: dict[str, Tensor]) -> Tensor:
         """(B, H, 7) the ``residual_to`` baseline's poses for the batch: what a zero output predicts."""
@@ -334,10 +355,23 @@ class PoseTask(pl.LightningModule):
         """
         return self(batch), {}
 
+    def scores_band(self, stage: str) -> bool:
+        """Whether this step of ``stage`` scores the band: a task with a spread, outside fit's own validation.
+
+        The spread can cost a second pass (KF-RMLP's Jacobian); fit's epoch-end validation does not need it.
+        """
+        fitting = self._trainer is not None and self.trainer.state.fn == TrainerFn.FITTING
+        return self.bands is not None and stage in ("val", "test") and not fitting
+
     def _shared_step(self, batch: dict[str, Tensor], stage: str) -> Tensor:
         if stage == "train":
             batch = self.augmented(batch)
-        output, auxiliary = self.output_and_auxiliary_losses(batch)  # (B, H, 7), {name: ()}
+        std: Tensor | None = None
+        if self.scores_band(stage):
+            output, std = self.output_and_std(batch)  # (B, H, 7), (B, H, 7) pose units
+            auxiliary: dict[str, Tensor] = {}
+        else:
+            output, auxiliary = self.output_and_auxiliary_losses(batch)  # (B, H, 7), {name: ()}
         loss = self.pose_loss(output, batch)
         batch_size = output.shape[0]
         # {stage}/loss stays the pose loss alone, comparable across tasks with and without auxiliary targets
@@ -346,7 +380,10 @@ class PoseTask(pl.LightningModule):
             self.log(f"{stage}/{name}", value, batch_size=batch_size)
             loss = loss + value
         if stage in self.metrics:
-            self.update_metrics(stage, batch, self.predict_pose(batch, output))
+            pose = self.predict_pose(batch, output)  # (B, H, 7)
+            self.update_metrics(stage, batch, pose)
+            if std is not None and self.bands is not None:
+                self.bands.update(stage, pose, std, batch[K.NEXT_POSE], batch[K.TARGET_MASK])
         return loss
 
     def update_metrics(self, stage: str, batch: dict[str, Tensor], pred_pose: Tensor) -> None:
@@ -373,9 +410,17 @@ class PoseTask(pl.LightningModule):
         self._shared_step(batch, "test")
 
     def predict_step(self, batch: dict[str, Tensor], batch_idx: int) -> dict[str, Tensor]:
-        """The predicted (B, H, 7) poses of every window, with its trial and sample index."""
-        pose = self.predict_pose(batch, self(batch))
-        return {K.TRIAL: batch[K.TRIAL], K.TIME: batch[K.TIME], K.PRED_POSE: pose}
+        """The predicted (B, H, 7) poses of every window, with its trial and sample index.
+
+        A task with a spread adds each pose's std (pose units, calibrated once the band is): the band is
+        ``pose +- Z95 * std``.
+        """
+        if self.bands is None:
+            pose = self.predict_pose(batch, self(batch))
+            return {K.TRIAL: batch[K.TRIAL], K.TIME: batch[K.TIME], K.PRED_POSE: pose}
+        output, std = self.output_and_std(batch)  # (B, H, 7), (B, H, 7)
+        pose = self.predict_pose(batch, output)
+        return {K.TRIAL: batch[K.TRIAL], K.TIME: batch[K.TIME], K.PRED_POSE: pose, K.PRED_STD: self.bands.band_std(std)}
 
     def on_validation_epoch_end(self) -> None:
         """Log validation metrics of the model and the baselines; print them after ``validate``.
@@ -384,6 +429,12 @@ class PoseTask(pl.LightningModule):
         (and writes ``val_metrics.json``).
         """
         table = self._log_metrics("val")
+        fitting_band = self.bands is not None and self.bands.fit_on_validation
+        if fitting_band and self.bands is not None:
+            scale = self.bands.finish_fit()
+            if scale is not None:
+                rank_zero_info(f"band calibrated on the validation trials; position factors by step: {_rounded(scale)}")
+            return
         if self.trainer.state.fn == TrainerFn.VALIDATING:
             self._report(table, "val")
 
@@ -427,10 +478,18 @@ class PoseTask(pl.LightningModule):
             table[name] = {step_key(k, s): float(v[s - 1]) for s in steps for k, v in values.items()}
             for key, value in table[name].items():
                 self.log(f"{stage}/{name}/{key}", float(value), sync_dist=False)
-        for key, extra in self.extra_metrics(stage).items():
+        extras = self.extra_metrics(stage)
+        if self.bands is not None and self.scores_band(stage):
+            extras.update(self.bands.compute(stage, steps))
+        for key, extra in extras.items():
             table["model"][key] = float(extra)
             self.log(f"{stage}/model/{key}", float(extra), sync_dist=False)
         return table
+
+
+def _rounded(scale: Tensor) -> list[list[float]]:
+    """(H, 7) calibration factors -> their position columns, rounded, for a log line."""
+    return [[round(float(v), 3) for v in row] for row in scale[:, K.POS_SLICE]]
 
 
 def format_table(table: dict[str, dict[str, float]], title: str = "") -> str:

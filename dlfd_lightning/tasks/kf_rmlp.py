@@ -30,8 +30,9 @@ small (``H = 1`` and batch 32 give ``M = 224``; ``H = 25`` and batch 4 give 700)
 Confidence: the predictive variance of output ``i`` is ``diag(G P G^T)_i + r`` (the linearised variance of
 the mean plus the measurement noise the filter would use next: the band of a new label, not only of the
 mean), in standardised residual units; times the residual's training spread it is the variance in pose units.
-Validation and test are scored by :class:`~dlfd_lightning.tasks.base.PoseTask` unchanged; the test also
-reports ``coverage95``, the fraction of label position elements inside the 95% band.
+Validation and test are scored by :class:`~dlfd_lightning.tasks.base.PoseTask` unchanged, band included
+(``cover95``, ``width_mm``, ``nll`` of :mod:`~dlfd_lightning.bands`, raw and once calibrated on the validation
+trials); ``predict`` writes each pose's std beside it.
 """
 
 from __future__ import annotations
@@ -45,7 +46,6 @@ from lightning.pytorch.core.optimizer import LightningOptimizer
 from lightning.pytorch.trainer.states import TrainerFn
 from lightning.pytorch.utilities import rank_zero_info, rank_zero_warn
 from torch import Tensor
-from torchmetrics.aggregation import MeanMetric
 
 from dlfd_lightning import constants as K
 from dlfd_lightning.checkpoints import read_fusion
@@ -55,9 +55,6 @@ from dlfd_lightning.models.rmlp import Activation, RecurrentMLP
 from dlfd_lightning.optim.ekf import EKFMeasurement, EKFMode, EKFStepResult, ExtendedKalmanFilter
 from dlfd_lightning.spec import SpecLike
 from dlfd_lightning.tasks.base import PoseTask
-
-Z95: Final = 1.959963984540054
-"""The two-sided 95% quantile of the standard normal: the band is ``mean +- Z95 * std``."""
 
 FUSION_WIDTHS: Final = ("image_features", "state_features", "calibration_features")
 """Hyperparameters of the encoder's task that shape its fusion; this task's must equal them."""
@@ -99,6 +96,7 @@ class KFRMLPTask(PoseTask):
             settings.
     """
 
+    gives_band = True
     fusion_loaded: Tensor  # buffer: whether the fusion holds the encoder's trained weights
 
     def __init__(
@@ -137,7 +135,6 @@ class KFRMLPTask(PoseTask):
         # fit): test and predict have no optimizer, but their confidence bands need its P.
         self._filter_state: dict[str, Any] | None = None
         self._eval_filter: ExtendedKalmanFilter | None = None
-        self.coverage = MeanMetric()  # fraction of test label elements inside the 95% band
 
     # Model -------------------------------------------------------------------------------------------------
     def latent(self, batch: dict[str, Tensor]) -> Tensor:
@@ -339,31 +336,10 @@ class KFRMLPTask(PoseTask):
             self._filter_state = states[0]
             self._eval_filter = None
 
-    def test_step(self, batch: dict[str, Tensor], batch_idx: int) -> None:
-        """Metrics and baselines as for every task, plus the coverage of the 95% band.
+    def output_and_std(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
+        """The (B, H, 7) standardised output and its (B, H, 7) predictive std in pose units (see :meth:`predictive_std`).
 
-        The RMLP runs twice on the batch (once for the shared metrics, once with its Jacobian for the band):
-        a small price beside duplicating the shared step.
+        Validation and test outside fit, and predict, run the RMLP once with its Jacobian for both.
         """
-        super().test_step(batch, batch_idx)
-        output, std = self.predictive_std(batch)  # (B, H, 7), (B, H, 7)
-        pose = self.predict_pose(batch, output)  # (B, H, 7) float64
-        band = Z95 * self.pose_std(std)[..., K.POS_SLICE]  # (B, H, 3) mm
-        error = (batch[K.NEXT_POSE][..., K.POS_SLICE].to(torch.float64) - pose[..., K.POS_SLICE]).abs()
-        # the labels that exist, in the dimensions that vary (a constant one has no band)
-        counted = batch[K.TARGET_MASK][..., None] & (self.normalizer.residual_scale()[:, K.POS_SLICE] > 0)
-        self.coverage.update((error <= band)[counted].to(torch.float64))
-
-    def extra_metrics(self, stage: str) -> dict[str, float]:
-        """``coverage95`` at test: fraction of label position elements inside ``mean +- 1.96 std``."""
-        if stage != "test":
-            return {}
-        value = float(self.coverage.compute())
-        self.coverage.reset()
-        return {"coverage95": value}
-
-    def predict_step(self, batch: dict[str, Tensor], batch_idx: int) -> dict[str, Tensor]:
-        """Each window's predicted next pose and its standard deviation (pose units), trial and sample index."""
-        output, std = self.predictive_std(batch)  # (B, H, 7), (B, H, 7)
-        pose = self.predict_pose(batch, output)  # (B, H, 7) float64
-        return {K.TRIAL: batch[K.TRIAL], K.TIME: batch[K.TIME], K.PRED_POSE: pose, K.PRED_STD: self.pose_std(std)}
+        output, std = self.predictive_std(batch)  # (B, H, 7), (B, H, 7) standardised
+        return output, self.pose_std(std)

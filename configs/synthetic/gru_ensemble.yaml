@@ -1,0 +1,60 @@
+# Bagged GRU heads on the quickstart's synthetic data: the paper's GRU ensemble, 5 members, bootstrap by trial.
+#
+# Each member is the GRU of configs/synthetic/gru.yaml on the frozen features of the quickstart F-CNN; member k
+# trains on a resample of the 45 training trials drawn with replacement (seed k), one member after another.
+# The prediction is the members' mean; their spread (std of the members' poses) is the confidence band,
+# calibrated on the validation trials (split conformal, one factor per horizon step and pose element) and
+# written as ensemble/ensemble-calibrated.ckpt. The test prints the ensemble beside the three baselines, the
+# band raw and calibrated (cover95 = % of test positions inside the 95% band, width_mm, nll), and the error
+# of the ensembles of the first 1..5 members (test_metrics_by_size.json, test_error_by_size.png).
+# A killed run resumes where it stopped: run the same command again (finished members are loaded, the member
+# it was on resumes from its last.ckpt).
+# Budget (2 CPU cores, after the quickstart): see the README's measured figures.
+#
+#   python -m dlfd_lightning fit --config configs/quickstart.yaml
+#   python -m dlfd_lightning fit --config configs/synthetic/gru_ensemble.yaml \
+#       --data.encoder_ckpt outputs/quickstart/lightning_logs/version_0/checkpoints/last.ckpt
+#   python -m dlfd_lightning predict --config configs/synthetic/gru_ensemble.yaml \
+#       --data.encoder_ckpt outputs/quickstart/lightning_logs/version_0/checkpoints/last.ckpt \
+#       --ckpt_path outputs/synthetic/gru_ensemble/ensemble/ensemble-calibrated.ckpt
+seed_everything: 0
+test_after_fit: true
+trainer:
+  max_epochs: 10
+  accelerator: cpu
+  devices: 1
+  log_every_n_steps: 10
+  default_root_dir: outputs/synthetic/gru_ensemble
+  callbacks:
+    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
+      init_args:
+        monitor: val/model/AE
+        mode: min
+        save_last: true
+model:
+  class_path: dlfd_lightning.tasks.ensemble.EnsembleTask
+  init_args:
+    members: 5
+    bootstrap: trial
+    member:
+      class_path: dlfd_lightning.tasks.sequence.RecurrentTask
+      init_args:
+        head: gru
+        hidden: [150, 100]
+        dense: [50, 40]
+        image_features: 30
+        state_features: 25
+        calibration_features: 25
+        optimizer:
+          class_path: torch.optim.Adam
+          init_args:
+            lr: 0.001
+data:
+  root: data/synthetic
+  synthetic_trials: 80
+  synthetic_samples: [60, 90]
+  views: [p1_left, p2_left]
+  window: 10
+  sample_stride: 2
+  image_size: [61, 78]
+  batch_size: 32
