@@ -17,6 +17,7 @@ ratios, divided by Z95, so that the calibrated band holds at least 95% of exchan
 from __future__ import annotations
 
 import math
+from typing import cast
 
 import torch
 from torch import Tensor, nn
@@ -97,7 +98,9 @@ def fit_band_scale(ratios: Tensor, counted: Tensor, level: float = LEVEL) -> Ten
         none, so ``Z95 * s * std`` holds ``level`` of the calibration labels.
     """
     if ratios.shape != counted.shape or ratios.dim() != 3:
-        raise ValueError(f"ratios and counted must both be (N, H, 7), got {tuple(ratios.shape)} and {tuple(counted.shape)}")
+        raise ValueError(
+            f"ratios and counted must both be (N, H, 7), got {tuple(ratios.shape)} and {tuple(counted.shape)}"
+        )
     scale = torch.ones(ratios.shape[1:], dtype=torch.float64)
     for h in range(ratios.shape[1]):
         for j in range(ratios.shape[2]):
@@ -131,11 +134,17 @@ class Bands(nn.Module):
         self.register_buffer("scale", torch.ones(horizon, POSE_DIM, dtype=torch.float64))
         self.register_buffer("calibrated", torch.tensor(False))
         self.metrics = nn.ModuleDict(
-            {stage: nn.ModuleDict({"raw": BandErrors(horizon), "cal": BandErrors(horizon)}) for stage in ("val", "test")}
+            {
+                stage: nn.ModuleDict({"raw": BandErrors(horizon), "cal": BandErrors(horizon)})
+                for stage in ("val", "test")
+            }
         )
         self.fit_on_validation = False
         self._ratios: list[Tensor] = []
         self._counted: list[Tensor] = []
+
+    def _metric(self, stage: str, kind: str) -> BandErrors:
+        return cast(BandErrors, cast(nn.ModuleDict, self.metrics[stage])[kind])
 
     def band_std(self, std: Tensor) -> Tensor:
         """(B, H, 7) raw std -> the std the band uses: calibrated if :attr:`calibrated`."""
@@ -143,10 +152,9 @@ class Bands(nn.Module):
 
     def update(self, stage: str, pred_pose: Tensor, std: Tensor, true_pose: Tensor, mask: Tensor) -> None:
         """Score a batch's raw (and, once calibrated, calibrated) band; collect its ratios when fitting."""
-        metrics = self.metrics[stage]
-        metrics["raw"].update(pred_pose, std, true_pose, mask)
+        self._metric(stage, "raw").update(pred_pose, std, true_pose, mask)
         if bool(self.calibrated):
-            metrics["cal"].update(pred_pose, self.band_std(std), true_pose, mask)
+            self._metric(stage, "cal").update(pred_pose, self.band_std(std), true_pose, mask)
         if stage == "val" and self.fit_on_validation:
             sigma = std.to(torch.float64)
             counted = mask[..., None] & (sigma > 0)  # (B, H, 7)
@@ -173,7 +181,7 @@ class Bands(nn.Module):
         out: dict[str, float] = {}
         kinds = ("raw", "cal") if bool(self.calibrated) else ("raw",)
         for kind in kinds:
-            metric = self.metrics[stage][kind]
+            metric = self._metric(stage, kind)
             values = {k: v.reshape(-1) for k, v in metric.compute().items()}  # {name: (H,)}
             metric.reset()
             suffix = CALIBRATED_SUFFIX if kind == "cal" else ""

@@ -104,12 +104,12 @@ def write_task_checkpoint(task: nn.Module, path: str | Path) -> Path:
     Returns:
         The path written.
     """
-    import lightning.pytorch as pl
+    import lightning
 
     checkpoint: dict[str, Any] = {
         "epoch": 0,
         "global_step": 0,
-        "pytorch-lightning_version": pl.__version__,
+        "pytorch-lightning_version": lightning.__version__,
         "state_dict": task.state_dict(),
         "hyper_parameters": dict(getattr(task, "hparams", {})),
     }

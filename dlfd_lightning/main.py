@@ -104,22 +104,24 @@ class DLfDCLI(LightningCLI):
         model = self.model
         bands = getattr(model, "bands", None)
         # verbose=False: the package prints its own table of every predictor; Lightning's would repeat it
-        if bands is not None and best:
+        if bands is not None:
             bands.fit_on_validation = True
-            self.trainer.validate(model, datamodule=self.datamodule, ckpt_path=best, verbose=False)
-            best = str(write_calibrated_checkpoint(best, bands))
-            rank_zero_info(f"wrote {best}: the band calibrated on the validation trials")
+            self.trainer.validate(model, datamodule=self.datamodule, ckpt_path=best or None, verbose=False)
+            if best:  # else (a fast_dev_run, say) the weights in memory are scored, calibrated in memory
+                best = str(write_calibrated_checkpoint(best, bands))
+                rank_zero_info(f"wrote {best}: the band calibrated on the validation trials")
         self.trainer.validate(model, datamodule=self.datamodule, ckpt_path=best or None, verbose=False)
         self.trainer.test(model, datamodule=self.datamodule, ckpt_path=best or None, verbose=False)
 
     def before_predict(self) -> None:
         """Write the predictions to ``<log dir>/predictions.csv`` unless a PredictionWriter is configured."""
-        if not any(isinstance(c, PredictionWriter) for c in self.trainer.callbacks):
-            self.trainer.callbacks.append(PredictionWriter())
+        callbacks: list[pl.Callback] = self.trainer.callbacks  # type: ignore[attr-defined]
+        if not any(isinstance(c, PredictionWriter) for c in callbacks):
+            callbacks.append(PredictionWriter())
 
     def after_predict(self) -> None:
         """Say where the predictions went."""
-        for callback in self.trainer.callbacks:
+        for callback in self.trainer.callbacks:  # type: ignore[attr-defined]
             if isinstance(callback, PredictionWriter) and callback.written is not None:
                 rank_zero_info(f"wrote {callback.written}: one row per window and horizon step")
 

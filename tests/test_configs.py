@@ -34,9 +34,11 @@ def reads_features(config: Path) -> bool:
     """Whether the config's model learns from cached encoder features (it then needs data.encoder_ckpt).
 
     Such a task has no image backbone of its own: RecurrentTask without ``backbone``, KFRMLPTask (which
-    has no such argument); a CNN task's backbone defaults to the F-CNN.
+    has no such argument); a CNN task's backbone defaults to the F-CNN. An ensemble reads what its member reads.
     """
     model: dict[str, Any] = yaml.safe_load(config.read_text())["model"]
+    if str(model["class_path"]).endswith(".EnsembleTask"):
+        model = model["init_args"]["member"]
     module, _, name = str(model["class_path"]).rpartition(".")
     task = getattr(importlib.import_module(module), name)
     init = model.get("init_args") or {}

@@ -245,7 +245,7 @@ def test_reported_steps_and_their_keys() -> None:
     assert reported_steps(7) == [1, 5, 7]  # the steps within the horizon, and always its last
     assert reported_steps(25) == [1, 5, 10, 25] and reported_steps(40) == [1, 5, 10, 25, 40]
     assert step_key("pos_mm", 1) == "pos_mm" and step_key("MAE", 10) == "MAE@10"
-    for metric, step in (("pos_mm", 1), ("E>0.01", 5), ("coverage95", 25)):
+    for metric, step in (("pos_mm", 1), ("E>0.01", 5), ("cover95_cal", 25)):
         assert split_step_key(step_key(metric, step)) == (metric, step)
 
 

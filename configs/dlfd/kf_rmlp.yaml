@@ -8,8 +8,9 @@
 # steps of that latent and is trained by the global extended Kalman filter (P: 1787 x 1787 float64, 26 MB),
 # one multi-stream update per batch of 32 windows (224 scalar measurements), predicting the next commanded
 # pose of Arm 2 as a delta from its current pose. Every prediction gets a 95% band from P; `test` prints the
-# usual table (model beside the persistence, constant-velocity and last-command baselines) plus coverage95, the fraction of
-# label positions inside the band.
+# usual table (model beside the persistence, constant-velocity and last-command baselines) plus the band,
+# raw and calibrated on the validation trials (<best>-calibrated.ckpt): cover95 (% of label positions inside
+# it), width_mm and nll.
 # Filter settings: P0 = I, R annealed 1 -> 0.1 and Q 1e-3 -> 1e-6 over the run's ~3000 updates; chosen on
 # tiny synthetic runs, not tuned on d-lfd (the test trials stay unseen).
 # Split: the same as fcnn.yaml (by trial within trials 1-50, seed 0), so no test trial trained the encoder,

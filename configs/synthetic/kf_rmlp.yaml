@@ -6,8 +6,9 @@
 # fusion (30 image + 25 state + 25 calibration features: the 80-D latent) is copied into this model and kept
 # fixed. A RecurrentMLP (one hidden layer of 20 self-recurrent tanh neurons, 7 outputs; n = 1787 weights)
 # reads windows of 10 steps of that latent and is trained by the global EKF, one multi-stream update per
-# batch (no gradients, no learning rate). `test` prints the usual table plus coverage95, the fraction of
-# label positions inside the predicted 95% band.
+# batch (no gradients, no learning rate). After fit the 95% band from P is calibrated on the validation
+# trials (<best>-calibrated.ckpt); the tables add the band raw and calibrated: cover95 (% of label positions
+# inside it), width_mm and nll.
 # Data: the quickstart's 80 synthetic trials in data/synthetic, with the quickstart's synthetic settings, so
 # whichever of them runs first writes the same data (split by trial: 45 train, 19 validation, 16 test; seed 0),
 # and the copied fusion meets inputs standardised with the statistics it was trained with.

@@ -301,7 +301,9 @@ class DLfDDataModule(pl.LightningDataModule):
             indices = np.asarray(indices, dtype=np.int64)
             count = len(self.train_window_trials())
             if indices.size and (indices.min() < 0 or indices.max() >= count):
-                raise ValueError(f"training window indices must lie in [0, {count}), got {indices.min()}..{indices.max()}")
+                raise ValueError(
+                    f"training window indices must lie in [0, {count}), got {indices.min()}..{indices.max()}"
+                )
         self._train_indices = indices
 
     def train_dataloader(self) -> DataLoader:  # type: ignore[type-arg]

@@ -1,4 +1,4 @@
-"""Bagging ensembles of any task: m members on bootstrap resamples, their mean as the prediction, their spread as a band.
+"""Bagging ensembles of any task: m members on bootstrap resamples, their mean the prediction, their spread a band.
 
 The paper bags its best CNN and its GRU. An :class:`EnsembleTask` holds the members of one task class and
 configuration; :func:`~dlfd_lightning.ensemble_training.train_ensemble` (what ``python -m dlfd_lightning fit``

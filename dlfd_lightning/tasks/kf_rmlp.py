@@ -337,7 +337,7 @@ class KFRMLPTask(PoseTask):
             self._eval_filter = None
 
     def output_and_std(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
-        """The (B, H, 7) standardised output and its (B, H, 7) predictive std in pose units (see :meth:`predictive_std`).
+        """The (B, H, 7) standardised output and its (B, H, 7) predictive std in pose units (:meth:`predictive_std`).
 
         Validation and test outside fit, and predict, run the RMLP once with its Jacobian for both.
         """

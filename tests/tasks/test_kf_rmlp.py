@@ -106,7 +106,9 @@ def test_configs_fit_and_test_with_fast_dev_run(
                 "true",
             )
         )
-    assert "coverage95" in caplog.text  # test_after_fit printed the table with the band's coverage
+    # test_after_fit calibrated the band on validation (in memory: a fast_dev_run saves no checkpoint), then
+    # printed the tables with the raw and the calibrated band
+    assert "cover95_cal" in caplog.text and "band calibrated on the validation trials" in caplog.text
     assert "mode 'global' over n = 1787 weights" in caplog.text  # the paper's 80 -> 20 -> 7 RMLP
 
 
@@ -122,10 +124,11 @@ def test_a_fit_then_test_logs_the_coverage_of_the_band(
     assert not any(k.startswith("encoder.") for k in saved["state_dict"])
     with caplog.at_level("INFO"):
         main(cli_args("test", CONFIGS[0], tiny_root, tmp_path, "kf", *args, "--ckpt_path", str(head)))
-    assert "coverage95" in caplog.text
+    assert "cover95" in caplog.text
     metrics = json.loads(next((tmp_path / "kf").rglob("test_metrics.json")).read_text())
-    assert 0.0 <= metrics["model"]["coverage95"] <= 1.0
-    assert "coverage95" not in metrics["persistence"]
+    assert 0.0 <= metrics["model"]["cover95"] <= 100.0 and metrics["model"]["width_mm"] > 0
+    assert "cover95" not in metrics["persistence"]
+    assert "cover95_cal" not in metrics["model"]  # never calibrated: only the raw band is reported
 
 
 def test_training_reduces_the_loss_and_predict_gives_mean_and_std(encoder: tuple[Path, Path], tiny_root: Path) -> None:
@@ -251,13 +254,13 @@ def test_coverage_is_the_share_of_label_positions_inside_the_predicted_band(
     model = _task(dm)
     _trainer(1, limit_train_batches=3).fit(model, datamodule=dm)
     trainer = _trainer(1, default_root_dir=tmp_path)  # where test writes test_metrics.json
-    coverage = trainer.test(model, datamodule=dm, verbose=False)[0]["test/model/coverage95"]
+    coverage = trainer.test(model, datamodule=dm, verbose=False)[0]["test/model/cover95"]
     preds = cast(list[dict[str, torch.Tensor]], trainer.predict(model, datamodule=dm))  # test windows, in order
     pose, std = (torch.cat([p[key] for p in preds])[:, 0] for key in ("pose", "std"))  # (S, 7) each
     windows = dm.datasets["test"]
     label = windows.__getitems__(list(range(len(windows))))[K.NEXT_POSE][:, 0]  # (S, 7)
     moves = model.normalizer.residual_scale()[0, K.POS_SLICE] > 0
     inside = (label - pose)[:, K.POS_SLICE].abs() <= 1.959963984540054 * std[:, K.POS_SLICE]  # (S, 3)
-    expected = inside[:, moves].double().mean().item()
+    expected = 100 * inside[:, moves].double().mean().item()
     assert expected > 0.0  # a band that holds no label at all would be a broken band
-    assert coverage == pytest.approx(expected, abs=1e-6)
+    assert coverage == pytest.approx(expected, abs=1e-4)
