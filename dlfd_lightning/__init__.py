@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING
 
 from dlfd_lightning._exports import lazy_exports
 
-__version__ = "0.3.0"
+__version__ = "0.4.0"
 
 # public name -> the module that defines it
 _EXPORTS = {
@@ -26,6 +26,8 @@ _EXPORTS = {
     "CNNRegressionTask": "dlfd_lightning.tasks.regression",
     "RecurrentTask": "dlfd_lightning.tasks.sequence",
     "KFRMLPTask": "dlfd_lightning.tasks.kf_rmlp",
+    "EnsembleTask": "dlfd_lightning.tasks.ensemble",
+    "train_ensemble": "dlfd_lightning.ensemble_training",
     "ExtendedKalmanFilter": "dlfd_lightning.optim.ekf",
     "PoseErrors": "dlfd_lightning.metrics",
     "CheckpointError": "dlfd_lightning.errors",
@@ -38,21 +40,25 @@ __all__ = [
     "DLfDDataModule",
     "DataSpec",
     "DatasetError",
+    "EnsembleTask",
     "ExtendedKalmanFilter",
     "KFRMLPTask",
     "PoseErrors",
     "PoseTask",
     "RecurrentTask",
     "__version__",
+    "train_ensemble",
 ]
 
 if TYPE_CHECKING:
     from dlfd_lightning.datamodules.dlfd import DLfDDataModule
+    from dlfd_lightning.ensemble_training import train_ensemble
     from dlfd_lightning.errors import CheckpointError, DatasetError
     from dlfd_lightning.metrics import PoseErrors
     from dlfd_lightning.optim.ekf import ExtendedKalmanFilter
     from dlfd_lightning.spec import DataSpec
     from dlfd_lightning.tasks.base import PoseTask
+    from dlfd_lightning.tasks.ensemble import EnsembleTask
     from dlfd_lightning.tasks.kf_rmlp import KFRMLPTask
     from dlfd_lightning.tasks.regression import CNNRegressionTask
     from dlfd_lightning.tasks.sequence import RecurrentTask

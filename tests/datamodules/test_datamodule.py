@@ -147,3 +147,27 @@ def test_the_state_options_reach_the_served_state(tiny_root: Path, tmp_path: Pat
 def test_bad_horizon_and_state_options_are_named(tiny_root: Path, tmp_path: Path, kwargs: dict, message: str) -> None:
     with pytest.raises(DatasetError, match=message):
         _dm(tiny_root, tmp_path, **kwargs)
+
+
+def test_a_training_resample_changes_the_training_loader_only(tiny_root: Path, tmp_path: Path) -> None:
+    dm = DLfDDataModule(root=str(tiny_root), cache_dir=str(tmp_path), cache_workers=0, image_size=(24, 32))
+    with pytest.raises(RuntimeError, match="setup"):
+        dm.train_window_trials()
+    dm.prepare_data()
+    dm.setup("fit")
+    trials = dm.train_window_trials()
+    assert set(trials.tolist()) == set(dm.splits["train"]) and len(trials) == len(dm.datasets["train"])
+    statistics = dm.statistics()["state_std"].copy()
+    first = trials[0]
+    twice = np.concatenate([np.flatnonzero(trials == first)] * 2)  # one trial, drawn twice
+    dm.resample_training(twice)
+    served = [int(t) for batch in dm.train_dataloader() for t in batch[K.TRIAL]]
+    assert sorted(served) == [int(first)] * len(twice)
+    assert len(dm.val_dataloader().dataset) == len(dm.datasets["val"])  # validation is not resampled
+    np.testing.assert_array_equal(dm.statistics()["state_std"], statistics)  # nor the statistics
+    dm.setup("fit")  # Lightning sets up again at every fit: the resample stays
+    assert len([t for batch in dm.train_dataloader() for t in batch[K.TRIAL]]) == len(twice)
+    dm.resample_training(None)
+    assert len([t for batch in dm.train_dataloader() for t in batch[K.TRIAL]]) == len(trials)
+    with pytest.raises(ValueError, match=rf"indices must lie in \[0, {len(trials)}\), got 0\.\.{len(trials)}"):
+        dm.resample_training(np.array([0, len(trials)]))

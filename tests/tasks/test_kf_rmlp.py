@@ -14,6 +14,7 @@ from lightning.pytorch.callbacks import ModelCheckpoint
 from torch.utils.data import DataLoader
 
 from dlfd_lightning import constants as K
+from dlfd_lightning.checkpoints import write_calibrated_checkpoint
 from dlfd_lightning.datamodules.dlfd import DLfDDataModule
 from dlfd_lightning.main import main
 from dlfd_lightning.optim.ekf import ExtendedKalmanFilter
@@ -245,6 +246,20 @@ def test_bands_after_loading_a_checkpoint_are_those_of_the_trained_filter(
     torch.testing.assert_close(restored, live, rtol=1e-9, atol=0)
     torch.testing.assert_close(loaded, live, rtol=1e-9, atol=0)
     assert not torch.allclose(prior[:, moves], live[:, moves], rtol=1e-3)
+
+    # a calibrated copy predicts the calibrated std; the original stays as it was
+    assert trained.bands is not None
+    trained.bands.scale.fill_(2.0)
+    trained.bands.calibrated.fill_(True)
+    calibrated = write_calibrated_checkpoint(tmp_path / "last.ckpt", trained.bands)
+    assert calibrated == tmp_path / "last-calibrated.ckpt"
+    torch.testing.assert_close(stds(_task(dm), ckpt_path=str(calibrated)), 2 * live, rtol=1e-9, atol=0)
+    torch.testing.assert_close(stds(_task(dm), ckpt_path=str(tmp_path / "last.ckpt")), live, rtol=1e-9, atol=0)
+    # a checkpoint written before bands were calibrated (no bands.* entries) loads with the raw band
+    old = torch.load(tmp_path / "last.ckpt", map_location="cpu", weights_only=True)
+    old["state_dict"] = {k: v for k, v in old["state_dict"].items() if not k.startswith("bands.")}
+    torch.save(old, tmp_path / "old.ckpt")
+    torch.testing.assert_close(stds(_task(dm), ckpt_path=str(tmp_path / "old.ckpt")), live, rtol=1e-9, atol=0)
 
 
 def test_coverage_is_the_share_of_label_positions_inside_the_predicted_band(
