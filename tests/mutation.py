@@ -40,6 +40,8 @@ CORE: dict[str, tuple[str, ...]] = {
         "not lightning_manual_optimisation",
     ),
     "dlfd_lightning/data/reader.py": ("tests/data/test_reader.py",),
+    "dlfd_lightning/bands.py": ("tests/test_bands.py",),
+    "dlfd_lightning/bagging.py": ("tests/test_bagging.py",),
 }
 GOAL = 0.9
 
