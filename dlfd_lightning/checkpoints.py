@@ -39,6 +39,7 @@ __all__ = [
     "CHECKPOINT_FORMAT",
     "ENCODER_HPARAMS",
     "FORMAT_KEY",
+    "TASK_CLASS_KEY",
     "checkpoint_spec",
     "convert_checkpoint",
     "encoder_hash",
@@ -59,6 +60,9 @@ hyperparameter (a :class:`~dlfd_lightning.spec.DataSpec` as a dict), 1 had them 
 
 FORMAT_KEY: Final = "dlfd_format"
 """Where a checkpoint records its format."""
+
+TASK_CLASS_KEY: Final = "dlfd_task_class"
+"""Where a checkpoint records the import path of the task class that wrote it (what loads it back)."""
 
 ENCODER_HPARAMS: Final = ("backbone", "backbone_kwargs", "shared_encoder")
 """The task hyperparameters that, with the weights and the spec's ``in_chans``, decide what an encoder computes."""

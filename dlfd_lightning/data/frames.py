@@ -35,7 +35,7 @@ import numpy.typing as npt
 from dlfd_lightning.data.store import ArrayStore, source_identity
 from dlfd_lightning.errors import DatasetError
 
-__all__ = ["CACHE_FORMAT_VERSION", "FrameCache", "FrameSpec", "VideoJob", "decode_frames"]
+__all__ = ["CACHE_FORMAT_VERSION", "FrameCache", "FrameSpec", "VideoJob", "decode_frames", "preprocess_frame"]
 
 CACHE_FORMAT_VERSION: Final = 2
 """Bump when the decoding or the stored layout changes, so old entries are no longer matched."""
@@ -123,7 +123,7 @@ class VideoJob:
         object.__setattr__(self, "frame_indices", _check_indices(path, self.frame_indices))
 
 
-def _preprocess(bgr: cv2.typing.MatLike, spec: FrameSpec, out: npt.NDArray[np.uint8]) -> None:
+def preprocess_frame(bgr: cv2.typing.MatLike, spec: FrameSpec, out: npt.NDArray[np.uint8]) -> None:
     """Resize one decoded BGR frame and convert its colours, writing straight into ``out`` (C, H, W).
 
     Frames are stored channel-first, the layout models take, so serving a window is a plain copy with no
@@ -207,7 +207,7 @@ def decode_frames(
             if not ok:
                 raise DatasetError(f"video {path}: frame {index} was read but OpenCV could not decode it")
             first = out[wanted[0]]  # (C, H, W), a contiguous view written in place
-            _preprocess(bgr, spec, first)
+            preprocess_frame(bgr, spec, first)
             if len(wanted) > 1:  # two samples on one frame: copy, do not resize again
                 out[wanted[1:]] = first
     finally:

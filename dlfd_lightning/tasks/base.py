@@ -29,6 +29,7 @@ from dlfd_lightning.baselines import BASELINES
 from dlfd_lightning.checkpoints import (
     CHECKPOINT_FORMAT,
     FORMAT_KEY,
+    TASK_CLASS_KEY,
     check_format,
     checkpoint_spec,
     load_backbone_weights,
@@ -292,8 +293,9 @@ class PoseTask(pl.LightningModule):
         raise CheckpointError(f"the model was built for other data ({listed}); {hint}")
 
     def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
-        """Stamp the checkpoint format, so later versions can refuse or convert old files."""
+        """Stamp the checkpoint format (later versions refuse or convert old files) and the task's class."""
         checkpoint[FORMAT_KEY] = CHECKPOINT_FORMAT
+        checkpoint[TASK_CLASS_KEY] = f"{type(self).__module__}.{type(self).__qualname__}"
 
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         """Refuse checkpoints of another format, or built for other data than this model's spec.

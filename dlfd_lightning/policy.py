@@ -1,0 +1,245 @@
+"""The trained model in the control loop: one sample at a time, its window kept inside.
+
+A :class:`Policy` wraps a task checkpoint. At every sample the controller hands it the newest frame of each
+view and what it measured (:class:`Measurement`: both arms' poses and joints, and the command it sent at the
+previous sample); :meth:`Policy.step` returns the next H commanded poses of Arm 2, with their std where the
+model gives a band. The policy builds its inputs with the functions the training data is built with
+(:func:`~dlfd_lightning.data.windows.robot_state`, the frame cache's preprocessing, the feature cache's frozen
+encoder), so its outputs are those of batch ``predict`` on the same trial::
+
+    policy = Policy.from_checkpoint("best.ckpt", root="../shared/d-lfd")  # calibration from the root
+    policy.reset()                                                         # a new trial
+    for frames, measured in stream:                 # frames: {view: (H0, W0, 3) BGR uint8 from the camera}
+        action = policy.step(frames, measured)      # action.pose: (H, 7), action.std: (H, 7) or None
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from dlfd_lightning import constants as K
+from dlfd_lightning.checkpoints import TASK_CLASS_KEY, load_encoder, read_checkpoint
+from dlfd_lightning.data.frames import FrameSpec, preprocess_frame
+from dlfd_lightning.data.reader import align_quaternions, read_calibration
+from dlfd_lightning.data.windows import last_commands, robot_state
+from dlfd_lightning.errors import CheckpointError, DatasetError
+from dlfd_lightning.models.encoder import FrozenEncoder
+from dlfd_lightning.tasks.base import PoseTask
+
+
+@dataclass(frozen=True)
+class Measurement:
+    """What the controller knows at sample t besides the frames.
+
+    Attributes:
+        arm2_pose: (7,) Arm 2's measured pose (quaternion x, y, z, w; position mm), field d of Data.mat.
+        arm2_joints: (6,) Arm 2's joints.
+        arm1_pose: (7,) Arm 1's measured pose (field c).
+        arm1_joints: (6,) Arm 1's joints.
+        last_command: (7,) the command sent to Arm 2 at t-1 (field f of t-1); None at a trial's first sample.
+    """
+
+    arm2_pose: np.ndarray
+    arm2_joints: np.ndarray
+    arm1_pose: np.ndarray
+    arm1_joints: np.ndarray
+    last_command: np.ndarray | None = None
+
+
+@dataclass(frozen=True)
+class Action:
+    """The policy's answer at one sample.
+
+    Attributes:
+        pose: (H, 7) the next H commanded poses of Arm 2 (f[t] .. f[t+H-1]).
+        std: (H, 7) their std (pose units; calibrated if the checkpoint's band is), or None for a model
+            without a band.
+    """
+
+    pose: np.ndarray
+    std: np.ndarray | None
+
+
+@dataclass
+class _History:
+    """The trial so far, as the columns :func:`robot_state` reads (one row per sample)."""
+
+    arm2_pose: list[np.ndarray] = field(default_factory=list)
+    arm2_joints: list[np.ndarray] = field(default_factory=list)
+    arm1_pose: list[np.ndarray] = field(default_factory=list)
+    arm1_joints: list[np.ndarray] = field(default_factory=list)
+    # f[s] for s < t; the row of t is a placeholder that nothing reads (robot_state never reads f[t])
+    arm2_next: list[np.ndarray] = field(default_factory=list)
+    inputs: list[np.ndarray] = field(default_factory=list)  # per sample (V, C, H, W) frames or (V, F) features
+
+
+class _Columns:
+    """The history's lists as the (T, k) arrays :func:`robot_state` takes from a trial."""
+
+    def __init__(self, history: _History) -> None:
+        for name in ("arm2_pose", "arm2_joints", "arm1_pose", "arm1_joints", "arm2_next"):
+            setattr(self, name, np.stack(getattr(history, name)))
+
+
+class Policy:
+    """A task checkpoint run one sample at a time (see the module docstring).
+
+    Args:
+        task: the trained task (put in eval mode).
+        calibration: (V, C) calibration of the task's views, in its order (:func:`read_calibration`).
+        encoder: for a task that reads cached features, the frozen encoder that wrote them.
+
+    Raises:
+        CheckpointError: For a feature-reading task without its encoder, or an encoder of other features.
+        DatasetError: For a calibration of the wrong shape.
+    """
+
+    def __init__(self, task: PoseTask, calibration: np.ndarray, encoder: FrozenEncoder | None = None) -> None:
+        spec = task.spec
+        if spec.serves_features and encoder is None:
+            raise CheckpointError("the model reads cached features: give Policy its encoder (encoder_ckpt)")
+        if spec.serves_features and encoder is not None and encoder.identity != spec.encoder_hash:
+            raise CheckpointError(
+                f"the encoder's features ({encoder.identity[:12]}) are not those the model was trained on "
+                f"({spec.encoder_hash[:12]}); give the encoder_ckpt its data used"
+            )
+        if calibration.shape != (spec.num_views, spec.calibration_dim):
+            raise DatasetError(
+                f"calibration must be ({spec.num_views}, {spec.calibration_dim}) for views {list(spec.views)}, "
+                f"got {calibration.shape}"
+            )
+        self.task = task.eval()
+        self.spec = spec
+        self.encoder = encoder
+        self.frame_spec = FrameSpec(spec.image_size, grayscale=spec.in_chans == 1)
+        self.calibration = torch.as_tensor(calibration, dtype=torch.float32)[None]  # (1, V, C)
+        self._history = _History()
+
+    @classmethod
+    def from_checkpoint(
+        cls,
+        path: str | Path,
+        calibration: np.ndarray | None = None,
+        root: str | Path | None = None,
+        encoder_ckpt: str | Path | None = None,
+    ) -> Policy:
+        """The policy of a task checkpoint (read with ``weights_only=True``).
+
+        Args:
+            path: the checkpoint (``last.ckpt``, ``best.ckpt``, an ensemble's ``ensemble-calibrated.ckpt``).
+            calibration: (V, C) calibration of the model's views; or give ``root``.
+            root: a d-lfd folder whose ``calibrationData.csv`` holds the views' calibration.
+            encoder_ckpt: the encoder whose features a feature-reading model was trained on.
+
+        Raises:
+            CheckpointError: For a bad checkpoint, or a feature model without its encoder.
+            DatasetError: Without calibration or root.
+        """
+        import importlib
+
+        checkpoint = read_checkpoint(path)
+        class_path = checkpoint.get(TASK_CLASS_KEY) or checkpoint["hyper_parameters"].get("_class_path")
+        if not isinstance(class_path, str):
+            raise CheckpointError(f"{path} does not say which task wrote it; build the task and give it to Policy")
+        module, _, name = class_path.rpartition(".")
+        task_class = getattr(importlib.import_module(module), name)
+        task = task_class.load_from_checkpoint(path, map_location="cpu")
+        if calibration is None:
+            if root is None:
+                raise DatasetError("Policy.from_checkpoint needs the views' calibration: give calibration or root")
+            calibration = read_calibration(root, list(task.spec.views))
+        encoder = load_encoder(encoder_ckpt)[0] if encoder_ckpt is not None else None
+        return cls(task, calibration, encoder)
+
+    def reset(self) -> None:
+        """Forget the trial: the next :meth:`step` is a trial's first sample."""
+        self._history = _History()
+
+    def step(self, frames: Mapping[str, np.ndarray], measured: Measurement) -> Action:
+        """Take sample t's frames and measurement; return the next H commanded poses.
+
+        Args:
+            frames: view -> its newest frame: a decoded (H0, W0, 3) BGR uint8 camera image (resized here as
+                the frame cache resizes), or an already preprocessed (C, H, W) uint8 frame of the model's size.
+            measured: the sample's kinematics and the command sent at the previous sample.
+
+        Raises:
+            DatasetError: For a missing view or a frame of the wrong shape or type.
+        """
+        history = self._history
+        inputs = self._inputs(frames)  # checked and computed before the history changes: a bad step leaves none
+        pose = np.asarray(measured.arm2_pose, dtype=np.float64)
+        if history.arm2_pose:
+            if measured.last_command is None:
+                raise DatasetError("Measurement.last_command is None after a trial's first sample: give f[t-1]")
+            if np.dot(pose[:4], history.arm2_pose[-1][:4]) < 0:  # the reader's rule: one hemisphere in a trial
+                pose = np.concatenate([-pose[:4], pose[4:]])
+            sent = align_quaternions(np.asarray(measured.last_command, dtype=np.float64)[None], pose[None])[0]
+            history.arm2_next[-1] = sent  # the command of t-1, now known
+        history.arm2_pose.append(pose)
+        history.arm2_joints.append(np.asarray(measured.arm2_joints, dtype=np.float64))
+        history.arm1_pose.append(np.asarray(measured.arm1_pose, dtype=np.float64))
+        history.arm1_joints.append(np.asarray(measured.arm1_joints, dtype=np.float64))
+        history.arm2_next.append(pose)  # placeholder for f[t]: never read for sample t
+        history.inputs.append(inputs)
+        with torch.no_grad():
+            out = self.task.predict_step(self._batch(), 0)
+        std = out.get(K.PRED_STD)
+        return Action(out[K.PRED_POSE][0].numpy(), None if std is None else std[0].numpy())
+
+    # Internals -------------------------------------------------------------------------------------------
+    def _inputs(self, frames: Mapping[str, np.ndarray]) -> np.ndarray:
+        """The sample's frames, preprocessed, and encoded for a feature model: (V, C, H, W) or (V, F)."""
+        missing = [v for v in self.spec.views if v not in frames]
+        if missing:
+            raise DatasetError(f"frames lack the views {missing}; the model reads {list(self.spec.views)}")
+        shape = (self.spec.in_chans, *self.spec.image_size)
+        per_view = []
+        for view in self.spec.views:
+            frame = np.asarray(frames[view])
+            if frame.dtype != np.uint8:
+                raise DatasetError(f"frame of view {view!r} must be uint8, got {frame.dtype}")
+            if frame.shape != shape:
+                if frame.ndim != 3 or frame.shape[2] != 3:
+                    raise DatasetError(
+                        f"frame of view {view!r} must be a (H0, W0, 3) BGR image or a {shape} frame, got {frame.shape}"
+                    )
+                small = np.empty(shape, dtype=np.uint8)
+                preprocess_frame(frame, self.frame_spec, small)
+                frame = small
+            per_view.append(frame)
+        stacked = np.stack(per_view)  # (V, C, H, W)
+        if self.encoder is None:
+            return stacked
+        return np.stack([self.encoder(stacked[v : v + 1], view)[0] for v, view in enumerate(self.spec.views)])
+
+    def _batch(self) -> dict[str, torch.Tensor]:
+        """A batch of one window ending at the newest sample, laid out as :class:`WindowDataset` serves it."""
+        history = self._history
+        t = len(history.arm2_pose) - 1
+        n = self.spec.window
+        steps = np.arange(t - n + 1, t + 1)  # (N,)
+        pad = steps < 0
+        steps = np.maximum(steps, 0)  # the first sample repeated where the window starts before the trial
+        columns: Any = _Columns(history)
+        state = robot_state(columns, self.spec.state_fields)[steps]  # (N, D)
+        current = columns.arm2_pose  # (T, 7)
+        sent = last_commands(current, columns.arm2_next)[t]  # f[t-1], the pose at t = 0
+        images = np.stack([history.inputs[s] for s in steps])  # (N, V, ...)
+        return {
+            K.IMAGES: torch.from_numpy(images)[None],
+            K.STATE: torch.from_numpy(state.astype(np.float32))[None],  # (1, N, D)
+            K.CALIBRATION: self.calibration,
+            K.PAD_MASK: torch.from_numpy(pad)[None],
+            K.CURRENT_POSE: torch.from_numpy(current[t])[None],
+            K.PREVIOUS_POSE: torch.from_numpy(current[max(t - 1, 0)])[None],
+            K.LAST_COMMAND: torch.from_numpy(sent)[None],
+            K.TRIAL: torch.zeros(1, dtype=torch.int64),
+            K.TIME: torch.tensor([t]),
+        }

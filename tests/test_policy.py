@@ -1,0 +1,164 @@
+"""The streaming policy gives, sample by sample from raw camera frames, what batch predict gives on the trial."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+from helpers import ONE_SHORT_EPOCH, QUICKSTART, cli_args
+
+from dlfd_lightning import constants as K
+from dlfd_lightning.data.reader import Trial, read_calibration, read_trial
+from dlfd_lightning.datamodules.dlfd import DLfDDataModule
+from dlfd_lightning.errors import CheckpointError, DatasetError
+from dlfd_lightning.main import main
+from dlfd_lightning.policy import Measurement, Policy
+from dlfd_lightning.tasks.base import PoseTask
+
+REPO = Path(__file__).resolve().parents[1]
+KF_RMLP = str(REPO / "configs" / "synthetic" / "kf_rmlp.yaml")
+# a window of 3, 2 future commands and every kind of state field: what the policy must rebuild step by step
+DATA = ("--data.window", "3", "--data.horizon", "2", "--data.command_history", "2", "--data.include_velocity", "true")
+PROGRESS = ("--data.include_progress", "true", "--data.include_arm1", "true")
+
+
+@pytest.fixture(scope="module")
+def cnn(tiny_root: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    """A short quickstart fit with a window, a horizon and a full state. Returns (its last.ckpt, work dir)."""
+    work = tmp_path_factory.mktemp("policy")
+    main(
+        cli_args(
+            "fit", QUICKSTART, tiny_root, work, "cnn", *DATA, *PROGRESS, *ONE_SHORT_EPOCH, "--test_after_fit", "false"
+        )
+    )
+    return next((work / "cnn").rglob("last.ckpt")), work
+
+
+def _camera_frames(trial: Trial, view: str) -> list[np.ndarray]:
+    """The raw BGR video frame shown at each sample (the sync rule's frame index), as a camera would give it."""
+    capture = cv2.VideoCapture(str(trial.videos[view]))
+    frames = []
+    while True:
+        ok, frame = capture.read()
+        if not ok:
+            break
+        frames.append(frame)
+    capture.release()
+    return [frames[i] for i in trial.frame_index]
+
+
+def _stream(policy: Policy, trial: Trial) -> tuple[np.ndarray, np.ndarray | None]:
+    """Run the policy over the trial; (T, H, 7) poses and stds (None without a band)."""
+    views = list(policy.spec.views)
+    camera = {view: _camera_frames(trial, view) for view in views}
+    policy.reset()
+    poses, stds = [], []
+    for t in range(len(trial.arm2_pose)):
+        measured = Measurement(
+            arm2_pose=trial.arm2_pose[t],
+            arm2_joints=trial.arm2_joints[t],
+            arm1_pose=trial.arm1_pose[t],
+            arm1_joints=trial.arm1_joints[t],
+            last_command=trial.arm2_next[t - 1] if t > 0 else None,
+        )
+        action = policy.step({view: camera[view][t] for view in views}, measured)
+        poses.append(action.pose)
+        stds.append(action.std)
+    return np.stack(poses), (np.stack(stds) if stds[0] is not None else None)
+
+
+def _batch_predict(task: PoseTask, dm: DLfDDataModule, number: int) -> dict[str, torch.Tensor]:
+    """``predict_step`` over every window of one test trial, in sample order."""
+    dm.setup("predict")
+    windows = dm.datasets["test"]
+    items = [i for i, (pos, _) in enumerate(windows.index) if windows.sequences[pos].number == number]
+    with torch.no_grad():
+        return task.eval().predict_step(windows.__getitems__(items), 0)
+
+
+def _datamodule(root: Path, work: Path, **kwargs: object) -> DLfDDataModule:
+    return DLfDDataModule(
+        root=str(root),
+        cache_dir=str(work / "cache"),
+        cache_workers=0,
+        image_size=(24, 32),
+        views=["p1_left", "p2_left"],
+        **kwargs,  # type: ignore[arg-type]
+    )
+
+
+def test_a_cnn_policy_streams_the_batch_predictions(cnn: tuple[Path, Path], tiny_root: Path) -> None:
+    ckpt, work = cnn
+    policy = Policy.from_checkpoint(ckpt, root=tiny_root)
+    dm = _datamodule(
+        tiny_root, work, window=3, horizon=2, command_history=2, include_velocity=True, include_progress=True,
+        include_arm1=True,
+    )  # fmt: skip
+    dm.prepare_data()
+    number = 4  # a test trial of the default split
+    batch = _batch_predict(policy.task, dm, number)
+    poses, stds = _stream(policy, read_trial(tiny_root, number, ["p1_left", "p2_left"]))
+    assert stds is None and poses.shape == (len(batch[K.PRED_POSE]), 2, 7)
+    np.testing.assert_allclose(poses, batch[K.PRED_POSE].numpy(), rtol=0, atol=1e-9)
+    moved = np.abs(
+        poses
+        - policy.task.reference(  # the trained model is not its baseline: a real comparison
+            dm.datasets["test"].__getitems__([0])
+        ).numpy()[0]
+    ).max()
+    assert moved > 0
+    # a new trial starts afresh: the same stream gives the same answers
+    again, _ = _stream(policy, read_trial(tiny_root, number, ["p1_left", "p2_left"]))
+    np.testing.assert_array_equal(again, poses)
+
+
+def test_a_kf_rmlp_policy_streams_poses_and_bands_from_its_encoder(
+    cnn: tuple[Path, Path], tiny_root: Path, tmp_path: Path
+) -> None:
+    encoder_ckpt, work = cnn
+    # the encoder of this test: the plain quickstart (KF-RMLP copies its fusion, whose state must be the default)
+    main(cli_args("fit", QUICKSTART, tiny_root, tmp_path, "enc", *ONE_SHORT_EPOCH, "--test_after_fit", "false"))
+    encoder_ckpt = next((tmp_path / "enc").rglob("last.ckpt"))
+    args = ("--data.encoder_ckpt", str(encoder_ckpt), "--data.window", "3", *ONE_SHORT_EPOCH)
+    main(cli_args("fit", KF_RMLP, tiny_root, tmp_path, "kf", *args))
+    head = next((tmp_path / "kf").rglob("*-calibrated.ckpt"))  # test_after_fit calibrated the band
+    with pytest.raises(CheckpointError, match="reads cached features"):
+        Policy.from_checkpoint(head, root=tiny_root)
+    policy = Policy.from_checkpoint(head, root=tiny_root, encoder_ckpt=encoder_ckpt)
+    dm = _datamodule(tiny_root, tmp_path, window=3, encoder_ckpt=str(encoder_ckpt))
+    dm.prepare_data()
+    batch = _batch_predict(policy.task, dm, 4)
+    poses, stds = _stream(policy, read_trial(tiny_root, 4, ["p1_left", "p2_left"]))
+    np.testing.assert_allclose(poses, batch[K.PRED_POSE].numpy(), rtol=0, atol=1e-7)
+    assert stds is not None
+    np.testing.assert_allclose(stds, batch[K.PRED_STD].numpy(), rtol=1e-6, atol=1e-9)
+    assert stds[..., 4:].min() > 0
+
+
+def test_bad_frames_and_measurements_are_named(cnn: tuple[Path, Path], tiny_root: Path) -> None:
+    ckpt, _ = cnn
+    policy = Policy.from_checkpoint(ckpt, root=tiny_root)
+    trial = read_trial(tiny_root, 4, ["p1_left", "p2_left"])
+    measured = Measurement(trial.arm2_pose[0], trial.arm2_joints[0], trial.arm1_pose[0], trial.arm1_joints[0])
+    frame = np.zeros((48, 64, 3), dtype=np.uint8)
+    with pytest.raises(DatasetError, match=r"frames lack the views \['p2_left'\]"):
+        policy.step({"p1_left": frame}, measured)
+    with pytest.raises(DatasetError, match="must be uint8, got float32"):
+        policy.step({"p1_left": frame.astype(np.float32), "p2_left": frame}, measured)
+    with pytest.raises(
+        DatasetError, match=r"must be a \(H0, W0, 3\) BGR image or a \(3, 24, 32\) frame, got \(48, 64\)"
+    ):
+        policy.step({"p1_left": frame[..., 0], "p2_left": frame}, measured)
+    first = policy.step({"p1_left": frame, "p2_left": frame}, measured)  # the failed steps left nothing behind
+    assert policy._batch()[K.TIME].item() == 0
+    with pytest.raises(DatasetError, match="last_command is None after a trial's first sample"):
+        policy.step({"p1_left": frame, "p2_left": frame}, measured)
+    policy.reset()
+    np.testing.assert_array_equal(policy.step({"p1_left": frame, "p2_left": frame}, measured).pose, first.pose)
+    with pytest.raises(DatasetError, match="needs the views' calibration"):
+        Policy.from_checkpoint(ckpt)
+    with pytest.raises(DatasetError, match=r"calibration must be \(2, 24\)"):
+        Policy(policy.task, read_calibration(tiny_root, ["p1_left"]))
