@@ -115,10 +115,7 @@ def test_a_cnn_policy_streams_the_batch_predictions(cnn: tuple[Path, Path], tiny
     np.testing.assert_array_equal(again, poses)
 
 
-def test_a_kf_rmlp_policy_streams_poses_and_bands_from_its_encoder(
-    cnn: tuple[Path, Path], tiny_root: Path, tmp_path: Path
-) -> None:
-    encoder_ckpt, work = cnn
+def test_a_kf_rmlp_policy_streams_poses_and_bands_from_its_encoder(tiny_root: Path, tmp_path: Path) -> None:
     # the encoder of this test: the plain quickstart (KF-RMLP copies its fusion, whose state must be the default)
     main(cli_args("fit", QUICKSTART, tiny_root, tmp_path, "enc", *ONE_SHORT_EPOCH, "--test_after_fit", "false"))
     encoder_ckpt = next((tmp_path / "enc").rglob("last.ckpt"))
