@@ -8,6 +8,9 @@ from typing import Final
 
 # Batch keys ------------------------------------------------------------------------------------------------
 IMAGES: Final = "images"  # (N, V, 3, H, W) uint8 frames, or (N, V, F) float features from a feature cache
+# (N, V * F) float: the task's own encoder's features of IMAGES, when already computed (the streaming policy
+# keeps each frame's); a task with an encoder then skips encoding the frames again
+FRAME_FEATURES: Final = "frame_features"
 STATE: Final = "state"  # (N, D) float robot state, raw units (the model standardises it)
 CALIBRATION: Final = "calibration"  # (V, C) float camera calibration of each view, raw units
 PAD_MASK: Final = "pad_mask"  # (N,) bool, True where the window reaches before the trial's first sample

@@ -29,7 +29,7 @@ from dlfd_lightning.data.frames import FrameSpec, preprocess_frame
 from dlfd_lightning.data.reader import align_quaternions, read_calibration
 from dlfd_lightning.data.windows import last_commands, robot_state
 from dlfd_lightning.errors import CheckpointError, DatasetError
-from dlfd_lightning.models.encoder import FrozenEncoder
+from dlfd_lightning.models.encoder import FrozenEncoder, ViewEncoder
 from dlfd_lightning.tasks.base import PoseTask
 
 
@@ -77,6 +77,7 @@ class _History:
     # f[s] for s < t; the row of t is a placeholder that nothing reads (robot_state never reads f[t])
     arm2_next: list[np.ndarray] = field(default_factory=list)
     inputs: list[np.ndarray] = field(default_factory=list)  # per sample (V, C, H, W) frames or (V, F) features
+    frame_features: list[torch.Tensor] = field(default_factory=list)  # per sample (V * F,): the task's own encoder
 
 
 class _Columns:
@@ -119,6 +120,10 @@ class Policy:
         self.encoder = encoder
         self.frame_spec = FrameSpec(spec.image_size, grayscale=spec.in_chans == 1)
         self.calibration = torch.as_tensor(calibration, dtype=torch.float32)[None]  # (1, V, C)
+        # a task that encodes frames itself: each frame is encoded once, when it arrives, and its features kept
+        # for the later windows it is part of (a window of N steps would otherwise encode N V frames a step)
+        own = getattr(task, "encoder", None)
+        self._frame_encoder = own if isinstance(own, ViewEncoder) and not spec.serves_features else None
         self._history = _History()
 
     @classmethod
@@ -188,6 +193,10 @@ class Policy:
         history.arm1_joints.append(np.asarray(measured.arm1_joints, dtype=np.float64))
         history.arm2_next.append(pose)  # placeholder for f[t]: never read for sample t
         history.inputs.append(inputs)
+        if self._frame_encoder is not None:
+            with torch.no_grad():
+                features = self._frame_encoder(torch.from_numpy(inputs)[None, None])  # (1, 1, V * F)
+            history.frame_features.append(features[0, 0])
         with torch.no_grad():
             out = self.task.predict_step(self._batch(), 0)
         std = out.get(K.PRED_STD)
@@ -232,7 +241,7 @@ class Policy:
         current = columns.arm2_pose  # (T, 7)
         sent = last_commands(current, columns.arm2_next)[t]  # f[t-1], the pose at t = 0
         images = np.stack([history.inputs[s] for s in steps])  # (N, V, ...)
-        return {
+        batch = {
             K.IMAGES: torch.from_numpy(images)[None],
             K.STATE: torch.from_numpy(state.astype(np.float32))[None],  # (1, N, D)
             K.CALIBRATION: self.calibration,
@@ -243,3 +252,6 @@ class Policy:
             K.TRIAL: torch.zeros(1, dtype=torch.int64),
             K.TIME: torch.tensor([t]),
         }
+        if history.frame_features:
+            batch[K.FRAME_FEATURES] = torch.stack([history.frame_features[s] for s in steps])[None]  # (1, N, V*F)
+        return batch

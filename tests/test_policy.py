@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import cast
 
 import cv2
 import numpy as np
@@ -67,7 +68,8 @@ def _stream(policy: Policy, trial: Trial) -> tuple[np.ndarray, np.ndarray | None
         action = policy.step({view: camera[view][t] for view in views}, measured)
         poses.append(action.pose)
         stds.append(action.std)
-    return np.stack(poses), (np.stack(stds) if stds[0] is not None else None)
+    bands = [s for s in stds if s is not None]
+    return np.stack(poses), (np.stack(bands) if bands else None)
 
 
 def _batch_predict(task: PoseTask, dm: DLfDDataModule, number: int) -> dict[str, torch.Tensor]:
@@ -100,7 +102,12 @@ def test_a_cnn_policy_streams_the_batch_predictions(cnn: tuple[Path, Path], tiny
     dm.prepare_data()
     number = 4  # a test trial of the default split
     batch = _batch_predict(policy.task, dm, number)
+    encoded: list[tuple[int, ...]] = []  # each frame is encoded once, when it arrives, not once per window
+    encoder = cast(torch.nn.Module, policy.task.encoder)
+    hook = encoder.register_forward_hook(lambda m, i, o: encoded.append(tuple(i[0].shape[:2])))
     poses, stds = _stream(policy, read_trial(tiny_root, number, ["p1_left", "p2_left"]))
+    hook.remove()
+    assert encoded == [(1, 1)] * len(poses)
     assert stds is None and poses.shape == (len(batch[K.PRED_POSE]), 2, 7)
     np.testing.assert_allclose(poses, batch[K.PRED_POSE].numpy(), rtol=0, atol=1e-9)
     moved = np.abs(

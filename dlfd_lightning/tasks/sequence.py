@@ -108,5 +108,8 @@ class RecurrentTask(PoseTask):
     def forward(self, batch: dict[str, Tensor]) -> Tensor:
         """(batch dict) -> (B, H, 7) standardised residual."""
         images = batch[K.IMAGES]  # (B, N, V, F) features, or (B, N, V, C, H, W) frames with a backbone
-        features = self.encoder(images) if self.encoder is not None else images.flatten(2).float()  # (B, N, V*F)
+        if self.encoder is None:
+            features = images.flatten(2).float()  # (B, N, V*F)
+        else:
+            features = batch[K.FRAME_FEATURES] if K.FRAME_FEATURES in batch else self.encoder(images)
         return self.as_steps(self.head(self.fuse(features, batch), batch[K.PAD_MASK]))  # (B, H, 7)
