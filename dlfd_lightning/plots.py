@@ -103,14 +103,20 @@ def plot_runs_by_horizon(runs: Mapping[str, str | Path], path: str | Path, title
     return plot_error_by_horizon(curves, path, title=title, styles=styles)
 
 
-def plot_error_by_size(by_size: Mapping[str, Mapping[str, float]], path: str | Path, title: str = "") -> Path:
-    """Mean position error against ensemble size (the first k members), one line per reported horizon step.
+def plot_error_by_size(
+    by_size: Mapping[str, Mapping[str, float]],
+    path: str | Path,
+    title: str = "",
+    baselines: Mapping[str, Mapping[str, float]] | None = None,
+) -> Path:
+    """Mean position error against ensemble size (the first k members): one panel per reported horizon step.
 
     Args:
         by_size: ``{k: {metric: value}}`` with metric keys ``pos_mm`` and ``pos_mm@h`` (see
             :func:`~dlfd_lightning.metrics.step_key`), as an ensemble's test writes them.
         path: the PNG to write (atomically).
         title: the figure's title.
+        baselines: ``{name: {metric: value}}`` drawn as horizontal lines (the same keys), e.g. ``last_command``.
 
     Returns:
         The path written.
@@ -122,17 +128,19 @@ def plot_error_by_size(by_size: Mapping[str, Mapping[str, float]], path: str | P
 
     sizes = [int(k) for k in by_size]
     keys = [key for key in next(iter(by_size.values())) if key.split("@")[0] == "pos_mm"]
-    fig, ax = plt.subplots(figsize=(6.4, 4.2), dpi=120)
-    for key in keys:
-        step = key.partition("@")[2] or "1"
-        ax.plot(sizes, [by_size[str(k)][key] for k in sizes], marker="o", label=f"horizon step {step}")
-    ax.set_yscale("log")
-    ax.set_xlabel("ensemble size (first k members)")
-    ax.set_ylabel("mean position error (mm)")
-    ax.set_xticks(sizes)
-    ax.set_title(title)
-    ax.grid(True, which="both", alpha=0.3)
-    ax.legend()
+    fig, axes = plt.subplots(1, len(keys), figsize=(3.6 * len(keys) + 1.0, 3.8), dpi=120, squeeze=False)
+    for ax, key in zip(axes[0], keys, strict=True):
+        ax.plot(sizes, [by_size[str(k)][key] for k in sizes], label="ensemble", **{"marker": "o", **_STYLES["model"]})
+        for name, values in (baselines or {}).items():
+            if key in values:
+                ax.axhline(values[key], label=name, **_STYLES.get(name, {"color": "black", "linestyle": "--"}))
+        ax.set_title(f"horizon step {key.partition('@')[2] or '1'}")
+        ax.set_xlabel("ensemble size (first k members)")
+        ax.set_xticks(sizes)
+        ax.grid(True, alpha=0.3)
+    axes[0][0].set_ylabel("mean position error (mm)")
+    axes[0][-1].legend()
+    fig.suptitle(title)
     fig.tight_layout()
     target = Path(path)
     with atomic_path(target) as tmp:

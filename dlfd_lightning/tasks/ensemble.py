@@ -189,7 +189,21 @@ class EnsembleTask(PoseTask):
             folder = Path(self.trainer.log_dir)
             folder.mkdir(parents=True, exist_ok=True)
             (folder / "test_metrics_by_size.json").write_text(json.dumps(by_size, indent=2))
-            plot_error_by_size(by_size, folder / "test_error_by_size.png", title="test trials")
+            steps_of = {key for row in by_size.values() for key in row}
+            baselines = {
+                name: {key: value for key, value in curve.items() if key in steps_of}
+                for name, curve in self._size_baselines(steps).items()
+            }
+            plot_error_by_size(by_size, folder / "test_error_by_size.png", title="test trials", baselines=baselines)
+
+    def _size_baselines(self, steps: list[int]) -> dict[str, dict[str, float]]:
+        """Each baseline's test position error at the reported steps, from the curves the test just kept."""
+        curves = self._curves.get("test", {})
+        return {
+            name: {step_key("pos_mm", s): float(curves[name]["pos_mm"][s - 1]) for s in steps}
+            for name in ("last_command", "constant_velocity")
+            if name in curves
+        }
 
 
 def format_size_table(by_size: dict[str, dict[str, float]]) -> str:
