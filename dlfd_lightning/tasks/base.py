@@ -431,8 +431,7 @@ class PoseTask(pl.LightningModule):
         (and writes ``val_metrics.json``).
         """
         table = self._log_metrics("val")
-        fitting_band = self.bands is not None and self.bands.fit_on_validation
-        if fitting_band and self.bands is not None:
+        if self.bands is not None and self.bands.fit_on_validation:  # a calibration run: fit the band, no table
             scale = self.bands.finish_fit()
             if scale is not None:
                 rank_zero_info(f"band calibrated on the validation trials; position factors by step: {_rounded(scale)}")
