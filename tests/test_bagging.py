@@ -50,8 +50,15 @@ def test_the_member_on_all_data_sees_every_window_once() -> None:
     np.testing.assert_array_equal(member_windows(WINDOW_TRIALS, None, 1), np.arange(len(WINDOW_TRIALS)))
 
 
+def test_every_window_can_be_drawn_and_indices_are_int64() -> None:
+    drawn = np.concatenate([member_windows(WINDOW_TRIALS, "window", seed) for seed in range(1, 30)])
+    assert set(drawn.tolist()) == set(range(len(WINDOW_TRIALS)))  # the first and the last window too
+    for bootstrap in ("trial", "window", None):
+        assert member_windows(WINDOW_TRIALS, bootstrap, 1).dtype == np.int64
+
+
 def test_bad_resamples_are_refused() -> None:
     with pytest.raises(ValueError, match=r"bootstrap must be one of \['trial', 'window'\] or None, got 'trials'"):
         member_windows(WINDOW_TRIALS, "trials", 1)
-    with pytest.raises(ValueError, match="from no trials"):
+    with pytest.raises(ValueError, match=r"^cannot draw a bootstrap resample from no trials$"):
         bootstrap_trials([], 1)

@@ -88,3 +88,74 @@ def test_an_uncalibrated_band_reports_raw_figures_only() -> None:
     assert set(bands.compute("test", [1])) == {"cover95", "width_mm", "nll"}
     assert bands.finish_fit() is None  # nothing collected: nothing fitted
     torch.testing.assert_close(bands.band_std(torch.ones(1, 1, 7)), torch.ones(1, 1, 7))
+
+
+def test_band_scores_accumulate_over_batches_per_step() -> None:
+    metric = BandErrors(horizon=2)
+    std = torch.full((1, 2, 7), 2.0, dtype=torch.float64)  # a std of 2: its log enters the NLL
+    pred = torch.full((1, 2, 7), 10.0, dtype=torch.float64)
+    true = pred.clone()
+    true[0, 0, 4] += Z95 * 2.0  # exactly on the band's edge: inside
+    true[0, 1, 4:] += 100.0  # step 2: far outside
+    metric.update(pred, std, true, torch.ones(1, 2, dtype=torch.bool))
+    metric.update(pred, std, pred, torch.tensor([[True, False]]))  # a second batch: step 2 does not exist
+    out = {k: v.tolist() for k, v in metric.compute().items()}
+    assert metric.elements.tolist() == [6.0, 3.0]
+    assert out["cover95"] == pytest.approx([100.0, 0.0])
+    assert out["width_mm"] == pytest.approx([4 * Z95, 4 * Z95])
+    base = 0.5 * math.log(2 * math.pi) + math.log(2.0)
+    assert out["nll"][0] == pytest.approx(base + 0.5 * Z95**2 / 6)
+    assert out["nll"][1] == pytest.approx(base + 0.5 * 50.0**2)
+    lone = BandErrors(horizon=1)  # one element: the mean divides by 1
+    lone.update(
+        pred[:, :1], std[:, :1] * torch.tensor([0, 0, 0, 0, 1, 0, 0.0]), pred[:, :1], torch.ones(1, 1, dtype=torch.bool)
+    )
+    assert float(lone.compute()["width_mm"]) == pytest.approx(4 * Z95)
+    assert metric.inside.dtype == metric.sum_nll.dtype == torch.float64
+
+
+def test_bad_shapes_are_named() -> None:
+    metric = BandErrors(horizon=2)
+    pose = torch.zeros(3, 2, 7)
+    with pytest.raises(
+        ValueError, match=r"^BandErrors\(horizon=2\) takes \(B, 2, 7\) poses and stds, got \(3, 1, 7\) and \(3, 2, 7\)$"
+    ):
+        metric.update(pose[:, :1], pose, pose, torch.ones(3, 2, dtype=torch.bool))
+    with pytest.raises(ValueError, match=r"got \(3, 2, 7\) and \(3, 2, 6\)$"):
+        metric.update(pose, pose[..., :6], pose, torch.ones(3, 2, dtype=torch.bool))
+    with pytest.raises(
+        ValueError, match=r"^ratios and counted must both be \(N, H, 7\), got \(3, 2, 7\) and \(3, 2\)$"
+    ):
+        fit_band_scale(pose, torch.ones(3, 2, dtype=torch.bool))
+    with pytest.raises(ValueError, match=r"got \(2, 7\) and \(2, 7\)$"):
+        fit_band_scale(pose[0], torch.ones(2, 7, dtype=torch.bool))
+
+
+def test_the_conformal_rank_is_ceil_of_n_plus_one_times_the_level() -> None:
+    ratios = torch.arange(1.0, 40.0, dtype=torch.float64).reshape(39, 1, 1).expand(39, 1, 7).clone()
+    scale = fit_band_scale(ratios, torch.ones(39, 1, 7, dtype=torch.bool))
+    assert scale.dtype == torch.float64
+    assert float(scale[0, 4]) == pytest.approx(38 / Z95)  # n = 39: rank ceil(40 * 0.95) = 38
+
+
+def test_calibration_uses_validation_labels_that_exist_and_elements_with_a_band() -> None:
+    bands = Bands(horizon=1)
+    assert not bands.fit_on_validation and bands.scale.dtype == torch.float64
+    pred = torch.full((40, 1, 7), 5.0, dtype=torch.float64)
+    std = torch.ones(40, 1, 7, dtype=torch.float64)
+    std[..., 5] = 0.0  # y has no band
+    label = pred.clone()
+    label[:20, 0, 4] += 1.0  # the labels that exist err by 1 in x
+    label[20:, 0, 4:] += 1000.0  # the others are past the trial's end
+    mask = torch.zeros(40, 1, dtype=torch.bool)
+    mask[:20] = True
+    bands.update("val", pred, std, label, mask)  # not asked to fit: collects nothing
+    assert bands.finish_fit() is None
+    bands.fit_on_validation = True
+    bands.update("test", pred, std, label, mask)  # the test trials never calibrate
+    assert bands.finish_fit() is None and bands.fit_on_validation
+    bands.update("val", pred, std, label, mask)
+    scale = bands.finish_fit()
+    assert scale is not None
+    assert float(scale[0, 4]) == pytest.approx(1.0 / Z95)  # from the 20 existing labels only
+    assert float(scale[0, 5]) == 1.0  # no band, no ratios: unchanged
