@@ -6,7 +6,9 @@
 # member after another; the prediction is their mean and their spread the confidence band, calibrated on the
 # validation trials (ensemble/ensemble-calibrated.ckpt). A killed run resumes with the same command.
 # Split: the same as fcnn.yaml (by trial within trials 1-50, seed 0), so no test trial trained the encoder.
-# Budget (2 CPU cores): see the README's ensemble figures for the measured time.
+# Measured (2 CPU cores, the encoder's feature cache built in the same run, the cores shared with test runs at
+# times): 10 min 46 s. Mean position error val / test 0.01439 / 0.01330 mm vs last_command 0.01469 / 0.01368;
+# calibrated band: 96.3% of the test positions inside (raw 25.1%), width 0.066 mm.
 #
 #   python -m dlfd_lightning fit --config configs/dlfd/fcnn.yaml --data.root ../shared/d-lfd
 #   python -m dlfd_lightning fit --config configs/dlfd/gru_ensemble.yaml --data.root ../shared/d-lfd \

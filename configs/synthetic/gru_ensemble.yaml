@@ -9,7 +9,10 @@
 # of the ensembles of the first 1..5 members (test_metrics_by_size.json, test_error_by_size.png).
 # A killed run resumes where it stopped: run the same command again (finished members are loaded, the member
 # it was on resumes from its last.ckpt).
-# Budget (2 CPU cores, after the quickstart): see the README's measured figures.
+# Measured (2 CPU cores, after the quickstart, the cores shared with another training run throughout):
+# 19 min 56 s for the five members, the calibration and the tables; alone on the cores expect about half.
+# Test mean position error 0.01484 mm vs last_command 0.01485 (a tie at the next command, as the quickstart);
+# the calibrated band holds 92.1% of the test positions (raw 10.3%), width 0.048 mm.
 #
 #   python -m dlfd_lightning fit --config configs/quickstart.yaml
 #   python -m dlfd_lightning fit --config configs/synthetic/gru_ensemble.yaml \

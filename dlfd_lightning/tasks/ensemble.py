@@ -20,6 +20,7 @@ from typing import Any, cast
 
 import torch
 from lightning.pytorch.cli import instantiate_class
+from lightning.pytorch.core.mixins.hparams_mixin import _given_hyperparameters
 from lightning.pytorch.utilities import rank_zero_info
 from torch import Tensor, nn
 
@@ -82,6 +83,7 @@ class EnsembleTask(PoseTask):
         seed: int = 1,
         spec: SpecLike | None = None,
     ) -> None:
+        member = _plain(member)  # the CLI may hand nested configs (the optimizer's) as jsonargparse Namespaces
         if "class_path" not in member:
             raise ValueError(f"ensemble member must name its task as class_path, got keys {sorted(member)}")
         cls = member_class(str(member["class_path"]))
@@ -94,18 +96,16 @@ class EnsembleTask(PoseTask):
         self.save_hyperparameters()
         optimizer = init_args.pop("optimizer", None)
         if isinstance(optimizer, dict):
-            config = optimizer
+            # the parameters are the member's; a parsed config may carry a placeholder for them
+            settings = {k: v for k, v in (optimizer.get("init_args") or {}).items() if k != "params"}
+            config = {"class_path": optimizer["class_path"], "init_args": settings}
             init_args["optimizer"] = lambda params: instantiate_class(params, config)
         init_args.pop("spec", None)
         count = members + int(full_member)
-        built = []
-        for k in range(1, count + 1):
-            with torch.random.fork_rng():
-                torch.manual_seed(self.member_seed(k))  # members differ in their initial weights too
-                built.append(cls(spec=self.spec, **init_args))
-        self.members = nn.ModuleList(built)
+        seeds = [self.member_seed(k) for k in range(1, count + 1)]
+        self.members = nn.ModuleList(_build_members(cls, init_args, seeds, self.spec))
         # the test's ensembles of the first k members, k = 1 .. count
-        self.by_size = nn.ModuleList([PoseErrors(self.spec.horizon) for _ in built])
+        self.by_size = nn.ModuleList([PoseErrors(self.spec.horizon) for _ in self.members])
         self._member_outputs: Tensor | None = None
 
     # Members -----------------------------------------------------------------------------------------------
@@ -204,6 +204,37 @@ class EnsembleTask(PoseTask):
             for name in ("last_command", "constant_velocity")
             if name in curves
         }
+
+
+def _plain(value: Any) -> Any:
+    """A config as plain dicts and lists (a jsonargparse Namespace is not loadable with ``weights_only``)."""
+    if hasattr(value, "as_dict"):
+        value = value.as_dict()
+    if isinstance(value, dict):
+        return {str(k): _plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    return value
+
+
+def _build_members(cls: type[PoseTask], init_args: dict[str, Any], seeds: list[int], spec: Any) -> list[PoseTask]:
+    """One member per seed, each from its own initial weights.
+
+    A plain function, not part of ``EnsembleTask.__init__``: Lightning's ``save_hyperparameters`` collects the
+    arguments of the ``__init__`` frames around it, and LightningCLI hands the hyperparameters of the module it
+    instantiates (the ensemble) to every ``save_hyperparameters`` inside through a context variable; a member
+    must record its own arguments alone, or its checkpoint would load as an ensemble.
+    """
+    token = _given_hyperparameters.set(None)
+    try:
+        built = []
+        for seed in seeds:
+            with torch.random.fork_rng():
+                torch.manual_seed(seed)
+                built.append(cls(spec=spec, **init_args))
+        return built
+    finally:
+        _given_hyperparameters.reset(token)
 
 
 def format_size_table(by_size: dict[str, dict[str, float]]) -> str:

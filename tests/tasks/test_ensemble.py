@@ -9,6 +9,7 @@ import lightning.pytorch as pl
 import pytest
 import torch
 from helpers import ONE_SHORT_EPOCH, cli_args
+from jsonargparse import Namespace
 
 from dlfd_lightning import constants as K
 from dlfd_lightning.bagging import member_windows
@@ -16,8 +17,10 @@ from dlfd_lightning.checkpoints import read_checkpoint, write_task_checkpoint
 from dlfd_lightning.datamodules.dlfd import DLfDDataModule
 from dlfd_lightning.ensemble_training import ENSEMBLE_CKPT, MEMBER_DONE, train_ensemble
 from dlfd_lightning.main import main
+from dlfd_lightning.policy import Policy
 from dlfd_lightning.spec import DataSpec
 from dlfd_lightning.tasks.ensemble import EnsembleTask
+from dlfd_lightning.tasks.regression import CNNRegressionTask
 from dlfd_lightning.tasks.sequence import RecurrentTask
 
 REPO = Path(__file__).resolve().parents[2]
@@ -82,6 +85,18 @@ def test_members_are_built_from_plain_config_with_their_own_seeds() -> None:
     # the member's optimizer config became a factory of that optimizer
     assert isinstance(ensemble.member(1).configure_optimizers(), torch.optim.SGD)
     assert ensemble.member(1).spec == FEATURES
+
+
+def test_a_parsed_member_config_keeps_its_optimizer() -> None:
+    # LightningCLI hands nested class configs as jsonargparse Namespaces, with a placeholder for the parameters
+    optimizer = Namespace(class_path="torch.optim.AdamW", init_args=Namespace(params=None, lr=1e-4, weight_decay=0.01))
+    member = {**GRU_MEMBER, "init_args": {**GRU_MEMBER["init_args"], "optimizer": optimizer}}
+    ensemble = EnsembleTask(member=member, members=2, spec=FEATURES)
+    chosen = ensemble.member(2).configure_optimizers()
+    assert isinstance(chosen, torch.optim.AdamW)
+    assert chosen.defaults["lr"] == 1e-4 and chosen.defaults["weight_decay"] == 0.01
+    saved = ensemble.hparams["member"]["init_args"]["optimizer"]  # plain data in the checkpoint
+    assert saved == {"class_path": "torch.optim.AdamW", "init_args": {"params": None, "lr": 1e-4, "weight_decay": 0.01}}
 
 
 def test_the_prediction_is_the_equal_weight_mean_and_the_band_their_spread() -> None:
@@ -231,6 +246,12 @@ def test_the_cli_fits_tests_and_predicts_an_ensemble(
     assert (folder / ENSEMBLE_CKPT).is_file() and (folder / "ensemble-calibrated.ckpt").is_file()
     assert "cover95_cal" in caplog.text and "ensembles of the first k members" in caplog.text
     assert list((tmp_path / "ens").rglob("test_error_by_size.png"))
+    # each member's checkpoint records the member, not the ensemble the CLI instantiated around it
+    member = read_checkpoint(folder / "member_1" / MEMBER_DONE)
+    assert member["hyper_parameters"]["backbone"] == "fcnn" and "members" not in member["hyper_parameters"]
+    assert isinstance(Policy.from_checkpoint(folder / "member_1" / MEMBER_DONE, root=tiny_root).task, CNNRegressionTask)
+    streaming = Policy.from_checkpoint(folder / "ensemble-calibrated.ckpt", root=tiny_root)
+    assert isinstance(streaming.task, EnsembleTask) and bool(streaming.task.bands.calibrated)  # type: ignore[union-attr]
     calibrated = read_checkpoint(folder / "ensemble-calibrated.ckpt")["state_dict"]
     assert bool(calibrated["bands.calibrated"]) and not bool(
         read_checkpoint(folder / ENSEMBLE_CKPT)["state_dict"]["bands.calibrated"]
