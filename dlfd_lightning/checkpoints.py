@@ -122,26 +122,27 @@ def write_task_checkpoint(task: nn.Module, path: str | Path) -> Path:
         hook(checkpoint)
     target = Path(path)
     target.parent.mkdir(parents=True, exist_ok=True)
-    with atomic_path(target) as tmp, tmp.open("wb") as file:
-        torch.save(checkpoint, file)
-    return target
+    return _save_checkpoint(checkpoint, target)
 
 
-def write_calibrated_checkpoint(source: str | Path, bands: nn.Module, prefix: str = "bands.") -> Path:
+def write_calibrated_checkpoint(source: str | Path, bands: nn.Module) -> Path:
     """Copy the checkpoint ``source`` beside itself as ``<stem>-calibrated.ckpt``, with the band calibration.
 
     Args:
         source: a banded task's checkpoint (kept as it is).
-        bands: the task's :class:`~dlfd_lightning.bands.Bands`, once calibrated.
-        prefix: where the task keeps it in its state dict.
+        bands: the task's :class:`~dlfd_lightning.bands.Bands` (its ``bands`` submodule), once calibrated.
 
     Returns:
         The path written.
     """
     source = Path(source)
     checkpoint = read_checkpoint(source)
-    checkpoint["state_dict"].update({k: v.detach().cpu() for k, v in bands.state_dict(prefix=prefix).items()})
-    target = source.with_name(f"{source.stem}-calibrated{source.suffix}")
+    checkpoint["state_dict"].update({k: v.detach().cpu() for k, v in bands.state_dict(prefix="bands.").items()})
+    return _save_checkpoint(checkpoint, source.with_name(f"{source.stem}-calibrated{source.suffix}"))
+
+
+def _save_checkpoint(checkpoint: dict[str, Any], target: Path) -> Path:
+    """``torch.save`` under a temporary name, renamed onto ``target``: readers never see half a file."""
     with atomic_path(target) as tmp, tmp.open("wb") as file:
         torch.save(checkpoint, file)
     return target

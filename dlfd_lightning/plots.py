@@ -59,11 +59,7 @@ def plot_error_by_horizon(
     ax.grid(True, which="both", alpha=0.3)
     ax.legend()
     fig.tight_layout()
-    target = Path(path)
-    with atomic_path(target) as tmp:
-        fig.savefig(tmp, format="png")
-    plt.close(fig)
-    return target
+    return _save(fig, path)
 
 
 def plot_runs_by_horizon(runs: Mapping[str, str | Path], path: str | Path, title: str = "") -> Path:
@@ -142,6 +138,13 @@ def plot_error_by_size(
     axes[0][-1].legend()
     fig.suptitle(title)
     fig.tight_layout()
+    return _save(fig, path)
+
+
+def _save(fig: Any, path: str | Path) -> Path:
+    """Write ``fig`` as a PNG atomically (an interrupted write leaves no broken file) and close it."""
+    from matplotlib import pyplot as plt
+
     target = Path(path)
     with atomic_path(target) as tmp:
         fig.savefig(tmp, format="png")

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import cv2
+import numpy as np
 import torch
 from lightning.pytorch import LightningModule
 
@@ -54,3 +56,16 @@ def save_task_checkpoint(task: LightningModule, path: Path) -> Path:
         {"state_dict": task.state_dict(), "hyper_parameters": dict(task.hparams), FORMAT_KEY: CHECKPOINT_FORMAT}, path
     )
     return path
+
+
+def read_video(path: Path) -> list[np.ndarray]:
+    """Every frame of a video as OpenCV decodes it: (H0, W0, 3) BGR uint8, in order."""
+    capture = cv2.VideoCapture(str(path))
+    frames = []
+    while True:
+        ok, frame = capture.read()
+        if not ok:
+            break
+        frames.append(frame)
+    capture.release()
+    return frames

@@ -5,11 +5,10 @@ from __future__ import annotations
 from pathlib import Path
 from typing import cast
 
-import cv2
 import numpy as np
 import pytest
 import torch
-from helpers import ONE_SHORT_EPOCH, QUICKSTART, cli_args
+from helpers import ONE_SHORT_EPOCH, QUICKSTART, cli_args, read_video
 
 from dlfd_lightning import constants as K
 from dlfd_lightning.data.reader import Trial, read_calibration, read_trial
@@ -40,14 +39,7 @@ def cnn(tiny_root: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path
 
 def _camera_frames(trial: Trial, view: str) -> list[np.ndarray]:
     """The raw BGR video frame shown at each sample (the sync rule's frame index), as a camera would give it."""
-    capture = cv2.VideoCapture(str(trial.videos[view]))
-    frames = []
-    while True:
-        ok, frame = capture.read()
-        if not ok:
-            break
-        frames.append(frame)
-    capture.release()
+    frames = read_video(trial.videos[view])
     return [frames[i] for i in trial.frame_index]
 
 
@@ -72,13 +64,19 @@ def _stream(policy: Policy, trial: Trial) -> tuple[np.ndarray, np.ndarray | None
     return np.stack(poses), (np.stack(bands) if bands else None)
 
 
-def _batch_predict(task: PoseTask, dm: DLfDDataModule, number: int) -> dict[str, torch.Tensor]:
-    """``predict_step`` over every window of one test trial, in sample order."""
+def _trial_windows(dm: DLfDDataModule, number: int) -> dict[str, torch.Tensor]:
+    """Every window of one test trial, in sample order, as one batch."""
     dm.setup("predict")
     windows = dm.datasets["test"]
-    items = [i for i, (pos, _) in enumerate(windows.index) if windows.sequences[pos].number == number]
+    return windows.__getitems__(
+        [i for i, (pos, _) in enumerate(windows.index) if windows.sequences[pos].number == number]
+    )
+
+
+def _batch_predict(task: PoseTask, dm: DLfDDataModule, number: int) -> dict[str, torch.Tensor]:
+    """``predict_step`` over every window of one test trial, in sample order."""
     with torch.no_grad():
-        return task.eval().predict_step(windows.__getitems__(items), 0)
+        return task.eval().predict_step(_trial_windows(dm, number), 0)
 
 
 def _datamodule(root: Path, work: Path, **kwargs: object) -> DLfDDataModule:
@@ -110,13 +108,9 @@ def test_a_cnn_policy_streams_the_batch_predictions(cnn: tuple[Path, Path], tiny
     assert encoded == [(1, 1)] * len(poses)
     assert stds is None and poses.shape == (len(batch[K.PRED_POSE]), 2, 7)
     np.testing.assert_allclose(poses, batch[K.PRED_POSE].numpy(), rtol=0, atol=1e-9)
-    moved = np.abs(
-        poses
-        - policy.task.reference(  # the trained model is not its baseline: a real comparison
-            dm.datasets["test"].__getitems__([0])
-        ).numpy()[0]
-    ).max()
-    assert moved > 0
+    # the trained model is not its baseline at every window: the equality above compares learnt outputs
+    baseline = policy.task.reference(_trial_windows(dm, number)).numpy()  # (T, 2, 7)
+    assert np.abs(poses - baseline).max() > 1e-6
     # a new trial starts afresh: the same stream gives the same answers
     again, _ = _stream(policy, read_trial(tiny_root, number, ["p1_left", "p2_left"]))
     np.testing.assert_array_equal(again, poses)

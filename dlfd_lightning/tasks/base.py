@@ -180,6 +180,14 @@ class PoseTask(pl.LightningModule):
             self.normalizer.calibration(batch[K.CALIBRATION]),  # (B, V, C)
         )
 
+    @staticmethod
+    def encode_frames(encoder: ViewEncoder, batch: dict[str, Tensor]) -> Tensor:
+        """(B, N, V*F) the task's encoder's features of the batch's frames: ``frame_features`` when given.
+
+        The streaming policy encodes each frame once, when it arrives, and hands the window's features in.
+        """
+        return batch[K.FRAME_FEATURES] if K.FRAME_FEATURES in batch else encoder(batch[K.IMAGES])
+
     def make_augment(self, shift: int, jitter: float) -> FrameAugment:
         """Frame augmentation for training batches, applied on the batch's device (see :meth:`augmented`).
 

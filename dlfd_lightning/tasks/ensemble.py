@@ -163,10 +163,15 @@ class EnsembleTask(PoseTask):
 
     # Test: the ensembles of the first k members ------------------------------------------------------------
     def test_step(self, batch: dict[str, Tensor], batch_idx: int) -> None:
-        """The shared test step, then the ensembles of the first 1, 2, ... members on the same batch."""
+        """The shared test step, then the ensembles of the first 1, 2, ... members on the same batch.
+
+        The shared step scores the band through :meth:`output_and_std`, which keeps the members' outputs of
+        the batch: they are reused here rather than computed again.
+        """
         super().test_step(batch, batch_idx)
-        outputs = self._member_outputs if self._member_outputs is not None else self.member_outputs(batch)
-        self._member_outputs = None
+        outputs, self._member_outputs = self._member_outputs, None
+        if outputs is None:
+            raise RuntimeError("EnsembleTask.test_step: the shared step did not score the band (output_and_std)")
         reference = self.reference(batch)
         true = batch[K.NEXT_POSE]
         for k, metric in enumerate(self.by_size, start=1):
@@ -189,11 +194,7 @@ class EnsembleTask(PoseTask):
             folder = Path(self.trainer.log_dir)
             folder.mkdir(parents=True, exist_ok=True)
             (folder / "test_metrics_by_size.json").write_text(json.dumps(by_size, indent=2))
-            steps_of = {key for row in by_size.values() for key in row}
-            baselines = {
-                name: {key: value for key, value in curve.items() if key in steps_of}
-                for name, curve in self._size_baselines(steps).items()
-            }
+            baselines = self._size_baselines(steps)
             plot_error_by_size(by_size, folder / "test_error_by_size.png", title="test trials", baselines=baselines)
 
     def _size_baselines(self, steps: list[int]) -> dict[str, dict[str, float]]:

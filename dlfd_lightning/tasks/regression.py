@@ -106,9 +106,7 @@ class CNNRegressionTask(PoseTask):
 
     def _encode(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
         """(batch dict) -> the (B, H, 7) standardised residual and the (B, N, V*F) image features it came from."""
-        features = (
-            batch[K.FRAME_FEATURES] if K.FRAME_FEATURES in batch else self.encoder(batch[K.IMAGES])
-        )  # (B, N, V*F)
+        features = self.encode_frames(self.encoder, batch)  # (B, N, V*F)
         fused = self.fuse(features, batch)  # (B, N, L)
         return self.as_steps(self.head(fused, batch[K.PAD_MASK])), features
 

@@ -107,9 +107,8 @@ class RecurrentTask(PoseTask):
 
     def forward(self, batch: dict[str, Tensor]) -> Tensor:
         """(batch dict) -> (B, H, 7) standardised residual."""
-        images = batch[K.IMAGES]  # (B, N, V, F) features, or (B, N, V, C, H, W) frames with a backbone
         if self.encoder is None:
-            features = images.flatten(2).float()  # (B, N, V*F)
+            features = batch[K.IMAGES].flatten(2).float()  # (B, N, V, F) cached features -> (B, N, V*F)
         else:
-            features = batch[K.FRAME_FEATURES] if K.FRAME_FEATURES in batch else self.encoder(images)
+            features = self.encode_frames(self.encoder, batch)  # (B, N, V, C, H, W) frames -> (B, N, V*F)
         return self.as_steps(self.head(self.fuse(features, batch), batch[K.PAD_MASK]))  # (B, H, 7)

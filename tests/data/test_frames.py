@@ -10,6 +10,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from helpers import read_video
 
 from dlfd_lightning import files
 from dlfd_lightning.data import frames, store
@@ -39,14 +40,7 @@ def write_video(path: Path, n_frames: int = N_FRAMES, fourcc: str = "mp4v") -> P
 
 def reference_frames(path: Path, indices: list[int], size: tuple[int, int], grey: bool) -> np.ndarray:
     """The plainest possible pipeline: read every frame, then pick, resize and convert."""
-    capture = cv2.VideoCapture(str(path))
-    decoded = []
-    while True:
-        ok, bgr = capture.read()
-        if not ok:
-            break
-        decoded.append(bgr)
-    capture.release()
+    decoded = read_video(path)
     out = []
     for i in indices:
         if grey:
