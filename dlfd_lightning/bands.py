@@ -22,6 +22,7 @@ from typing import cast
 import torch
 from torch import Tensor, nn
 from torchmetrics import Metric
+from torchmetrics.utilities.distributed import gather_all_tensors
 
 from dlfd_lightning.constants import POS_SLICE, POSE_DIM
 from dlfd_lightning.metrics import step_key
@@ -166,7 +167,12 @@ class Bands(nn.Module):
         """At the end of a validation epoch with :attr:`fit_on_validation`: fit, store and return the scale."""
         if not self.fit_on_validation or not self._ratios:
             return None
-        scale = fit_band_scale(torch.cat(self._ratios), torch.cat(self._counted))
+        ratios, counted = torch.cat(self._ratios), torch.cat(self._counted)  # (N, H, 7) each
+        if torch.distributed.is_available() and torch.distributed.is_initialized():
+            # every process holds its share of the validation windows: fit on all of them, on every rank
+            ratios = torch.cat(gather_all_tensors(ratios))
+            counted = torch.cat(gather_all_tensors(counted.to(torch.uint8))).bool()
+        scale = fit_band_scale(ratios, counted)
         self.scale.copy_(scale)
         self.calibrated.fill_(True)
         self.fit_on_validation = False

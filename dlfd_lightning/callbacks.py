@@ -11,6 +11,7 @@ import lightning.pytorch as pl
 from lightning.pytorch.callbacks import BasePredictionWriter
 
 from dlfd_lightning import constants as K
+from dlfd_lightning.distributed import gather_objects
 from dlfd_lightning.files import atomic_path
 
 
@@ -52,9 +53,14 @@ class PredictionWriter(BasePredictionWriter):
                     if has_std:
                         row += out[K.PRED_STD][i, h].tolist()
                     rows.append(row)
+        # several processes: each predicted its share of the windows; the global-zero one writes them all
+        rows = [row for share in gather_objects(rows) for row in share]
         rows.sort(key=lambda r: (r[0], r[1], r[2]))
         header = [K.TRIAL, K.TIME, "step", *K.POSE_NAMES] + ([f"std_{n}" for n in K.POSE_NAMES] if has_std else [])
-        target = Path(self.path or Path(trainer.log_dir or ".") / "predictions.csv")
+        log_dir = trainer.log_dir  # a collective under DDP: asked on every rank
+        if not trainer.is_global_zero:
+            return
+        target = Path(self.path or Path(log_dir or ".") / "predictions.csv")
         target.parent.mkdir(parents=True, exist_ok=True)
         with atomic_path(target) as tmp, tmp.open("w", newline="") as file:
             writer = csv.writer(file)

@@ -6,9 +6,11 @@ import logging
 import os
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any, cast
 
 import lightning.pytorch as pl
 import numpy as np
+import torch
 from torch.utils.data import DataLoader, Dataset, Subset
 
 from dlfd_lightning.checkpoints import load_encoder
@@ -26,6 +28,7 @@ from dlfd_lightning.data.reader import (
 from dlfd_lightning.data.stats import fit_stats
 from dlfd_lightning.data.windows import TrialSequence, WindowDataset, collate_windows, robot_state, state_fields
 from dlfd_lightning.errors import CheckpointError, DatasetError
+from dlfd_lightning.sampling import EpochSampler, ResumableLoader, evaluation_sampler, global_seed
 from dlfd_lightning.spec import DataSpec
 
 log = logging.getLogger(__name__)
@@ -324,19 +327,44 @@ class DLfDDataModule(pl.LightningDataModule):
 
     # Internals ---------------------------------------------------------------------------------------
     def _loader(self, split: str, shuffle: bool) -> DataLoader:  # type: ignore[type-arg]
+        """The loader of ``split``: training in the seeded, resumable order; the others sharded without repeats.
+
+        Every loader has a generator of its own, so creating its iterator (which seeds the worker processes)
+        draws nothing from the global random state that augmentation uses (see :mod:`~dlfd_lightning.sampling`).
+        """
         if split not in self.datasets:
             raise RuntimeError("DLfDDataModule.setup() must run before its dataloaders are asked for")
         dataset: Dataset = self.datasets[split]  # type: ignore[type-arg]
         if split == "train" and self._train_indices is not None:
             dataset = Subset(dataset, self._train_indices.tolist())
-        return DataLoader(
-            dataset,
-            batch_size=self.batch_size,
-            shuffle=shuffle,
-            num_workers=self.num_workers,
-            persistent_workers=self.num_workers > 0,
-            collate_fn=collate_windows,
-        )
+        world, rank = self._processes()
+        seed = global_seed() or 0
+        common: dict[str, Any] = {
+            "batch_size": self.batch_size,
+            "num_workers": self.num_workers,
+            "persistent_workers": self.num_workers > 0,
+            "collate_fn": collate_windows,
+            "generator": torch.Generator().manual_seed(seed),
+        }
+        if shuffle:
+            sampler = EpochSampler(dataset, num_replicas=world, rank=rank, seed=seed)
+            return ResumableLoader(dataset, sampler, self._batches_processed, **common)
+        return DataLoader(dataset, sampler=evaluation_sampler(dataset, world, rank), **common)
+
+    def _processes(self) -> tuple[int, int]:
+        """(world size, global rank) of the trainer this module serves; (1, 0) outside one."""
+        trainer = self.trainer
+        if trainer is None:
+            return 1, 0
+        return int(trainer.world_size), int(trainer.global_rank)
+
+    def _batches_processed(self) -> int:
+        """Training batches of the current epoch the trainer's loop has processed (0 outside a fit)."""
+        trainer = self.trainer
+        if trainer is None:
+            return 0
+        # the tracker is a _ProcessedTracker at run time; its annotation names the base class
+        return int(cast(Any, trainer.fit_loop.epoch_loop.batch_progress.current).processed)
 
     def _ensure_root(self) -> None:
         n = int(self.hparams["synthetic_trials"])

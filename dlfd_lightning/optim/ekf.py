@@ -59,8 +59,10 @@ State: everything lives in ``self.state`` so :meth:`torch.optim.Optimizer.state_
 anneal), ``skipped``, and the ``q`` and ``r`` of the last update; each block set's owner parameter holds
 ``covariance``, a float64 tensor ``(num_blocks, k, k)``.
 
-Distributed training: each process would update its own ``P`` from its own batches, so run the filter on one
-process (or one device) only.
+Distributed training: the filter itself knows nothing of processes. Under DDP every rank must apply the same
+update, so the closure gathers the innovations and Jacobians of all ranks (in rank order) and returns the
+stacked measurement; :class:`~dlfd_lightning.tasks.kf_rmlp.KFRMLPTask` does so, and ``P`` and the weights
+stay equal on every rank.
 """
 
 from __future__ import annotations

@@ -35,6 +35,7 @@ from dlfd_lightning.checkpoints import (
     load_backbone_weights,
     read_checkpoint,
 )
+from dlfd_lightning.distributed import report_folder
 from dlfd_lightning.errors import CheckpointError
 from dlfd_lightning.metrics import METRIC_NAMES, PoseErrors, reported_steps, split_step_key, step_key
 from dlfd_lightning.models.augment import FrameAugment
@@ -43,6 +44,7 @@ from dlfd_lightning.models.fusion import Fusion
 from dlfd_lightning.models.heads import zero_output_layer
 from dlfd_lightning.models.normalizer import Normalizer
 from dlfd_lightning.plots import plot_error_by_horizon
+from dlfd_lightning.sampling import seed_epoch
 from dlfd_lightning.spec import DataSpec, SpecLike
 
 log = logging.getLogger(__name__)
@@ -349,13 +351,18 @@ class PoseTask(pl.LightningModule):
                 f"{type(self).__name__}.forward must return (B, H, 7) = ({b}, {self.spec.horizon}, 7), "
                 f"got {tuple(output.shape)}; reshape the head's (B, H * 7) output with as_steps()"
             )
-        # the labels that exist, in the elements whose residual varies in training: a constant one (the
-        # orientation, which the command shares with the pose) has nothing to learn and would dilute the loss
-        mask = batch[K.TARGET_MASK][..., None] & (self.normalizer.residual_scale() > 0)  # (B, H, 7)
-        weight = mask.to(output.dtype)
+        weight = self.loss_mask(batch).to(output.dtype)  # (B, H, 7)
         error = output - self.target(batch)  # (B, H, 7)
         per_element = error.abs() if self.loss_kind == "l1" else error.square()
         return (per_element * weight).sum() / weight.sum().clamp(min=1)
+
+    def loss_mask(self, batch: dict[str, Tensor]) -> Tensor:
+        """(B, H, 7) the elements the pose loss counts: labels that exist, in elements whose residual varies.
+
+        A constant element (the orientation, which the command shares with the pose) has nothing to learn and
+        would dilute the loss.
+        """
+        return batch[K.TARGET_MASK][..., None] & (self.normalizer.residual_scale() > 0)
 
     def output_and_auxiliary_losses(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict[str, Tensor]]:
         """The (B, H, 7) standardised output and any weighted auxiliary losses by name (none here).
@@ -384,10 +391,15 @@ class PoseTask(pl.LightningModule):
             output, auxiliary = self.output_and_auxiliary_losses(batch)  # (B, H, 7), {name: ()}
         loss = self.pose_loss(output, batch)
         batch_size = output.shape[0]
-        # {stage}/loss stays the pose loss alone, comparable across tasks with and without auxiliary targets
-        self.log(f"{stage}/loss", loss, batch_size=batch_size, prog_bar=stage != "test")
+        # {stage}/loss stays the pose loss alone, comparable across tasks with and without auxiliary targets.
+        # Its epoch value is the mean over every counted element (each batch weighted by its count), and the
+        # evaluation stages sum it over the processes: the same figure from one process or several, whatever
+        # the batches.
+        evaluating = stage != "train"
+        counted = int(self.loss_mask(batch).sum())
+        self.log(f"{stage}/loss", loss, batch_size=max(counted, 1), prog_bar=stage != "test", sync_dist=evaluating)
         for name, value in auxiliary.items():
-            self.log(f"{stage}/{name}", value, batch_size=batch_size)
+            self.log(f"{stage}/{name}", value, batch_size=batch_size, sync_dist=evaluating)
             loss = loss + value
         if stage in self.metrics:
             pose = self.predict_pose(batch, output)  # (B, H, 7)
@@ -406,6 +418,10 @@ class PoseTask(pl.LightningModule):
         preds.update({name: fn(*known, self.spec.horizon) for name, fn in BASELINES.items()})
         for name, pose in preds.items():
             self._metric(stage, name).update(self.normalizer.pose_z(pose), true_z, pose, true, mask)
+
+    def on_train_epoch_start(self) -> None:
+        """Reseed the random state for this epoch, so a run resumed at it draws what an uninterrupted one would."""
+        seed_epoch(self.current_epoch, self.global_rank)
 
     def training_step(self, batch: dict[str, Tensor], batch_idx: int) -> Tensor:
         """One optimisation step's loss."""
@@ -458,9 +474,8 @@ class PoseTask(pl.LightningModule):
         """
         rank_zero_info(format_table(table, title=f"{STAGE_TITLES[stage]} trials"))
         # beside the logs: a run without a logger has no log folder, and the table is not strewn in the cwd
-        if self.trainer.loggers and self.trainer.log_dir and self.trainer.is_global_zero:
-            folder = Path(self.trainer.log_dir)
-            folder.mkdir(parents=True, exist_ok=True)
+        folder = report_folder(self.trainer)
+        if folder is not None:
             (folder / f"{stage}_metrics.json").write_text(json.dumps(table, indent=2))
             if self.spec.horizon > 1:
                 # every step of every metric, for `python -m dlfd_lightning plot` to draw beside other runs
@@ -486,13 +501,14 @@ class PoseTask(pl.LightningModule):
             self._curves[stage][name] = {k: v.tolist() for k, v in values.items()}
             table[name] = {step_key(k, s): float(v[s - 1]) for s in steps for k, v in values.items()}
             for key, value in table[name].items():
-                self.log(f"{stage}/{name}/{key}", float(value), sync_dist=False)
+                # computed from states summed over the processes, so equal on every one (their mean is exact)
+                self.log(f"{stage}/{name}/{key}", float(value), sync_dist=True)
         extras = self.extra_metrics(stage)
         if self.bands is not None and self.scores_band(stage):
             extras.update(self.bands.compute(stage, steps))
         for key, extra in extras.items():
             table["model"][key] = float(extra)
-            self.log(f"{stage}/model/{key}", float(extra), sync_dist=False)
+            self.log(f"{stage}/model/{key}", float(extra), sync_dist=True)
         return table
 
 

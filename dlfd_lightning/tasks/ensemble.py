@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import importlib
 import json
-from pathlib import Path
 from typing import Any, cast
 
 import torch
@@ -26,6 +25,7 @@ from torch import Tensor, nn
 
 from dlfd_lightning import constants as K
 from dlfd_lightning.bagging import BOOTSTRAPS
+from dlfd_lightning.distributed import report_folder
 from dlfd_lightning.metrics import PoseErrors, reported_steps, step_key
 from dlfd_lightning.plots import plot_error_by_size
 from dlfd_lightning.spec import SpecLike
@@ -190,9 +190,8 @@ class EnsembleTask(PoseTask):
             cast(PoseErrors, metric).reset()
             by_size[str(k)] = {step_key(m, s): float(values[m][s - 1]) for s in steps for m in SIZE_METRICS}
         rank_zero_info(format_size_table(by_size))
-        if self.trainer.loggers and self.trainer.log_dir and self.trainer.is_global_zero:
-            folder = Path(self.trainer.log_dir)
-            folder.mkdir(parents=True, exist_ok=True)
+        folder = report_folder(self.trainer)
+        if folder is not None:
             (folder / "test_metrics_by_size.json").write_text(json.dumps(by_size, indent=2))
             baselines = self._size_baselines(steps)
             plot_error_by_size(by_size, folder / "test_error_by_size.png", title="test trials", baselines=baselines)

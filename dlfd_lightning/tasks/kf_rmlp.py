@@ -270,12 +270,7 @@ class KFRMLPTask(PoseTask):
 
     # Steps -------------------------------------------------------------------------------------------------
     def on_fit_start(self) -> None:
-        """Refuse a fusion that is not the encoder's (the latent would be random) and several processes."""
-        if self.trainer.world_size > 1:
-            raise ValueError(
-                f"KFRMLPTask: the extended Kalman filter keeps one P and must run on one process, got world size "
-                f"{self.trainer.world_size}; set --trainer.devices 1 --trainer.num_nodes 1"
-            )
+        """Refuse a fusion that is not the encoder's: the latent would be random."""
         if not bool(self.fusion_loaded):
             raise ValueError(
                 "KFRMLPTask: the fusion holds no trained weights; fit with DLfDDataModule(encoder_ckpt=...) (it "
@@ -307,7 +302,14 @@ class KFRMLPTask(PoseTask):
             output, jacobian = batched_jacobian(self.rmlp, latent, pad_mask, params=ekf.params)  # (B, H*7), (B, H*7, n)
             innovation = torch.where(exists, target - output, 0.0)  # (B, H*7)
             jacobian = torch.where(exists[..., None], jacobian, 0.0)
-            loss = innovation.square().sum() / exists.sum().clamp(min=1)
+            counted = exists.sum()
+            if self.trainer.world_size > 1:
+                # one filter for all processes: every rank applies the same multi-stream update to the
+                # measurements of all ranks' batches (stacked in rank order), so P and the weights stay equal
+                innovation = cast(Tensor, self.all_gather(innovation)).flatten(0, 1)  # (W*B, H*7)
+                jacobian = cast(Tensor, self.all_gather(jacobian)).flatten(0, 1)  # (W*B, H*7, n)
+                counted = cast(Tensor, self.all_gather(counted)).sum()
+            loss = innovation.square().sum() / counted.clamp(min=1)
             return EKFMeasurement(innovation, jacobian, loss=loss)
 
         result = cast(EKFStepResult, optimizer.step(closure=closure))
