@@ -11,6 +11,8 @@ writes into the entry's memory map); this module does the rest, once:
 - atomic writes: an entry is computed straight into a memory-mapped ``.npy`` under a temporary name and
   renamed into place (:func:`~dlfd_lightning.files.atomic_path`), so a killed build leaves no half entry;
   a ``.json`` sidecar beside it records the key parts for humans;
+- one builder at a time: :meth:`ArrayStore.build` holds a lock file in the store's folder, so processes
+  that start together (the ranks of a distributed run, two runs) compute every entry once;
 - reading: :meth:`ArrayStore.open` memoises one read-only memory map per entry and process and checks its
   shape and dtype;
 - building: :meth:`ArrayStore.build` computes the missing entries in ``workers`` threads with a progress
@@ -22,8 +24,10 @@ writes into the entry's memory map); this module does the rest, once:
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import json
+import logging
 from abc import ABC, abstractmethod
 from collections.abc import Mapping, Sequence
 from concurrent.futures import FIRST_EXCEPTION, ThreadPoolExecutor, wait
@@ -31,12 +35,18 @@ from pathlib import Path
 from typing import Any, Final, Generic, TypeVar
 
 import numpy as np
+from filelock import FileLock, Timeout
 from tqdm.auto import tqdm
 
 from dlfd_lightning.errors import DatasetError
 from dlfd_lightning.files import atomic_path, atomic_write_text, clean_stale_temps
 
-__all__ = ["KEY_LENGTH", "ArrayStore", "cache_key", "open_npy", "source_identity"]
+__all__ = ["BUILD_LOCK", "KEY_LENGTH", "ArrayStore", "cache_key", "open_npy", "source_identity"]
+
+log = logging.getLogger(__name__)
+
+BUILD_LOCK: Final = ".build.lock"
+"""The lock file in a store's folder held while one process builds entries (released by the OS at its exit)."""
 
 KEY_LENGTH: Final = 16
 """Hex digits of the sha256 kept in an entry's name: 64 bits, no collision in any realistic cache."""
@@ -193,7 +203,10 @@ class ArrayStore(ABC, Generic[Job]):
     def build(self, jobs: Sequence[Job]) -> None:
         """Compute and write the entries of ``jobs`` that are missing; present ones are not touched.
 
-        Temporary files abandoned by killed builds are removed first.
+        One process builds a store at a time (a lock file, :data:`BUILD_LOCK`, in its folder): several ranks
+        of a distributed run, or two runs started together, never compute an entry twice; the one that waited
+        finds the entries written and builds only what is still missing. The lock dies with its process, so
+        a killed build never blocks the next. Temporary files abandoned by killed builds are removed first.
 
         Args:
             jobs: The entries wanted. Duplicates are built once.
@@ -202,14 +215,34 @@ class ArrayStore(ABC, Generic[Job]):
             DatasetError: For the first job that fails (a missing or damaged source, say). Entries finished
                 before the error stay valid; queued ones are dropped.
         """
+        if not self._missing(jobs):
+            return
+        self.root.mkdir(parents=True, exist_ok=True)
+        lock = FileLock(self.root / BUILD_LOCK)
+        try:
+            lock.acquire(timeout=0)
+        except Timeout:
+            log.warning("%s: another process is building %s; waiting for it", self.what, self.root)
+            lock.acquire()
+        try:
+            # what is missing now: the process that held the lock may have written some or all of it
+            self._build_locked(self._missing(jobs))
+        finally:
+            lock.release()
+
+    def _missing(self, jobs: Sequence[Job]) -> dict[Path, Job]:
+        """The entries of ``jobs`` not on disk, each once, by target file."""
         missing: dict[Path, Job] = {}
         for job in jobs:
             target = self.path_for(job)
             if target not in missing and not target.exists():
                 missing[target] = job
+        return missing
+
+    def _build_locked(self, missing: dict[Path, Job]) -> None:
+        """Write ``missing`` (the caller holds the build lock)."""
         if not missing:
             return
-        self.root.mkdir(parents=True, exist_ok=True)
         clean_stale_temps(self.root)
         with tqdm(total=len(missing), desc=self.what, unit="entry", disable=not self.progress) as bar:
             if self.workers == 0 or len(missing) == 1:
@@ -232,13 +265,22 @@ class ArrayStore(ABC, Generic[Job]):
     def _write(self, target: Path, job: Job) -> None:
         """Compute one entry into a temporary memory map, rename it into place, then write its sidecar."""
         shape = self.shape(job)
-        with atomic_path(target) as tmp:
-            out = np.lib.format.open_memmap(tmp, mode="w+", dtype=self.dtype, shape=shape)
-            try:
-                self.fill(job, out)
-                out.flush()
-            finally:
-                del out  # closes the map before the rename
+        try:
+            with atomic_path(target) as tmp:
+                out = np.lib.format.open_memmap(tmp, mode="w+", dtype=self.dtype, shape=shape)
+                try:
+                    self.fill(job, out)
+                    out.flush()
+                finally:
+                    del out  # closes the map before the rename
+        except OSError as err:
+            if err.errno not in (errno.ENOSPC, errno.EDQUOT):
+                raise
+            raise DatasetError(
+                f"{self.what} {target}: no space left on the device of {self.root} ({err.strerror}); free space "
+                "or point cache_dir at a larger disk and run again. Entries finished before it are kept; this "
+                "one was not written"
+            ) from err
         # The .npy is the commit point; the sidecar is for humans, so it comes second: a failed compute or
         # write leaves no file at all.
         sidecar = {"parts": self.key_parts(job), "shape": list(shape), "dtype": str(self.dtype), **self.sidecar(job)}

@@ -15,7 +15,7 @@ from helpers import read_video
 from dlfd_lightning import files
 from dlfd_lightning.data import frames, store
 from dlfd_lightning.data.frames import FrameCache, FrameSpec, VideoJob, decode_frames
-from dlfd_lightning.data.store import cache_key
+from dlfd_lightning.data.store import BUILD_LOCK, cache_key
 from dlfd_lightning.errors import DatasetError
 from dlfd_lightning.files import TEMP_MARKER, clean_stale_temps
 
@@ -78,6 +78,11 @@ def no_decode(*args: object, **kwargs: object) -> np.ndarray:
 # Decoding --------------------------------------------------------------------------------------------------
 
 
+def _files(root: Path) -> list[Path]:
+    """What a store's folder holds besides its build lock (which a build leaves, unlocked)."""
+    return [p for p in root.iterdir() if p.name != BUILD_LOCK]
+
+
 def test_decode_picks_the_requested_frames(video: Path) -> None:
     indices = [0, 3, 3, 4, 17, 29, 29]
     out = decode_frames(video, indices, FrameSpec(image_size=(HEIGHT, WIDTH)))
@@ -127,7 +132,7 @@ def test_unreadable_video(tmp_path: Path) -> None:
     path.write_bytes(os.urandom(4096))
     with pytest.raises(DatasetError, match=r"cannot open.*garbage\.mp4"):
         FrameCache(tmp_path / "cache", SPEC, progress=False).open(VideoJob(path, (0,)))
-    assert not list((tmp_path / "cache").iterdir())
+    assert _files(tmp_path / "cache") == []
 
 
 def test_short_video_says_how_many_frames(video: Path) -> None:
@@ -246,7 +251,7 @@ def test_crash_mid_write_leaves_nothing(video: Path, tmp_path: Path, monkeypatch
         FrameCache(root, SPEC, progress=False).build([job])
 
     assert len(temps) == 1 and TEMP_MARKER in temps[0].name and temps[0].parent == root
-    assert list(root.iterdir()) == []  # no entry, no sidecar, no temporary file
+    assert _files(root) == []  # no entry, no sidecar, no temporary file
 
     cache = FrameCache(root, SPEC, progress=False)
     np.testing.assert_array_equal(cache.open(job), decode_frames(video, job.frame_indices, SPEC))
