@@ -30,6 +30,7 @@ import torch
 from torch import Tensor, nn
 
 from dlfd_lightning.constants import MIN_STD
+from dlfd_lightning.distributed import barrier, is_writer
 from dlfd_lightning.errors import CheckpointError
 from dlfd_lightning.files import atomic_path
 from dlfd_lightning.models.encoder import FrozenEncoder, ViewEncoder
@@ -142,9 +143,15 @@ def write_calibrated_checkpoint(source: str | Path, bands: nn.Module) -> Path:
 
 
 def _save_checkpoint(checkpoint: dict[str, Any], target: Path) -> Path:
-    """``torch.save`` under a temporary name, renamed onto ``target``: readers never see half a file."""
-    with atomic_path(target) as tmp, tmp.open("wb") as file:
-        torch.save(checkpoint, file)
+    """``torch.save`` under a temporary name, renamed onto ``target``: readers never see half a file.
+
+    In a multi-process run the global-zero process writes the (identical) checkpoint and every process
+    returns once it is complete.
+    """
+    if is_writer():
+        with atomic_path(target) as tmp, tmp.open("wb") as file:
+            torch.save(checkpoint, file)
+    barrier()
     return target
 
 

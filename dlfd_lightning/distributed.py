@@ -34,8 +34,23 @@ def report_folder(trainer: pl.Trainer) -> Path | None:
 
 def gather_objects(value: T) -> list[T]:
     """Every process's ``value``, in rank order (``[value]`` in a single process); a collective."""
-    if not (torch.distributed.is_available() and torch.distributed.is_initialized()):
+    if not _initialized():
         return [value]
     gathered: list[Any] = [None] * torch.distributed.get_world_size()
     torch.distributed.all_gather_object(gathered, value)
     return gathered
+
+
+def _initialized() -> bool:
+    return torch.distributed.is_available() and torch.distributed.is_initialized()
+
+
+def is_writer() -> bool:
+    """Whether this process writes shared files: the global-zero one, or the only one."""
+    return not _initialized() or torch.distributed.get_rank() == 0
+
+
+def barrier() -> None:
+    """Wait until every process gets here (nothing in a single process)."""
+    if _initialized():
+        torch.distributed.barrier()
