@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import cv2
 import numpy as np
+import pytest
 import torch
 from lightning.pytorch import LightningModule
 
@@ -69,3 +73,26 @@ def read_video(path: Path) -> list[np.ndarray]:
         frames.append(frame)
     capture.release()
     return frames
+
+
+def run_cli(args: list[str], returncode: int = 0) -> subprocess.CompletedProcess[str]:
+    """``python -m dlfd_lightning ARGS`` in a fresh process, ``tests/`` importable (for its probe callbacks).
+
+    Fails the test with the tail of its stderr unless it exits with ``returncode`` (negative: killed by
+    that signal).
+    """
+    tests = str(Path(__file__).resolve().parent)
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([tests, os.environ.get("PYTHONPATH", "")])}
+    done = subprocess.run(
+        [sys.executable, "-m", "dlfd_lightning", *args], env=env, capture_output=True, text=True, timeout=600
+    )
+    if done.returncode != returncode:
+        pytest.fail(f"python -m dlfd_lightning {args[0]} exited {done.returncode}:\n{done.stderr[-3000:]}")
+    return done
+
+
+def only(folder: Path, pattern: str) -> Path:
+    """The one file matching ``pattern`` anywhere under ``folder`` (fails the test if there is not exactly one)."""
+    found = sorted(folder.rglob(pattern))
+    assert len(found) == 1, f"expected one {pattern} under {folder}, found {found}"
+    return found[0]

@@ -106,6 +106,18 @@ def test_configs_are_found() -> None:
 
 
 @pytest.mark.parametrize("config", CONFIGS, ids=[str(p.relative_to(REPO / "configs")) for p in CONFIGS])
+def test_last_ckpt_of_every_config_is_the_newest_epoch(config: Path) -> None:
+    """Resuming from last.ckpt must resume the newest epoch: Lightning 2.6's save_last copies the best one instead."""
+    callbacks = yaml.safe_load(config.read_text())["trainer"].get("callbacks") or []
+    checkpoints = [c.get("init_args") or {} for c in callbacks if c["class_path"].endswith(".ModelCheckpoint")]
+    assert checkpoints, "a config without checkpoints leaves nothing to test or resume"
+    assert not any(c.get("save_last") for c in checkpoints)
+    assert checkpoints[0].get("monitor")  # the first one is the trainer's checkpoint_callback: the best weights
+    newest = [c for c in checkpoints if c.get("filename") == "last" and c.get("monitor") is None]
+    assert len(newest) == 1 and newest[0].get("save_top_k", 1) == 1
+
+
+@pytest.mark.parametrize("config", CONFIGS, ids=[str(p.relative_to(REPO / "configs")) for p in CONFIGS])
 def test_config_runs_a_fast_dev_run_fit(
     config: Path,
     tiny_root: Path,

@@ -12,16 +12,12 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 import torch
-from helpers import QUICKSTART, REPO, cli_args
+from helpers import QUICKSTART, REPO, cli_args, only, run_cli
 
-TESTS = Path(__file__).resolve().parent
 DDP = ("--trainer.strategy", "ddp", "--trainer.devices", "2", "--trainer.accelerator", "cpu")
 GRU = str(REPO / "configs" / "synthetic" / "gru.yaml")
 KF_RMLP = str(REPO / "configs" / "synthetic" / "kf_rmlp.yaml")
@@ -32,16 +28,6 @@ SHORT_FIT = (
     "--trainer.max_epochs", "1", "--trainer.limit_train_batches", "2",
     "--data.train_trials", "[1, 2, 5, 6]", "--data.val_trials", "[3]", "--data.test_trials", "[4]",
 )  # fmt: skip
-
-
-def _cli(args: list[str]) -> None:
-    """``python -m dlfd_lightning ARGS`` in a fresh process; fails the test with its stderr's tail."""
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(TESTS), os.environ.get("PYTHONPATH", "")])}
-    done = subprocess.run(
-        [sys.executable, "-m", "dlfd_lightning", *args], env=env, capture_output=True, text=True, timeout=600
-    )
-    if done.returncode != 0:
-        pytest.fail(f"python -m dlfd_lightning {args[0]} exited {done.returncode}:\n{done.stderr[-3000:]}")
 
 
 def _table(folder: Path, name: str) -> dict[str, dict[str, float]]:
@@ -60,28 +46,22 @@ def _assert_same_table(ddp: dict[str, dict[str, float]], single: dict[str, dict[
             assert math.isclose(ddp[predictor][key], value, rel_tol=1e-6, abs_tol=1e-12), (predictor, key)
 
 
-def _only(folder: Path, pattern: str) -> Path:
-    found = sorted(folder.rglob(pattern))
-    assert len(found) == 1, f"expected one {pattern} under {folder}, found {found}"
-    return found[0]
-
-
 @pytest.fixture(scope="module")
 def cnn_run(tiny_root: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
     """The quickstart CNN fitted for one short epoch under DDP (then validated and tested there)."""
     work = tmp_path_factory.mktemp("ddp")
-    _cli(cli_args("fit", QUICKSTART, tiny_root, work, "cnn", *SHORT_FIT, *DDP))
+    run_cli(cli_args("fit", QUICKSTART, tiny_root, work, "cnn", *SHORT_FIT, *DDP))
     return work
 
 
 def _validate_alone(config: str, checkpoint: Path, tiny_root: Path, work: Path, *extra: str) -> dict:
     """The validation table of ``checkpoint`` scored by one process."""
-    _cli(cli_args("validate", config, tiny_root, work, "single", "--ckpt_path", str(checkpoint), *SHORT_FIT, *extra))
+    run_cli(cli_args("validate", config, tiny_root, work, "single", "--ckpt_path", str(checkpoint), *SHORT_FIT, *extra))
     return _table(work / "single", "val_metrics.json")
 
 
 def test_a_cnn_trained_under_ddp_scores_as_one_process(cnn_run: Path, tiny_root: Path) -> None:
-    checkpoint = _only(cnn_run / "cnn", "epoch=*.ckpt")
+    checkpoint = only(cnn_run / "cnn", "epoch=*.ckpt")
     single = _validate_alone(QUICKSTART, checkpoint, tiny_root, cnn_run)
     ddp = _table(cnn_run / "cnn", "val_metrics.json")
     _assert_same_table(ddp, single)
@@ -90,20 +70,20 @@ def test_a_cnn_trained_under_ddp_scores_as_one_process(cnn_run: Path, tiny_root:
 
 
 def test_a_gru_on_features_trained_under_ddp_scores_as_one_process(cnn_run: Path, tiny_root: Path) -> None:
-    encoder = ("--data.encoder_ckpt", str(_only(cnn_run / "cnn", "last.ckpt")))
+    encoder = ("--data.encoder_ckpt", str(only(cnn_run / "cnn", "last.ckpt")))
     work = cnn_run / "gru"
-    _cli(cli_args("fit", GRU, tiny_root, work, "ddp", *encoder, *SHORT_FIT, *DDP))
-    checkpoint = _only(work / "ddp", "epoch=*.ckpt")
+    run_cli(cli_args("fit", GRU, tiny_root, work, "ddp", *encoder, *SHORT_FIT, *DDP))
+    checkpoint = only(work / "ddp", "epoch=*.ckpt")
     _assert_same_table(
         _table(work / "ddp", "val_metrics.json"), _validate_alone(GRU, checkpoint, tiny_root, work, *encoder)
     )
 
 
 def test_the_ekf_under_ddp_is_one_filter_on_all_ranks_batches(cnn_run: Path, tiny_root: Path) -> None:
-    encoder = ("--data.encoder_ckpt", str(_only(cnn_run / "cnn", "last.ckpt")))
+    encoder = ("--data.encoder_ckpt", str(only(cnn_run / "cnn", "last.ckpt")))
     work = cnn_run / "kf"
-    probe = ("--trainer.callbacks+=ddp_probe.FilterSnapshot", "--trainer.callbacks.folder")
-    _cli(cli_args("fit", KF_RMLP, tiny_root, work, "ddp", *encoder, *SHORT_FIT, *DDP, *probe, str(work / "ranks")))
+    probe = ("--trainer.callbacks+=probes.FilterSnapshot", "--trainer.callbacks.folder")
+    run_cli(cli_args("fit", KF_RMLP, tiny_root, work, "ddp", *encoder, *SHORT_FIT, *DDP, *probe, str(work / "ranks")))
     ranks = [torch.load(work / "ranks" / f"rank{r}.pt") for r in (0, 1)]
     assert ranks[0]["step"] == ranks[1]["step"] == 2
     torch.testing.assert_close(ranks[0]["P"], ranks[1]["P"], rtol=0, atol=1e-12)
@@ -111,7 +91,7 @@ def test_the_ekf_under_ddp_is_one_filter_on_all_ranks_batches(cnn_run: Path, tin
 
     # one process on batches of 16: each holds exactly the windows of the two ranks' batches of 8 at that step
     alone = (*SHORT_FIT, "--data.batch_size", "16", *probe, str(work / "alone"))
-    _cli(cli_args("fit", KF_RMLP, tiny_root, work, "alone", *encoder, *alone, "--test_after_fit", "false"))
+    run_cli(cli_args("fit", KF_RMLP, tiny_root, work, "alone", *encoder, *alone, "--test_after_fit", "false"))
     single = torch.load(work / "alone" / "rank0.pt")
     assert single["step"] == 2
     assert not torch.allclose(single["P"], torch.eye(len(single["P"]), dtype=torch.float64) * single["P"][0, 0])
@@ -119,7 +99,7 @@ def test_the_ekf_under_ddp_is_one_filter_on_all_ranks_batches(cnn_run: Path, tin
     torch.testing.assert_close(ranks[0]["weights"], single["weights"], rtol=1e-7, atol=1e-10)
 
     # the band was calibrated on both ranks' validation windows: the same table as one process
-    calibrated = _only(work / "ddp", "*-calibrated.ckpt")
+    calibrated = only(work / "ddp", "*-calibrated.ckpt")
     single_table = _validate_alone(KF_RMLP, calibrated, tiny_root, work / "check", *encoder)
     ddp_table = _table(work / "ddp", "val_metrics.json")
     assert "cover95_cal" in ddp_table["model"]
@@ -127,11 +107,11 @@ def test_the_ekf_under_ddp_is_one_filter_on_all_ranks_batches(cnn_run: Path, tin
 
 
 def test_an_ensemble_trained_under_ddp_scores_as_one_process(cnn_run: Path, tiny_root: Path) -> None:
-    encoder = ("--data.encoder_ckpt", str(_only(cnn_run / "cnn", "last.ckpt")))
+    encoder = ("--data.encoder_ckpt", str(only(cnn_run / "cnn", "last.ckpt")))
     work = cnn_run / "ensemble"
     two = ("--model.init_args.members", "2")
-    _cli(cli_args("fit", GRU_ENSEMBLE, tiny_root, work, "ddp", *encoder, *two, *SHORT_FIT, *DDP))
-    calibrated = _only(work / "ddp", "ensemble-calibrated.ckpt")
+    run_cli(cli_args("fit", GRU_ENSEMBLE, tiny_root, work, "ddp", *encoder, *two, *SHORT_FIT, *DDP))
+    calibrated = only(work / "ddp", "ensemble-calibrated.ckpt")
     ddp_table = _table(work / "ddp" / "lightning_logs", "val_metrics.json")
     single_table = _validate_alone(GRU_ENSEMBLE, calibrated, tiny_root, work, *encoder, *two)
     _assert_same_table(ddp_table, single_table)

@@ -35,7 +35,11 @@ trainer:
       init_args:
         monitor: val/model/AE
         mode: min
-        save_last: true
+    # the newest weights, rewritten at every epoch's end: what a killed run resumes from (since Lightning
+    # 2.6, save_last copies the best checkpoint, not the newest)
+    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
+      init_args:
+        filename: last
 model:
   class_path: dlfd_lightning.tasks.sequence.RecurrentTask
   init_args:
