@@ -14,7 +14,7 @@
 # weight of 100 puts its loss on the scale of the pose loss): it teaches the encoder where the cross is.
 #
 #   python -m dlfd_lightning fit --config configs/quickstart.yaml
-#   python -m dlfd_lightning test --config configs/quickstart.yaml --ckpt_path outputs/quickstart/lightning_logs/version_0/checkpoints/last.ckpt
+#   python -m dlfd_lightning test --config configs/quickstart.yaml --ckpt_path outputs/quickstart/lightning_logs/version_0/checkpoints/best.ckpt
 seed_everything: 0
 test_after_fit: true
 trainer:
@@ -26,6 +26,7 @@ trainer:
   callbacks:
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint
       init_args:
+        filename: best  # the best validation epoch's weights, under one name
         monitor: val/model/AE
         mode: min
     # the newest weights, rewritten at every epoch's end: what a killed run resumes from (since Lightning

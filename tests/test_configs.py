@@ -106,13 +106,14 @@ def test_configs_are_found() -> None:
 
 
 @pytest.mark.parametrize("config", CONFIGS, ids=[str(p.relative_to(REPO / "configs")) for p in CONFIGS])
-def test_last_ckpt_of_every_config_is_the_newest_epoch(config: Path) -> None:
+def test_every_config_keeps_best_ckpt_and_the_newest_epoch_as_last_ckpt(config: Path) -> None:
     """Resuming from last.ckpt must resume the newest epoch: Lightning 2.6's save_last copies the best one instead."""
     callbacks = yaml.safe_load(config.read_text())["trainer"].get("callbacks") or []
     checkpoints = [c.get("init_args") or {} for c in callbacks if c["class_path"].endswith(".ModelCheckpoint")]
     assert checkpoints, "a config without checkpoints leaves nothing to test or resume"
     assert not any(c.get("save_last") for c in checkpoints)
-    assert checkpoints[0].get("monitor")  # the first one is the trainer's checkpoint_callback: the best weights
+    best = checkpoints[0]  # the trainer's checkpoint_callback: the best weights, which test_after_fit scores
+    assert best.get("monitor") and best.get("filename") == "best" and best.get("save_top_k", 1) == 1
     newest = [c for c in checkpoints if c.get("filename") == "last" and c.get("monitor") is None]
     assert len(newest) == 1 and newest[0].get("save_top_k", 1) == 1
 

@@ -61,7 +61,7 @@ def _validate_alone(config: str, checkpoint: Path, tiny_root: Path, work: Path, 
 
 
 def test_a_cnn_trained_under_ddp_scores_as_one_process(cnn_run: Path, tiny_root: Path) -> None:
-    checkpoint = only(cnn_run / "cnn", "epoch=*.ckpt")
+    checkpoint = only(cnn_run / "cnn", "best.ckpt")
     single = _validate_alone(QUICKSTART, checkpoint, tiny_root, cnn_run)
     ddp = _table(cnn_run / "cnn", "val_metrics.json")
     _assert_same_table(ddp, single)
@@ -73,7 +73,7 @@ def test_a_gru_on_features_trained_under_ddp_scores_as_one_process(cnn_run: Path
     encoder = ("--data.encoder_ckpt", str(only(cnn_run / "cnn", "last.ckpt")))
     work = cnn_run / "gru"
     run_cli(cli_args("fit", GRU, tiny_root, work, "ddp", *encoder, *SHORT_FIT, *DDP))
-    checkpoint = only(work / "ddp", "epoch=*.ckpt")
+    checkpoint = only(work / "ddp", "best.ckpt")
     _assert_same_table(
         _table(work / "ddp", "val_metrics.json"), _validate_alone(GRU, checkpoint, tiny_root, work, *encoder)
     )

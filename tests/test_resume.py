@@ -53,7 +53,7 @@ def _kill_and_resume(config: str, tiny_root: Path, work: Path, *extra: str) -> t
     run_cli(cli_args("fit", config, tiny_root, work, "unbroken", *EPOCHS, *STEP_CHECKPOINTS, *extra))
     run_cli(cli_args("fit", config, tiny_root, work, "killed", *EPOCHS, *STEP_CHECKPOINTS, *KILL, *extra), -9)
     killed = work / "killed"
-    assert not list(killed.rglob("step=11*.ckpt")) and not list(killed.rglob("*epoch=2*.ckpt"))  # died mid-epoch
+    assert not list(killed.rglob("step=11*.ckpt")) and not list(killed.rglob("step=12.ckpt"))  # died mid-epoch
     resume_from = only(killed, "step=10.ckpt")
     assert torch.load(resume_from, weights_only=False)["epoch"] == 1
     resumed = ("--ckpt_path", str(resume_from))

@@ -12,7 +12,7 @@
 #
 #   python -m dlfd_lightning fit --config configs/dlfd/fcnn.yaml --data.root ../shared/d-lfd
 #   python -m dlfd_lightning fit --config configs/dlfd/gru_ensemble.yaml --data.root ../shared/d-lfd \
-#       --data.encoder_ckpt outputs/dlfd/fcnn/lightning_logs/version_0/checkpoints/last.ckpt
+#       --data.encoder_ckpt outputs/dlfd/fcnn/lightning_logs/version_0/checkpoints/best.ckpt
 seed_everything: 0
 test_after_fit: true
 trainer:
@@ -24,6 +24,7 @@ trainer:
   callbacks:
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint
       init_args:
+        filename: best  # the best validation epoch's weights, under one name
         monitor: val/model/AE
         mode: min
     # the newest weights, rewritten at every epoch's end: what a killed run resumes from (since Lightning

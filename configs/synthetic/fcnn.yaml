@@ -4,7 +4,7 @@
 # widths 16, 32, 64, 128) encodes each frame, with the AUG block (image features + robot-state MLP + calibration
 # MLP) and dense 80 -> 20 -> 7 head of configs/dlfd/fcnn.yaml, predicting the next commanded pose of Arm 2 as a
 # delta from its current pose. configs/quickstart.yaml trains an F-CNN on the same data (window 1), the
-# encoder the synthetic recurrent heads (gru.yaml, lstm.yaml, rnn.yaml) name; this config's last.ckpt serves as
+# encoder the synthetic recurrent heads (gru.yaml, lstm.yaml, rnn.yaml) name; this config's best.ckpt serves as
 # their encoder as well (same image size and colour).
 # Data: the quickstart's 80 synthetic trials in data/synthetic (written on first use by whichever synthetic config
 # runs first, with the same settings, so all of them share the data and the frame cache), split by trial (45 train,
@@ -32,6 +32,7 @@ trainer:
   callbacks:
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint
       init_args:
+        filename: best  # the best validation epoch's weights, under one name
         monitor: val/model/AE
         mode: min
     # the newest weights, rewritten at every epoch's end: what a killed run resumes from (since Lightning

@@ -16,9 +16,9 @@
 #
 #   python -m dlfd_lightning fit --config configs/quickstart.yaml
 #   python -m dlfd_lightning fit --config configs/synthetic/gru_ensemble.yaml \
-#       --data.encoder_ckpt outputs/quickstart/lightning_logs/version_0/checkpoints/last.ckpt
+#       --data.encoder_ckpt outputs/quickstart/lightning_logs/version_0/checkpoints/best.ckpt
 #   python -m dlfd_lightning predict --config configs/synthetic/gru_ensemble.yaml \
-#       --data.encoder_ckpt outputs/quickstart/lightning_logs/version_0/checkpoints/last.ckpt \
+#       --data.encoder_ckpt outputs/quickstart/lightning_logs/version_0/checkpoints/best.ckpt \
 #       --ckpt_path outputs/synthetic/gru_ensemble/ensemble/ensemble-calibrated.ckpt
 seed_everything: 0
 test_after_fit: true
@@ -31,6 +31,7 @@ trainer:
   callbacks:
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint
       init_args:
+        filename: best  # the best validation epoch's weights, under one name
         monitor: val/model/AE
         mode: min
     # the newest weights, rewritten at every epoch's end: what a killed run resumes from (since Lightning

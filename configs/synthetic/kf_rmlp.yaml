@@ -18,14 +18,14 @@
 # sample, batch 32) of 0.2-0.3 s each on a busy 2-core machine: 15-20 s an epoch with validation, about 3 minutes for the
 # 10 epochs; an estimate from tiny-data timings (benchmarks/kf_rmlp_vs_gru.py), not a benchmark.
 #
-# The encoder checkpoint is given on the command line (the quickstart's last.ckpt; the version folder is the
+# The encoder checkpoint is given on the command line (the quickstart's best.ckpt; the version folder is the
 # one its fit printed). image_size, grayscale and the fusion widths must be those of the encoder (they are):
 #
 #   python -m dlfd_lightning fit --config configs/quickstart.yaml
 #   python -m dlfd_lightning fit --config configs/synthetic/kf_rmlp.yaml \
-#       --data.encoder_ckpt outputs/quickstart/lightning_logs/version_0/checkpoints/last.ckpt
+#       --data.encoder_ckpt outputs/quickstart/lightning_logs/version_0/checkpoints/best.ckpt
 #   python -m dlfd_lightning test --config configs/synthetic/kf_rmlp.yaml \
-#       --data.encoder_ckpt outputs/quickstart/lightning_logs/version_0/checkpoints/last.ckpt --ckpt_path KF.ckpt
+#       --data.encoder_ckpt outputs/quickstart/lightning_logs/version_0/checkpoints/best.ckpt --ckpt_path KF.ckpt
 #
 # Node-decoupled EKF instead of the global one: --model.init_args.mode neuron.
 seed_everything: 0
@@ -39,6 +39,7 @@ trainer:
   callbacks:
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint
       init_args:
+        filename: best  # the best validation epoch's weights, under one name
         monitor: val/model/AE
         mode: min
     # the newest weights, rewritten at every epoch's end: what a killed run resumes from (since Lightning

@@ -12,14 +12,14 @@
 # On a GPU (full variant): --trainer.accelerator gpu --trainer.max_epochs 50; the head is small, so the GPU
 # mostly speeds up the one-off encoding.
 #
-# The encoder checkpoint is given on the command line (the quickstart's last.ckpt; the version folder is the
+# The encoder checkpoint is given on the command line (the quickstart's best.ckpt; the version folder is the
 # one its fit printed). image_size and grayscale must be those of the encoder (they are: quickstart values):
 #
 #   python -m dlfd_lightning fit --config configs/quickstart.yaml
 #   python -m dlfd_lightning fit --config configs/synthetic/lstm.yaml \
-#       --data.encoder_ckpt outputs/quickstart/lightning_logs/version_0/checkpoints/last.ckpt
+#       --data.encoder_ckpt outputs/quickstart/lightning_logs/version_0/checkpoints/best.ckpt
 #   python -m dlfd_lightning test --config configs/synthetic/lstm.yaml \
-#       --data.encoder_ckpt outputs/quickstart/lightning_logs/version_0/checkpoints/last.ckpt --ckpt_path HEAD.ckpt
+#       --data.encoder_ckpt outputs/quickstart/lightning_logs/version_0/checkpoints/best.ckpt --ckpt_path HEAD.ckpt
 #
 # For GRU or simple-RNN heads: --model.init_args.head gru (or rnn); for the dense head: dense.
 seed_everything: 0
@@ -33,6 +33,7 @@ trainer:
   callbacks:
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint
       init_args:
+        filename: best  # the best validation epoch's weights, under one name
         monitor: val/model/AE
         mode: min
     # the newest weights, rewritten at every epoch's end: what a killed run resumes from (since Lightning

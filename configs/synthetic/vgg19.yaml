@@ -31,6 +31,7 @@ trainer:
   callbacks:
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint
       init_args:
+        filename: best  # the best validation epoch's weights, under one name
         monitor: val/model/AE
         mode: min
     # the newest weights, rewritten at every epoch's end: what a killed run resumes from (since Lightning
