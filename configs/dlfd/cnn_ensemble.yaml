@@ -6,11 +6,10 @@
 # their spread the confidence band, calibrated on the validation trials 41-45 (split conformal, one factor per
 # horizon step and pose element; ensemble/ensemble-calibrated.ckpt); test trials 46-50. A killed run resumes
 # with the same command (finished members load, the member it was on resumes from its last.ckpt).
-# Measured (2 CPU cores, frame cache built, the cores shared with other runs for most of it): 61 min 25 s,
-# with members that trained with Adam lr 1e-3 (a bug, since fixed, dropped the member's optimizer config; this
-# config's AdamW is what runs now). Test mean position error at steps 1 / 10 / 25: 0.01191 / 0.2131 / 0.7682 mm
-# vs last_command 0.01240 / 0.2373 / 0.9331 (4-18% lower); validation 0.01182 / 0.2535 / 0.8770 vs 0.01184 /
-# 0.2700 / 0.9037. Calibrated band: 94.6-95.6% of the test positions inside at every step.
+# Measured (2 CPU cores, frame cache built, dlfd_lightning 0.4.0, niced beside other jobs): 53 min 35 s. Mean
+# position error at steps 1 / 10 / 25, validation: 0.01159 / 0.2547 / 0.8175 mm vs last_command 0.01184 /
+# 0.2700 / 0.9037 (2-10% lower); test: 0.01196 / 0.2237 / 0.8281 vs 0.01240 / 0.2373 / 0.9331 (4-11% lower), as
+# accurate as one best.yaml model. Calibrated band: 94.7-97.5% of the test positions inside at every step.
 #
 #   python -m dlfd_lightning fit --config configs/dlfd/cnn_ensemble.yaml --data.root ../shared/d-lfd
 seed_everything: 0
