@@ -226,7 +226,7 @@ class Policy:
         stacked = np.stack(per_view)  # (V, C, H, W)
         if self.encoder is None:
             return stacked
-        return np.stack([self.encoder(stacked[v : v + 1], view)[0] for v, view in enumerate(self.spec.views)])
+        return self.encoder.encode_views(stacked, list(self.spec.views))  # (V, F)
 
     def _batch(self) -> dict[str, torch.Tensor]:
         """A batch of one window ending at the newest sample, laid out as :class:`WindowDataset` serves it."""

@@ -125,7 +125,11 @@ class FrozenEncoder:
         """(K, C, H, W) uint8 frames of ``view`` -> (K, F) float32 features."""
         backbone = self.encoder.backbones[self.backbone_index(view)]
         out = np.empty((len(frames), self.feature_dim), dtype=np.float32)  # (K, F)
-        backbone.to(self.device)
+        # the encoder waits on the CPU; moving it there and back walks every submodule (about 1 ms for the
+        # F-CNN), which a streaming policy calling this once per frame cannot afford, so only move for a GPU
+        moves = self.device.type != "cpu"
+        if moves:
+            backbone.to(self.device)
         try:
             with torch.inference_mode():
                 for start in range(0, len(frames), self.batch_size):
@@ -133,5 +137,19 @@ class FrozenEncoder:
                     x = pixels_to_input(chunk.to(self.device))  # the scaling ViewEncoder.forward applies
                     out[start : start + len(chunk)] = backbone(x).float().cpu().numpy()  # (b, F)
         finally:
-            backbone.cpu()
+            if moves:
+                backbone.cpu()
+        return out
+
+    def encode_views(self, frames: np.ndarray, views: Sequence[str]) -> np.ndarray:
+        """(V, C, H, W) uint8: one frame of each of ``views`` -> (V, F) float32 features.
+
+        Views that share a backbone are encoded in one forward pass (a streaming policy's one frame per view).
+        """
+        out = np.empty((len(views), self.feature_dim), dtype=np.float32)  # (V, F)
+        by_backbone: dict[int, list[int]] = {}
+        for i, view in enumerate(views):
+            by_backbone.setdefault(self.backbone_index(view), []).append(i)
+        for places in by_backbone.values():
+            out[places] = self(frames[places], views[places[0]])
         return out
