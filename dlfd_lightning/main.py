@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 import copy
+import importlib
+import json
 import logging
 import sys
 from collections.abc import Sequence
@@ -15,7 +17,12 @@ from lightning.pytorch.cli import LightningArgumentParser, LightningCLI, SaveCon
 from lightning.pytorch.utilities import rank_zero_info
 
 from dlfd_lightning.callbacks import PredictionWriter
-from dlfd_lightning.checkpoints import convert_checkpoint, read_checkpoint, write_calibrated_checkpoint
+from dlfd_lightning.checkpoints import (
+    TASK_CLASS_KEY,
+    convert_checkpoint,
+    read_checkpoint,
+    write_calibrated_checkpoint,
+)
 from dlfd_lightning.datamodules.dlfd import DLfDDataModule
 from dlfd_lightning.errors import CheckpointError, DatasetError
 from dlfd_lightning.tasks.base import PoseTask
@@ -190,7 +197,53 @@ def plot_main(args: Sequence[str]) -> None:
     print(f"wrote {plot_runs_by_horizon(runs, ns.out, title=ns.title)}")
 
 
-SUBCOMMANDS = {"synth": synth_main, "features": features_main, "convert": convert_main, "plot": plot_main}
+def zoo_main(args: Sequence[str]) -> None:
+    """``zoo``: list the zoo's entries, show one, verify their files, or export a checkpoint as an entry."""
+    from dlfd_lightning import zoo
+
+    parser = argparse.ArgumentParser(prog="python -m dlfd_lightning zoo", description="The model zoo (zoo/).")
+    sub = parser.add_subparsers(dest="action", required=True)
+    sub.add_parser("list", help="one line per entry")
+    show = sub.add_parser("show", help="everything the registry records of an entry")
+    show.add_argument("name")
+    check = sub.add_parser("verify", help="check every entry's (or one's) sha256")
+    check.add_argument("name", nargs="?")
+    export = sub.add_parser("export", help="write a task checkpoint as <folder>/weights.safetensors")
+    export.add_argument("checkpoint", help="a task checkpoint (best.ckpt, ensemble-calibrated.ckpt, ...)")
+    export.add_argument("folder", help="the entry's folder, e.g. zoo/NAME")
+    ns = parser.parse_args(list(args))
+    if ns.action == "list":
+        for name in zoo.list_pretrained():
+            w = zoo.get_weights(name)
+            print(f"{name:<28} {w.task_class.rpartition('.')[2]:<18} views {list(w.views)} window {w.window} "
+                  f"horizon {w.horizon}")  # fmt: skip
+    elif ns.action == "show":
+        w = zoo.get_weights(ns.name)
+        for key, value in vars(w).items():
+            print(f"{key:<12} {value}")
+        print(f"{'path':<12} {zoo.zoo_dir() / w.file}")
+    elif ns.action == "verify":
+        for name in [ns.name] if ns.name else zoo.list_pretrained():
+            print(f"{name}: ok, {zoo.verify(name)}")
+    else:
+        task_class = read_checkpoint(ns.checkpoint).get(TASK_CLASS_KEY)
+        if not isinstance(task_class, str):
+            raise CheckpointError(f"{ns.checkpoint} does not say which task wrote it")
+        module, _, name = task_class.rpartition(".")
+        task = getattr(importlib.import_module(module), name).load_from_checkpoint(ns.checkpoint, map_location="cpu")
+        path, digest = zoo.save_entry(task, ns.folder)
+        reference = path.with_name(zoo.CHECK_FILE)
+        reference.write_text(json.dumps({"poses": zoo.check_output(task.eval())}, indent=1) + "\n")
+        print(f"wrote {path} and {reference}\nsha256 {digest}")
+
+
+SUBCOMMANDS = {
+    "synth": synth_main,
+    "features": features_main,
+    "convert": convert_main,
+    "plot": plot_main,
+    "zoo": zoo_main,
+}
 
 
 def main(args: Sequence[str] | None = None) -> None:

@@ -155,12 +155,28 @@ class Policy:
         module, _, name = class_path.rpartition(".")
         task_class = getattr(importlib.import_module(module), name)
         task = task_class.load_from_checkpoint(path, map_location="cpu")
-        if calibration is None:
-            if root is None:
-                raise DatasetError("Policy.from_checkpoint needs the views' calibration: give calibration or root")
-            calibration = read_calibration(root, list(task.spec.views))
         encoder = load_encoder(encoder_ckpt)[0] if encoder_ckpt is not None else None
-        return cls(task, calibration, encoder)
+        return cls(task, _calibration_of(task, calibration, root, "Policy.from_checkpoint"), encoder)
+
+    @classmethod
+    def from_pretrained(
+        cls, name: str, calibration: np.ndarray | None = None, root: str | Path | None = None
+    ) -> Policy:
+        """The policy of a model zoo entry (:func:`dlfd_lightning.zoo.load_pretrained`; its sha256 checked).
+
+        Args:
+            name: the entry's name (``python -m dlfd_lightning zoo list``), with or without ``zoo:``.
+            calibration: (V, C) calibration of the entry's views; or give ``root``.
+            root: a d-lfd folder whose ``calibrationData.csv`` holds the views' calibration.
+
+        Raises:
+            CheckpointError: For an unknown entry or an altered file.
+            DatasetError: Without calibration or root.
+        """
+        from dlfd_lightning.zoo import load_pretrained
+
+        task = load_pretrained(name)
+        return cls(task, _calibration_of(task, calibration, root, "Policy.from_pretrained"))
 
     def reset(self) -> None:
         """Forget the trial: the next :meth:`step` is a trial's first sample."""
@@ -255,3 +271,12 @@ class Policy:
         if history.frame_features:
             batch[K.FRAME_FEATURES] = torch.stack([history.frame_features[s] for s in steps])[None]  # (1, N, V*F)
         return batch
+
+
+def _calibration_of(task: PoseTask, calibration: np.ndarray | None, root: str | Path | None, caller: str) -> np.ndarray:
+    """The given calibration, else that of the task's views read from ``root``."""
+    if calibration is not None:
+        return calibration
+    if root is None:
+        raise DatasetError(f"{caller} needs the views' calibration: give calibration or root")
+    return read_calibration(root, list(task.spec.views))

@@ -1,0 +1,296 @@
+"""The model zoo: named trained models, shipped in the repository's ``zoo/`` folder, verified, loaded without pickle.
+
+Every entry is one folder of ``zoo/``: ``weights.safetensors`` (the task's tensors, with its class and
+hyperparameters as the file's string metadata: nothing is unpickled), its card ``README.md`` (what it is,
+the data and split, the figures beside the baselines, the command that made it) and the ``config.yaml`` it
+was trained with. The registry below (:data:`REGISTRY`, one :class:`Weights` per entry, in the style of
+torchvision's weight enums) names each file with its sha256; loading refuses a file whose bytes differ.
+
+The folder is package data (``dlfd_lightning.zoo_files``, mapped onto ``zoo/`` by ``pyproject.toml``), so
+an installed package finds it wherever it runs; ``DLFD_ZOO_DIR`` points elsewhere (a folder of the same
+layout). An entry with a ``url`` and no file is downloaded to ``<cache>/zoo`` on first use and verified the
+same way.
+
+    from dlfd_lightning.zoo import list_pretrained, load_pretrained
+    list_pretrained()                       # ['fcnn_synthetic_p1p2']
+    task = load_pretrained("fcnn_synthetic_p1p2")  # eval mode, its DataSpec in task.spec
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib
+import importlib.resources
+import json
+import os
+import urllib.request
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Final
+
+import torch
+from safetensors import safe_open
+from safetensors.torch import load_file, save_file
+from torch import nn
+
+from dlfd_lightning import constants as K
+from dlfd_lightning.checkpoints import CHECKPOINT_FORMAT
+from dlfd_lightning.errors import CheckpointError
+from dlfd_lightning.files import atomic_path
+from dlfd_lightning.spec import DataSpec
+
+__all__ = [
+    "REGISTRY",
+    "Weights",
+    "check_input",
+    "check_output",
+    "entry_metadata",
+    "file_sha256",
+    "get_weights",
+    "list_pretrained",
+    "load_pretrained",
+    "save_entry",
+    "verify",
+    "zoo_dir",
+]
+
+ZOO_PACKAGE: Final = "dlfd_lightning.zoo_files"
+WEIGHTS_FILE: Final = "weights.safetensors"
+ZOO_DIR_VARIABLE: Final = "DLFD_ZOO_DIR"
+
+
+@dataclass(frozen=True)
+class Weights:
+    """One zoo entry: where its weights are, what they are for, and what they scored.
+
+    Attributes:
+        name: ``arch_dataset_views``, the name :func:`load_pretrained` takes.
+        file: the weights' path inside the zoo folder.
+        sha256: hex digest of the weights file; loading refuses other bytes.
+        task_class: the task that wrote them (``module.Class``).
+        views: the camera views it reads, in its order.
+        window: steps per window.
+        image_size: (height, width) of its frames.
+        horizon: future commands it predicts.
+        data: the data and split it was trained on.
+        figures: its mean position error (mm) and the baselines', on validation and test.
+        url: where to download the file when the zoo folder lacks it (None: shipped only).
+    """
+
+    name: str
+    file: str
+    sha256: str
+    task_class: str
+    views: tuple[str, ...]
+    window: int
+    image_size: tuple[int, int]
+    horizon: int
+    data: str
+    figures: Mapping[str, float] = field(default_factory=dict)
+    url: str | None = None
+
+
+REGISTRY: Final[dict[str, Weights]] = {
+    w.name: w
+    for w in (
+        Weights(
+            name="fcnn_synthetic_p1p2",
+            file="fcnn_synthetic_p1p2/weights.safetensors",
+            sha256="1d837b34946f935112d22bff543acdd6a452c473264b523a812966b26e167a2e",
+            task_class="dlfd_lightning.tasks.regression.CNNRegressionTask",
+            views=("p1_left", "p2_left"),
+            window=1,
+            image_size=(61, 78),
+            horizon=1,
+            data="configs/quickstart.yaml's 80 synthetic trials (seed 0), split by trial: 45 train, 19 val, 16 test",
+            figures={
+                "val_pos_mm": 0.01499,
+                "val_last_command_pos_mm": 0.01507,
+                "test_pos_mm": 0.01492,
+                "test_last_command_pos_mm": 0.01485,
+            },
+        ),
+    )
+}
+"""Every zoo entry by name: the one place entries are listed."""
+
+
+def list_pretrained() -> list[str]:
+    """The names of the zoo's entries."""
+    return sorted(REGISTRY)
+
+
+def get_weights(name: str) -> Weights:
+    """The registry entry ``name`` (a leading ``zoo:`` is accepted).
+
+    Raises:
+        CheckpointError: For a name the zoo does not have, listing those it has.
+    """
+    key = name.removeprefix("zoo:")
+    if key not in REGISTRY:
+        raise CheckpointError(f"the zoo has no entry {key!r}; it has {list_pretrained()}")
+    return REGISTRY[key]
+
+
+def zoo_dir() -> Path:
+    """The zoo folder: ``$DLFD_ZOO_DIR`` if set, else the package's own (``zoo/`` of the repository)."""
+    override = os.environ.get(ZOO_DIR_VARIABLE)
+    if override:
+        return Path(override)
+    return Path(str(importlib.resources.files(ZOO_PACKAGE)))
+
+
+def file_sha256(path: str | Path) -> str:
+    """Hex sha256 of a file's bytes."""
+    digest = hashlib.sha256()
+    with Path(path).open("rb") as file:
+        for block in iter(lambda: file.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def _cache_dir() -> Path:
+    root = os.environ.get("DLFD_CACHE_DIR")
+    return (Path(root) if root else Path.home() / ".cache" / "dlfd_lightning") / "zoo"
+
+
+def _local_file(weights: Weights) -> Path:
+    """The entry's file in the zoo folder, else in the download cache (fetched there first if it has a url)."""
+    shipped = zoo_dir() / weights.file
+    if shipped.is_file():
+        return shipped
+    cached = _cache_dir() / weights.file
+    if cached.is_file():
+        return cached
+    if weights.url is None:
+        raise CheckpointError(
+            f"zoo entry {weights.name!r}: {shipped} is missing and the entry has no url to download it from; "
+            f"reinstall the package or set {ZOO_DIR_VARIABLE} to a folder that holds it"
+        )
+    cached.parent.mkdir(parents=True, exist_ok=True)
+    # checked before it gets the entry's name: a broken or foreign download leaves nothing behind
+    with atomic_path(cached) as tmp:
+        urllib.request.urlretrieve(weights.url, tmp)
+        _check_sha256(weights, tmp, f"the download of {weights.url}")
+    return cached
+
+
+def _check_sha256(weights: Weights, path: Path, what: str) -> None:
+    actual = file_sha256(path)
+    if actual != weights.sha256:
+        raise CheckpointError(
+            f"zoo entry {weights.name!r}: {what} has sha256 {actual}, the registry expects {weights.sha256}; the "
+            "file is damaged or was replaced: reinstall the package (or delete it from the download cache)"
+        )
+
+
+def verify(name: str) -> Path:
+    """The entry's weights file, after checking its sha256 against the registry.
+
+    Raises:
+        CheckpointError: If the file is missing, or its bytes are not those the registry names.
+    """
+    weights = get_weights(name)
+    path = _local_file(weights)
+    _check_sha256(weights, path, str(path))
+    return path
+
+
+def entry_metadata(path: str | Path) -> dict[str, Any]:
+    """The task class, hyperparameters and format a weights file records (read without loading its tensors)."""
+    with safe_open(str(path), framework="pt") as file:
+        meta = file.metadata() or {}
+    try:
+        return {
+            "task_class": meta["task_class"],
+            "hyper_parameters": json.loads(meta["hyper_parameters"]),
+            "format": int(meta["format"]),
+        }
+    except (KeyError, ValueError) as err:
+        raise CheckpointError(f"{path}: not a zoo weights file of this package (metadata {sorted(meta)})") from err
+
+
+def save_entry(task: nn.Module, folder: str | Path) -> tuple[Path, str]:
+    """Write ``task``'s tensors and hyperparameters as ``<folder>/weights.safetensors``; return (path, sha256).
+
+    The file is what the registry then names (paste the sha256 into its :class:`Weights`).
+    """
+    hparams = {k: v for k, v in dict(getattr(task, "hparams", {})).items() if not k.startswith("_")}
+    metadata = {
+        "task_class": f"{type(task).__module__}.{type(task).__qualname__}",
+        "hyper_parameters": json.dumps(hparams),
+        "format": str(CHECKPOINT_FORMAT),
+    }
+    target = Path(folder) / WEIGHTS_FILE
+    target.parent.mkdir(parents=True, exist_ok=True)
+    tensors = {k: v.detach().cpu().contiguous() for k, v in task.state_dict().items()}
+    with atomic_path(target) as tmp:
+        save_file(tensors, str(tmp), metadata=metadata)
+    target.chmod(0o644)  # package data: readable by whoever installs it
+    return target, file_sha256(target)
+
+
+def load_pretrained(name: str) -> Any:
+    """The zoo entry ``name`` as its task, in eval mode, on the CPU; ``task.spec`` is the input it expects.
+
+    Raises:
+        CheckpointError: For an unknown name, a missing or altered file, or a file whose task or format is
+            not the registry's.
+    """
+    weights = get_weights(name)
+    path = verify(weights.name)
+    meta = entry_metadata(path)
+    if meta["task_class"] != weights.task_class or meta["format"] != CHECKPOINT_FORMAT:
+        raise CheckpointError(
+            f"zoo entry {weights.name!r}: {path} holds a {meta['task_class']} of format {meta['format']}; the "
+            f"registry expects a {weights.task_class} of format {CHECKPOINT_FORMAT}"
+        )
+    module, _, class_name = weights.task_class.rpartition(".")
+    task = getattr(importlib.import_module(module), class_name)(**meta["hyper_parameters"])
+    task.load_state_dict(load_file(str(path)), strict=True)
+    spec = task.spec
+    if tuple(spec.views) != weights.views or spec.window != weights.window or spec.horizon != weights.horizon:
+        raise CheckpointError(
+            f"zoo entry {weights.name!r}: its file was built for views {list(spec.views)}, window {spec.window}, "
+            f"horizon {spec.horizon}; the registry says {list(weights.views)}, {weights.window}, {weights.horizon}"
+        )
+    return task.eval().requires_grad_(False).to(torch.device("cpu"))
+
+
+CHECK_FILE: Final = "check.json"
+"""The entry's output on :func:`check_input`, committed beside its weights: the regression test's reference."""
+
+
+def check_input(spec: DataSpec, batch: int = 2, seed: int = 0) -> dict[str, torch.Tensor]:
+    """A fixed batch of ``batch`` windows for ``spec`` (seeded noise of the right shapes and dtypes).
+
+    Not a realistic input: a reproducible one, on which a model's output must not change between versions.
+    """
+    g = torch.Generator().manual_seed(seed)
+    n, v = spec.window, spec.num_views
+    if spec.serves_features:
+        images = torch.randn(batch, n, v, spec.feature_dim, generator=g)  # (B, N, V, F)
+    else:
+        images = torch.randint(0, 256, (batch, n, v, spec.in_chans, *spec.image_size), generator=g, dtype=torch.uint8)
+    quat = torch.nn.functional.normalize(torch.randn(batch, 4, generator=g, dtype=torch.float64), dim=-1)
+    pose = torch.cat([quat, torch.randn(batch, 3, generator=g, dtype=torch.float64)], dim=-1)  # (B, 7)
+    step = torch.cat([torch.zeros(batch, 4, dtype=torch.float64), 0.01 * torch.randn(batch, 3, generator=g)], -1)
+    return {
+        K.IMAGES: images,
+        K.STATE: torch.randn(batch, n, spec.state_dim, generator=g),
+        K.CALIBRATION: torch.randn(batch, v, spec.calibration_dim, generator=g),
+        K.PAD_MASK: torch.zeros(batch, n, dtype=torch.bool),
+        K.CURRENT_POSE: pose,
+        K.PREVIOUS_POSE: pose - step,
+        K.LAST_COMMAND: pose + step,
+        K.TRIAL: torch.zeros(batch, dtype=torch.int64),
+        K.TIME: torch.arange(batch),
+    }
+
+
+def check_output(task: Any) -> list[list[list[float]]]:
+    """The (B, H, 7) poses ``task`` predicts for :func:`check_input` of its spec, as nested lists."""
+    with torch.no_grad():
+        out = task.predict_step(check_input(task.spec), 0)
+    return out[K.PRED_POSE].double().tolist()

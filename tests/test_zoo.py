@@ -1,0 +1,185 @@
+"""The model zoo: every shipped entry verifies, loads by name and reproduces its output; bad files are refused."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import lightning
+import numpy as np
+import pytest
+import torch
+from helpers import REPO
+
+from dlfd_lightning import zoo
+from dlfd_lightning.errors import CheckpointError
+from dlfd_lightning.main import main
+from dlfd_lightning.policy import Policy
+from dlfd_lightning.tasks.regression import CNNRegressionTask
+
+ENTRIES = zoo.list_pretrained()
+TINY_SPEC = {"views": ["p1_left", "p2_left"], "window": 1, "image_size": [24, 32]}
+
+
+@pytest.fixture
+def tiny_entry(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> zoo.Weights:
+    """An untrained tiny CNN written as an entry of a private zoo folder and registered under ``tiny``."""
+    task = CNNRegressionTask(backbone="fcnn", backbone_kwargs={"widths": [4, 8]}, spec=TINY_SPEC)
+    folder = tmp_path / "zoo"
+    _, digest = zoo.save_entry(task, folder / "tiny")
+    weights = zoo.Weights(
+        name="tiny",
+        file="tiny/weights.safetensors",
+        sha256=digest,
+        task_class="dlfd_lightning.tasks.regression.CNNRegressionTask",
+        views=("p1_left", "p2_left"),
+        window=1,
+        image_size=(24, 32),
+        horizon=1,
+        data="none: untrained",
+    )
+    monkeypatch.setenv(zoo.ZOO_DIR_VARIABLE, str(folder))
+    monkeypatch.setenv("DLFD_CACHE_DIR", str(tmp_path / "cache"))
+    monkeypatch.setitem(zoo.REGISTRY, "tiny", weights)
+    return weights
+
+
+@pytest.mark.parametrize("name", ENTRIES)
+def test_every_entry_verifies_loads_by_name_and_gives_its_recorded_output(name: str) -> None:
+    weights = zoo.get_weights(name)
+    path = zoo.verify(name)
+    assert path.read_bytes()[8:9] == b"{"  # a safetensors file: a length, then a JSON header; no pickle
+    task = zoo.load_pretrained(f"zoo:{name}")
+    assert not task.training and not any(p.requires_grad for p in task.parameters())
+    assert list(task.spec.views) == list(weights.views) and list(task.spec.image_size) == list(weights.image_size)
+    recorded = json.loads((path.parent / zoo.CHECK_FILE).read_text())["poses"]
+    np.testing.assert_allclose(zoo.check_output(task), recorded, rtol=1e-6, atol=1e-9)
+    card = (path.parent / "README.md").read_text()
+    assert weights.sha256 in card and "python -m dlfd_lightning" in card  # the card says how it was made
+    assert (path.parent / "config.yaml").is_file()
+
+
+def test_the_zoo_is_small_and_every_subpackage_is_installed() -> None:
+    files = [p for p in (REPO / "zoo").rglob("*") if p.is_file()]
+    assert sum(p.stat().st_size for p in files) < 60e6
+    import tomllib
+
+    listed = set(tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"])
+    found = {".".join(p.parent.relative_to(REPO).parts) for p in (REPO / "dlfd_lightning").rglob("__init__.py")}
+    assert found | {"dlfd_lightning.zoo_files"} == listed
+
+
+def test_a_flipped_byte_is_refused_by_load_and_by_zoo_verify(
+    tiny_entry: zoo.Weights, capsys: pytest.CaptureFixture[str]
+) -> None:
+    zoo.load_pretrained("tiny")  # intact: loads
+    path = zoo.zoo_dir() / tiny_entry.file
+    data = bytearray(path.read_bytes())
+    data[-1] ^= 0x01
+    path.write_bytes(bytes(data))
+    with pytest.raises(CheckpointError, match=rf"'tiny': {path} has sha256 [0-9a-f]{{64}}, the registry expects"):
+        zoo.load_pretrained("tiny")
+    with pytest.raises(SystemExit) as exc:
+        main(["zoo", "verify", "tiny"])
+    assert exc.value.code == 2 and "the registry expects" in capsys.readouterr().err
+
+
+def test_missing_files_and_unknown_names_are_named(tiny_entry: zoo.Weights) -> None:
+    with pytest.raises(CheckpointError, match=r"the zoo has no entry 'nope'; it has \[.*'tiny'"):
+        zoo.load_pretrained("zoo:nope")
+    (zoo.zoo_dir() / tiny_entry.file).unlink()
+    with pytest.raises(CheckpointError, match="is missing and the entry has no url"):
+        zoo.load_pretrained("tiny")
+
+
+def test_an_entry_with_only_a_url_is_downloaded_once_and_verified(
+    tiny_entry: zoo.Weights, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    shipped = zoo.zoo_dir() / tiny_entry.file
+    remote = tmp_path / "remote" / "weights.safetensors"  # a file:// url: no network in tests
+    remote.parent.mkdir()
+    shipped.rename(remote)
+    monkeypatch.setitem(zoo.REGISTRY, "tiny", replace(tiny_entry, url=remote.as_uri()))
+    cached = tmp_path / "cache" / "zoo" / tiny_entry.file
+    assert zoo.verify("tiny") == cached and cached.is_file()
+    remote.unlink()  # now served from the cache
+    zoo.load_pretrained("tiny")
+
+    cached.unlink()
+    remote.write_bytes(b"not the weights")
+    with pytest.raises(CheckpointError, match="the download of file://"):
+        zoo.verify("tiny")
+    assert list(cached.parent.iterdir()) == []  # the bad download left nothing under the entry's name
+
+
+def test_the_file_is_checked_against_the_registrys_task_and_views(
+    tiny_entry: zoo.Weights, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setitem(zoo.REGISTRY, "tiny", replace(tiny_entry, views=("p2_left", "p1_left")))
+    with pytest.raises(CheckpointError, match=r"built for views \['p1_left', 'p2_left'\].*registry says \['p2_left'"):
+        zoo.load_pretrained("tiny")
+    task_class = "dlfd_lightning.tasks.sequence.RecurrentTask"
+    monkeypatch.setitem(zoo.REGISTRY, "tiny", replace(tiny_entry, task_class=task_class))
+    with pytest.raises(CheckpointError, match=r"holds a dlfd_lightning\.tasks\.regression\.CNNRegressionTask"):
+        zoo.load_pretrained("tiny")
+
+
+def test_export_writes_an_entry_that_loads_as_the_checkpoint_predicts(
+    tiny_entry: zoo.Weights, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from helpers import save_task_checkpoint
+
+    torch.manual_seed(1)
+    task = CNNRegressionTask(backbone="fcnn", backbone_kwargs={"widths": [4, 8]}, spec=TINY_SPEC)
+    for parameter in task.head.parameters():  # not the zero start: the output depends on the weights
+        torch.nn.init.normal_(parameter)
+    ckpt = save_task_checkpoint(task, tmp_path / "task.ckpt")
+    checkpoint = torch.load(ckpt, weights_only=True)
+    checkpoint["dlfd_task_class"] = "dlfd_lightning.tasks.regression.CNNRegressionTask"
+    checkpoint["pytorch-lightning_version"] = lightning.__version__  # what load_from_checkpoint reads
+    torch.save(checkpoint, ckpt)
+    main(["zoo", "export", str(ckpt), str(zoo.zoo_dir() / "tiny")])
+    digest = capsys.readouterr().out.split("sha256 ")[1].strip()
+    zoo.REGISTRY["tiny"] = replace(tiny_entry, sha256=digest)
+    loaded = zoo.load_pretrained("tiny")
+    recorded = json.loads((zoo.zoo_dir() / "tiny" / zoo.CHECK_FILE).read_text())["poses"]
+    np.testing.assert_allclose(zoo.check_output(loaded), recorded, rtol=1e-6)
+    np.testing.assert_allclose(zoo.check_output(loaded), zoo.check_output(task.eval()), rtol=1e-6)
+
+
+def test_a_policy_from_the_zoo_streams_a_trial(tiny_entry: zoo.Weights, tiny_root: Path) -> None:
+    from test_policy import _stream  # the recorded trial, sample by sample, as the control loop sees it
+
+    from dlfd_lightning.data.reader import read_trial
+
+    policy = Policy.from_pretrained("zoo:tiny", root=tiny_root)
+    trial = read_trial(tiny_root, 1, tiny_entry.views)
+    poses, stds = _stream(policy, trial)  # (T, 1, 7)
+    assert stds is None and poses.shape == (len(trial.arm2_pose), 1, 7)
+    # untrained, the entry is its baseline: the last command plus the last measured step
+    expected = trial.arm2_next[:-1, 4:] + np.diff(trial.arm2_pose[:, 4:], axis=0)
+    np.testing.assert_allclose(poses[1:, 0, 4:], expected, atol=1e-9)
+
+
+@pytest.mark.skipif(not ENTRIES, reason="the zoo has no entries yet")
+def test_an_installed_package_finds_the_zoo_from_another_folder(tmp_path: Path) -> None:
+    source, target = tmp_path / "source", tmp_path / "site"  # a copy: the build leaves its files in the source
+    ignore = shutil.ignore_patterns("__pycache__", "*.egg-info")
+    for part in ("dlfd_lightning", "zoo"):
+        shutil.copytree(REPO / part, source / part, ignore=ignore)
+    for part in ("pyproject.toml", "README.md"):
+        shutil.copy2(REPO / part, source / part)
+    pip = [sys.executable, "-m", "pip", "install", "--quiet", "--no-deps", "--no-build-isolation"]
+    subprocess.run([*pip, "--target", str(target), str(source)], check=True, capture_output=True)
+    code = "from dlfd_lightning import zoo; import sys; [zoo.load_pretrained(n) for n in zoo.list_pretrained()]; "
+    code += "print(zoo.zoo_dir())"
+    env = {k: v for k, v in os.environ.items() if k != zoo.ZOO_DIR_VARIABLE} | {"PYTHONPATH": str(target)}
+    done = subprocess.run(
+        [sys.executable, "-c", code], cwd=tmp_path, env=env, capture_output=True, text=True, check=True
+    )
+    assert done.stdout.strip().startswith(str(target))

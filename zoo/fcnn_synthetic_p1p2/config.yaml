@@ -1,0 +1,63 @@
+# Quickstart: a small F-CNN on embedded synthetic needle-insertion data, on 2 CPU cores in a few minutes.
+#
+# On first use the data module writes 80 synthetic trials (the d-lfd layout: Data.mat, six camera videos,
+# calibration) to data/synthetic, decodes two views into the frame cache, trains, and prints the best
+# checkpoint's validation and test tables beside the persistence, constant-velocity and last-command
+# baselines. The model corrects the last-command baseline (its output layer starts at zero) from the images
+# and the robot state; its loss is the mean absolute error of that correction. Over the next 10 commands,
+# with the last 2 commands sent in the state: --data.horizon 10 --data.command_history 2 (the tables then
+# show steps 1, 5 and 10, and test_error_by_horizon.png every step). The synthetic configs that read this
+# model's features (configs/synthetic/) expect its default state.
+# Every 2nd sample is a training item: neighbouring samples differ little, while more trials (more distinct
+# cross positions) are what keeps the encoder from memorising the training trials. The red-cross track g
+# of Data.mat is an auxiliary target (cross_weight; its positions spread about 0.05 in [-1, 1] units, so a
+# weight of 100 puts its loss on the scale of the pose loss): it teaches the encoder where the cross is.
+#
+#   python -m dlfd_lightning fit --config configs/quickstart.yaml
+#   python -m dlfd_lightning test --config configs/quickstart.yaml --ckpt_path outputs/quickstart/lightning_logs/version_0/checkpoints/best.ckpt
+seed_everything: 0
+test_after_fit: true
+trainer:
+  max_epochs: 15
+  accelerator: cpu
+  devices: 1
+  log_every_n_steps: 10
+  default_root_dir: outputs/quickstart
+  callbacks:
+    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
+      init_args:
+        filename: best  # the best validation epoch's weights, under one name
+        monitor: val/model/AE
+        mode: min
+    # the newest weights, rewritten at every epoch's end: what a killed run resumes from (since Lightning
+    # 2.6, save_last copies the best checkpoint, not the newest)
+    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
+      init_args:
+        filename: last
+model:
+  class_path: dlfd_lightning.tasks.regression.CNNRegressionTask
+  init_args:
+    backbone: fcnn
+    backbone_kwargs:
+      widths: [16, 32, 64]
+      spatial_softmax: true
+    cross_weight: 100.0
+    image_features: 30
+    state_features: 25
+    calibration_features: 25
+    head_hidden: [20]
+    residual_to: last_command
+    loss: l1
+    optimizer:
+      class_path: torch.optim.Adam
+      init_args:
+        lr: 0.001
+data:
+  root: data/synthetic
+  synthetic_trials: 80
+  synthetic_samples: [60, 90]
+  views: [p1_left, p2_left]
+  window: 1
+  sample_stride: 2
+  image_size: [61, 78]
+  batch_size: 32
