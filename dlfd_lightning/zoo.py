@@ -50,6 +50,7 @@ __all__ = [
     "get_weights",
     "list_pretrained",
     "load_pretrained",
+    "read_entry",
     "save_entry",
     "verify",
     "zoo_dir",
@@ -231,12 +232,11 @@ def save_entry(task: nn.Module, folder: str | Path) -> tuple[Path, str]:
     return target, file_sha256(target)
 
 
-def load_pretrained(name: str) -> Any:
-    """The zoo entry ``name`` as its task, in eval mode, on the CPU; ``task.spec`` is the input it expects.
+def read_entry(name: str) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
+    """The verified tensors and metadata (:func:`entry_metadata`) of zoo entry ``name``.
 
     Raises:
-        CheckpointError: For an unknown name, a missing or altered file, or a file whose task or format is
-            not the registry's.
+        CheckpointError: For an unknown name, a missing or altered file, or a file of another format.
     """
     weights = get_weights(name)
     path = verify(weights.name)
@@ -246,9 +246,22 @@ def load_pretrained(name: str) -> Any:
             f"zoo entry {weights.name!r}: {path} holds a {meta['task_class']} of format {meta['format']}; the "
             f"registry expects a {weights.task_class} of format {CHECKPOINT_FORMAT}"
         )
+    return load_file(str(path)), meta
+
+
+def load_pretrained(name: str) -> Any:
+    """The zoo entry ``name`` as its task, in eval mode, on the CPU; ``task.spec`` is the input it expects.
+
+    Raises:
+        CheckpointError: For an unknown name, a missing or altered file, or a file whose task or format is
+            not the registry's.
+    """
+    weights = get_weights(name)
+    state, meta = read_entry(weights.name)
     module, _, class_name = weights.task_class.rpartition(".")
-    task = getattr(importlib.import_module(module), class_name)(**meta["hyper_parameters"])
-    task.load_state_dict(load_file(str(path)), strict=True)
+    hparams = {k: v for k, v in meta["hyper_parameters"].items() if k != "init_from"}  # its weights are here
+    task = getattr(importlib.import_module(module), class_name)(**hparams)
+    task.load_state_dict(state, strict=True)
     spec = task.spec
     if tuple(spec.views) != weights.views or spec.window != weights.window or spec.horizon != weights.horizon:
         raise CheckpointError(

@@ -183,3 +183,37 @@ def test_an_installed_package_finds_the_zoo_from_another_folder(tmp_path: Path) 
         [sys.executable, "-c", code], cwd=tmp_path, env=env, capture_output=True, text=True, check=True
     )
     assert done.stdout.strip().startswith(str(target))
+
+
+def test_fit_starts_from_a_zoo_entry_or_a_checkpoint_and_refuses_other_data(
+    tiny_root: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from helpers import ONE_SHORT_EPOCH, QUICKSTART, cli_args, only
+
+    main(cli_args("fit", QUICKSTART, tiny_root, tmp_path, "source", *ONE_SHORT_EPOCH, "--test_after_fit", "false"))
+    source = only(tmp_path / "source", "best.ckpt")
+    folder = tmp_path / "zoo"
+    monkeypatch.setenv(zoo.ZOO_DIR_VARIABLE, str(folder))
+    main(["zoo", "export", str(source), str(folder / "start")])
+    digest = capsys.readouterr().out.split("sha256 ")[1].strip()
+    entry = zoo.Weights(
+        "start", "start/weights.safetensors", digest, "dlfd_lightning.tasks.regression.CNNRegressionTask",
+        ("p1_left", "p2_left"), 1, (24, 32), 1, "tiny synthetic",
+    )  # fmt: skip
+    monkeypatch.setitem(zoo.REGISTRY, "start", entry)
+    frozen = ("--optimizer", "torch.optim.SGD", "--optimizer.lr", "0.0")  # one epoch that changes nothing
+    expected, _ = zoo.read_entry("start")
+    for name, start in (("from_zoo", "zoo:start"), ("from_ckpt", str(source))):
+        init = ("--model.init_args.init_from", start, *frozen, "--test_after_fit", "false")
+        main(cli_args("fit", QUICKSTART, tiny_root, tmp_path, name, *ONE_SHORT_EPOCH, *init))
+        started = torch.load(only(tmp_path / name, "last.ckpt"), weights_only=True)["state_dict"]
+        assert started.keys() == expected.keys()
+        batch_norm = ("running_mean", "running_var", "num_batches_tracked")  # updated by a training epoch
+        for key, value in expected.items():  # weights and normalisation statistics: the entry's
+            if not key.endswith(batch_norm):
+                assert torch.equal(started[key], value), (name, key)
+    with pytest.raises(SystemExit) as exc:
+        other = ("--model.init_args.init_from", "zoo:start", "--data.window", "2", "--test_after_fit", "false")
+        main(cli_args("fit", QUICKSTART, tiny_root, tmp_path, "other", *ONE_SHORT_EPOCH, *other))
+    assert exc.value.code == 2
+    assert "init_from zoo:start was built for other data (window: this model 2, init_from 1)" in capsys.readouterr().err

@@ -46,6 +46,7 @@ from dlfd_lightning.models.normalizer import Normalizer
 from dlfd_lightning.plots import plot_error_by_horizon
 from dlfd_lightning.sampling import seed_epoch
 from dlfd_lightning.spec import DataSpec, SpecLike
+from dlfd_lightning.zoo import read_entry
 
 log = logging.getLogger(__name__)
 
@@ -76,6 +77,9 @@ class PoseTask(pl.LightningModule):
         residual_to: The baseline the model corrects, a name of :data:`~dlfd_lightning.baselines.BASELINES`:
             ``last_command`` (the default and the strongest: the command sent at t-1 plus the last measured
             step), ``constant_velocity`` or ``persistence``.
+        init_from: Where ``fit`` starts: a zoo entry (``zoo:NAME``) or a task checkpoint of this class, built
+            for the same data spec; its weights and normalisation statistics are loaded at the fit's setup (a
+            resumed ``--ckpt_path`` then replaces them). None: the task's own initialisation.
 
     Raises:
         ValueError: For an unknown ``residual_to``.
@@ -90,12 +94,17 @@ class PoseTask(pl.LightningModule):
     gives_band: bool = False
     """Whether the task gives a predictive spread (:meth:`output_and_std`): then it scores and calibrates a band."""
 
-    def __init__(self, spec: SpecLike | None = None, residual_to: str = "last_command") -> None:
+    def __init__(
+        self, spec: SpecLike | None = None, residual_to: str = "last_command", init_from: str | None = None
+    ) -> None:
         super().__init__()
         if residual_to not in BASELINES:
             raise ValueError(f"residual_to must be one of {list(BASELINES)}, got {residual_to!r}")
         self.spec = DataSpec.coerce(spec)
         self.residual_to = residual_to
+        # where fit starts from (see load_initial_weights); loaded at setup, so a resumed checkpoint wins
+        self.init_from = init_from
+        self._initialised = False
         # training-time frame augmentation of a task that reads frames (see make_augment); an instance
         # attribute, not a class one: a class default would shadow the submodule a task registers here
         self.augment: FrameAugment | None = None
@@ -267,7 +276,12 @@ class PoseTask(pl.LightningModule):
 
     # Shared machinery ----------------------------------------------------------------------------------
     def setup(self, stage: str) -> None:
-        """Take normalisation statistics from the DataModule unless a checkpoint brought them."""
+        """Start from ``init_from`` (fit only), then take normalisation statistics from the DataModule.
+
+        The DataModule's statistics apply unless the initial weights or a checkpoint brought their own.
+        """
+        if stage == "fit" and self.init_from is not None and not self._initialised:
+            self.load_initial_weights(self.init_from)
         datamodule = getattr(self.trainer, "datamodule", None) if self._trainer is not None else None
         if datamodule is None:
             return
@@ -275,6 +289,40 @@ class PoseTask(pl.LightningModule):
         statistics = getattr(datamodule, "statistics", None)
         if not bool(self.normalizer.fitted) and callable(statistics):
             self.normalizer.load_stats(statistics(self.residual_to))
+
+    def load_initial_weights(self, source: str) -> None:
+        """Take every weight and the normalisation statistics of a zoo entry (``zoo:NAME``) or a task checkpoint.
+
+        Fine-tuning starts there: the entry must be a model of this task class, built for the same data spec
+        (views in the same order, window, image size, state fields, horizon).
+
+        Raises:
+            CheckpointError: For an unknown, missing or altered source, another task class, another spec, or
+                weights of other shapes.
+        """
+        if source.startswith("zoo:"):
+            state, meta = read_entry(source)
+            task_class = meta["task_class"]
+            theirs = DataSpec.coerce(meta["hyper_parameters"].get("spec"))
+        else:
+            checkpoint = read_checkpoint(source, "init_from")
+            state, task_class = checkpoint["state_dict"], checkpoint.get(TASK_CLASS_KEY)
+            theirs = checkpoint_spec(checkpoint, f"init_from {source}")
+        mine = f"{type(self).__module__}.{type(self).__qualname__}"
+        if task_class is not None and task_class != mine:
+            raise CheckpointError(f"init_from {source} is a {task_class}; this model is a {mine}")
+        diff = self.spec.differences(theirs)
+        if diff:
+            listed = "; ".join(f"{name}: this model {a}, init_from {b}" for name, a, b in diff)
+            raise CheckpointError(
+                f"init_from {source} was built for other data ({listed}); configure the data as it was"
+            )
+        try:
+            self.load_state_dict(state, strict=True)
+        except RuntimeError as err:
+            raise CheckpointError(f"init_from {source}: its weights do not fit this model ({err})") from err
+        self._initialised = True
+        rank_zero_info(f"initial weights and normalisation statistics from {source}")
 
     def check_data_compatible(self, datamodule: Any) -> None:
         """Refuse a DataModule whose spec differs from the one the model was built for.

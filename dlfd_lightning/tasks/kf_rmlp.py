@@ -90,6 +90,7 @@ class KFRMLPTask(PoseTask):
         spec: the data the model is built for (see :class:`PoseTask`; linked from the data); it must serve
             cached features.
         residual_to: the baseline the model corrects (see :class:`PoseTask`).
+        init_from: where ``fit`` starts: ``zoo:NAME`` or a checkpoint of this task (see :class:`PoseTask`).
 
     Raises:
         ValueError: If the data serves no features (``feature_dim < 1``), or on invalid RMLP sizes or filter
@@ -115,8 +116,9 @@ class KFRMLPTask(PoseTask):
         mode: EKFMode = "global",
         spec: SpecLike | None = None,
         residual_to: str = "last_command",
+        init_from: str | None = None,
     ) -> None:
-        super().__init__(spec, residual_to)
+        super().__init__(spec, residual_to, init_from)
         if not self.spec.serves_features:
             raise ValueError(
                 "KFRMLPTask reads cached features: give --data.encoder_ckpt ENCODER.ckpt (the trained CNN whose "

@@ -37,6 +37,7 @@ class CNNRegressionTask(PoseTask):
         optimizer: optimiser factory (default Adam, lr 1e-3).
         spec: the data the model is built for (see :class:`PoseTask`; linked from the data).
         residual_to: the baseline the model corrects (see :class:`PoseTask`).
+        init_from: where ``fit`` starts: ``zoo:NAME`` or a checkpoint of this task (see :class:`PoseTask`).
         augment_shift: training-time random shift of the frames, up to this many pixels (0: none).
         augment_jitter: training-time brightness and contrast jitter, factors in ``[1 - j, 1 + j]`` (0: none).
         loss: ``mse`` (the default) or ``l1``: the mean absolute error, robust to the sudden changes of motion
@@ -62,11 +63,12 @@ class CNNRegressionTask(PoseTask):
         optimizer: OptimizerCallable = adam,
         spec: SpecLike | None = None,
         residual_to: str = "last_command",
+        init_from: str | None = None,
         augment_shift: int = 0,
         augment_jitter: float = 0.0,
         loss: str = "mse",
     ) -> None:
-        super().__init__(spec, residual_to)
+        super().__init__(spec, residual_to, init_from)
         if self.spec.serves_features:
             raise ValueError(
                 "CNNRegressionTask learns from frames, but the data serves cached features (data.encoder_ckpt is "
