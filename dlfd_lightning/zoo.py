@@ -75,7 +75,8 @@ class Weights:
         image_size: (height, width) of its frames.
         horizon: future commands it predicts.
         data: the data and split it was trained on.
-        figures: its mean position error (mm) and the baselines', on validation and test.
+        figures: its mean position error (mm) and the baselines' on validation and test, by the names the
+            tables log (``val/model/pos_mm``, ``test/last_command/pos_mm@25``, ...).
         url: where to download the file when the zoo folder lacks it (None: shipped only).
     """
 
@@ -106,10 +107,10 @@ REGISTRY: Final[dict[str, Weights]] = {
             horizon=1,
             data="configs/quickstart.yaml's 80 synthetic trials (seed 0), split by trial: 45 train, 19 val, 16 test",
             figures={
-                "val_pos_mm": 0.01499,
-                "val_last_command_pos_mm": 0.01507,
-                "test_pos_mm": 0.01492,
-                "test_last_command_pos_mm": 0.01485,
+                "val/model/pos_mm": 0.01499,
+                "val/last_command/pos_mm": 0.01507,
+                "test/model/pos_mm": 0.01492,
+                "test/last_command/pos_mm": 0.01485,
             },
         ),
     )

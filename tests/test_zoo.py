@@ -217,3 +217,25 @@ def test_fit_starts_from_a_zoo_entry_or_a_checkpoint_and_refuses_other_data(
         main(cli_args("fit", QUICKSTART, tiny_root, tmp_path, "other", *ONE_SHORT_EPOCH, *other))
     assert exc.value.code == 2
     assert "init_from zoo:start was built for other data (window: this model 2, init_from 1)" in capsys.readouterr().err
+
+
+REAL_ENTRIES = [name for name in ENTRIES if "_dlfd_" in name]
+
+
+@pytest.mark.parametrize("name", REAL_ENTRIES)
+def test_a_real_entry_re_measures_its_recorded_validation_figures(name: str, real_root: Path) -> None:
+    import lightning.pytorch as pl
+    import yaml
+
+    from dlfd_lightning.datamodules.dlfd import DLfDDataModule
+
+    weights = zoo.get_weights(name)
+    config = yaml.safe_load((zoo.zoo_dir() / name / "config.yaml").read_text())
+    data = DLfDDataModule(**{**config["data"], "root": str(real_root), "num_workers": 0})
+    assert tuple(data.views) == weights.views
+    trainer = pl.Trainer(logger=False, enable_progress_bar=False, enable_checkpointing=False, accelerator="cpu")
+    measured = trainer.validate(zoo.load_pretrained(name), datamodule=data, verbose=False)[0]
+    recorded = {k: v for k, v in weights.figures.items() if k.startswith("val/")}
+    assert recorded  # a real entry records its validation figures
+    for key, value in recorded.items():
+        assert measured[key] == pytest.approx(value, rel=0.02), key
