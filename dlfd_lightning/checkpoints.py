@@ -65,6 +65,9 @@ FORMAT_KEY: Final = "dlfd_format"
 TASK_CLASS_KEY: Final = "dlfd_task_class"
 """Where a checkpoint records the import path of the task class that wrote it (what loads it back)."""
 
+ZOO_PREFIX: Final = "zoo:"
+"""What names a model zoo entry wherever a checkpoint path is taken (``zoo:NAME``)."""
+
 ENCODER_HPARAMS: Final = ("backbone", "backbone_kwargs", "shared_encoder")
 """The task hyperparameters that, with the weights and the spec's ``in_chans``, decide what an encoder computes."""
 
@@ -83,7 +86,8 @@ def read_checkpoint(path: str | Path, role: str = "checkpoint") -> dict[str, Any
     """Read a task checkpoint without unpickling objects, and check that this version can use it.
 
     Args:
-        path: The ``.ckpt`` file.
+        path: The ``.ckpt`` file, or ``zoo:NAME``: a model zoo entry, verified against its sha256 and read
+            from its safetensors file (the same dict, without Lightning's training state).
         role: The argument it came from (``ckpt_path``, ``encoder_ckpt``, ...), named in every message.
 
     Returns:
@@ -92,8 +96,19 @@ def read_checkpoint(path: str | Path, role: str = "checkpoint") -> dict[str, Any
     Raises:
         CheckpointError: If the file is missing, not readable with ``weights_only=True`` (damaged,
             truncated, not a checkpoint), not a Lightning checkpoint, not written by dlfd_lightning, or of
-            another format (format 1 names the converter).
+            another format (format 1 names the converter); for a zoo entry, as
+            :func:`dlfd_lightning.zoo.read_entry`.
     """
+    if str(path).startswith(ZOO_PREFIX):
+        from dlfd_lightning.zoo import read_entry  # the zoo reads this module's format: imported on use
+
+        state, meta = read_entry(str(path))
+        return {
+            "state_dict": state,
+            "hyper_parameters": meta["hyper_parameters"],
+            FORMAT_KEY: meta["format"],
+            TASK_CLASS_KEY: meta["task_class"],
+        }
     checkpoint = _read_lightning_checkpoint(Path(path), role)
     check_format(checkpoint, f"{role} {path}")
     return checkpoint

@@ -185,7 +185,7 @@ def test_an_installed_package_finds_the_zoo_from_another_folder(tmp_path: Path) 
     assert done.stdout.strip().startswith(str(target))
 
 
-def test_fit_starts_from_a_zoo_entry_or_a_checkpoint_and_refuses_other_data(
+def test_fit_starts_from_a_zoo_entry_or_a_checkpoint_and_refuses_other_data_and_it_serves_as_encoder(
     tiny_root: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
     from helpers import ONE_SHORT_EPOCH, QUICKSTART, cli_args, only
@@ -201,6 +201,10 @@ def test_fit_starts_from_a_zoo_entry_or_a_checkpoint_and_refuses_other_data(
         ("p1_left", "p2_left"), 1, (24, 32), 1, "tiny synthetic",
     )  # fmt: skip
     monkeypatch.setitem(zoo.REGISTRY, "start", entry)
+    # the entry serves as an encoder too: the same encoder, so the same feature cache entries
+    from dlfd_lightning.checkpoints import load_encoder
+
+    assert load_encoder("zoo:start")[0].identity == load_encoder(source)[0].identity
     frozen = ("--optimizer", "torch.optim.SGD", "--optimizer.lr", "0.0")  # one epoch that changes nothing
     expected, _ = zoo.read_entry("start")
     for name, start in (("from_zoo", "zoo:start"), ("from_ckpt", str(source))):

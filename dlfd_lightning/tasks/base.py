@@ -46,7 +46,6 @@ from dlfd_lightning.models.normalizer import Normalizer
 from dlfd_lightning.plots import plot_error_by_horizon
 from dlfd_lightning.sampling import seed_epoch
 from dlfd_lightning.spec import DataSpec, SpecLike
-from dlfd_lightning.zoo import read_entry
 
 log = logging.getLogger(__name__)
 
@@ -300,14 +299,9 @@ class PoseTask(pl.LightningModule):
             CheckpointError: For an unknown, missing or altered source, another task class, another spec, or
                 weights of other shapes.
         """
-        if source.startswith("zoo:"):
-            state, meta = read_entry(source)
-            task_class = meta["task_class"]
-            theirs = DataSpec.coerce(meta["hyper_parameters"].get("spec"))
-        else:
-            checkpoint = read_checkpoint(source, "init_from")
-            state, task_class = checkpoint["state_dict"], checkpoint.get(TASK_CLASS_KEY)
-            theirs = checkpoint_spec(checkpoint, f"init_from {source}")
+        checkpoint = read_checkpoint(source, "init_from")  # a zoo entry too
+        state, task_class = checkpoint["state_dict"], checkpoint.get(TASK_CLASS_KEY)
+        theirs = checkpoint_spec(checkpoint, f"init_from {source}")
         mine = f"{type(self).__module__}.{type(self).__qualname__}"
         if task_class is not None and task_class != mine:
             raise CheckpointError(f"init_from {source} is a {task_class}; this model is a {mine}")
