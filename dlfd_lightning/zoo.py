@@ -113,6 +113,31 @@ REGISTRY: Final[dict[str, Weights]] = {
                 "test/last_command/pos_mm": 0.01485,
             },
         ),
+        Weights(
+            name="fcnn_dlfd_p1",
+            file="fcnn_dlfd_p1/weights.safetensors",
+            sha256="63365041027cc80cf09cc5e83ea33f4795b194db853fabb8f72a27adaac0c508",
+            task_class="dlfd_lightning.tasks.regression.CNNRegressionTask",
+            views=("p1_left",),
+            window=2,
+            image_size=(61, 78),
+            horizon=25,
+            data="d-lfd trials 1-40 (train), 41-45 (validation), 46-50 (test); configs/dlfd/best.yaml on p1_left",
+            figures={
+                "val/model/pos_mm": 0.01163,
+                "val/model/pos_mm@10": 0.2544,
+                "val/model/pos_mm@25": 0.8166,
+                "val/last_command/pos_mm": 0.01184,
+                "val/last_command/pos_mm@10": 0.2700,
+                "val/last_command/pos_mm@25": 0.9037,
+                "test/model/pos_mm": 0.01201,
+                "test/model/pos_mm@10": 0.2245,
+                "test/model/pos_mm@25": 0.8331,
+                "test/last_command/pos_mm": 0.01240,
+                "test/last_command/pos_mm@10": 0.2373,
+                "test/last_command/pos_mm@25": 0.9331,
+            },
+        ),
     )
 }
 """Every zoo entry by name: the one place entries are listed."""
