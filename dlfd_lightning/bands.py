@@ -170,8 +170,10 @@ class Bands(nn.Module):
         ratios, counted = torch.cat(self._ratios), torch.cat(self._counted)  # (N, H, 7) each
         if torch.distributed.is_available() and torch.distributed.is_initialized():
             # every process holds its share of the validation windows: fit on all of them, on every rank
-            ratios = torch.cat(gather_all_tensors(ratios))
-            counted = torch.cat(gather_all_tensors(counted.to(torch.uint8))).bool()
+            # on the module's device: NCCL gathers CUDA tensors only
+            device = self.scale.device
+            ratios = torch.cat(gather_all_tensors(ratios.to(device))).cpu()
+            counted = torch.cat(gather_all_tensors(counted.to(device, torch.uint8))).cpu().bool()
         scale = fit_band_scale(ratios, counted)
         self.scale.copy_(scale)
         self.calibrated.fill_(True)

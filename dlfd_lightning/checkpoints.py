@@ -163,10 +163,14 @@ def _save_checkpoint(checkpoint: dict[str, Any], target: Path) -> Path:
     In a multi-process run the global-zero process writes the (identical) checkpoint and every process
     returns once it is complete.
     """
-    if is_writer():
-        with atomic_path(target) as tmp, tmp.open("wb") as file:
-            torch.save(checkpoint, file)
-    barrier()
+    try:
+        if is_writer():
+            with atomic_path(target) as tmp, tmp.open("wb") as file:
+                torch.save(checkpoint, file)
+    finally:
+        barrier()  # reached even when the write failed: the other ranks must not wait forever
+    if not target.is_file():
+        raise CheckpointError(f"{target} was not written (the writing process failed; see its error)")
     return target
 
 

@@ -19,6 +19,7 @@ from lightning.pytorch.utilities import rank_zero_info
 from dlfd_lightning.callbacks import PredictionWriter
 from dlfd_lightning.checkpoints import (
     TASK_CLASS_KEY,
+    ZOO_PREFIX,
     convert_checkpoint,
     read_checkpoint,
     write_calibrated_checkpoint,
@@ -59,6 +60,11 @@ class DLfDCLI(LightningCLI):
         super().parse_arguments(parser, args)
         subcommand = self.config.get("subcommand")
         ckpt_path = self.config[subcommand].get("ckpt_path") if subcommand else None
+        if ckpt_path and str(ckpt_path).startswith(ZOO_PREFIX):
+            raise CheckpointError(
+                f"--ckpt_path {ckpt_path}: a zoo entry holds weights, not a training state; start from it with "
+                f"--model.init_args.init_from {ckpt_path}"
+            )
         if ckpt_path and ckpt_path not in LIGHTNING_CKPT_NAMES:
             read_checkpoint(ckpt_path, "ckpt_path")
 

@@ -13,10 +13,10 @@ Three promises, each kept here once:
   state, which model construction and checkpoint loading consume differently in a resumed run.
 - **A checkpoint knows where in the epoch it was taken.** :class:`ResumableLoader` implements Lightning's
   ``state_dict`` / ``load_state_dict`` loader protocol: a checkpoint written mid-epoch records the batches the
-  training loop had processed and the global random state (augmentation and dropout draw from it); a run resumed
-  from it skips those batches of the same permutation and restores the random state, so it trains on exactly
-  what the uninterrupted run would have. Epoch-end checkpoints need no state: the next epoch's order follows
-  from the seed, and :func:`seed_epoch` reseeds the random state at every epoch's start.
+  training loop had processed; a run resumed from it skips those batches of the same permutation. Epoch-end
+  checkpoints need no state: the next epoch's order follows from the seed. The random state that
+  augmentation and dropout draw from is reseeded at every training batch from (seed, epoch, batch, rank)
+  (:func:`seed_batch`), so a resumed run draws what the unbroken one drew, on every process and device.
 
 The seed is Lightning's: ``seed_everything`` (the configs' ``seed_everything: 0``) exports it as
 ``PL_GLOBAL_SEED``, which Lightning's own distributed sampler also reads; without it the seed is 0.
@@ -33,7 +33,7 @@ import torch
 from lightning.pytorch.overrides.distributed import UnrepeatedDistributedSampler
 from torch.utils.data import DataLoader, Dataset, DistributedSampler
 
-__all__ = ["EpochSampler", "ResumableLoader", "evaluation_sampler", "global_seed", "seed_epoch"]
+__all__ = ["EpochSampler", "ResumableLoader", "evaluation_sampler", "global_seed", "seed_batch"]
 
 SEED_VARIABLE = "PL_GLOBAL_SEED"
 """The environment variable ``lightning.seed_everything`` sets; its value seeds the order and the epochs."""
@@ -45,21 +45,22 @@ def global_seed() -> int | None:
     return int(value) if value is not None else None
 
 
-def epoch_seed(seed: int, epoch: int, rank: int) -> int:
-    """A 63-bit seed of its own for every (run seed, epoch, process): no two epochs or ranks share a stream."""
-    return int(np.random.SeedSequence([seed, epoch, rank]).generate_state(2, dtype=np.uint64)[0] >> np.uint64(1))
+def batch_seed(seed: int, epoch: int, batch: int, rank: int) -> int:
+    """A 63-bit seed of its own for every (run seed, epoch, batch, process): no two of them share a stream."""
+    state = np.random.SeedSequence([seed, epoch, batch, rank]).generate_state(2, dtype=np.uint64)
+    return int(state[0] >> np.uint64(1))
 
 
-def seed_epoch(epoch: int, rank: int) -> None:
-    """Reseed torch's global random state for training epoch ``epoch`` on process ``rank`` (seeded runs only).
+def seed_batch(epoch: int, batch: int, rank: int) -> None:
+    """Reseed torch's random state (CPU and every GPU) for training batch ``batch`` of ``epoch`` on ``rank``.
 
-    The augmentations and dropout of an epoch then draw the same numbers whether the run got there without a
-    break or was resumed from the previous epoch's checkpoint (which would otherwise start the epoch from the
-    random state that loading left behind). An unseeded run is left alone.
+    Seeded runs only (an unseeded run is left alone). The augmentations and dropout of a batch then draw the
+    same numbers whether the run got there without a break or was resumed from any checkpoint, on any
+    number of processes: no random state has to be saved or restored.
     """
     seed = global_seed()
     if seed is not None:
-        torch.manual_seed(epoch_seed(seed, epoch, rank))
+        torch.manual_seed(batch_seed(seed, epoch, batch, rank))
 
 
 class EpochSampler(DistributedSampler):  # type: ignore[type-arg]
@@ -112,9 +113,9 @@ class ResumableLoader(DataLoader):  # type: ignore[type-arg]
     """The training DataLoader, whose position inside an epoch a Lightning checkpoint records.
 
     Lightning saves ``state_dict()`` with every checkpoint and calls ``load_state_dict`` when a run restarts
-    inside an epoch (not after a finished one). The position is the number of batches the training loop had
-    processed (``processed``, read at save time: what it has stepped on, not what the loader has prefetched);
-    the global random state goes with it.
+    inside an epoch (not after a finished one), before it creates the epoch's iterator (whose worker
+    processes read the sampler at once). The position is the number of batches the training loop had
+    processed (``processed``, read at save time: what it has stepped on, not what the loader has prefetched).
 
     Args:
         dataset: the training windows.
@@ -131,15 +132,29 @@ class ResumableLoader(DataLoader):  # type: ignore[type-arg]
         self._processed = processed
 
     def state_dict(self) -> dict[str, Any]:
-        """The epoch, the batches of it processed, and the global random state (CPU)."""
+        """The epoch, the batches of it processed, and what decides their windows (batch size, processes)."""
+        sampler = self._epoch_sampler
         return {
-            "epoch": int(self._epoch_sampler.epoch),
+            "epoch": int(sampler.epoch),
             "batches": int(self._processed()),
-            "torch_rng": torch.get_rng_state(),
+            "batch_size": int(self.batch_size or 1),
+            "num_replicas": int(sampler.num_replicas),
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        """Resume inside epoch ``state["epoch"]`` after its processed batches, with its random state."""
-        batch_size = self.batch_size or 1
-        self._epoch_sampler.resume(int(state["epoch"]), int(state["batches"]) * batch_size)
-        torch.set_rng_state(state["torch_rng"])
+        """Resume inside epoch ``state["epoch"]`` after its processed batches.
+
+        Raises:
+            ValueError: If the batch size or the number of processes differs from the checkpoint's: the
+                batches done would be other windows.
+        """
+        sampler = self._epoch_sampler
+        mine = {"batch_size": int(self.batch_size or 1), "num_replicas": int(sampler.num_replicas)}
+        theirs = {k: int(state.get(k, v)) for k, v in mine.items()}
+        if mine != theirs:
+            raise ValueError(
+                f"the checkpoint was taken inside an epoch with {theirs}, this run has {mine}; resume with the "
+                "same batch size and devices, or from an end-of-epoch checkpoint"
+            )
+        sampler.set_epoch(int(state["epoch"]))
+        sampler.resume(int(state["epoch"]), int(state["batches"]) * mine["batch_size"])

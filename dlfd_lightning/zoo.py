@@ -23,6 +23,7 @@ import importlib
 import importlib.resources
 import json
 import os
+import shutil
 import urllib.request
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -165,7 +166,16 @@ def zoo_dir() -> Path:
     override = os.environ.get(ZOO_DIR_VARIABLE)
     if override:
         return Path(override)
-    return Path(str(importlib.resources.files(ZOO_PACKAGE)))
+    try:
+        return Path(str(importlib.resources.files(ZOO_PACKAGE)))
+    except ModuleNotFoundError:  # a checkout on PYTHONPATH, or an install made before the zoo existed
+        checkout = Path(__file__).resolve().parents[1] / "zoo"
+        if checkout.is_dir():
+            return checkout
+        raise CheckpointError(
+            f"the zoo's files ({ZOO_PACKAGE}) are not installed: reinstall the package (pip install -e . in a "
+            f"checkout) or set {ZOO_DIR_VARIABLE}"
+        ) from None
 
 
 def file_sha256(path: str | Path) -> str:
@@ -198,7 +208,8 @@ def _local_file(weights: Weights) -> Path:
     cached.parent.mkdir(parents=True, exist_ok=True)
     # checked before it gets the entry's name: a broken or foreign download leaves nothing behind
     with atomic_path(cached) as tmp:
-        urllib.request.urlretrieve(weights.url, tmp)
+        with urllib.request.urlopen(weights.url, timeout=60) as response, tmp.open("wb") as file:
+            shutil.copyfileobj(response, file)
         _check_sha256(weights, tmp, f"the download of {weights.url}")
     return cached
 

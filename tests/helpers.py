@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -79,16 +80,22 @@ def run_cli(args: list[str], returncode: int = 0) -> subprocess.CompletedProcess
     """``python -m dlfd_lightning ARGS`` in a fresh process, ``tests/`` importable (for its probe callbacks).
 
     Fails the test with the tail of its stderr unless it exits with ``returncode`` (negative: killed by
-    that signal).
+    that signal). It runs in a process group of its own, so a timeout also stops the ranks it launched.
     """
     tests = str(Path(__file__).resolve().parent)
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join([tests, os.environ.get("PYTHONPATH", "")])}
-    done = subprocess.run(
-        [sys.executable, "-m", "dlfd_lightning", *args], env=env, capture_output=True, text=True, timeout=600
-    )
-    if done.returncode != returncode:
-        pytest.fail(f"python -m dlfd_lightning {args[0]} exited {done.returncode}:\n{done.stderr[-3000:]}")
-    return done
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(p for p in (tests, os.environ.get("PYTHONPATH")) if p)}
+    command = [sys.executable, "-m", "dlfd_lightning", *args]
+    with subprocess.Popen(command, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                          start_new_session=True) as process:  # fmt: skip
+        try:
+            stdout, stderr = process.communicate(timeout=600)
+        except subprocess.TimeoutExpired:
+            os.killpg(process.pid, signal.SIGKILL)
+            process.communicate()
+            pytest.fail(f"python -m dlfd_lightning {args[0]} ran past 600 s")
+    if process.returncode != returncode:
+        pytest.fail(f"python -m dlfd_lightning {args[0]} exited {process.returncode}:\n{stderr[-3000:]}")
+    return subprocess.CompletedProcess(command, process.returncode, stdout, stderr)
 
 
 def only(folder: Path, pattern: str) -> Path:

@@ -1,13 +1,16 @@
 """A real keyed-array store whose entries take a while, for the tests that kill or race its builders.
 
-Run as a script it builds ``N`` entries into ``ROOT`` (``python slow_store.py ROOT LOG N DELAY``), so a test can
-start it as a separate process and send it SIGKILL or SIGINT, or start two at once. Every computation of an
-entry appends the entry's label to ``LOG`` (one ``write`` of a short line in append mode is atomic across
-processes), which is how a test counts what was computed, and by whom.
+Run as a script it builds ``N`` entries into ``ROOT`` (``python slow_store.py ROOT LOG N DELAY [STALL]``), so a
+test can start it as a separate process and send it SIGKILL or SIGINT, or start two at once. Every
+computation of an entry appends the entry's label to ``LOG`` (one ``write`` of a short line in append mode is
+atomic across processes), which is how a test counts what was computed, and by whom. Entry ``STALL``, once
+half written, creates ``LOG.stalled`` and waits a minute: a signal sent after that file appears lands in the
+middle of that entry's write, however loaded the machine.
 """
 
 from __future__ import annotations
 
+import logging
 import os
 import sys
 import time
@@ -26,10 +29,11 @@ class SlowStore(ArrayStore[int]):
     dtype = np.dtype(np.float32)
     what = "slow entry"
 
-    def __init__(self, root: Path, log: Path, delay: float) -> None:
+    def __init__(self, root: Path, log: Path, delay: float, stall_at: int | None = None) -> None:
         super().__init__(root, workers=0, progress=False)
         self.log = log
         self.delay = delay
+        self.stall_at = stall_at
 
     def key_parts(self, job: int) -> dict[str, object]:
         return {"index": job}
@@ -47,8 +51,16 @@ class SlowStore(ArrayStore[int]):
         finally:
             os.close(fd)
         out[: SHAPE[0] // 2] = job
-        time.sleep(self.delay)  # half written: where a kill hurts
+        if job == self.stall_at:  # half written: where a kill hurts
+            stalled(self.log).touch()
+            time.sleep(60)
+        time.sleep(self.delay)
         out[SHAPE[0] // 2 :] = job
+
+
+def stalled(log: Path) -> Path:
+    """The file that says the stalling entry is half written."""
+    return log.with_name(log.name + ".stalled")
 
 
 def computed(log: Path) -> list[int]:
@@ -58,4 +70,6 @@ def computed(log: Path) -> list[int]:
 
 if __name__ == "__main__":
     root, log, count, delay = Path(sys.argv[1]), Path(sys.argv[2]), int(sys.argv[3]), float(sys.argv[4])
-    SlowStore(root, log, delay).build(list(range(count)))
+    stall = int(sys.argv[5]) if len(sys.argv) > 5 else None
+    logging.basicConfig(level=logging.INFO, format="%(message)s")  # the store's "waiting" line, on stderr
+    SlowStore(root, log, delay, stall).build(list(range(count)))

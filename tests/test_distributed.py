@@ -14,6 +14,7 @@ import json
 import math
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 from helpers import QUICKSTART, REPO, cli_args, only, run_cli
@@ -67,6 +68,17 @@ def test_a_cnn_trained_under_ddp_scores_as_one_process(cnn_run: Path, tiny_root:
     _assert_same_table(ddp, single)
     assert single["model"]["pos_mm"] != single["last_command"]["pos_mm"]  # a trained model, not its baseline
     assert (cnn_run / "cnn" / "lightning_logs" / "version_0" / "test_metrics.json").is_file()
+    # every test window predicted once over the two ranks: the table of one process, row for row
+    tables = {}
+    for name, extra in (("predict_ddp", DDP), ("predict_single", ())):
+        run_cli(
+            cli_args(
+                "predict", QUICKSTART, tiny_root, cnn_run, name, "--ckpt_path", str(checkpoint), *SHORT_FIT, *extra
+            )
+        )
+        tables[name] = np.loadtxt(only(cnn_run / name, "predictions.csv"), delimiter=",", skiprows=1)
+    assert tables["predict_ddp"].shape == tables["predict_single"].shape == (11, 10)  # 11 test windows, once each
+    np.testing.assert_allclose(tables["predict_ddp"], tables["predict_single"], rtol=1e-6)
 
 
 def test_a_gru_on_features_trained_under_ddp_scores_as_one_process(cnn_run: Path, tiny_root: Path) -> None:

@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from helpers import QUICKSTART
-from slow_store import SHAPE, SlowStore, computed
+from slow_store import SHAPE, SlowStore, computed, stalled
 
 from dlfd_lightning.data.reader import read_trial
 from dlfd_lightning.errors import DatasetError
@@ -41,11 +41,12 @@ TESTS = Path(__file__).resolve().parent
 ENTRIES = 6
 
 
-def _builder(root: Path, log: Path, count: int, delay: float) -> subprocess.Popen[bytes]:
-    """A separate process building ``count`` slow entries into ``root``."""
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(TESTS), os.environ.get("PYTHONPATH", "")])}
-    script = str(TESTS / "slow_store.py")
-    return subprocess.Popen([sys.executable, script, str(root), str(log), str(count), str(delay)], env=env)
+def _builder(root: Path, log: Path, count: int, delay: float, stall: int | None = None) -> subprocess.Popen[str]:
+    """A separate process building ``count`` slow entries into ``root`` (stalling half way through ``stall``)."""
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(p for p in (str(TESTS), os.environ.get("PYTHONPATH")) if p)}
+    args = [sys.executable, str(TESTS / "slow_store.py"), str(root), str(log), str(count), str(delay)]
+    args += [str(stall)] if stall is not None else []
+    return subprocess.Popen(args, env=env, stderr=subprocess.PIPE, text=True)
 
 
 def _wait_for(condition: object, timeout: float = 60.0) -> None:
@@ -76,13 +77,13 @@ def _assert_complete(entries: dict[int, np.ndarray]) -> None:
         np.testing.assert_array_equal(array, np.full(SHAPE, index, dtype=np.float32))
 
 
-def _killed_mid_build(tmp_path: Path, sig: int) -> tuple[Path, Path, subprocess.Popen[bytes]]:
+def _killed_mid_build(tmp_path: Path, sig: int) -> tuple[Path, Path, subprocess.Popen[str]]:
     """A build of ENTRIES slow entries, sent ``sig`` while its third entry is half written."""
     root, log = tmp_path / "cache", tmp_path / "computed.log"
-    builder = _builder(root, log, ENTRIES, delay=0.5)
-    _wait_for(lambda: len(computed(log)) == 3)  # entries 0 and 1 done, entry 2 half written
+    builder = _builder(root, log, ENTRIES, delay=0.0, stall=2)
+    _wait_for(stalled(log).exists)  # entries 0 and 1 done, entry 2 half written and waiting
     builder.send_signal(sig)
-    builder.wait(timeout=30)
+    builder.communicate(timeout=60)
     return root, log, builder
 
 
@@ -119,10 +120,14 @@ def test_sigint_during_a_cache_build_removes_its_partial_write(tmp_path: Path) -
 
 def test_two_processes_building_one_cache_compute_each_entry_once(tmp_path: Path) -> None:
     root, log = tmp_path / "cache", tmp_path / "computed.log"
-    builders = [_builder(root, log, ENTRIES, delay=0.2) for _ in range(2)]
-    for builder in builders:
-        assert builder.wait(timeout=120) == 0
-    assert sorted(computed(log)) == list(range(ENTRIES))  # each entry once, by whichever process got the lock
+    first = _builder(root, log, ENTRIES, delay=0.2)
+    _wait_for(lambda: len(computed(log)) >= 1)  # the first holds the lock and is building
+    second = _builder(root, log, ENTRIES, delay=0.2)
+    _, first_err = first.communicate(timeout=120)
+    _, second_err = second.communicate(timeout=120)
+    assert first.returncode == second.returncode == 0, first_err + second_err
+    assert "another process is building" in second_err  # it waited instead of computing
+    assert sorted(computed(log)) == list(range(ENTRIES))  # each entry once
     finished = _entries(root)
     assert sorted(finished) == list(range(ENTRIES))
     _assert_complete(finished)

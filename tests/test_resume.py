@@ -64,7 +64,8 @@ def _kill_and_resume(config: str, tiny_root: Path, work: Path, *extra: str) -> t
 def test_an_adam_cnn_resumed_mid_epoch_after_sigkill_ends_with_the_unbroken_runs_weights(
     tiny_root: Path, tmp_path: Path
 ) -> None:
-    extra = (*AUGMENTED, "--test_after_fit", "false")
+    # a DataLoader worker process: it reads the sampler as soon as the resumed epoch's iterator exists
+    extra = (*AUGMENTED, "--data.num_workers", "1", "--test_after_fit", "false")
     unbroken, resumed = _kill_and_resume(QUICKSTART, tiny_root, tmp_path, *extra)
     _assert_identical(unbroken, resumed)
     assert unbroken["optimizer"]  # Adam's moments are compared too

@@ -89,6 +89,17 @@ def test_a_flipped_byte_is_refused_by_load_and_by_zoo_verify(
     assert exc.value.code == 2 and "the registry expects" in capsys.readouterr().err
 
 
+def test_a_zoo_entry_is_no_training_state_to_resume(
+    tiny_entry: zoo.Weights, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from helpers import QUICKSTART
+
+    with pytest.raises(SystemExit) as exc:
+        main(["fit", "--config", QUICKSTART, "--trainer.default_root_dir", str(tmp_path), "--ckpt_path", "zoo:tiny"])
+    assert exc.value.code == 2
+    assert "start from it with --model.init_args.init_from zoo:tiny" in capsys.readouterr().err
+
+
 def test_missing_files_and_unknown_names_are_named(tiny_entry: zoo.Weights) -> None:
     with pytest.raises(CheckpointError, match=r"the zoo has no entry 'nope'; it has \[.*'tiny'"):
         zoo.load_pretrained("zoo:nope")
@@ -175,12 +186,12 @@ def test_an_installed_package_finds_the_zoo_from_another_folder(tmp_path: Path) 
     for part in ("pyproject.toml", "README.md"):
         shutil.copy2(REPO / part, source / part)
     pip = [sys.executable, "-m", "pip", "install", "--quiet", "--no-deps", "--no-build-isolation"]
-    subprocess.run([*pip, "--target", str(target), str(source)], check=True, capture_output=True)
+    subprocess.run([*pip, "--target", str(target), str(source)], check=True, capture_output=True, timeout=300)
     code = "from dlfd_lightning import zoo; import sys; [zoo.load_pretrained(n) for n in zoo.list_pretrained()]; "
     code += "print(zoo.zoo_dir())"
     env = {k: v for k, v in os.environ.items() if k != zoo.ZOO_DIR_VARIABLE} | {"PYTHONPATH": str(target)}
     done = subprocess.run(
-        [sys.executable, "-c", code], cwd=tmp_path, env=env, capture_output=True, text=True, check=True
+        [sys.executable, "-c", code], cwd=tmp_path, env=env, capture_output=True, text=True, check=True, timeout=300
     )
     assert done.stdout.strip().startswith(str(target))
 

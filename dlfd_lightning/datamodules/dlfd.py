@@ -348,6 +348,9 @@ class DLfDDataModule(pl.LightningDataModule):
         }
         if shuffle:
             sampler = EpochSampler(dataset, num_replicas=world, rank=rank, seed=seed)
+            # the epoch the trainer is at: a resumed run's first iterator (and its workers) reads the sampler
+            # before Lightning's set_epoch
+            sampler.set_epoch(self._epochs_done())
             return ResumableLoader(dataset, sampler, self._batches_processed, **common)
         return DataLoader(dataset, sampler=evaluation_sampler(dataset, world, rank), **common)
 
@@ -357,6 +360,13 @@ class DLfDDataModule(pl.LightningDataModule):
         if trainer is None:
             return 1, 0
         return int(trainer.world_size), int(trainer.global_rank)
+
+    def _epochs_done(self) -> int:
+        """Training epochs the trainer has finished (0 outside a fit): the epoch its next iterator serves."""
+        trainer = self.trainer
+        if trainer is None:
+            return 0
+        return int(cast(Any, trainer.fit_loop.epoch_progress.current).processed)
 
     def _batches_processed(self) -> int:
         """Training batches of the current epoch the trainer's loop has processed (0 outside a fit)."""

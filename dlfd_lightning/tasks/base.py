@@ -44,7 +44,7 @@ from dlfd_lightning.models.fusion import Fusion
 from dlfd_lightning.models.heads import zero_output_layer
 from dlfd_lightning.models.normalizer import Normalizer
 from dlfd_lightning.plots import plot_error_by_horizon
-from dlfd_lightning.sampling import seed_epoch
+from dlfd_lightning.sampling import seed_batch
 from dlfd_lightning.spec import DataSpec, SpecLike
 
 log = logging.getLogger(__name__)
@@ -461,9 +461,9 @@ class PoseTask(pl.LightningModule):
         for name, pose in preds.items():
             self._metric(stage, name).update(self.normalizer.pose_z(pose), true_z, pose, true, mask)
 
-    def on_train_epoch_start(self) -> None:
-        """Reseed the random state for this epoch, so a run resumed at it draws what an uninterrupted one would."""
-        seed_epoch(self.current_epoch, self.global_rank)
+    def on_train_batch_start(self, batch: Any, batch_idx: int) -> None:
+        """Reseed the random state for this batch: a resumed run draws the augmentations an unbroken one drew."""
+        seed_batch(self.current_epoch, batch_idx, self.global_rank)
 
     def training_step(self, batch: dict[str, Tensor], batch_idx: int) -> Tensor:
         """One optimisation step's loss."""
