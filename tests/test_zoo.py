@@ -237,7 +237,8 @@ def test_fit_starts_from_a_zoo_entry_or_a_checkpoint_and_refuses_other_data_and_
         main(cli_args("fit", QUICKSTART, tiny_root, tmp_path, "swapped", *ONE_SHORT_EPOCH, *swapped))
     assert exc.value.code == 2
     err = capsys.readouterr().err
-    assert "init_from zoo:start was built for other data (views: this model ['p2_left', 'p1_left'], init_from ['p1_left', 'p2_left'])" in err
+    swapped_views = "views: this model ['p2_left', 'p1_left'], init_from ['p1_left', 'p2_left']"
+    assert f"init_from zoo:start was built for other data ({swapped_views})" in err
 
 
 REAL_ENTRIES = [name for name in ENTRIES if "_dlfd_" in name]
