@@ -139,6 +139,31 @@ REGISTRY: Final[dict[str, Weights]] = {
                 "test/last_command/pos_mm@25": 0.9331,
             },
         ),
+        Weights(
+            name="fcnn_dlfd_4views",
+            file="fcnn_dlfd_4views/weights.safetensors",
+            sha256="b21c917d9a14695315a79bfa01bf219d8d72e19720f604fed6352020e34248b6",
+            task_class="dlfd_lightning.tasks.regression.CNNRegressionTask",
+            views=("p1_left", "p1_right", "p2_left", "p2_right"),
+            window=2,
+            image_size=(61, 78),
+            horizon=25,
+            data="d-lfd trials 1-40 (train), 41-45 (validation), 46-50 (test); configs/dlfd/best.yaml on 4 views",
+            figures={
+                "val/model/pos_mm": 0.01163,
+                "val/model/pos_mm@10": 0.2536,
+                "val/model/pos_mm@25": 0.8209,
+                "val/last_command/pos_mm": 0.01184,
+                "val/last_command/pos_mm@10": 0.2700,
+                "val/last_command/pos_mm@25": 0.9037,
+                "test/model/pos_mm": 0.01197,
+                "test/model/pos_mm@10": 0.2226,
+                "test/model/pos_mm@25": 0.8178,
+                "test/last_command/pos_mm": 0.01240,
+                "test/last_command/pos_mm@10": 0.2373,
+                "test/last_command/pos_mm@25": 0.9331,
+            },
+        ),
     )
 }
 """Every zoo entry by name: the one place entries are listed."""
