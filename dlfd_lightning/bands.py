@@ -25,6 +25,7 @@ from torchmetrics import Metric
 from torchmetrics.utilities.distributed import gather_all_tensors
 
 from dlfd_lightning.constants import POS_SLICE, POSE_DIM
+from dlfd_lightning.distributed import is_distributed
 from dlfd_lightning.metrics import step_key
 
 Z95 = 1.959963984540054
@@ -168,7 +169,7 @@ class Bands(nn.Module):
         if not self.fit_on_validation or not self._ratios:
             return None
         ratios, counted = torch.cat(self._ratios), torch.cat(self._counted)  # (N, H, 7) each
-        if torch.distributed.is_available() and torch.distributed.is_initialized():
+        if is_distributed():
             # every process holds its share of the validation windows: fit on all of them, on every rank
             # on the module's device: NCCL gathers CUDA tensors only
             device = self.scale.device

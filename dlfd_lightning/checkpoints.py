@@ -21,6 +21,7 @@ argument it came from and what is wrong, which the CLI prints without a tracebac
 from __future__ import annotations
 
 import hashlib
+import importlib
 import json
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -112,6 +113,37 @@ def read_checkpoint(path: str | Path, role: str = "checkpoint") -> dict[str, Any
     checkpoint = _read_lightning_checkpoint(Path(path), role)
     check_format(checkpoint, f"{role} {path}")
     return checkpoint
+
+
+def class_path_of(obj: object) -> str:
+    """The import path of ``obj``'s class (``dlfd_lightning.tasks.regression.CNNRegressionTask``), as recorded."""
+    return f"{type(obj).__module__}.{type(obj).__qualname__}"
+
+
+def import_task_class(class_path: str, source: str) -> Any:
+    """The class a checkpoint names by its import path.
+
+    Raises:
+        CheckpointError: If it cannot be imported (a task of another package or version).
+    """
+    module, _, name = class_path.rpartition(".")
+    try:
+        return getattr(importlib.import_module(module), name)
+    except (ImportError, AttributeError, ValueError) as err:
+        raise CheckpointError(f"{source} names the task class {class_path!r}, which cannot be imported: {err}") from err
+
+
+def load_task(path: str | Path, role: str = "checkpoint") -> Any:
+    """The task a checkpoint holds, built by the class it records, on the CPU.
+
+    Raises:
+        CheckpointError: As :func:`read_checkpoint`, or if the checkpoint does not say which task wrote it.
+    """
+    checkpoint = read_checkpoint(path, role)
+    class_path = checkpoint.get(TASK_CLASS_KEY) or checkpoint["hyper_parameters"].get("_class_path")
+    if not isinstance(class_path, str):
+        raise CheckpointError(f"{role} {path} does not say which task wrote it; build the task and load its weights")
+    return import_task_class(class_path, f"{role} {path}").load_from_checkpoint(path, map_location="cpu")
 
 
 def write_task_checkpoint(task: nn.Module, path: str | Path) -> Path:
@@ -482,7 +514,7 @@ def load_backbone_weights(model: nn.Module, path: str | Path) -> None:
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"backbone weights file not found: {path}")
-    state = _read_state_dict(path)
+    state = read_state_dict(path)
     target = model.state_dict()
     head_names = set(_HEAD_NAMES)
     # timm names each model's head in its pretrained config (e.g. 'head.fc'); trust it over the list above.
@@ -517,10 +549,10 @@ def load_backbone_weights(model: nn.Module, path: str | Path) -> None:
     model.load_state_dict(loaded, strict=True)
 
 
-def _read_state_dict(path: Path) -> Mapping[str, Tensor]:
+def read_state_dict(path: Path) -> Mapping[str, Tensor]:
     """Read a state dict from a torch or safetensors file without unpickling arbitrary objects."""
     if _is_safetensors(path):
-        from safetensors.torch import load_file  # optional dependency, only needed for this format
+        from safetensors.torch import load_file  # imported on use: most reads are of torch files
 
         try:
             return load_file(str(path), device="cpu")

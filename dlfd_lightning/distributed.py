@@ -34,23 +34,24 @@ def report_folder(trainer: pl.Trainer) -> Path | None:
 
 def gather_objects(value: T) -> list[T]:
     """Every process's ``value``, in rank order (``[value]`` in a single process); a collective."""
-    if not _initialized():
+    if not is_distributed():
         return [value]
     gathered: list[Any] = [None] * torch.distributed.get_world_size()
     torch.distributed.all_gather_object(gathered, value)
     return gathered
 
 
-def _initialized() -> bool:
+def is_distributed() -> bool:
+    """Whether this process is one of several (a torch.distributed process group is up)."""
     return torch.distributed.is_available() and torch.distributed.is_initialized()
 
 
 def is_writer() -> bool:
     """Whether this process writes shared files: the global-zero one, or the only one."""
-    return not _initialized() or torch.distributed.get_rank() == 0
+    return not is_distributed() or torch.distributed.get_rank() == 0
 
 
 def barrier() -> None:
     """Wait until every process gets here (nothing in a single process)."""
-    if _initialized():
+    if is_distributed():
         torch.distributed.barrier()

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import copy
-import importlib
 import json
 import logging
 import sys
@@ -18,9 +17,9 @@ from lightning.pytorch.utilities import rank_zero_info
 
 from dlfd_lightning.callbacks import PredictionWriter
 from dlfd_lightning.checkpoints import (
-    TASK_CLASS_KEY,
     ZOO_PREFIX,
     convert_checkpoint,
+    load_task,
     read_checkpoint,
     write_calibrated_checkpoint,
 )
@@ -232,11 +231,7 @@ def zoo_main(args: Sequence[str]) -> None:
         for name in [ns.name] if ns.name else zoo.list_pretrained():
             print(f"{name}: ok, {zoo.verify(name)}")
     else:
-        task_class = read_checkpoint(ns.checkpoint).get(TASK_CLASS_KEY)
-        if not isinstance(task_class, str):
-            raise CheckpointError(f"{ns.checkpoint} does not say which task wrote it")
-        module, _, name = task_class.rpartition(".")
-        task = getattr(importlib.import_module(module), name).load_from_checkpoint(ns.checkpoint, map_location="cpu")
+        task = load_task(ns.checkpoint)
         path, digest = zoo.save_entry(task, ns.folder)
         reference = path.with_name(zoo.CHECK_FILE)
         reference.write_text(json.dumps({"poses": zoo.check_output(task.eval())}, indent=1) + "\n")

@@ -24,7 +24,7 @@ import numpy as np
 import torch
 
 from dlfd_lightning import constants as K
-from dlfd_lightning.checkpoints import TASK_CLASS_KEY, load_encoder, read_checkpoint
+from dlfd_lightning.checkpoints import load_encoder, load_task
 from dlfd_lightning.data.frames import FrameSpec, preprocess_frame
 from dlfd_lightning.data.reader import align_quaternions, read_calibration
 from dlfd_lightning.data.windows import last_commands, robot_state
@@ -146,15 +146,7 @@ class Policy:
             CheckpointError: For a bad checkpoint, or a feature model without its encoder.
             DatasetError: Without calibration or root.
         """
-        import importlib
-
-        checkpoint = read_checkpoint(path)
-        class_path = checkpoint.get(TASK_CLASS_KEY) or checkpoint["hyper_parameters"].get("_class_path")
-        if not isinstance(class_path, str):
-            raise CheckpointError(f"{path} does not say which task wrote it; build the task and give it to Policy")
-        module, _, name = class_path.rpartition(".")
-        task_class = getattr(importlib.import_module(module), name)
-        task = task_class.load_from_checkpoint(path, map_location="cpu")
+        task = load_task(path)
         encoder = load_encoder(encoder_ckpt)[0] if encoder_ckpt is not None else None
         return cls(task, _calibration_of(task, calibration, root, "Policy.from_checkpoint"), encoder)
 

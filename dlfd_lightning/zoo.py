@@ -32,11 +32,17 @@ from typing import Any, Final
 
 import torch
 from safetensors import safe_open
-from safetensors.torch import load_file, save_file
+from safetensors.torch import save_file
 from torch import nn
 
 from dlfd_lightning import constants as K
-from dlfd_lightning.checkpoints import CHECKPOINT_FORMAT
+from dlfd_lightning.checkpoints import (
+    CHECKPOINT_FORMAT,
+    ZOO_PREFIX,
+    class_path_of,
+    import_task_class,
+    read_state_dict,
+)
 from dlfd_lightning.errors import CheckpointError
 from dlfd_lightning.files import atomic_path
 from dlfd_lightning.spec import DataSpec
@@ -67,8 +73,7 @@ class Weights:
     """One zoo entry: where its weights are, what they are for, and what they scored.
 
     Attributes:
-        name: ``arch_dataset_views``, the name :func:`load_pretrained` takes.
-        file: the weights' path inside the zoo folder.
+        name: ``arch_dataset_views``, the name :func:`load_pretrained` takes; the entry's folder.
         sha256: hex digest of the weights file; loading refuses other bytes.
         task_class: the task that wrote them (``module.Class``).
         views: the camera views it reads, in its order.
@@ -82,7 +87,6 @@ class Weights:
     """
 
     name: str
-    file: str
     sha256: str
     task_class: str
     views: tuple[str, ...]
@@ -93,13 +97,17 @@ class Weights:
     figures: Mapping[str, float] = field(default_factory=dict)
     url: str | None = None
 
+    @property
+    def file(self) -> str:
+        """The weights' path inside the zoo folder (and the download cache): ``<name>/weights.safetensors``."""
+        return f"{self.name}/{WEIGHTS_FILE}"
+
 
 REGISTRY: Final[dict[str, Weights]] = {
     w.name: w
     for w in (
         Weights(
             name="fcnn_synthetic_p1p2",
-            file="fcnn_synthetic_p1p2/weights.safetensors",
             sha256="1d837b34946f935112d22bff543acdd6a452c473264b523a812966b26e167a2e",
             task_class="dlfd_lightning.tasks.regression.CNNRegressionTask",
             views=("p1_left", "p2_left"),
@@ -116,7 +124,6 @@ REGISTRY: Final[dict[str, Weights]] = {
         ),
         Weights(
             name="fcnn_dlfd_p1",
-            file="fcnn_dlfd_p1/weights.safetensors",
             sha256="63365041027cc80cf09cc5e83ea33f4795b194db853fabb8f72a27adaac0c508",
             task_class="dlfd_lightning.tasks.regression.CNNRegressionTask",
             views=("p1_left",),
@@ -141,7 +148,6 @@ REGISTRY: Final[dict[str, Weights]] = {
         ),
         Weights(
             name="fcnn_dlfd_4views",
-            file="fcnn_dlfd_4views/weights.safetensors",
             sha256="b21c917d9a14695315a79bfa01bf219d8d72e19720f604fed6352020e34248b6",
             task_class="dlfd_lightning.tasks.regression.CNNRegressionTask",
             views=("p1_left", "p1_right", "p2_left", "p2_right"),
@@ -180,7 +186,7 @@ def get_weights(name: str) -> Weights:
     Raises:
         CheckpointError: For a name the zoo does not have, listing those it has.
     """
-    key = name.removeprefix("zoo:")
+    key = name.removeprefix(ZOO_PREFIX)
     if key not in REGISTRY:
         raise CheckpointError(f"the zoo has no entry {key!r}; it has {list_pretrained()}")
     return REGISTRY[key]
@@ -281,7 +287,7 @@ def save_entry(task: nn.Module, folder: str | Path) -> tuple[Path, str]:
     """
     hparams = {k: v for k, v in dict(getattr(task, "hparams", {})).items() if not k.startswith("_")}
     metadata = {
-        "task_class": f"{type(task).__module__}.{type(task).__qualname__}",
+        "task_class": class_path_of(task),
         "hyper_parameters": json.dumps(hparams),
         "format": str(CHECKPOINT_FORMAT),
     }
@@ -308,7 +314,7 @@ def read_entry(name: str) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
             f"zoo entry {weights.name!r}: {path} holds a {meta['task_class']} of format {meta['format']}; the "
             f"registry expects a {weights.task_class} of format {CHECKPOINT_FORMAT}"
         )
-    return load_file(str(path)), meta
+    return dict(read_state_dict(path)), meta
 
 
 def load_pretrained(name: str) -> Any:
@@ -320,9 +326,8 @@ def load_pretrained(name: str) -> Any:
     """
     weights = get_weights(name)
     state, meta = read_entry(weights.name)
-    module, _, class_name = weights.task_class.rpartition(".")
     hparams = {k: v for k, v in meta["hyper_parameters"].items() if k != "init_from"}  # its weights are here
-    task = getattr(importlib.import_module(module), class_name)(**hparams)
+    task = import_task_class(weights.task_class, f"zoo entry {weights.name!r}")(**hparams)
     task.load_state_dict(state, strict=True)
     spec = task.spec
     if tuple(spec.views) != weights.views or spec.window != weights.window or spec.horizon != weights.horizon:

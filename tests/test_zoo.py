@@ -34,7 +34,6 @@ def tiny_entry(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> zoo.Weights:
     _, digest = zoo.save_entry(task, folder / "tiny")
     weights = zoo.Weights(
         name="tiny",
-        file="tiny/weights.safetensors",
         sha256=digest,
         task_class="dlfd_lightning.tasks.regression.CNNRegressionTask",
         views=("p1_left", "p2_left"),
@@ -208,7 +207,7 @@ def test_fit_starts_from_a_zoo_entry_or_a_checkpoint_and_refuses_other_data_and_
     main(["zoo", "export", str(source), str(folder / "start")])
     digest = capsys.readouterr().out.split("sha256 ")[1].strip()
     entry = zoo.Weights(
-        "start", "start/weights.safetensors", digest, "dlfd_lightning.tasks.regression.CNNRegressionTask",
+        "start", digest, "dlfd_lightning.tasks.regression.CNNRegressionTask",
         ("p1_left", "p2_left"), 1, (24, 32), 1, "tiny synthetic",
     )  # fmt: skip
     monkeypatch.setitem(zoo.REGISTRY, "start", entry)
@@ -231,14 +230,15 @@ def test_fit_starts_from_a_zoo_entry_or_a_checkpoint_and_refuses_other_data_and_
         other = ("--model.init_args.init_from", "zoo:start", "--data.window", "2", "--test_after_fit", "false")
         main(cli_args("fit", QUICKSTART, tiny_root, tmp_path, "other", *ONE_SHORT_EPOCH, *other))
     assert exc.value.code == 2
-    assert "init_from zoo:start was built for other data (window: this model 2, init_from 1)" in capsys.readouterr().err
+    assert "built for other data (window: model 2, init_from zoo:start 1)" in capsys.readouterr().err
     with pytest.raises(SystemExit) as exc:  # the same views in another order are other inputs
         swapped = ("--model.init_args.init_from", "zoo:start", "--data.views", "[p2_left, p1_left]")
         main(cli_args("fit", QUICKSTART, tiny_root, tmp_path, "swapped", *ONE_SHORT_EPOCH, *swapped))
     assert exc.value.code == 2
     err = capsys.readouterr().err
-    swapped_views = "views: this model ['p2_left', 'p1_left'], init_from ['p1_left', 'p2_left']"
-    assert f"init_from zoo:start was built for other data ({swapped_views})" in err
+    assert (
+        "built for other data (views: model ['p2_left', 'p1_left'], init_from zoo:start ['p1_left', 'p2_left'])" in err
+    )
 
 
 REAL_ENTRIES = [name for name in ENTRIES if "_dlfd_" in name]

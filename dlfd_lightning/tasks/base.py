@@ -32,6 +32,7 @@ from dlfd_lightning.checkpoints import (
     TASK_CLASS_KEY,
     check_format,
     checkpoint_spec,
+    class_path_of,
     load_backbone_weights,
     read_checkpoint,
 )
@@ -302,15 +303,10 @@ class PoseTask(pl.LightningModule):
         checkpoint = read_checkpoint(source, "init_from")  # a zoo entry too
         state, task_class = checkpoint["state_dict"], checkpoint.get(TASK_CLASS_KEY)
         theirs = checkpoint_spec(checkpoint, f"init_from {source}")
-        mine = f"{type(self).__module__}.{type(self).__qualname__}"
+        mine = class_path_of(self)
         if task_class is not None and task_class != mine:
             raise CheckpointError(f"init_from {source} is a {task_class}; this model is a {mine}")
-        diff = self.spec.differences(theirs)
-        if diff:
-            listed = "; ".join(f"{name}: this model {a}, init_from {b}" for name, a, b in diff)
-            raise CheckpointError(
-                f"init_from {source} was built for other data ({listed}); configure the data as it was"
-            )
+        self._refuse_mismatch(self.spec, theirs, f"init_from {source}")
         try:
             self.load_state_dict(state, strict=True)
         except RuntimeError as err:
@@ -347,7 +343,7 @@ class PoseTask(pl.LightningModule):
     def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         """Stamp the checkpoint format (later versions refuse or convert old files) and the task's class."""
         checkpoint[FORMAT_KEY] = CHECKPOINT_FORMAT
-        checkpoint[TASK_CLASS_KEY] = f"{type(self).__module__}.{type(self).__qualname__}"
+        checkpoint[TASK_CLASS_KEY] = class_path_of(self)
 
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         """Refuse checkpoints of another format, or built for other data than this model's spec.

@@ -11,6 +11,7 @@ import cv2
 import numpy as np
 import pytest
 import scipy.io
+from helpers import read_video
 
 from dlfd_lightning.constants import ALL_VIEWS
 from dlfd_lightning.data import _scene, synthetic
@@ -46,21 +47,14 @@ def start_seconds(root: Path) -> dict[int, float]:
         return {int(row["trial"]): float(row["start_s"]) for row in csv.DictReader(f)}
 
 
-def read_video(path: Path) -> tuple[list[np.ndarray], float, tuple[int, int]]:
+def video_info(path: Path) -> tuple[float, tuple[int, int]]:
+    """A video's frame rate and (width, height), from its container."""
     cap = cv2.VideoCapture(str(path))
     assert cap.isOpened(), path
-    fps, size = (
-        cap.get(cv2.CAP_PROP_FPS),
-        (int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)), int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT))),
-    )
-    frames = []
-    while True:
-        ok, frame = cap.read()
-        if not ok:
-            break
-        frames.append(frame)
+    fps = cap.get(cv2.CAP_PROP_FPS)
+    size = (int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)), int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT)))
     cap.release()
-    return frames, fps, size
+    return fps, size
 
 
 def redness(frame: np.ndarray) -> np.ndarray:
@@ -178,8 +172,8 @@ def test_same_structure_as_the_real_dataset(root: Path, real_root: Path) -> None
     for name, pattern in formats.items():
         assert re.fullmatch(pattern, (real_root / name).read_text()), name
         assert re.fullmatch(pattern, (root / name).read_text()), name
-    _, real_fps, real_size = read_video(real_root / "Data" / "1" / "p1_left.mp4")
-    _, fps, size = read_video(root / "Data" / "1" / "p1_left.mp4")
+    real_fps, real_size = video_info(real_root / "Data" / "1" / "p1_left.mp4")
+    fps, size = video_info(root / "Data" / "1" / "p1_left.mp4")
     assert (fps, size) == (real_fps, real_size)
 
 
@@ -192,7 +186,8 @@ def test_videos_match_the_sync_rule(root: Path) -> None:
         count = len(load_cells(root, n))
         lengths = set()
         for view in ALL_VIEWS:
-            frames, fps, size = read_video(root / "Data" / str(n) / f"{view}.mp4")
+            video = root / "Data" / str(n) / f"{view}.mp4"
+            frames, (fps, size) = read_video(video), video_info(video)
             assert size == (310, 244) and fps == pytest.approx(25.0) and frames[0].shape == (244, 310, 3)
             lengths.add(len(frames))
         assert len(lengths) == 1, f"trial {n}: views differ in frame count {lengths}"
@@ -219,7 +214,7 @@ def test_red_cross_at_g_and_absent_before_start(root: Path) -> None:
     for n in range(1, TRIALS + 1):
         g = field(load_cells(root, n), 6)  # (N, 8, 2)
         for index in (0, 3, 4):
-            frames, _, _ = read_video(root / "Data" / str(n) / f"{ALL_VIEWS[index]}.mp4")
+            frames = read_video(root / "Data" / str(n) / f"{ALL_VIEWS[index]}.mp4")
             sample_frames = frame_of_sample(starts[n], len(frames), len(g))
             for k in (0, len(g) // 2, len(g) - 1):
                 u, v = g[k, index] / SCALE
