@@ -150,3 +150,53 @@ def _save(fig: Any, path: str | Path) -> Path:
         fig.savefig(tmp, format="png")
     plt.close(fig)
     return target
+
+
+def plot_transfer(
+    rows: Sequence[tuple[str, int, Mapping[str, float]]], path: str | Path, steps: Sequence[int] = (1,), title: str = ""
+) -> Path:
+    """Test error against the number of the new views' training trials: one panel per horizon step.
+
+    Args:
+        rows: ``(name, k, figures)`` of each transfer row (figures keyed ``test/model/pos_mm@h``); rows with
+            k > 0 are drawn as lines over k (one per name), rows with k = 0 (zero-shot, the baselines) as
+            horizontal lines.
+        path: the PNG to write (atomically).
+        steps: the horizon steps to draw.
+        title: the figure's title.
+
+    Returns:
+        The path written.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from matplotlib import pyplot as plt
+
+    fig, axes = plt.subplots(1, len(steps), figsize=(4.6 * len(steps) + 1.0, 4.0), dpi=120, squeeze=False)
+    trained = sorted({name for name, k, _ in rows if k > 0})
+    colours = dict(zip(trained, ("tab:orange", "tab:purple", "tab:brown", "tab:olive", "tab:cyan"), strict=False))
+    for ax, step in zip(axes[0], steps, strict=True):
+        key = "test/model/pos_mm" if step == 1 else f"test/model/pos_mm@{step}"
+        for name in trained:
+            points = sorted((k, f[key]) for n, k, f in rows if n == name and k > 0 and key in f)
+            ax.plot(*zip(*points, strict=True), marker="o", label=name, color=colours.get(name))
+        for name, k, figures in rows:
+            if k == 0 and key in figures:
+                style = _STYLES.get(name, {"color": "tab:blue", "linewidth": 1.6})
+                if "neutral" in name:
+                    style = {"color": "tab:blue", "linestyle": (0, (1, 1))}
+                ax.axhline(figures[key], label=name, **style)
+        ks = sorted({k for _, k, _ in rows if k > 0})
+        ax.set_xscale("log")
+        ax.set_yscale("log")  # the baselines lie far apart; the rows that matter sit near the best of them
+        ax.set_xticks(ks, [str(k) for k in ks])
+        ax.minorticks_off()
+        ax.set_xlabel("training trials of the new views (k)")
+        ax.set_title(f"horizon step {step}")
+        ax.grid(True, which="both", alpha=0.3)
+    axes[0][0].set_ylabel("test mean position error (mm)")
+    axes[0][-1].legend(fontsize=7, loc="center left", bbox_to_anchor=(1.02, 0.5))
+    fig.suptitle(title)
+    fig.tight_layout()
+    return _save(fig, path)

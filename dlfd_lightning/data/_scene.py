@@ -174,11 +174,22 @@ def _base_frame(rcm: FloatArray, tool_dir: FloatArray, yaw: float, pitch: float)
     return homogeneous(rot, rcm)
 
 
-def build_rig() -> Rig:
-    """Build the fixed camera rig and arm bases (identical for every seed, as one real set-up would be)."""
+CameraOffset = tuple[float, float, float]
+"""(azimuth deg, elevation deg, distance mm) added to every camera pair's placement."""
+
+
+def build_rig(camera_offset: CameraOffset = (0.0, 0.0, 0.0)) -> Rig:
+    """Build the camera rig and arm bases (identical for every seed, as one real set-up would be).
+
+    Args:
+        camera_offset: (azimuth deg, elevation deg, distance mm) added to every pair's placement around the
+            point the cameras look at: camera poses that a dataset of the default rig never shows (the test
+            of transfer to new views). The arms and the scene stay where they are.
+    """
+    d_az, d_el, d_dist = (float(v) for v in camera_offset)
     cameras = []
     for pair, (az, el, dist, focal) in _PAIRS.items():
-        a, e = np.radians(az), np.radians(el)
+        a, e, dist = np.radians(az + d_az), np.radians(el + d_el), dist + d_dist
         eye = _LOOK_AT + dist * np.array([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)])
         rot = _look_at(eye, _LOOK_AT)  # (3, 3)
         k = np.array([[focal, 0.0, WIDTH / 2 + 1.5], [0.0, focal, HEIGHT / 2 - 1.0], [0.0, 0.0, 1.0]])

@@ -47,7 +47,7 @@ from tqdm.auto import tqdm
 
 from dlfd_lightning.constants import ALL_VIEWS
 from dlfd_lightning.data import _scene
-from dlfd_lightning.data._scene import ORIGINAL_SCALE, FloatArray, Rig, SceneState, build_rig
+from dlfd_lightning.data._scene import ORIGINAL_SCALE, CameraOffset, FloatArray, Rig, SceneState, build_rig
 from dlfd_lightning.errors import DatasetError
 
 __all__ = [
@@ -477,11 +477,12 @@ class _TrialJob:
     trial: int
     views: tuple[str, ...]
     samples: tuple[int, int]
+    camera_offset: CameraOffset
 
 
 def _write_trial(job: _TrialJob) -> tuple[int, int]:
     """Write Data/<n>/ of one trial; returns (N, start_ticks)."""
-    rig = build_rig()
+    rig = build_rig(job.camera_offset)
     params = sample_trial_params(job.seed, job.trial, job.samples)
     traj = simulate_trial(params)
     trial_dir = job.root / "Data" / str(job.trial)
@@ -557,6 +558,22 @@ def _check_whole(name: str, value: object, minimum: int, hint: str) -> None:
         raise DatasetError(f"{name}={value!r}: need a whole number >= {minimum} {hint}".rstrip())
 
 
+def _check_offset(camera_offset: Sequence[float]) -> CameraOffset:
+    """The camera offset as three floats, or a DatasetError naming what is wrong with it."""
+    values = tuple(camera_offset)
+    if len(values) != 3 or not all(isinstance(v, int | float) and np.isfinite(v) for v in values):
+        raise DatasetError(
+            f"camera_offset={list(values)!r}: need three finite numbers (azimuth deg, elevation deg, distance mm)"
+        )
+    if not -40.0 <= float(values[1]) <= 40.0 or float(values[2]) <= -80.0:
+        # beyond these a pair looks from under the table or sits inside the scene
+        raise DatasetError(
+            f"camera_offset={list(values)!r}: elevation offset must lie in [-40, 40] deg and distance offset above "
+            "-80 mm"
+        )
+    return float(values[0]), float(values[1]), float(values[2])
+
+
 def _check_arguments(
     out: Path, trials: int, seed: int, views: Sequence[str], samples: tuple[int, int], workers: int
 ) -> tuple[str, ...]:
@@ -582,6 +599,7 @@ def write_synthetic_dataset(
     samples: tuple[int, int] = (129, 220),
     workers: int = 1,
     progress: bool = False,
+    camera_offset: CameraOffset = (0.0, 0.0, 0.0),
 ) -> Path:
     """Write ``trials`` synthetic trials in the d-lfd layout under ``out``; returns ``out``.
 
@@ -598,6 +616,10 @@ def write_synthetic_dataset(
         samples: inclusive range of the per-trial sample count.
         workers: processes rendering trials in parallel; 1 renders in this process.
         progress: show a tqdm progress bar over trials.
+        camera_offset: (azimuth deg, elevation deg, distance mm) added to every camera pair's placement:
+            views from camera poses that the default rig never shows (for transfer to new views). The
+            trials themselves (motion, appearance, Data.mat's kinematics) are those of the same seed; the
+            calibration, the cross track g and h follow the moved cameras.
 
     Returns:
         ``out`` as a Path.
@@ -607,15 +629,16 @@ def write_synthetic_dataset(
     """
     out = Path(out)
     views = _check_arguments(out, trials, seed, views, samples, workers)
+    offset = _check_offset(camera_offset)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.parent / f".{out.name}.partial-{uuid.uuid4().hex[:8]}"
     tic = time.perf_counter()
     try:
         (tmp / "Data").mkdir(parents=True)
         lo, hi = int(samples[0]), int(samples[1])
-        jobs = [_TrialJob(tmp, int(seed), n, views, (lo, hi)) for n in range(1, int(trials) + 1)]
+        jobs = [_TrialJob(tmp, int(seed), n, views, (lo, hi), offset) for n in range(1, int(trials) + 1)]
         results = list(_run_jobs(jobs, int(workers), progress))
-        _write_index_files(tmp, results, build_rig())
+        _write_index_files(tmp, results, build_rig(offset))
         if out.exists():
             out.rmdir()  # empty (checked above); fails loudly if someone wrote into it meanwhile
         os.replace(tmp, out)

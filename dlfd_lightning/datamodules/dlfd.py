@@ -41,6 +41,13 @@ def default_cache_dir() -> Path:
     return Path(os.environ.get("DLFD_CACHE_DIR", Path.home() / ".cache" / "dlfd_lightning"))
 
 
+def _camera_offset(values: Sequence[float]) -> tuple[float, float, float]:
+    """``synthetic_camera_offset`` as three floats (the generator checks their range)."""
+    if len(values) != 3:
+        raise DatasetError(f"synthetic_camera_offset must be (azimuth deg, elevation deg, distance mm), got {values}")
+    return float(values[0]), float(values[1]), float(values[2])
+
+
 def split_trials(
     trials: Sequence[int], test_fraction: float, val_fraction: float, seed: int
 ) -> tuple[list[int], list[int], list[int]]:
@@ -111,6 +118,9 @@ class DLfDDataModule(pl.LightningDataModule):
             (0: never; the quickstart makes its data on first use this way).
         synthetic_seed: seed of that synthetic data.
         synthetic_samples: inclusive range of samples per synthetic trial.
+        synthetic_camera_offset: (azimuth deg, elevation deg, distance mm) added to every camera pair of that
+            synthetic data: camera poses the default rig never shows (see
+            :func:`~dlfd_lightning.data.synthetic.write_synthetic_dataset`).
         encoder_ckpt: checkpoint of a trained task with an image encoder (e.g. the ``last.ckpt`` of an
             F-CNN fit): serve its per-frame features instead of frames. ``image_size`` and ``grayscale``
             must be those it was trained with. Features are cached in ``<cache_dir>/features`` (default
@@ -147,6 +157,7 @@ class DLfDDataModule(pl.LightningDataModule):
         synthetic_trials: int = 0,
         synthetic_seed: int = 0,
         synthetic_samples: tuple[int, int] = (129, 220),
+        synthetic_camera_offset: tuple[float, float, float] = (0.0, 0.0, 0.0),
         encoder_ckpt: str | None = None,
     ) -> None:
         super().__init__()
@@ -398,6 +409,7 @@ class DLfDDataModule(pl.LightningDataModule):
                 seed=int(self.hparams["synthetic_seed"]),
                 samples=(int(self.hparams["synthetic_samples"][0]), int(self.hparams["synthetic_samples"][1])),
                 workers=int(self.hparams["cache_workers"]) or 1,
+                camera_offset=_camera_offset(self.hparams["synthetic_camera_offset"]),
             )
 
     def _split(self) -> tuple[list[int], list[int], list[int]]:

@@ -228,6 +228,24 @@ def test_red_cross_at_g_and_absent_before_start(root: Path) -> None:
                 assert redness(frames[still]).max() < 150, f"trial {n}: red cross before start_s"
 
 
+def test_a_camera_offset_moves_the_cameras_and_nothing_else(root: Path, tmp_path: Path) -> None:
+    moved = write_synthetic_dataset(
+        tmp_path / "moved", trials=1, seed=SEED, samples=SAMPLES, views=["p1_left"], camera_offset=(25.0, 8.0, 10.0)
+    )
+    ours, theirs = load_cells(root, 1), load_cells(moved, 1)
+    for i in range(6):  # both arms' joints and poses, the commands: the same trial
+        np.testing.assert_array_equal(field(ours, i), field(theirs, i))
+    # the calibration follows the moved cameras (every view's), the cross track g with it
+    assert np.abs(calibration(root) - calibration(moved)).max(axis=1).min() > 1.0  # every row moved
+    g = field(theirs, 6)  # (N, 8, 2)
+    assert np.abs(field(ours, 6)[:, :6] - g[:, :6]).mean() > 10.0
+    frames = read_video(moved / "Data" / "1" / "p1_left.mp4")
+    k = len(g) // 2
+    u, v = g[k, 0] / SCALE
+    ys, xs = np.nonzero(redness(frames[frame_of_sample(start_seconds(moved)[1], len(frames), len(g))[k]]) > 150)
+    assert len(xs) >= 8 and abs(xs.mean() - u) < 1.5 and abs(ys.mean() - v) < 1.5  # the cross is where g says
+
+
 # Determinism ---------------------------------------------------------------------------------------------
 
 
@@ -362,6 +380,8 @@ def test_refuses_a_non_empty_out(tmp_path: Path) -> None:
         ({"views": ["p4_left"]}, r"p4_left"),
         ({"workers": 0}, r"workers=0: need a whole number >= 1"),
         ({"seed": -1}, r"seed=-1"),
+        ({"camera_offset": (10.0, 0.0)}, r"camera_offset.*three finite numbers"),
+        ({"camera_offset": (0.0, 60.0, 0.0)}, r"elevation offset"),
     ],
 )
 def test_rejects_bad_arguments(tmp_path: Path, kwargs: dict[str, object], message: str) -> None:
