@@ -24,7 +24,7 @@ import numpy as np
 import torch
 
 from dlfd_lightning import constants as K
-from dlfd_lightning.checkpoints import load_encoder, load_task
+from dlfd_lightning.checkpoints import ZOO_PREFIX, load_encoder, load_task
 from dlfd_lightning.data.frames import FrameSpec, preprocess_frame
 from dlfd_lightning.data.reader import align_quaternions, read_calibration
 from dlfd_lightning.data.windows import last_commands, robot_state
@@ -165,10 +165,12 @@ class Policy:
             CheckpointError: For an unknown entry or an altered file.
             DatasetError: Without calibration or root.
         """
-        from dlfd_lightning.zoo import load_pretrained
+        from dlfd_lightning.zoo import get_weights, load_pretrained
 
         task = load_pretrained(name)
-        return cls(task, _calibration_of(task, calibration, root, "Policy.from_pretrained"))
+        link = get_weights(name).encoder  # a model of features: its frames go through that entry's encoder
+        encoder = load_encoder(f"{ZOO_PREFIX}{link}")[0] if link is not None else None
+        return cls(task, _calibration_of(task, calibration, root, "Policy.from_pretrained"), encoder)
 
     def reset(self) -> None:
         """Forget the trial: the next :meth:`step` is a trial's first sample."""

@@ -41,6 +41,7 @@ from dlfd_lightning.checkpoints import (
     ZOO_PREFIX,
     class_path_of,
     import_task_class,
+    load_encoder,
     read_state_dict,
 )
 from dlfd_lightning.errors import CheckpointError
@@ -84,6 +85,8 @@ class Weights:
         figures: its mean position error (mm) and the baselines' on validation and test, by the names the
             tables log (``val/model/pos_mm``, ``test/last_command/pos_mm@25``, ...).
         url: where to download the file when the zoo folder lacks it (None: shipped only).
+        encoder: for a model of cached features, the zoo entry whose image encoder wrote them (its frames go
+            through that encoder first: ``--data.encoder_ckpt zoo:<encoder>``, :meth:`Policy.from_pretrained`).
     """
 
     name: str
@@ -96,6 +99,7 @@ class Weights:
     data: str
     figures: Mapping[str, float] = field(default_factory=dict)
     url: str | None = None
+    encoder: str | None = None
 
     @property
     def file(self) -> str:
@@ -335,7 +339,23 @@ def load_pretrained(name: str) -> Any:
             f"zoo entry {weights.name!r}: its file was built for views {list(spec.views)}, window {spec.window}, "
             f"horizon {spec.horizon}; the registry says {list(weights.views)}, {weights.window}, {weights.horizon}"
         )
+    if spec.serves_features:
+        _check_encoder_link(weights, spec)
     return task.eval().requires_grad_(False).to(torch.device("cpu"))
+
+
+def _check_encoder_link(weights: Weights, spec: DataSpec) -> None:
+    """Refuse a feature model whose registry entry names no encoder, or one whose features are not its own."""
+    if weights.encoder is None:
+        raise CheckpointError(
+            f"zoo entry {weights.name!r} reads cached features but the registry names no encoder entry for them"
+        )
+    identity = load_encoder(f"{ZOO_PREFIX}{weights.encoder}", f"zoo entry {weights.name!r}'s encoder")[0].identity
+    if identity != spec.encoder_hash:
+        raise CheckpointError(
+            f"zoo entry {weights.name!r} was trained on the features of encoder {spec.encoder_hash[:12]}, but its "
+            f"encoder entry {weights.encoder!r} is {identity[:12]}"
+        )
 
 
 CHECK_FILE: Final = "check.json"

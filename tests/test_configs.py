@@ -100,6 +100,22 @@ def encoder_ckpt(tiny_root: Path, cache: Path, tmp_path_factory: pytest.TempPath
     return next(out.rglob("last.ckpt"))
 
 
+@pytest.fixture(scope="module")
+def zoo_encoder_ckpt(tiny_root: Path, cache: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The last.ckpt of a one-epoch fit, on the tiny data, of the recipe of zoo entry fcnn_dlfd_p1 (best.yaml on
+    p1_left): what a config whose encoder is that entry reads on the tiny data (its fusion fits that state)."""
+    out = tmp_path_factory.mktemp("zoo_encoder")
+    config = REPO / "zoo" / "fcnn_dlfd_p1" / "config.yaml"
+    main(tiny_args(config, tiny_root, cache, out, *ONE_SHORT_EPOCH, "--test_after_fit", "false"))
+    return next(out.rglob("last.ckpt"))
+
+
+def encoder_fixture(config: Path) -> str:
+    """The fixture of the encoder a feature config runs on: the zoo recipe's for a config naming a zoo entry."""
+    named = str(yaml.safe_load(config.read_text())["data"].get("encoder_ckpt") or "")
+    return "zoo_encoder_ckpt" if named.startswith("zoo:") else "encoder_ckpt"
+
+
 def test_configs_are_found() -> None:
     names = {str(p.relative_to(REPO / "configs")) for p in CONFIGS}
     assert {"quickstart.yaml", "dlfd/fcnn.yaml", "dlfd/vgg19.yaml", "synthetic/gru.yaml"} <= names
@@ -131,7 +147,7 @@ def test_config_runs_a_fast_dev_run_fit(
     extra: tuple[str, ...] = ("--trainer.fast_dev_run", "true", "--test_after_fit", "true")
     if reads_features(config):
         # requested only here, so a run of the CNN configs alone trains no encoder
-        extra += ("--data.encoder_ckpt", str(request.getfixturevalue("encoder_ckpt")))
+        extra += ("--data.encoder_ckpt", str(request.getfixturevalue(encoder_fixture(config))))
     with caplog.at_level("INFO"):
         main(tiny_args(config, tiny_root, cache, tmp_path / "out", *extra))
     # the table of horizon step 1 (a config with a horizon prints one per reported step)

@@ -139,6 +139,42 @@ def test_the_file_is_checked_against_the_registrys_task_and_views(
         zoo.load_pretrained("tiny")
 
 
+def test_a_model_of_features_names_the_entry_whose_encoder_wrote_them(
+    tiny_entry: zoo.Weights, tiny_root: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from dlfd_lightning.checkpoints import load_encoder
+    from dlfd_lightning.tasks.sequence import RecurrentTask
+
+    encoder = load_encoder("zoo:tiny")[0]
+    features = {**TINY_SPEC, "feature_dim": encoder.feature_dim, "encoder_hash": encoder.identity}
+    torch.manual_seed(2)
+    head = RecurrentTask(head="gru", hidden=[4], dense=[4], spec=features)
+    for parameter in head.head.parameters():  # not the zero start: the output depends on the frames
+        torch.nn.init.normal_(parameter, std=0.5)
+    _, digest = zoo.save_entry(head, zoo.zoo_dir() / "tiny_gru")
+    gru = zoo.Weights("tiny_gru", digest, "dlfd_lightning.tasks.sequence.RecurrentTask", tiny_entry.views, 1,
+                      (24, 32), 1, "none: untrained", encoder="tiny")  # fmt: skip
+    monkeypatch.setitem(zoo.REGISTRY, "tiny_gru", gru)
+    assert zoo.load_pretrained("tiny_gru").spec.encoder_hash == encoder.identity
+    # its policy takes raw frames: they go through the named entry's encoder, as the cached features did
+    from test_policy import _stream
+
+    from dlfd_lightning.data.reader import read_trial
+
+    trial = read_trial(tiny_root, 1, tiny_entry.views)
+    poses, _ = _stream(Policy.from_pretrained("tiny_gru", root=tiny_root), trial)
+    assert np.isfinite(poses).all() and poses.shape == (len(trial.arm2_pose), 1, 7)
+    monkeypatch.setitem(zoo.REGISTRY, "tiny_gru", replace(gru, encoder=None))
+    with pytest.raises(CheckpointError, match="reads cached features but the registry names no encoder"):
+        zoo.load_pretrained("tiny_gru")
+    other = CNNRegressionTask(backbone="fcnn", backbone_kwargs={"widths": [4, 4]}, spec=TINY_SPEC)
+    _, other_digest = zoo.save_entry(other, zoo.zoo_dir() / "other")
+    monkeypatch.setitem(zoo.REGISTRY, "other", replace(tiny_entry, name="other", sha256=other_digest))
+    monkeypatch.setitem(zoo.REGISTRY, "tiny_gru", replace(gru, encoder="other"))
+    with pytest.raises(CheckpointError, match="trained on the features of encoder .* but its encoder entry 'other'"):
+        zoo.load_pretrained("tiny_gru")
+
+
 def test_export_writes_an_entry_that_loads_as_the_checkpoint_predicts(
     tiny_entry: zoo.Weights, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
