@@ -1,4 +1,8 @@
-"""Command line: ``python -m dlfd_lightning fit|validate|test|predict|synth|features|convert|plot|zoo|transfer``."""
+"""Command line: ``python -m dlfd_lightning SUBCOMMAND``.
+
+Lightning's ``fit``, ``validate``, ``test`` and ``predict``, and the package's own ``synth``, ``features``,
+``convert``, ``plot``, ``zoo``, ``transfer`` and ``benchmark``.
+"""
 
 from __future__ import annotations
 
@@ -351,6 +355,31 @@ def _data_section(config: Path) -> dict[str, Any]:
     return dict(content["data"])
 
 
+def benchmark_main(args: Sequence[str]) -> None:
+    """``benchmark``: every row of a benchmark config under one protocol, each seed; results.csv, results.md, plots."""
+    import yaml
+
+    from dlfd_lightning.benchmark import load_benchmark, run_benchmark
+
+    parser = argparse.ArgumentParser(
+        prog="python -m dlfd_lightning benchmark",
+        description=(
+            "Train and test every row of a benchmark config (configs/benchmark/) with each seed under one set of "
+            "rules, beside the three baselines; write results.csv, results.md (the paper's two tables, mean and "
+            "spread over seeds) and plots/ to its out folder. Finished rows are kept; a killed run resumes."
+        ),
+        epilog="Any key of the config can be replaced: --out DIR, --seeds '[0]', --data.root ROOT, "
+        "--trainer.max_epochs 1; --only '[F-CNN, GRU]' runs those rows alone.",
+    )
+    parser.add_argument("--config", required=True, help="a benchmark config, e.g. configs/benchmark/quick_dlfd.yaml")
+    ns, rest = parser.parse_known_args(list(args))
+    if len(rest) % 2 or not all(k.startswith("--") for k in rest[::2]):
+        parser.error(f"overrides are --KEY VALUE pairs, got {rest}")
+    pairs = zip(rest[::2], rest[1::2], strict=True)
+    overrides = {key.removeprefix("--"): yaml.safe_load(value) for key, value in pairs}
+    run_benchmark(load_benchmark(ns.config, overrides))
+
+
 SUBCOMMANDS = {
     "synth": synth_main,
     "features": features_main,
@@ -358,6 +387,7 @@ SUBCOMMANDS = {
     "plot": plot_main,
     "zoo": zoo_main,
     "transfer": transfer_main,
+    "benchmark": benchmark_main,
 }
 
 

@@ -200,3 +200,63 @@ def plot_transfer(
     fig.suptitle(title)
     fig.tight_layout()
     return _save(fig, path)
+
+
+def plot_trajectory(predictions: str | Path, trial: Any, trial_number: int, path: str | Path, title: str = "") -> Path:
+    """Arm 2's commanded position on one trial, true against predicted (next command), with the band; and the error.
+
+    Args:
+        predictions: a ``predictions.csv`` of :class:`~dlfd_lightning.callbacks.PredictionWriter` (rows of
+            trial, t, step, pose and, for a model with a band, its std).
+        trial: the :class:`~dlfd_lightning.data.reader.Trial` of ``trial_number`` (its commands f are the truth).
+        trial_number: the trial to draw.
+        path: the PNG to write (atomically).
+        title: the figure's title (the model's name).
+
+    Returns:
+        The path written.
+
+    Raises:
+        DatasetError: If the predictions hold no row of the trial.
+    """
+    import csv
+
+    import matplotlib
+    import numpy as np
+
+    matplotlib.use("Agg")
+    from matplotlib import pyplot as plt
+
+    with Path(predictions).open() as file:
+        rows = [r for r in csv.DictReader(file) if int(r["trial"]) == trial_number and int(r["step"]) == 1]
+    if not rows:
+        raise DatasetError(f"{predictions} holds no prediction of trial {trial_number}")
+    t = np.array([int(r["t"]) for r in rows])  # (S,) samples whose next command was predicted
+    pred = np.array([[float(r[a]) for a in ("x", "y", "z")] for r in rows])  # (S, 3) mm
+    std = np.array([[float(r[f"std_{a}"]) for a in ("x", "y", "z")] for r in rows]) if "std_x" in rows[0] else None
+    truth = trial.arm2_next[:, 4:7]  # (N, 3) the commands f, mm
+    measured = trial.arm2_pose[:, 4:7]  # (N, 3) d
+    # the last-command rule at t: the command sent at t-1 plus the last measured step
+    last = np.where(t[:, None] > 0, truth[np.maximum(t - 1, 0)] + measured[t] - measured[np.maximum(t - 1, 0)],
+                    measured[t])  # fmt: skip
+    fig, axes = plt.subplots(4, 1, figsize=(7.0, 8.4), dpi=120, sharex=True)
+    for i, (ax, axis) in enumerate(zip(axes[:3], ("x", "y", "z"), strict=True)):
+        ax.plot(np.arange(len(truth)), truth[:, i], color="black", linewidth=1.2, label="commanded (truth)")
+        ax.plot(t, pred[:, i], **_STYLES["model"], label="model")
+        if std is not None:
+            ax.fill_between(t, pred[:, i] - 1.96 * std[:, i], pred[:, i] + 1.96 * std[:, i], color="tab:blue",
+                            alpha=0.25, label="95% band")  # fmt: skip
+        ax.set_ylabel(f"{axis} (mm)")
+        ax.ticklabel_format(axis="y", useOffset=False)
+        ax.grid(True, alpha=0.3)
+    axes[0].legend(fontsize=8)
+    axes[3].plot(t, np.linalg.norm(pred - truth[t], axis=1), **_STYLES["model"], label="model")
+    axes[3].plot(t, np.linalg.norm(last - truth[t], axis=1), **_STYLES["last_command"], label="last_command")
+    axes[3].set_yscale("log")
+    axes[3].set_ylabel("position error (mm)")
+    axes[3].set_xlabel("sample t (40 ms)")
+    axes[3].grid(True, which="both", alpha=0.3)
+    axes[3].legend(fontsize=8)
+    fig.suptitle(f"{title}: Arm 2 on test trial {trial_number}, next command")
+    fig.tight_layout()
+    return _save(fig, path)

@@ -23,7 +23,8 @@ from helpers import ONE_SHORT_EPOCH, QUICKSTART, REPO
 
 from dlfd_lightning.main import main
 
-CONFIGS = sorted((REPO / "configs").rglob("*.yaml"))
+# fit configs; configs/benchmark holds benchmark configs (tests/test_benchmark.py)
+CONFIGS = sorted(p for p in (REPO / "configs").rglob("*.yaml") if p.parent.name != "benchmark")
 # the smallest size every built-in backbone takes (AlexNet, VGG19 and GoogLeNet need 32x32)
 IMAGE_SIZE = "[32, 40]"
 # the tiny data has 6 trials: explicit lists replace whatever split or trial subset a config sets

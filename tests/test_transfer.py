@@ -222,3 +222,20 @@ def test_the_command_refuses_unmapped_views_and_impossible_k(
     main([*base, *swap])
     rows = json.loads((tmp_path / "out" / "rows" / "zero-shot-k0.json").read_text())
     assert rows["figures"]["val/model/pos_mm"] > 0
+
+
+# On the real data ----------------------------------------------------------------------------------------
+
+# zoo/README.md's zero-shot row of the p1_left -> p2_left transfer: validation, mean position error mm by step
+ZERO_SHOT_P1_TO_P2 = {"val/model/pos_mm": 0.01164, "val/model/pos_mm@10": 0.2560, "val/model/pos_mm@25": 0.8294}
+
+
+@pytest.mark.real_data
+def test_zero_shot_transfer_to_another_camera_re_measures_its_recorded_figures(real_root: Path, tmp_path: Path) -> None:
+    out = tmp_path / "p1_to_p2"
+    main(["transfer", "--from", "zoo:fcnn_dlfd_p1", "--data.views", "[p2_left]", "--view_map", "{p2_left: p1_left}",
+          "--data.root", str(real_root), "--k", "[]", "--out", str(out)])  # fmt: skip
+    figures = json.loads((out / "rows" / "zero-shot-k0.json").read_text())["figures"]
+    for key, recorded in ZERO_SHOT_P1_TO_P2.items():
+        assert figures[key] == pytest.approx(recorded, rel=0.02), key
+    assert figures["val/model/pos_mm@25"] < figures["val/last_command/pos_mm@25"]  # still below the bar

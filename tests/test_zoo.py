@@ -171,7 +171,7 @@ def test_a_model_of_features_names_the_entry_whose_encoder_wrote_them(
     _, other_digest = zoo.save_entry(other, zoo.zoo_dir() / "other")
     monkeypatch.setitem(zoo.REGISTRY, "other", replace(tiny_entry, name="other", sha256=other_digest))
     monkeypatch.setitem(zoo.REGISTRY, "tiny_gru", replace(gru, encoder="other"))
-    with pytest.raises(CheckpointError, match="trained on the features of encoder .* but its encoder entry 'other'"):
+    with pytest.raises(CheckpointError, match=r"trained on the features of encoder .* but its encoder entry 'other'"):
         zoo.load_pretrained("tiny_gru")
 
 
