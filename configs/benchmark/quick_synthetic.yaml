@@ -62,7 +62,7 @@ rows:
     model: {class_path: dlfd_lightning.tasks.regression.CNNRegressionTask, init_args: {<<: *cnn, backbone: alexnet}}
   - name: VGG19
     model: {class_path: dlfd_lightning.tasks.regression.CNNRegressionTask, init_args: {<<: *cnn, backbone: vgg19}}
-    trainer: {limit_train_batches: 8}  # 0.05 s a frame forward and backward: the budget's share
+    trainer: {limit_train_batches: 8}  # by far the slowest backbone: 8 batches an epoch fit the budget
   - name: ResNet18
     model: {class_path: dlfd_lightning.tasks.regression.CNNRegressionTask, init_args: {<<: *cnn, backbone: resnet18}}
   - name: GoogLeNet
