@@ -181,22 +181,29 @@ def plot_transfer(
         for name in trained:
             points = sorted((k, f[key]) for n, k, f in rows if n == name and k > 0 and key in f)
             ax.plot(*zip(*points, strict=True), marker="o", label=name, color=colours.get(name))
-        for name, k, figures in rows:
-            if k == 0 and key in figures:
-                style = _STYLES.get(name, {"color": "tab:blue", "linewidth": 1.6})
-                if "neutral" in name:
-                    style = {"color": "tab:blue", "linestyle": (0, (1, 1))}
-                ax.axhline(figures[key], label=name, **style)
+        flat = {name: figures[key] for name, k, figures in rows if k == 0 and key in figures}
+        # the axis spans the learned rows and the best baseline; a baseline far above is named, not drawn
+        shown = [f[key] for _, k, f in rows if k > 0 and key in f] + [v for n, v in flat.items() if n not in _STYLES]
+        best_baseline = min((v for n, v in flat.items() if n in _STYLES), default=max(shown, default=1.0))
+        top = 1.04 * max([*shown, best_baseline])
+        for name, value in flat.items():
+            style = _STYLES.get(name, {"color": "tab:blue", "linewidth": 1.6})
+            if "neutral" in name:
+                style = {"color": "tab:blue", "linestyle": (0, (1, 1))}
+            if value > top:
+                ax.plot([], [], label=f"{name} ({value:.3g}, above)", **style)
+            else:
+                ax.axhline(value, label=name, **style)
         ks = sorted({k for _, k, _ in rows if k > 0})
         ax.set_xscale("log")
-        ax.set_yscale("log")  # the baselines lie far apart; the rows that matter sit near the best of them
         ax.set_xticks(ks, [str(k) for k in ks])
         ax.minorticks_off()
+        ax.set_ylim(0.98 * min([*shown, best_baseline]), top)
         ax.set_xlabel("training trials of the new views (k)")
         ax.set_title(f"horizon step {step}")
-        ax.grid(True, which="both", alpha=0.3)
+        ax.grid(True, alpha=0.3)
+    axes[0][-1].legend(fontsize=7, loc="center left", bbox_to_anchor=(1.02, 0.5))  # the last panel names all
     axes[0][0].set_ylabel("test mean position error (mm)")
-    axes[0][-1].legend(fontsize=7, loc="center left", bbox_to_anchor=(1.02, 0.5))
     fig.suptitle(title)
     fig.tight_layout()
     return _save(fig, path)
