@@ -239,8 +239,9 @@ def zoo_main(args: Sequence[str]) -> None:
     if ns.action == "list":
         for name in zoo.list_pretrained():
             w = zoo.get_weights(name)
+            reads = f" features of {w.encoder}" if w.encoder else ""
             print(f"{name:<28} {w.task_class.rpartition('.')[2]:<18} views {list(w.views)} window {w.window} "
-                  f"horizon {w.horizon}")  # fmt: skip
+                  f"horizon {w.horizon}{reads}")  # fmt: skip
     elif ns.action == "show":
         w = zoo.get_weights(ns.name)
         for key, value in vars(w).items():

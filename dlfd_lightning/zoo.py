@@ -198,6 +198,31 @@ REGISTRY: Final[dict[str, Weights]] = {
                 "test/last_command/pos_mm@25": 0.9331,
             },
         ),
+        Weights(
+            name="gru_dlfd_p1",
+            sha256="89fa46022a78b53401031a698427f09184a54cae1849e04ce344b70d69202c66",
+            task_class="dlfd_lightning.tasks.sequence.RecurrentTask",
+            views=("p1_left",),
+            window=10,
+            image_size=(61, 78),
+            horizon=25,
+            data="d-lfd trials 1-40 (train), 41-45 (validation), 46-50 (test); configs/dlfd/best_gru.yaml",
+            figures={
+                "val/model/pos_mm": 0.01255,
+                "val/model/pos_mm@10": 0.2552,
+                "val/model/pos_mm@25": 0.8075,
+                "val/last_command/pos_mm": 0.01283,
+                "val/last_command/pos_mm@10": 0.2663,
+                "val/last_command/pos_mm@25": 0.8872,
+                "test/model/pos_mm": 0.01227,
+                "test/model/pos_mm@10": 0.2205,
+                "test/model/pos_mm@25": 0.8180,
+                "test/last_command/pos_mm": 0.01259,
+                "test/last_command/pos_mm@10": 0.2318,
+                "test/last_command/pos_mm@25": 0.9110,
+            },
+            encoder="fcnn_dlfd_p1",
+        ),
     )
 }
 """Every zoo entry by name: the one place entries are listed."""

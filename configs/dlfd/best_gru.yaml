@@ -48,7 +48,7 @@ model:
     optimizer:
       class_path: torch.optim.AdamW
       init_args:
-        lr: 0.0003
+        lr: 0.0001
         weight_decay: 0.01
 data:
   root: ../shared/d-lfd
