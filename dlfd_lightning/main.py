@@ -307,6 +307,7 @@ def transfer_main(args: Sequence[str]) -> None:
             if ns.config
             else dict(read_checkpoint(ns.source, "--from").get("datamodule_hyper_parameters", {}))
         )
+    base = {k: v for k, v in base.items() if not k.startswith("_")}  # Lightning's own keys (_instantiator)
     for mode in ns.modes if isinstance(ns.modes, list) else [ns.modes]:
         try:  # before any run: a mode this task cannot fine-tune in is a usage error
             transfer.set_trainable(transfer.retarget(source, source.spec.views), mode)

@@ -224,6 +224,20 @@ def test_the_command_refuses_unmapped_views_and_impossible_k(
     assert rows["figures"]["val/model/pos_mm"] > 0
 
 
+def test_a_checkpoint_transfers_with_the_data_settings_it_was_trained_with(
+    tiny_root: Path, moved_root: Path, tmp_path: Path
+) -> None:
+    from helpers import ONE_SHORT_EPOCH, QUICKSTART, cli_args
+
+    main(cli_args("fit", QUICKSTART, tiny_root, tmp_path, "source", *ONE_SHORT_EPOCH, "--test_after_fit", "false"))
+    source = only(tmp_path / "source", "best.ckpt")
+    out = tmp_path / "from_ckpt"
+    main(["transfer", "--from", str(source), "--data.root", str(moved_root), "--k", "[]", "--out", str(out)])
+    settings = json.loads((out / "settings.json").read_text())["data"]
+    assert settings["image_size"] == [24, 32] and settings["root"] == str(moved_root)  # the checkpoint's, then ours
+    assert json.loads((out / "rows" / "zero-shot-k0.json").read_text())["figures"]["test/model/pos_mm"] > 0
+
+
 # On the real data ----------------------------------------------------------------------------------------
 
 # zoo/README.md's zero-shot row of the p1_left -> p2_left transfer: validation, mean position error mm by step
