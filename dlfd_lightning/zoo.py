@@ -223,6 +223,31 @@ REGISTRY: Final[dict[str, Weights]] = {
             },
             encoder="fcnn_dlfd_p1",
         ),
+        Weights(
+            name="gru_ensemble_dlfd_p1",
+            sha256="3c878731942a72519fe9daf23b73fda5ceb6258349d13588415d30e3f3cb778e",
+            task_class="dlfd_lightning.tasks.ensemble.EnsembleTask",
+            views=("p1_left",),
+            window=10,
+            image_size=(61, 78),
+            horizon=25,
+            data="d-lfd trials 1-40 (train, resampled per member), 41-45 (validation), 46-50 (test)",
+            figures={
+                "val/model/pos_mm": 0.01258,
+                "val/model/pos_mm@10": 0.2540,
+                "val/model/pos_mm@25": 0.8028,
+                "val/last_command/pos_mm": 0.01283,
+                "val/last_command/pos_mm@10": 0.2663,
+                "val/last_command/pos_mm@25": 0.8872,
+                "test/model/pos_mm": 0.01225,
+                "test/model/pos_mm@10": 0.2196,
+                "test/model/pos_mm@25": 0.8164,
+                "test/last_command/pos_mm": 0.01259,
+                "test/last_command/pos_mm@10": 0.2318,
+                "test/last_command/pos_mm@25": 0.9110,
+            },
+            encoder="fcnn_dlfd_p1",
+        ),
     )
 }
 """Every zoo entry by name: the one place entries are listed."""
