@@ -14,6 +14,7 @@ import lightning
 import numpy as np
 import pytest
 import torch
+from conftest import REAL_ROOT
 from helpers import REPO
 
 from dlfd_lightning import zoo
@@ -23,6 +24,7 @@ from dlfd_lightning.policy import Policy
 from dlfd_lightning.tasks.regression import CNNRegressionTask
 
 ENTRIES = zoo.list_pretrained()
+REAL_ENTRIES = [name for name in ENTRIES if "_dlfd_" in name]
 TINY_SPEC = {"views": ["p1_left", "p2_left"], "window": 1, "image_size": [24, 32]}
 
 
@@ -222,13 +224,39 @@ def test_an_installed_package_finds_the_zoo_from_another_folder(tmp_path: Path) 
         shutil.copy2(REPO / part, source / part)
     pip = [sys.executable, "-m", "pip", "install", "--quiet", "--no-deps", "--no-build-isolation"]
     subprocess.run([*pip, "--target", str(target), str(source)], check=True, capture_output=True, timeout=300)
-    code = "from dlfd_lightning import zoo; import sys; [zoo.load_pretrained(n) for n in zoo.list_pretrained()]; "
-    code += "print(zoo.zoo_dir())"
+    # every entry loads by name and gives its recorded output; with the real data beside the repository, every
+    # real entry re-measures its recorded validation figures, all in the installed copy
+    code = f"""
+import json, sys
+import lightning.pytorch as pl, numpy as np, yaml
+from pathlib import Path
+from dlfd_lightning import zoo
+from dlfd_lightning.datamodules.dlfd import DLfDDataModule
+real = Path({str(REAL_ROOT)!r})
+for name in zoo.list_pretrained():
+    task = zoo.load_pretrained(name)
+    folder = zoo.zoo_dir() / name
+    recorded = json.loads((folder / zoo.CHECK_FILE).read_text())["poses"]
+    np.testing.assert_allclose(zoo.check_output(task), recorded, rtol=1e-6, atol=1e-9)
+    if "_dlfd_" in name and (real / "Data").is_dir():
+        data = yaml.safe_load((folder / "config.yaml").read_text())["data"]
+        datamodule = DLfDDataModule(**{{**data, "root": str(real), "num_workers": 0}})
+        trainer = pl.Trainer(logger=False, enable_progress_bar=False, enable_checkpointing=False, accelerator="cpu")
+        measured = trainer.validate(task, datamodule=datamodule, verbose=False)[0]
+        for key, value in zoo.get_weights(name).figures.items():
+            if key.startswith("val/"):
+                assert abs(measured[key] - value) <= 0.02 * value, (name, key, measured[key], value)
+        print("re-measured", name)
+print(zoo.zoo_dir())
+"""
     env = {k: v for k, v in os.environ.items() if k != zoo.ZOO_DIR_VARIABLE} | {"PYTHONPATH": str(target)}
     done = subprocess.run(
-        [sys.executable, "-c", code], cwd=tmp_path, env=env, capture_output=True, text=True, check=True, timeout=300
+        [sys.executable, "-c", code], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=900
     )
-    assert done.stdout.strip().startswith(str(target))
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert done.stdout.strip().splitlines()[-1].startswith(str(target))
+    if (REAL_ROOT / "Data").is_dir():
+        assert done.stdout.count("re-measured") == len(REAL_ENTRIES)
 
 
 def test_fit_starts_from_a_zoo_entry_or_a_checkpoint_and_refuses_other_data_and_it_serves_as_encoder(
@@ -275,9 +303,6 @@ def test_fit_starts_from_a_zoo_entry_or_a_checkpoint_and_refuses_other_data_and_
     assert (
         "built for other data (views: model ['p2_left', 'p1_left'], init_from zoo:start ['p1_left', 'p2_left'])" in err
     )
-
-
-REAL_ENTRIES = [name for name in ENTRIES if "_dlfd_" in name]
 
 
 @pytest.mark.parametrize("name", REAL_ENTRIES)
