@@ -407,8 +407,20 @@ def _plots(bench: Benchmark, runs: Sequence[Mapping[str, Any]], folder: Path) ->
     if curves and first:
         for name in BASELINE_NAMES:
             curves[name] = list(first[name]["pos_mm"])
-        styles = {n: {"linewidth": 1.4} for n in curves if n not in BASELINE_NAMES}
+        import matplotlib
+
+        tab20 = matplotlib.colormaps["tab20"]
+        palette = [tab20(i) for i in range(20)]  # a colour for each of up to 20 rows (an int indexes its table)
+        rows = [n for n in curves if n not in BASELINE_NAMES]
+        styles = {n: {"linewidth": 1.4, "color": palette[i % len(palette)]} for i, n in enumerate(rows)}
         plot_error_by_horizon(curves, folder / "error_by_horizon.png", title="test trials", styles=styles)
+        # the rows lie within a few percent of each other: drawn against last_command, the differences show
+        bar = np.asarray(first["last_command"]["pos_mm"])
+        relative = {n: list(np.asarray(v) / bar) for n, v in curves.items() if n in (*rows, "last_command")}
+        plot_error_by_horizon(
+            relative, folder / "error_by_horizon_relative.png", title="test trials, against last_command",
+            ylabel="mean position error / last_command's", styles=styles, log_scale=False,
+        )  # fmt: skip
     for run in runs:  # an ensemble's test error against its size (its own plot, seed by seed)
         sized = Path(run["log_dir"]) / "test_error_by_size.png"
         if sized.is_file():

@@ -28,8 +28,9 @@ def plot_error_by_horizon(
     title: str = "",
     ylabel: str = "mean position error (mm)",
     styles: Mapping[str, Mapping[str, Any]] | None = None,
+    log_scale: bool = True,
 ) -> Path:
-    """Error against horizon step for each predictor, one line each, log-scaled error axis.
+    """Error against horizon step for each predictor, one line each, log-scaled error axis by default.
 
     Args:
         curves: predictor name -> its error at horizon steps 1 .. H.
@@ -38,6 +39,7 @@ def plot_error_by_horizon(
         ylabel: what the curves measure.
         styles: matplotlib line options by curve name, over the defaults (the model bold, each baseline
             dashed in its own way; other names take the next colour).
+        log_scale: a log-scaled error axis (False: linear, e.g. for errors relative to a baseline).
 
     Returns:
         The path written.
@@ -52,12 +54,13 @@ def plot_error_by_horizon(
     for name, values in curves.items():
         steps = range(1, len(values) + 1)
         ax.plot(steps, values, label=name, marker="o" if len(values) <= 12 else None, **chosen.get(name, {}))
-    ax.set_yscale("log")
+    if log_scale:
+        ax.set_yscale("log")
     ax.set_xlabel("horizon step (samples ahead of t)")
     ax.set_ylabel(ylabel)
     ax.set_title(title)
     ax.grid(True, which="both", alpha=0.3)
-    ax.legend()
+    ax.legend(fontsize=8 if len(curves) > 6 else None)
     fig.tight_layout()
     return _save(fig, path)
 
