@@ -262,6 +262,9 @@ def plot_trajectory(predictions: str | Path, trial: Any, trial_number: int, path
     axes[0].legend(fontsize=8)
     axes[3].plot(t, np.linalg.norm(pred - truth[t], axis=1), **_STYLES["model"], label="model")
     axes[3].plot(t, np.linalg.norm(last - truth[t], axis=1), **_STYLES["last_command"], label="last_command")
+    if std is not None:  # at the scale of the trajectory the band is a hair: here, beside the error it bounds
+        radius = 1.96 * np.linalg.norm(std, axis=1)  # (S,) mm
+        axes[3].plot(t, radius, color="tab:blue", linestyle=":", label="95% band, radius")
     axes[3].set_yscale("log")
     axes[3].set_ylabel("position error (mm)")
     axes[3].set_xlabel("sample t (40 ms)")
