@@ -152,11 +152,15 @@ def set_trainable(task: nn.Module, mode: str) -> int:
     """Let only the parts ``mode`` names (:data:`FINETUNE_MODES`) train; returns the number of trainable weights.
 
     Raises:
-        ValueError: For an unknown mode, ``encoder`` on a task without an image encoder, or a mode other than
-            ``all`` on a task that does not train by gradients (KF-RMLP's EKF updates every weight at once).
+        ValueError: For an unknown mode, an ensemble, ``encoder`` on a task without an image encoder, or a mode
+            other than ``all`` on a task that does not train by gradients (KF-RMLP's EKF updates every weight
+            at once).
     """
     if mode not in FINETUNE_MODES:
         raise ValueError(f"fine-tune mode must be one of {list(FINETUNE_MODES)}, got {mode!r}")
+    if isinstance(getattr(task, "members", None), nn.ModuleList):
+        # its members train one after another on their own resamples (ensemble_training), not in one fit
+        raise ValueError(f"{type(task).__name__} is an ensemble: it transfers zero-shot only (--k '[]')")
     if mode != "all" and not getattr(task, "automatic_optimization", True):
         raise ValueError(f"{type(task).__name__} is not trained by gradients: it fine-tunes in mode 'all' only")
     task.requires_grad_(mode == "all")

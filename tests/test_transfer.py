@@ -145,6 +145,11 @@ def test_modes_a_task_cannot_train_in_are_refused() -> None:
     assert trainable(gru) == {"fusion.image.0.weight", "fusion.image.0.bias"}
     with pytest.raises(ValueError, match="fine-tunes in mode 'all' only"):
         set_trainable(KFRMLPTask(hidden_sizes=[4], spec=features), "adapt")
+    from dlfd_lightning.tasks.ensemble import EnsembleTask
+
+    member = {"class_path": "dlfd_lightning.tasks.sequence.RecurrentTask", "init_args": {"hidden": [4], "dense": [4]}}
+    with pytest.raises(ValueError, match="ensemble: it transfers zero-shot only"):
+        set_trainable(EnsembleTask(member=member, members=2, spec=features), "all")
 
 
 # The command end to end ----------------------------------------------------------------------------------
