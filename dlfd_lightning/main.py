@@ -308,7 +308,8 @@ def transfer_main(args: Sequence[str]) -> None:
             else dict(read_checkpoint(ns.source, "--from").get("datamodule_hyper_parameters", {}))
         )
     base = {k: v for k, v in base.items() if not k.startswith("_")}  # Lightning's own keys (_instantiator)
-    for mode in ns.modes if isinstance(ns.modes, list) else [ns.modes]:
+    modes = ns.modes if isinstance(ns.modes, list) else [ns.modes]
+    for mode in (modes or ["all"]) if ns.k else ():
         try:  # before any run: a mode this task cannot fine-tune in is a usage error
             transfer.set_trainable(transfer.retarget(source, source.spec.views), mode)
         except ValueError as err:

@@ -321,7 +321,7 @@ def run_transfer(
             f"the data does not fit the model beyond its views ({listed}); configure it as the model was trained"
         )
     map_views(model_spec.views, data_spec.views, view_map)
-    for mode in modes:  # a mode the task cannot train in is refused before any run
+    for mode in (modes or ["all"]) if ks else ():  # what the task cannot train in is refused before any run
         set_trainable(retarget(source, data_spec.views), mode)
     base.prepare_data()
     base.setup("fit")
