@@ -331,7 +331,7 @@ def transfer_main(args: Sequence[str]) -> None:
         ns.out,
         view_map=ns.view_map,
         ks=ns.k,
-        modes=ns.modes,
+        modes=modes,
         max_epochs=ns.max_epochs,
         patience=ns.patience,
         lr=ns.lr,
