@@ -222,7 +222,7 @@ def _run_row(bench: Benchmark, row: BenchmarkRow, seed: int, out: Path, encoder:
     wall = time.perf_counter() - tic
     log_dir = Path(cli.trainer.log_dir or folder)
     callback = cli.trainer.checkpoint_callback
-    best = cli._fitted_checkpoint or (getattr(callback, "best_model_path", "") if callback is not None else "")
+    best = _scored(cli._fitted_checkpoint or (getattr(callback, "best_model_path", "") if callback else ""))
     tables = {stage: json.loads((log_dir / f"{stage}_metrics.json").read_text()) for stage in ("val", "test")}
     by_step = log_dir / "test_metrics_by_step.json"
     test_windows = len(cli.datamodule.datasets["test"])
@@ -240,6 +240,14 @@ def _run_row(bench: Benchmark, row: BenchmarkRow, seed: int, out: Path, encoder:
         "test": tables["test"],
         "test_by_step": json.loads(by_step.read_text()) if by_step.is_file() else None,
     }
+
+
+def _scored(checkpoint: str) -> str:
+    """The checkpoint the tables scored: the calibrated copy ``test_after_fit`` writes for a model with a band."""
+    if not checkpoint:
+        return checkpoint
+    calibrated = Path(checkpoint).with_name(f"{Path(checkpoint).stem}-calibrated.ckpt")
+    return str(calibrated) if calibrated.is_file() else checkpoint
 
 
 def _stage_seconds(trainer: Any) -> float:
@@ -429,31 +437,41 @@ def _plots(bench: Benchmark, runs: Sequence[Mapping[str, Any]], folder: Path) ->
 
 
 def _trajectory_plots(bench: Benchmark, runs: Sequence[Mapping[str, Any]], folder: Path) -> None:
-    """Predict the test trials with the best row (by mean validation error) and plot one trial."""
+    """Plot one test trial as predicted by the best row, and by the best row with a band if that is another.
+
+    "Best" is the lowest mean validation error over the seeds (the test trials choose nothing); the blanked
+    ablation is not a candidate.
+    """
+    models = [r for r in runs if not any(r["name"] == row.name and row.blank_images for row in bench.rows)]
+    by_name: dict[str, list[float]] = {}
+    for r in models:
+        by_name.setdefault(r["name"], []).append(r["val"]["model"]["pos_mm"])
+    ranked = sorted(by_name, key=lambda n: float(np.mean(by_name[n])))
+    banded = [n for n in ranked if any(r["name"] == n and "cover95_cal" in r["test"]["model"] for r in models)]
+    for name in dict.fromkeys([ranked[0], *banded[:1]]):
+        _trajectory_plot(bench, next(r for r in models if r["name"] == name), folder)
+
+
+def _trajectory_plot(bench: Benchmark, run: Mapping[str, Any], folder: Path) -> None:
+    """Predict the test trials with ``run``'s checkpoint and plot one trial: ``trajectory_<row>_trial<n>.png``."""
     from dlfd_lightning.data.reader import read_trial
     from dlfd_lightning.datamodules.dlfd import DLfDDataModule
     from dlfd_lightning.main import DLfDCLI
     from dlfd_lightning.plots import plot_trajectory
     from dlfd_lightning.tasks.base import PoseTask
 
-    models = [r for r in runs if not any(r["name"] == row.name and row.blank_images for row in bench.rows)]
-    by_name: dict[str, list[float]] = {}
-    for r in models:
-        by_name.setdefault(r["name"], []).append(r["val"]["model"]["pos_mm"])
-    best_name = min(by_name, key=lambda n: float(np.mean(by_name[n])))
-    run = next(r for r in models if r["name"] == best_name)
-    config = _config_of(run)
-    predictions = folder.parent / "runs" / f"predict-{run['seed']}-{best_name}".replace(" ", "_")
-    args = ["predict", "--config", str(config), "--ckpt_path", run["checkpoint"],
+    slug = next(row.slug for row in bench.rows if row.name == run["name"])
+    predictions = folder.parent / "runs" / f"predict-{slug}-s{run['seed']}"
+    args = ["predict", "--config", str(_config_of(run)), "--ckpt_path", _scored(run["checkpoint"]),
             "--trainer.default_root_dir", str(predictions)]  # fmt: skip
     cli = DLfDCLI(PoseTask, DLfDDataModule, subclass_mode_model=True, args=args, save_config_kwargs={"overwrite": True})
     written = _newest(predictions, "predictions.csv")
     if written is None:
         return
     test_trials = cli.datamodule.splits["test"]
-    trial_number = bench.plot_trial if bench.plot_trial is not None else int(test_trials[0])
-    trial = read_trial(cli.datamodule.root, trial_number, ())
-    plot_trajectory(written, trial, trial_number, folder / f"trajectory_trial{trial_number}.png", title=best_name)
+    number = bench.plot_trial if bench.plot_trial is not None else int(test_trials[0])
+    trial = read_trial(cli.datamodule.root, number, ())
+    plot_trajectory(written, trial, number, folder / f"trajectory_{slug}_trial{number}.png", title=run["name"])
 
 
 def _config_of(run: Mapping[str, Any]) -> Path:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import json
 import logging
 import os
 import signal
@@ -64,8 +65,13 @@ def test_the_quick_benchmark_end_to_end_on_tiny_data(
     assert "**feed-forward models**" in table and "**recurrent models**" in table
     assert all(f"| {name} |" in table for name in models | set(BASELINE_NAMES))
     plots = {p.name for p in (out / "plots").iterdir()}
-    assert "error_by_horizon.png" in plots and any(p.startswith("trajectory_trial") for p in plots)
+    assert {"error_by_horizon.png", "error_by_horizon_relative.png"} <= plots
+    banded = ("trajectory_cnn_ensemble_trial", "trajectory_gru_ensemble_trial", "trajectory_kf_rmlp_trial")
+    assert any(p.startswith(banded) for p in plots)  # the best row with a band, beside the best row
     assert {"CNN-Ensemble_s0_error_by_size.png", "GRU-Ensemble_s0_error_by_size.png"} <= plots
+    # a banded row's checkpoint is the calibrated one its tables scored (and its trajectory plot draws)
+    for slug in ("cnn_ensemble", "gru_ensemble", "kf_rmlp"):
+        assert json.loads((out / "rows" / f"{slug}-s0.json").read_text())["checkpoint"].endswith("-calibrated.ckpt")
     # the recurrent rows read the F-CNN row's features: its best checkpoint of the same seed
     gru = yaml.safe_load((out / "runs" / "gru-s0" / "config.yaml").read_text())
     assert gru["data"]["encoder_ckpt"].startswith(str(out / "runs" / "f_cnn-s0"))
