@@ -4,7 +4,7 @@
 # training item, the next 10 commands of Arm 2 as the target with the last 2 commands in the state; every
 # model corrects last_command. The feed-forward rows read one step; the recurrent rows read 5 steps of the
 # F-CNN row's frozen features (the same seed's best checkpoint); KF-RMLP predicts the next command only
-# (horizon 1: 10 steps would make its filter's covariance 3,490 x 3,490).
+# (horizon 1: 10 steps would make its filter's covariance 3,110 x 3,110).
 #
 #   python -m dlfd_lightning benchmark --config configs/benchmark/quick_synthetic.yaml
 out: outputs/benchmark/quick_synthetic

@@ -4,7 +4,7 @@
 # What it is: KFRMLPTask: fcnn_dlfd_p1's trained AUG fusion (30 image + 25 state + 25 calibration features, kept
 # fixed) feeds a RecurrentMLP of 20 self-recurrent tanh neurons over windows of 10 steps, whose output is its
 # correction to last_command for the next command (horizon 1, the paper's target: 25 steps would make the
-# filter's covariance 5,695 x 5,695); the global EKF updates its 2,167 weights once per batch. The band comes
+# filter's covariance 5,315 x 5,315); the global EKF updates its 1,787 weights once per batch. The band comes
 # from the filter's covariance and is calibrated on the validation trials (best-calibrated.ckpt). The zoo
 # entry kf_rmlp_dlfd_p1 is that calibrated checkpoint.
 # The state options are the encoder's (its fusion reads them); the filter settings are kf_rmlp.yaml's.
