@@ -307,24 +307,28 @@ CSV_METRICS: Final = (*METRIC_NAMES, "cover95_cal", "width_mm_cal")
 
 
 def results_rows(runs: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
-    """One dict per run and reported horizon step (and per baseline of the first run), the CSV's lines."""
+    """The CSV's lines: one per run and reported horizon step, the baselines (of the first run) after the first.
+
+    Every row is scored on the same windows (the protocol), so the baselines are listed once.
+    """
     lines: list[dict[str, Any]] = []
-    for run in runs:
-        for predictor, values in _predictors(run):
-            for step in sorted({split_step_key(k)[1] for k in values}):
-                line: dict[str, Any] = {"model": predictor, "table": run["table"], "seed": run["seed"], "step": step}
-                line.update({m: values.get(step_key(m, step), "") for m in CSV_METRICS})
-                own = predictor == run["name"]
-                line.update({k: run[k] if own else "" for k in ("fit_s", "infer_ms", "params")})
-                lines.append(line)
+    for i, run in enumerate(runs):
+        lines += _lines(run["name"], run["test"]["model"], run, own=True)
+        if i == 0:
+            for name in BASELINE_NAMES:
+                lines += _lines(name, run["test"][name], run, own=False)
     return lines
 
 
-def _predictors(run: Mapping[str, Any]) -> list[tuple[str, Mapping[str, float]]]:
-    """The run's model row under its name, and (for the first seed of the first row) the baselines."""
-    return [(run["name"], run["test"]["model"])] + [
-        (name, run["test"][name]) for name in BASELINE_NAMES if run.get("_with_baselines")
-    ]
+def _lines(predictor: str, values: Mapping[str, float], run: Mapping[str, Any], own: bool) -> list[dict[str, Any]]:
+    """``predictor``'s lines of ``run``, one per step; the run's time and size on its own model's lines only."""
+    lines = []
+    for step in sorted({split_step_key(k)[1] for k in values}):
+        line: dict[str, Any] = {"model": predictor, "table": run["table"], "seed": run["seed"], "step": step}
+        line.update({m: values.get(step_key(m, step), "") for m in CSV_METRICS})
+        line.update({k: run[k] if own else "" for k in ("fit_s", "infer_ms", "params")})
+        lines.append(line)
+    return lines
 
 
 def _mean_std(values: Sequence[float | None]) -> tuple[float, float]:
@@ -386,9 +390,7 @@ def write_outputs(bench: Benchmark, runs: Sequence[dict[str, Any]], out: Path) -
     """``results.csv``, ``results.md`` and ``plots/`` of the finished runs."""
     if not runs:
         return
-    first = dict(runs[0])
-    first["_with_baselines"] = True
-    lines = results_rows([first, *runs[1:]])
+    lines = results_rows(runs)
     with atomic_path(out / "results.csv") as tmp, tmp.open("w", newline="") as file:
         writer = csv.DictWriter(file, fieldnames=list(lines[0]))
         writer.writeheader()
@@ -453,7 +455,10 @@ def _trajectory_plots(bench: Benchmark, runs: Sequence[Mapping[str, Any]], folde
 
 
 def _trajectory_plot(bench: Benchmark, run: Mapping[str, Any], folder: Path) -> None:
-    """Predict the test trials with ``run``'s checkpoint and plot one trial: ``trajectory_<row>_trial<n>.png``."""
+    """Predict the test trials with ``run``'s checkpoint and plot one trial: ``trajectory_<row>_trial<n>.png``.
+
+    The predictions of an earlier call are reused: a re-run of a finished benchmark predicts nothing again.
+    """
     from dlfd_lightning.data.reader import read_trial
     from dlfd_lightning.datamodules.dlfd import DLfDDataModule
     from dlfd_lightning.main import DLfDCLI
@@ -461,23 +466,18 @@ def _trajectory_plot(bench: Benchmark, run: Mapping[str, Any], folder: Path) -> 
     from dlfd_lightning.tasks.base import PoseTask
 
     slug = next(row.slug for row in bench.rows if row.name == run["name"])
+    config = folder.parent / "runs" / f"{slug}-s{run['seed']}" / "config.yaml"  # written by _run_row
     predictions = folder.parent / "runs" / f"predict-{slug}-s{run['seed']}"
-    args = ["predict", "--config", str(_config_of(run)), "--ckpt_path", _scored(run["checkpoint"]),
-            "--trainer.default_root_dir", str(predictions)]  # fmt: skip
-    cli = DLfDCLI(PoseTask, DLfDDataModule, subclass_mode_model=True, args=args, save_config_kwargs={"overwrite": True})
+    if _newest(predictions, "predictions.csv") is None:
+        args = ["predict", "--config", str(config), "--ckpt_path", _scored(run["checkpoint"]),
+                "--trainer.default_root_dir", str(predictions)]  # fmt: skip
+        DLfDCLI(PoseTask, DLfDDataModule, subclass_mode_model=True, args=args, save_config_kwargs={"overwrite": True})
     written = _newest(predictions, "predictions.csv")
     if written is None:
-        return
-    test_trials = cli.datamodule.splits["test"]
-    number = bench.plot_trial if bench.plot_trial is not None else int(test_trials[0])
-    trial = read_trial(cli.datamodule.root, number, ())
+        raise DatasetError(f"benchmark: predict of {run['name']} seed {run['seed']} wrote no predictions.csv")
+    with written.open() as file:  # the test trials, as the predictions hold them
+        trials = sorted({int(line["trial"]) for line in csv.DictReader(file)})
+    number = bench.plot_trial if bench.plot_trial is not None else trials[0]
+    root = yaml.safe_load(config.read_text())["data"]["root"]
+    trial = read_trial(root, number, ())
     plot_trajectory(written, trial, number, folder / f"trajectory_{slug}_trial{number}.png", title=run["name"])
-
-
-def _config_of(run: Mapping[str, Any]) -> Path:
-    """The fit config a run was made with (written beside its runs)."""
-    log_dir = Path(run["log_dir"])
-    for parent in log_dir.parents:
-        if (parent / "config.yaml").is_file() and parent.parent.name == "runs":
-            return parent / "config.yaml"
-    raise DatasetError(f"no config.yaml above {log_dir}")

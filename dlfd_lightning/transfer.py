@@ -122,14 +122,23 @@ def retarget(task: Any, views: Sequence[str]) -> Any:
     Raises:
         CheckpointError: If ``views`` are not as many as the task's.
     """
-    spec: DataSpec = task.spec
-    if len(views) != spec.num_views:
-        raise CheckpointError(f"the model reads {spec.num_views} views {list(spec.views)}; got {list(views)}")
-    hparams = {k: v for k, v in dict(task.hparams).items() if not k.startswith("_") and k != "init_from"}
-    hparams["spec"] = dataclasses.replace(spec, views=tuple(views)).to_dict()
-    copy = import_task_class(class_path_of(task), "the model to transfer")(**hparams)
+    copy = _fresh(task, views)
     copy.load_state_dict(task.state_dict(), strict=True)
     return copy
+
+
+def _fresh(source: Any, views: Sequence[str]) -> Any:
+    """The source's architecture for ``views``, from its own initialisation (statistics from its training data).
+
+    Raises:
+        CheckpointError: If ``views`` are not as many as the source's.
+    """
+    spec: DataSpec = source.spec
+    if len(views) != spec.num_views:
+        raise CheckpointError(f"the model reads {spec.num_views} views {list(spec.views)}; got {list(views)}")
+    hparams = {k: v for k, v in dict(source.hparams).items() if not k.startswith("_") and k != "init_from"}
+    hparams["spec"] = dataclasses.replace(spec, views=tuple(views)).to_dict()
+    return import_task_class(class_path_of(source), "the model to transfer")(**hparams)
 
 
 def first_image_layers(task: nn.Module) -> list[nn.Module]:
@@ -438,13 +447,6 @@ def _claim(out: Path, settings: dict[str, Any]) -> None:
             )
     with atomic_path(path) as tmp:
         tmp.write_text(json.dumps(settings, indent=1))
-
-
-def _fresh(source: Any, views: Sequence[str]) -> Any:
-    """The source's architecture for ``views``, from its own initialisation (statistics from its training data)."""
-    hparams = {k: v for k, v in dict(source.hparams).items() if not k.startswith("_") and k != "init_from"}
-    hparams["spec"] = dataclasses.replace(source.spec, views=tuple(views)).to_dict()
-    return import_task_class(class_path_of(source), "the model to transfer")(**hparams)
 
 
 def table_columns(horizon: int) -> list[tuple[str, str]]:

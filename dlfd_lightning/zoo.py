@@ -25,7 +25,7 @@ import json
 import os
 import shutil
 import urllib.request
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Final
@@ -46,6 +46,7 @@ from dlfd_lightning.checkpoints import (
 )
 from dlfd_lightning.errors import CheckpointError
 from dlfd_lightning.files import atomic_path
+from dlfd_lightning.metrics import step_key
 from dlfd_lightning.spec import DataSpec
 
 __all__ = [
@@ -58,6 +59,7 @@ __all__ = [
     "get_weights",
     "list_pretrained",
     "load_pretrained",
+    "pos_mm_figures",
     "read_entry",
     "save_entry",
     "verify",
@@ -107,6 +109,20 @@ class Weights:
         return f"{self.name}/{WEIGHTS_FILE}"
 
 
+def pos_mm_figures(steps: Sequence[int], **tables: Sequence[float]) -> dict[str, float]:
+    """An entry's figures by the names the tables log, from ``<stage>_<predictor>=(value at each step)``.
+
+    ``pos_mm_figures((1, 25), val_model=(0.0116, 0.82))`` is ``{"val/model/pos_mm": 0.0116,
+    "val/model/pos_mm@25": 0.82}``: the mean position error (mm) of a predictor on validation or test.
+    """
+    figures = {}
+    for key, values in tables.items():
+        stage, _, predictor = key.partition("_")
+        for step, value in zip(steps, values, strict=True):
+            figures[f"{stage}/{predictor}/{step_key('pos_mm', step)}"] = float(value)
+    return figures
+
+
 REGISTRY: Final[dict[str, Weights]] = {
     w.name: w
     for w in (
@@ -119,12 +135,13 @@ REGISTRY: Final[dict[str, Weights]] = {
             image_size=(61, 78),
             horizon=1,
             data="configs/quickstart.yaml's 80 synthetic trials (seed 0), split by trial: 45 train, 19 val, 16 test",
-            figures={
-                "val/model/pos_mm": 0.01499,
-                "val/last_command/pos_mm": 0.01507,
-                "test/model/pos_mm": 0.01492,
-                "test/last_command/pos_mm": 0.01485,
-            },
+            figures=pos_mm_figures(
+                (1,),
+                val_model=(0.01499,),
+                val_last_command=(0.01507,),
+                test_model=(0.01492,),
+                test_last_command=(0.01485,),
+            ),
         ),
         Weights(
             name="fcnn_synthetic_p1p2_h10",
@@ -135,16 +152,13 @@ REGISTRY: Final[dict[str, Weights]] = {
             image_size=(61, 78),
             horizon=10,
             data="configs/quickstart.yaml's 80 synthetic trials over 10 steps, the last 2 commands in the state",
-            figures={
-                "val/model/pos_mm": 0.01484,
-                "val/model/pos_mm@10": 0.1633,
-                "val/last_command/pos_mm": 0.01507,
-                "val/last_command/pos_mm@10": 0.1853,
-                "test/model/pos_mm": 0.01478,
-                "test/model/pos_mm@10": 0.1542,
-                "test/last_command/pos_mm": 0.01485,
-                "test/last_command/pos_mm@10": 0.1720,
-            },
+            figures=pos_mm_figures(
+                (1, 10),
+                val_model=(0.01484, 0.1633),
+                val_last_command=(0.01507, 0.1853),
+                test_model=(0.01478, 0.1542),
+                test_last_command=(0.01485, 0.1720),
+            ),
         ),
         Weights(
             name="fcnn_dlfd_p1",
@@ -155,20 +169,13 @@ REGISTRY: Final[dict[str, Weights]] = {
             image_size=(61, 78),
             horizon=25,
             data="d-lfd trials 1-40 (train), 41-45 (validation), 46-50 (test); configs/dlfd/best.yaml on p1_left",
-            figures={
-                "val/model/pos_mm": 0.01163,
-                "val/model/pos_mm@10": 0.2544,
-                "val/model/pos_mm@25": 0.8166,
-                "val/last_command/pos_mm": 0.01184,
-                "val/last_command/pos_mm@10": 0.2700,
-                "val/last_command/pos_mm@25": 0.9037,
-                "test/model/pos_mm": 0.01201,
-                "test/model/pos_mm@10": 0.2245,
-                "test/model/pos_mm@25": 0.8331,
-                "test/last_command/pos_mm": 0.01240,
-                "test/last_command/pos_mm@10": 0.2373,
-                "test/last_command/pos_mm@25": 0.9331,
-            },
+            figures=pos_mm_figures(
+                (1, 10, 25),
+                val_model=(0.01163, 0.2544, 0.8166),
+                val_last_command=(0.01184, 0.2700, 0.9037),
+                test_model=(0.01201, 0.2245, 0.8331),
+                test_last_command=(0.01240, 0.2373, 0.9331),
+            ),
         ),
         Weights(
             name="fcnn_dlfd_p1pair",
@@ -179,20 +186,13 @@ REGISTRY: Final[dict[str, Weights]] = {
             image_size=(61, 78),
             horizon=25,
             data="d-lfd trials 1-40 (train), 41-45 (validation), 46-50 (test); configs/dlfd/best.yaml on the P1 pair",
-            figures={
-                "val/model/pos_mm": 0.01154,
-                "val/model/pos_mm@10": 0.2533,
-                "val/model/pos_mm@25": 0.8121,
-                "val/last_command/pos_mm": 0.01184,
-                "val/last_command/pos_mm@10": 0.2700,
-                "val/last_command/pos_mm@25": 0.9037,
-                "test/model/pos_mm": 0.01196,
-                "test/model/pos_mm@10": 0.2230,
-                "test/model/pos_mm@25": 0.8280,
-                "test/last_command/pos_mm": 0.01240,
-                "test/last_command/pos_mm@10": 0.2373,
-                "test/last_command/pos_mm@25": 0.9331,
-            },
+            figures=pos_mm_figures(
+                (1, 10, 25),
+                val_model=(0.01154, 0.2533, 0.8121),
+                val_last_command=(0.01184, 0.2700, 0.9037),
+                test_model=(0.01196, 0.2230, 0.8280),
+                test_last_command=(0.01240, 0.2373, 0.9331),
+            ),
         ),
         Weights(
             name="fcnn_dlfd_4views",
@@ -203,20 +203,13 @@ REGISTRY: Final[dict[str, Weights]] = {
             image_size=(61, 78),
             horizon=25,
             data="d-lfd trials 1-40 (train), 41-45 (validation), 46-50 (test); configs/dlfd/best.yaml on 4 views",
-            figures={
-                "val/model/pos_mm": 0.01163,
-                "val/model/pos_mm@10": 0.2536,
-                "val/model/pos_mm@25": 0.8209,
-                "val/last_command/pos_mm": 0.01184,
-                "val/last_command/pos_mm@10": 0.2700,
-                "val/last_command/pos_mm@25": 0.9037,
-                "test/model/pos_mm": 0.01197,
-                "test/model/pos_mm@10": 0.2226,
-                "test/model/pos_mm@25": 0.8178,
-                "test/last_command/pos_mm": 0.01240,
-                "test/last_command/pos_mm@10": 0.2373,
-                "test/last_command/pos_mm@25": 0.9331,
-            },
+            figures=pos_mm_figures(
+                (1, 10, 25),
+                val_model=(0.01163, 0.2536, 0.8209),
+                val_last_command=(0.01184, 0.2700, 0.9037),
+                test_model=(0.01197, 0.2226, 0.8178),
+                test_last_command=(0.01240, 0.2373, 0.9331),
+            ),
         ),
         Weights(
             name="gru_dlfd_p1",
@@ -227,20 +220,13 @@ REGISTRY: Final[dict[str, Weights]] = {
             image_size=(61, 78),
             horizon=25,
             data="d-lfd trials 1-40 (train), 41-45 (validation), 46-50 (test); configs/dlfd/best_gru.yaml",
-            figures={
-                "val/model/pos_mm": 0.01255,
-                "val/model/pos_mm@10": 0.2552,
-                "val/model/pos_mm@25": 0.8075,
-                "val/last_command/pos_mm": 0.01283,
-                "val/last_command/pos_mm@10": 0.2663,
-                "val/last_command/pos_mm@25": 0.8872,
-                "test/model/pos_mm": 0.01227,
-                "test/model/pos_mm@10": 0.2205,
-                "test/model/pos_mm@25": 0.8180,
-                "test/last_command/pos_mm": 0.01259,
-                "test/last_command/pos_mm@10": 0.2318,
-                "test/last_command/pos_mm@25": 0.9110,
-            },
+            figures=pos_mm_figures(
+                (1, 10, 25),
+                val_model=(0.01255, 0.2552, 0.8075),
+                val_last_command=(0.01283, 0.2663, 0.8872),
+                test_model=(0.01227, 0.2205, 0.8180),
+                test_last_command=(0.01259, 0.2318, 0.9110),
+            ),
             encoder="fcnn_dlfd_p1",
         ),
         Weights(
@@ -252,20 +238,13 @@ REGISTRY: Final[dict[str, Weights]] = {
             image_size=(61, 78),
             horizon=25,
             data="d-lfd trials 1-40 (train, resampled per member), 41-45 (validation), 46-50 (test)",
-            figures={
-                "val/model/pos_mm": 0.01258,
-                "val/model/pos_mm@10": 0.2540,
-                "val/model/pos_mm@25": 0.8028,
-                "val/last_command/pos_mm": 0.01283,
-                "val/last_command/pos_mm@10": 0.2663,
-                "val/last_command/pos_mm@25": 0.8872,
-                "test/model/pos_mm": 0.01225,
-                "test/model/pos_mm@10": 0.2196,
-                "test/model/pos_mm@25": 0.8164,
-                "test/last_command/pos_mm": 0.01259,
-                "test/last_command/pos_mm@10": 0.2318,
-                "test/last_command/pos_mm@25": 0.9110,
-            },
+            figures=pos_mm_figures(
+                (1, 10, 25),
+                val_model=(0.01258, 0.2540, 0.8028),
+                val_last_command=(0.01283, 0.2663, 0.8872),
+                test_model=(0.01225, 0.2196, 0.8164),
+                test_last_command=(0.01259, 0.2318, 0.9110),
+            ),
             encoder="fcnn_dlfd_p1",
         ),
     )

@@ -78,11 +78,13 @@ def test_the_quick_benchmark_end_to_end_on_tiny_data(
     assert gru["data"]["window"] == 5 and gru["data"]["image_size"] == [32, 40]
 
     finished = {p.name: p.stat().st_mtime_ns for p in (out / "rows").iterdir()}
+    predicted = sorted(out.rglob("predictions.csv"))
     caplog.clear()
     with caplog.at_level(logging.INFO, logger="dlfd_lightning.benchmark"):
         main(tiny(tiny_root, tmp_path))  # a re-run trains nothing
     assert caplog.text.count("done in an earlier run") == len(bench.rows)
     assert {p.name: p.stat().st_mtime_ns for p in (out / "rows").iterdir()} == finished
+    assert sorted(out.rglob("predictions.csv")) == predicted  # nor predicts again for the plots
     with pytest.raises(SystemExit) as exc:  # rows of other rules are not mixed in
         main(tiny(tiny_root, tmp_path, "--data.sample_stride", "2"))
     assert exc.value.code == 2
