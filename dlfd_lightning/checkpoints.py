@@ -88,7 +88,8 @@ def read_checkpoint(path: str | Path, role: str = "checkpoint") -> dict[str, Any
 
     Args:
         path: The ``.ckpt`` file, or ``zoo:NAME``: a model zoo entry, verified against its sha256 and read
-            from its safetensors file (the same dict, without Lightning's training state).
+            from its safetensors file (the same dict, without Lightning's training state; its
+            ``optimizer_states`` only where the task's predictions need them: KF-RMLP's filter).
         role: The argument it came from (``ckpt_path``, ``encoder_ckpt``, ...), named in every message.
 
     Returns:
@@ -104,11 +105,13 @@ def read_checkpoint(path: str | Path, role: str = "checkpoint") -> dict[str, Any
         from dlfd_lightning.zoo import read_entry  # the zoo reads this module's format: imported on use
 
         state, meta = read_entry(str(path))
+        optimizer = meta["optimizer_state"]
         return {
             "state_dict": state,
             "hyper_parameters": meta["hyper_parameters"],
             FORMAT_KEY: meta["format"],
             TASK_CLASS_KEY: meta["task_class"],
+            **({"optimizer_states": [optimizer]} if optimizer is not None else {}),
         }
     checkpoint = _read_lightning_checkpoint(Path(path), role)
     check_format(checkpoint, f"{role} {path}")

@@ -28,12 +28,11 @@ import urllib.request
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Final
+from typing import TYPE_CHECKING, Any, Final
 
 import torch
 from safetensors import safe_open
 from safetensors.torch import save_file
-from torch import nn
 
 from dlfd_lightning import constants as K
 from dlfd_lightning.checkpoints import (
@@ -42,12 +41,16 @@ from dlfd_lightning.checkpoints import (
     class_path_of,
     import_task_class,
     load_encoder,
+    read_checkpoint,
     read_state_dict,
 )
 from dlfd_lightning.errors import CheckpointError
 from dlfd_lightning.files import atomic_path
 from dlfd_lightning.metrics import step_key
 from dlfd_lightning.spec import DataSpec
+
+if TYPE_CHECKING:  # the tasks import this module's readers: a type only
+    from dlfd_lightning.tasks.base import PoseTask
 
 __all__ = [
     "REGISTRY",
@@ -69,6 +72,8 @@ __all__ = [
 ZOO_PACKAGE: Final = "dlfd_lightning.zoo_files"
 WEIGHTS_FILE: Final = "weights.safetensors"
 ZOO_DIR_VARIABLE: Final = "DLFD_ZOO_DIR"
+OPTIMIZER_PREFIX: Final = "optimizer_state."
+"""Weights-file keys of the optimizer state a task's predictions need (KF-RMLP's band: its filter's ``P``)."""
 
 
 @dataclass(frozen=True)
@@ -352,15 +357,20 @@ def entry_metadata(path: str | Path) -> dict[str, Any]:
             "task_class": meta["task_class"],
             "hyper_parameters": json.loads(meta["hyper_parameters"]),
             "format": int(meta["format"]),
+            **({"optimizer_param_groups": meta["optimizer_param_groups"]} if "optimizer_param_groups" in meta else {}),
         }
     except (KeyError, ValueError) as err:
         raise CheckpointError(f"{path}: not a zoo weights file of this package (metadata {sorted(meta)})") from err
 
 
-def save_entry(task: nn.Module, folder: str | Path) -> tuple[Path, str]:
+def save_entry(task: PoseTask, folder: str | Path) -> tuple[Path, str]:
     """Write ``task``'s tensors and hyperparameters as ``<folder>/weights.safetensors``; return (path, sha256).
 
-    The file is what the registry then names (paste the sha256 into its :class:`Weights`).
+    Beside the state dict the file holds the optimizer state the task's predictions need, if any
+    (:meth:`~dlfd_lightning.tasks.base.PoseTask.prediction_optimizer_state`: KF-RMLP's filter, whose
+    covariance ``P`` gives its band), as ``optimizer_state.*`` tensors; covariances are stored in float32
+    (half the bytes; the band moves by a relative 1e-7) and loaded back as float64. The file is what the
+    registry then names (paste the sha256 into its :class:`Weights`).
     """
     hparams = {k: v for k, v in dict(getattr(task, "hparams", {})).items() if not k.startswith("_")}
     metadata = {
@@ -368,17 +378,49 @@ def save_entry(task: nn.Module, folder: str | Path) -> tuple[Path, str]:
         "hyper_parameters": json.dumps(hparams),
         "format": str(CHECKPOINT_FORMAT),
     }
+    tensors = {k: v.detach().cpu().contiguous() for k, v in task.state_dict().items()}
+    optimizer_state = task.prediction_optimizer_state()
+    if optimizer_state is not None:
+        flat, metadata["optimizer_param_groups"] = _flatten_optimizer_state(optimizer_state)
+        tensors.update(flat)
     target = Path(folder) / WEIGHTS_FILE
     target.parent.mkdir(parents=True, exist_ok=True)
-    tensors = {k: v.detach().cpu().contiguous() for k, v in task.state_dict().items()}
     with atomic_path(target) as tmp:
         save_file(tensors, str(tmp), metadata=metadata)
     target.chmod(0o644)  # package data: readable by whoever installs it
     return target, file_sha256(target)
 
 
+def _flatten_optimizer_state(state: Mapping[str, Any]) -> tuple[dict[str, torch.Tensor], str]:
+    """An optimizer's ``state_dict()`` as named tensors (numbers as 0-d ones) and its param groups as JSON."""
+    tensors = {}
+    for index, entry in state["state"].items():
+        for key, value in entry.items():
+            name = f"{OPTIMIZER_PREFIX}{index}.{key}"
+            if isinstance(value, torch.Tensor):
+                value = value.detach().cpu()
+                tensors[name] = (value.float() if key == "covariance" else value).contiguous()
+            elif isinstance(value, int | float):
+                tensors[name] = torch.tensor(value, dtype=torch.int64 if isinstance(value, int) else torch.float64)
+            else:
+                raise TypeError(f"optimizer state {name} is a {type(value).__name__}: a weights file holds tensors")
+    return tensors, json.dumps(state["param_groups"])
+
+
+def _unflatten_optimizer_state(tensors: Mapping[str, torch.Tensor], param_groups: str) -> dict[str, Any]:
+    """The inverse of :func:`_flatten_optimizer_state`: an optimizer ``state_dict()``."""
+    state: dict[int, dict[str, Any]] = {}
+    for name, value in tensors.items():
+        index, _, key = name.removeprefix(OPTIMIZER_PREFIX).partition(".")
+        state.setdefault(int(index), {})[key] = value if value.dim() else value.item()
+    return {"state": state, "param_groups": json.loads(param_groups)}
+
+
 def read_entry(name: str) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
-    """The verified tensors and metadata (:func:`entry_metadata`) of zoo entry ``name``.
+    """The verified state dict and metadata (:func:`entry_metadata`) of zoo entry ``name``.
+
+    The metadata's ``optimizer_state`` is the optimizer state the file holds for the task's predictions
+    (an optimizer ``state_dict()``), else None.
 
     Raises:
         CheckpointError: For an unknown name, a missing or altered file, or a file of another format.
@@ -391,7 +433,11 @@ def read_entry(name: str) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
             f"zoo entry {weights.name!r}: {path} holds a {meta['task_class']} of format {meta['format']}; the "
             f"registry expects a {weights.task_class} of format {CHECKPOINT_FORMAT}"
         )
-    return dict(read_state_dict(path)), meta
+    tensors = dict(read_state_dict(path))
+    optimizer = {k: tensors.pop(k) for k in [k for k in tensors if k.startswith(OPTIMIZER_PREFIX)]}
+    groups = meta.pop("optimizer_param_groups", None)
+    meta["optimizer_state"] = _unflatten_optimizer_state(optimizer, groups) if groups is not None else None
+    return tensors, meta
 
 
 def load_pretrained(name: str) -> Any:
@@ -402,10 +448,11 @@ def load_pretrained(name: str) -> Any:
             not the registry's.
     """
     weights = get_weights(name)
-    state, meta = read_entry(weights.name)
-    hparams = {k: v for k, v in meta["hyper_parameters"].items() if k != "init_from"}  # its weights are here
+    checkpoint = read_checkpoint(f"{ZOO_PREFIX}{weights.name}", f"zoo entry {weights.name!r}")
+    hparams = {k: v for k, v in checkpoint["hyper_parameters"].items() if k != "init_from"}  # its weights are here
     task = import_task_class(weights.task_class, f"zoo entry {weights.name!r}")(**hparams)
-    task.load_state_dict(state, strict=True)
+    task.on_load_checkpoint(checkpoint)  # as load_from_checkpoint does: checks, and the filter state of KF-RMLP
+    task.load_state_dict(checkpoint["state_dict"], strict=True)
     spec = task.spec
     if tuple(spec.views) != weights.views or spec.window != weights.window or spec.horizon != weights.horizon:
         raise CheckpointError(

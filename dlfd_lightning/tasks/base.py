@@ -118,6 +118,14 @@ class PoseTask(pl.LightningModule):
         # a task with a spread: its band's calibration (saved in the checkpoint) and band metrics
         self.bands: Bands | None = Bands(horizon) if self.gives_band else None
 
+    def prediction_optimizer_state(self) -> dict[str, Any] | None:
+        """The optimizer state this model's predictions need, which a zoo entry stores beside its weights.
+
+        None for a gradient-trained task (its optimizer only trains); KF-RMLP's band comes from its filter's
+        covariance ``P``, which lives in the filter's state.
+        """
+        return None
+
     @property
     def num_outputs(self) -> int:
         """Outputs of the model: H steps of 7 pose elements."""

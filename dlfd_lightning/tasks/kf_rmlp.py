@@ -340,6 +340,10 @@ class KFRMLPTask(PoseTask):
             self._filter_state = states[0]
             self._eval_filter = None
 
+    def prediction_optimizer_state(self) -> dict[str, Any] | None:
+        """The filter state of the weights the model holds (its ``P`` gives the band); None before any fit."""
+        return self._filter_state
+
     def output_and_std(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
         """The (B, H, 7) standardised output and its (B, H, 7) predictive std in pose units (:meth:`predictive_std`).
 

@@ -279,3 +279,41 @@ def test_coverage_is_the_share_of_label_positions_inside_the_predicted_band(
     expected = 100 * inside[:, moves].double().mean().item()
     assert expected > 0.0  # a band that holds no label at all would be a broken band
     assert coverage == pytest.approx(expected, abs=1e-4)
+
+
+def test_a_zoo_entry_of_kf_rmlp_keeps_the_band_of_its_trained_filter(
+    encoder: tuple[Path, Path], tiny_root: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from dataclasses import replace
+
+    from dlfd_lightning import zoo
+
+    dm = _datamodule(encoder, tiny_root, InOrder)
+    trained = _task(dm)
+    saver = ModelCheckpoint(dirpath=tmp_path, save_last=True)
+    _trainer(2, enable_checkpointing=True, limit_train_batches=3, callbacks=[saver]).fit(trained, datamodule=dm)
+    monkeypatch.setenv(zoo.ZOO_DIR_VARIABLE, str(tmp_path / "zoo"))
+    registered = {}
+    for name, ckpt in (("tiny_encoder", encoder[0]), ("tiny_kf", tmp_path / "last.ckpt")):
+        main(["zoo", "export", str(ckpt), str(tmp_path / "zoo" / name)])
+        digest = zoo.file_sha256(tmp_path / "zoo" / name / zoo.WEIGHTS_FILE)
+        registered[name] = digest
+    spec = trained.spec
+    kf = zoo.Weights("tiny_kf", registered["tiny_kf"], "dlfd_lightning.tasks.kf_rmlp.KFRMLPTask", tuple(spec.views),
+                     spec.window, tuple(spec.image_size), 1, "tiny", encoder="tiny_encoder")  # fmt: skip
+    monkeypatch.setitem(zoo.REGISTRY, "tiny_kf", kf)
+    monkeypatch.setitem(zoo.REGISTRY, "tiny_encoder", replace(kf, name="tiny_encoder", sha256=registered["tiny_encoder"],
+                        task_class="dlfd_lightning.tasks.regression.CNNRegressionTask", window=1, encoder=None))  # fmt: skip
+
+    def stds(model: KFRMLPTask) -> torch.Tensor:
+        preds = cast(list[dict[str, torch.Tensor]], _trainer(1).predict(model, datamodule=dm))
+        return torch.cat([p["std"] for p in preds])[:, 0]  # (S, 7)
+
+    live, loaded = stds(trained), stds(zoo.load_pretrained("tiny_kf"))
+    moves = trained.normalizer.residual_scale()[0] > 0
+    # P is stored in float32: the band agrees to float32's precision, not bit for bit
+    torch.testing.assert_close(loaded, live, rtol=1e-5, atol=1e-12)
+    assert not torch.allclose(stds(_task(dm))[:, moves], live[:, moves], rtol=1e-3)  # not the prior's band
+    # the other entries' files hold no optimizer state: a gradient-trained model's Adam state is not shipped
+    assert zoo.read_entry("tiny_encoder")[1]["optimizer_state"] is None
+    assert zoo.read_entry("tiny_kf")[1]["optimizer_state"] is not None
