@@ -252,6 +252,24 @@ REGISTRY: Final[dict[str, Weights]] = {
             ),
             encoder="fcnn_dlfd_p1",
         ),
+        Weights(
+            name="kf_rmlp_dlfd_p1",
+            sha256="9f7d6c6718eb04c1ddaf0d46963c2938ce7121b3b121bb637d0f73934d4b8ecf",
+            task_class="dlfd_lightning.tasks.kf_rmlp.KFRMLPTask",
+            views=("p1_left",),
+            window=10,
+            image_size=(61, 78),
+            horizon=1,
+            data="d-lfd trials 1-40 (train), 41-45 (validation), 46-50 (test); configs/dlfd/best_kf_rmlp.yaml",
+            figures=pos_mm_figures(
+                (1,),
+                val_model=(0.011832,),
+                val_last_command=(0.011835,),
+                test_model=(0.012311,),
+                test_last_command=(0.012402,),
+            ),
+            encoder="fcnn_dlfd_p1",
+        ),
     )
 }
 """Every zoo entry by name: the one place entries are listed."""

@@ -7,14 +7,18 @@
 # filter's covariance 5,315 x 5,315); the global EKF updates its 1,787 weights once per batch. The band comes
 # from the filter's covariance and is calibrated on the validation trials (best-calibrated.ckpt). The zoo
 # entry kf_rmlp_dlfd_p1 is that calibrated checkpoint.
-# The state options are the encoder's (its fusion reads them); the filter settings are kf_rmlp.yaml's.
+# The state options are the encoder's (its fusion reads them). The filter: a tight prior (p0 1e-4), constant
+# measurement noise, no process noise (see the comment at the settings).
 # Split: train 1-40, validation 41-45, test 46-50: the encoder's own.
+# Measured on 2 CPU cores, the feature cache built: 33 s (3 epochs of 72 updates, then the tables). Mean
+# position error (mm) at the next command, model vs last_command: validation 0.01183 vs 0.01184, test 0.01231
+# vs 0.01240 (a tie, 0.7% on test); the calibrated 95% band holds 95.5% / 94.3% of the positions, 0.039 mm wide.
 #
 #   python -m dlfd_lightning fit --config configs/dlfd/best_kf_rmlp.yaml --data.root ../shared/d-lfd
 seed_everything: 0
 test_after_fit: true
 trainer:
-  max_epochs: 8
+  max_epochs: 3
   accelerator: cpu  # the update is a few dense float64 products; the filter runs on one process
   devices: 1
   log_every_n_steps: 20
@@ -38,11 +42,14 @@ model:
     image_features: 30
     state_features: 25
     calibration_features: 25
-    p0: 1.0
+    # a tight prior and no annealing: the horizon-1 correction is mostly noise (r = 1: its standardised
+    # variance), and every looser filter (p0 0.01 to 1, r annealed to 0.1, q 1e-3) fitted the training trials
+    # and lost to last_command on validation by 10-27%
+    p0: 1.0e-04
     r: 1.0
-    r_min: 0.1
-    q: 0.001
-    q_min: 1.0e-06
+    r_min: 1.0
+    q: 0.0
+    q_min: 0.0
     anneal_steps: 3000
     mode: global
     residual_to: last_command
