@@ -296,14 +296,14 @@ def test_a_zoo_entry_of_kf_rmlp_keeps_the_band_of_its_trained_filter(
     registered = {}
     for name, ckpt in (("tiny_encoder", encoder[0]), ("tiny_kf", tmp_path / "last.ckpt")):
         main(["zoo", "export", str(ckpt), str(tmp_path / "zoo" / name)])
-        digest = zoo.file_sha256(tmp_path / "zoo" / name / zoo.WEIGHTS_FILE)
-        registered[name] = digest
+        registered[name] = zoo.file_sha256(tmp_path / "zoo" / name / zoo.WEIGHTS_FILE)
     spec = trained.spec
     kf = zoo.Weights("tiny_kf", registered["tiny_kf"], "dlfd_lightning.tasks.kf_rmlp.KFRMLPTask", tuple(spec.views),
                      spec.window, tuple(spec.image_size), 1, "tiny", encoder="tiny_encoder")  # fmt: skip
     monkeypatch.setitem(zoo.REGISTRY, "tiny_kf", kf)
-    monkeypatch.setitem(zoo.REGISTRY, "tiny_encoder", replace(kf, name="tiny_encoder", sha256=registered["tiny_encoder"],
-                        task_class="dlfd_lightning.tasks.regression.CNNRegressionTask", window=1, encoder=None))  # fmt: skip
+    cnn = "dlfd_lightning.tasks.regression.CNNRegressionTask"
+    encoder_entry = replace(kf, name="tiny_encoder", sha256=registered["tiny_encoder"], task_class=cnn, window=1, encoder=None)
+    monkeypatch.setitem(zoo.REGISTRY, "tiny_encoder", encoder_entry)
 
     def stds(model: KFRMLPTask) -> torch.Tensor:
         preds = cast(list[dict[str, torch.Tensor]], _trainer(1).predict(model, datamodule=dm))
