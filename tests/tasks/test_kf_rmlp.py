@@ -302,7 +302,8 @@ def test_a_zoo_entry_of_kf_rmlp_keeps_the_band_of_its_trained_filter(
                      spec.window, tuple(spec.image_size), 1, "tiny", encoder="tiny_encoder")  # fmt: skip
     monkeypatch.setitem(zoo.REGISTRY, "tiny_kf", kf)
     cnn = "dlfd_lightning.tasks.regression.CNNRegressionTask"
-    encoder_entry = replace(kf, name="tiny_encoder", sha256=registered["tiny_encoder"], task_class=cnn, window=1, encoder=None)
+    encoder_entry = replace(kf, name="tiny_encoder", sha256=registered["tiny_encoder"], task_class=cnn, window=1)
+    encoder_entry = replace(encoder_entry, encoder=None)
     monkeypatch.setitem(zoo.REGISTRY, "tiny_encoder", encoder_entry)
 
     def stds(model: KFRMLPTask) -> torch.Tensor:
