@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING
 
 from dlfd_lightning._exports import lazy_exports
 
-__version__ = "0.6.0"
+__version__ = "0.7.0"
 
 # public name -> the module that defines it
 _EXPORTS = {

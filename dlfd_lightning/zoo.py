@@ -253,6 +253,25 @@ REGISTRY: Final[dict[str, Weights]] = {
             encoder="fcnn_dlfd_p1",
         ),
         Weights(
+            name="dense_ensemble_dlfd_p1",
+            sha256="9d5aae4846a748252706847ad1487529e52ee35e1f491a64e47fc9dc2ed55356",
+            task_class="dlfd_lightning.tasks.ensemble.EnsembleTask",
+            views=("p1_left",),
+            window=25,
+            image_size=(61, 78),
+            horizon=25,
+            data="d-lfd trials 1-40 (train, resampled per member), 41-45 (validation), 46-50 (test); "
+            "configs/dlfd/best_history_ensemble.yaml",
+            figures=pos_mm_figures(
+                (1, 10, 25),
+                val_model=(0.012401, 0.25673, 0.78687),
+                val_last_command=(0.012984, 0.26854, 0.87982),
+                test_model=(0.011084, 0.19576, 0.67484),
+                test_last_command=(0.011914, 0.23546, 0.92111),
+            ),
+            encoder="fcnn_dlfd_p1",
+        ),
+        Weights(
             name="kf_rmlp_dlfd_p1",
             sha256="9f7d6c6718eb04c1ddaf0d46963c2938ce7121b3b121bb637d0f73934d4b8ecf",
             task_class="dlfd_lightning.tasks.kf_rmlp.KFRMLPTask",
