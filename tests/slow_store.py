@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import logging
 import os
+import signal
 import sys
 import time
 from pathlib import Path
@@ -69,6 +70,9 @@ def computed(log: Path) -> list[int]:
 
 
 if __name__ == "__main__":
+    # Ctrl-C as a terminal delivers it: a process started from a background job inherits SIGINT ignored, and
+    # then Python installs no KeyboardInterrupt handler (the SIGINT test would wait for its timeout)
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     root, log, count, delay = Path(sys.argv[1]), Path(sys.argv[2]), int(sys.argv[3]), float(sys.argv[4])
     stall = int(sys.argv[5]) if len(sys.argv) > 5 else None
     logging.basicConfig(level=logging.INFO, format="%(message)s")  # the store's "waiting" line, on stderr
