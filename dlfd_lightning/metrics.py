@@ -12,6 +12,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 from torchmetrics import Metric
+from torchmetrics.utilities import dim_zero_cat
 
 from dlfd_lightning.constants import POS_SLICE, QUAT_SLICE
 
@@ -109,3 +110,59 @@ class PoseErrors(Metric):
             "pos_mm": self.sum_pos_mm / samples,
             "rot_deg": self.sum_rot_deg / samples,
         }
+
+
+class TrialErrors(Metric):
+    """Mean position error (mm) of several predictors on each trial, per horizon step: where a model fails.
+
+    A figure pooled over the held-out trials hides a trial unlike the training ones (on the real data,
+    validation trial 42, whose tissue arm hardly moves, costs a model more than the four others gain); this
+    keeps every window's errors with its trial, across processes, and groups them at :meth:`compute`.
+    ``update(trials, errors, mask)`` takes the (B,) trial ids of the windows, their (B, P, H) position
+    errors (P predictors, in the order given) and the (B, H) mask of the labels that exist.
+
+    Args:
+        predictors: the names of the P predictors, in the order of ``errors``' second axis.
+        horizon: steps H.
+    """
+
+    full_state_update = False
+    higher_is_better = False
+    trials: list[Tensor]
+    errors: list[Tensor]
+    mask: list[Tensor]
+
+    def __init__(self, predictors: tuple[str, ...], horizon: int = 1) -> None:
+        super().__init__()
+        self.predictors = predictors
+        self.horizon = horizon
+        for name in ("trials", "errors", "mask"):
+            self.add_state(name, [], dist_reduce_fx="cat")
+
+    def update(self, trials: Tensor, errors: Tensor, mask: Tensor) -> None:
+        """Add a batch: (B,) trial ids, (B, P, H) position errors (mm), (B, H) mask of existing labels."""
+        if errors.shape[1:] != (len(self.predictors), self.horizon) or mask.shape != (errors.shape[0], self.horizon):
+            raise ValueError(
+                f"TrialErrors takes (B, {len(self.predictors)}, {self.horizon}) errors and a (B, {self.horizon}) "
+                f"mask, got {tuple(errors.shape)} and {tuple(mask.shape)}"
+            )
+        self.trials.append(trials.reshape(-1).long())
+        self.errors.append(torch.where(mask[:, None], errors.to(torch.float64), 0.0))
+        self.mask.append(mask.bool())
+
+    def compute(self) -> dict[int, dict[str, list[float]]]:
+        """``{trial: {"windows": (H,) label counts, predictor: (H,) mean error}}``, the lists by step 1 .. H.
+
+        A step with no label in a trial (its windows all end too close to its end) has a NaN mean.
+        """
+        # a list of batches in one process; after a sync over processes, their concatenation
+        if isinstance(self.trials, list) and not self.trials:
+            return {}
+        trials, errors, mask = (dim_zero_cat(s) for s in (self.trials, self.errors, self.mask))  # (S,) (S,P,H) (S,H)
+        out: dict[int, dict[str, list[float]]] = {}
+        for trial in torch.unique(trials).tolist():
+            rows = trials == trial
+            counts = mask[rows].sum(dim=0).to(torch.float64)  # (H,)
+            means = errors[rows].sum(dim=0) / counts  # (P, H): NaN where a step has no label
+            out[int(trial)] = {"windows": counts.tolist(), **dict(zip(self.predictors, means.tolist(), strict=True))}
+        return out

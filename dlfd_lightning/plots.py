@@ -144,6 +144,48 @@ def plot_error_by_size(
     return _save(fig, path)
 
 
+def plot_error_by_trial(
+    by_trial: Mapping[int, Mapping[str, Sequence[float]]],
+    steps: Sequence[int],
+    reference: str,
+    path: str | Path,
+    title: str = "",
+) -> Path:
+    """The model's position error on each trial relative to a baseline, one bar per trial and horizon step.
+
+    Args:
+        by_trial: trial -> predictor -> mean error at steps 1 .. H (as ``TrialErrors.compute`` gives it).
+        steps: the 1-based horizon steps to draw, one bar of each trial per step.
+        reference: the baseline the bars compare with (the one the model corrects).
+        path: the PNG to write.
+        title: the figure's title.
+
+    Returns:
+        The path written.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from matplotlib import pyplot as plt
+
+    trials = sorted(by_trial)
+    width = 0.8 / len(steps)
+    fig, ax = plt.subplots(figsize=(max(6.4, 0.5 * len(trials) * len(steps)), 4.2), dpi=120)
+    for i, step in enumerate(steps):
+        change = [100 * (by_trial[t]["model"][step - 1] / by_trial[t][reference][step - 1] - 1) for t in trials]
+        offsets = [k + (i - (len(steps) - 1) / 2) * width for k in range(len(trials))]
+        ax.bar(offsets, change, width=width, label=f"step {step}")
+    ax.axhline(0.0, color="black", linewidth=0.8)
+    ax.set_xticks(range(len(trials)), [str(t) for t in trials])
+    ax.set_xlabel("trial")
+    ax.set_ylabel(f"model vs {reference} (% of its error)")
+    ax.set_title(title)
+    ax.grid(True, axis="y", alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
 def _save(fig: Any, path: str | Path) -> Path:
     """Write ``fig`` as a PNG atomically (an interrupted write leaves no broken file) and close it."""
     from matplotlib import pyplot as plt

@@ -516,6 +516,14 @@ def _check_encoder_link(weights: Weights, spec: DataSpec) -> None:
 
 
 CHECK_FILE: Final = "check.json"
+CHECK_RTOL: Final = 1e-4
+"""Relative tolerance of an entry's output on :func:`check_input` against its ``check.json``.
+
+The networks run in float32, and another CPU (another SIMD width sums in another order) moves their outputs
+by a few 1e-6 of their size; a wrong weight, statistic or view order moves them by far more.
+"""
+CHECK_ATOL: Final = 1e-6
+"""Absolute tolerance beside :data:`CHECK_RTOL`, for output elements near zero (quaternion components)."""
 """The entry's output on :func:`check_input`, committed beside its weights: the regression test's reference."""
 
 

@@ -67,6 +67,11 @@ def test_a_cnn_trained_under_ddp_scores_as_one_process(cnn_run: Path, tiny_root:
     ddp = _table(cnn_run / "cnn", "val_metrics.json")
     _assert_same_table(ddp, single)
     assert single["model"]["pos_mm"] != single["last_command"]["pos_mm"]  # a trained model, not its baseline
+    # each trial's report gathers the windows of both ranks: the same counts and errors as one process
+    by_trial = {name: _table(cnn_run / name, "val_metrics_by_trial.json") for name in ("cnn", "single")}
+    assert by_trial["cnn"].keys() == by_trial["single"].keys() == {"3"}
+    assert by_trial["cnn"]["3"]["windows"] == by_trial["single"]["3"]["windows"] == [13.0]
+    np.testing.assert_allclose(by_trial["cnn"]["3"]["model"], by_trial["single"]["3"]["model"], rtol=1e-6)
     assert (cnn_run / "cnn" / "lightning_logs" / "version_0" / "test_metrics.json").is_file()
     # every test window predicted once over the two ranks: the table of one process, row for row
     tables = {}

@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+import yaml
 from helpers import ONE_SHORT_EPOCH, QUICKSTART, cli_args
 
 from dlfd_lightning import CNNRegressionTask, DLfDDataModule, KFRMLPTask, RecurrentTask
@@ -147,6 +148,19 @@ def test_fit_test_and_predict_report_every_horizon_step(tiny_root: Path, tmp_pat
     assert set(steps) == set(table) and len(steps["model"]["pos_mm"]) == 6
     for name in table:  # the reported steps are the curves' values
         assert steps[name]["pos_mm"][4] == pytest.approx(table[name]["pos_mm@5"], rel=1e-12)
+    # each test trial's errors: they pool (weighted by its labels) to the table's, for every predictor and step
+    by_trial = json.loads(by_step.with_name("test_metrics_by_trial.json").read_text())
+    data = DLfDDataModule(**yaml.safe_load(next((tmp_path / "out").rglob("config.yaml")).read_text())["data"])
+    data.setup("test")
+    assert sorted(map(int, by_trial)) == sorted(data.splits["test"])
+    for name in table:
+        for step in range(6):
+            counts = [trial["windows"][step] for trial in by_trial.values()]
+            pooled = sum(t[name][step] * n for t, n in zip(by_trial.values(), counts, strict=True)) / sum(counts)
+            assert pooled == pytest.approx(steps[name]["pos_mm"][step], rel=1e-9), (name, step)
+    assert len({round(t["model"][0], 9) for t in by_trial.values()}) == len(by_trial)  # not one figure copied
+    png = by_step.with_name("test_error_by_trial.png")
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     both = tmp_path / "both.png"
     main(["plot", "--out", str(both), f"model={by_step}", f"again={by_step}"])
     assert both.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

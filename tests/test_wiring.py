@@ -51,6 +51,7 @@ def test_task_scores_model_and_baselines_in_label_z_units_over_every_batch() -> 
     for b in (5, 7):
         keys = (K.CURRENT_POSE, K.PREVIOUS_POSE, K.LAST_COMMAND, K.NEXT_POSE)
         batches.append({key: _poses(rng, b) for key in keys})
+        batches[-1][K.TRIAL] = torch.from_numpy(rng.integers(1, 4, size=b))  # (B,) windows of trials 1-3
         preds.append(batches[-1][K.NEXT_POSE] + torch.from_numpy(rng.normal(size=(b, 7)) * 0.01))
     preds[0][0, 5] += 3.0  # the largest model error of all lies in the FIRST batch
     for batch, pred in zip(batches, preds, strict=True):
@@ -75,8 +76,13 @@ def test_task_scores_model_and_baselines_in_label_z_units_over_every_batch() -> 
         assert got["AE"] == pytest.approx(err.mean(), rel=1e-9), name
         assert got["MSE"] == pytest.approx((err**2).mean(), rel=1e-9), name
         assert got["E>0.01"] == pytest.approx(100 * (err > 0.01).mean(), rel=1e-9), name
-        mm = np.linalg.norm(pose[:, 4:] - cat[K.NEXT_POSE][:, 4:], axis=1).mean()
-        assert got["pos_mm"] == pytest.approx(mm, rel=1e-9), name
+        mm = np.linalg.norm(pose[:, 4:] - cat[K.NEXT_POSE][:, 4:], axis=1)  # (S,)
+        assert got["pos_mm"] == pytest.approx(mm.mean(), rel=1e-9), name
+        by_trial = task.trial_errors["test"].compute()
+        assert sorted(by_trial) == sorted(set(cat[K.TRIAL].tolist())), name
+        for trial, row in by_trial.items():  # each trial's mean over its own windows, in both batches
+            assert row["windows"] == [float((cat[K.TRIAL] == trial).sum())]
+            assert row[name][0] == pytest.approx(mm[cat[K.TRIAL] == trial].mean(), rel=1e-9), (name, trial)
 
 
 def test_the_largest_error_survives_the_merge_of_two_processes_states() -> None:

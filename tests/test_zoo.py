@@ -59,7 +59,7 @@ def test_every_entry_verifies_loads_by_name_and_gives_its_recorded_output(name: 
     assert not task.training and not any(p.requires_grad for p in task.parameters())
     assert list(task.spec.views) == list(weights.views) and list(task.spec.image_size) == list(weights.image_size)
     recorded = json.loads((path.parent / zoo.CHECK_FILE).read_text())["poses"]
-    np.testing.assert_allclose(zoo.check_output(task), recorded, rtol=1e-6, atol=1e-9)
+    np.testing.assert_allclose(zoo.check_output(task), recorded, rtol=zoo.CHECK_RTOL, atol=zoo.CHECK_ATOL)
     card = (path.parent / "README.md").read_text()
     assert weights.sha256 in card and "python -m dlfd_lightning" in card  # the card says how it was made
     assert (path.parent / "config.yaml").is_file()
@@ -237,7 +237,7 @@ for name in zoo.list_pretrained():
     task = zoo.load_pretrained(name)
     folder = zoo.zoo_dir() / name
     recorded = json.loads((folder / zoo.CHECK_FILE).read_text())["poses"]
-    np.testing.assert_allclose(zoo.check_output(task), recorded, rtol=1e-6, atol=1e-9)
+    np.testing.assert_allclose(zoo.check_output(task), recorded, rtol=zoo.CHECK_RTOL, atol=zoo.CHECK_ATOL)
     if "_dlfd_" in name and (real / "Data").is_dir():
         data = yaml.safe_load((folder / "config.yaml").read_text())["data"]
         datamodule = DLfDDataModule(**{{**data, "root": str(real), "num_workers": 0}})

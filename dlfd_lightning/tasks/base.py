@@ -38,13 +38,13 @@ from dlfd_lightning.checkpoints import (
 )
 from dlfd_lightning.distributed import report_folder
 from dlfd_lightning.errors import CheckpointError
-from dlfd_lightning.metrics import METRIC_NAMES, PoseErrors, reported_steps, split_step_key, step_key
+from dlfd_lightning.metrics import METRIC_NAMES, PoseErrors, TrialErrors, reported_steps, split_step_key, step_key
 from dlfd_lightning.models.augment import FrameAugment
 from dlfd_lightning.models.encoder import ViewEncoder
 from dlfd_lightning.models.fusion import Fusion
 from dlfd_lightning.models.heads import zero_output_layer
 from dlfd_lightning.models.normalizer import Normalizer
-from dlfd_lightning.plots import plot_error_by_horizon
+from dlfd_lightning.plots import plot_error_by_horizon, plot_error_by_trial
 from dlfd_lightning.sampling import seed_batch
 from dlfd_lightning.spec import DataSpec, SpecLike
 
@@ -113,8 +113,11 @@ class PoseTask(pl.LightningModule):
         self.metrics = nn.ModuleDict(
             {stage: nn.ModuleDict({p: PoseErrors(horizon) for p in PREDICTORS}) for stage in ("val", "test")}
         )
-        # the per-step curves of the last epoch of each stage, for the error-by-horizon plot
+        # every window's position errors with its trial: the report of each held-out trial
+        self.trial_errors = nn.ModuleDict({stage: TrialErrors(PREDICTORS, horizon) for stage in ("val", "test")})
+        # the per-step curves and per-trial errors of the last epoch of each stage, for the reports and plots
         self._curves: dict[str, dict[str, dict[str, list[float]]]] = {}
+        self._by_trial: dict[str, dict[int, dict[str, list[float]]]] = {}
         # a task with a spread: its band's calibration (saved in the checkpoint) and band metrics
         self.bands: Bands | None = Bands(horizon) if self.gives_band else None
 
@@ -464,6 +467,9 @@ class PoseTask(pl.LightningModule):
         preds.update({name: fn(*known, self.spec.horizon) for name, fn in BASELINES.items()})
         for name, pose in preds.items():
             self._metric(stage, name).update(self.normalizer.pose_z(pose), true_z, pose, true, mask)
+        positions = torch.stack([preds[p][..., K.POS_SLICE].double() for p in PREDICTORS], dim=1)  # (B, P, H, 3)
+        errors = (positions - true[:, None, :, K.POS_SLICE].double()).norm(dim=-1)  # (B, P, H) mm
+        cast(TrialErrors, self.trial_errors[stage]).update(batch[K.TRIAL], errors, mask)
 
     def on_train_batch_start(self, batch: Any, batch_idx: int) -> None:
         """Reseed the random state for this batch: a resumed run draws the augmentations an unbroken one drew."""
@@ -516,9 +522,14 @@ class PoseTask(pl.LightningModule):
     def _report(self, table: dict[str, dict[str, float]], stage: str) -> None:
         """Print ``table`` and write it to ``<log_dir>/<stage>_metrics.json``.
 
-        For H > 1 also every step's metrics (``<stage>_metrics_by_step.json``) and the error-by-horizon PNG.
+        For H > 1 also every step's metrics (``<stage>_metrics_by_step.json``) and the error-by-horizon PNG;
+        for every H each trial's position error, the model's beside the baselines'
+        (``<stage>_metrics_by_trial.json``, a table, and ``<stage>_error_by_trial.png`` against ``residual_to``).
         """
         rank_zero_info(format_table(table, title=f"{STAGE_TITLES[stage]} trials"))
+        by_trial, steps = self._by_trial.get(stage, {}), reported_steps(self.spec.horizon)
+        if by_trial:
+            rank_zero_info(format_trial_table(by_trial, steps, self.residual_to, f"{STAGE_TITLES[stage]} trials"))
         # beside the logs: a run without a logger has no log folder, and the table is not strewn in the cwd
         folder = report_folder(self.trainer)
         if folder is not None:
@@ -530,6 +541,10 @@ class PoseTask(pl.LightningModule):
                 plot_error_by_horizon(
                     curves, folder / f"{stage}_error_by_horizon.png", title=f"{STAGE_TITLES[stage]} trials"
                 )
+            if by_trial:
+                (folder / f"{stage}_metrics_by_trial.json").write_text(json.dumps(by_trial, indent=2))
+                title = f"{STAGE_TITLES[stage]} trials, one by one"
+                plot_error_by_trial(by_trial, steps, self.residual_to, folder / f"{stage}_error_by_trial.png", title)
 
     def _metric(self, stage: str, predictor: str) -> PoseErrors:
         return cast(PoseErrors, self.metrics[stage][predictor])  # type: ignore[index]
@@ -549,6 +564,9 @@ class PoseTask(pl.LightningModule):
             for key, value in table[name].items():
                 # computed from states summed over the processes, so equal on every one (their mean is exact)
                 self.log(f"{stage}/{name}/{key}", float(value), sync_dist=True)
+        trial_errors = cast(TrialErrors, self.trial_errors[stage])
+        self._by_trial[stage] = trial_errors.compute()
+        trial_errors.reset()
         extras = self.extra_metrics(stage)
         if self.bands is not None and self.scores_band(stage):
             extras.update(self.bands.compute(stage, steps))
@@ -561,6 +579,21 @@ class PoseTask(pl.LightningModule):
 def _rounded(scale: Tensor) -> list[list[float]]:
     """(H, 7) calibration factors -> their position columns, rounded, for a log line."""
     return [[round(float(v), 3) for v in row] for row in scale[:, K.POS_SLICE]]
+
+
+def format_trial_table(
+    by_trial: dict[int, dict[str, list[float]]], steps: list[int], reference: str, title: str = ""
+) -> str:
+    """Render each trial's mean position error (mm): the model, ``reference`` and the change, at ``steps``."""
+    header = f"{'trial':<8}" + "".join(f"{f'step {s}: model / {reference}':>34}" for s in steps)
+    lines = [f"{title} one by one: mean position error (mm) of the model and {reference}, and the change", header]
+    for trial in sorted(by_trial):
+        cells = []
+        for s in steps:
+            model, base = by_trial[trial]["model"][s - 1], by_trial[trial][reference][s - 1]
+            cells.append(f"{f'{model:.4g} / {base:.4g} ({100 * (model / base - 1):+.0f}%)':>34}")
+        lines.append(f"{trial:<8}" + "".join(cells))
+    return "\n".join(lines)
 
 
 def format_table(table: dict[str, dict[str, float]], title: str = "") -> str:
