@@ -33,6 +33,7 @@ ALL_VIEWS: Final = ("p1_left", "p1_right", "p2_left", "p2_right", "p3_left", "p3
 
 # Pose layout -----------------------------------------------------------------------------------------------
 G_FRAME_SIZE: Final = (640.0, 480.0)  # (width, height) px of the original recording that g's positions refer to
+COMMAND_OFFSETS_FIELD: Final = "arm2_command_offsets"  # the state field of the last commands' offsets
 POSE_DIM: Final = 7  # quaternion (x, y, z, w) then position (x, y, z) in mm
 QUAT_SLICE: Final = slice(0, 4)
 POS_SLICE: Final = slice(4, 7)

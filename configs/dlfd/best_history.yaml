@@ -54,6 +54,9 @@ model:
     calibration_features: 0
     residual_to: last_command
     loss: l1
+    # every training window's commands and labels shifted by one offset of std 0.05 mm: a steady servo
+    # error, so that a constant lead of the commands alone does not read as motion (README: trial 42)
+    augment_command_offset: 0.05
     optimizer:
       class_path: torch.optim.AdamW
       init_args:

@@ -129,7 +129,7 @@ def state_fields(
     if include_velocity:
         parts.append(("arm2_velocity", K.POSE_DIM))
     if command_history:
-        parts.append(("arm2_command_offsets", K.POSE_DIM * command_history))
+        parts.append((K.COMMAND_OFFSETS_FIELD, K.POSE_DIM * command_history))
     if include_arm1:
         parts += [("arm1_pose", K.POSE_DIM), ("arm1_joints", 6)]
     if include_progress:
@@ -171,7 +171,7 @@ def robot_state(trial: Trial, fields: Sequence[tuple[str, int]] | None = None) -
         "arm2_pose": lambda size: pose,
         "arm2_joints": lambda size: trial.arm2_joints,
         "arm2_velocity": lambda size: np.concatenate([np.zeros((1, pose.shape[1])), np.diff(pose, axis=0)]),
-        "arm2_command_offsets": lambda size: command_offsets(pose, trial.arm2_next, size // K.POSE_DIM),
+        K.COMMAND_OFFSETS_FIELD: lambda size: command_offsets(pose, trial.arm2_next, size // K.POSE_DIM),
         "arm1_pose": lambda size: trial.arm1_pose,
         "arm1_joints": lambda size: trial.arm1_joints,
         "arm2_displacement": lambda size: pose - pose[:1],

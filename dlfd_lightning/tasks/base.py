@@ -108,6 +108,8 @@ class PoseTask(pl.LightningModule):
         # training-time frame augmentation of a task that reads frames (see make_augment); an instance
         # attribute, not a class one: a class default would shadow the submodule a task registers here
         self.augment: FrameAugment | None = None
+        # std (mm) of the training-time command offset (see use_command_offset_augment); 0: none
+        self.command_offset_std = 0.0
         horizon = self.spec.horizon
         self.normalizer = Normalizer(self.spec.state_dim, self.spec.calibration_dim, horizon)
         self.metrics = nn.ModuleDict(
@@ -219,14 +221,57 @@ class PoseTask(pl.LightningModule):
         size = self.spec.image_size
         return FrameAugment((size[0], size[1]), shift, jitter)
 
+    def use_command_offset_augment(self, std: float) -> None:
+        """Shift every command of a training window by one random position offset of ``std`` mm (0: none).
+
+        On the real data the commands lead the measured pose by a servo lag, so in the training trials the lead
+        grows with the speed, and a model learns "a large lead: fast motion ahead". A trial whose commands sit
+        at a steady offset from a nearly still arm (validation trial 42) then gets motion it never makes. The
+        shift is what a steady-state servo error does: every command the window holds (its last command, the
+        command offsets in its state) and every label move together, so the correction to the
+        command-based baselines is the same, and the model learns that a constant lead alone tells no motion.
+
+        Raises:
+            ValueError: For a negative ``std``, or a ``std`` > 0 with no command offsets in the spec's state.
+        """
+        if std < 0:
+            raise ValueError(f"augment_command_offset must be >= 0 mm, got {std}")
+        if std > 0 and K.COMMAND_OFFSETS_FIELD not in dict(self.spec.state_fields):
+            raise ValueError(
+                f"augment_command_offset={std} shifts the commands in the state, but the state has none "
+                f"({[name for name, _ in self.spec.state_fields]}): set data.command_history >= 1"
+            )
+        self.command_offset_std = float(std)
+
     def augmented(self, batch: dict[str, Tensor]) -> dict[str, Tensor]:
-        """The batch with its frames augmented (a new dict; the loader's stays as it was), or the batch itself.
+        """The batch with its frames and commands augmented (a new dict; the loader's stays), or the batch itself.
 
         The training step calls this on the batch already on its device; validation, test and predict never do.
         """
+        out = batch
         if self.augment is not None and self.augment.active and batch[K.IMAGES].dtype == torch.uint8:
-            return {**batch, K.IMAGES: self.augment(batch[K.IMAGES])}
-        return batch
+            out = {**out, K.IMAGES: self.augment(batch[K.IMAGES])}
+        if self.command_offset_std > 0:
+            out = self._shift_commands(out)
+        return out
+
+    def _shift_commands(self, batch: dict[str, Tensor]) -> dict[str, Tensor]:
+        """The batch with one random (B, 3) position offset added to every command it holds."""
+        last = batch[K.LAST_COMMAND]  # (B, 7)
+        offset = torch.randn(last.shape[0], 3, device=last.device, dtype=torch.float64) * self.command_offset_std
+        position = range(K.POS_SLICE.start, K.POS_SLICE.stop)
+        start, columns = 0, []  # the position columns of every command offset in the state vector
+        for name, size in self.spec.state_fields:
+            if name == K.COMMAND_OFFSETS_FIELD:
+                columns += [start + k * K.POSE_DIM + i for k in range(size // K.POSE_DIM) for i in position]
+            start += size
+        state = batch[K.STATE].clone()  # (B, N, D)
+        history = len(columns) // 3
+        state[..., columns] += offset.repeat(1, history)[:, None].to(state.dtype)  # the same shift at each step
+        last, label = last.clone(), batch[K.NEXT_POSE].clone()  # (B, 7), (B, H, 7)
+        last[:, K.POS_SLICE] += offset.to(last.dtype)
+        label[..., K.POS_SLICE] += offset[:, None].to(label.dtype)
+        return {**batch, K.STATE: state, K.LAST_COMMAND: last, K.NEXT_POSE: label}
 
     def use_loss(self, loss: str) -> None:
         """Train with the pose loss ``loss``: ``mse`` or ``l1`` (see :meth:`pose_loss`).

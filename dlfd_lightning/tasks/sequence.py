@@ -43,6 +43,9 @@ class RecurrentTask(PoseTask):
         init_from: where ``fit`` starts: ``zoo:NAME`` or a checkpoint of this task (see :class:`PoseTask`).
         augment_shift: training-time random shift of the frames, up to this many pixels (0: none).
         augment_jitter: training-time brightness and contrast jitter, factors in ``[1 - j, 1 + j]`` (0: none).
+        augment_command_offset: training-time std (mm) of one random position offset added to every command
+            of a window and to its labels, a steady servo error (0: none; see
+            :meth:`~dlfd_lightning.tasks.base.PoseTask.use_command_offset_augment`).
         loss: ``mse`` (the default) or ``l1``: the mean absolute error, robust to the sudden changes of motion
             that dominate a squared loss, and the paper's AE and the position error in mm are means of
             absolute errors.
@@ -70,6 +73,7 @@ class RecurrentTask(PoseTask):
         init_from: str | None = None,
         augment_shift: int = 0,
         augment_jitter: float = 0.0,
+        augment_command_offset: float = 0.0,
         loss: str = "mse",
     ) -> None:
         super().__init__(spec, residual_to, init_from)
@@ -92,6 +96,7 @@ class RecurrentTask(PoseTask):
                 "features: augmentation needs frames (a backbone); drop the augmentation or give a backbone"
             )
         self.use_loss(loss)
+        self.use_command_offset_augment(augment_command_offset)
         self.save_hyperparameters(ignore=["optimizer"])
         self.optimizer = optimizer
         self.encoder: ViewEncoder | None = None

@@ -1,4 +1,4 @@
-"""Training-time frame augmentation: one draw per window and view, none outside training."""
+"""Training-time augmentation: frames (a draw per window and view), commands (an offset per window), training only."""
 
 from __future__ import annotations
 
@@ -7,6 +7,7 @@ import torch
 
 from dlfd_lightning import CNNRegressionTask, RecurrentTask
 from dlfd_lightning import constants as K
+from dlfd_lightning.data.windows import state_fields
 from dlfd_lightning.models.augment import FrameAugment
 from dlfd_lightning.spec import DataSpec
 
@@ -83,3 +84,54 @@ def test_augmenting_cached_features_is_refused() -> None:
     frames = DataSpec(window=2, image_size=(24, 32))
     task = RecurrentTask(backbone="fcnn", backbone_kwargs={"widths": [4]}, spec=frames, augment_shift=2)
     assert task.augment is not None and task.augment.active  # with frames it augments
+
+
+def _command_batch(b: int = 5, n: int = 3, h: int = 4) -> tuple[DataSpec, dict[str, torch.Tensor]]:
+    """A spec of cached features whose state holds Arm 2's velocity and its last 2 commands, and a batch of it."""
+    fields = state_fields(include_velocity=True, command_history=2, include_pose=False)  # 7 + 14
+    spec = DataSpec(window=n, feature_dim=6, encoder_hash="abc", horizon=h, state_fields=fields)
+    g = torch.Generator().manual_seed(0)
+
+    def poses(*shape: int) -> torch.Tensor:
+        pose = torch.randn(*shape, 7, generator=g, dtype=torch.float64)
+        pose[..., :4] /= pose[..., :4].norm(dim=-1, keepdim=True)
+        return pose
+
+    batch = {
+        K.IMAGES: torch.randn(b, n, 1, 6, generator=g),
+        K.STATE: torch.randn(b, n, spec.state_dim, generator=g),
+        K.CURRENT_POSE: poses(b),
+        K.PREVIOUS_POSE: poses(b),
+        K.LAST_COMMAND: poses(b),
+        K.NEXT_POSE: poses(b, h),
+    }
+    return spec, batch
+
+
+def test_a_command_offset_moves_every_command_and_label_together() -> None:
+    spec, batch = _command_batch()
+    task = RecurrentTask(head="dense", dense=[8], spec=spec, augment_command_offset=0.1)
+    torch.manual_seed(0)
+    out = task.augmented(batch)
+    shift = out[K.LAST_COMMAND] - batch[K.LAST_COMMAND]  # (B, 7)
+    assert torch.all(shift[:, :4] == 0) and torch.all(shift[:, 4:].abs() > 0)  # positions only
+    assert len({round(float(v), 9) for v in shift[:, 4]}) == 5  # a draw per window
+    state_shift = (out[K.STATE] - batch[K.STATE]).double()  # (B, N, 21)
+    assert torch.all(state_shift[..., :7] == 0)  # the velocity is measured, not commanded
+    for k in range(2):  # both command offsets, at every step of the window, by the last command's shift
+        offset = state_shift[..., 7 + 7 * k : 14 + 7 * k]  # (B, N, 7)
+        torch.testing.assert_close(offset, shift[:, None].expand_as(offset), rtol=0, atol=1e-6)
+    # the labels move with the commands: the correction to the last-command baseline is what it was
+    torch.testing.assert_close(out[K.NEXT_POSE] - task.reference(out), batch[K.NEXT_POSE] - task.reference(batch))
+    assert not torch.equal(out[K.NEXT_POSE], batch[K.NEXT_POSE])
+    assert torch.equal(out[K.IMAGES], batch[K.IMAGES]) and out[K.CURRENT_POSE] is batch[K.CURRENT_POSE]
+    assert RecurrentTask(head="dense", dense=[8], spec=spec).augmented(batch) is batch  # 0: nothing to do
+
+
+def test_a_command_offset_needs_commands_in_the_state() -> None:
+    spec, _ = _command_batch()
+    with pytest.raises(ValueError, match=r"augment_command_offset must be >= 0 mm, got -0.1"):
+        RecurrentTask(head="dense", spec=spec, augment_command_offset=-0.1)
+    plain = DataSpec(window=2, feature_dim=6, encoder_hash="abc")
+    with pytest.raises(ValueError, match=r"the state has none \(\['arm2_pose', 'arm2_joints'\]\)"):
+        RecurrentTask(head="dense", spec=plain, augment_command_offset=0.1)
