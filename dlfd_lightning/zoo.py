@@ -254,7 +254,7 @@ REGISTRY: Final[dict[str, Weights]] = {
         ),
         Weights(
             name="dense_ensemble_dlfd_p1",
-            sha256="9d5aae4846a748252706847ad1487529e52ee35e1f491a64e47fc9dc2ed55356",
+            sha256="a100ec783bb5b5303ed31f84ab5078c9bef922b7d771b58d98675346e5583bcb",
             task_class="dlfd_lightning.tasks.ensemble.EnsembleTask",
             views=("p1_left",),
             window=25,
@@ -264,9 +264,9 @@ REGISTRY: Final[dict[str, Weights]] = {
             "configs/dlfd/best_history_ensemble.yaml",
             figures=pos_mm_figures(
                 (1, 10, 25),
-                val_model=(0.012401, 0.25673, 0.78687),
+                val_model=(0.01225, 0.2173, 0.64468),
                 val_last_command=(0.012984, 0.26854, 0.87982),
-                test_model=(0.011084, 0.19576, 0.67484),
+                test_model=(0.011169, 0.19962, 0.67531),
                 test_last_command=(0.011914, 0.23546, 0.92111),
             ),
             encoder="fcnn_dlfd_p1",

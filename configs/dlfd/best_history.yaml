@@ -11,11 +11,16 @@
 # costs most on a trial that is not typical (trial 42, whose Arm 2 path is 3.4 mm long; 6.5-19 mm elsewhere).
 # Split: train 1-40, validation 41-45, test 46-50: the encoder's own, so no validation or test trial trained it.
 # Ablation: the same command with --data.blank_images true (zero features) measures what the images add.
-# Measured on 2 CPU cores, the feature cache built: 1 min 8 s. Mean position error (mm) at steps 1 / 10 / 25,
-# model vs last_command on the same windows: validation 0.01237 / 0.2767 / 0.7713 vs 0.01298 / 0.2685 /
-# 0.8798 (worse at step 10: validation trial 42, see README), test 0.01127 / 0.1943 / 0.6538 vs 0.01191 /
-# 0.2355 / 0.9211. Blanked images: within one seed-std of the model (seeds 0-2). Five of it bagged:
-# best_history_ensemble.yaml, the recommended predictor.
+# Every training window's commands and labels are shifted by one random offset (augment_command_offset, std
+# 0.05 mm): in the training trials the commands' lead over the pose grows with the speed, and without the
+# shift the model read trial 42's steady lead on a nearly still arm as motion (173% worse than last_command
+# at step 10 on that trial; with it +22%).
+# Measured on 2 CPU cores (an AMD EPYC), the feature cache built: 1 min 12 s. Mean position error (mm) at
+# steps 1 / 10 / 25, model vs last_command on the same windows: validation 0.01230 / 0.2129 / 0.6442 vs
+# 0.01298 / 0.2685 / 0.8798, test 0.01098 / 0.1942 / 0.6534 vs 0.01191 / 0.2355 / 0.9211 (seed 0; over
+# seeds 0-2, 18.4% and 25.6% below at steps 10 and 25 on validation, 15.7% and 27.3% on test). Blanked
+# images: within about two seed-stds of the model (seeds 0-2). Five of it bagged: best_history_ensemble.yaml,
+# the recommended predictor.
 #
 #   python -m dlfd_lightning fit --config configs/dlfd/best_history.yaml --data.root ../shared/d-lfd
 #   python -m dlfd_lightning fit --config configs/dlfd/best_history.yaml --data.root ../shared/d-lfd \

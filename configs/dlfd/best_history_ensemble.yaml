@@ -7,10 +7,11 @@
 # the members' mean, their spread the band, calibrated on the validation trials. The zoo entry
 # dense_ensemble_dlfd_p1 is this config's ensemble-calibrated.ckpt.
 # Split: train 1-40 (resampled per member), validation 41-45, test 46-50: the encoder's own.
-# Measured on 2 CPU cores, the feature cache built: 4 min 52 s for the five members and the tables. Mean
-# position error (mm) at steps 1 / 10 / 25, model vs last_command on the same windows: validation 0.01240 /
-# 0.2567 / 0.7869 vs 0.01298 / 0.2685 / 0.8798; test 0.01108 / 0.1958 / 0.6748 vs 0.01191 / 0.2355 / 0.9211
-# (4-11% and 7-27% below). Trials 41-50 together: 5.7%, 10.1% and 18.6% below last_command at steps 1, 10, 25.
+# Measured on 2 CPU cores (an AMD EPYC), the feature cache built: 4 min 10 s for the five members and the
+# tables. Mean position error (mm) at steps 1 / 10 / 25, model vs last_command on the same windows:
+# validation 0.01225 / 0.2173 / 0.6447 vs 0.01298 / 0.2685 / 0.8798; test 0.01117 / 0.1996 / 0.6753 vs
+# 0.01191 / 0.2355 / 0.9211 (5.7%, 19.1%, 26.7% and 6.3%, 15.2%, 26.7% below). Trials 41-50 together: 5.9%,
+# 17.3% and 26.7% below last_command at steps 1, 10, 25.
 #
 #   python -m dlfd_lightning fit --config configs/dlfd/best_history_ensemble.yaml --data.root ../shared/d-lfd
 seed_everything: 0

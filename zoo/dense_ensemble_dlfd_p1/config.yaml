@@ -43,6 +43,7 @@ model:
         calibration_features: 0
         residual_to: last_command
         loss: l1
+        augment_command_offset: 0.05  # a steady servo error per window (best_history.yaml)
         optimizer:
           class_path: torch.optim.AdamW
           init_args:
