@@ -38,6 +38,11 @@ def split_step_key(key: str) -> tuple[str, int]:
     return metric, int(step) if step else 1
 
 
+def position_error_mm(pred_pose: Tensor, true_pose: Tensor) -> Tensor:
+    """(...) Euclidean distance (mm, float64) between the positions of (..., 7) poses."""
+    return (pred_pose[..., POS_SLICE].double() - true_pose[..., POS_SLICE].double()).norm(dim=-1)
+
+
 def rotation_error_deg(pred_quat: Tensor, true_quat: Tensor) -> Tensor:
     """(..., 4), (..., 4) quaternions -> (...) angle of the rotation between them, degrees (sign-invariant)."""
     pred = torch.nn.functional.normalize(pred_quat, dim=-1)
@@ -92,7 +97,7 @@ class PoseErrors(Metric):
         counted = mask.sum(dim=0)  # (H,): the labels that exist at each step
         self.elements += 7 * counted
         pred_pose, true_pose = pred_pose.to(torch.float64), true_pose.to(torch.float64)
-        pos = (pred_pose[..., POS_SLICE] - true_pose[..., POS_SLICE]).norm(dim=-1)  # (B, H)
+        pos = position_error_mm(pred_pose, true_pose)  # (B, H)
         rot = rotation_error_deg(pred_pose[..., QUAT_SLICE], true_pose[..., QUAT_SLICE])  # (B, H)
         self.sum_pos_mm += torch.where(mask, pos, 0.0).sum(dim=0)
         self.sum_rot_deg += torch.where(mask, rot, 0.0).sum(dim=0)

@@ -516,6 +516,7 @@ def _check_encoder_link(weights: Weights, spec: DataSpec) -> None:
 
 
 CHECK_FILE: Final = "check.json"
+"""The entry's output on :func:`check_input`, committed beside its weights: the regression test's reference."""
 CHECK_RTOL: Final = 1e-4
 """Relative tolerance of an entry's output on :func:`check_input` against its ``check.json``.
 
@@ -524,7 +525,6 @@ by a few 1e-6 of their size; a wrong weight, statistic or view order moves them 
 """
 CHECK_ATOL: Final = 1e-6
 """Absolute tolerance beside :data:`CHECK_RTOL`, for output elements near zero (quaternion components)."""
-"""The entry's output on :func:`check_input`, committed beside its weights: the regression test's reference."""
 
 
 def check_input(spec: DataSpec, batch: int = 2, seed: int = 0) -> dict[str, torch.Tensor]:

@@ -38,7 +38,15 @@ from dlfd_lightning.checkpoints import (
 )
 from dlfd_lightning.distributed import report_folder
 from dlfd_lightning.errors import CheckpointError
-from dlfd_lightning.metrics import METRIC_NAMES, PoseErrors, TrialErrors, reported_steps, split_step_key, step_key
+from dlfd_lightning.metrics import (
+    METRIC_NAMES,
+    PoseErrors,
+    TrialErrors,
+    position_error_mm,
+    reported_steps,
+    split_step_key,
+    step_key,
+)
 from dlfd_lightning.models.augment import FrameAugment
 from dlfd_lightning.models.encoder import ViewEncoder
 from dlfd_lightning.models.fusion import Fusion
@@ -108,8 +116,10 @@ class PoseTask(pl.LightningModule):
         # training-time frame augmentation of a task that reads frames (see make_augment); an instance
         # attribute, not a class one: a class default would shadow the submodule a task registers here
         self.augment: FrameAugment | None = None
-        # std (mm) of the training-time command offset (see use_command_offset_augment); 0: none
+        # std (mm) of the training-time command offset and the state columns it shifts (see
+        # use_command_offset_augment); 0: none
         self.command_offset_std = 0.0
+        self._command_columns: list[int] = []
         horizon = self.spec.horizon
         self.normalizer = Normalizer(self.spec.state_dim, self.spec.calibration_dim, horizon)
         self.metrics = nn.ModuleDict(
@@ -242,6 +252,14 @@ class PoseTask(pl.LightningModule):
                 f"({[name for name, _ in self.spec.state_fields]}): set data.command_history >= 1"
             )
         self.command_offset_std = float(std)
+        position = range(K.POS_SLICE.start, K.POS_SLICE.stop)
+        start, self._command_columns = 0, []  # the position columns of every command offset in the state
+        for name, size in self.spec.state_fields:
+            if name == K.COMMAND_OFFSETS_FIELD:
+                self._command_columns += [
+                    start + k * K.POSE_DIM + i for k in range(size // K.POSE_DIM) for i in position
+                ]
+            start += size
 
     def augmented(self, batch: dict[str, Tensor]) -> dict[str, Tensor]:
         """The batch with its frames and commands augmented (a new dict; the loader's stays), or the batch itself.
@@ -259,15 +277,10 @@ class PoseTask(pl.LightningModule):
         """The batch with one random (B, 3) position offset added to every command it holds."""
         last = batch[K.LAST_COMMAND]  # (B, 7)
         offset = torch.randn(last.shape[0], 3, device=last.device, dtype=torch.float64) * self.command_offset_std
-        position = range(K.POS_SLICE.start, K.POS_SLICE.stop)
-        start, columns = 0, []  # the position columns of every command offset in the state vector
-        for name, size in self.spec.state_fields:
-            if name == K.COMMAND_OFFSETS_FIELD:
-                columns += [start + k * K.POSE_DIM + i for k in range(size // K.POSE_DIM) for i in position]
-            start += size
+        columns = self._command_columns
         state = batch[K.STATE].clone()  # (B, N, D)
-        history = len(columns) // 3
-        state[..., columns] += offset.repeat(1, history)[:, None].to(state.dtype)  # the same shift at each step
+        shift = offset.repeat(1, len(columns) // 3)[:, None].to(state.dtype)  # (B, 1, 3K): each command, each step
+        state[..., columns] += shift
         last, label = last.clone(), batch[K.NEXT_POSE].clone()  # (B, 7), (B, H, 7)
         last[:, K.POS_SLICE] += offset.to(last.dtype)
         label[..., K.POS_SLICE] += offset[:, None].to(label.dtype)
@@ -512,8 +525,7 @@ class PoseTask(pl.LightningModule):
         preds.update({name: fn(*known, self.spec.horizon) for name, fn in BASELINES.items()})
         for name, pose in preds.items():
             self._metric(stage, name).update(self.normalizer.pose_z(pose), true_z, pose, true, mask)
-        positions = torch.stack([preds[p][..., K.POS_SLICE].double() for p in PREDICTORS], dim=1)  # (B, P, H, 3)
-        errors = (positions - true[:, None, :, K.POS_SLICE].double()).norm(dim=-1)  # (B, P, H) mm
+        errors = torch.stack([position_error_mm(preds[p], true) for p in PREDICTORS], dim=1)  # (B, P, H) mm
         cast(TrialErrors, self.trial_errors[stage]).update(batch[K.TRIAL], errors, mask)
 
     def on_train_batch_start(self, batch: Any, batch_idx: int) -> None:
