@@ -27,8 +27,8 @@ from _common import EpochTimer, bare_trainer
 from torch import Tensor
 from torch.utils.data import DataLoader
 
-from dlfd_lightning import constants as K
-from dlfd_lightning.spec import DataSpec
+from dlfd_lightning.core import constants as K
+from dlfd_lightning.core.spec import DataSpec
 from dlfd_lightning.tasks.kf_rmlp import KFRMLPTask
 from dlfd_lightning.tasks.sequence import RecurrentTask
 

@@ -1,6 +1,6 @@
 """Latency of one streaming-policy step against the camera's frame budget.
 
-Runs :class:`dlfd_lightning.policy.Policy` over a real trial sample by sample, as the control loop would, and
+Runs :class:`dlfd_lightning.apps.policy.Policy` over a real trial sample by sample, as the control loop would, and
 times (a) one ``step`` with frames already decoded and resized to the model's size (uint8 arrays), and
 (b) decoding the sample's frame of every view from its mp4 plus the ``step`` that resizes it. Prints p50 and
 p99 of each and their ratio to the goal (p99 of one step under 10 ms; frames arrive every 40 ms).
@@ -25,7 +25,7 @@ from _common import DEFAULT_ROOT
 
 from dlfd_lightning.data.frames import FrameSpec, preprocess_frame
 from dlfd_lightning.data.reader import read_trial
-from dlfd_lightning.policy import Measurement, Policy
+from dlfd_lightning.apps.policy import Measurement, Policy
 
 GOAL_MS = 10.0
 

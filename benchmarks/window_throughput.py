@@ -16,7 +16,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader
 
-from dlfd_lightning import constants as K
+from dlfd_lightning.core import constants as K
 from dlfd_lightning.data.frames import FrameCache, FrameSpec, VideoJob
 from dlfd_lightning.data.reader import read_calibration, read_trial
 from dlfd_lightning.data.windows import TrialSequence, WindowDataset, collate_windows, robot_state

@@ -14,24 +14,24 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING
 
-from dlfd_lightning._exports import lazy_exports
+from dlfd_lightning.core.lazy import lazy_exports
 
 __version__ = "0.7.0"
 
 # public name -> the module that defines it
 _EXPORTS = {
-    "DataSpec": "dlfd_lightning.spec",
+    "DataSpec": "dlfd_lightning.core.spec",
     "DLfDDataModule": "dlfd_lightning.datamodules.dlfd",
     "PoseTask": "dlfd_lightning.tasks.base",
     "CNNRegressionTask": "dlfd_lightning.tasks.regression",
     "RecurrentTask": "dlfd_lightning.tasks.sequence",
     "KFRMLPTask": "dlfd_lightning.tasks.kf_rmlp",
     "EnsembleTask": "dlfd_lightning.tasks.ensemble",
-    "train_ensemble": "dlfd_lightning.ensemble_training",
+    "train_ensemble": "dlfd_lightning.training.ensemble_training",
     "ExtendedKalmanFilter": "dlfd_lightning.optim.ekf",
-    "PoseErrors": "dlfd_lightning.metrics",
-    "CheckpointError": "dlfd_lightning.errors",
-    "DatasetError": "dlfd_lightning.errors",
+    "PoseErrors": "dlfd_lightning.evaluation.metrics",
+    "CheckpointError": "dlfd_lightning.core.errors",
+    "DatasetError": "dlfd_lightning.core.errors",
 }
 
 __all__ = [
@@ -52,11 +52,11 @@ __all__ = [
 
 if TYPE_CHECKING:
     from dlfd_lightning.datamodules.dlfd import DLfDDataModule
-    from dlfd_lightning.ensemble_training import train_ensemble
-    from dlfd_lightning.errors import CheckpointError, DatasetError
-    from dlfd_lightning.metrics import PoseErrors
+    from dlfd_lightning.training.ensemble_training import train_ensemble
+    from dlfd_lightning.core.errors import CheckpointError, DatasetError
+    from dlfd_lightning.evaluation.metrics import PoseErrors
     from dlfd_lightning.optim.ekf import ExtendedKalmanFilter
-    from dlfd_lightning.spec import DataSpec
+    from dlfd_lightning.core.spec import DataSpec
     from dlfd_lightning.tasks.base import PoseTask
     from dlfd_lightning.tasks.ensemble import EnsembleTask
     from dlfd_lightning.tasks.kf_rmlp import KFRMLPTask

@@ -19,8 +19,8 @@ import lightning.pytorch as pl
 from lightning.pytorch.cli import LightningArgumentParser, LightningCLI, SaveConfigCallback
 from lightning.pytorch.utilities import rank_zero_info
 
-from dlfd_lightning.callbacks import PredictionWriter
-from dlfd_lightning.checkpoints import (
+from dlfd_lightning.training.callbacks import PredictionWriter
+from dlfd_lightning.io.checkpoints import (
     ZOO_PREFIX,
     convert_checkpoint,
     load_task,
@@ -28,7 +28,7 @@ from dlfd_lightning.checkpoints import (
     write_calibrated_checkpoint,
 )
 from dlfd_lightning.datamodules.dlfd import DLfDDataModule
-from dlfd_lightning.errors import CheckpointError, DatasetError
+from dlfd_lightning.core.errors import CheckpointError, DatasetError
 from dlfd_lightning.tasks.base import PoseTask
 
 LIGHTNING_CKPT_NAMES = ("best", "last", "hpc", "registry")
@@ -36,10 +36,10 @@ LIGHTNING_CKPT_NAMES = ("best", "last", "hpc", "registry")
 
 
 class DLfDCLI(LightningCLI):
-    """LightningCLI whose model is built for the data's :class:`~dlfd_lightning.spec.DataSpec`.
+    """LightningCLI whose model is built for the data's :class:`~dlfd_lightning.core.spec.DataSpec`.
 
     ``fit`` of an :class:`~dlfd_lightning.tasks.ensemble.EnsembleTask` trains its members one after another
-    (see :mod:`~dlfd_lightning.ensemble_training`); ``predict`` writes its CSV unless told where already.
+    (see :mod:`~dlfd_lightning.training.ensemble_training`); ``predict`` writes its CSV unless told where already.
     """
 
     _fitted_checkpoint: str = ""
@@ -87,7 +87,7 @@ class DLfDCLI(LightningCLI):
                 "an ensemble resumes member by member from its folder: run the same fit command again, without "
                 "--ckpt_path"
             )
-        from dlfd_lightning.ensemble_training import train_ensemble
+        from dlfd_lightning.training.ensemble_training import train_ensemble
 
         folder = Path(self.trainer.default_root_dir) / "ensemble"
         path = train_ensemble(model, self.datamodule, self._member_trainer, folder)
@@ -197,7 +197,7 @@ def convert_main(args: Sequence[str]) -> None:
 
 def plot_main(args: Sequence[str]) -> None:
     """``plot``: the error against horizon of several runs in one PNG (e.g. a model and its image ablation)."""
-    from dlfd_lightning.plots import plot_runs_by_horizon
+    from dlfd_lightning.evaluation.plots import plot_runs_by_horizon
 
     parser = argparse.ArgumentParser(
         prog="python -m dlfd_lightning plot",
@@ -223,7 +223,7 @@ def plot_main(args: Sequence[str]) -> None:
 
 def zoo_main(args: Sequence[str]) -> None:
     """``zoo``: list the zoo's entries, show one, verify their files, or export a checkpoint as an entry."""
-    from dlfd_lightning import zoo
+    from dlfd_lightning.io import zoo
 
     parser = argparse.ArgumentParser(prog="python -m dlfd_lightning zoo", description="The model zoo (zoo/).")
     sub = parser.add_subparsers(dest="action", required=True)
@@ -263,7 +263,9 @@ def transfer_main(args: Sequence[str]) -> None:
     import yaml
     from jsonargparse import ArgumentParser as DataParser
 
-    from dlfd_lightning import transfer, zoo
+    from dlfd_lightning.apps import transfer
+
+    from dlfd_lightning.io import zoo
 
     parser = argparse.ArgumentParser(
         prog="python -m dlfd_lightning transfer",
@@ -362,7 +364,7 @@ def benchmark_main(args: Sequence[str]) -> None:
     """``benchmark``: every row of a benchmark config under one protocol, each seed; results.csv, results.md, plots."""
     import yaml
 
-    from dlfd_lightning.benchmark import load_benchmark, run_benchmark
+    from dlfd_lightning.apps.benchmark import load_benchmark, run_benchmark
 
     parser = argparse.ArgumentParser(
         prog="python -m dlfd_lightning benchmark",

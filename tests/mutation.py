@@ -7,7 +7,7 @@ is never touched. Not part of the test suite: it takes minutes per module on 2 c
 
     pip install -e ".[dev,mutation]"
     python tests/mutation.py                         # every core module
-    python tests/mutation.py dlfd_lightning/metrics.py   # one of them
+    python tests/mutation.py dlfd_lightning/evaluation/metrics.py   # one of them
 
 Prints, per module, the mutants, how many the tests killed (failed or timed out on), how many survived,
 and the kill rate; then the surviving mutants' names (``mutmut show NAME`` in the printed folder shows one).
@@ -28,8 +28,8 @@ REPO = Path(__file__).resolve().parents[1]
 
 # module -> the pytest arguments that select the tests owning its behaviour (fast ones: each mutant runs them)
 CORE: dict[str, tuple[str, ...]] = {
-    "dlfd_lightning/metrics.py": ("tests/test_metrics.py", "tests/test_wiring.py"),
-    "dlfd_lightning/baselines.py": ("tests/test_metrics.py", "tests/test_wiring.py"),
+    "dlfd_lightning/evaluation/metrics.py": ("tests/test_metrics.py", "tests/test_wiring.py"),
+    "dlfd_lightning/evaluation/baselines.py": ("tests/test_metrics.py", "tests/test_wiring.py"),
     "dlfd_lightning/data/windows.py": ("tests/data/test_windows.py",),
     "dlfd_lightning/data/stats.py": ("tests/test_metrics.py",),
     # the filter's own tests; its run through Lightning's Trainer belongs to the task, and costs 2 s a mutant
@@ -40,8 +40,8 @@ CORE: dict[str, tuple[str, ...]] = {
         "not lightning_manual_optimisation",
     ),
     "dlfd_lightning/data/reader.py": ("tests/data/test_reader.py",),
-    "dlfd_lightning/bands.py": ("tests/test_bands.py",),
-    "dlfd_lightning/bagging.py": ("tests/test_bagging.py",),
+    "dlfd_lightning/evaluation/bands.py": ("tests/test_bands.py",),
+    "dlfd_lightning/data/bagging.py": ("tests/test_bagging.py",),
 }
 GOAL = 0.9
 

@@ -7,7 +7,7 @@ from collections import Counter
 import numpy as np
 import pytest
 
-from dlfd_lightning.bagging import bootstrap_trials, member_windows
+from dlfd_lightning.data.bagging import bootstrap_trials, member_windows
 
 TRIALS = [3, 5, 8, 13, 21, 34]
 # the trial of each of 14 training windows, in dataset order (trials have different lengths)

@@ -7,7 +7,7 @@ import math
 import pytest
 import torch
 
-from dlfd_lightning.bands import Z95, BandErrors, Bands, fit_band_scale
+from dlfd_lightning.evaluation.bands import Z95, BandErrors, Bands, fit_band_scale
 
 
 def _poses(positions: list[list[float]]) -> torch.Tensor:

@@ -11,8 +11,8 @@ import torch
 from helpers import ONE_SHORT_EPOCH, QUICKSTART, REPO, cli_args, save_task_checkpoint
 
 from dlfd_lightning import CNNRegressionTask, DataSpec, DLfDDataModule, KFRMLPTask
-from dlfd_lightning import constants as K
-from dlfd_lightning.checkpoints import (
+from dlfd_lightning.core import constants as K
+from dlfd_lightning.io.checkpoints import (
     CHECKPOINT_FORMAT,
     FORMAT_KEY,
     convert_checkpoint,
@@ -20,7 +20,7 @@ from dlfd_lightning.checkpoints import (
     load_encoder,
     read_checkpoint,
 )
-from dlfd_lightning.errors import CheckpointError
+from dlfd_lightning.core.errors import CheckpointError
 from dlfd_lightning.main import main
 
 KF_RMLP = str(REPO / "configs" / "synthetic" / "kf_rmlp.yaml")

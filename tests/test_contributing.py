@@ -11,9 +11,9 @@ from helpers import REPO
 from lightning.pytorch.cli import OptimizerCallable
 from torch import Tensor
 
-from dlfd_lightning import constants as K
+from dlfd_lightning.core import constants as K
 from dlfd_lightning.models.heads import DenseHead
-from dlfd_lightning.spec import DataSpec, SpecLike
+from dlfd_lightning.core.spec import DataSpec, SpecLike
 from dlfd_lightning.tasks.base import PoseTask, adam
 
 

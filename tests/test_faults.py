@@ -34,8 +34,8 @@ from helpers import QUICKSTART
 from slow_store import SHAPE, SlowStore, computed, stalled
 
 from dlfd_lightning.data.reader import read_trial
-from dlfd_lightning.errors import DatasetError
-from dlfd_lightning.files import TEMP_MARKER
+from dlfd_lightning.core.errors import DatasetError
+from dlfd_lightning.core.files import TEMP_MARKER
 from dlfd_lightning.main import main
 
 TESTS = Path(__file__).resolve().parent

@@ -14,12 +14,12 @@ import yaml
 from helpers import ONE_SHORT_EPOCH, QUICKSTART, cli_args
 
 from dlfd_lightning import CNNRegressionTask, DLfDDataModule, KFRMLPTask, RecurrentTask
-from dlfd_lightning import constants as K
-from dlfd_lightning.baselines import BASELINES
-from dlfd_lightning.errors import DatasetError
+from dlfd_lightning.core import constants as K
+from dlfd_lightning.evaluation.baselines import BASELINES
+from dlfd_lightning.core.errors import DatasetError
 from dlfd_lightning.main import main
-from dlfd_lightning.plots import plot_runs_by_horizon
-from dlfd_lightning.spec import DataSpec
+from dlfd_lightning.evaluation.plots import plot_runs_by_horizon
+from dlfd_lightning.core.spec import DataSpec
 from dlfd_lightning.tasks.base import PoseTask
 
 H, B, N, V = 3, 5, 2, 2
@@ -170,7 +170,7 @@ def test_fit_test_and_predict_report_every_horizon_step(tiny_root: Path, tmp_pat
     assert torch.load(ckpt, weights_only=True)["hyper_parameters"]["spec"]["horizon"] == 6
 
     out = tmp_path / "pred.csv"
-    writer = ("--trainer.callbacks+=dlfd_lightning.callbacks.PredictionWriter", f"--trainer.callbacks.path={out}")
+    writer = ("--trainer.callbacks+=dlfd_lightning.training.callbacks.PredictionWriter", f"--trainer.callbacks.path={out}")
     main(cli_args("predict", QUICKSTART, tiny_root, tmp_path, "pred", *horizon, "--ckpt_path", str(ckpt), *writer))
     rows = list(csv.DictReader(out.open()))
     windows = {(r["trial"], r["t"]) for r in rows}

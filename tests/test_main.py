@@ -11,8 +11,8 @@ import pytest
 import torch
 from helpers import QUICKSTART, cli_args
 
-from dlfd_lightning import constants as K
-from dlfd_lightning.checkpoints import CHECKPOINT_FORMAT
+from dlfd_lightning.core import constants as K
+from dlfd_lightning.io.checkpoints import CHECKPOINT_FORMAT
 from dlfd_lightning.datamodules.dlfd import DLfDDataModule
 from dlfd_lightning.main import DLfDCLI, main
 from dlfd_lightning.tasks.base import PoseTask
@@ -102,7 +102,7 @@ def test_predict_writes_a_table_of_poses(tiny_root: Path, tmp_path: Path) -> Non
             tmp_path,
             "--ckpt_path",
             str(ckpt),
-            "--trainer.callbacks+=dlfd_lightning.callbacks.PredictionWriter",
+            "--trainer.callbacks+=dlfd_lightning.training.callbacks.PredictionWriter",
             f"--trainer.callbacks.path={out}",
         )
     )

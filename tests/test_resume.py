@@ -3,7 +3,7 @@
 Real processes and a real kill: the fit runs in a subprocess that sends itself SIGKILL at a training step
 inside its second epoch (``probes.KillAt``), so nothing after the last checkpoint is flushed or saved. It
 then resumes with ``--ckpt_path`` on that mid-epoch checkpoint. With the seeded epoch order, the skipped
-batches and the random state in the checkpoint (:mod:`dlfd_lightning.sampling`), the final weights equal
+batches and the random state in the checkpoint (:mod:`dlfd_lightning.data.sampling`), the final weights equal
 those of an uninterrupted run bit for bit: for an Adam-trained CNN with random shifts and jitter (which draw
 from the random state), and for KF-RMLP, whose covariance P, update count and noise schedules are compared
 too.

@@ -11,9 +11,9 @@ from pathlib import Path
 import pytest
 import torch
 
-from dlfd_lightning import constants as K
+from dlfd_lightning.core import constants as K
 from dlfd_lightning.datamodules.dlfd import DLfDDataModule
-from dlfd_lightning.spec import DataSpec
+from dlfd_lightning.core.spec import DataSpec
 
 PACKAGE = Path(__file__).resolve().parents[1] / "dlfd_lightning"
 
@@ -100,7 +100,7 @@ def test_data_imports_no_model_or_task_code() -> None:
     layers = (
         "dlfd_lightning.models",
         "dlfd_lightning.tasks",
-        "dlfd_lightning.checkpoints",
+        "dlfd_lightning.io.checkpoints",
         "dlfd_lightning.datamodules",
     )
     assert {
@@ -137,7 +137,7 @@ def _module_imports() -> dict[str, set[str]]:
 
 def test_the_import_graph_has_no_cycle() -> None:
     graph = _module_imports()
-    assert "dlfd_lightning.checkpoints" in graph["dlfd_lightning.tasks.base"]  # the parser sees imports
+    assert "dlfd_lightning.io.checkpoints" in graph["dlfd_lightning.tasks.base"]  # the parser sees imports
     done: set[str] = set()
 
     def visit(module: str, path: tuple[str, ...]) -> None:

@@ -13,15 +13,15 @@ import yaml
 from conftest import TINY_VIEWS
 from helpers import only
 
-from dlfd_lightning import zoo
+from dlfd_lightning.io import zoo
 from dlfd_lightning.data.synthetic import write_synthetic_dataset
 from dlfd_lightning.datamodules.dlfd import DLfDDataModule
-from dlfd_lightning.errors import CheckpointError
+from dlfd_lightning.core.errors import CheckpointError
 from dlfd_lightning.main import main
 from dlfd_lightning.tasks.kf_rmlp import KFRMLPTask
 from dlfd_lightning.tasks.regression import CNNRegressionTask
 from dlfd_lightning.tasks.sequence import RecurrentTask
-from dlfd_lightning.transfer import map_views, retarget, set_trainable
+from dlfd_lightning.apps.transfer import map_views, retarget, set_trainable
 
 SPEC = {"views": list(TINY_VIEWS), "window": 1, "image_size": [24, 32]}
 DATA = {"views": list(TINY_VIEWS), "window": 1, "image_size": [24, 32], "batch_size": 8, "cache_workers": 0}
@@ -198,7 +198,7 @@ def test_transfer_to_unseen_camera_poses_end_to_end(
 
     first = {p.name: p.read_text() for p in (out / "rows").iterdir()}
     caplog.clear()
-    with caplog.at_level(logging.INFO, logger="dlfd_lightning.transfer"):
+    with caplog.at_level(logging.INFO, logger="dlfd_lightning.apps.transfer"):
         main(args)  # a re-run keeps every finished row
     assert caplog.text.count("done in an earlier run") == len(trained) + 2
     assert {p.name: p.read_text() for p in (out / "rows").iterdir()} == first

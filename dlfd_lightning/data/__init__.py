@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING
 
-from dlfd_lightning._exports import lazy_exports
+from dlfd_lightning.core.lazy import lazy_exports
 
 _EXPORTS = {
     "Trial": "dlfd_lightning.data.reader",

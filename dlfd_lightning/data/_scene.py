@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from dlfd_lightning.constants import ALL_VIEWS, G_FRAME_SIZE
+from dlfd_lightning.core.constants import ALL_VIEWS, G_FRAME_SIZE
 
 FloatArray = NDArray[np.float64]
 ImageArray = NDArray[np.uint8]
@@ -133,7 +133,7 @@ class Rig:
     """The fixed set-up shared by every trial of a dataset, like the real calibration.
 
     Attributes:
-        cameras: the six cameras in :data:`~dlfd_lightning.constants.ALL_VIEWS` order (cameras 1..6).
+        cameras: the six cameras in :data:`~dlfd_lightning.core.constants.ALL_VIEWS` order (cameras 1..6).
         base_to_world: per arm (Arm 1, Arm 2), the (4, 4) pose of its base frame in the world, mm; the base
             origin is the arm's remote centre of motion (RCM), as on the dVRK.
         needle_centre: (3,) nominal centre of the needle's circle, mm (trials jitter around it).

@@ -15,7 +15,7 @@ reusing stale ones.
 Example::
 
     frames = FrameCache("cache/frames", FrameSpec(image_size=(61, 78)))
-    encoder = load_encoder("outputs/fcnn/last.ckpt")  # dlfd_lightning.checkpoints
+    encoder = load_encoder("outputs/fcnn/last.ckpt")  # dlfd_lightning.io.checkpoints
     features = FeatureCache("cache/features", frames, encoder, encoder.identity, encoder.feature_dim)
     job = FeatureJob(VideoJob(Path("Data/1/p1_left.mp4"), (0, 1, 1, 2)), "p1_left")
     latent = features.open(job)  # decodes and encodes what is missing; (4, F) float32, read-only memory map
@@ -32,7 +32,7 @@ import numpy as np
 
 from dlfd_lightning.data.frames import FrameCache, VideoJob
 from dlfd_lightning.data.store import ArrayStore
-from dlfd_lightning.errors import DatasetError
+from dlfd_lightning.core.errors import DatasetError
 
 __all__ = ["FEATURE_FORMAT_VERSION", "Encode", "FeatureCache", "FeatureJob"]
 

@@ -3,7 +3,7 @@
 A root folder holds ``Data/<n>/Data.mat`` (robot data), ``Data/<n>/<view>.mp4`` (one video per camera),
 ``Data/calibrationData.csv`` and ``Data/DatasetSize.csv``; see FORMAT.md of the dataset. :func:`read_trial`
 turns one trial into a :class:`Trial` of plain arrays in physical units, checked on the way in; every problem
-raises :class:`~dlfd_lightning.errors.DatasetError` naming the file and what is wrong.
+raises :class:`~dlfd_lightning.core.errors.DatasetError` naming the file and what is wrong.
 """
 
 from __future__ import annotations
@@ -20,8 +20,8 @@ import numpy as np
 import scipy.io
 from scipy.spatial.transform import Rotation
 
-from dlfd_lightning.constants import ALL_VIEWS, CAMERA_PAIRS, G_FRAME_SIZE
-from dlfd_lightning.errors import DatasetError
+from dlfd_lightning.core.constants import ALL_VIEWS, CAMERA_PAIRS, G_FRAME_SIZE
+from dlfd_lightning.core.errors import DatasetError
 
 FPS_TOLERANCE = 0.01
 ORTHONORMAL_TOLERANCE = 1e-3  # the release stores rotations to about 8 digits; 1e-3 catches real corruption

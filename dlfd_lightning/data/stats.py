@@ -12,8 +12,8 @@ from collections.abc import Sequence
 import numpy as np
 import torch
 
-from dlfd_lightning.baselines import BASELINES
-from dlfd_lightning.constants import MIN_STD
+from dlfd_lightning.evaluation.baselines import BASELINES
+from dlfd_lightning.core.constants import MIN_STD
 from dlfd_lightning.data.windows import TrialSequence, future_samples, last_commands
 
 STAT_NAMES = ("state", "pose", "calibration")
@@ -25,7 +25,7 @@ def baseline_residuals(sequence: TrialSequence, reference: str, horizon: int) ->
 
     Args:
         sequence: the trial.
-        reference: a name of :data:`~dlfd_lightning.baselines.BASELINES`.
+        reference: a name of :data:`~dlfd_lightning.evaluation.baselines.BASELINES`.
         horizon: steps H.
 
     Returns:

@@ -9,7 +9,7 @@ writes into the entry's memory map); this module does the rest, once:
   parts as canonical JSON (:func:`cache_key`), so changed inputs make a new entry instead of reusing a
   stale one, and equal inputs never compute twice;
 - atomic writes: an entry is computed straight into a memory-mapped ``.npy`` under a temporary name and
-  renamed into place (:func:`~dlfd_lightning.files.atomic_path`), so a killed build leaves no half entry;
+  renamed into place (:func:`~dlfd_lightning.core.files.atomic_path`), so a killed build leaves no half entry;
   a ``.json`` sidecar beside it records the key parts for humans;
 - one builder at a time: :meth:`ArrayStore.build` holds a lock file in the store's folder, so processes
   that start together (the ranks of a distributed run, two runs) compute every entry once;
@@ -38,8 +38,8 @@ import numpy as np
 from filelock import FileLock, Timeout
 from tqdm.auto import tqdm
 
-from dlfd_lightning.errors import DatasetError
-from dlfd_lightning.files import atomic_path, atomic_write_text, clean_stale_temps
+from dlfd_lightning.core.errors import DatasetError
+from dlfd_lightning.core.files import atomic_path, atomic_write_text, clean_stale_temps
 
 __all__ = ["BUILD_LOCK", "KEY_LENGTH", "ArrayStore", "cache_key", "open_npy", "source_identity"]
 

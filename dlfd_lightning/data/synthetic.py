@@ -45,10 +45,10 @@ import scipy.io
 from numpy.typing import NDArray
 from tqdm.auto import tqdm
 
-from dlfd_lightning.constants import ALL_VIEWS
+from dlfd_lightning.core.constants import ALL_VIEWS
 from dlfd_lightning.data import _scene
 from dlfd_lightning.data._scene import ORIGINAL_SCALE, CameraOffset, FloatArray, Rig, SceneState, build_rig
-from dlfd_lightning.errors import DatasetError
+from dlfd_lightning.core.errors import DatasetError
 
 __all__ = [
     "FPS",

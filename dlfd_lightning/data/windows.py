@@ -19,7 +19,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from dlfd_lightning import constants as K
+from dlfd_lightning.core import constants as K
 from dlfd_lightning.data.reader import Trial
 
 

@@ -13,8 +13,8 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset, Subset
 
-from dlfd_lightning.checkpoints import load_encoder
-from dlfd_lightning.constants import ALL_VIEWS
+from dlfd_lightning.io.checkpoints import load_encoder
+from dlfd_lightning.core.constants import ALL_VIEWS
 from dlfd_lightning.data.features import FeatureCache, FeatureJob
 from dlfd_lightning.data.frames import FrameCache, FrameSpec, VideoJob
 from dlfd_lightning.data.reader import (
@@ -27,9 +27,9 @@ from dlfd_lightning.data.reader import (
 )
 from dlfd_lightning.data.stats import fit_stats
 from dlfd_lightning.data.windows import TrialSequence, WindowDataset, collate_windows, robot_state, state_fields
-from dlfd_lightning.errors import CheckpointError, DatasetError
-from dlfd_lightning.sampling import EpochSampler, ResumableLoader, evaluation_sampler, global_seed
-from dlfd_lightning.spec import DataSpec
+from dlfd_lightning.core.errors import CheckpointError, DatasetError
+from dlfd_lightning.data.sampling import EpochSampler, ResumableLoader, evaluation_sampler, global_seed
+from dlfd_lightning.core.spec import DataSpec
 
 log = logging.getLogger(__name__)
 
@@ -69,7 +69,7 @@ def split_trials(
 class DLfDDataModule(pl.LightningDataModule):
     """Windows of N past steps of V camera views plus robot state, split by trial.
 
-    Each item is a dict (keys in :mod:`dlfd_lightning.constants`): ``images`` (N, V, C, H, W) uint8,
+    Each item is a dict (keys in :mod:`dlfd_lightning.core.constants`): ``images`` (N, V, C, H, W) uint8,
     ``state`` (N, D), ``calibration`` (V, 24), ``pad_mask`` (N,), the current and previous pose of Arm 2 and
     the command sent at t-1, the labels (the next H commands, (H, 7), with their ``target_mask`` (H,)), the
     red cross's position at t in each view (``cross`` (V, 2), from g; an optional auxiliary target), and the
@@ -80,7 +80,7 @@ class DLfDDataModule(pl.LightningDataModule):
     checkpoint once over every cached frame (:class:`~dlfd_lightning.data.features.FeatureCache`) and
     ``images`` holds its features (N, V, F) float32 instead of pixels.
 
-    :attr:`spec` (a :class:`~dlfd_lightning.spec.DataSpec`) is all a model learns of the data: views, window,
+    :attr:`spec` (a :class:`~dlfd_lightning.core.spec.DataSpec`) is all a model learns of the data: views, window,
     image size and channels, the state fields, calibration size, and which encoder's features it serves.
 
     Args:
@@ -304,7 +304,7 @@ class DLfDDataModule(pl.LightningDataModule):
     def resample_training(self, indices: np.ndarray | None) -> None:
         """Serve these training windows (indices into :meth:`train_window_trials`, repeats allowed) from now on.
 
-        A bagging member's bootstrap resample (see :mod:`~dlfd_lightning.bagging`); None serves every
+        A bagging member's bootstrap resample (see :mod:`~dlfd_lightning.data.bagging`); None serves every
         window once again. Only the training loader changes: the normalisation statistics stay those of
         all training trials, so every member of an ensemble shares them.
 
@@ -341,7 +341,7 @@ class DLfDDataModule(pl.LightningDataModule):
         """The loader of ``split``: training in the seeded, resumable order; the others sharded without repeats.
 
         Every loader has a generator of its own, so creating its iterator (which seeds the worker processes)
-        draws nothing from the global random state that augmentation uses (see :mod:`~dlfd_lightning.sampling`).
+        draws nothing from the global random state that augmentation uses (see :mod:`~dlfd_lightning.data.sampling`).
         """
         if split not in self.datasets:
             raise RuntimeError("DLfDDataModule.setup() must run before its dataloaders are asked for")

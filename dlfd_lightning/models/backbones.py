@@ -22,7 +22,7 @@ fcnn        C x h x w     :class:`FCNN`, the paper's feature CNN, pooled to a sm
 
 Any other name is passed to ``timm.create_model(name, pretrained=False, num_classes=0, ...)``.
 Nothing is ever downloaded: trained weights come only from a local file
-(:func:`dlfd_lightning.checkpoints.load_backbone_weights`).
+(:func:`dlfd_lightning.io.checkpoints.load_backbone_weights`).
 """
 
 from __future__ import annotations
@@ -338,7 +338,7 @@ def build_backbone(name: str, in_chans: int = 3, **kwargs: Any) -> nn.Module:
     if "pretrained" in kwargs:
         raise ValueError(
             "build_backbone never downloads weights; drop pretrained= and load a local file with "
-            "dlfd_lightning.checkpoints.load_backbone_weights (a state dict, Lightning checkpoint or .safetensors)"
+            "dlfd_lightning.io.checkpoints.load_backbone_weights (a state dict, Lightning checkpoint or .safetensors)"
         )
     builder = _BUILDERS.get(name.lower())
     if builder is not None:

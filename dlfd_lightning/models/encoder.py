@@ -13,7 +13,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from dlfd_lightning.errors import CheckpointError
+from dlfd_lightning.core.errors import CheckpointError
 from dlfd_lightning.models.backbones import build_backbone
 
 __all__ = ["PIXEL_MEAN", "PIXEL_STD", "FrozenEncoder", "ViewEncoder", "pixels_to_input"]
@@ -76,7 +76,7 @@ class FrozenEncoder:
         encoder: The trained encoder; put in eval mode (BatchNorm uses its running statistics), no gradients.
         views: The views the encoder was trained on, in order; with one backbone per view, a view's place
             here picks its backbone.
-        identity: The encoder's identity (see :func:`dlfd_lightning.checkpoints.encoder_hash`).
+        identity: The encoder's identity (see :func:`dlfd_lightning.io.checkpoints.encoder_hash`).
         batch_size: Frames per forward pass.
         device: Where it runs while encoding; None takes CUDA when available, else the CPU. Between calls
             the encoder waits on the CPU, so a process that only reads features never holds GPU memory.

@@ -8,7 +8,7 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor, nn
 
-from dlfd_lightning.constants import POSE_DIM
+from dlfd_lightning.core.constants import POSE_DIM
 from dlfd_lightning.models.fusion import mlp
 
 

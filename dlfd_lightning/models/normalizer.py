@@ -12,7 +12,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from dlfd_lightning.constants import MIN_STD, POSE_DIM
+from dlfd_lightning.core.constants import MIN_STD, POSE_DIM
 
 __all__ = ["MIN_STD", "Normalizer"]
 

@@ -23,10 +23,10 @@ from lightning.pytorch.trainer.states import TrainerFn
 from lightning.pytorch.utilities import rank_zero_info
 from torch import Tensor, nn
 
-from dlfd_lightning import constants as K
-from dlfd_lightning.bands import Bands
-from dlfd_lightning.baselines import BASELINES
-from dlfd_lightning.checkpoints import (
+from dlfd_lightning.core import constants as K
+from dlfd_lightning.evaluation.bands import Bands
+from dlfd_lightning.evaluation.baselines import BASELINES
+from dlfd_lightning.io.checkpoints import (
     CHECKPOINT_FORMAT,
     FORMAT_KEY,
     TASK_CLASS_KEY,
@@ -36,9 +36,9 @@ from dlfd_lightning.checkpoints import (
     load_backbone_weights,
     read_checkpoint,
 )
-from dlfd_lightning.distributed import report_folder
-from dlfd_lightning.errors import CheckpointError
-from dlfd_lightning.metrics import (
+from dlfd_lightning.core.distributed import report_folder
+from dlfd_lightning.core.errors import CheckpointError
+from dlfd_lightning.evaluation.metrics import (
     METRIC_NAMES,
     PoseErrors,
     TrialErrors,
@@ -52,9 +52,9 @@ from dlfd_lightning.models.encoder import ViewEncoder
 from dlfd_lightning.models.fusion import Fusion
 from dlfd_lightning.models.heads import zero_output_layer
 from dlfd_lightning.models.normalizer import Normalizer
-from dlfd_lightning.plots import plot_error_by_horizon, plot_error_by_trial
-from dlfd_lightning.sampling import seed_batch
-from dlfd_lightning.spec import DataSpec, SpecLike
+from dlfd_lightning.evaluation.plots import plot_error_by_horizon, plot_error_by_trial
+from dlfd_lightning.data.sampling import seed_batch
+from dlfd_lightning.core.spec import DataSpec, SpecLike
 
 log = logging.getLogger(__name__)
 
@@ -79,10 +79,10 @@ class PoseTask(pl.LightningModule):
 
     Args:
         spec: The data the model is built for (views, window, image size, state fields, feature size and
-            encoder, horizon, ...): a :class:`~dlfd_lightning.spec.DataSpec` or its dict; None takes the
+            encoder, horizon, ...): a :class:`~dlfd_lightning.core.spec.DataSpec` or its dict; None takes the
             default spec. The CLI links it from the DataModule; it is saved in every checkpoint as plain data,
             so a mismatch is refused when the model meets other data.
-        residual_to: The baseline the model corrects, a name of :data:`~dlfd_lightning.baselines.BASELINES`:
+        residual_to: The baseline the model corrects, a name of :data:`~dlfd_lightning.evaluation.baselines.BASELINES`:
             ``last_command`` (the default and the strongest: the command sent at t-1 plus the last measured
             step), ``constant_velocity`` or ``persistence``.
         init_from: Where ``fit`` starts: a zoo entry (``zoo:NAME``) or a task checkpoint of this class, built
@@ -168,7 +168,7 @@ class PoseTask(pl.LightningModule):
 
     @classmethod
     def load_from_checkpoint(cls, checkpoint_path: Any, *args: Any, **kwargs: Any) -> Any:
-        """Lightning's ``load_from_checkpoint``, once :func:`~dlfd_lightning.checkpoints.read_checkpoint` passed it.
+        """Lightning's ``load_from_checkpoint``, once :func:`~dlfd_lightning.io.checkpoints.read_checkpoint` passed it.
 
         Raises:
             CheckpointError: For a missing, damaged or old checkpoint, before Lightning reads it.
@@ -324,7 +324,7 @@ class PoseTask(pl.LightningModule):
         """A task with :attr:`gives_band`: the (B, H, 7) standardised output and its raw predictive std.
 
         The std is in pose units (mm for the position) and before calibration; the band is
-        ``pose +- Z95 * scale * std`` (see :mod:`~dlfd_lightning.bands`).
+        ``pose +- Z95 * scale * std`` (see :mod:`~dlfd_lightning.evaluation.bands`).
         """
         raise NotImplementedError(f"{type(self).__name__} gives no predictive spread")
 
@@ -656,7 +656,7 @@ def format_trial_table(
 def format_table(table: dict[str, dict[str, float]], title: str = "") -> str:
     """Render {predictor: {metric: value}} as fixed-width text tables, one per horizon step.
 
-    Keys are metric names at step 1 and ``name@h`` at step h (see :func:`~dlfd_lightning.metrics.step_key`).
+    Keys are metric names at step 1 and ``name@h`` at step h (see :func:`~dlfd_lightning.evaluation.metrics.step_key`).
     The columns are :data:`METRIC_NAMES`, then any further metric a row has (see
     :meth:`PoseTask.extra_metrics`); a row without one shows ``-`` there.
     """

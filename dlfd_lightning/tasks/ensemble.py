@@ -1,13 +1,13 @@
 """Bagging ensembles of any task: m members on bootstrap resamples, their mean the prediction, their spread a band.
 
 The paper bags its best CNN and its GRU. An :class:`EnsembleTask` holds the members of one task class and
-configuration; :func:`~dlfd_lightning.ensemble_training.train_ensemble` (what ``python -m dlfd_lightning fit``
+configuration; :func:`~dlfd_lightning.training.ensemble_training.train_ensemble` (what ``python -m dlfd_lightning fit``
 runs for an ensemble) trains them one after another, member ``k`` on the bootstrap resample of seed
-``seed + k - 1`` (:mod:`~dlfd_lightning.bagging`), and saves the whole ensemble as one checkpoint. Validation,
+``seed + k - 1`` (:mod:`~dlfd_lightning.data.bagging`), and saves the whole ensemble as one checkpoint. Validation,
 test, predict, the metrics and the baselines are :class:`~dlfd_lightning.tasks.base.PoseTask`'s: the members
 share the ensemble's normalisation statistics (those of all training trials), so their mean standardised output
 is the ensemble's. The band is ``mean +- Z95 * s * std`` with ``std`` the members' spread (pose units) and ``s``
-the calibration fitted on the validation trials (:mod:`~dlfd_lightning.bands`). The test also scores the
+the calibration fitted on the validation trials (:mod:`~dlfd_lightning.evaluation.bands`). The test also scores the
 ensembles of the first 1, 2, ..., m members (``test_metrics_by_size.json`` and ``test_error_by_size.png``).
 """
 
@@ -23,12 +23,12 @@ from lightning.pytorch.core.mixins.hparams_mixin import _given_hyperparameters
 from lightning.pytorch.utilities import rank_zero_info
 from torch import Tensor, nn
 
-from dlfd_lightning import constants as K
-from dlfd_lightning.bagging import BOOTSTRAPS
-from dlfd_lightning.distributed import report_folder
-from dlfd_lightning.metrics import PoseErrors, reported_steps, step_key
-from dlfd_lightning.plots import plot_error_by_size
-from dlfd_lightning.spec import SpecLike
+from dlfd_lightning.core import constants as K
+from dlfd_lightning.data.bagging import BOOTSTRAPS
+from dlfd_lightning.core.distributed import report_folder
+from dlfd_lightning.evaluation.metrics import PoseErrors, reported_steps, step_key
+from dlfd_lightning.evaluation.plots import plot_error_by_size
+from dlfd_lightning.core.spec import SpecLike
 from dlfd_lightning.tasks.base import PoseTask
 
 SIZE_METRICS = ("MSE", "pos_mm")
@@ -114,7 +114,7 @@ class EnsembleTask(PoseTask):
         return int(self.hparams["seed"]) + k - 1
 
     def member_bootstrap(self, k: int) -> str | None:
-        """What member ``k`` resamples (see :func:`~dlfd_lightning.bagging.member_windows`); None: all data."""
+        """What member ``k`` resamples (see :func:`~dlfd_lightning.data.bagging.member_windows`); None: all data."""
         return None if k > int(self.hparams["members"]) else str(self.hparams["bootstrap"])
 
     def member(self, k: int) -> PoseTask:
@@ -151,10 +151,10 @@ class EnsembleTask(PoseTask):
         return outputs.mean(dim=0), std
 
     def training_step(self, batch: dict[str, Tensor], batch_idx: int) -> Tensor:
-        """Refused: the members train one by one (see :func:`~dlfd_lightning.ensemble_training.train_ensemble`)."""
+        """Refused: the members train one by one (see :func:`~dlfd_lightning.training.ensemble_training.train_ensemble`)."""
         raise RuntimeError(
             "an EnsembleTask trains its members one after another: run `python -m dlfd_lightning fit` with it "
-            "(or dlfd_lightning.ensemble_training.train_ensemble), not Trainer.fit"
+            "(or dlfd_lightning.training.ensemble_training.train_ensemble), not Trainer.fit"
         )
 
     def configure_optimizers(self) -> Any:

@@ -31,7 +31,7 @@ Confidence: the predictive variance of output ``i`` is ``diag(G P G^T)_i + r`` (
 the mean plus the measurement noise the filter would use next: the band of a new label, not only of the
 mean), in standardised residual units; times the residual's training spread it is the variance in pose units.
 Validation and test are scored by :class:`~dlfd_lightning.tasks.base.PoseTask` unchanged, band included
-(``cover95``, ``width_mm``, ``nll`` of :mod:`~dlfd_lightning.bands`, raw and once calibrated on the validation
+(``cover95``, ``width_mm``, ``nll`` of :mod:`~dlfd_lightning.evaluation.bands`, raw and once calibrated on the validation
 trials); ``predict`` writes each pose's std beside it.
 """
 
@@ -47,13 +47,13 @@ from lightning.pytorch.trainer.states import TrainerFn
 from lightning.pytorch.utilities import rank_zero_info, rank_zero_warn
 from torch import Tensor
 
-from dlfd_lightning import constants as K
-from dlfd_lightning.checkpoints import read_fusion
-from dlfd_lightning.errors import CheckpointError
+from dlfd_lightning.core import constants as K
+from dlfd_lightning.io.checkpoints import read_fusion
+from dlfd_lightning.core.errors import CheckpointError
 from dlfd_lightning.models.jacobian import batched_jacobian
 from dlfd_lightning.models.rmlp import Activation, RecurrentMLP
 from dlfd_lightning.optim.ekf import EKFMeasurement, EKFMode, EKFStepResult, ExtendedKalmanFilter
-from dlfd_lightning.spec import SpecLike
+from dlfd_lightning.core.spec import SpecLike
 from dlfd_lightning.tasks.base import PoseTask
 
 FUSION_WIDTHS: Final = ("image_features", "state_features", "calibration_features")
@@ -158,7 +158,7 @@ class KFRMLPTask(PoseTask):
                 ``last.ckpt`` of an F-CNN fit).
 
         Raises:
-            CheckpointError: If the file is unreadable (see :func:`~dlfd_lightning.checkpoints.read_checkpoint`),
+            CheckpointError: If the file is unreadable (see :func:`~dlfd_lightning.io.checkpoints.read_checkpoint`),
                 holds no fusion, or one of other widths or input sizes than this task's.
         """
         state, statistics, hparams = read_fusion(checkpoint)

@@ -9,9 +9,9 @@ from lightning.pytorch.cli import OptimizerCallable
 from torch import Tensor, nn
 from torch.nn import functional as F
 
-from dlfd_lightning import constants as K
+from dlfd_lightning.core import constants as K
 from dlfd_lightning.models.heads import DenseHead
-from dlfd_lightning.spec import SpecLike
+from dlfd_lightning.core.spec import SpecLike
 from dlfd_lightning.tasks.base import PoseTask, adam
 
 

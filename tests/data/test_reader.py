@@ -25,7 +25,7 @@ from dlfd_lightning.data.reader import (
     sync_frame_indices,
     video_info,
 )
-from dlfd_lightning.errors import DatasetError
+from dlfd_lightning.core.errors import DatasetError
 
 TINY_VIEWS = ("p1_left", "p2_left")  # the views of the tiny_root fixture
 

@@ -5,10 +5,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from dlfd_lightning import constants as K
+from dlfd_lightning.core import constants as K
 from dlfd_lightning.data.reader import available_trials
 from dlfd_lightning.datamodules.dlfd import DLfDDataModule, split_trials
-from dlfd_lightning.errors import DatasetError
+from dlfd_lightning.core.errors import DatasetError
 
 
 def _dm(root: Path, tmp_path: Path, **kwargs: object) -> DLfDDataModule:

@@ -11,14 +11,14 @@ import torch
 from helpers import ONE_SHORT_EPOCH, cli_args
 from jsonargparse import Namespace
 
-from dlfd_lightning import constants as K
-from dlfd_lightning.bagging import member_windows
-from dlfd_lightning.checkpoints import read_checkpoint, write_task_checkpoint
+from dlfd_lightning.core import constants as K
+from dlfd_lightning.data.bagging import member_windows
+from dlfd_lightning.io.checkpoints import read_checkpoint, write_task_checkpoint
 from dlfd_lightning.datamodules.dlfd import DLfDDataModule
-from dlfd_lightning.ensemble_training import ENSEMBLE_CKPT, MEMBER_DONE, train_ensemble
+from dlfd_lightning.training.ensemble_training import ENSEMBLE_CKPT, MEMBER_DONE, train_ensemble
 from dlfd_lightning.main import main
-from dlfd_lightning.policy import Policy
-from dlfd_lightning.spec import DataSpec
+from dlfd_lightning.apps.policy import Policy
+from dlfd_lightning.core.spec import DataSpec
 from dlfd_lightning.tasks.ensemble import EnsembleTask
 from dlfd_lightning.tasks.regression import CNNRegressionTask
 from dlfd_lightning.tasks.sequence import RecurrentTask

@@ -13,8 +13,8 @@ from helpers import ONE_SHORT_EPOCH, QUICKSTART, cli_args
 from lightning.pytorch.callbacks import ModelCheckpoint
 from torch.utils.data import DataLoader
 
-from dlfd_lightning import constants as K
-from dlfd_lightning.checkpoints import write_calibrated_checkpoint
+from dlfd_lightning.core import constants as K
+from dlfd_lightning.io.checkpoints import write_calibrated_checkpoint
 from dlfd_lightning.datamodules.dlfd import DLfDDataModule
 from dlfd_lightning.main import main
 from dlfd_lightning.optim.ekf import ExtendedKalmanFilter
@@ -286,7 +286,7 @@ def test_a_zoo_entry_of_kf_rmlp_keeps_the_band_of_its_trained_filter(
 ) -> None:
     from dataclasses import replace
 
-    from dlfd_lightning import zoo
+    from dlfd_lightning.io import zoo
 
     dm = _datamodule(encoder, tiny_root, InOrder)
     trained = _task(dm)

@@ -10,9 +10,9 @@ import torch
 from helpers import QUICKSTART, cli_args
 from torch.nn import functional as F
 
-from dlfd_lightning import constants as K
+from dlfd_lightning.core import constants as K
 from dlfd_lightning.main import main
-from dlfd_lightning.spec import DataSpec
+from dlfd_lightning.core.spec import DataSpec
 from dlfd_lightning.tasks.regression import CNNRegressionTask
 
 B, N, V, H, W = 4, 2, 2, 24, 32

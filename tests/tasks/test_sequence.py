@@ -9,11 +9,11 @@ import pytest
 import torch
 from helpers import ONE_SHORT_EPOCH, QUICKSTART, cli_args
 
-from dlfd_lightning import constants as K
-from dlfd_lightning.checkpoints import load_encoder
+from dlfd_lightning.core import constants as K
+from dlfd_lightning.io.checkpoints import load_encoder
 from dlfd_lightning.data.features import FeatureCache
 from dlfd_lightning.main import main
-from dlfd_lightning.spec import DataSpec
+from dlfd_lightning.core.spec import DataSpec
 from dlfd_lightning.tasks.sequence import RecurrentTask
 
 REPO = Path(__file__).resolve().parents[2]

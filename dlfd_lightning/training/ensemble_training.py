@@ -21,8 +21,8 @@ from pathlib import Path
 
 import lightning.pytorch as pl
 
-from dlfd_lightning.bagging import member_windows
-from dlfd_lightning.checkpoints import read_checkpoint, write_task_checkpoint
+from dlfd_lightning.data.bagging import member_windows
+from dlfd_lightning.io.checkpoints import read_checkpoint, write_task_checkpoint
 from dlfd_lightning.datamodules.dlfd import DLfDDataModule
 from dlfd_lightning.tasks.ensemble import EnsembleTask
 
@@ -42,7 +42,7 @@ def train_ensemble(
     """Train every member of ``ensemble`` on its bootstrap resample, one after another; write ``ensemble.ckpt``.
 
     Member k trains with a Trainer from ``make_trainer(k, folder / f"member_{k}")`` on the windows that
-    :func:`~dlfd_lightning.bagging.member_windows` draws with its seed; its best checkpoint (else its last
+    :func:`~dlfd_lightning.data.bagging.member_windows` draws with its seed; its best checkpoint (else its last
     weights) becomes its weights. Every member shares the ensemble's normalisation statistics (all training
     trials); validation runs on the whole validation split.
 

@@ -23,12 +23,12 @@ from typing import Any
 import numpy as np
 import torch
 
-from dlfd_lightning import constants as K
-from dlfd_lightning.checkpoints import ZOO_PREFIX, load_encoder, load_task
+from dlfd_lightning.core import constants as K
+from dlfd_lightning.io.checkpoints import ZOO_PREFIX, load_encoder, load_task
 from dlfd_lightning.data.frames import FrameSpec, preprocess_frame
 from dlfd_lightning.data.reader import align_quaternions, read_calibration
 from dlfd_lightning.data.windows import last_commands, robot_state
-from dlfd_lightning.errors import CheckpointError, DatasetError
+from dlfd_lightning.core.errors import CheckpointError, DatasetError
 from dlfd_lightning.models.encoder import FrozenEncoder, ViewEncoder
 from dlfd_lightning.tasks.base import PoseTask
 
@@ -154,7 +154,7 @@ class Policy:
     def from_pretrained(
         cls, name: str, calibration: np.ndarray | None = None, root: str | Path | None = None
     ) -> Policy:
-        """The policy of a model zoo entry (:func:`dlfd_lightning.zoo.load_pretrained`; its sha256 checked).
+        """The policy of a model zoo entry (:func:`dlfd_lightning.io.zoo.load_pretrained`; its sha256 checked).
 
         Args:
             name: the entry's name (``python -m dlfd_lightning zoo list``), with or without ``zoo:``.
@@ -165,7 +165,7 @@ class Policy:
             CheckpointError: For an unknown entry or an altered file.
             DatasetError: Without calibration or root.
         """
-        from dlfd_lightning.zoo import get_weights, load_pretrained
+        from dlfd_lightning.io.zoo import get_weights, load_pretrained
 
         task = load_pretrained(name)
         link = get_weights(name).encoder  # a model of features: its frames go through that entry's encoder

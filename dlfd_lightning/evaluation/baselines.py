@@ -19,7 +19,7 @@ from collections.abc import Callable
 import torch
 from torch import Tensor
 
-from dlfd_lightning.constants import POS_SLICE, QUAT_SLICE
+from dlfd_lightning.core.constants import POS_SLICE, QUAT_SLICE
 
 Baseline = Callable[[Tensor, Tensor, Tensor, int], Tensor]
 """``(current_pose, previous_pose, last_command, horizon) -> poses``: (..., 7) x 3 -> (..., H, 7)."""

@@ -1,6 +1,6 @@
 r"""Transfer a trained model to camera views it was not trained on: zero-shot, fine-tuned on k trials, or not at all.
 
-A model reads the views its :class:`~dlfd_lightning.spec.DataSpec` names, in that order, and nothing else is
+A model reads the views its :class:`~dlfd_lightning.core.spec.DataSpec` names, in that order, and nothing else is
 ever fed to it silently: serving it other views takes an explicit map from each new view onto the model's
 view it stands in for (:func:`map_views`). :func:`retarget` then gives the same weights a spec of the new
 views, so every check downstream (data, checkpoints, the policy) holds the new model to them.
@@ -41,13 +41,13 @@ import torch
 from lightning.pytorch.callbacks import EarlyStopping, ModelCheckpoint
 from torch import Tensor, nn
 
-from dlfd_lightning import constants as K
-from dlfd_lightning.baselines import BASELINES
-from dlfd_lightning.checkpoints import class_path_of, import_task_class
-from dlfd_lightning.errors import CheckpointError, DatasetError
-from dlfd_lightning.files import atomic_path
-from dlfd_lightning.metrics import reported_steps, step_key
-from dlfd_lightning.spec import DataSpec
+from dlfd_lightning.core import constants as K
+from dlfd_lightning.evaluation.baselines import BASELINES
+from dlfd_lightning.io.checkpoints import class_path_of, import_task_class
+from dlfd_lightning.core.errors import CheckpointError, DatasetError
+from dlfd_lightning.core.files import atomic_path
+from dlfd_lightning.evaluation.metrics import reported_steps, step_key
+from dlfd_lightning.core.spec import DataSpec
 
 __all__ = [
     "FINETUNE_MODES",
@@ -293,7 +293,7 @@ def run_transfer(
     """Measure ``source`` on new views zero-shot, fine-tuned on k of their trials per mode, and trained from scratch.
 
     Args:
-        source: The trained task (eval mode), e.g. :func:`~dlfd_lightning.zoo.load_pretrained`'s.
+        source: The trained task (eval mode), e.g. :func:`~dlfd_lightning.io.zoo.load_pretrained`'s.
         make_datamodule: The new views' data: as configured for None, else with the split it is given
             (``{"train": [...], "val": [...], "test": [...]}``; validation and test stay the configured ones).
         out: Folder of the rows, logs, checkpoints, table and plot.
@@ -473,7 +473,7 @@ def format_transfer_table(rows: Sequence[TransferRow], horizon: int) -> str:
 
 def _write_outputs(rows: Sequence[TransferRow], out: Path, horizon: int) -> None:
     """``transfer.md`` (the table), ``transfer.csv`` (every figure) and ``transfer.png`` (error against k)."""
-    from dlfd_lightning.plots import plot_transfer
+    from dlfd_lightning.evaluation.plots import plot_transfer
 
     table = format_transfer_table(rows, horizon)
     with atomic_path(out / "transfer.md") as tmp:

@@ -24,9 +24,9 @@ from torch import Tensor, nn
 from torchmetrics import Metric
 from torchmetrics.utilities.distributed import gather_all_tensors
 
-from dlfd_lightning.constants import POS_SLICE, POSE_DIM
-from dlfd_lightning.distributed import is_distributed
-from dlfd_lightning.metrics import step_key
+from dlfd_lightning.core.constants import POS_SLICE, POSE_DIM
+from dlfd_lightning.core.distributed import is_distributed
+from dlfd_lightning.evaluation.metrics import step_key
 
 Z95 = 1.959963984540054
 """The two-sided 95% quantile of the standard normal: the band is ``mean +- Z95 * std``."""

@@ -18,7 +18,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, fields
 from typing import Any, Final
 
-from dlfd_lightning import constants as K
+from dlfd_lightning.core import constants as K
 
 __all__ = ["ARM2_STATE", "DataSpec", "SpecLike"]
 

@@ -2,11 +2,11 @@
 
 One place decides how files are trusted and what a bad one says: every file is read with
 ``torch.load(..., weights_only=True)`` (or as safetensors), so no arbitrary object is ever unpickled, and
-every failure is a :class:`~dlfd_lightning.errors.CheckpointError` of one paragraph naming the file, the
+every failure is a :class:`~dlfd_lightning.core.errors.CheckpointError` of one paragraph naming the file, the
 argument it came from and what is wrong, which the CLI prints without a traceback.
 
 - :func:`read_checkpoint`: a task checkpoint as a dict, its format checked (:data:`CHECKPOINT_FORMAT`).
-- :func:`checkpoint_spec`: the :class:`~dlfd_lightning.spec.DataSpec` a checkpointed task was built for.
+- :func:`checkpoint_spec`: the :class:`~dlfd_lightning.core.spec.DataSpec` a checkpointed task was built for.
 - :func:`strip_prefix`: the weights of one submodule (``encoder.``, ``fusion.``) of a state dict.
 - :func:`load_encoder`: a trained task's image encoder, frozen, as the feature cache's encode function.
 - :func:`read_fusion`: the trained AUG fusion of an encoder task (the fixed latent of KF-RMLP).
@@ -30,12 +30,12 @@ from typing import Any, Final
 import torch
 from torch import Tensor, nn
 
-from dlfd_lightning.constants import MIN_STD
-from dlfd_lightning.distributed import barrier, is_writer
-from dlfd_lightning.errors import CheckpointError
-from dlfd_lightning.files import atomic_path
+from dlfd_lightning.core.constants import MIN_STD
+from dlfd_lightning.core.distributed import barrier, is_writer
+from dlfd_lightning.core.errors import CheckpointError
+from dlfd_lightning.core.files import atomic_path
 from dlfd_lightning.models.encoder import FrozenEncoder, ViewEncoder
-from dlfd_lightning.spec import ARM2_STATE, DataSpec
+from dlfd_lightning.core.spec import ARM2_STATE, DataSpec
 
 __all__ = [
     "CHECKPOINT_FORMAT",
@@ -58,7 +58,7 @@ CHECKPOINT_FORMAT: Final = 3
 """The checkpoint format this version writes and reads. 3: the output is the standardised residual of H poses to
 a baseline (``residual_to``, normaliser buffer ``residual_std`` (H, 7)); 2 predicted one pose as a delta to the
 current pose with a mean (``delta_mean``, ``delta_std``); 2 and 3 keep the data shapes in one ``spec``
-hyperparameter (a :class:`~dlfd_lightning.spec.DataSpec` as a dict), 1 had them as separate hyperparameters."""
+hyperparameter (a :class:`~dlfd_lightning.core.spec.DataSpec` as a dict), 1 had them as separate hyperparameters."""
 
 FORMAT_KEY: Final = "dlfd_format"
 """Where a checkpoint records its format."""
@@ -99,10 +99,10 @@ def read_checkpoint(path: str | Path, role: str = "checkpoint") -> dict[str, Any
         CheckpointError: If the file is missing, not readable with ``weights_only=True`` (damaged,
             truncated, not a checkpoint), not a Lightning checkpoint, not written by dlfd_lightning, or of
             another format (format 1 names the converter); for a zoo entry, as
-            :func:`dlfd_lightning.zoo.read_entry`.
+            :func:`dlfd_lightning.io.zoo.read_entry`.
     """
     if str(path).startswith(ZOO_PREFIX):
-        from dlfd_lightning.zoo import read_entry  # the zoo reads this module's format: imported on use
+        from dlfd_lightning.io.zoo import read_entry  # the zoo reads this module's format: imported on use
 
         state, meta = read_entry(str(path))
         optimizer = meta["optimizer_state"]
@@ -181,7 +181,7 @@ def write_calibrated_checkpoint(source: str | Path, bands: nn.Module) -> Path:
 
     Args:
         source: a banded task's checkpoint (kept as it is).
-        bands: the task's :class:`~dlfd_lightning.bands.Bands` (its ``bands`` submodule), once calibrated.
+        bands: the task's :class:`~dlfd_lightning.evaluation.bands.Bands` (its ``bands`` submodule), once calibrated.
 
     Returns:
         The path written.

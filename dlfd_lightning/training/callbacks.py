@@ -10,9 +10,9 @@ from typing import Any
 import lightning.pytorch as pl
 from lightning.pytorch.callbacks import BasePredictionWriter
 
-from dlfd_lightning import constants as K
-from dlfd_lightning.distributed import gather_objects
-from dlfd_lightning.files import atomic_path
+from dlfd_lightning.core import constants as K
+from dlfd_lightning.core.distributed import gather_objects
+from dlfd_lightning.core.files import atomic_path
 
 
 class PredictionWriter(BasePredictionWriter):
@@ -21,7 +21,7 @@ class PredictionWriter(BasePredictionWriter):
     Columns: trial, t, step (1: the command of t), the predicted pose, and its std when the task gives one.
 
     ``python -m dlfd_lightning predict`` adds one unless the config has one (to write elsewhere:
-    ``--trainer.callbacks+=dlfd_lightning.callbacks.PredictionWriter --trainer.callbacks.path FILE``).
+    ``--trainer.callbacks+=dlfd_lightning.training.callbacks.PredictionWriter --trainer.callbacks.path FILE``).
     The file is written under a temporary name and renamed, so an interrupted run leaves no half table.
 
     Args:

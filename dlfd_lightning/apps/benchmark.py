@@ -35,9 +35,10 @@ from typing import Any, Final
 import numpy as np
 import yaml
 
-from dlfd_lightning.errors import DatasetError
-from dlfd_lightning.files import atomic_path
-from dlfd_lightning.metrics import METRIC_NAMES, split_step_key, step_key
+from dlfd_lightning.core.errors import DatasetError
+from dlfd_lightning.training.cli import build_cli
+from dlfd_lightning.core.files import atomic_path
+from dlfd_lightning.evaluation.metrics import METRIC_NAMES, split_step_key, step_key
 
 __all__ = ["Benchmark", "BenchmarkRow", "format_results", "load_benchmark", "run_benchmark"]
 
@@ -203,9 +204,6 @@ def _newest(folder: Path, name: str) -> Path | None:
 
 def _run_row(bench: Benchmark, row: BenchmarkRow, seed: int, out: Path, encoder: str | None) -> dict[str, Any]:
     """Fit and test one row with one seed (resuming a killed run); its figures, checkpoint, times, size."""
-    from dlfd_lightning.datamodules.dlfd import DLfDDataModule
-    from dlfd_lightning.main import DLfDCLI
-    from dlfd_lightning.tasks.base import PoseTask
 
     folder = out / "runs" / f"{row.slug}-s{seed}"
     folder.mkdir(parents=True, exist_ok=True)
@@ -218,7 +216,7 @@ def _run_row(bench: Benchmark, row: BenchmarkRow, seed: int, out: Path, encoder:
         log.info("benchmark: %s seed %d resumes from %s", row.name, seed, last)
         args += ["--ckpt_path", str(last)]
     tic = time.perf_counter()
-    cli = DLfDCLI(PoseTask, DLfDDataModule, subclass_mode_model=True, args=args, save_config_kwargs={"overwrite": True})
+    cli = build_cli(args)
     wall = time.perf_counter() - tic
     log_dir = Path(cli.trainer.log_dir or folder)
     callback = cli.trainer.checkpoint_callback
@@ -405,7 +403,7 @@ def write_outputs(bench: Benchmark, runs: Sequence[dict[str, Any]], out: Path) -
 
 def _plots(bench: Benchmark, runs: Sequence[Mapping[str, Any]], folder: Path) -> None:
     """Error against horizon; the best row's trajectory and error over time on a test trial; ensemble sizes."""
-    from dlfd_lightning.plots import plot_error_by_horizon
+    from dlfd_lightning.evaluation.plots import plot_error_by_horizon
 
     folder.mkdir(parents=True, exist_ok=True)
     curves: dict[str, list[float]] = {}
@@ -460,10 +458,7 @@ def _trajectory_plot(bench: Benchmark, run: Mapping[str, Any], folder: Path) -> 
     The predictions of an earlier call are reused: a re-run of a finished benchmark predicts nothing again.
     """
     from dlfd_lightning.data.reader import read_trial
-    from dlfd_lightning.datamodules.dlfd import DLfDDataModule
-    from dlfd_lightning.main import DLfDCLI
-    from dlfd_lightning.plots import plot_trajectory
-    from dlfd_lightning.tasks.base import PoseTask
+    from dlfd_lightning.evaluation.plots import plot_trajectory
 
     slug = next(row.slug for row in bench.rows if row.name == run["name"])
     config = folder.parent / "runs" / f"{slug}-s{run['seed']}" / "config.yaml"  # written by _run_row
@@ -471,7 +466,7 @@ def _trajectory_plot(bench: Benchmark, run: Mapping[str, Any], folder: Path) -> 
     if _newest(predictions, "predictions.csv") is None:
         args = ["predict", "--config", str(config), "--ckpt_path", _scored(run["checkpoint"]),
                 "--trainer.default_root_dir", str(predictions)]  # fmt: skip
-        DLfDCLI(PoseTask, DLfDDataModule, subclass_mode_model=True, args=args, save_config_kwargs={"overwrite": True})
+        build_cli(args)
     written = _newest(predictions, "predictions.csv")
     if written is None:
         raise DatasetError(f"benchmark: predict of {run['name']} seed {run['seed']} wrote no predictions.csv")

@@ -7,8 +7,8 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from dlfd_lightning.errors import DatasetError
-from dlfd_lightning.files import atomic_path
+from dlfd_lightning.core.errors import DatasetError
+from dlfd_lightning.core.files import atomic_path
 
 # the learned model drawn boldly, each baseline in its own dashed style
 _STYLES: dict[str, dict[str, Any]] = {
@@ -112,7 +112,7 @@ def plot_error_by_size(
 
     Args:
         by_size: ``{k: {metric: value}}`` with metric keys ``pos_mm`` and ``pos_mm@h`` (see
-            :func:`~dlfd_lightning.metrics.step_key`), as an ensemble's test writes them.
+            :func:`~dlfd_lightning.evaluation.metrics.step_key`), as an ensemble's test writes them.
         path: the PNG to write (atomically).
         title: the figure's title.
         baselines: ``{name: {metric: value}}`` drawn as horizontal lines (the same keys), e.g. ``last_command``.
@@ -258,7 +258,7 @@ def plot_trajectory(predictions: str | Path, trial: Any, trial_number: int, path
     """Arm 2's commanded position on one trial, true against predicted (next command), with the band; and the error.
 
     Args:
-        predictions: a ``predictions.csv`` of :class:`~dlfd_lightning.callbacks.PredictionWriter` (rows of
+        predictions: a ``predictions.csv`` of :class:`~dlfd_lightning.training.callbacks.PredictionWriter` (rows of
             trial, t, step, pose and, for a model with a band, its std).
         trial: the :class:`~dlfd_lightning.data.reader.Trial` of ``trial_number`` (its commands f are the truth).
         trial_number: the trial to draw.

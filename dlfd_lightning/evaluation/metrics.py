@@ -14,7 +14,7 @@ from torch import Tensor
 from torchmetrics import Metric
 from torchmetrics.utilities import dim_zero_cat
 
-from dlfd_lightning.constants import POS_SLICE, QUAT_SLICE
+from dlfd_lightning.core.constants import POS_SLICE, QUAT_SLICE
 
 THRESHOLD = 0.01
 METRIC_NAMES = ("MAE", "AE", "MSE", "E>0.01", "pos_mm", "rot_deg")

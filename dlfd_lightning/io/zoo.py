@@ -11,7 +11,7 @@ an installed package finds it wherever it runs; ``DLFD_ZOO_DIR`` points elsewher
 layout). An entry with a ``url`` and no file is downloaded to ``<cache>/zoo`` on first use and verified the
 same way.
 
-    from dlfd_lightning.zoo import list_pretrained, load_pretrained
+    from dlfd_lightning.io.zoo import list_pretrained, load_pretrained
     list_pretrained()                       # ['fcnn_synthetic_p1p2']
     task = load_pretrained("fcnn_synthetic_p1p2")  # eval mode, its DataSpec in task.spec
 """
@@ -34,8 +34,8 @@ import torch
 from safetensors import safe_open
 from safetensors.torch import save_file
 
-from dlfd_lightning import constants as K
-from dlfd_lightning.checkpoints import (
+from dlfd_lightning.core import constants as K
+from dlfd_lightning.io.checkpoints import (
     CHECKPOINT_FORMAT,
     ZOO_PREFIX,
     class_path_of,
@@ -44,10 +44,10 @@ from dlfd_lightning.checkpoints import (
     read_checkpoint,
     read_state_dict,
 )
-from dlfd_lightning.errors import CheckpointError
-from dlfd_lightning.files import atomic_path
-from dlfd_lightning.metrics import step_key
-from dlfd_lightning.spec import DataSpec
+from dlfd_lightning.core.errors import CheckpointError
+from dlfd_lightning.core.files import atomic_path
+from dlfd_lightning.evaluation.metrics import step_key
+from dlfd_lightning.core.spec import DataSpec
 
 if TYPE_CHECKING:  # the tasks import this module's readers: a type only
     from dlfd_lightning.tasks.base import PoseTask
@@ -319,7 +319,7 @@ def zoo_dir() -> Path:
     try:
         return Path(str(importlib.resources.files(ZOO_PACKAGE)))
     except ModuleNotFoundError:  # a checkout on PYTHONPATH, or an install made before the zoo existed
-        checkout = Path(__file__).resolve().parents[1] / "zoo"
+        checkout = Path(__file__).resolve().parents[2] / "zoo"
         if checkout.is_dir():
             return checkout
         raise CheckpointError(

@@ -1,0 +1,1 @@
+"""Applications on the trained models: the benchmark, transfer to new views and the streaming policy."""

@@ -1,0 +1,153 @@
+"""The LightningCLI of ``fit``, ``validate``, ``test`` and ``predict``: the model built for the data's spec.
+
+``python -m dlfd_lightning fit|validate|test|predict`` runs :class:`DLfDCLI`; the benchmark and the ``features``
+command build it too.
+"""
+
+from __future__ import annotations
+
+import copy
+import warnings
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import lightning.pytorch as pl
+from lightning.pytorch.cli import LightningArgumentParser, LightningCLI, SaveConfigCallback
+from lightning.pytorch.utilities import rank_zero_info
+
+from dlfd_lightning.core.errors import CheckpointError
+from dlfd_lightning.datamodules.dlfd import DLfDDataModule
+from dlfd_lightning.io.checkpoints import ZOO_PREFIX, read_checkpoint, write_calibrated_checkpoint
+from dlfd_lightning.tasks.base import PoseTask
+from dlfd_lightning.tasks.ensemble import EnsembleTask
+from dlfd_lightning.training.callbacks import PredictionWriter
+from dlfd_lightning.training.ensemble_training import train_ensemble
+
+LIGHTNING_CKPT_NAMES = ("best", "last", "hpc", "registry")
+"""Values of ``--ckpt_path`` that Lightning resolves itself rather than naming a file."""
+
+
+class DLfDCLI(LightningCLI):
+    """LightningCLI whose model is built for the data's :class:`~dlfd_lightning.core.spec.DataSpec`.
+
+    ``fit`` of an :class:`~dlfd_lightning.tasks.ensemble.EnsembleTask` trains its members one after another
+    (see :mod:`~dlfd_lightning.training.ensemble_training`); ``predict`` writes its CSV unless told where already.
+    """
+
+    _fitted_checkpoint: str = ""
+
+    def add_arguments_to_parser(self, parser: LightningArgumentParser) -> None:
+        """Link the DataModule's spec into the model (a config never repeats a shape); add ``--test_after_fit``."""
+        parser.link_arguments("data.spec", "model.init_args.spec", apply_on="instantiate")
+        parser.add_argument(
+            "--test_after_fit",
+            type=bool,
+            default=False,
+            help="after fit, score the best checkpoint on the validation and the test trials, beside the baselines",
+        )
+
+    def parse_arguments(self, parser: LightningArgumentParser, args: Any) -> None:
+        """Parse, then read ``--ckpt_path`` once here, so a bad file is one clear message, not a traceback.
+
+        Lightning reads the file next (for its hyperparameters, then its weights); a damaged, foreign or
+        old checkpoint would fail there with an unpickling or argument error.
+        """
+        with warnings.catch_warnings():
+            # the package passes the arguments after its own subcommand on purpose: not the mistake Lightning warns of
+            warnings.filterwarnings("ignore", message="LightningCLI's args parameter")
+            super().parse_arguments(parser, args)
+        subcommand = self.config.get("subcommand")
+        ckpt_path = self.config[subcommand].get("ckpt_path") if subcommand else None
+        if ckpt_path and str(ckpt_path).startswith(ZOO_PREFIX):
+            raise CheckpointError(
+                f"--ckpt_path {ckpt_path}: a zoo entry holds weights, not a training state; start from it with "
+                f"--model.init_args.init_from {ckpt_path}"
+            )
+        if ckpt_path and ckpt_path not in LIGHTNING_CKPT_NAMES:
+            read_checkpoint(ckpt_path, "ckpt_path")
+
+    def fit(self, model: pl.LightningModule, **kwargs: Any) -> None:
+        """``Trainer.fit``; for an ensemble, its members one by one, then its one checkpoint.
+
+        Raises:
+            CheckpointError: For ``--ckpt_path`` with an ensemble (it resumes member by member by itself).
+        """
+        if not isinstance(model, EnsembleTask):
+            self.trainer.fit(model, **kwargs)
+            return
+        if kwargs.get("ckpt_path"):
+            raise CheckpointError(
+                "an ensemble resumes member by member from its folder: run the same fit command again, without "
+                "--ckpt_path"
+            )
+        folder = Path(self.trainer.default_root_dir) / "ensemble"
+        path = train_ensemble(model, self.datamodule, self._member_trainer, folder)
+        self._fitted_checkpoint = str(path)
+        rank_zero_info(f"wrote {path}: the ensemble of {len(model.members)} members")
+
+    def _member_trainer(self, k: int, folder: Path) -> pl.Trainer:
+        """A fresh Trainer of the configured settings for ensemble member ``k``, writing under ``folder``."""
+        settings = dict(self._get(self.config_init, "trainer", default={}))
+        callbacks = settings.get("callbacks") or []
+        callbacks = callbacks if isinstance(callbacks, list) else [callbacks]
+        # copies: a callback (ModelCheckpoint, EarlyStopping) keeps its state, which is one member's
+        settings["callbacks"] = [copy.deepcopy(c) for c in callbacks if not isinstance(c, SaveConfigCallback)]
+        if isinstance(settings.get("logger"), (pl.loggers.Logger, list)):
+            settings["logger"] = copy.deepcopy(settings["logger"])
+        settings["default_root_dir"] = str(folder)
+        return self.trainer_class(**settings)
+
+    def after_fit(self) -> None:
+        """Score the best (else the last) weights on the validation, then the test trials (``test_after_fit``).
+
+        Both tables are printed and written beside the logs (``val_metrics.json``, ``test_metrics.json``). A
+        model with a band (KF-RMLP, an ensemble) first calibrates it on the validation trials and writes the
+        calibrated copy of the checkpoint (``<name>-calibrated.ckpt``), which the tables then score.
+        """
+        if not self.config["fit"].get("test_after_fit"):
+            return
+        callback = self.trainer.checkpoint_callback
+        best = self._fitted_checkpoint or (getattr(callback, "best_model_path", "") if callback is not None else "")
+        model = self.model
+        bands = getattr(model, "bands", None)
+        # verbose=False: the package prints its own table of every predictor; Lightning's would repeat it
+        if bands is not None:
+            bands.fit_on_validation = True
+            self.trainer.validate(model, datamodule=self.datamodule, ckpt_path=best or None, verbose=False)
+            if best:  # else (a fast_dev_run, say) the weights in memory are scored, calibrated in memory
+                best = str(write_calibrated_checkpoint(best, bands))
+                rank_zero_info(f"wrote {best}: the band calibrated on the validation trials")
+        self.trainer.validate(model, datamodule=self.datamodule, ckpt_path=best or None, verbose=False)
+        self.trainer.test(model, datamodule=self.datamodule, ckpt_path=best or None, verbose=False)
+
+    def before_predict(self) -> None:
+        """Write the predictions to ``<log dir>/predictions.csv`` unless a PredictionWriter is configured."""
+        callbacks: list[pl.Callback] = self.trainer.callbacks  # type: ignore[attr-defined]
+        if not any(isinstance(c, PredictionWriter) for c in callbacks):
+            callbacks.append(PredictionWriter())
+
+    def after_predict(self) -> None:
+        """Say where the predictions went."""
+        for callback in self.trainer.callbacks:  # type: ignore[attr-defined]
+            if isinstance(callback, PredictionWriter) and callback.written is not None:
+                rank_zero_info(f"wrote {callback.written}: one row per window and horizon step")
+
+
+def build_cli(args: Sequence[str] | None, run: bool = True, **kwargs: Any) -> DLfDCLI:
+    """The package's :class:`DLfDCLI` over every task and the DLfDDataModule.
+
+    Args:
+        args: The command line after ``python -m dlfd_lightning`` (``fit --config ...``); None reads ``sys.argv``.
+        run: Run the subcommand (else only parse and instantiate: ``args`` then has no subcommand).
+        **kwargs: Further LightningCLI arguments (``save_config_kwargs``, ``trainer_defaults``, ...).
+    """
+    kwargs.setdefault("save_config_kwargs", {"overwrite": True})  # a rerun in the same folder replaces its config
+    return DLfDCLI(
+        PoseTask,
+        DLfDDataModule,
+        subclass_mode_model=True,
+        args=None if args is None else list(args),
+        run=run,
+        **kwargs,
+    )
