@@ -19,17 +19,13 @@ import lightning.pytorch as pl
 from lightning.pytorch.cli import LightningArgumentParser, LightningCLI, SaveConfigCallback
 from lightning.pytorch.utilities import rank_zero_info
 
-from dlfd_lightning.training.callbacks import PredictionWriter
-from dlfd_lightning.io.checkpoints import (
-    ZOO_PREFIX,
-    convert_checkpoint,
-    load_task,
-    read_checkpoint,
-    write_calibrated_checkpoint,
-)
-from dlfd_lightning.datamodules.dlfd import DLfDDataModule
 from dlfd_lightning.core.errors import CheckpointError, DatasetError
+from dlfd_lightning.datamodules.dlfd import DLfDDataModule
+from dlfd_lightning.io.checkpoints import load_task, read_checkpoint, write_calibrated_checkpoint
+from dlfd_lightning.io.convert import convert_checkpoint
+from dlfd_lightning.io.format import ZOO_PREFIX
 from dlfd_lightning.tasks.base import PoseTask
+from dlfd_lightning.training.callbacks import PredictionWriter
 
 LIGHTNING_CKPT_NAMES = ("best", "last", "hpc", "registry")
 """Values of ``--ckpt_path`` that Lightning resolves itself rather than naming a file."""
@@ -264,7 +260,6 @@ def transfer_main(args: Sequence[str]) -> None:
     from jsonargparse import ArgumentParser as DataParser
 
     from dlfd_lightning.apps import transfer
-
     from dlfd_lightning.io import zoo
 
     parser = argparse.ArgumentParser(

@@ -14,7 +14,7 @@ import pytest
 import torch
 from lightning.pytorch import LightningModule
 
-from dlfd_lightning.io.checkpoints import CHECKPOINT_FORMAT, FORMAT_KEY
+from dlfd_lightning.io.format import CHECKPOINT_FORMAT, FORMAT_KEY
 
 REPO = Path(__file__).resolve().parents[1]
 QUICKSTART = str(REPO / "configs" / "quickstart.yaml")

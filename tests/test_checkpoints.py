@@ -12,15 +12,11 @@ from helpers import ONE_SHORT_EPOCH, QUICKSTART, REPO, cli_args, save_task_check
 
 from dlfd_lightning import CNNRegressionTask, DataSpec, DLfDDataModule, KFRMLPTask
 from dlfd_lightning.core import constants as K
-from dlfd_lightning.io.checkpoints import (
-    CHECKPOINT_FORMAT,
-    FORMAT_KEY,
-    convert_checkpoint,
-    encoder_hash,
-    load_encoder,
-    read_checkpoint,
-)
 from dlfd_lightning.core.errors import CheckpointError
+from dlfd_lightning.io.checkpoints import read_checkpoint
+from dlfd_lightning.io.convert import convert_checkpoint
+from dlfd_lightning.io.encoders import encoder_hash, load_encoder
+from dlfd_lightning.io.format import CHECKPOINT_FORMAT, FORMAT_KEY
 from dlfd_lightning.main import main
 
 KF_RMLP = str(REPO / "configs" / "synthetic" / "kf_rmlp.yaml")

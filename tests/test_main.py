@@ -12,8 +12,8 @@ import torch
 from helpers import QUICKSTART, cli_args
 
 from dlfd_lightning.core import constants as K
-from dlfd_lightning.io.checkpoints import CHECKPOINT_FORMAT
 from dlfd_lightning.datamodules.dlfd import DLfDDataModule
+from dlfd_lightning.io.format import CHECKPOINT_FORMAT
 from dlfd_lightning.main import DLfDCLI, main
 from dlfd_lightning.tasks.base import PoseTask
 from dlfd_lightning.tasks.regression import CNNRegressionTask

@@ -17,10 +17,10 @@ import torch
 from conftest import REAL_ROOT
 from helpers import REPO
 
-from dlfd_lightning.io import zoo
-from dlfd_lightning.core.errors import CheckpointError
-from dlfd_lightning.main import main
 from dlfd_lightning.apps.policy import Policy
+from dlfd_lightning.core.errors import CheckpointError
+from dlfd_lightning.io import zoo
+from dlfd_lightning.main import main
 from dlfd_lightning.tasks.regression import CNNRegressionTask
 
 ENTRIES = zoo.list_pretrained()
@@ -144,7 +144,7 @@ def test_the_file_is_checked_against_the_registrys_task_and_views(
 def test_a_model_of_features_names_the_entry_whose_encoder_wrote_them(
     tiny_entry: zoo.Weights, tiny_root: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    from dlfd_lightning.io.checkpoints import load_encoder
+    from dlfd_lightning.io.encoders import load_encoder
     from dlfd_lightning.tasks.sequence import RecurrentTask
 
     encoder = load_encoder("zoo:tiny")[0]
@@ -276,7 +276,7 @@ def test_fit_starts_from_a_zoo_entry_or_a_checkpoint_and_refuses_other_data_and_
     )  # fmt: skip
     monkeypatch.setitem(zoo.REGISTRY, "start", entry)
     # the entry serves as an encoder too: the same encoder, so the same feature cache entries
-    from dlfd_lightning.io.checkpoints import load_encoder
+    from dlfd_lightning.io.encoders import load_encoder
 
     assert load_encoder("zoo:start")[0].identity == load_encoder(source)[0].identity
     frozen = ("--optimizer", "torch.optim.SGD", "--optimizer.lr", "0.0")  # one epoch that changes nothing

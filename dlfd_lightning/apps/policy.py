@@ -24,11 +24,13 @@ import numpy as np
 import torch
 
 from dlfd_lightning.core import constants as K
-from dlfd_lightning.io.checkpoints import ZOO_PREFIX, load_encoder, load_task
+from dlfd_lightning.core.errors import CheckpointError, DatasetError
 from dlfd_lightning.data.frames import FrameSpec, preprocess_frame
 from dlfd_lightning.data.reader import align_quaternions, read_calibration
 from dlfd_lightning.data.windows import last_commands, robot_state
-from dlfd_lightning.core.errors import CheckpointError, DatasetError
+from dlfd_lightning.io.checkpoints import load_task
+from dlfd_lightning.io.encoders import load_encoder
+from dlfd_lightning.io.format import ZOO_PREFIX
 from dlfd_lightning.models.encoder import FrozenEncoder, ViewEncoder
 from dlfd_lightning.tasks.base import PoseTask
 

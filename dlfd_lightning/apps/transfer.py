@@ -42,12 +42,12 @@ from lightning.pytorch.callbacks import EarlyStopping, ModelCheckpoint
 from torch import Tensor, nn
 
 from dlfd_lightning.core import constants as K
-from dlfd_lightning.evaluation.baselines import BASELINES
-from dlfd_lightning.io.checkpoints import class_path_of, import_task_class
 from dlfd_lightning.core.errors import CheckpointError, DatasetError
 from dlfd_lightning.core.files import atomic_path
-from dlfd_lightning.evaluation.metrics import reported_steps, step_key
 from dlfd_lightning.core.spec import DataSpec
+from dlfd_lightning.evaluation.baselines import BASELINES
+from dlfd_lightning.evaluation.metrics import reported_steps, step_key
+from dlfd_lightning.io.format import class_path_of, import_task_class
 
 __all__ = [
     "FINETUNE_MODES",

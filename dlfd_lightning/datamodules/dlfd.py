@@ -13,8 +13,9 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset, Subset
 
-from dlfd_lightning.io.checkpoints import load_encoder
 from dlfd_lightning.core.constants import ALL_VIEWS
+from dlfd_lightning.core.errors import CheckpointError, DatasetError
+from dlfd_lightning.core.spec import DataSpec
 from dlfd_lightning.data.features import FeatureCache, FeatureJob
 from dlfd_lightning.data.frames import FrameCache, FrameSpec, VideoJob
 from dlfd_lightning.data.reader import (
@@ -25,11 +26,10 @@ from dlfd_lightning.data.reader import (
     read_calibration,
     read_trial,
 )
+from dlfd_lightning.data.sampling import EpochSampler, ResumableLoader, evaluation_sampler, global_seed
 from dlfd_lightning.data.stats import fit_stats
 from dlfd_lightning.data.windows import TrialSequence, WindowDataset, collate_windows, robot_state, state_fields
-from dlfd_lightning.core.errors import CheckpointError, DatasetError
-from dlfd_lightning.data.sampling import EpochSampler, ResumableLoader, evaluation_sampler, global_seed
-from dlfd_lightning.core.spec import DataSpec
+from dlfd_lightning.io.encoders import load_encoder
 
 log = logging.getLogger(__name__)
 

@@ -35,19 +35,14 @@ from safetensors import safe_open
 from safetensors.torch import save_file
 
 from dlfd_lightning.core import constants as K
-from dlfd_lightning.io.checkpoints import (
-    CHECKPOINT_FORMAT,
-    ZOO_PREFIX,
-    class_path_of,
-    import_task_class,
-    load_encoder,
-    read_checkpoint,
-    read_state_dict,
-)
 from dlfd_lightning.core.errors import CheckpointError
 from dlfd_lightning.core.files import atomic_path
-from dlfd_lightning.evaluation.metrics import step_key
 from dlfd_lightning.core.spec import DataSpec
+from dlfd_lightning.evaluation.metrics import step_key
+from dlfd_lightning.io.checkpoints import read_checkpoint
+from dlfd_lightning.io.encoders import load_encoder
+from dlfd_lightning.io.format import CHECKPOINT_FORMAT, ZOO_PREFIX, class_path_of, import_task_class
+from dlfd_lightning.io.weights import read_state_dict
 
 if TYPE_CHECKING:  # the tasks import this module's readers: a type only
     from dlfd_lightning.tasks.base import PoseTask

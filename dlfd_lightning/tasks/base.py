@@ -24,20 +24,12 @@ from lightning.pytorch.utilities import rank_zero_info
 from torch import Tensor, nn
 
 from dlfd_lightning.core import constants as K
-from dlfd_lightning.evaluation.bands import Bands
-from dlfd_lightning.evaluation.baselines import BASELINES
-from dlfd_lightning.io.checkpoints import (
-    CHECKPOINT_FORMAT,
-    FORMAT_KEY,
-    TASK_CLASS_KEY,
-    check_format,
-    checkpoint_spec,
-    class_path_of,
-    load_backbone_weights,
-    read_checkpoint,
-)
 from dlfd_lightning.core.distributed import report_folder
 from dlfd_lightning.core.errors import CheckpointError
+from dlfd_lightning.core.spec import DataSpec, SpecLike
+from dlfd_lightning.data.sampling import seed_batch
+from dlfd_lightning.evaluation.bands import Bands
+from dlfd_lightning.evaluation.baselines import BASELINES
 from dlfd_lightning.evaluation.metrics import (
     METRIC_NAMES,
     PoseErrors,
@@ -47,14 +39,22 @@ from dlfd_lightning.evaluation.metrics import (
     split_step_key,
     step_key,
 )
+from dlfd_lightning.evaluation.plots import plot_error_by_horizon, plot_error_by_trial
+from dlfd_lightning.io.checkpoints import read_checkpoint
+from dlfd_lightning.io.format import (
+    CHECKPOINT_FORMAT,
+    FORMAT_KEY,
+    TASK_CLASS_KEY,
+    check_format,
+    checkpoint_spec,
+    class_path_of,
+)
+from dlfd_lightning.io.weights import load_backbone_weights
 from dlfd_lightning.models.augment import FrameAugment
 from dlfd_lightning.models.encoder import ViewEncoder
 from dlfd_lightning.models.fusion import Fusion
 from dlfd_lightning.models.heads import zero_output_layer
 from dlfd_lightning.models.normalizer import Normalizer
-from dlfd_lightning.evaluation.plots import plot_error_by_horizon, plot_error_by_trial
-from dlfd_lightning.data.sampling import seed_batch
-from dlfd_lightning.core.spec import DataSpec, SpecLike
 
 log = logging.getLogger(__name__)
 

@@ -48,12 +48,12 @@ from lightning.pytorch.utilities import rank_zero_info, rank_zero_warn
 from torch import Tensor
 
 from dlfd_lightning.core import constants as K
-from dlfd_lightning.io.checkpoints import read_fusion
 from dlfd_lightning.core.errors import CheckpointError
+from dlfd_lightning.core.spec import SpecLike
+from dlfd_lightning.io.encoders import read_fusion
 from dlfd_lightning.models.jacobian import batched_jacobian
 from dlfd_lightning.models.rmlp import Activation, RecurrentMLP
 from dlfd_lightning.optim.ekf import EKFMeasurement, EKFMode, EKFStepResult, ExtendedKalmanFilter
-from dlfd_lightning.core.spec import SpecLike
 from dlfd_lightning.tasks.base import PoseTask
 
 FUSION_WIDTHS: Final = ("image_features", "state_features", "calibration_features")

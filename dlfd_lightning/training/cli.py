@@ -18,7 +18,8 @@ from lightning.pytorch.utilities import rank_zero_info
 
 from dlfd_lightning.core.errors import CheckpointError
 from dlfd_lightning.datamodules.dlfd import DLfDDataModule
-from dlfd_lightning.io.checkpoints import ZOO_PREFIX, read_checkpoint, write_calibrated_checkpoint
+from dlfd_lightning.io.checkpoints import read_checkpoint, write_calibrated_checkpoint
+from dlfd_lightning.io.format import ZOO_PREFIX
 from dlfd_lightning.tasks.base import PoseTask
 from dlfd_lightning.tasks.ensemble import EnsembleTask
 from dlfd_lightning.training.callbacks import PredictionWriter

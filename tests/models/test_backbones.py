@@ -9,8 +9,8 @@ import torch
 import torchvision
 from torch import nn
 
-from dlfd_lightning.io.checkpoints import load_backbone_weights
 from dlfd_lightning.core.errors import CheckpointError
+from dlfd_lightning.io.weights import load_backbone_weights
 from dlfd_lightning.models.backbones import BACKBONES, FCNN, LeNet, build_backbone
 
 # The big torchvision nets are slow on CPU: batch 1 at the smallest size they accept (32x32) and a

@@ -10,10 +10,10 @@ import torch
 from helpers import ONE_SHORT_EPOCH, QUICKSTART, cli_args
 
 from dlfd_lightning.core import constants as K
-from dlfd_lightning.io.checkpoints import load_encoder
-from dlfd_lightning.data.features import FeatureCache
-from dlfd_lightning.main import main
 from dlfd_lightning.core.spec import DataSpec
+from dlfd_lightning.data.features import FeatureCache
+from dlfd_lightning.io.encoders import load_encoder
+from dlfd_lightning.main import main
 from dlfd_lightning.tasks.sequence import RecurrentTask
 
 REPO = Path(__file__).resolve().parents[2]
