@@ -23,9 +23,9 @@ import numpy as np
 import torch
 from _common import DEFAULT_ROOT
 
+from dlfd_lightning.apps.policy import Measurement, Policy
 from dlfd_lightning.data.frames import FrameSpec, preprocess_frame
 from dlfd_lightning.data.reader import read_trial
-from dlfd_lightning.apps.policy import Measurement, Policy
 
 GOAL_MS = 10.0
 

@@ -51,17 +51,17 @@ __all__ = [
 ]
 
 if TYPE_CHECKING:
-    from dlfd_lightning.datamodules.dlfd import DLfDDataModule
-    from dlfd_lightning.training.ensemble_training import train_ensemble
     from dlfd_lightning.core.errors import CheckpointError, DatasetError
+    from dlfd_lightning.core.spec import DataSpec
+    from dlfd_lightning.datamodules.dlfd import DLfDDataModule
     from dlfd_lightning.evaluation.metrics import PoseErrors
     from dlfd_lightning.optim.ekf import ExtendedKalmanFilter
-    from dlfd_lightning.core.spec import DataSpec
     from dlfd_lightning.tasks.base import PoseTask
     from dlfd_lightning.tasks.ensemble import EnsembleTask
     from dlfd_lightning.tasks.kf_rmlp import KFRMLPTask
     from dlfd_lightning.tasks.regression import CNNRegressionTask
     from dlfd_lightning.tasks.sequence import RecurrentTask
+    from dlfd_lightning.training.ensemble_training import train_ensemble
 
 
 __getattr__, __dir__ = lazy_exports("dlfd_lightning", _EXPORTS)

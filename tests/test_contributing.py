@@ -12,8 +12,8 @@ from lightning.pytorch.cli import OptimizerCallable
 from torch import Tensor
 
 from dlfd_lightning.core import constants as K
-from dlfd_lightning.models.heads import DenseHead
 from dlfd_lightning.core.spec import DataSpec, SpecLike
+from dlfd_lightning.models.heads import DenseHead
 from dlfd_lightning.tasks.base import PoseTask, adam
 
 

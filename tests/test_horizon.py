@@ -15,11 +15,11 @@ from helpers import ONE_SHORT_EPOCH, QUICKSTART, cli_args
 
 from dlfd_lightning import CNNRegressionTask, DLfDDataModule, KFRMLPTask, RecurrentTask
 from dlfd_lightning.core import constants as K
-from dlfd_lightning.evaluation.baselines import BASELINES
 from dlfd_lightning.core.errors import DatasetError
-from dlfd_lightning.main import main
-from dlfd_lightning.evaluation.plots import plot_runs_by_horizon
 from dlfd_lightning.core.spec import DataSpec
+from dlfd_lightning.evaluation.baselines import BASELINES
+from dlfd_lightning.evaluation.plots import plot_runs_by_horizon
+from dlfd_lightning.main import main
 from dlfd_lightning.tasks.base import PoseTask
 
 H, B, N, V = 3, 5, 2, 2

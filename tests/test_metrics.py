@@ -5,9 +5,9 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from dlfd_lightning.evaluation.baselines import BASELINES, constant_velocity, last_command, persistence
 from dlfd_lightning.data.stats import fit_stats
 from dlfd_lightning.data.windows import TrialSequence
+from dlfd_lightning.evaluation.baselines import BASELINES, constant_velocity, last_command, persistence
 from dlfd_lightning.evaluation.metrics import PoseErrors, reported_steps, rotation_error_deg, split_step_key, step_key
 from dlfd_lightning.models.normalizer import Normalizer
 

@@ -10,12 +10,12 @@ import pytest
 import torch
 from helpers import ONE_SHORT_EPOCH, QUICKSTART, cli_args, read_video
 
+from dlfd_lightning.apps.policy import Measurement, Policy
 from dlfd_lightning.core import constants as K
+from dlfd_lightning.core.errors import CheckpointError, DatasetError
 from dlfd_lightning.data.reader import Trial, read_calibration, read_trial
 from dlfd_lightning.datamodules.dlfd import DLfDDataModule
-from dlfd_lightning.core.errors import CheckpointError, DatasetError
 from dlfd_lightning.main import main
-from dlfd_lightning.apps.policy import Measurement, Policy
 from dlfd_lightning.tasks.base import PoseTask
 
 REPO = Path(__file__).resolve().parents[1]

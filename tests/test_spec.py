@@ -12,8 +12,8 @@ import pytest
 import torch
 
 from dlfd_lightning.core import constants as K
-from dlfd_lightning.datamodules.dlfd import DLfDDataModule
 from dlfd_lightning.core.spec import DataSpec
+from dlfd_lightning.datamodules.dlfd import DLfDDataModule
 
 PACKAGE = Path(__file__).resolve().parents[1] / "dlfd_lightning"
 

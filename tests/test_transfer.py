@@ -13,15 +13,15 @@ import yaml
 from conftest import TINY_VIEWS
 from helpers import only
 
-from dlfd_lightning.io import zoo
+from dlfd_lightning.apps.transfer import map_views, retarget, set_trainable
+from dlfd_lightning.core.errors import CheckpointError
 from dlfd_lightning.data.synthetic import write_synthetic_dataset
 from dlfd_lightning.datamodules.dlfd import DLfDDataModule
-from dlfd_lightning.core.errors import CheckpointError
+from dlfd_lightning.io import zoo, zoo_registry
 from dlfd_lightning.main import main
 from dlfd_lightning.tasks.kf_rmlp import KFRMLPTask
 from dlfd_lightning.tasks.regression import CNNRegressionTask
 from dlfd_lightning.tasks.sequence import RecurrentTask
-from dlfd_lightning.apps.transfer import map_views, retarget, set_trainable
 
 SPEC = {"views": list(TINY_VIEWS), "window": 1, "image_size": [24, 32]}
 DATA = {"views": list(TINY_VIEWS), "window": 1, "image_size": [24, 32], "batch_size": 8, "cache_workers": 0}
@@ -58,11 +58,11 @@ def source_entry(tiny_root: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatc
     _, digest = zoo.save_entry(task, folder / "source")
     data = {**DATA, "root": str(tiny_root), "cache_dir": str(tmp_path / "cache"), "split_seed": 1}
     (folder / "source" / "config.yaml").write_text(yaml.safe_dump({"data": data}))
-    entry = zoo.Weights(
+    entry = zoo_registry.Weights(
         "source", digest, "dlfd_lightning.tasks.regression.CNNRegressionTask", TINY_VIEWS, 1, (24, 32), 1, "tiny"
     )
     monkeypatch.setenv(zoo.ZOO_DIR_VARIABLE, str(folder))
-    monkeypatch.setitem(zoo.REGISTRY, "source", entry)
+    monkeypatch.setitem(zoo_registry.REGISTRY, "source", entry)
     return "zoo:source"
 
 

@@ -8,10 +8,10 @@ import pytest
 import torch
 
 from dlfd_lightning.core import constants as K
-from dlfd_lightning.data.reader import pose_from_matrices
 from dlfd_lightning.core.errors import DatasetError
-from dlfd_lightning.evaluation.metrics import PoseErrors
 from dlfd_lightning.core.spec import DataSpec
+from dlfd_lightning.data.reader import pose_from_matrices
+from dlfd_lightning.evaluation.metrics import PoseErrors
 from dlfd_lightning.tasks.regression import CNNRegressionTask
 
 # label statistics far from (0, 1), so a metric computed in raw units instead of z-units shows

@@ -19,7 +19,8 @@ from helpers import REPO
 
 from dlfd_lightning.apps.policy import Policy
 from dlfd_lightning.core.errors import CheckpointError
-from dlfd_lightning.io import zoo
+from dlfd_lightning.io import zoo, zoo_registry
+from dlfd_lightning.io.pretrained import load_pretrained
 from dlfd_lightning.main import main
 from dlfd_lightning.tasks.regression import CNNRegressionTask
 
@@ -29,12 +30,12 @@ TINY_SPEC = {"views": ["p1_left", "p2_left"], "window": 1, "image_size": [24, 32
 
 
 @pytest.fixture
-def tiny_entry(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> zoo.Weights:
+def tiny_entry(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> zoo_registry.Weights:
     """An untrained tiny CNN written as an entry of a private zoo folder and registered under ``tiny``."""
     task = CNNRegressionTask(backbone="fcnn", backbone_kwargs={"widths": [4, 8]}, spec=TINY_SPEC)
     folder = tmp_path / "zoo"
     _, digest = zoo.save_entry(task, folder / "tiny")
-    weights = zoo.Weights(
+    weights = zoo_registry.Weights(
         name="tiny",
         sha256=digest,
         task_class="dlfd_lightning.tasks.regression.CNNRegressionTask",
@@ -46,7 +47,7 @@ def tiny_entry(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> zoo.Weights:
     )
     monkeypatch.setenv(zoo.ZOO_DIR_VARIABLE, str(folder))
     monkeypatch.setenv("DLFD_CACHE_DIR", str(tmp_path / "cache"))
-    monkeypatch.setitem(zoo.REGISTRY, "tiny", weights)
+    monkeypatch.setitem(zoo_registry.REGISTRY, "tiny", weights)
     return weights
 
 
@@ -55,7 +56,7 @@ def test_every_entry_verifies_loads_by_name_and_gives_its_recorded_output(name: 
     weights = zoo.get_weights(name)
     path = zoo.verify(name)
     assert path.read_bytes()[8:9] == b"{"  # a safetensors file: a length, then a JSON header; no pickle
-    task = zoo.load_pretrained(f"zoo:{name}")
+    task = load_pretrained(f"zoo:{name}")
     assert not task.training and not any(p.requires_grad for p in task.parameters())
     assert list(task.spec.views) == list(weights.views) and list(task.spec.image_size) == list(weights.image_size)
     recorded = json.loads((path.parent / zoo.CHECK_FILE).read_text())["poses"]
@@ -76,22 +77,22 @@ def test_the_zoo_is_small_and_every_subpackage_is_installed() -> None:
 
 
 def test_a_flipped_byte_is_refused_by_load_and_by_zoo_verify(
-    tiny_entry: zoo.Weights, capsys: pytest.CaptureFixture[str]
+    tiny_entry: zoo_registry.Weights, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    zoo.load_pretrained("tiny")  # intact: loads
+    load_pretrained("tiny")  # intact: loads
     path = zoo.zoo_dir() / tiny_entry.file
     data = bytearray(path.read_bytes())
     data[-1] ^= 0x01
     path.write_bytes(bytes(data))
     with pytest.raises(CheckpointError, match=rf"'tiny': {path} has sha256 [0-9a-f]{{64}}, the registry expects"):
-        zoo.load_pretrained("tiny")
+        load_pretrained("tiny")
     with pytest.raises(SystemExit) as exc:
         main(["zoo", "verify", "tiny"])
     assert exc.value.code == 2 and "the registry expects" in capsys.readouterr().err
 
 
 def test_a_zoo_entry_is_no_training_state_to_resume(
-    tiny_entry: zoo.Weights, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+    tiny_entry: zoo_registry.Weights, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     from helpers import QUICKSTART
 
@@ -101,26 +102,26 @@ def test_a_zoo_entry_is_no_training_state_to_resume(
     assert "start from it with --model.init_args.init_from zoo:tiny" in capsys.readouterr().err
 
 
-def test_missing_files_and_unknown_names_are_named(tiny_entry: zoo.Weights) -> None:
+def test_missing_files_and_unknown_names_are_named(tiny_entry: zoo_registry.Weights) -> None:
     with pytest.raises(CheckpointError, match=r"the zoo has no entry 'nope'; it has \[.*'tiny'"):
-        zoo.load_pretrained("zoo:nope")
+        load_pretrained("zoo:nope")
     (zoo.zoo_dir() / tiny_entry.file).unlink()
     with pytest.raises(CheckpointError, match="is missing and the entry has no url"):
-        zoo.load_pretrained("tiny")
+        load_pretrained("tiny")
 
 
 def test_an_entry_with_only_a_url_is_downloaded_once_and_verified(
-    tiny_entry: zoo.Weights, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+    tiny_entry: zoo_registry.Weights, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     shipped = zoo.zoo_dir() / tiny_entry.file
     remote = tmp_path / "remote" / "weights.safetensors"  # a file:// url: no network in tests
     remote.parent.mkdir()
     shipped.rename(remote)
-    monkeypatch.setitem(zoo.REGISTRY, "tiny", replace(tiny_entry, url=remote.as_uri()))
+    monkeypatch.setitem(zoo_registry.REGISTRY, "tiny", replace(tiny_entry, url=remote.as_uri()))
     cached = tmp_path / "cache" / "zoo" / tiny_entry.file
     assert zoo.verify("tiny") == cached and cached.is_file()
     remote.unlink()  # now served from the cache
-    zoo.load_pretrained("tiny")
+    load_pretrained("tiny")
 
     cached.unlink()
     remote.write_bytes(b"not the weights")
@@ -130,19 +131,19 @@ def test_an_entry_with_only_a_url_is_downloaded_once_and_verified(
 
 
 def test_the_file_is_checked_against_the_registrys_task_and_views(
-    tiny_entry: zoo.Weights, monkeypatch: pytest.MonkeyPatch
+    tiny_entry: zoo_registry.Weights, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    monkeypatch.setitem(zoo.REGISTRY, "tiny", replace(tiny_entry, views=("p2_left", "p1_left")))
+    monkeypatch.setitem(zoo_registry.REGISTRY, "tiny", replace(tiny_entry, views=("p2_left", "p1_left")))
     with pytest.raises(CheckpointError, match=r"built for views \['p1_left', 'p2_left'\].*registry says \['p2_left'"):
-        zoo.load_pretrained("tiny")
+        load_pretrained("tiny")
     task_class = "dlfd_lightning.tasks.sequence.RecurrentTask"
-    monkeypatch.setitem(zoo.REGISTRY, "tiny", replace(tiny_entry, task_class=task_class))
+    monkeypatch.setitem(zoo_registry.REGISTRY, "tiny", replace(tiny_entry, task_class=task_class))
     with pytest.raises(CheckpointError, match=r"holds a dlfd_lightning\.tasks\.regression\.CNNRegressionTask"):
-        zoo.load_pretrained("tiny")
+        load_pretrained("tiny")
 
 
 def test_a_model_of_features_names_the_entry_whose_encoder_wrote_them(
-    tiny_entry: zoo.Weights, tiny_root: Path, monkeypatch: pytest.MonkeyPatch
+    tiny_entry: zoo_registry.Weights, tiny_root: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     from dlfd_lightning.io.encoders import load_encoder
     from dlfd_lightning.tasks.sequence import RecurrentTask
@@ -154,10 +155,10 @@ def test_a_model_of_features_names_the_entry_whose_encoder_wrote_them(
     for parameter in head.head.parameters():  # not the zero start: the output depends on the frames
         torch.nn.init.normal_(parameter, std=0.5)
     _, digest = zoo.save_entry(head, zoo.zoo_dir() / "tiny_gru")
-    gru = zoo.Weights("tiny_gru", digest, "dlfd_lightning.tasks.sequence.RecurrentTask", tiny_entry.views, 1,
+    gru = zoo_registry.Weights("tiny_gru", digest, "dlfd_lightning.tasks.sequence.RecurrentTask", tiny_entry.views, 1,
                       (24, 32), 1, "none: untrained", encoder="tiny")  # fmt: skip
-    monkeypatch.setitem(zoo.REGISTRY, "tiny_gru", gru)
-    assert zoo.load_pretrained("tiny_gru").spec.encoder_hash == encoder.identity
+    monkeypatch.setitem(zoo_registry.REGISTRY, "tiny_gru", gru)
+    assert load_pretrained("tiny_gru").spec.encoder_hash == encoder.identity
     # its policy takes raw frames: they go through the named entry's encoder, as the cached features did
     from test_policy import _stream
 
@@ -166,19 +167,19 @@ def test_a_model_of_features_names_the_entry_whose_encoder_wrote_them(
     trial = read_trial(tiny_root, 1, tiny_entry.views)
     poses, _ = _stream(Policy.from_pretrained("tiny_gru", root=tiny_root), trial)
     assert np.isfinite(poses).all() and poses.shape == (len(trial.arm2_pose), 1, 7)
-    monkeypatch.setitem(zoo.REGISTRY, "tiny_gru", replace(gru, encoder=None))
+    monkeypatch.setitem(zoo_registry.REGISTRY, "tiny_gru", replace(gru, encoder=None))
     with pytest.raises(CheckpointError, match="reads cached features but the registry names no encoder"):
-        zoo.load_pretrained("tiny_gru")
+        load_pretrained("tiny_gru")
     other = CNNRegressionTask(backbone="fcnn", backbone_kwargs={"widths": [4, 4]}, spec=TINY_SPEC)
     _, other_digest = zoo.save_entry(other, zoo.zoo_dir() / "other")
-    monkeypatch.setitem(zoo.REGISTRY, "other", replace(tiny_entry, name="other", sha256=other_digest))
-    monkeypatch.setitem(zoo.REGISTRY, "tiny_gru", replace(gru, encoder="other"))
+    monkeypatch.setitem(zoo_registry.REGISTRY, "other", replace(tiny_entry, name="other", sha256=other_digest))
+    monkeypatch.setitem(zoo_registry.REGISTRY, "tiny_gru", replace(gru, encoder="other"))
     with pytest.raises(CheckpointError, match=r"trained on the features of encoder .* but its encoder entry 'other'"):
-        zoo.load_pretrained("tiny_gru")
+        load_pretrained("tiny_gru")
 
 
 def test_export_writes_an_entry_that_loads_as_the_checkpoint_predicts(
-    tiny_entry: zoo.Weights, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+    tiny_entry: zoo_registry.Weights, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     from helpers import save_task_checkpoint
 
@@ -193,14 +194,14 @@ def test_export_writes_an_entry_that_loads_as_the_checkpoint_predicts(
     torch.save(checkpoint, ckpt)
     main(["zoo", "export", str(ckpt), str(zoo.zoo_dir() / "tiny")])
     digest = capsys.readouterr().out.split("sha256 ")[1].strip()
-    zoo.REGISTRY["tiny"] = replace(tiny_entry, sha256=digest)
-    loaded = zoo.load_pretrained("tiny")
+    zoo_registry.REGISTRY["tiny"] = replace(tiny_entry, sha256=digest)
+    loaded = load_pretrained("tiny")
     recorded = json.loads((zoo.zoo_dir() / "tiny" / zoo.CHECK_FILE).read_text())["poses"]
     np.testing.assert_allclose(zoo.check_output(loaded), recorded, rtol=1e-6)
     np.testing.assert_allclose(zoo.check_output(loaded), zoo.check_output(task.eval()), rtol=1e-6)
 
 
-def test_a_policy_from_the_zoo_streams_a_trial(tiny_entry: zoo.Weights, tiny_root: Path) -> None:
+def test_a_policy_from_the_zoo_streams_a_trial(tiny_entry: zoo_registry.Weights, tiny_root: Path) -> None:
     from test_policy import _stream  # the recorded trial, sample by sample, as the control loop sees it
 
     from dlfd_lightning.data.reader import read_trial
@@ -234,7 +235,7 @@ from dlfd_lightning.io import zoo
 from dlfd_lightning.datamodules.dlfd import DLfDDataModule
 real = Path({str(REAL_ROOT)!r})
 for name in zoo.list_pretrained():
-    task = zoo.load_pretrained(name)
+    task = load_pretrained(name)
     folder = zoo.zoo_dir() / name
     recorded = json.loads((folder / zoo.CHECK_FILE).read_text())["poses"]
     np.testing.assert_allclose(zoo.check_output(task), recorded, rtol=zoo.CHECK_RTOL, atol=zoo.CHECK_ATOL)
@@ -270,11 +271,11 @@ def test_fit_starts_from_a_zoo_entry_or_a_checkpoint_and_refuses_other_data_and_
     monkeypatch.setenv(zoo.ZOO_DIR_VARIABLE, str(folder))
     main(["zoo", "export", str(source), str(folder / "start")])
     digest = capsys.readouterr().out.split("sha256 ")[1].strip()
-    entry = zoo.Weights(
+    entry = zoo_registry.Weights(
         "start", digest, "dlfd_lightning.tasks.regression.CNNRegressionTask",
         ("p1_left", "p2_left"), 1, (24, 32), 1, "tiny synthetic",
     )  # fmt: skip
-    monkeypatch.setitem(zoo.REGISTRY, "start", entry)
+    monkeypatch.setitem(zoo_registry.REGISTRY, "start", entry)
     # the entry serves as an encoder too: the same encoder, so the same feature cache entries
     from dlfd_lightning.io.encoders import load_encoder
 
@@ -317,7 +318,7 @@ def test_a_real_entry_re_measures_its_recorded_validation_figures(name: str, rea
     data = DLfDDataModule(**{**config["data"], "root": str(real_root), "num_workers": 0})
     assert tuple(data.views) == weights.views
     trainer = pl.Trainer(logger=False, enable_progress_bar=False, enable_checkpointing=False, accelerator="cpu")
-    measured = trainer.validate(zoo.load_pretrained(name), datamodule=data, verbose=False)[0]
+    measured = trainer.validate(load_pretrained(name), datamodule=data, verbose=False)[0]
     recorded = {k: v for k, v in weights.figures.items() if k.startswith("val/")}
     assert recorded  # a real entry records its validation figures
     for key, value in recorded.items():

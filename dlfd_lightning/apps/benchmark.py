@@ -36,9 +36,9 @@ import numpy as np
 import yaml
 
 from dlfd_lightning.core.errors import DatasetError
-from dlfd_lightning.training.cli import build_cli
 from dlfd_lightning.core.files import atomic_path
 from dlfd_lightning.evaluation.metrics import METRIC_NAMES, split_step_key, step_key
+from dlfd_lightning.training.cli import build_cli
 
 __all__ = ["Benchmark", "BenchmarkRow", "format_results", "load_benchmark", "run_benchmark"]
 
@@ -204,7 +204,6 @@ def _newest(folder: Path, name: str) -> Path | None:
 
 def _run_row(bench: Benchmark, row: BenchmarkRow, seed: int, out: Path, encoder: str | None) -> dict[str, Any]:
     """Fit and test one row with one seed (resuming a killed run); its figures, checkpoint, times, size."""
-
     folder = out / "runs" / f"{row.slug}-s{seed}"
     folder.mkdir(parents=True, exist_ok=True)
     config = folder / "config.yaml"

@@ -167,7 +167,8 @@ class Policy:
             CheckpointError: For an unknown entry or an altered file.
             DatasetError: Without calibration or root.
         """
-        from dlfd_lightning.io.zoo import get_weights, load_pretrained
+        from dlfd_lightning.io.pretrained import load_pretrained
+        from dlfd_lightning.io.zoo import get_weights
 
         task = load_pretrained(name)
         link = get_weights(name).encoder  # a model of features: its frames go through that entry's encoder

@@ -30,9 +30,9 @@ from typing import Final
 
 import numpy as np
 
+from dlfd_lightning.core.errors import DatasetError
 from dlfd_lightning.data.frames import FrameCache, VideoJob
 from dlfd_lightning.data.store import ArrayStore
-from dlfd_lightning.core.errors import DatasetError
 
 __all__ = ["FEATURE_FORMAT_VERSION", "Encode", "FeatureCache", "FeatureJob"]
 

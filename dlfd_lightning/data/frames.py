@@ -32,8 +32,8 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
-from dlfd_lightning.data.store import ArrayStore, source_identity
 from dlfd_lightning.core.errors import DatasetError
+from dlfd_lightning.data.store import ArrayStore, source_identity
 
 __all__ = ["CACHE_FORMAT_VERSION", "FrameCache", "FrameSpec", "VideoJob", "decode_frames", "preprocess_frame"]
 

@@ -12,9 +12,9 @@ from collections.abc import Sequence
 import numpy as np
 import torch
 
-from dlfd_lightning.evaluation.baselines import BASELINES
 from dlfd_lightning.core.constants import MIN_STD
 from dlfd_lightning.data.windows import TrialSequence, future_samples, last_commands
+from dlfd_lightning.evaluation.baselines import BASELINES
 
 STAT_NAMES = ("state", "pose", "calibration")
 """Statistics with a mean and a standard deviation; the residual has a spread only (see :func:`fit_stats`)."""

@@ -46,9 +46,9 @@ from numpy.typing import NDArray
 from tqdm.auto import tqdm
 
 from dlfd_lightning.core.constants import ALL_VIEWS
+from dlfd_lightning.core.errors import DatasetError
 from dlfd_lightning.data import _scene
 from dlfd_lightning.data._scene import ORIGINAL_SCALE, CameraOffset, FloatArray, Rig, SceneState, build_rig
-from dlfd_lightning.core.errors import DatasetError
 
 __all__ = [
     "FPS",

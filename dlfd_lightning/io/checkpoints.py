@@ -33,6 +33,7 @@ from dlfd_lightning.core.files import atomic_path
 from dlfd_lightning.core.spec import ARM2_STATE
 from dlfd_lightning.io.format import FORMAT_KEY, TASK_CLASS_KEY, ZOO_PREFIX, check_format, import_task_class
 from dlfd_lightning.io.weights import load_weights_only
+from dlfd_lightning.io.zoo import read_entry
 
 __all__ = ["load_task", "read_checkpoint", "write_calibrated_checkpoint", "write_task_checkpoint"]
 
@@ -56,8 +57,6 @@ def read_checkpoint(path: str | Path, role: str = "checkpoint") -> dict[str, Any
             :func:`dlfd_lightning.io.zoo.read_entry`.
     """
     if str(path).startswith(ZOO_PREFIX):
-        from dlfd_lightning.io.zoo import read_entry  # the zoo reads this module's format: imported on use
-
         state, meta = read_entry(str(path))
         optimizer = meta["optimizer_state"]
         return {

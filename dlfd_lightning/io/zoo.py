@@ -3,17 +3,21 @@
 Every entry is one folder of ``zoo/``: ``weights.safetensors`` (the task's tensors, with its class and
 hyperparameters as the file's string metadata: nothing is unpickled), its card ``README.md`` (what it is,
 the data and split, the figures beside the baselines, the command that made it) and the ``config.yaml`` it
-was trained with. The registry below (:data:`REGISTRY`, one :class:`Weights` per entry, in the style of
-torchvision's weight enums) names each file with its sha256; loading refuses a file whose bytes differ.
+was trained with. The registry (:data:`~dlfd_lightning.io.zoo_registry.REGISTRY`, one :class:`Weights` per
+entry, in the style of torchvision's weight enums) names each file with its sha256; loading refuses a file whose bytes differ.
 
 The folder is package data (``dlfd_lightning.zoo_files``, mapped onto ``zoo/`` by ``pyproject.toml``), so
 an installed package finds it wherever it runs; ``DLFD_ZOO_DIR`` points elsewhere (a folder of the same
 layout). An entry with a ``url`` and no file is downloaded to ``<cache>/zoo`` on first use and verified the
 same way.
 
-    from dlfd_lightning.io.zoo import list_pretrained, load_pretrained
-    list_pretrained()                       # ['fcnn_synthetic_p1p2']
+    from dlfd_lightning import load_pretrained
+    from dlfd_lightning.io.zoo import list_pretrained
+    list_pretrained()                               # ['dense_ensemble_dlfd_p1', ...]
     task = load_pretrained("fcnn_synthetic_p1p2")  # eval mode, its DataSpec in task.spec
+
+This module is the store (which files, their sha256, reading and writing an entry); the entries themselves are
+in :mod:`~dlfd_lightning.io.zoo_registry`, and :mod:`~dlfd_lightning.io.pretrained` builds an entry's task.
 """
 
 from __future__ import annotations
@@ -25,10 +29,9 @@ import json
 import os
 import shutil
 import urllib.request
-from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from collections.abc import Mapping
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Final
+from typing import Any, Final, Protocol
 
 import torch
 from safetensors import safe_open
@@ -38,256 +41,46 @@ from dlfd_lightning.core import constants as K
 from dlfd_lightning.core.errors import CheckpointError
 from dlfd_lightning.core.files import atomic_path
 from dlfd_lightning.core.spec import DataSpec
-from dlfd_lightning.evaluation.metrics import step_key
-from dlfd_lightning.io.checkpoints import read_checkpoint
-from dlfd_lightning.io.encoders import load_encoder
-from dlfd_lightning.io.format import CHECKPOINT_FORMAT, ZOO_PREFIX, class_path_of, import_task_class
+from dlfd_lightning.io.format import CHECKPOINT_FORMAT, ZOO_PREFIX, class_path_of
 from dlfd_lightning.io.weights import read_state_dict
-
-if TYPE_CHECKING:  # the tasks import this module's readers: a type only
-    from dlfd_lightning.tasks.base import PoseTask
+from dlfd_lightning.io.zoo_registry import REGISTRY, WEIGHTS_FILE, Weights
 
 __all__ = [
-    "REGISTRY",
-    "Weights",
+    "ExportableTask",
     "check_input",
     "check_output",
     "entry_metadata",
     "file_sha256",
     "get_weights",
     "list_pretrained",
-    "load_pretrained",
-    "pos_mm_figures",
     "read_entry",
     "save_entry",
     "verify",
     "zoo_dir",
 ]
 
+
 ZOO_PACKAGE: Final = "dlfd_lightning.zoo_files"
-WEIGHTS_FILE: Final = "weights.safetensors"
+
+
+
+
 ZOO_DIR_VARIABLE: Final = "DLFD_ZOO_DIR"
+
+
 OPTIMIZER_PREFIX: Final = "optimizer_state."
 """Weights-file keys of the optimizer state a task's predictions need (KF-RMLP's band: its filter's ``P``)."""
 
 
-@dataclass(frozen=True)
-class Weights:
-    """One zoo entry: where its weights are, what they are for, and what they scored.
 
-    Attributes:
-        name: ``arch_dataset_views``, the name :func:`load_pretrained` takes; the entry's folder.
-        sha256: hex digest of the weights file; loading refuses other bytes.
-        task_class: the task that wrote them (``module.Class``).
-        views: the camera views it reads, in its order.
-        window: steps per window.
-        image_size: (height, width) of its frames.
-        horizon: future commands it predicts.
-        data: the data and split it was trained on.
-        figures: its mean position error (mm) and the baselines' on validation and test, by the names the
-            tables log (``val/model/pos_mm``, ``test/last_command/pos_mm@25``, ...).
-        url: where to download the file when the zoo folder lacks it (None: shipped only).
-        encoder: for a model of cached features, the zoo entry whose image encoder wrote them (its frames go
-            through that encoder first: ``--data.encoder_ckpt zoo:<encoder>``, :meth:`Policy.from_pretrained`).
-    """
+class ExportableTask(Protocol):
+    """What :func:`save_entry` needs of a task (every :class:`~dlfd_lightning.tasks.base.PoseTask` has it)."""
 
-    name: str
-    sha256: str
-    task_class: str
-    views: tuple[str, ...]
-    window: int
-    image_size: tuple[int, int]
-    horizon: int
-    data: str
-    figures: Mapping[str, float] = field(default_factory=dict)
-    url: str | None = None
-    encoder: str | None = None
+    def state_dict(self) -> Mapping[str, torch.Tensor]:
+        """The task's tensors."""
 
-    @property
-    def file(self) -> str:
-        """The weights' path inside the zoo folder (and the download cache): ``<name>/weights.safetensors``."""
-        return f"{self.name}/{WEIGHTS_FILE}"
-
-
-def pos_mm_figures(steps: Sequence[int], **tables: Sequence[float]) -> dict[str, float]:
-    """An entry's figures by the names the tables log, from ``<stage>_<predictor>=(value at each step)``.
-
-    ``pos_mm_figures((1, 25), val_model=(0.0116, 0.82))`` is ``{"val/model/pos_mm": 0.0116,
-    "val/model/pos_mm@25": 0.82}``: the mean position error (mm) of a predictor on validation or test.
-    """
-    figures = {}
-    for key, values in tables.items():
-        stage, _, predictor = key.partition("_")
-        for step, value in zip(steps, values, strict=True):
-            figures[f"{stage}/{predictor}/{step_key('pos_mm', step)}"] = float(value)
-    return figures
-
-
-REGISTRY: Final[dict[str, Weights]] = {
-    w.name: w
-    for w in (
-        Weights(
-            name="fcnn_synthetic_p1p2",
-            sha256="1d837b34946f935112d22bff543acdd6a452c473264b523a812966b26e167a2e",
-            task_class="dlfd_lightning.tasks.regression.CNNRegressionTask",
-            views=("p1_left", "p2_left"),
-            window=1,
-            image_size=(61, 78),
-            horizon=1,
-            data="configs/quickstart.yaml's 80 synthetic trials (seed 0), split by trial: 45 train, 19 val, 16 test",
-            figures=pos_mm_figures(
-                (1,),
-                val_model=(0.01499,),
-                val_last_command=(0.01507,),
-                test_model=(0.01492,),
-                test_last_command=(0.01485,),
-            ),
-        ),
-        Weights(
-            name="fcnn_synthetic_p1p2_h10",
-            sha256="0ff39b8ad2a657039d43d81a35254f46a3674fcc053c34c6b61c2c9790c27e02",
-            task_class="dlfd_lightning.tasks.regression.CNNRegressionTask",
-            views=("p1_left", "p2_left"),
-            window=1,
-            image_size=(61, 78),
-            horizon=10,
-            data="configs/quickstart.yaml's 80 synthetic trials over 10 steps, the last 2 commands in the state",
-            figures=pos_mm_figures(
-                (1, 10),
-                val_model=(0.01484, 0.1633),
-                val_last_command=(0.01507, 0.1853),
-                test_model=(0.01478, 0.1542),
-                test_last_command=(0.01485, 0.1720),
-            ),
-        ),
-        Weights(
-            name="fcnn_dlfd_p1",
-            sha256="63365041027cc80cf09cc5e83ea33f4795b194db853fabb8f72a27adaac0c508",
-            task_class="dlfd_lightning.tasks.regression.CNNRegressionTask",
-            views=("p1_left",),
-            window=2,
-            image_size=(61, 78),
-            horizon=25,
-            data="d-lfd trials 1-40 (train), 41-45 (validation), 46-50 (test); configs/dlfd/best.yaml on p1_left",
-            figures=pos_mm_figures(
-                (1, 10, 25),
-                val_model=(0.01163, 0.2544, 0.8166),
-                val_last_command=(0.01184, 0.2700, 0.9037),
-                test_model=(0.01201, 0.2245, 0.8331),
-                test_last_command=(0.01240, 0.2373, 0.9331),
-            ),
-        ),
-        Weights(
-            name="fcnn_dlfd_p1pair",
-            sha256="8314e20c7586eb231357673092ff3f1826b9221457811641bd3457700dc7f46a",
-            task_class="dlfd_lightning.tasks.regression.CNNRegressionTask",
-            views=("p1_left", "p1_right"),
-            window=2,
-            image_size=(61, 78),
-            horizon=25,
-            data="d-lfd trials 1-40 (train), 41-45 (validation), 46-50 (test); configs/dlfd/best.yaml on the P1 pair",
-            figures=pos_mm_figures(
-                (1, 10, 25),
-                val_model=(0.01154, 0.2533, 0.8121),
-                val_last_command=(0.01184, 0.2700, 0.9037),
-                test_model=(0.01196, 0.2230, 0.8280),
-                test_last_command=(0.01240, 0.2373, 0.9331),
-            ),
-        ),
-        Weights(
-            name="fcnn_dlfd_4views",
-            sha256="b21c917d9a14695315a79bfa01bf219d8d72e19720f604fed6352020e34248b6",
-            task_class="dlfd_lightning.tasks.regression.CNNRegressionTask",
-            views=("p1_left", "p1_right", "p2_left", "p2_right"),
-            window=2,
-            image_size=(61, 78),
-            horizon=25,
-            data="d-lfd trials 1-40 (train), 41-45 (validation), 46-50 (test); configs/dlfd/best.yaml on 4 views",
-            figures=pos_mm_figures(
-                (1, 10, 25),
-                val_model=(0.01163, 0.2536, 0.8209),
-                val_last_command=(0.01184, 0.2700, 0.9037),
-                test_model=(0.01197, 0.2226, 0.8178),
-                test_last_command=(0.01240, 0.2373, 0.9331),
-            ),
-        ),
-        Weights(
-            name="gru_dlfd_p1",
-            sha256="89fa46022a78b53401031a698427f09184a54cae1849e04ce344b70d69202c66",
-            task_class="dlfd_lightning.tasks.sequence.RecurrentTask",
-            views=("p1_left",),
-            window=10,
-            image_size=(61, 78),
-            horizon=25,
-            data="d-lfd trials 1-40 (train), 41-45 (validation), 46-50 (test); configs/dlfd/best_gru.yaml",
-            figures=pos_mm_figures(
-                (1, 10, 25),
-                val_model=(0.01255, 0.2552, 0.8075),
-                val_last_command=(0.01283, 0.2663, 0.8872),
-                test_model=(0.01227, 0.2205, 0.8180),
-                test_last_command=(0.01259, 0.2318, 0.9110),
-            ),
-            encoder="fcnn_dlfd_p1",
-        ),
-        Weights(
-            name="gru_ensemble_dlfd_p1",
-            sha256="3c878731942a72519fe9daf23b73fda5ceb6258349d13588415d30e3f3cb778e",
-            task_class="dlfd_lightning.tasks.ensemble.EnsembleTask",
-            views=("p1_left",),
-            window=10,
-            image_size=(61, 78),
-            horizon=25,
-            data="d-lfd trials 1-40 (train, resampled per member), 41-45 (validation), 46-50 (test)",
-            figures=pos_mm_figures(
-                (1, 10, 25),
-                val_model=(0.01258, 0.2540, 0.8028),
-                val_last_command=(0.01283, 0.2663, 0.8872),
-                test_model=(0.01225, 0.2196, 0.8164),
-                test_last_command=(0.01259, 0.2318, 0.9110),
-            ),
-            encoder="fcnn_dlfd_p1",
-        ),
-        Weights(
-            name="dense_ensemble_dlfd_p1",
-            sha256="a100ec783bb5b5303ed31f84ab5078c9bef922b7d771b58d98675346e5583bcb",
-            task_class="dlfd_lightning.tasks.ensemble.EnsembleTask",
-            views=("p1_left",),
-            window=25,
-            image_size=(61, 78),
-            horizon=25,
-            data="d-lfd trials 1-40 (train, resampled per member), 41-45 (validation), 46-50 (test); "
-            "configs/dlfd/best_history_ensemble.yaml",
-            figures=pos_mm_figures(
-                (1, 10, 25),
-                val_model=(0.01225, 0.2173, 0.64468),
-                val_last_command=(0.012984, 0.26854, 0.87982),
-                test_model=(0.011169, 0.19962, 0.67531),
-                test_last_command=(0.011914, 0.23546, 0.92111),
-            ),
-            encoder="fcnn_dlfd_p1",
-        ),
-        Weights(
-            name="kf_rmlp_dlfd_p1",
-            sha256="9f7d6c6718eb04c1ddaf0d46963c2938ce7121b3b121bb637d0f73934d4b8ecf",
-            task_class="dlfd_lightning.tasks.kf_rmlp.KFRMLPTask",
-            views=("p1_left",),
-            window=10,
-            image_size=(61, 78),
-            horizon=1,
-            data="d-lfd trials 1-40 (train), 41-45 (validation), 46-50 (test); configs/dlfd/best_kf_rmlp.yaml",
-            figures=pos_mm_figures(
-                (1,),
-                val_model=(0.011832,),
-                val_last_command=(0.011835,),
-                test_model=(0.012311,),
-                test_last_command=(0.012402,),
-            ),
-            encoder="fcnn_dlfd_p1",
-        ),
-    )
-}
-"""Every zoo entry by name: the one place entries are listed."""
-
+    def prediction_optimizer_state(self) -> dict[str, Any] | None:
+        """The optimizer state its predictions need (KF-RMLP's filter), else None."""
 
 def list_pretrained() -> list[str]:
     """The names of the zoo's entries."""
@@ -395,7 +188,7 @@ def entry_metadata(path: str | Path) -> dict[str, Any]:
         raise CheckpointError(f"{path}: not a zoo weights file of this package (metadata {sorted(meta)})") from err
 
 
-def save_entry(task: PoseTask, folder: str | Path) -> tuple[Path, str]:
+def save_entry(task: ExportableTask, folder: str | Path) -> tuple[Path, str]:
     """Write ``task``'s tensors and hyperparameters as ``<folder>/weights.safetensors``; return (path, sha256).
 
     Beside the state dict the file holds the optimizer state the task's predictions need, if any
@@ -472,52 +265,18 @@ def read_entry(name: str) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
     return tensors, meta
 
 
-def load_pretrained(name: str) -> Any:
-    """The zoo entry ``name`` as its task, in eval mode, on the CPU; ``task.spec`` is the input it expects.
-
-    Raises:
-        CheckpointError: For an unknown name, a missing or altered file, or a file whose task or format is
-            not the registry's.
-    """
-    weights = get_weights(name)
-    checkpoint = read_checkpoint(f"{ZOO_PREFIX}{weights.name}", f"zoo entry {weights.name!r}")
-    hparams = {k: v for k, v in checkpoint["hyper_parameters"].items() if k != "init_from"}  # its weights are here
-    task = import_task_class(weights.task_class, f"zoo entry {weights.name!r}")(**hparams)
-    task.on_load_checkpoint(checkpoint)  # as load_from_checkpoint does: checks, and the filter state of KF-RMLP
-    task.load_state_dict(checkpoint["state_dict"], strict=True)
-    spec = task.spec
-    if tuple(spec.views) != weights.views or spec.window != weights.window or spec.horizon != weights.horizon:
-        raise CheckpointError(
-            f"zoo entry {weights.name!r}: its file was built for views {list(spec.views)}, window {spec.window}, "
-            f"horizon {spec.horizon}; the registry says {list(weights.views)}, {weights.window}, {weights.horizon}"
-        )
-    if spec.serves_features:
-        _check_encoder_link(weights, spec)
-    return task.eval().requires_grad_(False).to(torch.device("cpu"))
-
-
-def _check_encoder_link(weights: Weights, spec: DataSpec) -> None:
-    """Refuse a feature model whose registry entry names no encoder, or one whose features are not its own."""
-    if weights.encoder is None:
-        raise CheckpointError(
-            f"zoo entry {weights.name!r} reads cached features but the registry names no encoder entry for them"
-        )
-    identity = load_encoder(f"{ZOO_PREFIX}{weights.encoder}", f"zoo entry {weights.name!r}'s encoder")[0].identity
-    if identity != spec.encoder_hash:
-        raise CheckpointError(
-            f"zoo entry {weights.name!r} was trained on the features of encoder {spec.encoder_hash[:12]}, but its "
-            f"encoder entry {weights.encoder!r} is {identity[:12]}"
-        )
-
-
 CHECK_FILE: Final = "check.json"
 """The entry's output on :func:`check_input`, committed beside its weights: the regression test's reference."""
+
+
 CHECK_RTOL: Final = 1e-4
 """Relative tolerance of an entry's output on :func:`check_input` against its ``check.json``.
 
 The networks run in float32, and another CPU (another SIMD width sums in another order) moves their outputs
 by a few 1e-6 of their size; a wrong weight, statistic or view order moves them by far more.
 """
+
+
 CHECK_ATOL: Final = 1e-6
 """Absolute tolerance beside :data:`CHECK_RTOL`, for output elements near zero (quaternion components)."""
 

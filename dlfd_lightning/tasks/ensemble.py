@@ -24,11 +24,11 @@ from lightning.pytorch.utilities import rank_zero_info
 from torch import Tensor, nn
 
 from dlfd_lightning.core import constants as K
-from dlfd_lightning.data.bagging import BOOTSTRAPS
 from dlfd_lightning.core.distributed import report_folder
+from dlfd_lightning.core.spec import SpecLike
+from dlfd_lightning.data.bagging import BOOTSTRAPS
 from dlfd_lightning.evaluation.metrics import PoseErrors, reported_steps, step_key
 from dlfd_lightning.evaluation.plots import plot_error_by_size
-from dlfd_lightning.core.spec import SpecLike
 from dlfd_lightning.tasks.base import PoseTask
 
 SIZE_METRICS = ("MSE", "pos_mm")

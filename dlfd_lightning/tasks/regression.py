@@ -10,8 +10,8 @@ from torch import Tensor, nn
 from torch.nn import functional as F
 
 from dlfd_lightning.core import constants as K
-from dlfd_lightning.models.heads import DenseHead
 from dlfd_lightning.core.spec import SpecLike
+from dlfd_lightning.models.heads import DenseHead
 from dlfd_lightning.tasks.base import PoseTask, adam
 
 

@@ -9,9 +9,9 @@ from lightning.pytorch.cli import OptimizerCallable
 from torch import Tensor, nn
 
 from dlfd_lightning.core import constants as K
+from dlfd_lightning.core.spec import SpecLike
 from dlfd_lightning.models.encoder import ViewEncoder
 from dlfd_lightning.models.heads import RNN_TYPES, DenseHead, RecurrentHead
-from dlfd_lightning.core.spec import SpecLike
 from dlfd_lightning.tasks.base import PoseTask, adam
 
 HEADS = (*RNN_TYPES, "dense")

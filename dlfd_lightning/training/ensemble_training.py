@@ -22,8 +22,8 @@ from pathlib import Path
 import lightning.pytorch as pl
 
 from dlfd_lightning.data.bagging import member_windows
-from dlfd_lightning.io.checkpoints import read_checkpoint, write_task_checkpoint
 from dlfd_lightning.datamodules.dlfd import DLfDDataModule
+from dlfd_lightning.io.checkpoints import read_checkpoint, write_task_checkpoint
 from dlfd_lightning.tasks.ensemble import EnsembleTask
 
 log = logging.getLogger(__name__)

@@ -13,11 +13,11 @@ import pytest
 from helpers import read_video
 
 from dlfd_lightning.core import files
+from dlfd_lightning.core.errors import DatasetError
+from dlfd_lightning.core.files import TEMP_MARKER, clean_stale_temps
 from dlfd_lightning.data import frames, store
 from dlfd_lightning.data.frames import FrameCache, FrameSpec, VideoJob, decode_frames
 from dlfd_lightning.data.store import BUILD_LOCK, cache_key
-from dlfd_lightning.core.errors import DatasetError
-from dlfd_lightning.core.files import TEMP_MARKER, clean_stale_temps
 
 WIDTH, HEIGHT, N_FRAMES = 64, 48, 30
 STEP = 8  # colour step between frames: far above the codec's error of a few levels

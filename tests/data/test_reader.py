@@ -8,6 +8,7 @@ import pytest
 import scipy.io
 from scipy.spatial.transform import Rotation
 
+from dlfd_lightning.core.errors import DatasetError
 from dlfd_lightning.data.reader import (
     Trial,
     _ranges,
@@ -25,7 +26,6 @@ from dlfd_lightning.data.reader import (
     sync_frame_indices,
     video_info,
 )
-from dlfd_lightning.core.errors import DatasetError
 
 TINY_VIEWS = ("p1_left", "p2_left")  # the views of the tiny_root fixture
 

@@ -14,6 +14,7 @@ import scipy.io
 from helpers import read_video
 
 from dlfd_lightning.core.constants import ALL_VIEWS
+from dlfd_lightning.core.errors import DatasetError
 from dlfd_lightning.data import _scene, synthetic
 from dlfd_lightning.data.synthetic import (
     frame_of_sample,
@@ -22,7 +23,6 @@ from dlfd_lightning.data.synthetic import (
     simulate_trial,
     write_synthetic_dataset,
 )
-from dlfd_lightning.core.errors import DatasetError
 
 SEED = 7
 TRIALS = 3

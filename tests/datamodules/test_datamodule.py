@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 from dlfd_lightning.core import constants as K
+from dlfd_lightning.core.errors import DatasetError
 from dlfd_lightning.data.reader import available_trials
 from dlfd_lightning.datamodules.dlfd import DLfDDataModule, split_trials
-from dlfd_lightning.core.errors import DatasetError
 
 
 def _dm(root: Path, tmp_path: Path, **kwargs: object) -> DLfDDataModule:

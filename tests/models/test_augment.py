@@ -7,9 +7,9 @@ import torch
 
 from dlfd_lightning import CNNRegressionTask, RecurrentTask
 from dlfd_lightning.core import constants as K
+from dlfd_lightning.core.spec import DataSpec
 from dlfd_lightning.data.windows import state_fields
 from dlfd_lightning.models.augment import FrameAugment
-from dlfd_lightning.core.spec import DataSpec
 
 
 def _frames(b: int = 6, n: int = 2, v: int = 2) -> torch.Tensor:

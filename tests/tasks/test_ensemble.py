@@ -11,17 +11,17 @@ import torch
 from helpers import ONE_SHORT_EPOCH, cli_args
 from jsonargparse import Namespace
 
-from dlfd_lightning.core import constants as K
-from dlfd_lightning.data.bagging import member_windows
-from dlfd_lightning.io.checkpoints import read_checkpoint, write_task_checkpoint
-from dlfd_lightning.datamodules.dlfd import DLfDDataModule
-from dlfd_lightning.training.ensemble_training import ENSEMBLE_CKPT, MEMBER_DONE, train_ensemble
-from dlfd_lightning.main import main
 from dlfd_lightning.apps.policy import Policy
+from dlfd_lightning.core import constants as K
 from dlfd_lightning.core.spec import DataSpec
+from dlfd_lightning.data.bagging import member_windows
+from dlfd_lightning.datamodules.dlfd import DLfDDataModule
+from dlfd_lightning.io.checkpoints import read_checkpoint, write_task_checkpoint
+from dlfd_lightning.main import main
 from dlfd_lightning.tasks.ensemble import EnsembleTask
 from dlfd_lightning.tasks.regression import CNNRegressionTask
 from dlfd_lightning.tasks.sequence import RecurrentTask
+from dlfd_lightning.training.ensemble_training import ENSEMBLE_CKPT, MEMBER_DONE, train_ensemble
 
 REPO = Path(__file__).resolve().parents[2]
 CNN_ENSEMBLE = str(REPO / "configs" / "synthetic" / "cnn_ensemble.yaml")

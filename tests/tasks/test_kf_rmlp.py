@@ -14,8 +14,10 @@ from lightning.pytorch.callbacks import ModelCheckpoint
 from torch.utils.data import DataLoader
 
 from dlfd_lightning.core import constants as K
-from dlfd_lightning.io.checkpoints import write_calibrated_checkpoint
 from dlfd_lightning.datamodules.dlfd import DLfDDataModule
+from dlfd_lightning.io import zoo_registry
+from dlfd_lightning.io.checkpoints import write_calibrated_checkpoint
+from dlfd_lightning.io.pretrained import load_pretrained
 from dlfd_lightning.main import main
 from dlfd_lightning.optim.ekf import ExtendedKalmanFilter
 from dlfd_lightning.tasks.kf_rmlp import KFRMLPTask
@@ -298,19 +300,19 @@ def test_a_zoo_entry_of_kf_rmlp_keeps_the_band_of_its_trained_filter(
         main(["zoo", "export", str(ckpt), str(tmp_path / "zoo" / name)])
         registered[name] = zoo.file_sha256(tmp_path / "zoo" / name / zoo.WEIGHTS_FILE)
     spec = trained.spec
-    kf = zoo.Weights("tiny_kf", registered["tiny_kf"], "dlfd_lightning.tasks.kf_rmlp.KFRMLPTask", tuple(spec.views),
+    kf = zoo_registry.Weights("tiny_kf", registered["tiny_kf"], "dlfd_lightning.tasks.kf_rmlp.KFRMLPTask", tuple(spec.views),
                      spec.window, tuple(spec.image_size), 1, "tiny", encoder="tiny_encoder")  # fmt: skip
-    monkeypatch.setitem(zoo.REGISTRY, "tiny_kf", kf)
+    monkeypatch.setitem(zoo_registry.REGISTRY, "tiny_kf", kf)
     cnn = "dlfd_lightning.tasks.regression.CNNRegressionTask"
     encoder_entry = replace(kf, name="tiny_encoder", sha256=registered["tiny_encoder"], task_class=cnn, window=1)
     encoder_entry = replace(encoder_entry, encoder=None)
-    monkeypatch.setitem(zoo.REGISTRY, "tiny_encoder", encoder_entry)
+    monkeypatch.setitem(zoo_registry.REGISTRY, "tiny_encoder", encoder_entry)
 
     def stds(model: KFRMLPTask) -> torch.Tensor:
         preds = cast(list[dict[str, torch.Tensor]], _trainer(1).predict(model, datamodule=dm))
         return torch.cat([p["std"] for p in preds])[:, 0]  # (S, 7)
 
-    live, loaded = stds(trained), stds(zoo.load_pretrained("tiny_kf"))
+    live, loaded = stds(trained), stds(load_pretrained("tiny_kf"))
     moves = trained.normalizer.residual_scale()[0] > 0
     # P is stored in float32: the band agrees to float32's precision, not bit for bit
     torch.testing.assert_close(loaded, live, rtol=1e-5, atol=1e-12)

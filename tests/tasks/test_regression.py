@@ -11,8 +11,8 @@ from helpers import QUICKSTART, cli_args
 from torch.nn import functional as F
 
 from dlfd_lightning.core import constants as K
-from dlfd_lightning.main import main
 from dlfd_lightning.core.spec import DataSpec
+from dlfd_lightning.main import main
 from dlfd_lightning.tasks.regression import CNNRegressionTask
 
 B, N, V, H, W = 4, 2, 2, 24, 32
