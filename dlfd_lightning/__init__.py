@@ -7,16 +7,21 @@ beside the trivial predictors with a leakage-free protocol.
 The public names are imported on first use, so ``import dlfd_lightning.data.frames`` (in a cache-building
 thread or a generator process, say) does not pay for torch and Lightning::
 
-    from dlfd_lightning import DLfDDataModule, CNNRegressionTask
+    from dlfd_lightning import DLfDDataModule, CNNRegressionTask, load_pretrained, Policy
+
+The package is in layers, each importing only from those below it (``docs/architecture.md``): ``core``,
+``optim``, ``models``, ``evaluation``, ``data``, ``io``, ``datamodules``, ``tasks``, ``training``, ``apps``,
+``commands``, and ``main`` (the command line's dispatch).
 """
 
 from __future__ import annotations
 
 from typing import TYPE_CHECKING
 
+from dlfd_lightning import _moved
 from dlfd_lightning.core.lazy import lazy_exports
 
-__version__ = "0.7.0"
+__version__ = "0.8.0"
 
 # public name -> the module that defines it
 _EXPORTS = {
@@ -29,6 +34,9 @@ _EXPORTS = {
     "EnsembleTask": "dlfd_lightning.tasks.ensemble",
     "train_ensemble": "dlfd_lightning.training.ensemble_training",
     "ExtendedKalmanFilter": "dlfd_lightning.optim.ekf",
+    "load_pretrained": "dlfd_lightning.io.pretrained",
+    "Policy": "dlfd_lightning.apps.policy",
+    "Measurement": "dlfd_lightning.apps.policy",
     "PoseErrors": "dlfd_lightning.evaluation.metrics",
     "CheckpointError": "dlfd_lightning.core.errors",
     "DatasetError": "dlfd_lightning.core.errors",
@@ -43,18 +51,23 @@ __all__ = [
     "EnsembleTask",
     "ExtendedKalmanFilter",
     "KFRMLPTask",
+    "Measurement",
+    "Policy",
     "PoseErrors",
     "PoseTask",
     "RecurrentTask",
     "__version__",
+    "load_pretrained",
     "train_ensemble",
 ]
 
 if TYPE_CHECKING:
+    from dlfd_lightning.apps.policy import Measurement, Policy
     from dlfd_lightning.core.errors import CheckpointError, DatasetError
     from dlfd_lightning.core.spec import DataSpec
     from dlfd_lightning.datamodules.dlfd import DLfDDataModule
     from dlfd_lightning.evaluation.metrics import PoseErrors
+    from dlfd_lightning.io.pretrained import load_pretrained
     from dlfd_lightning.optim.ekf import ExtendedKalmanFilter
     from dlfd_lightning.tasks.base import PoseTask
     from dlfd_lightning.tasks.ensemble import EnsembleTask
@@ -65,3 +78,4 @@ if TYPE_CHECKING:
 
 
 __getattr__, __dir__ = lazy_exports("dlfd_lightning", _EXPORTS)
+_moved.install()  # the modules of 0.7 under their old names, with a DeprecationWarning

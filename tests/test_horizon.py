@@ -170,7 +170,8 @@ def test_fit_test_and_predict_report_every_horizon_step(tiny_root: Path, tmp_pat
     assert torch.load(ckpt, weights_only=True)["hyper_parameters"]["spec"]["horizon"] == 6
 
     out = tmp_path / "pred.csv"
-    writer = ("--trainer.callbacks+=dlfd_lightning.training.callbacks.PredictionWriter", f"--trainer.callbacks.path={out}")
+    callback = "dlfd_lightning.training.callbacks.PredictionWriter"
+    writer = (f"--trainer.callbacks+={callback}", f"--trainer.callbacks.path={out}")
     main(cli_args("predict", QUICKSTART, tiny_root, tmp_path, "pred", *horizon, "--ckpt_path", str(ckpt), *writer))
     rows = list(csv.DictReader(out.open()))
     windows = {(r["trial"], r["t"]) for r in rows}

@@ -14,9 +14,9 @@ from helpers import QUICKSTART, cli_args
 from dlfd_lightning.core import constants as K
 from dlfd_lightning.datamodules.dlfd import DLfDDataModule
 from dlfd_lightning.io.format import CHECKPOINT_FORMAT
-from dlfd_lightning.main import DLfDCLI, main
-from dlfd_lightning.tasks.base import PoseTask
+from dlfd_lightning.main import LIGHTNING_SUBCOMMANDS, SUBCOMMANDS, main
 from dlfd_lightning.tasks.regression import CNNRegressionTask
+from dlfd_lightning.training.cli import build_cli
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -25,16 +25,43 @@ def _args(sub: str, root: Path, tmp_path: Path, *extra: str) -> list[str]:
     return cli_args(sub, QUICKSTART, root, tmp_path, "out", *extra)
 
 
-def test_help_runs_as_a_module() -> None:
+@pytest.mark.slow
+def test_help_runs_as_a_module_and_lists_every_subcommand() -> None:
     out = subprocess.run(
         [sys.executable, "-m", "dlfd_lightning", "--help"], capture_output=True, text=True, check=True, cwd=REPO
     )
-    for sub in ("fit", "validate", "test", "predict"):
-        assert sub in out.stdout
-    synth = subprocess.run(
-        [sys.executable, "-m", "dlfd_lightning", "synth", "--help"], capture_output=True, text=True, check=True
-    )
-    assert "--trials" in synth.stdout
+    listed = [line.split()[0] for line in out.stdout.splitlines() if line.startswith("  ")]
+    assert listed == [*LIGHTNING_SUBCOMMANDS, *SUBCOMMANDS]
+    assert "__main__" not in out.stdout and out.stderr == ""
+    for sub in SUBCOMMANDS:  # every one answers its own --help, under the package's name
+        help_ = subprocess.run([sys.executable, "-m", "dlfd_lightning", sub, "--help"], capture_output=True, text=True)
+        assert help_.returncode == 0 and f"python -m dlfd_lightning {sub}" in help_.stdout, sub
+    fit = subprocess.run([sys.executable, "-m", "dlfd_lightning", "fit", "--help"], capture_output=True, text=True)
+    assert fit.returncode == 0 and "usage: python -m dlfd_lightning" in fit.stdout
+
+
+def test_an_unknown_subcommand_lists_the_known_ones(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as exit_:
+        main(["fitt"])
+    assert exit_.value.code == 2
+    err = capsys.readouterr().err
+    assert "unknown subcommand 'fitt'" in err and all(f"  {sub} " in err for sub in SUBCOMMANDS)
+
+
+def test_a_fit_prints_no_warning_of_the_package(
+    tiny_root: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, recwarn: pytest.WarningsRecorder
+) -> None:
+    # as from a shell: sys.argv holds the command line, and the package hands LightningCLI its part of it
+    epoch = ("--trainer.max_epochs", "1", "--trainer.limit_train_batches", "1", "--trainer.limit_val_batches", "1")
+    args = cli_args("fit", QUICKSTART, tiny_root, tmp_path, "w", *epoch, "--test_after_fit", "false")
+    monkeypatch.setattr(sys, "argv", ["dlfd_lightning", *args])
+    main(args)
+    ours = [
+        str(w.message)
+        for w in recwarn
+        if "LightningCLI's args parameter" in str(w.message) or "dlfd_lightning" in w.filename
+    ]
+    assert ours == []
 
 
 def test_fit_then_test_prints_the_model_beside_the_baselines(
@@ -132,16 +159,11 @@ def test_the_checkpoints_statistics_win_at_test_time(tiny_root: Path, tmp_path: 
     test_split = ("--data.train_trials", "[4, 5, 6]", "--data.val_trials", "[1]", "--data.test_trials", "[2, 3]")
     epoch = ("--trainer.max_epochs", "1", "--trainer.limit_train_batches", "2", "--test_after_fit", "false")
     fit_args = cli_args("fit", QUICKSTART, tiny_root, tmp_path, "a", *fit_split, *epoch)
-    DLfDCLI(PoseTask, DLfDDataModule, subclass_mode_model=True, args=fit_args)
+    build_cli(fit_args)
     ckpt = next((tmp_path / "a").rglob("last.ckpt"))
     saved = torch.load(ckpt, map_location="cpu", weights_only=True)["state_dict"]
 
-    cli = DLfDCLI(
-        PoseTask,
-        DLfDDataModule,
-        subclass_mode_model=True,
-        args=cli_args("test", QUICKSTART, tiny_root, tmp_path, "b", *test_split, "--ckpt_path", str(ckpt)),
-    )
+    cli = build_cli(cli_args("test", QUICKSTART, tiny_root, tmp_path, "b", *test_split, "--ckpt_path", str(ckpt)))
     data_stats = cli.datamodule.statistics(cli.model.residual_to)
     for name in ("pose_mean", "pose_std", "state_mean", "residual_std"):
         ours = getattr(cli.model.normalizer, name)

@@ -1,8 +1,7 @@
-"""Tests of the data contract and of the package's layering."""
+"""Tests of the data contract, and that data/ stays apart from models and tasks (the layers: test_layers.py)."""
 
 from __future__ import annotations
 
-import ast
 import re
 import subprocess
 import sys
@@ -12,6 +11,7 @@ import pytest
 import torch
 
 from dlfd_lightning.core import constants as K
+from dlfd_lightning.core.layers import import_graph
 from dlfd_lightning.core.spec import DataSpec
 from dlfd_lightning.datamodules.dlfd import DLfDDataModule
 
@@ -96,7 +96,7 @@ def test_data_imports_no_model_or_task_code() -> None:
         if re.search(r"dlfd_lightning\.(models|tasks)", line)
     ]
     assert offenders == []
-    graph = _module_imports()
+    graph = import_graph(PACKAGE)
     layers = (
         "dlfd_lightning.models",
         "dlfd_lightning.tasks",
@@ -117,37 +117,3 @@ def test_data_modules_load_without_torch() -> None:
     code = "import sys, dlfd_lightning.data.synthetic, dlfd_lightning.data.frames; print('torch' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
-
-
-def _module_imports() -> dict[str, set[str]]:
-    """Module -> the package modules it imports at load time (not under TYPE_CHECKING, not inside functions)."""
-    graph: dict[str, set[str]] = {}
-    for path in PACKAGE.rglob("*.py"):
-        name = ".".join(path.relative_to(PACKAGE.parent).with_suffix("").parts).removesuffix(".__init__")
-        tree = ast.parse(path.read_text())
-        targets = set()
-        for node in tree.body:  # top level only: a function's import runs later, when the cycle is closed
-            if isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("dlfd_lightning"):
-                targets.add(node.module)
-            elif isinstance(node, ast.Import):
-                targets.update(a.name for a in node.names if a.name.startswith("dlfd_lightning"))
-        graph[name] = targets
-    return graph
-
-
-def test_the_import_graph_has_no_cycle() -> None:
-    graph = _module_imports()
-    assert "dlfd_lightning.io.checkpoints" in graph["dlfd_lightning.tasks.base"]  # the parser sees imports
-    done: set[str] = set()
-
-    def visit(module: str, path: tuple[str, ...]) -> None:
-        if module in path:
-            raise AssertionError(f"import cycle: {' -> '.join((*path, module))}")
-        if module in done:
-            return
-        for target in graph.get(module, ()):
-            visit(target, (*path, module))
-        done.add(module)
-
-    for module in graph:
-        visit(module, ())

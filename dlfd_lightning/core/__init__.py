@@ -1,1 +1,1 @@
-"""The core: constants, errors, atomic files, the data spec and what a process may do alone; imports nothing of the package."""
+"""The core: constants, errors, atomic files, the data spec, what a process may do alone; it imports nothing of ours."""

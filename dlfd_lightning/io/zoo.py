@@ -4,7 +4,8 @@ Every entry is one folder of ``zoo/``: ``weights.safetensors`` (the task's tenso
 hyperparameters as the file's string metadata: nothing is unpickled), its card ``README.md`` (what it is,
 the data and split, the figures beside the baselines, the command that made it) and the ``config.yaml`` it
 was trained with. The registry (:data:`~dlfd_lightning.io.zoo_registry.REGISTRY`, one :class:`Weights` per
-entry, in the style of torchvision's weight enums) names each file with its sha256; loading refuses a file whose bytes differ.
+entry, in the style of torchvision's weight enums) names each file with its sha256; loading refuses a file whose
+bytes differ.
 
 The folder is package data (``dlfd_lightning.zoo_files``, mapped onto ``zoo/`` by ``pyproject.toml``), so
 an installed package finds it wherever it runs; ``DLFD_ZOO_DIR`` points elsewhere (a folder of the same
@@ -63,14 +64,11 @@ __all__ = [
 ZOO_PACKAGE: Final = "dlfd_lightning.zoo_files"
 
 
-
-
 ZOO_DIR_VARIABLE: Final = "DLFD_ZOO_DIR"
 
 
 OPTIMIZER_PREFIX: Final = "optimizer_state."
 """Weights-file keys of the optimizer state a task's predictions need (KF-RMLP's band: its filter's ``P``)."""
-
 
 
 class ExportableTask(Protocol):
@@ -81,6 +79,7 @@ class ExportableTask(Protocol):
 
     def prediction_optimizer_state(self) -> dict[str, Any] | None:
         """The optimizer state its predictions need (KF-RMLP's filter), else None."""
+
 
 def list_pretrained() -> list[str]:
     """The names of the zoo's entries."""

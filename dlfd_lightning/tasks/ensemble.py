@@ -151,7 +151,7 @@ class EnsembleTask(PoseTask):
         return outputs.mean(dim=0), std
 
     def training_step(self, batch: dict[str, Tensor], batch_idx: int) -> Tensor:
-        """Refused: the members train one by one (see :func:`~dlfd_lightning.training.ensemble_training.train_ensemble`)."""
+        """Refused: the members train one by one (:func:`~dlfd_lightning.training.ensemble_training.train_ensemble`)."""
         raise RuntimeError(
             "an EnsembleTask trains its members one after another: run `python -m dlfd_lightning fit` with it "
             "(or dlfd_lightning.training.ensemble_training.train_ensemble), not Trainer.fit"

@@ -31,8 +31,8 @@ Confidence: the predictive variance of output ``i`` is ``diag(G P G^T)_i + r`` (
 the mean plus the measurement noise the filter would use next: the band of a new label, not only of the
 mean), in standardised residual units; times the residual's training spread it is the variance in pose units.
 Validation and test are scored by :class:`~dlfd_lightning.tasks.base.PoseTask` unchanged, band included
-(``cover95``, ``width_mm``, ``nll`` of :mod:`~dlfd_lightning.evaluation.bands`, raw and once calibrated on the validation
-trials); ``predict`` writes each pose's std beside it.
+(``cover95``, ``width_mm``, ``nll`` of :mod:`~dlfd_lightning.evaluation.bands`, raw and once calibrated on the
+validation trials); ``predict`` writes each pose's std beside it.
 """
 
 from __future__ import annotations

@@ -144,6 +144,7 @@ def build_cli(args: Sequence[str] | None, run: bool = True, **kwargs: Any) -> DL
         **kwargs: Further LightningCLI arguments (``save_config_kwargs``, ``trainer_defaults``, ...).
     """
     kwargs.setdefault("save_config_kwargs", {"overwrite": True})  # a rerun in the same folder replaces its config
+    kwargs.setdefault("parser_kwargs", {"prog": "python -m dlfd_lightning"})  # not __main__.py
     return DLfDCLI(
         PoseTask,
         DLfDDataModule,

@@ -300,8 +300,9 @@ def test_a_zoo_entry_of_kf_rmlp_keeps_the_band_of_its_trained_filter(
         main(["zoo", "export", str(ckpt), str(tmp_path / "zoo" / name)])
         registered[name] = zoo.file_sha256(tmp_path / "zoo" / name / zoo.WEIGHTS_FILE)
     spec = trained.spec
-    kf = zoo_registry.Weights("tiny_kf", registered["tiny_kf"], "dlfd_lightning.tasks.kf_rmlp.KFRMLPTask", tuple(spec.views),
-                     spec.window, tuple(spec.image_size), 1, "tiny", encoder="tiny_encoder")  # fmt: skip
+    kf_class = "dlfd_lightning.tasks.kf_rmlp.KFRMLPTask"
+    kf = zoo_registry.Weights("tiny_kf", registered["tiny_kf"], kf_class, tuple(spec.views),
+                              spec.window, tuple(spec.image_size), 1, "tiny", encoder="tiny_encoder")  # fmt: skip
     monkeypatch.setitem(zoo_registry.REGISTRY, "tiny_kf", kf)
     cnn = "dlfd_lightning.tasks.regression.CNNRegressionTask"
     encoder_entry = replace(kf, name="tiny_encoder", sha256=registered["tiny_encoder"], task_class=cnn, window=1)

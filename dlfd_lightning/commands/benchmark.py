@@ -1,0 +1,31 @@
+"""``benchmark``: every row of a benchmark config under one protocol."""
+
+from __future__ import annotations
+
+import argparse
+from collections.abc import Sequence
+
+
+def run(args: Sequence[str]) -> None:
+    """``benchmark``: every row of a benchmark config under one protocol, each seed; results.csv, results.md, plots."""
+    import yaml
+
+    from dlfd_lightning.apps.benchmark import load_benchmark, run_benchmark
+
+    parser = argparse.ArgumentParser(
+        prog="python -m dlfd_lightning benchmark",
+        description=(
+            "Train and test every row of a benchmark config (configs/benchmark/) with each seed under one set of "
+            "rules, beside the three baselines; write results.csv, results.md (the paper's two tables, mean and "
+            "spread over seeds) and plots/ to its out folder. Finished rows are kept; a killed run resumes."
+        ),
+        epilog="Any key of the config can be replaced: --out DIR, --seeds '[0]', --data.root ROOT, "
+        "--trainer.max_epochs 1; --only '[F-CNN, GRU]' runs those rows alone.",
+    )
+    parser.add_argument("--config", required=True, help="a benchmark config, e.g. configs/benchmark/quick_dlfd.yaml")
+    ns, rest = parser.parse_known_args(list(args))
+    if len(rest) % 2 or not all(k.startswith("--") for k in rest[::2]):
+        parser.error(f"overrides are --KEY VALUE pairs, got {rest}")
+    pairs = zip(rest[::2], rest[1::2], strict=True)
+    overrides = {key.removeprefix("--"): yaml.safe_load(value) for key, value in pairs}
+    run_benchmark(load_benchmark(ns.config, overrides))
