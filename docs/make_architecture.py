@@ -17,7 +17,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 from matplotlib.patches import FancyArrowPatch, FancyBboxPatch
 
-from dlfd_lightning.core.layers import LAYERS, import_graph, layer_graph, layer_of, package_root
+from dlfd_lightning.core.layers import LAYERS, import_graph, layer_graph, package_root
 
 DOCS = Path(__file__).resolve().parent
 BEGIN, END = "<!-- layers: begin (python docs/make_architecture.py) -->", "<!-- layers: end -->"
@@ -30,17 +30,14 @@ def _where(modules: tuple[str, ...]) -> str:
 def layer_section(graph: Mapping[str, set[str]]) -> str:
     """The markdown of every layer, lowest first: where it lives, what it owns, which layers it imports."""
     edges = layer_graph(graph)
-    sizes = {layer.name: 0 for layer in LAYERS}
-    for module in graph:
-        sizes[LAYERS[layer_of(module)].name] += 1
     blocks = [BEGIN]
     for index, layer in enumerate(LAYERS):
         below = [other.name for other in LAYERS[:index]]
         used = [name for name in below if name in edges[layer.name]]
-        imports = ", ".join(f"{name} ({edges[layer.name][name]})" for name in used) or "nothing of the package"
         blocks.append(
-            f"### {index + 1}. {layer.name}: {_where(layer.modules)}, {sizes[layer.name]} modules\n\n{layer.owns}\n\n"
-            f"May import: {', '.join(below) or 'nothing of the package'}. Imports (module imports): {imports}."
+            f"### {index + 1}. {layer.name}: {_where(layer.modules)}\n\n{layer.owns}\n\n"
+            f"May import: {', '.join(below) or 'nothing of the package'}. Imports today: "
+            f"{', '.join(used) or 'nothing of the package'}."
         )
     blocks.append(END)
     return "\n\n".join(blocks)

@@ -68,17 +68,17 @@ def test_task_scores_model_and_baselines_in_label_z_units_over_every_batch() -> 
         "constant_velocity": _plus_last_step(current, current, previous),
         "last_command": _plus_last_step(cat[K.LAST_COMMAND], current, previous),
     }
-    assert set(expected_pose) == set(task.metrics["test"])  # type: ignore[arg-type]  # every predictor checked
+    assert set(expected_pose) == set(task.scores.metrics["test"])  # type: ignore[arg-type]  # every predictor checked
     for name, pose in expected_pose.items():
         err = np.abs(_z(pose) - _z(cat[K.NEXT_POSE]))  # (S, 7) in label z-units
-        got = {k: float(v) for k, v in task._metric("test", name).compute().items()}
+        got = {k: float(v) for k, v in task.scores.metric("test", name).compute().items()}
         assert got["MAE"] == pytest.approx(err.max(), rel=1e-9), name
         assert got["AE"] == pytest.approx(err.mean(), rel=1e-9), name
         assert got["MSE"] == pytest.approx((err**2).mean(), rel=1e-9), name
         assert got["E>0.01"] == pytest.approx(100 * (err > 0.01).mean(), rel=1e-9), name
         mm = np.linalg.norm(pose[:, 4:] - cat[K.NEXT_POSE][:, 4:], axis=1)  # (S,)
         assert got["pos_mm"] == pytest.approx(mm.mean(), rel=1e-9), name
-        by_trial = task.trial_errors["test"].compute()
+        by_trial = task.scores.trial_errors["test"].compute()
         assert sorted(by_trial) == sorted(set(cat[K.TRIAL].tolist())), name
         for trial, row in by_trial.items():  # each trial's mean over its own windows, in both batches
             assert row["windows"] == [float((cat[K.TRIAL] == trial).sum())]

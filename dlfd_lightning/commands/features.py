@@ -13,5 +13,5 @@ def run(args: Sequence[str]) -> None:
     ``fit`` builds them too, in ``prepare_data``; this runs that step alone, e.g. once before a DDP run.
     It takes the same arguments as ``fit``.
     """
-    cli = build_cli(args, run=False)
+    cli = build_cli(args, run=False, parser_kwargs={"prog": "python -m dlfd_lightning features"})
     cli.datamodule.prepare_data()

@@ -198,7 +198,7 @@ class EnsembleTask(PoseTask):
 
     def _size_baselines(self, steps: list[int]) -> dict[str, dict[str, float]]:
         """Each baseline's test position error at the reported steps, from the curves the test just kept."""
-        curves = self._curves.get("test", {})
+        curves = self.scores.curves.get("test", {})
         return {
             name: {step_key("pos_mm", s): float(curves[name]["pos_mm"][s - 1]) for s in steps}
             for name in ("last_command", "constant_velocity")
