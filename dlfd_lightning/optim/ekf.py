@@ -70,124 +70,19 @@ from __future__ import annotations
 import math
 import warnings
 from collections.abc import Callable, Iterable, Sequence
-from dataclasses import dataclass
+from dataclasses import replace
 from itertools import chain
-from typing import Any, Literal, NamedTuple, get_args
+from typing import Any
 
 import torch
 from torch import Tensor
 
-EKFMode = Literal["global", "group", "layer", "neuron"]
+from dlfd_lightning.optim.blocks import BlockSet, block_columns, block_jacobians, build_layout, check_groups, scatter
+from dlfd_lightning.optim.measurement import EKFMeasurement, EKFStepResult
+from dlfd_lightning.optim.settings import EKFMode, EKFSettings, annealed
+from dlfd_lightning.optim.update import downdate_, gains, trace
 
-# Blocks up to this size are downdated with an exactly symmetric update (k x k temporaries); larger ones with
-# one in-place GEMM, re-symmetrising one stripe of _STRIPE_ROWS rows per step.
-_EXACT_SYMMETRY_MAX = 512
-_STRIPE_ROWS = 512
-
-# Keys of the filter-wide hyperparameters; one innovation covariance couples all groups, so they cannot differ
-# between parameter groups.
-_FILTER_KEYS = ("p0", "r", "r_min", "q", "q_min", "anneal_steps", "mode")
-
-
-class EKFMeasurement(NamedTuple):
-    """What the closure passed to :meth:`ExtendedKalmanFilter.step` returns.
-
-    Attributes:
-        innovation: ``y - y_hat``, shape ``(M,)`` or ``(B, m)``.
-        jacobian: ``d y_hat / d w``: ``(M, n)``, ``(B, m, n)``, or one tensor per parameter, each
-            ``(M, *p.shape)`` or ``(B, m, *p.shape)``, in :attr:`ExtendedKalmanFilter.params` order.
-        loss: Anything to hand back in :attr:`EKFStepResult.loss` (e.g. the batch's mean squared error).
-    """
-
-    innovation: Tensor
-    jacobian: Tensor | Sequence[Tensor]
-    loss: Tensor | None = None
-
-
-@dataclass(frozen=True)
-class EKFStepResult:
-    """Diagnostics of one :meth:`ExtendedKalmanFilter.step`.
-
-    Attributes:
-        loss: The closure's ``loss``, untouched.
-        innovation_norm: Euclidean norm of the innovation, float64 scalar tensor.
-        nis: Normalised innovation squared ``xi^T S^-1 xi``; its mean is ``num_outputs`` when the filter's
-            covariances are consistent with its errors. NaN when the step was skipped.
-        trace_p: Trace of ``P`` after the step (before it when skipped), float64 scalar tensor.
-        skipped: Whether the update was skipped because something was non-finite or ``S`` was not positive
-            definite.
-        q: Process noise used by this step.
-        r: Measurement noise used by this step.
-        num_outputs: ``M``, the number of scalar measurements in the update.
-    """
-
-    loss: Tensor | None
-    innovation_norm: Tensor
-    nis: Tensor
-    trace_p: Tensor
-    skipped: bool
-    q: float
-    r: float
-    num_outputs: int
-
-
-@dataclass(frozen=True)
-class _BlockSet:
-    """Blocks of equal size whose covariances are stored together, ``(num_blocks, block_size, block_size)``.
-
-    Attributes:
-        owner: Index into the flat parameter list of the parameter whose state holds the covariance.
-        num_blocks: How many blocks the set has.
-        block_size: Weights per block.
-        segments: ``(start, length)`` column ranges of the flat weight vector; each range is split evenly over
-            the blocks (block ``i`` takes the ``i``-th ``length // num_blocks`` columns of every range).
-    """
-
-    owner: int
-    num_blocks: int
-    block_size: int
-    segments: tuple[tuple[int, int], ...]
-
-
-def _annealed(start: float, end: float, step: int, steps: int) -> float:
-    """Exponential interpolation from ``start`` (step 0) to ``end`` (step ``steps`` and after)."""
-    if start == end or step >= steps:
-        return end
-    return start * math.pow(end / start, step / steps)
-
-
-def _symmetric_outer(c: Tensor) -> Tensor:
-    """``c @ c^T`` for a batch ``(b, t, M)``, made exactly symmetric by averaging with its transpose."""
-    outer = torch.bmm(c, c.mT)  # (b, t, t)
-    return (outer + outer.mT).mul_(0.5)  # a + b == b + a in floating point: bitwise symmetric
-
-
-def _symmetric_downdate_(cov: Tensor, gain: Tensor, step: int) -> None:
-    """In place ``cov -= gain @ gain^T`` for every block, keeping the blocks symmetric.
-
-    Args:
-        cov: ``(num_blocks, k, k)`` symmetric blocks.
-        gain: ``(num_blocks, k, M)``.
-        step: Update count; picks the stripe that large blocks re-symmetrise this time.
-    """
-    k = cov.shape[-1]
-    if k <= _EXACT_SYMMETRY_MAX:
-        cov.sub_(_symmetric_outer(gain))  # small blocks: k x k temporaries are cheap, symmetry exact
-        return
-    rows = _STRIPE_ROWS
-    stripes = -(-k // rows)
-    i = step % stripes * rows
-    e = min(i + rows, k)
-    for block, c in zip(cov, gain, strict=True):  # (k, k), (k, M)
-        # One fused pass over P. The same operand on both sides makes the update symmetric in exact
-        # arithmetic, and MKL's GEMM rounds (i, j) and (j, i) alike, but no BLAS promises that; a full
-        # symmetrisation needs transposed reads that cost more than the update itself in torch on CPU. So
-        # mirror one stripe per step: any rounding asymmetry is erased every `stripes` steps, not accumulated.
-        block.addmm_(c, c.T, alpha=-1.0)
-        diag = block[i:e, i:e]  # (T, T)
-        diag.copy_(diag.triu() + diag.triu(1).T)
-        if e < k:
-            block[e:, i:e].copy_(block[i:e, e:].T)  # (k - e, T)
+__all__ = ["EKFMeasurement", "EKFMode", "EKFSettings", "EKFStepResult", "ExtendedKalmanFilter"]
 
 
 class ExtendedKalmanFilter(torch.optim.Optimizer):
@@ -198,22 +93,16 @@ class ExtendedKalmanFilter(torch.optim.Optimizer):
     Args:
         params: Parameters or parameter groups, as for any torch optimizer. The flat weight order is groups
             in order, parameters in order within a group, each flattened row-major.
-        p0: Initial covariance ``P0 = p0 I`` (literature: around 100 for weights of order one).
-        r: Measurement noise variance ``R = r I`` at step 0.
-        r_min: Floor that ``r`` decays to exponentially over ``anneal_steps`` updates; ``r_min == r`` keeps it
-            fixed.
-        q: Process noise variance ``Q = q I`` at step 0; it keeps ``P`` from collapsing and lets the filter
-            keep learning.
-        q_min: Floor that ``q`` decays to exponentially over ``anneal_steps`` updates; ``q_min == q`` keeps it
-            fixed.
-        anneal_steps: Number of applied updates over which ``q`` and ``r`` go from start to floor; 0 uses the
-            floors from the first step.
-        mode: Block structure of ``P``: ``"global"``, ``"group"``, ``"layer"`` or ``"neuron"``.
+        settings: The filter's settings (see :class:`~dlfd_lightning.optim.settings.EKFSettings`); the
+            defaults when None.
+        **changes: Any setting of :class:`~dlfd_lightning.optim.settings.EKFSettings` by name, replacing
+            that of ``settings`` (``ExtendedKalmanFilter(params, q=0.0, q_min=0.0)``).
 
     Raises:
-        ValueError: On a non-positive ``p0`` or ``r``, a floor above its start, a zero floor with a non-zero
-            start, a negative ``anneal_steps``, an unknown ``mode``, a group overriding a filter-wide setting,
-            or (``"neuron"``) a group whose tensors do not share a leading size.
+        ValueError: On invalid settings (see :class:`~dlfd_lightning.optim.settings.EKFSettings`), a group
+            overriding a filter-wide setting, or (``"neuron"``) a group whose tensors do not share a leading
+            size.
+        TypeError: On a change that names no setting.
 
     Example:
         >>> from dlfd_lightning.models.jacobian import batched_jacobian
@@ -231,44 +120,12 @@ class ExtendedKalmanFilter(torch.optim.Optimizer):
     def __init__(
         self,
         params: Iterable[Tensor] | Iterable[dict[str, Any]],
-        p0: float = 100.0,
-        r: float = 1.0,
-        r_min: float = 0.01,
-        q: float = 1e-2,
-        q_min: float = 1e-6,
-        anneal_steps: int = 10_000,
-        mode: EKFMode = "global",
+        settings: EKFSettings | None = None,
+        **changes: Any,
     ) -> None:
-        if not p0 > 0:
-            raise ValueError(f"ExtendedKalmanFilter: p0 must be > 0 (P0 = p0 I is a covariance), got {p0}")
-        for name, start, floor, strict in (("r", r, r_min, True), ("q", q, q_min, False)):
-            if not (start > 0 if strict else start >= 0):
-                bound = "> 0" if strict else ">= 0"
-                raise ValueError(f"ExtendedKalmanFilter: {name} must be {bound}, got {start}")
-            if not 0 <= floor <= start:
-                raise ValueError(
-                    f"ExtendedKalmanFilter: {name}_min must lie in [0, {name}={start}] "
-                    f"(it is annealed downwards), got {floor}"
-                )
-            if floor == 0 and start != 0:
-                raise ValueError(
-                    f"ExtendedKalmanFilter: {name}_min=0 cannot be reached by exponential annealing from "
-                    f"{name}={start}; use a small positive floor such as {start * 1e-4:g}, or {name}_min={start}"
-                )
-        if anneal_steps < 0:
-            raise ValueError(f"ExtendedKalmanFilter: anneal_steps must be >= 0, got {anneal_steps}")
-        if mode not in get_args(EKFMode):
-            raise ValueError(f"ExtendedKalmanFilter: mode must be one of {get_args(EKFMode)}, got {mode!r}")
-        defaults: dict[str, Any] = {
-            "p0": float(p0),
-            "r": float(r),
-            "r_min": float(r_min),
-            "q": float(q),
-            "q_min": float(q_min),
-            "anneal_steps": int(anneal_steps),
-            "mode": mode,
-        }
-        super().__init__(params, defaults)
+        self.settings = replace(settings or EKFSettings(), **changes)
+        """The settings the filter was made with (a loaded state dict's groups may carry others)."""
+        super().__init__(params, self.settings.group_defaults())
         self._layout = self._build_layout()
 
     # ---------------------------------------------------------------------------------------------------------
@@ -305,54 +162,10 @@ class ExtendedKalmanFilter(torch.optim.Optimizer):
                 )
             self._layout = self._build_layout()
 
-    def _build_layout(self) -> list[_BlockSet]:
+    def _build_layout(self) -> list[BlockSet]:
         """Validate the groups and lay out the covariance blocks for the current mode."""
-        first = self.param_groups[0]
-        for i, group in enumerate(self.param_groups):
-            for key in _FILTER_KEYS:
-                if group[key] != first[key]:
-                    raise ValueError(
-                        f"ExtendedKalmanFilter: param group {i} sets {key}={group[key]!r} but group 0 has "
-                        f"{first[key]!r}; the filter has one setting for all groups, pass it to the optimizer "
-                        "instead of a group"
-                    )
-        mode = self.mode
-        sizes = [p.numel() for p in self.params]
-        offsets = [0, *list(_cumsum(sizes))]
-        layout: list[_BlockSet] = []
-        if mode == "global":
-            layout.append(_BlockSet(0, 1, offsets[-1], ((0, offsets[-1]),)))
-            return layout
-        index = 0
-        for g, group in enumerate(self.param_groups):
-            members = list(range(index, index + len(group["params"])))
-            index += len(members)
-            if not members:
-                continue
-            if mode == "group":
-                start, stop = offsets[members[0]], offsets[members[-1] + 1]
-                layout.append(_BlockSet(members[0], 1, stop - start, ((start, stop - start),)))
-            elif mode == "layer":
-                layout.extend(_BlockSet(j, 1, sizes[j], ((offsets[j], sizes[j]),)) for j in members)
-            else:
-                shapes = [tuple(p.shape) for p in group["params"]]
-                leading = {s[0] if s else None for s in shapes}
-                if len(leading) != 1 or None in leading:
-                    raise ValueError(
-                        f"ExtendedKalmanFilter(mode='neuron'): param group {g} has tensors of shapes {shapes}; "
-                        "every tensor of a group must have the same leading size (one slice per neuron). Pass "
-                        "one group per layer, e.g. RecurrentMLP.layer_param_groups()"
-                    )
-                neurons = shapes[0][0]
-                layout.append(
-                    _BlockSet(
-                        members[0],
-                        neurons,
-                        sum(sizes[j] // neurons for j in members),
-                        tuple((offsets[j], sizes[j]) for j in members),
-                    )
-                )
-        return layout
+        check_groups(self.param_groups)
+        return build_layout(self.param_groups, self.mode)
 
     # ---------------------------------------------------------------------------------------------------------
     # State
@@ -388,15 +201,10 @@ class ExtendedKalmanFilter(torch.optim.Optimizer):
         covs = self._covariances()
         dense = torch.zeros(n, n, dtype=torch.float64, device=covs[0].device)
         for bs, cov in zip(self._layout, covs, strict=True):
-            cols = self._block_columns(bs)  # (nb, k)
+            cols = block_columns(bs)  # (nb, k)
             for b in range(bs.num_blocks):
                 dense[cols[b][:, None], cols[b][None, :]] = cov[b]
         return dense
-
-    def _block_columns(self, bs: _BlockSet) -> Tensor:
-        """Flat weight indices of every block of a set, ``(num_blocks, block_size)``."""
-        parts = [torch.arange(s, s + n).reshape(bs.num_blocks, -1) for s, n in bs.segments]
-        return torch.cat(parts, dim=1)
 
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
         """Load a state dict, keeping the covariance in float64.
@@ -469,25 +277,6 @@ class ExtendedKalmanFilter(torch.optim.Optimizer):
             flat = torch.cat(parts, dim=1)
         return flat.detach().to(dtype=torch.float64)  # (M, n)
 
-    def _block_jacobians(self, jac: Tensor) -> list[Tensor]:
-        """Split a flat ``(M, n)`` Jacobian into per-set ``(num_blocks, k, M)`` tensors (views where possible)."""
-        rows = jac.shape[0]
-        out = []
-        for bs in self._layout:
-            parts = [jac[:, s : s + n].reshape(rows, bs.num_blocks, -1) for s, n in bs.segments]
-            cat = parts[0] if len(parts) == 1 else torch.cat(parts, dim=-1)  # (M, nb, k)
-            out.append(cat.permute(1, 2, 0))  # (nb, k, M)
-        return out
-
-    def _scatter(self, deltas: list[Tensor]) -> Tensor:
-        """Gather per-set weight changes ``(num_blocks, k)`` into the flat ``(n,)`` vector."""
-        flat = deltas[0].new_empty(self.num_weights)
-        for bs, delta in zip(self._layout, deltas, strict=True):
-            widths = [n // bs.num_blocks for _, n in bs.segments]
-            for (s, n), part in zip(bs.segments, delta.split_with_sizes(widths, dim=-1), strict=True):
-                flat[s : s + n] = part.reshape(-1)  # (nb, width) row-major = the tensor's row-major slices
-        return flat
-
     def predictive_variance(self, jacobian: Tensor | Sequence[Tensor], include_noise: bool = True) -> Tensor:
         """Variance of each predicted output under the current weight covariance.
 
@@ -512,7 +301,7 @@ class ExtendedKalmanFilter(torch.optim.Optimizer):
         jac = self._flat_jacobian(jacobian, rows)  # (M, n)
         var = jac.new_zeros(rows)
         with torch.no_grad():
-            for g, cov in zip(self._block_jacobians(jac), self._covariances(), strict=True):
+            for g, cov in zip(block_jacobians(self._layout, jac), self._covariances(), strict=True):
                 var += (g * (cov @ g)).sum(dim=(0, 1))  # (nb, k, M) -> (M,)
         if include_noise:
             var += self._noise()[1]
@@ -522,8 +311,8 @@ class ExtendedKalmanFilter(torch.optim.Optimizer):
         """``(q, r)`` on the annealing schedules at the current update count."""
         step = self._filter_state()["step"]
         group = self.param_groups[0]
-        q = _annealed(group["q"], group["q_min"], step, group["anneal_steps"])
-        r = _annealed(group["r"], group["r_min"], step, group["anneal_steps"])
+        q = annealed(group["q"], group["q_min"], step, group["anneal_steps"])
+        r = annealed(group["r"], group["r_min"], step, group["anneal_steps"])
         return q, r
 
     # ---------------------------------------------------------------------------------------------------------
@@ -562,25 +351,14 @@ class ExtendedKalmanFilter(torch.optim.Optimizer):
         state = self._filter_state()
         q, r = self._noise()
         covs = self._covariances()
-        blocks = self._block_jacobians(jac)  # [(nb, k, M)]
-        trace_before = _trace(covs)
+        blocks = block_jacobians(self._layout, jac)  # [(nb, k, M)]
+        trace_before = trace(covs)
         innovation_norm = torch.linalg.vector_norm(xi)
 
         # Nothing below writes to P or the weights until every check has passed.
-        p_jac = [cov @ g for cov, g in zip(covs, blocks, strict=True)]  # [(nb, k, M)]: P G^T per block
-        s = torch.eye(rows, dtype=torch.float64, device=xi.device) * r  # (M, M)
-        for g, pg in zip(blocks, p_jac, strict=True):
-            s += (g.mT @ pg).sum(dim=0)  # (M, M)
-        chol, info = torch.linalg.cholesky_ex(s)  # S = L L^T
-        z = torch.linalg.solve_triangular(chol, xi[:, None], upper=False)  # (M, 1): L^-1 xi
-        # C = P G^T L^-T, per block: (nb, k, M)
-        gains = [torch.linalg.solve_triangular(chol, pg.mT, upper=False).mT for pg in p_jac]
-        deltas = [(c @ z).squeeze(-1) for c in gains]  # (nb, k): K xi = C L^-1 xi
-        checks = [torch.isfinite(trace_before), torch.isfinite(xi).all(), torch.isfinite(jac).all(), info == 0]
-        # sum(C^2) bounds every entry of C C^T, so a finite sum means a finite downdate.
-        checks += [torch.isfinite(c.square().sum()) for c in gains]
-        checks += [torch.isfinite(d).all() for d in deltas]
-        ok = bool(torch.stack(checks).all())
+        update = gains(covs, blocks, xi, r)
+        checks = [torch.isfinite(trace_before), torch.isfinite(xi).all(), torch.isfinite(jac).all()]
+        ok = bool(torch.stack(checks + update.checks).all())
 
         if not ok:
             state["skipped"] += 1
@@ -593,12 +371,9 @@ class ExtendedKalmanFilter(torch.optim.Optimizer):
             nan = torch.tensor(float("nan"), dtype=torch.float64, device=xi.device)
             return EKFStepResult(meas.loss, innovation_norm, nan, trace_before, True, q, r, rows)
 
-        nis = z.square().sum()
-        for cov, c in zip(covs, gains, strict=True):
-            _symmetric_downdate_(cov, c, state["step"])  # P -= C C^T
-            if q:
-                cov.diagonal(dim1=-2, dim2=-1).add_(q)  # + Q
-        flat = self._scatter(deltas)  # (n,)
+        nis = update.whitened.square().sum()
+        downdate_(covs, update.gains, q, state["step"])  # P <- P - C C^T + Q
+        flat = scatter(self._layout, update.deltas, self.num_weights)  # (n,)
         offset = 0
         for p in self.params:
             p.add_(flat[offset : offset + p.numel()].view_as(p).to(p.dtype))
@@ -606,18 +381,5 @@ class ExtendedKalmanFilter(torch.optim.Optimizer):
         state["step"] += 1
         state["q"] = q
         state["r"] = r
-        trace_after = _trace(covs)
+        trace_after = trace(covs)
         return EKFStepResult(meas.loss, innovation_norm, nis, trace_after, False, q, r, rows)
-
-
-def _trace(covs: Sequence[Tensor]) -> Tensor:
-    """Trace of the block-diagonal ``P``, a float64 scalar tensor."""
-    return torch.stack([c.diagonal(dim1=-2, dim2=-1).sum() for c in covs]).sum()
-
-
-def _cumsum(values: Sequence[int]) -> Iterable[int]:
-    """Running sums of ``values``."""
-    total = 0
-    for v in values:
-        total += v
-        yield total

@@ -53,7 +53,8 @@ from dlfd_lightning.core.spec import SpecLike
 from dlfd_lightning.io.encoders import read_fusion
 from dlfd_lightning.models.jacobian import batched_jacobian
 from dlfd_lightning.models.rmlp import Activation, RecurrentMLP
-from dlfd_lightning.optim.ekf import EKFMeasurement, EKFMode, EKFStepResult, ExtendedKalmanFilter
+from dlfd_lightning.optim.ekf import EKFMeasurement, EKFStepResult, ExtendedKalmanFilter
+from dlfd_lightning.optim.settings import EKFMode, EKFSettings
 from dlfd_lightning.tasks.base import PoseTask
 
 FUSION_WIDTHS: Final = ("image_features", "state_features", "calibration_features")
@@ -75,18 +76,12 @@ class KFRMLPTask(PoseTask):
         image_features: width of the fusion's image projection; must be the encoder task's.
         state_features: width of the fusion's state branch; must be the encoder task's.
         calibration_features: width of the fusion's calibration branch (0: none); must be the encoder task's.
-        p0: initial weight covariance ``P0 = p0 I``. The filter defaults suit targets of unit variance (the
-            standardised residual) and were chosen on tiny synthetic runs; the literature's ``p0 = 100`` learnt
-            as fast there but generalised worse and left bands at the prior's width.
-        r: measurement noise variance at the first update, in standardised target units.
-        r_min: floor ``r`` is annealed to over ``anneal_steps`` updates; also the noise term of the
-            confidence band once annealed.
-        q: process noise variance at the first update.
-        q_min: floor ``q`` is annealed to.
-        anneal_steps: updates over which ``q`` and ``r`` decay exponentially to their floors (about the
-            run's number of batches).
-        mode: block structure of ``P``: ``global`` (full EKF), ``group`` (one block per layer), ``layer``
-            (one per tensor) or ``neuron`` (node-decoupled: one per neuron).
+        p0, r, r_min, q, q_min, anneal_steps, mode: the filter's settings, flat so that the command line,
+            the configs and the checkpoints' hyperparameters name them alone; each is documented in
+            :class:`~dlfd_lightning.optim.settings.EKFSettings`, which :meth:`filter_settings` builds from
+            them. ``r`` and ``r_min`` are in standardised target units. The defaults here suit targets of unit
+            variance (the standardised residual) and were chosen on tiny synthetic runs; the literature's
+            ``p0 = 100`` learnt as fast there but generalised worse and left bands at the prior's width.
         spec: the data the model is built for (see :class:`PoseTask`; linked from the data); it must serve
             cached features.
         residual_to: the baseline the model corrects (see :class:`PoseTask`).
@@ -197,19 +192,13 @@ class KFRMLPTask(PoseTask):
                 return
 
     # Filter ------------------------------------------------------------------------------------------------
+    def filter_settings(self) -> EKFSettings:
+        """The filter's settings, from this task's flat hyperparameters."""
+        return EKFSettings.from_mapping(self.hparams)
+
     def _new_filter(self) -> ExtendedKalmanFilter:
         """A fresh filter over the RMLP (one group per layer, so every mode applies), at ``P0 = p0 I``."""
-        hp = self.hparams
-        return ExtendedKalmanFilter(
-            self.rmlp.layer_param_groups(),
-            p0=hp["p0"],
-            r=hp["r"],
-            r_min=hp["r_min"],
-            q=hp["q"],
-            q_min=hp["q_min"],
-            anneal_steps=hp["anneal_steps"],
-            mode=hp["mode"],
-        )
+        return ExtendedKalmanFilter(self.rmlp.layer_param_groups(), self.filter_settings())
 
     def configure_optimizers(self) -> ExtendedKalmanFilter:
         """The extended Kalman filter over the RMLP's weights (the fusion is fixed)."""
