@@ -39,7 +39,13 @@ CORE: dict[str, tuple[str, ...]] = {
         "-k",
         "not lightning_manual_optimisation",
     ),
+    "dlfd_lightning/optim/settings.py": ("tests/optim/test_ekf_contract.py", "tests/optim/test_settings.py"),
+    "dlfd_lightning/optim/blocks.py": ("tests/optim/test_ekf.py", "tests/optim/test_ekf_contract.py"),
+    "dlfd_lightning/optim/update.py": ("tests/optim/test_ekf.py", "tests/optim/test_ekf_contract.py"),
     "dlfd_lightning/data/reader.py": ("tests/data/test_reader.py",),
+    "dlfd_lightning/data/layout.py": ("tests/data/test_reader.py",),
+    "dlfd_lightning/data/sync.py": ("tests/data/test_reader.py",),
+    "dlfd_lightning/data/poses.py": ("tests/data/test_reader.py",),
     "dlfd_lightning/evaluation/bands.py": ("tests/test_bands.py",),
     "dlfd_lightning/data/bagging.py": ("tests/test_bagging.py",),
 }

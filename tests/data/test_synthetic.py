@@ -15,7 +15,7 @@ from helpers import read_video
 
 from dlfd_lightning.core.constants import ALL_VIEWS
 from dlfd_lightning.core.errors import DatasetError
-from dlfd_lightning.data import _scene, synthetic
+from dlfd_lightning.data import _rig, _scene, synthetic, synthetic_motion
 from dlfd_lightning.data.synthetic import (
     frame_of_sample,
     joints_from_poses,
@@ -127,7 +127,7 @@ def test_joints_follow_the_rcm_geometry(root: Path) -> None:
     cells = load_cells(root, 1)
     for joint_field, pose_field in ((0, 2), (1, 3)):
         q, pose = field(cells, joint_field)[:, :, 0], field(cells, pose_field)  # (N, 6), (N, 4, 4)
-        rot = _scene.rotation
+        rot = _rig.rotation
         shaft = rot(1, q[:, 0]) @ rot(0, q[:, 1])  # (N, 3, 3)
         np.testing.assert_allclose(shaft @ np.array([0.0, 0.0, -1.0]) * q[:, 2:3], pose[:, :3, 3], atol=1e-12)
         full = shaft @ rot(2, q[:, 3]) @ rot(0, q[:, 4]) @ rot(1, q[:, 5])
@@ -290,9 +290,9 @@ def test_f_keeps_d_rotation_and_d_tracks_f_with_a_lag(root: Path) -> None:
         np.testing.assert_array_equal(d[:, :3, :3], np.broadcast_to(d[0, :3, :3], d[:, :3, :3].shape))
         pos, cmd = d[:, :3, 3] * 1000, f[:, :3, 3] * 1000  # (N, 3) mm
         # the servo closes TRACKING of the offset per sample: what is left is its noise w
-        residuals.append(pos[1:] - pos[:-1] - synthetic.TRACKING * (cmd[:-1] - pos[:-1]))
+        residuals.append(pos[1:] - pos[:-1] - synthetic_motion.TRACKING * (cmd[:-1] - pos[:-1]))
     w = np.concatenate(residuals)
-    noise = synthetic.SERVO_NOISE
+    noise = synthetic_motion.SERVO_NOISE
     assert abs(w.mean()) < noise / 3 and 0.6 * noise < w.std() < 1.4 * noise, "d_{t+1} = d_t + a (f_t - d_t) + w"
 
 
@@ -308,9 +308,9 @@ def test_label_is_the_gain_times_the_mark_error(root: Path) -> None:
         exit_point = base_from_world[:3, :3] @ traj.exit_point + base_from_world[:3, 3]
         step = (field(cells, 5)[:, :3, 3] - field(cells, 3)[:, :3, 3]) * 1000  # (N, 3) mm
         jitter = traj.setpoint_jitter @ base_from_world[:3, :3].T  # (N, 3) in base 2
-        controller = traj.gain[:, None] * (exit_point - mark) / synthetic.TRACKING
+        controller = traj.gain[:, None] * (exit_point - mark) / synthetic_motion.TRACKING
         np.testing.assert_allclose(step, controller + jitter, atol=1e-5)
-        assert traj.gain[0] == 0.0 and synthetic.GAIN[0] <= traj.gain.max() <= synthetic.GAIN[1]
+        assert traj.gain[0] == 0.0 and synthetic_motion.GAIN[0] <= traj.gain.max() <= synthetic_motion.GAIN[1]
 
 
 def test_command_direction_follows_the_mark_offset_across_trials() -> None:
@@ -320,7 +320,7 @@ def test_command_direction_follows_the_mark_offset_across_trials() -> None:
         params = sample_trial_params(3, n, (150, 150))
         traj = simulate_trial(params)
         pushes.append((traj.command[:60] - traj.arm2[:60, :3, 3]).sum(axis=0)[:2])  # (2,) mm, world x y
-        nominal = params.needle_point(np.array(params.exit_angle)) - _scene.TISSUE_REST_ORIGIN
+        nominal = params.needle_point(np.array(params.exit_angle)) - _rig.TISSUE_REST_ORIGIN
         offsets.append((params.mark_local - nominal)[:2])  # (2,) mark offset in tissue x y
     p, o = np.array(pushes), np.array(offsets)
     for axis in (0, 1):
@@ -337,13 +337,14 @@ def test_the_last_command_plus_the_last_step_is_the_strongest_rule_short_of_the_
         errors["persistence"].append(f[1:-1] - d[1:-1])
         errors["constant_velocity"].append(f[1:-1] - (d[1:-1] + step))
         errors["last_command"].append(f[1:-1] - (f[:-2] + step))
-        label = traj.gain[:, None] * (traj.exit_point - traj.mark[:-1]) / synthetic.TRACKING + traj.setpoint_jitter
+        controller = traj.gain[:, None] * (traj.exit_point - traj.mark[:-1]) / synthetic_motion.TRACKING
+        label = controller + traj.setpoint_jitter
         np.testing.assert_allclose(f - d, label, atol=1e-12)  # what only the mark (images) and r explain
     mean = {k: float(np.linalg.norm(np.concatenate(v), axis=1).mean()) for k, v in errors.items()}
     assert (
         mean["persistence"] > 1.5 * mean["constant_velocity"] and mean["constant_velocity"] > 2 * mean["last_command"]
     )
-    jitter = synthetic.SETPOINT_JITTER * np.sqrt(8 / np.pi)  # the mean norm of 3-D N(0, e^2) noise
+    jitter = synthetic_motion.SETPOINT_JITTER * np.sqrt(8 / np.pi)  # the mean norm of 3-D N(0, e^2) noise
     assert 0.8 * jitter < mean["last_command"] < 1.5 * jitter, mean
 
 
