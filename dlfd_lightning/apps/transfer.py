@@ -24,7 +24,6 @@ and beside them the three baselines. Each finished row is kept in ``<out>/rows/`
 
 from __future__ import annotations
 
-import csv
 import dataclasses
 import functools
 import hashlib
@@ -41,13 +40,13 @@ import torch
 from lightning.pytorch.callbacks import EarlyStopping, ModelCheckpoint
 from torch import Tensor, nn
 
+from dlfd_lightning.apps.retarget import FINETUNE_MODES, fresh, map_views, retarget, set_trainable
+from dlfd_lightning.apps.runs import claim, read_row, write_row
+from dlfd_lightning.apps.transfer_table import TransferRow, format_transfer_table, write_outputs
 from dlfd_lightning.core import constants as K
 from dlfd_lightning.core.errors import CheckpointError, DatasetError
-from dlfd_lightning.core.files import atomic_path
 from dlfd_lightning.core.spec import DataSpec
 from dlfd_lightning.evaluation.baselines import BASELINES
-from dlfd_lightning.evaluation.metrics import reported_steps, step_key
-from dlfd_lightning.io.format import class_path_of, import_task_class
 
 __all__ = [
     "FINETUNE_MODES",
@@ -62,131 +61,9 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-FINETUNE_MODES: Final = ("adapt", "encoder", "all")
-"""What a fine-tune trains: ``adapt`` the normalisation layers (BatchNorm, their running statistics too) and the
-first layer that reads the images; ``encoder`` the whole image encoder; ``all`` every weight."""
-
-_NORM_LAYERS: Final = (nn.modules.batchnorm._BatchNorm, nn.LayerNorm, nn.GroupNorm)
-
 ZERO_SHOT: Final = "zero-shot"
 ZERO_SHOT_NEUTRAL: Final = "zero-shot, neutral calibration"
 SCRATCH: Final = "scratch"
-
-
-def map_views(
-    model_views: Sequence[str], data_views: Sequence[str], view_map: Mapping[str, str] | None
-) -> dict[str, str]:
-    """``{data view: model view}``: which of the model's views each served view stands in for.
-
-    Without ``view_map`` the data must serve the model's own views in its order. With it, every data view
-    needs an entry, the entries must name distinct views of the model, and the data's order must be the
-    model's once mapped (a model's views are not interchangeable: each has its own place in its input).
-
-    Raises:
-        CheckpointError: Naming what does not match, and the order or map that would.
-    """
-    model, data = list(model_views), list(data_views)
-    if view_map is None:
-        if data != model:
-            example = ", ".join(f"{d}: {m}" for d, m in zip(data, model, strict=False))
-            raise CheckpointError(
-                f"the model reads the views {model} (in this order); the data serves {data}. Feeding it other "
-                f"views takes an explicit map from each served view to the model's view it stands in for, e.g. "
-                f"--view_map '{{{example}}}'"
-            )
-        return {v: v for v in model}
-    mapping = {str(k): str(v) for k, v in view_map.items()}
-    problems = []
-    if sorted(mapping) != sorted(data):
-        problems.append(f"its keys {sorted(mapping)} must be the served views {data}")
-    unknown = sorted(set(mapping.values()) - set(model))
-    if unknown:
-        problems.append(f"{unknown} are not views of the model ({model})")
-    elif len(set(mapping.values())) != len(mapping):
-        problems.append("two served views map onto one view of the model")
-    if not problems and [mapping[v] for v in data] != model:
-        order = sorted(data, key=lambda v: model.index(mapping[v]))
-        mapped = [mapping[v] for v in data]
-        problems.append(f"mapped, the served order {mapped} is not the model's {model}: serve {order}")
-    if problems:
-        raise CheckpointError(f"--view_map {mapping}: " + "; ".join(problems))
-    return mapping
-
-
-def retarget(task: Any, views: Sequence[str]) -> Any:
-    """A copy of ``task`` (same class, hyperparameters and weights) whose spec names ``views`` instead of its own.
-
-    The copy is a model of the new views: its checkpoints, the data checks and the policy hold it to them.
-    Hyperparameters that are not saved (the optimiser) take their defaults; set them on the copy.
-
-    Raises:
-        CheckpointError: If ``views`` are not as many as the task's.
-    """
-    copy = _fresh(task, views)
-    copy.load_state_dict(task.state_dict(), strict=True)
-    return copy
-
-
-def _fresh(source: Any, views: Sequence[str]) -> Any:
-    """The source's architecture for ``views``, from its own initialisation (statistics from its training data).
-
-    Raises:
-        CheckpointError: If ``views`` are not as many as the source's.
-    """
-    spec: DataSpec = source.spec
-    if len(views) != spec.num_views:
-        raise CheckpointError(f"the model reads {spec.num_views} views {list(spec.views)}; got {list(views)}")
-    hparams = {k: v for k, v in dict(source.hparams).items() if not k.startswith("_") and k != "init_from"}
-    hparams["spec"] = dataclasses.replace(spec, views=tuple(views)).to_dict()
-    return import_task_class(class_path_of(source), "the model to transfer")(**hparams)
-
-
-def first_image_layers(task: nn.Module) -> list[nn.Module]:
-    """The layers that read the images first.
-
-    Each encoder backbone's first convolution; for a task on cached features, the fusion's first linear layer
-    over them.
-    """
-    encoder = getattr(task, "encoder", None)
-    if encoder is not None and hasattr(encoder, "backbones"):
-        firsts = [next((m for m in b.modules() if isinstance(m, nn.Conv2d)), None) for b in encoder.backbones]
-        return [m for m in firsts if m is not None]
-    fusion = getattr(task, "fusion", None)
-    image = getattr(fusion, "image", None)
-    first = next((m for m in image.modules() if isinstance(m, nn.Linear)), None) if image is not None else None
-    return [first] if first is not None else []
-
-
-def set_trainable(task: nn.Module, mode: str) -> int:
-    """Let only the parts ``mode`` names (:data:`FINETUNE_MODES`) train; returns the number of trainable weights.
-
-    Raises:
-        ValueError: For an unknown mode, an ensemble, ``encoder`` on a task without an image encoder, or a mode
-            other than ``all`` on a task that does not train by gradients (KF-RMLP's EKF updates every weight
-            at once).
-    """
-    if mode not in FINETUNE_MODES:
-        raise ValueError(f"fine-tune mode must be one of {list(FINETUNE_MODES)}, got {mode!r}")
-    if isinstance(getattr(task, "members", None), nn.ModuleList):
-        # its members train one after another on their own resamples (ensemble_training), not in one fit
-        raise ValueError(f"{type(task).__name__} is an ensemble: it transfers zero-shot only (--k '[]')")
-    if mode != "all" and not getattr(task, "automatic_optimization", True):
-        raise ValueError(f"{type(task).__name__} is not trained by gradients: it fine-tunes in mode 'all' only")
-    task.requires_grad_(mode == "all")
-    if mode == "encoder":
-        encoder = getattr(task, "encoder", None)
-        if not isinstance(encoder, nn.Module):
-            raise ValueError(
-                f"{type(task).__name__} has no image encoder (it reads cached features): fine-tune 'adapt' or 'all'"
-            )
-        encoder.requires_grad_(True)
-    elif mode == "adapt":
-        layers = [m for m in task.modules() if isinstance(m, _NORM_LAYERS)] + first_image_layers(task)
-        if not layers:
-            raise ValueError(f"{type(task).__name__} has no normalisation layer or first image layer to adapt")
-        for layer in layers:
-            layer.requires_grad_(True)
-    return sum(p.numel() for p in task.parameters() if p.requires_grad)
 
 
 class NeutralCalibration(pl.Callback):
@@ -210,32 +87,6 @@ class NeutralCalibration(pl.Callback):
                             batch_idx: int, dataloader_idx: int = 0) -> None:  # fmt: skip
         """Replace the batch's calibration."""
         self._neutral(pl_module, batch)
-
-
-@dataclasses.dataclass
-class TransferRow:
-    """One line of the transfer table: how a model was obtained and what it scored.
-
-    Attributes:
-        name: ``zero-shot``, ``fine-tune <mode>``, ``scratch`` or a baseline's name.
-        k: training trials of the new views it saw (0: none).
-        trials: those trials.
-        figures: ``{stage}/{predictor}/{metric}`` as the tasks log them, for ``val`` and ``test``.
-        trainable: weights it trained (0: none).
-        seconds: wall time of its training and evaluation.
-    """
-
-    name: str
-    k: int = 0
-    trials: list[int] = dataclasses.field(default_factory=list)
-    figures: dict[str, float] = dataclasses.field(default_factory=dict)
-    trainable: int = 0
-    seconds: float = 0.0
-
-    @property
-    def key(self) -> str:
-        """The row's file name in ``<out>/rows``."""
-        return f"{self.name.replace(' ', '_').replace(',', '')}-k{self.k}"
 
 
 def _figures(trainer: pl.Trainer, stage: str) -> dict[str, float]:
@@ -340,20 +191,20 @@ def run_transfer(
     if too_many:
         raise DatasetError(f"--k {list(ks)}: each k must lie in [1, {len(train)}], the configured training trials")
     order = [int(t) for t in np.random.default_rng(seed).permutation(train)]
-    _claim(out, _settings(source, base, view_map, ks, modes, (max_epochs, patience, lr, weight_decay, seed)))
+    settings = _settings(source, base, view_map, ks, modes, (max_epochs, patience, lr, weight_decay, seed))
+    claim(out, SETTINGS_FILE, settings, "a transfer", grows=("ks", "modes"))  # a new k or mode adds rows
 
     rows: list[TransferRow] = []
 
     def finished(row: TransferRow) -> TransferRow | None:
-        path = out / "rows" / f"{row.key}.json"
-        if path.is_file():
-            log.info("%s (k=%d): done in an earlier run, kept (%s)", row.name, row.k, path)
-            return TransferRow(**json.loads(path.read_text()))
+        record = read_row(out, row.key)
+        if record is not None:
+            log.info("%s (k=%d): done in an earlier run, kept (%s)", row.name, row.k, out / "rows" / f"{row.key}.json")
+            return TransferRow(**record)
         return None
 
     def keep(row: TransferRow) -> None:
-        with atomic_path(out / "rows" / f"{row.key}.json") as tmp:
-            tmp.write_text(json.dumps(dataclasses.asdict(row), indent=1))
+        write_row(out, row.key, dataclasses.asdict(row))
         rows.append(row)
 
     for name, callbacks in ((ZERO_SHOT, []), (ZERO_SHOT_NEUTRAL, [NeutralCalibration()])):
@@ -382,7 +233,7 @@ def run_transfer(
             tic = time.perf_counter()
             pl.seed_everything(seed, verbose=False)
             if name == SCRATCH:
-                task = _fresh(source, data_spec.views)
+                task = fresh(source, data_spec.views)
                 row.trainable = sum(p.numel() for p in task.parameters())
             else:
                 task = retarget(source, data_spec.views)
@@ -401,12 +252,13 @@ def run_transfer(
             key.replace(f"/{baseline}/", "/model/"): value for key, value in zero.items() if f"/{baseline}/" in key
         }
         rows.append(TransferRow(baseline, figures=figures))
-    _write_outputs(rows, out, model_spec.horizon)
+    write_outputs(rows, out, model_spec.horizon)
     return rows
 
 
 SETTINGS_FILE: Final = "settings.json"
 """What a transfer folder's rows were measured with; a re-run with other settings is refused, not mixed in."""
+
 
 # data settings that change how fast a run goes, not what it measures
 _SPEED_ONLY: Final = ("num_workers", "cache_dir", "cache_workers")
@@ -426,66 +278,3 @@ def _settings(
         "source": digest.hexdigest(), "data": data, "view_map": view_map, "ks": list(ks), "modes": list(modes),
         "max_epochs, patience, lr, weight_decay, seed": list(budget),
     }, default=str))  # fmt: skip
-
-
-def _claim(out: Path, settings: dict[str, Any]) -> None:
-    """Record ``settings`` in ``out``, or check that the rows already there were measured with them.
-
-    A new k or mode adds rows to a folder; other data, another source or another budget do not.
-
-    Raises:
-        DatasetError: If ``out`` holds rows of other settings.
-    """
-    path = out / SETTINGS_FILE
-    if path.is_file():
-        earlier = json.loads(path.read_text())
-        other = [key for key in settings if key not in ("ks", "modes") and earlier.get(key) != settings[key]]
-        if other:
-            raise DatasetError(
-                f"{out} holds a transfer measured with other {', '.join(other)} (see {path}); give another --out or "
-                "delete it"
-            )
-    with atomic_path(path) as tmp:
-        tmp.write_text(json.dumps(settings, indent=1))
-
-
-def table_columns(horizon: int) -> list[tuple[str, str]]:
-    """(header, figure key) of the table's error columns: mean position error at each reported step, val and test."""
-    return [
-        (f"{stage} mm @{s}", f"{stage}/model/{step_key('pos_mm', s)}")
-        for stage in ("val", "test")
-        for s in reported_steps(horizon)
-    ]
-
-
-def format_transfer_table(rows: Sequence[TransferRow], horizon: int) -> str:
-    """The rows as a Markdown table: how each model was obtained, then its mean position error (mm) by step."""
-    columns = table_columns(horizon)
-    header = ["model", "k trials", "trained weights", *(c for c, _ in columns), "time s"]
-    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    for row in rows:
-        cells = [row.name, str(row.k), f"{row.trainable:,}"]
-        cells += [f"{row.figures[key]:.4g}" if key in row.figures else "-" for _, key in columns]
-        cells.append(f"{row.seconds:.1f}" if row.seconds else "-")
-        lines.append("| " + " | ".join(cells) + " |")
-    return "\n".join(lines)
-
-
-def _write_outputs(rows: Sequence[TransferRow], out: Path, horizon: int) -> None:
-    """``transfer.md`` (the table), ``transfer.csv`` (every figure) and ``transfer.png`` (error against k)."""
-    from dlfd_lightning.evaluation.plots import plot_transfer
-
-    table = format_transfer_table(rows, horizon)
-    with atomic_path(out / "transfer.md") as tmp:
-        tmp.write_text(table + "\n")
-    keys = sorted({key for row in rows for key in row.figures})
-    with atomic_path(out / "transfer.csv") as tmp, tmp.open("w", newline="") as file:
-        writer = csv.writer(file)
-        writer.writerow(["model", "k", "trials", "trainable", "seconds", *keys])
-        for row in rows:
-            trials = " ".join(map(str, row.trials))
-            writer.writerow([row.name, row.k, trials, row.trainable, f"{row.seconds:.1f}",
-                             *(row.figures.get(k, "") for k in keys)])  # fmt: skip
-    steps = sorted({1, horizon})
-    plot_transfer([(row.name, row.k, row.figures) for row in rows], out / "transfer.png", steps, title=out.name)
-    log.info("transfer table (mean position error, mm):\n%s\nwrote %s", table, out)
