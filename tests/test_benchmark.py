@@ -27,8 +27,9 @@ BENCHMARKS = sorted((REPO / "configs" / "benchmark").glob("*.yaml"))
 def tiny(root: Path, work: Path, *extra: str) -> list[str]:
     """The quick synthetic benchmark on the tiny data, one seed, a budget of a few batches."""
     return ["benchmark", "--config", str(QUICK), "--out", str(work / "bench"), "--seeds", "[0]",
-            "--data.root", str(root), "--data.cache_dir", str(work / "cache"), "--data.cache_workers", "0",
-            "--data.batch_size", "8", "--trainer.max_epochs", "2", "--trainer.limit_train_batches", "2",
+            "--data.source.root", str(root), "--data.loader.cache_dir", str(work / "cache"),
+            "--data.loader.cache_workers", "0",
+            "--data.loader.batch_size", "8", "--trainer.max_epochs", "2", "--trainer.limit_train_batches", "2",
             "--trainer.limit_val_batches", "2", *extra]  # fmt: skip
 
 
@@ -86,7 +87,7 @@ def test_the_quick_benchmark_end_to_end_on_tiny_data(
     assert {p.name: p.stat().st_mtime_ns for p in (out / "rows").iterdir()} == finished
     assert sorted(out.rglob("predictions.csv")) == predicted  # nor predicts again for the plots
     with pytest.raises(SystemExit) as exc:  # rows of other rules are not mixed in
-        main(tiny(tiny_root, tmp_path, "--data.sample_stride", "2"))
+        main(tiny(tiny_root, tmp_path, "--data.windows.sample_stride", "2"))
     assert exc.value.code == 2
 
 

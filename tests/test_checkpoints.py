@@ -74,8 +74,10 @@ def test_a_corrupted_checkpoint_gets_the_same_clear_message_at_every_entry_point
     fitted: tuple[Path, Path], corrupted: Path, tiny_root: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     _, work = fitted
-    # fit with --data.encoder_ckpt: the data module reads it for the feature cache
-    err = _clean_exit(capsys, cli_args("fit", KF_RMLP, tiny_root, work, "kf", "--data.encoder_ckpt", str(corrupted)))
+    # fit with --data.frames.encoder_ckpt: the data module reads it for the feature cache
+    err = _clean_exit(
+        capsys, cli_args("fit", KF_RMLP, tiny_root, work, "kf", "--data.frames.encoder_ckpt", str(corrupted))
+    )
     assert f"encoder_ckpt {corrupted} {UNREADABLE}" in err
     # test --ckpt_path: read before Lightning's own weights_only load would fail with an UnpicklingError
     err = _clean_exit(capsys, cli_args("test", QUICKSTART, tiny_root, work, "test", "--ckpt_path", str(corrupted)))

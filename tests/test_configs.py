@@ -28,7 +28,10 @@ CONFIGS = sorted(p for p in (REPO / "configs").rglob("*.yaml") if p.parent.name 
 # the smallest size every built-in backbone takes (AlexNet, VGG19 and GoogLeNet need 32x32)
 IMAGE_SIZE = "[32, 40]"
 # the tiny data has 6 trials: explicit lists replace whatever split or trial subset a config sets
-SPLIT = ("--data.train_trials", "[1, 2, 3]", "--data.val_trials", "[4]", "--data.test_trials", "[5, 6]")
+SPLIT = (
+    *("--data.split.train_trials", "[1, 2, 3]"),
+    *("--data.split.val_trials", "[4]", "--data.split.test_trials", "[5, 6]"),
+)
 
 
 def reads_features(config: Path) -> bool:
@@ -52,19 +55,19 @@ def tiny_args(config: Path | str, root: Path, cache: Path, out: Path, *extra: st
         "fit",
         "--config",
         str(config),
-        "--data.root",
+        "--data.source.root",
         str(root),
-        "--data.cache_dir",
+        "--data.loader.cache_dir",
         str(cache),
-        "--data.cache_workers",
+        "--data.loader.cache_workers",
         "0",
-        "--data.num_workers",
+        "--data.loader.num_workers",
         "0",
-        "--data.synthetic_trials",
+        "--data.synthetic.trials",
         "0",
-        "--data.image_size",
+        "--data.frames.image_size",
         IMAGE_SIZE,
-        "--data.batch_size",
+        "--data.loader.batch_size",
         "2",
         *SPLIT,
         "--trainer.default_root_dir",
@@ -148,7 +151,7 @@ def test_config_runs_a_fast_dev_run_fit(
     extra: tuple[str, ...] = ("--trainer.fast_dev_run", "true", "--test_after_fit", "true")
     if reads_features(config):
         # requested only here, so a run of the CNN configs alone trains no encoder
-        extra += ("--data.encoder_ckpt", str(request.getfixturevalue(encoder_fixture(config))))
+        extra += ("--data.frames.encoder_ckpt", str(request.getfixturevalue(encoder_fixture(config))))
     with caplog.at_level("INFO"):
         main(tiny_args(config, tiny_root, cache, tmp_path / "out", *extra))
     # the table of horizon step 1 (a config with a horizon prints one per reported step)

@@ -27,7 +27,7 @@ GRU_ENSEMBLE = str(REPO / "configs" / "synthetic" / "gru_ensemble.yaml")
 # split whose 13 validation and 11 test windows do not divide by 2: Lightning's default sampler would repeat one
 SHORT_FIT = (
     "--trainer.max_epochs", "1", "--trainer.limit_train_batches", "2",
-    "--data.train_trials", "[1, 2, 5, 6]", "--data.val_trials", "[3]", "--data.test_trials", "[4]",
+    "--data.split.train_trials", "[1, 2, 5, 6]", "--data.split.val_trials", "[3]", "--data.split.test_trials", "[4]",
 )  # fmt: skip
 
 
@@ -87,7 +87,7 @@ def test_a_cnn_trained_under_ddp_scores_as_one_process(cnn_run: Path, tiny_root:
 
 
 def test_a_gru_on_features_trained_under_ddp_scores_as_one_process(cnn_run: Path, tiny_root: Path) -> None:
-    encoder = ("--data.encoder_ckpt", str(only(cnn_run / "cnn", "last.ckpt")))
+    encoder = ("--data.frames.encoder_ckpt", str(only(cnn_run / "cnn", "last.ckpt")))
     work = cnn_run / "gru"
     run_cli(cli_args("fit", GRU, tiny_root, work, "ddp", *encoder, *SHORT_FIT, *DDP))
     checkpoint = only(work / "ddp", "best.ckpt")
@@ -97,7 +97,7 @@ def test_a_gru_on_features_trained_under_ddp_scores_as_one_process(cnn_run: Path
 
 
 def test_the_ekf_under_ddp_is_one_filter_on_all_ranks_batches(cnn_run: Path, tiny_root: Path) -> None:
-    encoder = ("--data.encoder_ckpt", str(only(cnn_run / "cnn", "last.ckpt")))
+    encoder = ("--data.frames.encoder_ckpt", str(only(cnn_run / "cnn", "last.ckpt")))
     work = cnn_run / "kf"
     probe = ("--trainer.callbacks+=probes.FilterSnapshot", "--trainer.callbacks.folder")
     run_cli(cli_args("fit", KF_RMLP, tiny_root, work, "ddp", *encoder, *SHORT_FIT, *DDP, *probe, str(work / "ranks")))
@@ -107,7 +107,7 @@ def test_the_ekf_under_ddp_is_one_filter_on_all_ranks_batches(cnn_run: Path, tin
     torch.testing.assert_close(ranks[0]["weights"], ranks[1]["weights"], rtol=0, atol=1e-12)
 
     # one process on batches of 16: each holds exactly the windows of the two ranks' batches of 8 at that step
-    alone = (*SHORT_FIT, "--data.batch_size", "16", *probe, str(work / "alone"))
+    alone = (*SHORT_FIT, "--data.loader.batch_size", "16", *probe, str(work / "alone"))
     run_cli(cli_args("fit", KF_RMLP, tiny_root, work, "alone", *encoder, *alone, "--test_after_fit", "false"))
     single = torch.load(work / "alone" / "rank0.pt")
     assert single["step"] == 2
@@ -124,7 +124,7 @@ def test_the_ekf_under_ddp_is_one_filter_on_all_ranks_batches(cnn_run: Path, tin
 
 
 def test_an_ensemble_trained_under_ddp_scores_as_one_process(cnn_run: Path, tiny_root: Path) -> None:
-    encoder = ("--data.encoder_ckpt", str(only(cnn_run / "cnn", "last.ckpt")))
+    encoder = ("--data.frames.encoder_ckpt", str(only(cnn_run / "cnn", "last.ckpt")))
     work = cnn_run / "ensemble"
     two = ("--model.init_args.members", "2")
     run_cli(cli_args("fit", GRU_ENSEMBLE, tiny_root, work, "ddp", *encoder, *two, *SHORT_FIT, *DDP))

@@ -173,7 +173,7 @@ def test_a_view_missing_from_one_trial_is_named(tiny_copy: Path) -> None:
 
 @pytest.mark.parametrize(
     ("key", "value"),
-    [("--data.batch_size", "many"), ("--trainer.max_epochs", "1.5"), ("--data.views", "p1_left")],
+    [("--data.loader.batch_size", "many"), ("--trainer.max_epochs", "1.5"), ("--data.source.views", "p1_left")],
 )
 def test_a_config_value_of_the_wrong_type_is_named(
     key: str, value: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]

@@ -132,7 +132,7 @@ def test_the_loss_counts_only_labels_inside_the_trial() -> None:
 
 
 def test_fit_test_and_predict_report_every_horizon_step(tiny_root: Path, tmp_path: Path) -> None:
-    horizon = ("--data.horizon", "6", "--data.command_history", "2")
+    horizon = ("--data.windows.horizon", "6", "--data.state.command_history", "2")
     main(cli_args("fit", QUICKSTART, tiny_root, tmp_path, "out", *ONE_SHORT_EPOCH, *horizon))
     table = json.loads(next((tmp_path / "out").rglob("test_metrics.json")).read_text())
     assert set(table) == {"model", "persistence", "constant_velocity", "last_command"}

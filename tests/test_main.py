@@ -95,7 +95,7 @@ def test_a_checkpoint_refuses_other_views(tiny_root: Path, tmp_path: Path, capsy
     ckpt = next((tmp_path / "out").rglob("last.ckpt"))
     capsys.readouterr()
     with pytest.raises(SystemExit) as exc:
-        main(_args("test", tiny_root, tmp_path, "--data.views", "[p2_left, p1_left]", "--ckpt_path", str(ckpt)))
+        main(_args("test", tiny_root, tmp_path, "--data.source.views", "[p2_left, p1_left]", "--ckpt_path", str(ckpt)))
     assert exc.value.code == 2
     err = capsys.readouterr().err
     assert "views: model ['p1_left', 'p2_left'], data ['p2_left', 'p1_left']" in err and "Traceback" not in err
@@ -105,11 +105,11 @@ def test_user_mistakes_get_one_clear_message(
     tiny_root: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     with pytest.raises(SystemExit) as exc:
-        main(_args("fit", tmp_path / "nowhere", tmp_path, "--data.synthetic_trials", "0"))
+        main(_args("fit", tmp_path / "nowhere", tmp_path, "--data.synthetic.trials", "0"))
     assert exc.value.code == 2
     assert "does not exist" in capsys.readouterr().err
     with pytest.raises(SystemExit) as exc:
-        main(_args("fit", tiny_root, tmp_path, "--data.views", "[p1_left, p3_left]"))
+        main(_args("fit", tiny_root, tmp_path, "--data.source.views", "[p1_left, p3_left]"))
     assert exc.value.code == 2
     assert "views ['p3_left'] have no video" in capsys.readouterr().err
     with pytest.raises(SystemExit) as exc:
@@ -155,8 +155,10 @@ def test_predict_writes_a_table_of_poses(tiny_root: Path, tmp_path: Path) -> Non
 
 
 def test_the_checkpoints_statistics_win_at_test_time(tiny_root: Path, tmp_path: Path) -> None:
-    fit_split = ("--data.train_trials", "[1, 2, 3]", "--data.val_trials", "[4]", "--data.test_trials", "[5, 6]")
-    test_split = ("--data.train_trials", "[4, 5, 6]", "--data.val_trials", "[1]", "--data.test_trials", "[2, 3]")
+    fit_split = ("--data.split.train_trials", "[1, 2, 3]", "--data.split.val_trials", "[4]")
+    fit_split += ("--data.split.test_trials", "[5, 6]")
+    test_split = ("--data.split.train_trials", "[4, 5, 6]", "--data.split.val_trials", "[1]")
+    test_split += ("--data.split.test_trials", "[2, 3]")
     epoch = ("--trainer.max_epochs", "1", "--trainer.limit_train_batches", "2", "--test_after_fit", "false")
     fit_args = cli_args("fit", QUICKSTART, tiny_root, tmp_path, "a", *fit_split, *epoch)
     build_cli(fit_args)

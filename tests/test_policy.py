@@ -21,8 +21,9 @@ from dlfd_lightning.tasks.base import PoseTask
 REPO = Path(__file__).resolve().parents[1]
 KF_RMLP = str(REPO / "configs" / "synthetic" / "kf_rmlp.yaml")
 # a window of 3, 2 future commands and every kind of state field: what the policy must rebuild step by step
-DATA = ("--data.window", "3", "--data.horizon", "2", "--data.command_history", "2", "--data.include_velocity", "true")
-PROGRESS = ("--data.include_progress", "true", "--data.include_arm1", "true")
+DATA = ("--data.windows.window", "3", "--data.windows.horizon", "2")
+DATA += ("--data.state.command_history", "2", "--data.state.include_velocity", "true")
+PROGRESS = ("--data.state.include_progress", "true", "--data.state.include_arm1", "true")
 
 
 @pytest.fixture(scope="module")
@@ -120,7 +121,7 @@ def test_a_kf_rmlp_policy_streams_poses_and_bands_from_its_encoder(tiny_root: Pa
     # the encoder of this test: the plain quickstart (KF-RMLP copies its fusion, whose state must be the default)
     main(cli_args("fit", QUICKSTART, tiny_root, tmp_path, "enc", *ONE_SHORT_EPOCH, "--test_after_fit", "false"))
     encoder_ckpt = next((tmp_path / "enc").rglob("last.ckpt"))
-    args = ("--data.encoder_ckpt", str(encoder_ckpt), "--data.window", "3", *ONE_SHORT_EPOCH)
+    args = ("--data.frames.encoder_ckpt", str(encoder_ckpt), "--data.windows.window", "3", *ONE_SHORT_EPOCH)
     main(cli_args("fit", KF_RMLP, tiny_root, tmp_path, "kf", *args))
     head = next((tmp_path / "kf").rglob("*-calibrated.ckpt"))  # test_after_fit calibrated the band
     with pytest.raises(CheckpointError, match="reads cached features"):

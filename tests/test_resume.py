@@ -65,7 +65,7 @@ def test_an_adam_cnn_resumed_mid_epoch_after_sigkill_ends_with_the_unbroken_runs
     tiny_root: Path, tmp_path: Path
 ) -> None:
     # a DataLoader worker process: it reads the sampler as soon as the resumed epoch's iterator exists
-    extra = (*AUGMENTED, "--data.num_workers", "1", "--test_after_fit", "false")
+    extra = (*AUGMENTED, "--data.loader.num_workers", "1", "--test_after_fit", "false")
     unbroken, resumed = _kill_and_resume(QUICKSTART, tiny_root, tmp_path, *extra)
     _assert_identical(unbroken, resumed)
     assert unbroken["optimizer"]  # Adam's moments are compared too
@@ -75,7 +75,7 @@ def test_kf_rmlp_resumed_mid_epoch_after_sigkill_ends_with_the_unbroken_runs_fil
     tiny_root: Path, tmp_path: Path
 ) -> None:
     run_cli(cli_args("fit", QUICKSTART, tiny_root, tmp_path, "encoder", "--trainer.max_epochs", "1"))
-    encoder = ("--data.encoder_ckpt", str(only(tmp_path / "encoder", "last.ckpt")), "--test_after_fit", "false")
+    encoder = ("--data.frames.encoder_ckpt", str(only(tmp_path / "encoder", "last.ckpt")), "--test_after_fit", "false")
     unbroken, resumed = _kill_and_resume(KF_RMLP, tiny_root, tmp_path / "kf", *encoder)
     _assert_identical(unbroken, resumed)
     filter_state = unbroken["optimizer"][0]

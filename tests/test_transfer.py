@@ -159,7 +159,7 @@ def test_transfer_to_unseen_camera_poses_end_to_end(
     source_entry: str, moved_root: Path, tmp_path: Path, caplog: pytest.LogCaptureFixture
 ) -> None:
     out = tmp_path / "transfer"
-    args = ["transfer", "--from", source_entry, "--data.root", str(moved_root), "--k", "[1, 2]",
+    args = ["transfer", "--from", source_entry, "--data.source.root", str(moved_root), "--k", "[1, 2]",
             "--max_epochs", "1", "--out", str(out), "--lr", "0.01"]  # fmt: skip
     main(args)
     with (out / "transfer.csv").open() as file:
@@ -210,9 +210,9 @@ def test_transfer_to_unseen_camera_poses_end_to_end(
 def test_the_command_refuses_unmapped_views_and_impossible_k(
     source_entry: str, moved_root: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    base = ["transfer", "--from", source_entry, "--data.root", str(moved_root), "--out", str(tmp_path / "out")]
+    base = ["transfer", "--from", source_entry, "--data.source.root", str(moved_root), "--out", str(tmp_path / "out")]
     cases = [
-        (["--data.views", "[p2_left, p1_left]"], "--view_map '{p2_left: p1_left, p1_left: p2_left}'"),
+        (["--data.source.views", "[p2_left, p1_left]"], "--view_map '{p2_left: p1_left, p1_left: p2_left}'"),
         (["--k", "[1, 99]"], "each k must lie in [1, "),
         (["--view_map", "[p1_left]"], "--view_map takes a mapping"),
         (["--k", "three"], "--k takes a list of whole numbers"),
@@ -223,7 +223,8 @@ def test_the_command_refuses_unmapped_views_and_impossible_k(
         assert exc.value.code == 2, extra
         assert message in capsys.readouterr().err, extra
     # mapped explicitly, the swapped cameras are served, zero-shot
-    swap = ["--data.views", "[p2_left, p1_left]", "--view_map", "{p2_left: p1_left, p1_left: p2_left}", "--k", "[]"]
+    swap = ["--data.source.views", "[p2_left, p1_left]", "--view_map", "{p2_left: p1_left, p1_left: p2_left}"]
+    swap += ["--k", "[]"]
     main([*base, *swap])
     rows = json.loads((tmp_path / "out" / "rows" / "zero-shot-k0.json").read_text())
     assert rows["figures"]["val/model/pos_mm"] > 0
@@ -237,7 +238,7 @@ def test_a_checkpoint_transfers_with_the_data_settings_it_was_trained_with(
     main(cli_args("fit", QUICKSTART, tiny_root, tmp_path, "source", *ONE_SHORT_EPOCH, "--test_after_fit", "false"))
     source = only(tmp_path / "source", "best.ckpt")
     out = tmp_path / "from_ckpt"
-    main(["transfer", "--from", str(source), "--data.root", str(moved_root), "--k", "[]", "--out", str(out)])
+    main(["transfer", "--from", str(source), "--data.source.root", str(moved_root), "--k", "[]", "--out", str(out)])
     settings = json.loads((out / "settings.json").read_text())["data"]
     assert settings["image_size"] == [24, 32] and settings["root"] == str(moved_root)  # the checkpoint's, then ours
     assert json.loads((out / "rows" / "zero-shot-k0.json").read_text())["figures"]["test/model/pos_mm"] > 0
@@ -252,8 +253,9 @@ ZERO_SHOT_P1_TO_P2 = {"val/model/pos_mm": 0.01164, "val/model/pos_mm@10": 0.2560
 @pytest.mark.real_data
 def test_zero_shot_transfer_to_another_camera_re_measures_its_recorded_figures(real_root: Path, tmp_path: Path) -> None:
     out = tmp_path / "p1_to_p2"
-    main(["transfer", "--from", "zoo:fcnn_dlfd_p1", "--data.views", "[p2_left]", "--view_map", "{p2_left: p1_left}",
-          "--data.root", str(real_root), "--k", "[]", "--out", str(out)])  # fmt: skip
+    main(["transfer", "--from", "zoo:fcnn_dlfd_p1", "--data.source.views", "[p2_left]",
+          "--view_map", "{p2_left: p1_left}", "--data.source.root", str(real_root),
+          "--k", "[]", "--out", str(out)])  # fmt: skip
     figures = json.loads((out / "rows" / "zero-shot-k0.json").read_text())["figures"]
     for key, recorded in ZERO_SHOT_P1_TO_P2.items():
         assert figures[key] == pytest.approx(recorded, rel=0.02), key

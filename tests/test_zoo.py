@@ -292,12 +292,12 @@ def test_fit_starts_from_a_zoo_entry_or_a_checkpoint_and_refuses_other_data_and_
             if not key.endswith(batch_norm):
                 assert torch.equal(started[key], value), (name, key)
     with pytest.raises(SystemExit) as exc:
-        other = ("--model.init_args.init_from", "zoo:start", "--data.window", "2", "--test_after_fit", "false")
+        other = ("--model.init_args.init_from", "zoo:start", "--data.windows.window", "2", "--test_after_fit", "false")
         main(cli_args("fit", QUICKSTART, tiny_root, tmp_path, "other", *ONE_SHORT_EPOCH, *other))
     assert exc.value.code == 2
     assert "built for other data (window: model 2, init_from zoo:start 1)" in capsys.readouterr().err
     with pytest.raises(SystemExit) as exc:  # the same views in another order are other inputs
-        swapped = ("--model.init_args.init_from", "zoo:start", "--data.views", "[p2_left, p1_left]")
+        swapped = ("--model.init_args.init_from", "zoo:start", "--data.source.views", "[p2_left, p1_left]")
         main(cli_args("fit", QUICKSTART, tiny_root, tmp_path, "swapped", *ONE_SHORT_EPOCH, *swapped))
     assert exc.value.code == 2
     err = capsys.readouterr().err

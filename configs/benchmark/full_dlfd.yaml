@@ -3,25 +3,31 @@
 # stopping, windows of 10 steps for the recurrent rows, 5 members per ensemble, seeds 0, 1, 2. Not measured on
 # the CPU machine this package is developed on.
 #
-#   python -m dlfd_lightning benchmark --config configs/benchmark/full_dlfd.yaml --data.root ../shared/d-lfd
+#   python -m dlfd_lightning benchmark --config configs/benchmark/full_dlfd.yaml --data.source.root ../shared/d-lfd
 out: outputs/benchmark/full_dlfd
 seeds: [0, 1, 2]
 data:
-  root: ../shared/d-lfd
-  train_trials: [1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, 16, 17, 18, 19, 20, 21, 22, 23, 24, 25, 26, 27, 28, 29, 30, 31, 32, 33, 34, 35, 36, 37, 38, 39, 40]
-  val_trials: [41, 42, 43, 44, 45]
-  test_trials: [46, 47, 48, 49, 50]
-  views: [p1_left, p2_left]
-  window: 2
-  image_size: [122, 155]
-  sample_stride: 1
-  horizon: 25
-  command_history: 3
-  include_velocity: true
-  include_progress: true
-  include_pose: false
-  batch_size: 32
-  num_workers: 1
+  source:
+    root: ../shared/d-lfd
+    views: [p1_left, p2_left]
+  split:
+    train_trials: [1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, 16, 17, 18, 19, 20, 21, 22, 23, 24, 25, 26, 27, 28, 29, 30, 31, 32, 33, 34, 35, 36, 37, 38, 39, 40]
+    val_trials: [41, 42, 43, 44, 45]
+    test_trials: [46, 47, 48, 49, 50]
+  frames:
+    image_size: [122, 155]
+  windows:
+    window: 2
+    sample_stride: 1
+    horizon: 25
+  state:
+    command_history: 3
+    include_velocity: true
+    include_progress: true
+    include_pose: false
+  loader:
+    batch_size: 32
+    num_workers: 1
 trainer:
   max_epochs: 20
   accelerator: auto
@@ -85,17 +91,17 @@ rows:
   - name: LSTM
     table: recurrent
     encoder: F-CNN
-    data: {window: 10}
+    data: {windows: {window: 10}}
     model: {class_path: dlfd_lightning.tasks.sequence.RecurrentTask, init_args: {<<: *recurrent, head: lstm}}
   - name: GRU
     table: recurrent
     encoder: F-CNN
-    data: {window: 10}
+    data: {windows: {window: 10}}
     model: {class_path: dlfd_lightning.tasks.sequence.RecurrentTask, init_args: {<<: *recurrent, head: gru}}
   - name: RNN
     table: recurrent
     encoder: F-CNN
-    data: {window: 10}
+    data: {windows: {window: 10}}
     model: {class_path: dlfd_lightning.tasks.sequence.RecurrentTask, init_args: {<<: *recurrent, head: rnn}}
   - name: CNN-Ensemble
     table: recurrent
@@ -110,7 +116,7 @@ rows:
   - name: GRU-Ensemble
     table: recurrent
     encoder: F-CNN
-    data: {window: 10}
+    data: {windows: {window: 10}}
     model:
       class_path: dlfd_lightning.tasks.ensemble.EnsembleTask
       init_args:
@@ -120,7 +126,7 @@ rows:
   - name: KF-RMLP
     table: recurrent
     encoder: F-CNN
-    data: {window: 10, horizon: 1}
+    data: {windows: {window: 10, horizon: 1}}
     model:
       class_path: dlfd_lightning.tasks.kf_rmlp.KFRMLPTask
       init_args: {hidden_sizes: [20], image_features: 30, state_features: 25, calibration_features: 25, anneal_steps: 3000, residual_to: last_command}

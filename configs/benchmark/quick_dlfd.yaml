@@ -6,25 +6,31 @@
 # read 2 steps; the recurrent rows read 5 steps of the F-CNN row's frozen features (the same seed's best
 # checkpoint); KF-RMLP predicts the next command only (horizon 1). Trials 51-60 are not used.
 #
-#   python -m dlfd_lightning benchmark --config configs/benchmark/quick_dlfd.yaml --data.root ../shared/d-lfd
+#   python -m dlfd_lightning benchmark --config configs/benchmark/quick_dlfd.yaml --data.source.root ../shared/d-lfd
 out: outputs/benchmark/quick_dlfd
 seeds: [0, 1, 2]
 data:
-  root: ../shared/d-lfd
-  train_trials: [1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, 16, 17, 18, 19, 20, 21, 22, 23, 24, 25, 26, 27, 28, 29, 30, 31, 32, 33, 34, 35, 36, 37, 38, 39, 40]
-  val_trials: [41, 42, 43, 44, 45]
-  test_trials: [46, 47, 48, 49, 50]
-  views: [p1_left]
-  window: 2
-  image_size: [61, 78]
-  sample_stride: 6
-  horizon: 25
-  command_history: 3
-  include_velocity: true
-  include_progress: true
-  include_pose: false
-  batch_size: 32
-  num_workers: 1
+  source:
+    root: ../shared/d-lfd
+    views: [p1_left]
+  split:
+    train_trials: [1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, 16, 17, 18, 19, 20, 21, 22, 23, 24, 25, 26, 27, 28, 29, 30, 31, 32, 33, 34, 35, 36, 37, 38, 39, 40]
+    val_trials: [41, 42, 43, 44, 45]
+    test_trials: [46, 47, 48, 49, 50]
+  frames:
+    image_size: [61, 78]
+  windows:
+    window: 2
+    sample_stride: 6
+    horizon: 25
+  state:
+    command_history: 3
+    include_velocity: true
+    include_progress: true
+    include_pose: false
+  loader:
+    batch_size: 32
+    num_workers: 1
 trainer:
   max_epochs: 3
   accelerator: auto
@@ -84,17 +90,17 @@ rows:
   - name: LSTM
     table: recurrent
     encoder: F-CNN
-    data: {window: 5}
+    data: {windows: {window: 5}}
     model: {class_path: dlfd_lightning.tasks.sequence.RecurrentTask, init_args: {<<: *recurrent, head: lstm}}
   - name: GRU
     table: recurrent
     encoder: F-CNN
-    data: {window: 5}
+    data: {windows: {window: 5}}
     model: {class_path: dlfd_lightning.tasks.sequence.RecurrentTask, init_args: {<<: *recurrent, head: gru}}
   - name: RNN
     table: recurrent
     encoder: F-CNN
-    data: {window: 5}
+    data: {windows: {window: 5}}
     model: {class_path: dlfd_lightning.tasks.sequence.RecurrentTask, init_args: {<<: *recurrent, head: rnn}}
   - name: CNN-Ensemble
     table: recurrent
@@ -109,7 +115,7 @@ rows:
   - name: GRU-Ensemble
     table: recurrent
     encoder: F-CNN
-    data: {window: 5}
+    data: {windows: {window: 5}}
     model:
       class_path: dlfd_lightning.tasks.ensemble.EnsembleTask
       init_args:
@@ -119,7 +125,7 @@ rows:
   - name: KF-RMLP
     table: recurrent
     encoder: F-CNN
-    data: {window: 5, horizon: 1}
+    data: {windows: {window: 5, horizon: 1}}
     model:
       class_path: dlfd_lightning.tasks.kf_rmlp.KFRMLPTask
       init_args: {hidden_sizes: [20], image_features: 30, state_features: 25, calibration_features: 25, anneal_steps: 300, residual_to: last_command}

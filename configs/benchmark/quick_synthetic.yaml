@@ -10,16 +10,22 @@
 out: outputs/benchmark/quick_synthetic
 seeds: [0, 1, 2]
 data:
-  root: data/synthetic
-  synthetic_trials: 80
-  synthetic_samples: [60, 90]
-  views: [p1_left, p2_left]
-  window: 1
-  image_size: [32, 40]
-  sample_stride: 4
-  horizon: 10
-  command_history: 2
-  batch_size: 32
+  source:
+    root: data/synthetic
+    views: [p1_left, p2_left]
+  synthetic:
+    trials: 80
+    samples: [60, 90]
+  frames:
+    image_size: [32, 40]
+  windows:
+    window: 1
+    sample_stride: 4
+    horizon: 10
+  state:
+    command_history: 2
+  loader:
+    batch_size: 32
 trainer:
   max_epochs: 3
   accelerator: auto
@@ -79,17 +85,17 @@ rows:
   - name: LSTM
     table: recurrent
     encoder: F-CNN
-    data: {window: 5}
+    data: {windows: {window: 5}}
     model: {class_path: dlfd_lightning.tasks.sequence.RecurrentTask, init_args: {<<: *recurrent, head: lstm}}
   - name: GRU
     table: recurrent
     encoder: F-CNN
-    data: {window: 5}
+    data: {windows: {window: 5}}
     model: {class_path: dlfd_lightning.tasks.sequence.RecurrentTask, init_args: {<<: *recurrent, head: gru}}
   - name: RNN
     table: recurrent
     encoder: F-CNN
-    data: {window: 5}
+    data: {windows: {window: 5}}
     model: {class_path: dlfd_lightning.tasks.sequence.RecurrentTask, init_args: {<<: *recurrent, head: rnn}}
   - name: CNN-Ensemble
     table: recurrent
@@ -104,7 +110,7 @@ rows:
   - name: GRU-Ensemble
     table: recurrent
     encoder: F-CNN
-    data: {window: 5}
+    data: {windows: {window: 5}}
     model:
       class_path: dlfd_lightning.tasks.ensemble.EnsembleTask
       init_args:
@@ -114,7 +120,7 @@ rows:
   - name: KF-RMLP
     table: recurrent
     encoder: F-CNN
-    data: {window: 5, horizon: 1}
+    data: {windows: {window: 5, horizon: 1}}
     model:
       class_path: dlfd_lightning.tasks.kf_rmlp.KFRMLPTask
       init_args: {hidden_sizes: [20], image_features: 30, state_features: 25, calibration_features: 25, anneal_steps: 300, residual_to: last_command}

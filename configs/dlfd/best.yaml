@@ -14,16 +14,16 @@
 # with weight decay, random shifts of 2 px and brightness/contrast jitter of 0.2 on training frames, early
 # stopping on the validation loss (the best checkpoint is tested).
 # Split: train 1-40, validation 41-45, test 46-50 (51-60, the release's held-out trials, are not used).
-# Ablation: the same command with --data.blank_images true (zero frames) measures what the images add.
+# Ablation: the same command with --data.frames.blank_images true (zero frames) measures what the images add.
 # Measured on 2 CPU cores, the frame cache built: 10 min 1 s (10 epochs of 72 batches, best epoch 7, then the
 # validation and test tables). Mean position error (mm) at steps 1 / 10 / 25, model vs last_command:
 # validation 0.01159 / 0.2529 / 0.8194 vs 0.01184 / 0.2700 / 0.9037; test 0.01193 / 0.2230 / 0.8282 vs
 # 0.01240 / 0.2373 / 0.9331 (2-11% better at every step). Blanked images: within 0.2% of the model at every
 # step (10 min 15 s): the images add nothing measurable here.
 #
-#   python -m dlfd_lightning fit --config configs/dlfd/best.yaml --data.root ../shared/d-lfd
-#   python -m dlfd_lightning fit --config configs/dlfd/best.yaml --data.root ../shared/d-lfd \
-#       --data.blank_images true --trainer.default_root_dir outputs/dlfd/best_blank
+#   python -m dlfd_lightning fit --config configs/dlfd/best.yaml --data.source.root ../shared/d-lfd
+#   python -m dlfd_lightning fit --config configs/dlfd/best.yaml --data.source.root ../shared/d-lfd \
+#       --data.frames.blank_images true --trainer.default_root_dir outputs/dlfd/best_blank
 seed_everything: 0
 test_after_fit: true
 trainer:
@@ -70,19 +70,25 @@ model:
         lr: 0.0001
         weight_decay: 0.01
 data:
-  root: ../shared/d-lfd
-  train_trials: [1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, 16, 17, 18, 19, 20, 21, 22, 23, 24, 25, 26, 27, 28, 29, 30, 31, 32, 33, 34, 35, 36, 37, 38, 39, 40]
-  val_trials: [41, 42, 43, 44, 45]
-  test_trials: [46, 47, 48, 49, 50]
-  views: [p1_left, p2_left]
-  window: 2
-  image_size: [61, 78]
-  sample_stride: 3
-  horizon: 25
-  command_history: 3
-  include_velocity: true
-  include_progress: true
-  include_pose: false
-  batch_size: 32
-  num_workers: 1
-  sync: auto
+  source:
+    root: ../shared/d-lfd
+    views: [p1_left, p2_left]
+    sync: auto
+  split:
+    train_trials: [1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, 16, 17, 18, 19, 20, 21, 22, 23, 24, 25, 26, 27, 28, 29, 30, 31, 32, 33, 34, 35, 36, 37, 38, 39, 40]
+    val_trials: [41, 42, 43, 44, 45]
+    test_trials: [46, 47, 48, 49, 50]
+  frames:
+    image_size: [61, 78]
+  windows:
+    window: 2
+    sample_stride: 3
+    horizon: 25
+  state:
+    command_history: 3
+    include_velocity: true
+    include_progress: true
+    include_pose: false
+  loader:
+    batch_size: 32
+    num_workers: 1

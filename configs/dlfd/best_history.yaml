@@ -10,7 +10,7 @@
 # left out: with it the model learns where in a typical trial it is and predicts the typical motion, which
 # costs most on a trial that is not typical (trial 42, whose Arm 2 path is 3.4 mm long; 6.5-19 mm elsewhere).
 # Split: train 1-40, validation 41-45, test 46-50: the encoder's own, so no validation or test trial trained it.
-# Ablation: the same command with --data.blank_images true (zero features) measures what the images add.
+# Ablation: the same command with --data.frames.blank_images true (zero features) measures what the images add.
 # Every training window's commands and labels are shifted by one random offset (augment_command_offset, std
 # 0.05 mm): in the training trials the commands' lead over the pose grows with the speed, and without the
 # shift the model read trial 42's steady lead on a nearly still arm as motion (173% worse than last_command
@@ -22,9 +22,9 @@
 # images: within about two seed-stds of the model (seeds 0-2). Five of it bagged: best_history_ensemble.yaml,
 # the recommended predictor.
 #
-#   python -m dlfd_lightning fit --config configs/dlfd/best_history.yaml --data.root ../shared/d-lfd
-#   python -m dlfd_lightning fit --config configs/dlfd/best_history.yaml --data.root ../shared/d-lfd \
-#       --data.blank_images true --trainer.default_root_dir outputs/dlfd/best_history_blank
+#   python -m dlfd_lightning fit --config configs/dlfd/best_history.yaml --data.source.root ../shared/d-lfd
+#   python -m dlfd_lightning fit --config configs/dlfd/best_history.yaml --data.source.root ../shared/d-lfd \
+#       --data.frames.blank_images true --trainer.default_root_dir outputs/dlfd/best_history_blank
 seed_everything: 0
 test_after_fit: true
 trainer:
@@ -68,20 +68,26 @@ model:
         lr: 0.0003
         weight_decay: 0.01
 data:
-  root: ../shared/d-lfd
-  encoder_ckpt: zoo:fcnn_dlfd_p1
-  train_trials: [1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, 16, 17, 18, 19, 20, 21, 22, 23, 24, 25, 26, 27, 28, 29, 30, 31, 32, 33, 34, 35, 36, 37, 38, 39, 40]
-  val_trials: [41, 42, 43, 44, 45]
-  test_trials: [46, 47, 48, 49, 50]
-  views: [p1_left]
-  window: 25
-  image_size: [61, 78]
-  sample_stride: 1
-  horizon: 25
-  command_history: 3
-  include_velocity: true
-  include_progress: false
-  include_pose: false
-  batch_size: 128
-  num_workers: 1
-  sync: auto
+  source:
+    root: ../shared/d-lfd
+    views: [p1_left]
+    sync: auto
+  split:
+    train_trials: [1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, 16, 17, 18, 19, 20, 21, 22, 23, 24, 25, 26, 27, 28, 29, 30, 31, 32, 33, 34, 35, 36, 37, 38, 39, 40]
+    val_trials: [41, 42, 43, 44, 45]
+    test_trials: [46, 47, 48, 49, 50]
+  frames:
+    encoder_ckpt: zoo:fcnn_dlfd_p1
+    image_size: [61, 78]
+  windows:
+    window: 25
+    sample_stride: 1
+    horizon: 25
+  state:
+    command_history: 3
+    include_velocity: true
+    include_progress: false
+    include_pose: false
+  loader:
+    batch_size: 128
+    num_workers: 1

@@ -13,7 +13,7 @@
 # 0.01191 / 0.2355 / 0.9211 (5.7%, 19.1%, 26.7% and 6.3%, 15.2%, 26.7% below). Trials 41-50 together: 5.9%,
 # 17.3% and 26.7% below last_command at steps 1, 10, 25.
 #
-#   python -m dlfd_lightning fit --config configs/dlfd/best_history_ensemble.yaml --data.root ../shared/d-lfd
+#   python -m dlfd_lightning fit --config configs/dlfd/best_history_ensemble.yaml --data.source.root ../shared/d-lfd
 seed_everything: 0
 test_after_fit: true
 trainer:
@@ -60,20 +60,26 @@ model:
             lr: 0.0003
             weight_decay: 0.01
 data:
-  root: ../shared/d-lfd
-  encoder_ckpt: zoo:fcnn_dlfd_p1
-  train_trials: [1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, 16, 17, 18, 19, 20, 21, 22, 23, 24, 25, 26, 27, 28, 29, 30, 31, 32, 33, 34, 35, 36, 37, 38, 39, 40]
-  val_trials: [41, 42, 43, 44, 45]
-  test_trials: [46, 47, 48, 49, 50]
-  views: [p1_left]
-  window: 25
-  image_size: [61, 78]
-  sample_stride: 1
-  horizon: 25
-  command_history: 3
-  include_velocity: true
-  include_progress: false
-  include_pose: false
-  batch_size: 128
-  num_workers: 1
-  sync: auto
+  source:
+    root: ../shared/d-lfd
+    views: [p1_left]
+    sync: auto
+  split:
+    train_trials: [1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, 16, 17, 18, 19, 20, 21, 22, 23, 24, 25, 26, 27, 28, 29, 30, 31, 32, 33, 34, 35, 36, 37, 38, 39, 40]
+    val_trials: [41, 42, 43, 44, 45]
+    test_trials: [46, 47, 48, 49, 50]
+  frames:
+    encoder_ckpt: zoo:fcnn_dlfd_p1
+    image_size: [61, 78]
+  windows:
+    window: 25
+    sample_stride: 1
+    horizon: 25
+  state:
+    command_history: 3
+    include_velocity: true
+    include_progress: false
+    include_pose: false
+  loader:
+    batch_size: 128
+    num_workers: 1

@@ -14,7 +14,7 @@
 # position error (mm) at the next command, model vs last_command: validation 0.01183 vs 0.01184, test 0.01231
 # vs 0.01240 (a tie, 0.7% on test); the calibrated 95% band holds 95.5% / 94.3% of the positions, 0.039 mm wide.
 #
-#   python -m dlfd_lightning fit --config configs/dlfd/best_kf_rmlp.yaml --data.root ../shared/d-lfd
+#   python -m dlfd_lightning fit --config configs/dlfd/best_kf_rmlp.yaml --data.source.root ../shared/d-lfd
 seed_everything: 0
 test_after_fit: true
 trainer:
@@ -54,20 +54,26 @@ model:
     mode: global
     residual_to: last_command
 data:
-  root: ../shared/d-lfd
-  encoder_ckpt: zoo:fcnn_dlfd_p1
-  train_trials: [1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, 16, 17, 18, 19, 20, 21, 22, 23, 24, 25, 26, 27, 28, 29, 30, 31, 32, 33, 34, 35, 36, 37, 38, 39, 40]
-  val_trials: [41, 42, 43, 44, 45]
-  test_trials: [46, 47, 48, 49, 50]
-  views: [p1_left]
-  window: 10
-  image_size: [61, 78]
-  sample_stride: 3
-  horizon: 1
-  command_history: 3
-  include_velocity: true
-  include_progress: true
-  include_pose: false
-  batch_size: 32
-  num_workers: 1
-  sync: auto
+  source:
+    root: ../shared/d-lfd
+    views: [p1_left]
+    sync: auto
+  split:
+    train_trials: [1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, 16, 17, 18, 19, 20, 21, 22, 23, 24, 25, 26, 27, 28, 29, 30, 31, 32, 33, 34, 35, 36, 37, 38, 39, 40]
+    val_trials: [41, 42, 43, 44, 45]
+    test_trials: [46, 47, 48, 49, 50]
+  frames:
+    encoder_ckpt: zoo:fcnn_dlfd_p1
+    image_size: [61, 78]
+  windows:
+    window: 10
+    sample_stride: 3
+    horizon: 1
+  state:
+    command_history: 3
+    include_velocity: true
+    include_progress: true
+    include_pose: false
+  loader:
+    batch_size: 32
+    num_workers: 1

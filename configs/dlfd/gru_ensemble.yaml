@@ -10,9 +10,9 @@
 # times): 10 min 46 s. Mean position error val / test 0.01439 / 0.01330 mm vs last_command 0.01469 / 0.01368;
 # calibrated band: 96.3% of the test positions inside (raw 25.1%), width 0.066 mm.
 #
-#   python -m dlfd_lightning fit --config configs/dlfd/fcnn.yaml --data.root ../shared/d-lfd
-#   python -m dlfd_lightning fit --config configs/dlfd/gru_ensemble.yaml --data.root ../shared/d-lfd \
-#       --data.encoder_ckpt outputs/dlfd/fcnn/lightning_logs/version_0/checkpoints/best.ckpt
+#   python -m dlfd_lightning fit --config configs/dlfd/fcnn.yaml --data.source.root ../shared/d-lfd
+#   python -m dlfd_lightning fit --config configs/dlfd/gru_ensemble.yaml --data.source.root ../shared/d-lfd \
+#       --data.frames.encoder_ckpt outputs/dlfd/fcnn/lightning_logs/version_0/checkpoints/best.ckpt
 seed_everything: 0
 test_after_fit: true
 trainer:
@@ -51,13 +51,18 @@ model:
           init_args:
             lr: 0.001
 data:
-  root: ../shared/d-lfd
-  # tune on the public trials only: 51-60 are the held-out test trials of the release
-  trials: [1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, 16, 17, 18, 19, 20, 21, 22, 23, 24, 25, 26, 27, 28, 29, 30, 31, 32, 33, 34, 35, 36, 37, 38, 39, 40, 41, 42, 43, 44, 45, 46, 47, 48, 49, 50]
-  views: [p1_left, p2_left]
-  window: 10
-  image_size: [61, 78]
-  sample_stride: 1
-  batch_size: 32
-  num_workers: 1
-  sync: auto
+  source:
+    root: ../shared/d-lfd
+    views: [p1_left, p2_left]
+    sync: auto
+  split:
+    # tune on the public trials only: 51-60 are the held-out test trials of the release
+    trials: [1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, 16, 17, 18, 19, 20, 21, 22, 23, 24, 25, 26, 27, 28, 29, 30, 31, 32, 33, 34, 35, 36, 37, 38, 39, 40, 41, 42, 43, 44, 45, 46, 47, 48, 49, 50]
+  frames:
+    image_size: [61, 78]
+  windows:
+    window: 10
+    sample_stride: 1
+  loader:
+    batch_size: 32
+    num_workers: 1

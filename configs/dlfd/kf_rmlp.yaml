@@ -19,11 +19,11 @@
 # Budget (2 CPU cores), measured: 3 min 44 s for the whole fit (20 epochs of 145 global-EKF updates,
 # validation, test with the 95% band) with the feature cache already built (43 s in the GRU's run).
 #
-#   python -m dlfd_lightning fit --config configs/dlfd/fcnn.yaml --data.root ../shared/d-lfd
-#   python -m dlfd_lightning fit --config configs/dlfd/kf_rmlp.yaml --data.root ../shared/d-lfd \
-#       --data.encoder_ckpt outputs/dlfd/fcnn/lightning_logs/version_0/checkpoints/best.ckpt
-#   python -m dlfd_lightning test --config configs/dlfd/kf_rmlp.yaml --data.root ../shared/d-lfd \
-#       --data.encoder_ckpt ENCODER.ckpt --ckpt_path KF.ckpt
+#   python -m dlfd_lightning fit --config configs/dlfd/fcnn.yaml --data.source.root ../shared/d-lfd
+#   python -m dlfd_lightning fit --config configs/dlfd/kf_rmlp.yaml --data.source.root ../shared/d-lfd \
+#       --data.frames.encoder_ckpt outputs/dlfd/fcnn/lightning_logs/version_0/checkpoints/best.ckpt
+#   python -m dlfd_lightning test --config configs/dlfd/kf_rmlp.yaml --data.source.root ../shared/d-lfd \
+#       --data.frames.encoder_ckpt ENCODER.ckpt --ckpt_path KF.ckpt
 #
 # Node-decoupled EKF (one 82- or 21-weight block per neuron, far cheaper per update): --model.init_args.mode neuron.
 seed_everything: 0
@@ -61,13 +61,18 @@ model:
     anneal_steps: 3000
     mode: global
 data:
-  root: ../shared/d-lfd
-  # tune on the public trials only: 51-60 are the held-out test trials of the release
-  trials: [1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, 16, 17, 18, 19, 20, 21, 22, 23, 24, 25, 26, 27, 28, 29, 30, 31, 32, 33, 34, 35, 36, 37, 38, 39, 40, 41, 42, 43, 44, 45, 46, 47, 48, 49, 50]
-  views: [p1_left, p2_left]
-  window: 10
-  image_size: [61, 78]
-  sample_stride: 1
-  batch_size: 32
-  num_workers: 1
-  sync: auto
+  source:
+    root: ../shared/d-lfd
+    views: [p1_left, p2_left]
+    sync: auto
+  split:
+    # tune on the public trials only: 51-60 are the held-out test trials of the release
+    trials: [1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, 16, 17, 18, 19, 20, 21, 22, 23, 24, 25, 26, 27, 28, 29, 30, 31, 32, 33, 34, 35, 36, 37, 38, 39, 40, 41, 42, 43, 44, 45, 46, 47, 48, 49, 50]
+  frames:
+    image_size: [61, 78]
+  windows:
+    window: 10
+    sample_stride: 1
+  loader:
+    batch_size: 32
+    num_workers: 1

@@ -16,11 +16,11 @@
 # Measured (2 CPU cores, frame cache already built): 15 min 22 s for the whole run, all 10 epochs (about 85 s of
 # training each) within max_time, then the validation and test tables; 1.58 GB peak resident memory.
 # Full (GPU) variant: frames at half the video size, every sample, 50 epochs, no time limit:
-#   python -m dlfd_lightning fit --config configs/dlfd/resnet18.yaml --data.root ../shared/d-lfd \
-#       --data.image_size '[122, 155]' --data.sample_stride 1 --trainer.max_epochs 50 --trainer.max_time null
+#   python -m dlfd_lightning fit --config configs/dlfd/resnet18.yaml --data.source.root ../shared/d-lfd \
+#       --data.frames.image_size '[122, 155]' --data.windows.sample_stride 1 --trainer.max_epochs 50 --trainer.max_time null
 #
-#   python -m dlfd_lightning fit --config configs/dlfd/resnet18.yaml --data.root ../shared/d-lfd
-#   python -m dlfd_lightning test --config configs/dlfd/resnet18.yaml --data.root ../shared/d-lfd --ckpt_path CKPT
+#   python -m dlfd_lightning fit --config configs/dlfd/resnet18.yaml --data.source.root ../shared/d-lfd
+#   python -m dlfd_lightning test --config configs/dlfd/resnet18.yaml --data.source.root ../shared/d-lfd --ckpt_path CKPT
 # (fit already ends with the test table of its best checkpoint: test_after_fit)
 seed_everything: 0
 test_after_fit: true
@@ -55,13 +55,18 @@ model:
       init_args:
         lr: 0.001
 data:
-  root: ../shared/d-lfd
-  # tune on the public trials only: 51-60 are the held-out test trials of the release
-  trials: [1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, 16, 17, 18, 19, 20, 21, 22, 23, 24, 25, 26, 27, 28, 29, 30, 31, 32, 33, 34, 35, 36, 37, 38, 39, 40, 41, 42, 43, 44, 45, 46, 47, 48, 49, 50]
-  views: [p1_left, p2_left]
-  window: 2
-  image_size: [61, 78]
-  sample_stride: 2
-  batch_size: 32
-  num_workers: 1
-  sync: auto
+  source:
+    root: ../shared/d-lfd
+    views: [p1_left, p2_left]
+    sync: auto
+  split:
+    # tune on the public trials only: 51-60 are the held-out test trials of the release
+    trials: [1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, 16, 17, 18, 19, 20, 21, 22, 23, 24, 25, 26, 27, 28, 29, 30, 31, 32, 33, 34, 35, 36, 37, 38, 39, 40, 41, 42, 43, 44, 45, 46, 47, 48, 49, 50]
+  frames:
+    image_size: [61, 78]
+  windows:
+    window: 2
+    sample_stride: 2
+  loader:
+    batch_size: 32
+    num_workers: 1

@@ -19,12 +19,12 @@
 # Measured (2 CPU cores, frame cache already built): 5 min 56 s for the whole run, 2 epochs of about 2 min 20 s of
 # training each, then the validation and test tables; 2.53 GB peak resident memory.
 # Full (GPU) variant: frames at half the video size, every sample, 50 epochs, no time limit:
-#   python -m dlfd_lightning fit --config configs/dlfd/vgg19.yaml --data.root ../shared/d-lfd \
-#       --data.image_size '[122, 155]' --data.sample_stride 1 --trainer.max_epochs 50 --trainer.max_time null \
-#       --data.train_trials null --data.val_trials null --data.test_trials null
+#   python -m dlfd_lightning fit --config configs/dlfd/vgg19.yaml --data.source.root ../shared/d-lfd \
+#       --data.frames.image_size '[122, 155]' --data.windows.sample_stride 1 --trainer.max_epochs 50 --trainer.max_time null \
+#       --data.split.train_trials null --data.split.val_trials null --data.split.test_trials null
 #
-#   python -m dlfd_lightning fit --config configs/dlfd/vgg19.yaml --data.root ../shared/d-lfd
-#   python -m dlfd_lightning test --config configs/dlfd/vgg19.yaml --data.root ../shared/d-lfd --ckpt_path CKPT
+#   python -m dlfd_lightning fit --config configs/dlfd/vgg19.yaml --data.source.root ../shared/d-lfd
+#   python -m dlfd_lightning test --config configs/dlfd/vgg19.yaml --data.source.root ../shared/d-lfd --ckpt_path CKPT
 # (fit already ends with the test table of its best checkpoint: test_after_fit)
 seed_everything: 0
 test_after_fit: true
@@ -59,15 +59,20 @@ model:
       init_args:
         lr: 0.001
 data:
-  root: ../shared/d-lfd
-  views: [p1_left, p2_left]
-  window: 2
-  image_size: [61, 78]
-  # half of fcnn.yaml's training trials, a quarter of its validation trials, all of its test trials
-  train_trials: [1, 8, 10, 14, 16, 18, 29, 32, 34, 38, 41, 43, 45, 49]
-  val_trials: [2, 20, 31]
-  test_trials: [3, 4, 5, 19, 21, 24, 25, 27, 35, 37]
-  sample_stride: 4
-  batch_size: 32
-  num_workers: 1
-  sync: auto
+  source:
+    root: ../shared/d-lfd
+    views: [p1_left, p2_left]
+    sync: auto
+  split:
+    # half of fcnn.yaml's training trials, a quarter of its validation trials, all of its test trials
+    train_trials: [1, 8, 10, 14, 16, 18, 29, 32, 34, 38, 41, 43, 45, 49]
+    val_trials: [2, 20, 31]
+    test_trials: [3, 4, 5, 19, 21, 24, 25, 27, 35, 37]
+  frames:
+    image_size: [61, 78]
+  windows:
+    window: 2
+    sample_stride: 4
+  loader:
+    batch_size: 32
+    num_workers: 1

@@ -55,11 +55,16 @@ model:
           init_args:
             lr: 0.001
 data:
-  root: data/synthetic
-  synthetic_trials: 80
-  synthetic_samples: [60, 90]
-  views: [p1_left, p2_left]
-  window: 1
-  sample_stride: 2
-  image_size: [61, 78]
-  batch_size: 32
+  source:
+    root: data/synthetic
+    views: [p1_left, p2_left]
+  synthetic:
+    trials: 80
+    samples: [60, 90]
+  frames:
+    image_size: [61, 78]
+  windows:
+    window: 1
+    sample_stride: 2
+  loader:
+    batch_size: 32

@@ -16,9 +16,9 @@
 #
 #   python -m dlfd_lightning fit --config configs/quickstart.yaml
 #   python -m dlfd_lightning fit --config configs/synthetic/gru_ensemble.yaml \
-#       --data.encoder_ckpt outputs/quickstart/lightning_logs/version_0/checkpoints/best.ckpt
+#       --data.frames.encoder_ckpt outputs/quickstart/lightning_logs/version_0/checkpoints/best.ckpt
 #   python -m dlfd_lightning predict --config configs/synthetic/gru_ensemble.yaml \
-#       --data.encoder_ckpt outputs/quickstart/lightning_logs/version_0/checkpoints/best.ckpt \
+#       --data.frames.encoder_ckpt outputs/quickstart/lightning_logs/version_0/checkpoints/best.ckpt \
 #       --ckpt_path outputs/synthetic/gru_ensemble/ensemble/ensemble-calibrated.ckpt
 seed_everything: 0
 test_after_fit: true
@@ -58,11 +58,16 @@ model:
           init_args:
             lr: 0.001
 data:
-  root: data/synthetic
-  synthetic_trials: 80
-  synthetic_samples: [60, 90]
-  views: [p1_left, p2_left]
-  window: 10
-  sample_stride: 2
-  image_size: [61, 78]
-  batch_size: 32
+  source:
+    root: data/synthetic
+    views: [p1_left, p2_left]
+  synthetic:
+    trials: 80
+    samples: [60, 90]
+  frames:
+    image_size: [61, 78]
+  windows:
+    window: 10
+    sample_stride: 2
+  loader:
+    batch_size: 32

@@ -23,9 +23,9 @@
 #
 #   python -m dlfd_lightning fit --config configs/quickstart.yaml
 #   python -m dlfd_lightning fit --config configs/synthetic/kf_rmlp.yaml \
-#       --data.encoder_ckpt outputs/quickstart/lightning_logs/version_0/checkpoints/best.ckpt
+#       --data.frames.encoder_ckpt outputs/quickstart/lightning_logs/version_0/checkpoints/best.ckpt
 #   python -m dlfd_lightning test --config configs/synthetic/kf_rmlp.yaml \
-#       --data.encoder_ckpt outputs/quickstart/lightning_logs/version_0/checkpoints/best.ckpt --ckpt_path KF.ckpt
+#       --data.frames.encoder_ckpt outputs/quickstart/lightning_logs/version_0/checkpoints/best.ckpt --ckpt_path KF.ckpt
 #
 # Node-decoupled EKF instead of the global one: --model.init_args.mode neuron.
 seed_everything: 0
@@ -63,11 +63,16 @@ model:
     anneal_steps: 500
     mode: global
 data:
-  root: data/synthetic
-  synthetic_trials: 80
-  synthetic_samples: [60, 90]
-  views: [p1_left, p2_left]
-  window: 10
-  sample_stride: 2  # as the quickstart: neighbouring samples differ little, distinct trials matter more
-  image_size: [61, 78]
-  batch_size: 32
+  source:
+    root: data/synthetic
+    views: [p1_left, p2_left]
+  synthetic:
+    trials: 80
+    samples: [60, 90]
+  frames:
+    image_size: [61, 78]
+  windows:
+    window: 10
+    sample_stride: 2  # as the quickstart: neighbouring samples differ little, distinct trials matter more
+  loader:
+    batch_size: 32

@@ -17,9 +17,9 @@
 #
 #   python -m dlfd_lightning fit --config configs/quickstart.yaml
 #   python -m dlfd_lightning fit --config configs/synthetic/lstm.yaml \
-#       --data.encoder_ckpt outputs/quickstart/lightning_logs/version_0/checkpoints/best.ckpt
+#       --data.frames.encoder_ckpt outputs/quickstart/lightning_logs/version_0/checkpoints/best.ckpt
 #   python -m dlfd_lightning test --config configs/synthetic/lstm.yaml \
-#       --data.encoder_ckpt outputs/quickstart/lightning_logs/version_0/checkpoints/best.ckpt --ckpt_path HEAD.ckpt
+#       --data.frames.encoder_ckpt outputs/quickstart/lightning_logs/version_0/checkpoints/best.ckpt --ckpt_path HEAD.ckpt
 #
 # For GRU or simple-RNN heads: --model.init_args.head gru (or rnn); for the dense head: dense.
 seed_everything: 0
@@ -55,11 +55,16 @@ model:
       init_args:
         lr: 0.001
 data:
-  root: data/synthetic
-  synthetic_trials: 80
-  synthetic_samples: [60, 90]
-  views: [p1_left, p2_left]
-  window: 10
-  sample_stride: 2  # as the quickstart: neighbouring samples differ little, distinct trials matter more
-  image_size: [61, 78]
-  batch_size: 32
+  source:
+    root: data/synthetic
+    views: [p1_left, p2_left]
+  synthetic:
+    trials: 80
+    samples: [60, 90]
+  frames:
+    image_size: [61, 78]
+  windows:
+    window: 10
+    sample_stride: 2  # as the quickstart: neighbouring samples differ little, distinct trials matter more
+  loader:
+    batch_size: 32

@@ -51,11 +51,16 @@ model:
       init_args:
         lr: 0.001
 data:
-  root: data/synthetic
-  synthetic_trials: 80
-  synthetic_samples: [60, 90]
-  views: [p1_left, p2_left]
-  window: 2
-  sample_stride: 2  # as the quickstart: neighbouring samples differ little, distinct trials matter more
-  image_size: [61, 78]
-  batch_size: 32
+  source:
+    root: data/synthetic
+    views: [p1_left, p2_left]
+  synthetic:
+    trials: 80
+    samples: [60, 90]
+  frames:
+    image_size: [61, 78]
+  windows:
+    window: 2
+    sample_stride: 2  # as the quickstart: neighbouring samples differ little, distinct trials matter more
+  loader:
+    batch_size: 32

@@ -37,6 +37,7 @@ import yaml
 
 from dlfd_lightning.core.errors import DatasetError
 from dlfd_lightning.core.files import atomic_path
+from dlfd_lightning.datamodules.settings import flatten_settings, group_settings
 from dlfd_lightning.evaluation.metrics import METRIC_NAMES, split_step_key, step_key
 from dlfd_lightning.training.cli import build_cli
 
@@ -50,7 +51,9 @@ PROTOCOL_KEYS: Final = (
     "root", "trials", "train_trials", "val_trials", "test_trials", "test_fraction", "val_fraction", "split_seed",
     "image_size", "grayscale", "sample_stride", "views", "sync",
 )  # fmt: skip
-"""Data settings every row shares (one split by trial, one image size, the same windows): a row may not change them."""
+"""Data settings every row shares (one split by trial, one image size, the same windows): a row may not change them.
+
+Flat names (``split_seed`` for ``split.seed``, see :data:`~dlfd_lightning.datamodules.settings.FLAT_KEYS`)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -143,7 +146,7 @@ def load_benchmark(path: str | Path, overrides: Mapping[str, Any] | None = None)
         if bad:
             raise DatasetError(f"{where} ({raw['name']}): unknown key(s) {bad}; known: {sorted(row_keys)}")
         row = BenchmarkRow(**{"table": "feed-forward", **raw})
-        changed = sorted(set(row.data) & set(PROTOCOL_KEYS))
+        changed = sorted(set(flatten_settings(row.data)) & set(PROTOCOL_KEYS))
         if changed:
             raise DatasetError(f"{where} ({row.name}): {changed} are the benchmark's rules, shared by every row")
         if row.table not in TABLES:
@@ -179,7 +182,7 @@ def load_benchmark(path: str | Path, overrides: Mapping[str, Any] | None = None)
 
 def _run_config(bench: Benchmark, row: BenchmarkRow, seed: int, folder: Path, encoder: str | None) -> dict[str, Any]:
     """The fit config of one row and seed: the shared sections, the row's overrides, its encoder, its folder."""
-    data = {**bench.data, **row.data}
+    data = {**flatten_settings(bench.data), **flatten_settings(row.data)}  # flat: one namespace to merge in
     if row.blank_images:
         data["blank_images"] = True
     if encoder is not None:
@@ -194,7 +197,13 @@ def _run_config(bench: Benchmark, row: BenchmarkRow, seed: int, folder: Path, en
     if str(model.get("class_path", "")).endswith(".EnsembleTask"):
         # the members' own seeds (resamples, initial weights) follow the run's: seeds 1-100 for seed 0, ...
         model["init_args"] = {**model.get("init_args", {}), "seed": 1 + 100 * seed}
-    return {"seed_everything": seed, "test_after_fit": True, "trainer": trainer, "model": model, "data": data}
+    return {
+        "seed_everything": seed,
+        "test_after_fit": True,
+        "trainer": trainer,
+        "model": model,
+        "data": group_settings(data, warn=False),
+    }
 
 
 def _newest(folder: Path, name: str) -> Path | None:
@@ -290,7 +299,7 @@ def run_benchmark(bench: Benchmark) -> list[dict[str, Any]]:
 
 def _claim(out: Path, bench: Benchmark) -> None:
     """Record the rules in ``out``, or refuse a folder whose finished rows followed other rules."""
-    rules = json.loads(json.dumps({"data": bench.data, "trainer": bench.trainer}, default=str))
+    rules = json.loads(json.dumps({"data": flatten_settings(bench.data), "trainer": bench.trainer}, default=str))
     path = out / "benchmark.json"
     if path.is_file() and json.loads(path.read_text()) != rules:
         raise DatasetError(f"{out} holds a benchmark run under other rules (see {path}); give another out or delete it")
@@ -472,6 +481,6 @@ def _trajectory_plot(bench: Benchmark, run: Mapping[str, Any], folder: Path) -> 
     with written.open() as file:  # the test trials, as the predictions hold them
         trials = sorted({int(line["trial"]) for line in csv.DictReader(file)})
     number = bench.plot_trial if bench.plot_trial is not None else trials[0]
-    root = yaml.safe_load(config.read_text())["data"]["root"]
+    root = flatten_settings(yaml.safe_load(config.read_text())["data"])["root"]
     trial = read_trial(root, number, ())
     plot_trajectory(written, trial, number, folder / f"trajectory_{slug}_trial{number}.png", title=run["name"])

@@ -19,7 +19,7 @@ views, so every check downstream (data, checkpoints, the policy) holds the new m
 and beside them the three baselines. Each finished row is kept in ``<out>/rows/``; a re-run skips it.
 
     python -m dlfd_lightning transfer --from zoo:fcnn_dlfd_p1 --view_map '{p2_left: p1_left}' \
-        --data.views '[p2_left]' --data.root ../shared/d-lfd
+        --data.source.views '[p2_left]' --data.source.root ../shared/d-lfd
 """
 
 from __future__ import annotations
@@ -45,6 +45,7 @@ from dlfd_lightning.core import constants as K
 from dlfd_lightning.core.errors import CheckpointError, DatasetError
 from dlfd_lightning.core.files import atomic_path
 from dlfd_lightning.core.spec import DataSpec
+from dlfd_lightning.datamodules.settings import flatten_settings
 from dlfd_lightning.evaluation.baselines import BASELINES
 from dlfd_lightning.evaluation.metrics import reported_steps, step_key
 from dlfd_lightning.io.format import class_path_of, import_task_class
@@ -421,7 +422,8 @@ def _settings(
     for name, tensor in sorted(source.state_dict().items()):
         digest.update(name.encode())
         digest.update(tensor.detach().cpu().contiguous().numpy().tobytes())
-    data = {k: v for k, v in dict(datamodule.hparams).items() if k not in _SPEED_ONLY}
+    # flat (see flatten_settings), as the folders of release 0.7 recorded them
+    data = {k: v for k, v in flatten_settings(datamodule.hparams).items() if k not in _SPEED_ONLY}
     return json.loads(json.dumps({
         "source": digest.hexdigest(), "data": data, "view_map": view_map, "ks": list(ks), "modes": list(modes),
         "max_epochs, patience, lr, weight_decay, seed": list(budget),

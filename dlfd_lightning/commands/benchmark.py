@@ -19,7 +19,7 @@ def run(args: Sequence[str]) -> None:
             "rules, beside the three baselines; write results.csv, results.md (the paper's two tables, mean and "
             "spread over seeds) and plots/ to its out folder. Finished rows are kept; a killed run resumes."
         ),
-        epilog="Any key of the config can be replaced: --out DIR, --seeds '[0]', --data.root ROOT, "
+        epilog="Any key of the config can be replaced: --out DIR, --seeds '[0]', --data.source.root ROOT, "
         "--trainer.max_epochs 1; --only '[F-CNN, GRU]' runs those rows alone.",
     )
     parser.add_argument("--config", required=True, help="a benchmark config, e.g. configs/benchmark/quick_dlfd.yaml")

@@ -8,7 +8,7 @@ from dlfd_lightning.training.cli import build_cli
 
 
 def run(args: Sequence[str]) -> None:
-    """``features``: build the frame and feature caches of a config (``--data.encoder_ckpt``), then stop.
+    """``features``: build the frame and feature caches of a config (``--data.frames.encoder_ckpt``), then stop.
 
     ``fit`` builds them too, in ``prepare_data``; this runs that step alone, e.g. once before a DDP run.
     It takes the same arguments as ``fit``.

@@ -14,8 +14,8 @@ def run(args: Sequence[str]) -> None:
     parser = argparse.ArgumentParser(
         prog="python -m dlfd_lightning plot",
         description=(
-            "Plot the mean position error against horizon step of runs with --data.horizon > 1: the first run's "
-            "model and baselines, and the model of every further run."
+            "Plot the mean position error against horizon step of runs with --data.windows.horizon > 1: the first "
+            "run's model and baselines, and the model of every further run."
         ),
     )
     parser.add_argument("--out", required=True, help="the PNG to write")

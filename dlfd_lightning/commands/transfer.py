@@ -9,6 +9,7 @@ from typing import Any
 
 from dlfd_lightning.core.errors import DatasetError
 from dlfd_lightning.datamodules.dlfd import DLfDDataModule
+from dlfd_lightning.datamodules.settings import group_settings
 from dlfd_lightning.io.checkpoints import load_task, read_checkpoint
 from dlfd_lightning.io.format import ZOO_PREFIX
 
@@ -21,6 +22,7 @@ def run(args: Sequence[str]) -> None:
     from dlfd_lightning.apps import transfer
     from dlfd_lightning.io import zoo
     from dlfd_lightning.io.pretrained import load_pretrained
+    from dlfd_lightning.training.cli import group_flags
 
     parser = argparse.ArgumentParser(
         prog="python -m dlfd_lightning transfer",
@@ -30,8 +32,8 @@ def run(args: Sequence[str]) -> None:
             "(transfer.md, transfer.csv, transfer.png in --out). Every --data.* option of fit applies; the data "
             "settings default to the entry's config.yaml (or the checkpoint's own)."
         ),
-        epilog="e.g. python -m dlfd_lightning transfer --from zoo:fcnn_dlfd_p1 --data.views '[p2_left]' "
-        "--view_map '{p2_left: p1_left}' --data.root ../shared/d-lfd",
+        epilog="e.g. python -m dlfd_lightning transfer --from zoo:fcnn_dlfd_p1 --data.source.views '[p2_left]' "
+        "--view_map '{p2_left: p1_left}' --data.source.root ../shared/d-lfd",
     )
     parser.add_argument("--from", dest="source", required=True, help="zoo:NAME or a task checkpoint")
     parser.add_argument("--config", help="a fit config whose data section is the new data's (default: the source's)")
@@ -64,7 +66,8 @@ def run(args: Sequence[str]) -> None:
             if ns.config
             else dict(read_checkpoint(ns.source, "--from").get("datamodule_hyper_parameters", {}))
         )
-    base = {k: v for k, v in base.items() if not k.startswith("_")}  # Lightning's own keys (_instantiator)
+    # Lightning's own keys (_instantiator) dropped; the flat settings of release 0.7 read in groups
+    base = group_settings({k: v for k, v in base.items() if not k.startswith("_")}, f"the data settings of {ns.source}")
     modes = ns.modes if isinstance(ns.modes, list) else [ns.modes]
     for mode in (modes or ["all"]) if ns.k else ():
         try:  # before any run: a mode this task cannot fine-tune in is a usage error
@@ -73,14 +76,18 @@ def run(args: Sequence[str]) -> None:
             parser.error(f"--modes: {err}")
     data_parser = DataParser(prog="python -m dlfd_lightning transfer")
     data_parser.add_class_arguments(DLfDDataModule, "data")
-    data_parser.set_defaults({f"data.{key}": value for key, value in base.items()})
-    data = data_parser.parse_args(rest).data.as_dict()
+    defaults = {f"data.{key}": value for key, value in base.items() if not isinstance(value, dict)}  # the parser names
+    defaults |= {
+        f"data.{group}.{k}": v for group, values in base.items() if isinstance(values, dict) for k, v in values.items()
+    }
+    data_parser.set_defaults(defaults)
+    data = data_parser.parse_args(group_flags(rest)).data.as_dict()
 
     def make_datamodule(split: Any) -> DLfDDataModule:
         if split is None:
-            return DLfDDataModule(**data)
+            return DLfDDataModule.from_config(data)
         trials = {f"{name}_trials": list(split[name]) for name in ("train", "val", "test")}
-        return DLfDDataModule(**{**data, **trials})
+        return DLfDDataModule.from_config({**data, "split": {**data["split"], **trials}})
 
     transfer.run_transfer(
         source,

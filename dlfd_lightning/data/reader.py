@@ -91,7 +91,7 @@ def data_dir(root: str | Path) -> Path:
     if not root.is_dir():
         raise DatasetError(
             f"dataset root {str(root)!r} does not exist; give the folder that holds Data/ "
-            "(e.g. --data.root ../shared/d-lfd) or write synthetic data with `python -m dlfd_lightning synth`"
+            "(e.g. --data.source.root ../shared/d-lfd) or write synthetic data with `python -m dlfd_lightning synth`"
         )
     data = root / "Data"
     if not data.is_dir():

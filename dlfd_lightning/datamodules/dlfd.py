@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import os
-from collections.abc import Sequence
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, cast
 
@@ -13,23 +14,30 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset, Subset
 
-from dlfd_lightning.core.constants import ALL_VIEWS
 from dlfd_lightning.core.errors import CheckpointError, DatasetError
 from dlfd_lightning.core.spec import DataSpec
 from dlfd_lightning.data.features import FeatureCache, FeatureJob
 from dlfd_lightning.data.frames import FrameCache, FrameSpec, VideoJob
-from dlfd_lightning.data.reader import (
-    Trial,
-    available_trials,
-    check_trials,
-    cross_position,
-    read_calibration,
-    read_trial,
-)
+from dlfd_lightning.data.reader import Trial, available_trials, cross_position, read_calibration, read_trial
 from dlfd_lightning.data.sampling import EpochSampler, ResumableLoader, evaluation_sampler, global_seed
 from dlfd_lightning.data.stats import fit_stats
 from dlfd_lightning.data.windows import TrialSequence, WindowDataset, collate_windows, robot_state, state_fields
+from dlfd_lightning.datamodules.settings import (
+    GROUPS,
+    Frames,
+    Loader,
+    Source,
+    Split,
+    State,
+    Synthetic,
+    Windows,
+    as_plain,
+    group_settings,
+)
+from dlfd_lightning.datamodules.split import resolve_split, split_trials
 from dlfd_lightning.io.encoders import load_encoder
+
+__all__ = ["CALIBRATION_DIM", "DLfDDataModule", "default_cache_dir", "split_trials"]
 
 log = logging.getLogger(__name__)
 
@@ -39,31 +47,6 @@ CALIBRATION_DIM = 24
 def default_cache_dir() -> Path:
     """Where decoded frames go unless told otherwise: ``$DLFD_CACHE_DIR`` or ``~/.cache/dlfd_lightning``."""
     return Path(os.environ.get("DLFD_CACHE_DIR", Path.home() / ".cache" / "dlfd_lightning"))
-
-
-def _camera_offset(values: Sequence[float]) -> tuple[float, float, float]:
-    """``synthetic_camera_offset`` as three floats (the generator checks their range)."""
-    if len(values) != 3:
-        raise DatasetError(f"synthetic_camera_offset must be (azimuth deg, elevation deg, distance mm), got {values}")
-    return float(values[0]), float(values[1]), float(values[2])
-
-
-def split_trials(
-    trials: Sequence[int], test_fraction: float, val_fraction: float, seed: int
-) -> tuple[list[int], list[int], list[int]]:
-    """Split trial numbers (never frames: frames of one trial are near-duplicates) into train/val/test.
-
-    ``test_fraction`` of all trials go to test, then ``val_fraction`` of the rest to validation (the
-    paper's 80/20 with 30% of training for validation by default), drawn by a seeded permutation.
-    """
-    for name, value in (("test_fraction", test_fraction), ("val_fraction", val_fraction)):
-        if not 0 <= value < 1:
-            raise DatasetError(f"{name} must lie in [0, 1), got {value}")
-    order = [int(t) for t in np.random.default_rng(seed).permutation(sorted(trials))]
-    n_test = round(test_fraction * len(order))
-    n_val = round(val_fraction * (len(order) - n_test))
-    test, val, train = order[:n_test], order[n_test : n_test + n_val], order[n_test + n_val :]
-    return sorted(train), sorted(val), sorted(test)
 
 
 class DLfDDataModule(pl.LightningDataModule):
@@ -83,134 +66,66 @@ class DLfDDataModule(pl.LightningDataModule):
     :attr:`spec` (a :class:`~dlfd_lightning.core.spec.DataSpec`) is all a model learns of the data: views, window,
     image size and channels, the state fields, calibration size, and which encoder's features it serves.
 
-    Args:
-        root: dataset root in the d-lfd layout (the folder that holds ``Data/``).
-        views: camera views, in the order the model sees them.
-        window: steps N per window (the label is that of the last step).
-        image_size: (height, width) frames are resized to.
-        grayscale: decode frames to one grey channel.
-        train_trials: explicit training trials; with ``val_trials`` and ``test_trials`` it replaces the
-            seeded split.
-        val_trials: explicit validation trials.
-        test_trials: explicit test trials.
-        trials: the pool the seeded split draws from (default: every trial under ``root``).
-        test_fraction: share of the pool held out for test.
-        val_fraction: share of the remaining trials used for validation.
-        split_seed: seed of the split.
-        sample_stride: label every k-th sample (thins the items; windows stay contiguous).
-        include_arm1: add Arm 1's pose and joints to the state.
-        include_velocity: add Arm 2's pose change since the previous sample to the state.
-        command_history: add the last K commands of Arm 2 (f[t-1] .. f[t-K], as offsets from its pose at t)
-            to the state: what the controller sent, known at t.
-        include_progress: add both arms' displacement since the trial's first sample and the samples elapsed.
-        include_pose: keep Arm 2's absolute pose and joints in the state (False: a state relative to the trial,
-            which generalises better across trials; it then needs another state field).
-        horizon: future commands H of the target, f[t] .. f[t+H-1] (1: the paper's next command); labels past
-            a trial's end are masked.
-        blank_images: serve zero images (the ablation that measures what the images add).
-        sync: where video sync offsets come from: ``auto``, ``dlfd``, ``derive`` or a CSV path.
-        batch_size: windows per batch.
-        num_workers: DataLoader worker processes.
-        cache_dir: folder of the frame cache (default ``$DLFD_CACHE_DIR`` or ``~/.cache/dlfd_lightning``).
-        cache_workers: videos decoded at once when the cache is built (threads), and processes that write
-            synthetic data.
-        synthetic_trials: when ``root`` does not exist, write this many synthetic trials there first
-            (0: never; the quickstart makes its data on first use this way).
-        synthetic_seed: seed of that synthetic data.
-        synthetic_samples: inclusive range of samples per synthetic trial.
-        synthetic_camera_offset: (azimuth deg, elevation deg, distance mm) added to every camera pair of that
-            synthetic data: camera poses the default rig never shows (see
-            :func:`~dlfd_lightning.data.synthetic.write_synthetic_dataset`).
-        encoder_ckpt: checkpoint of a trained task with an image encoder (e.g. the ``last.ckpt`` of an
-            F-CNN fit): serve its per-frame features instead of frames. ``image_size`` and ``grayscale``
-            must be those it was trained with. Features are cached in ``<cache_dir>/features`` (default
-            ``$DLFD_CACHE_DIR/features``).
+    The settings come in seven groups (:mod:`~dlfd_lightning.datamodules.settings`, each field documented
+    there and in ``--help``): ``source`` (root, views, sync), ``synthetic`` (data written on first use),
+    ``split`` (the trials of train/val/test), ``frames`` (size, colour, blank or an encoder's features),
+    ``windows`` (window, stride, horizon), ``state`` (the robot-state fields) and ``loader`` (batches and
+    caches). A config's ``data`` section holds one mapping per group; :meth:`from_config` builds the module
+    from one (or from a checkpoint's ``datamodule_hyper_parameters``), old flat keys included.
     """
 
     def __init__(
         self,
-        root: str = "data/synthetic",
-        views: Sequence[str] = ("p1_left", "p2_left"),
-        window: int = 1,
-        image_size: Sequence[int] = (61, 78),
-        grayscale: bool = False,
-        train_trials: Sequence[int] | None = None,
-        val_trials: Sequence[int] | None = None,
-        test_trials: Sequence[int] | None = None,
-        trials: Sequence[int] | None = None,
-        test_fraction: float = 0.2,
-        val_fraction: float = 0.3,
-        split_seed: int = 0,
-        sample_stride: int = 1,
-        include_arm1: bool = False,
-        include_velocity: bool = False,
-        command_history: int = 0,
-        include_progress: bool = False,
-        include_pose: bool = True,
-        horizon: int = 1,
-        blank_images: bool = False,
-        sync: str = "auto",
-        batch_size: int = 32,
-        num_workers: int = 0,
-        cache_dir: str | None = None,
-        cache_workers: int = 2,
-        synthetic_trials: int = 0,
-        synthetic_seed: int = 0,
-        synthetic_samples: tuple[int, int] = (129, 220),
-        synthetic_camera_offset: tuple[float, float, float] = (0.0, 0.0, 0.0),
-        encoder_ckpt: str | None = None,
+        source: Source = Source(),
+        synthetic: Synthetic = Synthetic(),
+        split: Split = Split(),
+        frames: Frames = Frames(),
+        windows: Windows = Windows(),
+        state: State = State(),
+        loader: Loader = Loader(),
     ) -> None:
         super().__init__()
-        unknown = [v for v in views if v not in ALL_VIEWS]
-        if not views or unknown or len(set(views)) != len(views):
-            raise DatasetError(f"views must be distinct names from {list(ALL_VIEWS)}, got {list(views)}")
-        if min(window, sample_stride, batch_size, horizon) < 1:
-            raise DatasetError(
-                f"window, sample_stride, batch_size and horizon must be >= 1 (got {window}, {sample_stride}, "
-                f"{batch_size}, {horizon})"
-            )
-        if len(image_size) != 2 or min(image_size) < 8:
-            raise DatasetError(f"image_size must be (height, width) of at least 8 px, got {image_size}")
-        explicit = [train_trials, val_trials, test_trials]
-        if any(s is not None for s in explicit) and not all(s is not None for s in explicit):
-            raise DatasetError("give all three of train_trials, val_trials and test_trials, or none of them")
-        # normalised before they are saved, so the model's linked copies compare equal in the logged hparams
-        views = list(views)
-        image_size = [int(image_size[0]), int(image_size[1])]
+        self.source, self.synthetic, self.split = source, synthetic, split
+        self.frames, self.windows, self.state, self.loader = frames, windows, state, loader
+        # the hyperparameters are plain data (checkpoints are read with weights_only=True), one mapping per group;
+        # under the CLI, Lightning's instantiator is kept, so that load_from_checkpoint builds the module back
         self.save_hyperparameters()
-        self.root = Path(root)
-        self.views = views
-        self.window = window
-        self.image_size = image_size
+        instantiator = self.hparams.get("_instantiator")
+        plain = {name: as_plain(getattr(self, name)) for name in GROUPS}
+        self.save_hyperparameters({**plain, **({"_instantiator": instantiator} if instantiator else {})})
+        self.root = Path(source.root)
+        self.views = list(source.views)
         try:
             self.state_fields = state_fields(
-                include_arm1, include_velocity, command_history, include_progress, include_pose
+                state.include_arm1,
+                state.include_velocity,
+                state.command_history,
+                state.include_progress,
+                state.include_pose,
             )
         except ValueError as err:
             raise DatasetError(f"the state fields: {err}") from err
-        self.horizon = horizon
-        self.batch_size = batch_size
-        self.num_workers = num_workers
+        cache_dir = Path(loader.cache_dir) if loader.cache_dir else None
         self.cache = FrameCache(
-            Path(cache_dir) if cache_dir else default_cache_dir() / "frames",
-            FrameSpec(image_size=(image_size[0], image_size[1]), grayscale=grayscale),
-            workers=cache_workers,
+            cache_dir or default_cache_dir() / "frames",
+            FrameSpec(image_size=frames.image_size, grayscale=frames.grayscale),
+            workers=loader.cache_workers,
         )
         self.features: FeatureCache | None = None
-        if encoder_ckpt is not None:
+        if frames.encoder_ckpt is not None:
             # loaded here, not in prepare_data: the spec the model is built from needs it, and a mismatch
             # should stop the run before any video is decoded
-            encoder, trained_on = load_encoder(encoder_ckpt)
-            self._check_encoder(encoder_ckpt, trained_on)
-            for view in views:
+            encoder, trained_on = load_encoder(frames.encoder_ckpt)
+            self._check_encoder(frames.encoder_ckpt, trained_on)
+            for view in self.views:
                 encoder.backbone_index(view)  # refuses a view a per-view encoder has no backbone for
             self.features = FeatureCache(
-                (Path(cache_dir) if cache_dir else default_cache_dir()) / "features",
+                (cache_dir or default_cache_dir()) / "features",
                 self.cache,
                 encoder,
                 encoder.identity,
                 encoder.feature_dim,
-                source=f"encoder_ckpt {encoder_ckpt}",
+                source=f"encoder_ckpt {frames.encoder_ckpt}",
             )
         self._statistics: dict[str, dict[str, np.ndarray]] = {}
         self._calibration: np.ndarray | None = None
@@ -220,19 +135,44 @@ class DLfDDataModule(pl.LightningDataModule):
         # a bagging member's resample of the training windows (see resample_training); None: each once
         self._train_indices: np.ndarray | None = None
 
+    @classmethod
+    def from_config(cls, section: Mapping[str, Any], where: str = "the data settings") -> DLfDDataModule:
+        """The module of a config's ``data`` section or a checkpoint's ``datamodule_hyper_parameters``.
+
+        One mapping per group; the flat keys of release 0.7 are read too, with a :class:`DeprecationWarning`
+        (see :func:`~dlfd_lightning.datamodules.settings.group_settings`). Keys starting with ``_``
+        (Lightning's) are ignored.
+
+        Raises:
+            DatasetError: For an unknown group or setting, naming it.
+        """
+        grouped = group_settings(section, where)
+        unknown = sorted(k for k in grouped if k not in GROUPS and not k.startswith("_"))
+        if unknown:
+            raise DatasetError(f"{where}: unknown key(s) {unknown}; the groups are {list(GROUPS)}")
+        groups: dict[str, Any] = {}
+        for name, values in grouped.items():
+            if name in GROUPS:
+                try:
+                    groups[name] = GROUPS[name](**values)
+                except TypeError as err:
+                    known = [f.name for f in dataclasses.fields(GROUPS[name])]
+                    raise DatasetError(f"{where}: {name}: {err}; its settings are {known}") from err
+        return cls(**groups)
+
     @property
     def spec(self) -> DataSpec:
         """What a model reads from this data (the CLI links it into the task's ``spec``)."""
         return DataSpec(
             views=tuple(self.views),
-            window=self.window,
-            image_size=(self.image_size[0], self.image_size[1]),
+            window=self.windows.window,
+            image_size=self.frames.image_size,
             in_chans=self.cache.spec.channels,
             state_fields=self.state_fields,
             calibration_dim=CALIBRATION_DIM,
             feature_dim=self.features.feature_dim if self.features is not None else 0,
             encoder_hash=self.features.identity if self.features is not None else "",
-            horizon=self.horizon,
+            horizon=self.windows.horizon,
         )
 
     # Lightning hooks -----------------------------------------------------------------------------------
@@ -243,7 +183,7 @@ class DLfDDataModule(pl.LightningDataModule):
         its worker processes and the encoder its threads.
         """
         self._ensure_root()
-        train, val, test = self._split()
+        train, val, test = resolve_split(self.root, self.split)
         trials = [self._trial(t) for t in [*train, *val, *test]]
         self.cache.build([job for trial in trials for job in self._jobs(trial)])
         if self.features is not None:
@@ -252,17 +192,18 @@ class DLfDDataModule(pl.LightningDataModule):
     def setup(self, stage: str | None = None) -> None:
         """Split by trial and build the window datasets (statistics: :meth:`statistics`)."""
         self._ensure_root()
-        train, val, test = self._split()
+        train, val, test = resolve_split(self.root, self.split)
         self.splits = {"train": train, "val": val, "test": test}
         calibration = read_calibration(self.root, self.views)  # (V, 24)
         self._calibration = calibration
         self._statistics = {}
         train_sequences = [self._sequence(t) for t in train]
-        stride = int(self.hparams["sample_stride"])
-        blank = bool(self.hparams["blank_images"])
+        windows, blank = self.windows, self.frames.blank_images
         for name, numbers in self.splits.items():
             sequences = train_sequences if name == "train" else [self._sequence(t) for t in numbers]
-            self.datasets[name] = WindowDataset(sequences, calibration, self.window, stride, blank, self.horizon)
+            self.datasets[name] = WindowDataset(
+                sequences, calibration, windows.window, windows.sample_stride, blank, windows.horizon
+            )
         log.info(
             "trials: train %s, val %s, test %s; windows: %s",
             train,
@@ -285,7 +226,7 @@ class DLfDDataModule(pl.LightningDataModule):
             raise RuntimeError("DLfDDataModule.setup() must run before its statistics are asked for")
         if reference not in self._statistics:
             self._statistics[reference] = fit_stats(
-                self.datasets["train"].sequences, self._calibration, reference, self.horizon
+                self.datasets["train"].sequences, self._calibration, reference, self.windows.horizon
             )
         return self._statistics[reference]
 
@@ -351,9 +292,9 @@ class DLfDDataModule(pl.LightningDataModule):
         world, rank = self._processes()
         seed = global_seed() or 0
         common: dict[str, Any] = {
-            "batch_size": self.batch_size,
-            "num_workers": self.num_workers,
-            "persistent_workers": self.num_workers > 0,
+            "batch_size": self.loader.batch_size,
+            "num_workers": self.loader.num_workers,
+            "persistent_workers": self.loader.num_workers > 0,
             "collate_fn": collate_windows,
             "generator": torch.Generator().manual_seed(seed),
         }
@@ -388,12 +329,12 @@ class DLfDDataModule(pl.LightningDataModule):
         return int(cast(Any, trainer.fit_loop.epoch_loop.batch_progress.current).processed)
 
     def _ensure_root(self) -> None:
-        n = int(self.hparams["synthetic_trials"])
+        n = self.synthetic.trials
         if n > 0 and self.root.exists():
             found = len(available_trials(self.root)) if (self.root / "Data").is_dir() else 0
             if found != n:
                 log.warning(
-                    "%s already holds %d trials; synthetic_trials=%d applies only when the root does not exist "
+                    "%s already holds %d trials; synthetic.trials=%d applies only when the root does not exist "
                     "(delete it to write the configured dataset)",
                     self.root,
                     found,
@@ -406,32 +347,15 @@ class DLfDDataModule(pl.LightningDataModule):
             write_synthetic_dataset(
                 self.root,
                 trials=n,
-                seed=int(self.hparams["synthetic_seed"]),
-                samples=(int(self.hparams["synthetic_samples"][0]), int(self.hparams["synthetic_samples"][1])),
-                workers=int(self.hparams["cache_workers"]) or 1,
-                camera_offset=_camera_offset(self.hparams["synthetic_camera_offset"]),
+                seed=self.synthetic.seed,
+                samples=self.synthetic.samples,
+                workers=self.loader.cache_workers or 1,
+                camera_offset=self.synthetic.camera_offset,
             )
-
-    def _split(self) -> tuple[list[int], list[int], list[int]]:
-        hp = self.hparams
-        if hp["train_trials"] is not None:
-            train, val, test = (sorted(int(t) for t in hp[k]) for k in ("train_trials", "val_trials", "test_trials"))
-            overlap = (set(train) & set(val)) | (set(train) & set(test)) | (set(val) & set(test))
-            if overlap:
-                raise DatasetError(f"trials {sorted(overlap)} appear in more than one of train/val/test")
-            check_trials(self.root, [*train, *val, *test])
-        else:
-            pool = list(hp["trials"]) if hp["trials"] is not None else available_trials(self.root)
-            check_trials(self.root, pool)
-            train, val, test = split_trials(pool, hp["test_fraction"], hp["val_fraction"], hp["split_seed"])
-        for name, numbers in (("train", train), ("val", val), ("test", test)):
-            if not numbers:
-                raise DatasetError(f"the {name} split is empty; give more trials or change test_fraction/val_fraction")
-        return train, val, test
 
     def _trial(self, number: int) -> Trial:
         if number not in self._trials:
-            self._trials[number] = read_trial(self.root, number, self.views, sync=self.hparams["sync"])
+            self._trials[number] = read_trial(self.root, number, self.views, sync=self.source.sync)
         return self._trials[number]
 
     def _jobs(self, trial: Trial) -> list[VideoJob]:
@@ -457,11 +381,11 @@ class DLfDDataModule(pl.LightningDataModule):
 
     def _check_encoder(self, path: str, trained_on: DataSpec) -> None:
         """Refuse an encoder trained on frames of another size or colour than this data module decodes."""
-        grey = trained_on.in_chans == 1
-        if list(trained_on.image_size) != self.image_size or grey != bool(self.hparams["grayscale"]):
-            size = list(trained_on.image_size)
+        grey, size = trained_on.in_chans == 1, list(trained_on.image_size)
+        mine, my_grey = list(self.frames.image_size), self.frames.grayscale
+        if size != mine or grey != my_grey:
             raise CheckpointError(
                 f"encoder_ckpt {path} was trained on frames of image_size {size}, grayscale {grey}, but the "
-                f"data is set to image_size {self.image_size}, grayscale {bool(self.hparams['grayscale'])}; "
-                f"set --data.image_size '{size}' --data.grayscale {str(grey).lower()} to match the encoder"
+                f"data is set to image_size {mine}, grayscale {my_grey}; set --data.frames.image_size '{size}' "
+                f"--data.frames.grayscale {str(grey).lower()} to match the encoder"
             )

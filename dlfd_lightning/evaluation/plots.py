@@ -72,7 +72,7 @@ def plot_runs_by_horizon(runs: Mapping[str, str | Path], path: str | Path, title
     ablation of the first).
 
     Args:
-        runs: name -> a ``<stage>_metrics_by_step.json`` that a run with ``--data.horizon`` > 1 wrote.
+        runs: name -> a ``<stage>_metrics_by_step.json`` that a run with ``--data.windows.horizon`` > 1 wrote.
         path: the PNG to write.
         title: the figure's title.
 
@@ -90,7 +90,7 @@ def plot_runs_by_horizon(runs: Mapping[str, str | Path], path: str | Path, title
             model = table["model"]["pos_mm"]
         except (OSError, ValueError, KeyError, TypeError) as err:
             raise DatasetError(
-                f"{file}: not a <stage>_metrics_by_step.json of a run with --data.horizon > 1 ({err})"
+                f"{file}: not a <stage>_metrics_by_step.json of a run with --data.windows.horizon > 1 ({err})"
             ) from err
         curves[name] = model
         if i == 0:

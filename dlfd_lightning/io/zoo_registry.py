@@ -29,7 +29,7 @@ class Weights:
             tables log (``val/model/pos_mm``, ``test/last_command/pos_mm@25``, ...).
         url: where to download the file when the zoo folder lacks it (None: shipped only).
         encoder: for a model of cached features, the zoo entry whose image encoder wrote them (its frames go
-            through that encoder first: ``--data.encoder_ckpt zoo:<encoder>``, :meth:`Policy.from_pretrained`).
+            through that encoder first: ``--data.frames.encoder_ckpt zoo:<encoder>``, :meth:`Policy.from_pretrained`).
     """
 
     name: str

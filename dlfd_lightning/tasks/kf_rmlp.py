@@ -121,7 +121,7 @@ class KFRMLPTask(PoseTask):
         super().__init__(spec, residual_to, init_from)
         if not self.spec.serves_features:
             raise ValueError(
-                "KFRMLPTask reads cached features: give --data.encoder_ckpt ENCODER.ckpt (the trained CNN whose "
+                "KFRMLPTask reads cached features: give --data.frames.encoder_ckpt ENCODER.ckpt (the trained CNN whose "
                 "features and fusion it uses)"
             )
         self.save_hyperparameters()

@@ -82,8 +82,8 @@ class RecurrentTask(PoseTask):
             raise ValueError(f"RecurrentTask head must be one of {list(HEADS)}, got {head!r}")
         if backbone is None and feature_dim < 1:
             raise ValueError(
-                "RecurrentTask has no inputs: give --data.encoder_ckpt ENCODER.ckpt (a trained CNN, whose cached "
-                "features it then reads), or a backbone to learn from frames end-to-end"
+                "RecurrentTask has no inputs: give --data.frames.encoder_ckpt ENCODER.ckpt (a trained CNN, whose "
+                "cached features it then reads), or a backbone to learn from frames end-to-end"
             )
         if backbone is not None and feature_dim > 0:
             raise ValueError(

@@ -7,17 +7,20 @@ command build it too.
 from __future__ import annotations
 
 import copy
+import sys
 import warnings
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import lightning.pytorch as pl
+from jsonargparse import get_loader, set_loader
 from lightning.pytorch.cli import LightningArgumentParser, LightningCLI, SaveConfigCallback
 from lightning.pytorch.utilities import rank_zero_info
 
 from dlfd_lightning.core.errors import CheckpointError
 from dlfd_lightning.datamodules.dlfd import DLfDDataModule
+from dlfd_lightning.datamodules.settings import FLAT_KEYS, group_settings
 from dlfd_lightning.io.checkpoints import read_checkpoint, write_calibrated_checkpoint
 from dlfd_lightning.io.format import ZOO_PREFIX
 from dlfd_lightning.tasks.base import PoseTask
@@ -28,6 +31,51 @@ from dlfd_lightning.training.ensemble_training import train_ensemble
 LIGHTNING_CKPT_NAMES = ("best", "last", "hpc", "registry")
 """Values of ``--ckpt_path`` that Lightning resolves itself rather than naming a file."""
 
+PARSER_MODE = "dlfd_yaml"
+"""jsonargparse's YAML, with a config's flat ``data`` section (release 0.7) read in groups (see below)."""
+
+SUBCOMMANDS = ("fit", "validate", "test", "predict")
+
+
+def group_config(config: Any, where: str = "the config") -> Any:
+    """A config with its old flat ``data`` section (also under a subcommand) in the grouped form.
+
+    See :func:`~dlfd_lightning.datamodules.settings.group_settings`; anything else is returned as it is.
+    """
+    if not isinstance(config, dict):
+        return config
+    config = dict(config)
+    if isinstance(config.get("data"), dict) and any(key in FLAT_KEYS for key in config["data"]):
+        config["data"] = group_settings(config["data"], f"{where}: data")
+    for name in SUBCOMMANDS:
+        if isinstance(config.get(name), dict):
+            config[name] = group_config(config[name], where)
+    return config
+
+
+def group_flags(args: Sequence[str]) -> list[str]:
+    """A command line whose flat ``--data.root X`` (release 0.7) reads ``--data.source.root X``, with a warning."""
+    out, moved = [], []
+    for arg in args:
+        flag, eq, value = arg.partition("=")
+        key = flag.removeprefix("--data.")
+        if flag.startswith("--data.") and key in FLAT_KEYS:
+            group, field = FLAT_KEYS[key]
+            arg = f"--data.{group}.{field}{eq}{value}"
+            moved.append(f"{flag} -> {arg.partition('=')[0]}")
+        out.append(arg)
+    if moved:
+        warnings.warn(
+            f"flat data options are deprecated (release 0.8 groups them); read as {', '.join(moved)}",
+            DeprecationWarning,
+            stacklevel=3,
+        )
+    return out
+
+
+_yaml = get_loader("yaml")
+set_loader(PARSER_MODE, lambda text: group_config(_yaml(text)))
+
 
 class DLfDCLI(LightningCLI):
     """LightningCLI whose model is built for the data's :class:`~dlfd_lightning.core.spec.DataSpec`.
@@ -37,6 +85,11 @@ class DLfDCLI(LightningCLI):
     """
 
     _fitted_checkpoint: str = ""
+
+    def init_parser(self, **kwargs: Any) -> LightningArgumentParser:
+        """Lightning's parser, reading configs in :data:`PARSER_MODE` (old flat data sections in groups)."""
+        kwargs.setdefault("parser_mode", PARSER_MODE)
+        return super().init_parser(**kwargs)
 
     def add_arguments_to_parser(self, parser: LightningArgumentParser) -> None:
         """Link the DataModule's spec into the model (a config never repeats a shape); add ``--test_after_fit``."""
@@ -52,8 +105,13 @@ class DLfDCLI(LightningCLI):
         """Parse, then read ``--ckpt_path`` once here, so a bad file is one clear message, not a traceback.
 
         Lightning reads the file next (for its hyperparameters, then its weights); a damaged, foreign or
-        old checkpoint would fail there with an unpickling or argument error.
+        old checkpoint would fail there with an unpickling or argument error. Old flat data options
+        (``--data.root``) and sections are read in groups, with a :class:`DeprecationWarning`.
         """
+        if args is None or isinstance(args, (list, tuple)):
+            args = group_flags(sys.argv[1:] if args is None else args)
+        elif isinstance(args, dict):
+            args = group_config(args, "the arguments")
         with warnings.catch_warnings():
             # the package passes the arguments after its own subcommand on purpose: not the mistake Lightning warns of
             warnings.filterwarnings("ignore", message="LightningCLI's args parameter")

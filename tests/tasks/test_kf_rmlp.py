@@ -103,7 +103,7 @@ def test_configs_fit_and_test_with_fast_dev_run(
                 tiny_root,
                 tmp_path,
                 "fast",
-                "--data.encoder_ckpt",
+                "--data.frames.encoder_ckpt",
                 str(ckpt),
                 "--trainer.fast_dev_run",
                 "true",
@@ -119,7 +119,7 @@ def test_a_fit_then_test_logs_the_coverage_of_the_band(
     encoder: tuple[Path, Path], tiny_root: Path, caplog: pytest.LogCaptureFixture
 ) -> None:
     ckpt, tmp_path = encoder
-    args = ("--data.encoder_ckpt", str(ckpt), "--data.window", "3")
+    args = ("--data.frames.encoder_ckpt", str(ckpt), "--data.windows.window", "3")
     main(cli_args("fit", CONFIGS[0], tiny_root, tmp_path, "kf", *args, *ONE_SHORT_EPOCH, "--test_after_fit", "false"))
     head = next((tmp_path / "kf").rglob("last.ckpt"))
     saved = torch.load(head, map_location="cpu", weights_only=True)

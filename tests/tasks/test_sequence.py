@@ -102,7 +102,7 @@ def test_features_then_a_gru_fit_on_them(
     ckpt, tmp_path = encoder
     # the encoder's own spec says it read frames
     assert torch.load(ckpt, map_location="cpu", weights_only=True)["hyper_parameters"]["spec"]["feature_dim"] == 0
-    args = ("--data.encoder_ckpt", str(ckpt), "--data.window", "3")
+    args = ("--data.frames.encoder_ckpt", str(ckpt), "--data.windows.window", "3")
     main(cli_args("features", GRU, tiny_root, tmp_path, "gru", *args))
     assert len(list((tmp_path / "cache" / "features").glob("*.npy"))) == 6 * 2
 
@@ -117,7 +117,7 @@ def test_a_head_refuses_features_of_another_encoder(
     encoder: tuple[Path, Path], tiny_root: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     ckpt, tmp_path = encoder
-    own_args = ("--data.encoder_ckpt", str(ckpt), "--data.window", "3")
+    own_args = ("--data.frames.encoder_ckpt", str(ckpt), "--data.windows.window", "3")
     main(cli_args("fit", GRU, tiny_root, tmp_path, "head", *own_args, *ONE_SHORT_EPOCH))
     head = next((tmp_path / "head").rglob("last.ckpt"))
     saved = torch.load(head, map_location="cpu", weights_only=True)
@@ -127,7 +127,7 @@ def test_a_head_refuses_features_of_another_encoder(
     key = next(k for k in other["state_dict"] if k.startswith("encoder.") and k.endswith("weight"))
     other["state_dict"][key] = other["state_dict"][key] + 1e-3
     torch.save(other, tmp_path / "other.ckpt")
-    other_args = ("--data.encoder_ckpt", str(tmp_path / "other.ckpt"), "--data.window", "3")
+    other_args = ("--data.frames.encoder_ckpt", str(tmp_path / "other.ckpt"), "--data.windows.window", "3")
     with pytest.raises(SystemExit):
         main(cli_args("test", GRU, tiny_root, tmp_path, "head", *other_args, "--ckpt_path", str(head)))
     assert re.search(r"encoder_hash: model [0-9a-f]{64}, data [0-9a-f]{64}", capsys.readouterr().err)

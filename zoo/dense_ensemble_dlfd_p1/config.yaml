@@ -2,7 +2,7 @@
 # the features of the zoo entry fcnn_dlfd_p1's encoder and the state, bagged by trial; trials 1-40, validation
 # 41-45, test 46-50). Trained and exported with:
 #
-#   python -m dlfd_lightning fit --config configs/dlfd/best_history_ensemble.yaml --data.root ../shared/d-lfd
+#   python -m dlfd_lightning fit --config configs/dlfd/best_history_ensemble.yaml --data.source.root ../shared/d-lfd
 #   python -m dlfd_lightning zoo export OUT/ensemble/ensemble-calibrated.ckpt zoo/dense_ensemble_dlfd_p1
 seed_everything: 0
 test_after_fit: true
@@ -50,20 +50,26 @@ model:
             lr: 0.0003
             weight_decay: 0.01
 data:
-  root: ../shared/d-lfd
-  encoder_ckpt: zoo:fcnn_dlfd_p1
-  train_trials: [1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, 16, 17, 18, 19, 20, 21, 22, 23, 24, 25, 26, 27, 28, 29, 30, 31, 32, 33, 34, 35, 36, 37, 38, 39, 40]
-  val_trials: [41, 42, 43, 44, 45]
-  test_trials: [46, 47, 48, 49, 50]
-  views: [p1_left]
-  window: 25
-  image_size: [61, 78]
-  sample_stride: 1
-  horizon: 25
-  command_history: 3
-  include_velocity: true
-  include_progress: false
-  include_pose: false
-  batch_size: 128
-  num_workers: 1
-  sync: auto
+  source:
+    root: ../shared/d-lfd
+    views: [p1_left]
+    sync: auto
+  split:
+    train_trials: [1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, 16, 17, 18, 19, 20, 21, 22, 23, 24, 25, 26, 27, 28, 29, 30, 31, 32, 33, 34, 35, 36, 37, 38, 39, 40]
+    val_trials: [41, 42, 43, 44, 45]
+    test_trials: [46, 47, 48, 49, 50]
+  frames:
+    encoder_ckpt: zoo:fcnn_dlfd_p1
+    image_size: [61, 78]
+  windows:
+    window: 25
+    sample_stride: 1
+    horizon: 25
+  state:
+    command_history: 3
+    include_velocity: true
+    include_progress: false
+    include_pose: false
+  loader:
+    batch_size: 128
+    num_workers: 1

@@ -1,7 +1,7 @@
 # The zoo entry fcnn_dlfd_p1: configs/dlfd/best.yaml on the single view p1_left (trials 1-40, validation 41-45,
 # test 46-50). Trained with:
 #
-#   python -m dlfd_lightning fit --config configs/dlfd/best.yaml --data.root ../shared/d-lfd --data.views "[p1_left]"
+#   python -m dlfd_lightning fit --config configs/dlfd/best.yaml --data.source.root ../shared/d-lfd --data.source.views "[p1_left]"
 seed_everything: 0
 test_after_fit: true
 trainer:
@@ -48,19 +48,25 @@ model:
         lr: 0.0001
         weight_decay: 0.01
 data:
-  root: ../shared/d-lfd
-  train_trials: [1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, 16, 17, 18, 19, 20, 21, 22, 23, 24, 25, 26, 27, 28, 29, 30, 31, 32, 33, 34, 35, 36, 37, 38, 39, 40]
-  val_trials: [41, 42, 43, 44, 45]
-  test_trials: [46, 47, 48, 49, 50]
-  views: [p1_left]
-  window: 2
-  image_size: [61, 78]
-  sample_stride: 3
-  horizon: 25
-  command_history: 3
-  include_velocity: true
-  include_progress: true
-  include_pose: false
-  batch_size: 32
-  num_workers: 1
-  sync: auto
+  source:
+    root: ../shared/d-lfd
+    views: [p1_left]
+    sync: auto
+  split:
+    train_trials: [1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, 16, 17, 18, 19, 20, 21, 22, 23, 24, 25, 26, 27, 28, 29, 30, 31, 32, 33, 34, 35, 36, 37, 38, 39, 40]
+    val_trials: [41, 42, 43, 44, 45]
+    test_trials: [46, 47, 48, 49, 50]
+  frames:
+    image_size: [61, 78]
+  windows:
+    window: 2
+    sample_stride: 3
+    horizon: 25
+  state:
+    command_history: 3
+    include_velocity: true
+    include_progress: true
+    include_pose: false
+  loader:
+    batch_size: 32
+    num_workers: 1

@@ -5,7 +5,7 @@
 # checkpoint's validation and test tables beside the persistence, constant-velocity and last-command
 # baselines. The model corrects the last-command baseline (its output layer starts at zero) from the images
 # and the robot state; its loss is the mean absolute error of that correction. Over the next 10 commands,
-# with the last 2 commands sent in the state: --data.horizon 10 --data.command_history 2 (the tables then
+# with the last 2 commands sent in the state: --data.windows.horizon 10 --data.state.command_history 2 (the tables then
 # show steps 1, 5 and 10, and test_error_by_horizon.png every step). The synthetic configs that read this
 # model's features (configs/synthetic/) expect its default state.
 # Every 2nd sample is a training item: neighbouring samples differ little, while more trials (more distinct
@@ -53,11 +53,16 @@ model:
       init_args:
         lr: 0.001
 data:
-  root: data/synthetic
-  synthetic_trials: 80
-  synthetic_samples: [60, 90]
-  views: [p1_left, p2_left]
-  window: 1
-  sample_stride: 2
-  image_size: [61, 78]
-  batch_size: 32
+  source:
+    root: data/synthetic
+    views: [p1_left, p2_left]
+  synthetic:
+    trials: 80
+    samples: [60, 90]
+  frames:
+    image_size: [61, 78]
+  windows:
+    window: 1
+    sample_stride: 2
+  loader:
+    batch_size: 32

@@ -1,7 +1,7 @@
 # The zoo entry fcnn_synthetic_p1p2_h10: configs/quickstart.yaml over the next 10 commands, with the last 2
 # commands in the state (the 80 synthetic trials of the quickstart, split by trial 45 / 19 / 16). Trained with:
 #
-#   python -m dlfd_lightning fit --config configs/quickstart.yaml --data.horizon 10 --data.command_history 2
+#   python -m dlfd_lightning fit --config configs/quickstart.yaml --data.windows.horizon 10 --data.state.command_history 2
 seed_everything: 0
 test_after_fit: true
 trainer:
@@ -40,13 +40,19 @@ model:
       init_args:
         lr: 0.001
 data:
-  root: data/synthetic
-  synthetic_trials: 80
-  synthetic_samples: [60, 90]
-  views: [p1_left, p2_left]
-  window: 1
-  sample_stride: 2
-  image_size: [61, 78]
-  horizon: 10
-  command_history: 2
-  batch_size: 32
+  source:
+    root: data/synthetic
+    views: [p1_left, p2_left]
+  synthetic:
+    trials: 80
+    samples: [60, 90]
+  frames:
+    image_size: [61, 78]
+  windows:
+    window: 1
+    sample_stride: 2
+    horizon: 10
+  state:
+    command_history: 2
+  loader:
+    batch_size: 32

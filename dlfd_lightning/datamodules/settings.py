@@ -1,0 +1,316 @@
+"""The DLfDDataModule's settings: seven small frozen dataclasses, one per concern, and the old flat names.
+
+A config's ``data`` section holds one mapping per group (LightningCLI and jsonargparse build the dataclasses;
+``--print_config`` shows the groups, ``--help`` each field's line below):
+
+.. code-block:: yaml
+
+    data:
+      source: {root: ../shared/d-lfd, views: [p1_left, p2_left]}
+      split: {trials: [1, 2, 3, 4, 5, 6, 7, 8, 9, 10]}
+      windows: {window: 2, sample_stride: 2}
+      loader: {batch_size: 32}
+
+and one field is set from the command line as ``--data.split.val_trials '[4]'``.
+
+Up to release 0.7 the 30 settings were flat keyword arguments (``data: {root: ..., window: 2}``,
+``--data.window 2``). :data:`FLAT_KEYS` maps every flat name to its group and field; :func:`group_settings`
+applies it, with a :class:`DeprecationWarning` naming the new keys, where configs, command lines and
+checkpoints' ``datamodule_hyper_parameters`` are read. Every config in the repository is in the grouped form.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import warnings
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass
+from typing import Any, Final
+
+from dlfd_lightning.core.constants import ALL_VIEWS
+from dlfd_lightning.core.errors import DatasetError
+
+
+def _ints(values: Iterable[Any] | None) -> tuple[int, ...] | None:
+    return None if values is None else tuple(int(v) for v in values)
+
+
+@dataclass(frozen=True)
+class Source:
+    """Where the trials come from.
+
+    Attributes:
+        root: Dataset root in the d-lfd layout (the folder that holds ``Data/``).
+        views: Camera views, in the order the model sees them.
+        sync: Where video sync offsets come from: ``auto``, ``dlfd``, ``derive`` or a CSV path.
+    """
+
+    root: str = "data/synthetic"
+    views: tuple[str, ...] = ("p1_left", "p2_left")
+    sync: str = "auto"
+
+    def __post_init__(self) -> None:
+        """Check the views: distinct names of :data:`~dlfd_lightning.core.constants.ALL_VIEWS`."""
+        views = tuple(self.views)
+        unknown = [v for v in views if v not in ALL_VIEWS]
+        if not views or unknown or len(set(views)) != len(views):
+            raise DatasetError(f"views must be distinct names from {list(ALL_VIEWS)}, got {list(views)}")
+        object.__setattr__(self, "views", views)
+
+
+@dataclass(frozen=True)
+class Synthetic:
+    """Synthetic data written to ``source.root`` when that folder does not exist.
+
+    Attributes:
+        trials: Write this many synthetic trials (0: never; the quickstart makes its data on first use this way).
+        seed: Seed of the synthetic data.
+        samples: Inclusive range of samples per synthetic trial.
+        camera_offset: (azimuth deg, elevation deg, distance mm) added to every camera pair: camera poses the
+            default rig never shows (see :func:`~dlfd_lightning.data.synthetic.write_synthetic_dataset`).
+    """
+
+    trials: int = 0
+    seed: int = 0
+    samples: tuple[int, int] = (129, 220)
+    camera_offset: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    def __post_init__(self) -> None:
+        """Normalise the ranges to tuples; the offset must have three values (the generator checks them)."""
+        if len(self.samples) != 2 or len(self.camera_offset) != 3:
+            raise DatasetError(
+                f"synthetic samples must be (first, last) and camera_offset (azimuth deg, elevation deg, distance "
+                f"mm), got {list(self.samples)} and {list(self.camera_offset)}"
+            )
+        object.__setattr__(self, "samples", (int(self.samples[0]), int(self.samples[1])))
+        object.__setattr__(self, "camera_offset", tuple(float(v) for v in self.camera_offset))
+
+
+@dataclass(frozen=True)
+class Split:
+    """Which trials train, validate and test: never frames, as frames of one trial are near-duplicates.
+
+    Attributes:
+        trials: The pool the seeded split draws from (default: every trial under ``source.root``).
+        train_trials: Explicit training trials; with ``val_trials`` and ``test_trials`` it replaces the seeded
+            split.
+        val_trials: Explicit validation trials.
+        test_trials: Explicit test trials.
+        test_fraction: Share of the pool held out for test.
+        val_fraction: Share of the remaining trials used for validation.
+        seed: Seed of the split.
+    """
+
+    trials: tuple[int, ...] | None = None
+    train_trials: tuple[int, ...] | None = None
+    val_trials: tuple[int, ...] | None = None
+    test_trials: tuple[int, ...] | None = None
+    test_fraction: float = 0.2
+    val_fraction: float = 0.3
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        """All three explicit splits or none; the fractions in [0, 1)."""
+        explicit = [self.train_trials, self.val_trials, self.test_trials]
+        if any(s is not None for s in explicit) and not all(s is not None for s in explicit):
+            raise DatasetError("give all three of train_trials, val_trials and test_trials, or none of them")
+        for name, value in (("test_fraction", self.test_fraction), ("val_fraction", self.val_fraction)):
+            if not 0 <= value < 1:
+                raise DatasetError(f"{name} must lie in [0, 1), got {value}")
+        for name in ("trials", "train_trials", "val_trials", "test_trials"):
+            object.__setattr__(self, name, _ints(getattr(self, name)))
+
+    @property
+    def explicit(self) -> bool:
+        """Whether the three splits are given (else the seeded split draws them)."""
+        return self.train_trials is not None
+
+
+@dataclass(frozen=True)
+class Frames:
+    """What the model sees of each camera frame.
+
+    Attributes:
+        image_size: (height, width) frames are resized to.
+        grayscale: Decode frames to one grey channel.
+        blank_images: Serve zero images (the ablation that measures what the images add).
+        encoder_ckpt: Checkpoint of a trained task with an image encoder (e.g. the ``last.ckpt`` of an F-CNN
+            fit): serve its per-frame features instead of frames. ``image_size`` and ``grayscale`` must be
+            those it was trained with. Features are cached in ``<loader.cache_dir>/features``.
+    """
+
+    image_size: tuple[int, int] = (61, 78)
+    grayscale: bool = False
+    blank_images: bool = False
+    encoder_ckpt: str | None = None
+
+    def __post_init__(self) -> None:
+        """Check the image size: (height, width) of at least 8 px."""
+        if len(self.image_size) != 2 or min(self.image_size) < 8:
+            raise DatasetError(f"image_size must be (height, width) of at least 8 px, got {list(self.image_size)}")
+        object.__setattr__(self, "image_size", (int(self.image_size[0]), int(self.image_size[1])))
+
+
+@dataclass(frozen=True)
+class Windows:
+    """The items: windows of past steps and the commands they are labelled with.
+
+    Attributes:
+        window: Steps N per window (the label is that of the last step).
+        sample_stride: Label every k-th sample (thins the items; windows stay contiguous).
+        horizon: Future commands H of the target, f[t] .. f[t+H-1] (1: the paper's next command); labels past
+            a trial's end are masked.
+    """
+
+    window: int = 1
+    sample_stride: int = 1
+    horizon: int = 1
+
+    def __post_init__(self) -> None:
+        """Every count at least 1."""
+        if min(self.window, self.sample_stride, self.horizon) < 1:
+            raise DatasetError(
+                f"window, sample_stride and horizon must be >= 1 (got {self.window}, {self.sample_stride}, "
+                f"{self.horizon})"
+            )
+
+
+@dataclass(frozen=True)
+class State:
+    """The robot state of each step (see :func:`~dlfd_lightning.data.windows.state_fields`).
+
+    Attributes:
+        include_arm1: Add Arm 1's pose and joints.
+        include_velocity: Add Arm 2's pose change since the previous sample.
+        command_history: Add the last K commands of Arm 2 (f[t-1] .. f[t-K], as offsets from its pose at t):
+            what the controller sent, known at t.
+        include_progress: Add both arms' displacement since the trial's first sample and the samples elapsed.
+        include_pose: Keep Arm 2's absolute pose and joints (False: a state relative to the trial, which
+            generalises better across trials; it then needs another state field).
+    """
+
+    include_arm1: bool = False
+    include_velocity: bool = False
+    command_history: int = 0
+    include_progress: bool = False
+    include_pose: bool = True
+
+
+@dataclass(frozen=True)
+class Loader:
+    """How batches are served and frames cached: speed, not what is measured (``batch_size`` aside).
+
+    Attributes:
+        batch_size: Windows per batch.
+        num_workers: DataLoader worker processes.
+        cache_dir: Folder of the frame cache (default ``$DLFD_CACHE_DIR`` or ``~/.cache/dlfd_lightning``).
+        cache_workers: Videos decoded at once when the cache is built (threads), and processes that write
+            synthetic data.
+    """
+
+    batch_size: int = 32
+    num_workers: int = 0
+    cache_dir: str | None = None
+    cache_workers: int = 2
+
+    def __post_init__(self) -> None:
+        """A batch of at least one window."""
+        if self.batch_size < 1:
+            raise DatasetError(f"batch_size must be >= 1, got {self.batch_size}")
+
+
+GROUPS: Final[dict[str, type[Any]]] = {
+    "source": Source,
+    "synthetic": Synthetic,
+    "split": Split,
+    "frames": Frames,
+    "windows": Windows,
+    "state": State,
+    "loader": Loader,
+}
+"""The DLfDDataModule's arguments, in order: group name and its dataclass."""
+
+_RENAMED: Final = {"split_seed": ("split", "seed")} | {
+    f"synthetic_{f.name}": ("synthetic", f.name) for f in dataclasses.fields(Synthetic)
+}
+FLAT_KEYS: Final[dict[str, tuple[str, str]]] = {
+    **{
+        f.name: (group, f.name)
+        for group, cls in GROUPS.items()
+        for f in dataclasses.fields(cls)
+        if (group, f.name) not in _RENAMED.values()
+    },
+    **_RENAMED,
+}
+"""Every flat argument of release 0.7 and before (``root``, ``split_seed``, ...): its (group, field) now."""
+
+
+def flat_name(group: str, field: str) -> str:
+    """The flat name of ``group.field`` (``split.seed``: ``split_seed``), unique across the groups."""
+    return next((flat for flat, where in FLAT_KEYS.items() if where == (group, field)), f"{group}.{field}")
+
+
+def group_settings(section: Mapping[str, Any], where: str = "the data settings", warn: bool = True) -> dict[str, Any]:
+    """A data section in the grouped form: flat keys of :data:`FLAT_KEYS` moved into their groups.
+
+    Grouped keys, Lightning's own (``_instantiator``) and unknown keys (for the parser to name) are kept.
+    A flat key warns once per section (:class:`DeprecationWarning`, unless ``warn`` is False), naming the new
+    keys.
+
+    Raises:
+        DatasetError: If one setting is given both flat and grouped with different values.
+    """
+    grouped: dict[str, Any] = {
+        k: dict(v) if k in GROUPS and isinstance(v, Mapping) else v for k, v in section.items() if k not in FLAT_KEYS
+    }
+    moved = []
+    for key, value in section.items():
+        if key not in FLAT_KEYS:
+            continue
+        group, field = FLAT_KEYS[key]
+        values = grouped.setdefault(group, {})
+        if not isinstance(values, dict):
+            raise DatasetError(f"{where}: {group} must be a mapping of settings, got {values!r}")
+        if field in values and values[field] != value:
+            raise DatasetError(f"{where}: {key} and {group}.{field} are one setting; give it once, as {group}.{field}")
+        values[field] = value
+        moved.append(f"{key} -> {group}.{field}")
+    if moved and warn:
+        warnings.warn(
+            f"{where}: flat data settings are deprecated (release 0.8 groups them); read as {', '.join(moved)}. "
+            "Write the data section in groups (see dlfd_lightning.datamodules.settings).",
+            DeprecationWarning,
+            stacklevel=2,
+        )
+    return grouped
+
+
+def flatten_settings(section: Mapping[str, Any]) -> dict[str, Any]:
+    """A data section as flat keys (``split.seed``: ``split_seed``): one namespace to merge and compare in.
+
+    Flat keys pass through, dotted ones (``split.seed``) are read as their group's; keys starting with ``_``
+    (Lightning's) are dropped.
+    """
+    flat: dict[str, Any] = {}
+    for key, value in section.items():
+        group, dot, field = key.partition(".")
+        if key.startswith("_"):
+            continue
+        if dot and group in GROUPS:
+            flat[flat_name(group, field)] = value
+        elif key in GROUPS and isinstance(value, Mapping):
+            flat.update({flat_name(key, field): v for field, v in value.items()})
+        else:
+            flat[key] = value
+    return flat
+
+
+def as_plain(value: Any) -> Any:
+    """Settings as plain data (dicts, lists, scalars): checkpoints are read with ``weights_only=True``."""
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return {f.name: as_plain(getattr(value, f.name)) for f in dataclasses.fields(value)}
+    if isinstance(value, (list, tuple)):
+        return [as_plain(v) for v in value]
+    if isinstance(value, Mapping):
+        return {k: as_plain(v) for k, v in value.items()}
+    return value
