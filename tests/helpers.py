@@ -14,6 +14,8 @@ import pytest
 import torch
 from lightning.pytorch import LightningModule
 
+from dlfd_lightning.datamodules.dlfd import DLfDDataModule
+from dlfd_lightning.datamodules.settings import group_settings
 from dlfd_lightning.io.format import CHECKPOINT_FORMAT, FORMAT_KEY
 
 REPO = Path(__file__).resolve().parents[1]
@@ -27,6 +29,11 @@ ONE_SHORT_EPOCH = (
     "--trainer.limit_val_batches",
     "1",
 )
+
+
+def make_datamodule(**settings: object) -> DLfDDataModule:
+    """A DLfDDataModule of settings by their flat names, for brevity (``window=3`` sets ``windows.window``)."""
+    return DLfDDataModule.from_config(group_settings(settings, warn=False))
 
 
 def cli_args(sub: str, config: str, root: Path, work: Path, out: str, *extra: str) -> list[str]:

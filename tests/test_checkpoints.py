@@ -8,9 +8,9 @@ from typing import Any
 
 import pytest
 import torch
-from helpers import ONE_SHORT_EPOCH, QUICKSTART, REPO, cli_args, save_task_checkpoint
+from helpers import ONE_SHORT_EPOCH, QUICKSTART, REPO, cli_args, make_datamodule, save_task_checkpoint
 
-from dlfd_lightning import CNNRegressionTask, DataSpec, DLfDDataModule, KFRMLPTask
+from dlfd_lightning import CNNRegressionTask, DataSpec, KFRMLPTask
 from dlfd_lightning.core import constants as K
 from dlfd_lightning.core.errors import CheckpointError
 from dlfd_lightning.io.checkpoints import read_checkpoint
@@ -204,7 +204,7 @@ def _shift(saved: dict[str, Any]) -> torch.Tensor:
 
 
 def _test_batch(tiny_root: Path, tmp_path: Path) -> dict[str, torch.Tensor]:
-    dm = DLfDDataModule(
+    dm = make_datamodule(
         root=str(tiny_root), image_size=(24, 32), sample_stride=4, cache_dir=str(tmp_path / "cache"), cache_workers=0
     )
     dm.prepare_data()

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 import yaml
-from helpers import ONE_SHORT_EPOCH, QUICKSTART, cli_args
+from helpers import ONE_SHORT_EPOCH, QUICKSTART, cli_args, make_datamodule
 
 from dlfd_lightning import CNNRegressionTask, DLfDDataModule, KFRMLPTask, RecurrentTask
 from dlfd_lightning.core import constants as K
@@ -150,7 +150,7 @@ def test_fit_test_and_predict_report_every_horizon_step(tiny_root: Path, tmp_pat
         assert steps[name]["pos_mm"][4] == pytest.approx(table[name]["pos_mm@5"], rel=1e-12)
     # each test trial's errors: they pool (weighted by its labels) to the table's, for every predictor and step
     by_trial = json.loads(by_step.with_name("test_metrics_by_trial.json").read_text())
-    data = DLfDDataModule(**yaml.safe_load(next((tmp_path / "out").rglob("config.yaml")).read_text())["data"])
+    data = DLfDDataModule.from_config(yaml.safe_load(next((tmp_path / "out").rglob("config.yaml")).read_text())["data"])
     data.setup("test")
     assert sorted(map(int, by_trial)) == sorted(data.splits["test"])
     for name in table:
@@ -181,7 +181,7 @@ def test_fit_test_and_predict_report_every_horizon_step(tiny_root: Path, tmp_pat
 
 @pytest.mark.parametrize("residual", list(BASELINES))
 def test_the_baselines_loss_on_the_training_trials_is_one(tiny_root: Path, tmp_path: Path, residual: str) -> None:
-    dm = DLfDDataModule(
+    dm = make_datamodule(
         root=str(tiny_root), image_size=(24, 32), horizon=4, cache_dir=str(tmp_path / "cache"), cache_workers=0
     )
     dm.prepare_data()

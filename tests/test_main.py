@@ -9,10 +9,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from helpers import QUICKSTART, cli_args
+from helpers import QUICKSTART, cli_args, make_datamodule
 
 from dlfd_lightning.core import constants as K
-from dlfd_lightning.datamodules.dlfd import DLfDDataModule
 from dlfd_lightning.io.format import CHECKPOINT_FORMAT
 from dlfd_lightning.main import LIGHTNING_SUBCOMMANDS, SUBCOMMANDS, main
 from dlfd_lightning.tasks.regression import CNNRegressionTask
@@ -139,7 +138,7 @@ def test_predict_writes_a_table_of_poses(tiny_root: Path, tmp_path: Path) -> Non
     assert [r[:3] for r in body] == sorted(r[:3] for r in body) and {r[2] for r in body} == {1.0}
     # one row per test window, in trial and sample order, each the model's pose for that window
     task = CNNRegressionTask.load_from_checkpoint(ckpt, map_location="cpu").eval()
-    dm = DLfDDataModule(
+    dm = make_datamodule(
         root=str(tiny_root), image_size=(24, 32), sample_stride=2, cache_dir=str(tmp_path / "cache"), cache_workers=0
     )
     dm.setup("predict")

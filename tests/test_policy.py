@@ -8,7 +8,7 @@ from typing import cast
 import numpy as np
 import pytest
 import torch
-from helpers import ONE_SHORT_EPOCH, QUICKSTART, cli_args, read_video
+from helpers import ONE_SHORT_EPOCH, QUICKSTART, cli_args, make_datamodule, read_video
 
 from dlfd_lightning.apps.policy import Measurement, Policy
 from dlfd_lightning.core import constants as K
@@ -81,13 +81,13 @@ def _batch_predict(task: PoseTask, dm: DLfDDataModule, number: int) -> dict[str,
 
 
 def _datamodule(root: Path, work: Path, **kwargs: object) -> DLfDDataModule:
-    return DLfDDataModule(
+    return make_datamodule(
         root=str(root),
         cache_dir=str(work / "cache"),
         cache_workers=0,
         image_size=(24, 32),
         views=["p1_left", "p2_left"],
-        **kwargs,  # type: ignore[arg-type]
+        **kwargs,
     )
 
 

@@ -14,6 +14,7 @@ from dlfd_lightning.core import constants as K
 from dlfd_lightning.core.layers import import_graph
 from dlfd_lightning.core.spec import DataSpec
 from dlfd_lightning.datamodules.dlfd import DLfDDataModule
+from dlfd_lightning.datamodules.settings import Frames, Loader, Source, State, Windows
 
 PACKAGE = Path(__file__).resolve().parents[1] / "dlfd_lightning"
 
@@ -64,15 +65,11 @@ def test_bad_specs_are_refused(kwargs: dict[str, object], message: str) -> None:
 
 def test_the_datamodule_spec_describes_its_batches(tiny_root: Path, tmp_path: Path) -> None:
     dm = DLfDDataModule(
-        root=str(tiny_root),
-        views=["p2_left", "p1_left"],
-        window=3,
-        image_size=(24, 32),
-        grayscale=True,
-        include_velocity=True,
-        batch_size=4,
-        cache_dir=str(tmp_path),
-        cache_workers=0,
+        source=Source(root=str(tiny_root), views=("p2_left", "p1_left")),
+        windows=Windows(window=3),
+        frames=Frames(image_size=(24, 32), grayscale=True),
+        state=State(include_velocity=True),
+        loader=Loader(batch_size=4, cache_dir=str(tmp_path), cache_workers=0),
     )
     spec = dm.spec
     assert spec.views == ("p2_left", "p1_left") and spec.in_chans == 1 and spec.feature_dim == 0

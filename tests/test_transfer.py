@@ -11,12 +11,11 @@ import pytest
 import torch
 import yaml
 from conftest import TINY_VIEWS
-from helpers import only
+from helpers import make_datamodule, only
 
 from dlfd_lightning.apps.transfer import map_views, retarget, set_trainable
 from dlfd_lightning.core.errors import CheckpointError
 from dlfd_lightning.data.synthetic import write_synthetic_dataset
-from dlfd_lightning.datamodules.dlfd import DLfDDataModule
 from dlfd_lightning.io import zoo, zoo_registry
 from dlfd_lightning.main import main
 from dlfd_lightning.tasks.kf_rmlp import KFRMLPTask
@@ -50,7 +49,7 @@ def moved_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def source_entry(tiny_root: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> str:
     """A zoo entry ``source`` (the tiny CNN with the tiny data's statistics) with a config of its data."""
     task = tiny_task()
-    datamodule = DLfDDataModule(str(tiny_root), cache_dir=str(tmp_path / "cache"), **DATA)
+    datamodule = make_datamodule(root=str(tiny_root), cache_dir=str(tmp_path / "cache"), **DATA)
     datamodule.prepare_data()
     datamodule.setup("fit")
     task.normalizer.load_stats(datamodule.statistics("last_command"))
@@ -107,7 +106,7 @@ def test_a_retargeted_model_keeps_its_weights_and_is_held_to_its_new_views(tiny_
     assert list(moved.spec.views) == moved.hparams["spec"]["views"] == ["p2_right", "p1_right"]
     assert list(task.spec.views) == list(TINY_VIEWS)  # the source is left as it was
     torch.testing.assert_close(zoo.check_output(moved), zoo.check_output(task), rtol=0, atol=0)
-    swapped = DLfDDataModule(str(tiny_root), cache_dir=str(tmp_path), **{**DATA, "views": ["p2_left", "p1_left"]})
+    swapped = make_datamodule(root=str(tiny_root), cache_dir=str(tmp_path), **{**DATA, "views": ["p2_left", "p1_left"]})
     retarget(task, ["p2_left", "p1_left"]).check_data_compatible(swapped)
     with pytest.raises(CheckpointError, match=r"views: model \['p1_left', 'p2_left'\], data \['p2_left', 'p1_left'\]"):
         task.check_data_compatible(swapped)

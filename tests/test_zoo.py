@@ -241,7 +241,8 @@ for name in zoo.list_pretrained():
     np.testing.assert_allclose(zoo.check_output(task), recorded, rtol=zoo.CHECK_RTOL, atol=zoo.CHECK_ATOL)
     if "_dlfd_" in name and (real / "Data").is_dir():
         data = yaml.safe_load((folder / "config.yaml").read_text())["data"]
-        datamodule = DLfDDataModule(**{{**data, "root": str(real), "num_workers": 0}})
+        data["source"]["root"], data.setdefault("loader", {{}})["num_workers"] = str(real), 0
+        datamodule = DLfDDataModule.from_config(data)
         trainer = pl.Trainer(logger=False, enable_progress_bar=False, enable_checkpointing=False, accelerator="cpu")
         measured = trainer.validate(task, datamodule=datamodule, verbose=False)[0]
         for key, value in zoo.get_weights(name).figures.items():
@@ -315,7 +316,9 @@ def test_a_real_entry_re_measures_its_recorded_validation_figures(name: str, rea
 
     weights = zoo.get_weights(name)
     config = yaml.safe_load((zoo.zoo_dir() / name / "config.yaml").read_text())
-    data = DLfDDataModule(**{**config["data"], "root": str(real_root), "num_workers": 0})
+    section = config["data"]
+    section["source"]["root"], section.setdefault("loader", {})["num_workers"] = str(real_root), 0
+    data = DLfDDataModule.from_config(section)
     assert tuple(data.views) == weights.views
     trainer = pl.Trainer(logger=False, enable_progress_bar=False, enable_checkpointing=False, accelerator="cpu")
     measured = trainer.validate(load_pretrained(name), datamodule=data, verbose=False)[0]

@@ -76,11 +76,11 @@ def run(args: Sequence[str]) -> None:
             parser.error(f"--modes: {err}")
     data_parser = DataParser(prog="python -m dlfd_lightning transfer")
     data_parser.add_class_arguments(DLfDDataModule, "data")
-    defaults = {f"data.{key}": value for key, value in base.items() if not isinstance(value, dict)}  # the parser names
-    defaults |= {
+    settings = {f"data.{key}": value for key, value in base.items() if not isinstance(value, dict)}  # the parser names
+    settings |= {
         f"data.{group}.{k}": v for group, values in base.items() if isinstance(values, dict) for k, v in values.items()
     }
-    data_parser.set_defaults(defaults)
+    data_parser.set_defaults(settings)
     data = data_parser.parse_args(group_flags(rest)).data.as_dict()
 
     def make_datamodule(split: Any) -> DLfDDataModule:

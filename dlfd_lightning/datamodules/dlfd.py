@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 import os
 from collections.abc import Mapping
@@ -32,9 +31,10 @@ from dlfd_lightning.datamodules.settings import (
     Synthetic,
     Windows,
     as_plain,
-    group_settings,
+    build_groups,
 )
 from dlfd_lightning.datamodules.split import resolve_split, split_trials
+from dlfd_lightning.io.checkpoints import read_checkpoint
 from dlfd_lightning.io.encoders import load_encoder
 
 __all__ = ["CALIBRATION_DIM", "DLfDDataModule", "default_cache_dir", "split_trials"]
@@ -87,12 +87,8 @@ class DLfDDataModule(pl.LightningDataModule):
         super().__init__()
         self.source, self.synthetic, self.split = source, synthetic, split
         self.frames, self.windows, self.state, self.loader = frames, windows, state, loader
-        # the hyperparameters are plain data (checkpoints are read with weights_only=True), one mapping per group;
-        # under the CLI, Lightning's instantiator is kept, so that load_from_checkpoint builds the module back
-        self.save_hyperparameters()
-        instantiator = self.hparams.get("_instantiator")
-        plain = {name: as_plain(getattr(self, name)) for name in GROUPS}
-        self.save_hyperparameters({**plain, **({"_instantiator": instantiator} if instantiator else {})})
+        # plain data, one mapping per group: checkpoints are read with weights_only=True (see load_from_checkpoint)
+        self.save_hyperparameters({name: as_plain(getattr(self, name)) for name in GROUPS})
         self.root = Path(source.root)
         self.views = list(source.views)
         try:
@@ -146,19 +142,24 @@ class DLfDDataModule(pl.LightningDataModule):
         Raises:
             DatasetError: For an unknown group or setting, naming it.
         """
-        grouped = group_settings(section, where)
-        unknown = sorted(k for k in grouped if k not in GROUPS and not k.startswith("_"))
-        if unknown:
-            raise DatasetError(f"{where}: unknown key(s) {unknown}; the groups are {list(GROUPS)}")
-        groups: dict[str, Any] = {}
-        for name, values in grouped.items():
-            if name in GROUPS:
-                try:
-                    groups[name] = GROUPS[name](**values)
-                except TypeError as err:
-                    known = [f.name for f in dataclasses.fields(GROUPS[name])]
-                    raise DatasetError(f"{where}: {name}: {err}; its settings are {known}") from err
-        return cls(**groups)
+        return cls(**build_groups(section, where))
+
+    @classmethod
+    def load_from_checkpoint(  # type: ignore[override]
+        cls, checkpoint_path: str | Path, map_location: Any = None, hparams_file: Any = None, **kwargs: Any
+    ) -> DLfDDataModule:
+        """The module a fit checkpoint's ``datamodule_hyper_parameters`` describe, ``kwargs`` replacing groups.
+
+        Read without unpickling objects (:func:`~dlfd_lightning.io.checkpoints.read_checkpoint`) and built by
+        :meth:`from_config`, so the flat hyperparameters of release 0.7 load too (with a DeprecationWarning);
+        ``map_location`` and ``hparams_file`` are not used (the module holds no tensors).
+        """
+        checkpoint = read_checkpoint(checkpoint_path, "checkpoint_path")
+        hparams = dict(checkpoint.get(cls.CHECKPOINT_HYPER_PARAMS_KEY) or {})
+        module = cls.from_config({**hparams, **kwargs}, f"the datamodule_hyper_parameters of {checkpoint_path}")
+        if cls.__qualname__ in checkpoint:
+            module.load_state_dict(checkpoint[cls.__qualname__])
+        return module
 
     @property
     def spec(self) -> DataSpec:

@@ -285,6 +285,27 @@ def group_settings(section: Mapping[str, Any], where: str = "the data settings",
     return grouped
 
 
+def build_groups(section: Mapping[str, Any], where: str = "the data settings") -> dict[str, Any]:
+    """The settings objects of a data section (grouped, or flat with a warning): the DataModule's arguments.
+
+    Raises:
+        DatasetError: For an unknown group or setting, naming it.
+    """
+    grouped = group_settings(section, where)
+    unknown = sorted(k for k in grouped if k not in GROUPS and not k.startswith("_"))
+    if unknown:
+        raise DatasetError(f"{where}: unknown key(s) {unknown}; the groups are {list(GROUPS)}")
+    groups: dict[str, Any] = {}
+    for name, values in grouped.items():
+        if name in GROUPS:
+            try:
+                groups[name] = GROUPS[name](**values)
+            except TypeError as err:
+                known = [f.name for f in dataclasses.fields(GROUPS[name])]
+                raise DatasetError(f"{where}: {name}: {err}; its settings are {known}") from err
+    return groups
+
+
 def flatten_settings(section: Mapping[str, Any]) -> dict[str, Any]:
     """A data section as flat keys (``split.seed``: ``split_seed``): one namespace to merge and compare in.
 

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from helpers import save_task_checkpoint
+from helpers import make_datamodule, save_task_checkpoint
 
 from dlfd_lightning.core import constants as K
 from dlfd_lightning.core.errors import CheckpointError
@@ -167,7 +167,7 @@ def _dm(root: Path, tmp_path: Path, ckpt: Path, **kwargs: object) -> DLfDDataMod
         "encoder_ckpt": str(ckpt),
     }
     args.update(kwargs)
-    return DLfDDataModule(**args)  # type: ignore[arg-type]
+    return make_datamodule(**args)
 
 
 def test_the_datamodule_serves_windows_of_features(tiny_root: Path, tmp_path: Path) -> None:

@@ -4,6 +4,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import make_datamodule
 
 from dlfd_lightning.core import constants as K
 from dlfd_lightning.core.errors import DatasetError
@@ -24,7 +25,7 @@ def _dm(root: Path, tmp_path: Path, **kwargs: object) -> DLfDDataModule:
         "val_fraction": 0.3,
     }
     args.update(kwargs)
-    return DLfDDataModule(**args)  # type: ignore[arg-type]
+    return make_datamodule(**args)
 
 
 def test_split_is_by_trial_seeded_and_disjoint() -> None:
@@ -115,7 +116,7 @@ def test_an_existing_root_with_other_trials_is_used_with_a_warning(
     dm = _dm(tiny_root, tmp_path, synthetic_trials=40)
     with caplog.at_level("WARNING"):
         dm.prepare_data()
-    assert f"{tiny_root} already holds 6 trials; synthetic_trials=40" in caplog.text
+    assert f"{tiny_root} already holds 6 trials; synthetic.trials=40" in caplog.text
     assert len(available_trials(tiny_root)) == 6  # nothing written over it
 
 
@@ -139,7 +140,7 @@ def test_the_state_options_reach_the_served_state(tiny_root: Path, tmp_path: Pat
 @pytest.mark.parametrize(
     ("kwargs", "message"),
     [
-        ({"horizon": 0}, r"window, sample_stride, batch_size and horizon must be >= 1 \(got 3, 1, 4, 0\)"),
+        ({"horizon": 0}, r"window, sample_stride and horizon must be >= 1 \(got 3, 1, 0\)"),
         ({"command_history": -1}, r"the state fields: command_history must be >= 0 commands, got -1"),
         ({"include_pose": False}, r"the state fields: the robot state is empty"),
     ],
@@ -150,7 +151,7 @@ def test_bad_horizon_and_state_options_are_named(tiny_root: Path, tmp_path: Path
 
 
 def test_a_training_resample_changes_the_training_loader_only(tiny_root: Path, tmp_path: Path) -> None:
-    dm = DLfDDataModule(root=str(tiny_root), cache_dir=str(tmp_path), cache_workers=0, image_size=(24, 32))
+    dm = make_datamodule(root=str(tiny_root), cache_dir=str(tmp_path), cache_workers=0, image_size=(24, 32))
     with pytest.raises(RuntimeError, match="setup"):
         dm.train_window_trials()
     dm.prepare_data()

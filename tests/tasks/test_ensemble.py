@@ -8,14 +8,13 @@ from typing import Any
 import lightning.pytorch as pl
 import pytest
 import torch
-from helpers import ONE_SHORT_EPOCH, cli_args
+from helpers import ONE_SHORT_EPOCH, cli_args, make_datamodule
 from jsonargparse import Namespace
 
 from dlfd_lightning.apps.policy import Policy
 from dlfd_lightning.core import constants as K
 from dlfd_lightning.core.spec import DataSpec
 from dlfd_lightning.data.bagging import member_windows
-from dlfd_lightning.datamodules.dlfd import DLfDDataModule
 from dlfd_lightning.io.checkpoints import read_checkpoint, write_task_checkpoint
 from dlfd_lightning.main import main
 from dlfd_lightning.tasks.ensemble import EnsembleTask
@@ -199,7 +198,7 @@ def _factory(log: dict[str, Any], interrupt: dict[int, int]) -> Any:
 
 
 def test_members_train_on_their_resamples_and_resume_member_by_member(tiny_root: Path, tmp_path: Path) -> None:
-    dm = DLfDDataModule(
+    dm = make_datamodule(
         root=str(tiny_root), cache_dir=str(tmp_path / "cache"), cache_workers=0, image_size=(24, 32), batch_size=8
     )
     folder = tmp_path / "ensemble"
