@@ -16,6 +16,7 @@ from helpers import make_datamodule, only
 from dlfd_lightning.apps.transfer import map_views, retarget, set_trainable
 from dlfd_lightning.core.errors import CheckpointError
 from dlfd_lightning.data.synthetic import write_synthetic_dataset
+from dlfd_lightning.datamodules.settings import group_settings
 from dlfd_lightning.io import zoo, zoo_registry
 from dlfd_lightning.main import main
 from dlfd_lightning.tasks.kf_rmlp import KFRMLPTask
@@ -56,7 +57,7 @@ def source_entry(tiny_root: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatc
     folder = tmp_path / "zoo"
     _, digest = zoo.save_entry(task, folder / "source")
     data = {**DATA, "root": str(tiny_root), "cache_dir": str(tmp_path / "cache"), "split_seed": 1}
-    (folder / "source" / "config.yaml").write_text(yaml.safe_dump({"data": data}))
+    (folder / "source" / "config.yaml").write_text(yaml.safe_dump({"data": group_settings(data, warn=False)}))
     entry = zoo_registry.Weights(
         "source", digest, "dlfd_lightning.tasks.regression.CNNRegressionTask", TINY_VIEWS, 1, (24, 32), 1, "tiny"
     )

@@ -422,7 +422,7 @@ def _settings(
     for name, tensor in sorted(source.state_dict().items()):
         digest.update(name.encode())
         digest.update(tensor.detach().cpu().contiguous().numpy().tobytes())
-    # flat (see flatten_settings), as the folders of release 0.7 recorded them
+    # flat (see flatten_settings), as the folders of earlier releases recorded them
     data = {k: v for k, v in flatten_settings(datamodule.hparams).items() if k not in _SPEED_ONLY}
     return json.loads(json.dumps({
         "source": digest.hexdigest(), "data": data, "view_map": view_map, "ks": list(ks), "modes": list(modes),

@@ -66,7 +66,7 @@ def run(args: Sequence[str]) -> None:
             if ns.config
             else dict(read_checkpoint(ns.source, "--from").get("datamodule_hyper_parameters", {}))
         )
-    # Lightning's own keys (_instantiator) dropped; the flat settings of release 0.7 read in groups
+    # Lightning's own keys (_instantiator) dropped; the flat settings of earlier releases read in groups
     base = group_settings({k: v for k, v in base.items() if not k.startswith("_")}, f"the data settings of {ns.source}")
     modes = ns.modes if isinstance(ns.modes, list) else [ns.modes]
     for mode in (modes or ["all"]) if ns.k else ():

@@ -135,7 +135,7 @@ class DLfDDataModule(pl.LightningDataModule):
     def from_config(cls, section: Mapping[str, Any], where: str = "the data settings") -> DLfDDataModule:
         """The module of a config's ``data`` section or a checkpoint's ``datamodule_hyper_parameters``.
 
-        One mapping per group; the flat keys of release 0.7 are read too, with a :class:`DeprecationWarning`
+        One mapping per group; the flat keys of earlier releases are read too, with a :class:`DeprecationWarning`
         (see :func:`~dlfd_lightning.datamodules.settings.group_settings`). Keys starting with ``_``
         (Lightning's) are ignored.
 
@@ -151,7 +151,7 @@ class DLfDDataModule(pl.LightningDataModule):
         """The module a fit checkpoint's ``datamodule_hyper_parameters`` describe, ``kwargs`` replacing groups.
 
         Read without unpickling objects (:func:`~dlfd_lightning.io.checkpoints.read_checkpoint`) and built by
-        :meth:`from_config`, so the flat hyperparameters of release 0.7 load too (with a DeprecationWarning);
+        :meth:`from_config`, so the flat hyperparameters of earlier releases load too (with a DeprecationWarning);
         ``map_location`` and ``hparams_file`` are not used (the module holds no tensors).
         """
         checkpoint = read_checkpoint(checkpoint_path, "checkpoint_path")

@@ -13,7 +13,7 @@ A config's ``data`` section holds one mapping per group (LightningCLI and jsonar
 
 and one field is set from the command line as ``--data.split.val_trials '[4]'``.
 
-Up to release 0.7 the 30 settings were flat keyword arguments (``data: {root: ..., window: 2}``,
+In earlier releases the 30 settings were flat keyword arguments (``data: {root: ..., window: 2}``,
 ``--data.window 2``). :data:`FLAT_KEYS` maps every flat name to its group and field; :func:`group_settings`
 applies it, with a :class:`DeprecationWarning` naming the new keys, where configs, command lines and
 checkpoints' ``datamodule_hyper_parameters`` are read. Every config in the repository is in the grouped form.
@@ -242,7 +242,7 @@ FLAT_KEYS: Final[dict[str, tuple[str, str]]] = {
     },
     **_RENAMED,
 }
-"""Every flat argument of release 0.7 and before (``root``, ``split_seed``, ...): its (group, field) now."""
+"""Every flat argument of earlier releases (``root``, ``split_seed``, ...): its (group, field) now."""
 
 
 def flat_name(group: str, field: str) -> str:
@@ -277,7 +277,8 @@ def group_settings(section: Mapping[str, Any], where: str = "the data settings",
         moved.append(f"{key} -> {group}.{field}")
     if moved and warn:
         warnings.warn(
-            f"{where}: flat data settings are deprecated (release 0.8 groups them); read as {', '.join(moved)}. "
+            f"{where}: flat data settings are deprecated (the settings come in groups now); read as "
+            f"{', '.join(moved)}. "
             "Write the data section in groups (see dlfd_lightning.datamodules.settings).",
             DeprecationWarning,
             stacklevel=2,

@@ -32,7 +32,7 @@ LIGHTNING_CKPT_NAMES = ("best", "last", "hpc", "registry")
 """Values of ``--ckpt_path`` that Lightning resolves itself rather than naming a file."""
 
 PARSER_MODE = "dlfd_yaml"
-"""jsonargparse's YAML, with a config's flat ``data`` section (release 0.7) read in groups (see below)."""
+"""jsonargparse's YAML, with a config's flat ``data`` section (earlier releases) read in groups (see below)."""
 
 SUBCOMMANDS = ("fit", "validate", "test", "predict")
 
@@ -54,7 +54,7 @@ def group_config(config: Any, where: str = "the config") -> Any:
 
 
 def group_flags(args: Sequence[str]) -> list[str]:
-    """A command line whose flat ``--data.root X`` (release 0.7) reads ``--data.source.root X``, with a warning."""
+    """A command line whose flat ``--data.root X`` (earlier releases) reads ``--data.source.root X``, with a warning."""
     out, moved = [], []
     for arg in args:
         flag, eq, value = arg.partition("=")
@@ -66,7 +66,7 @@ def group_flags(args: Sequence[str]) -> list[str]:
         out.append(arg)
     if moved:
         warnings.warn(
-            f"flat data options are deprecated (release 0.8 groups them); read as {', '.join(moved)}",
+            f"flat data options are deprecated (the settings come in groups now); read as {', '.join(moved)}",
             DeprecationWarning,
             stacklevel=3,
         )

@@ -88,7 +88,7 @@ def test_every_config_in_the_repository_is_grouped() -> None:
 
 def test_an_old_flat_config_and_old_flags_still_load_with_a_warning(tmp_path: Path) -> None:
     old = yaml.safe_load(Path(QUICKSTART).read_text())
-    old["data"] = flatten_settings(old["data"])  # the section as release 0.7 wrote it
+    old["data"] = flatten_settings(old["data"])  # the section as earlier releases wrote it
     assert "synthetic_trials" in old["data"] and "root" in old["data"]
     path = tmp_path / "old.yaml"
     path.write_text(yaml.safe_dump(old))
