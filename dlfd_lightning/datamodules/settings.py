@@ -300,7 +300,7 @@ def build_groups(section: Mapping[str, Any], where: str = "the data settings") -
     for name, values in grouped.items():
         if name in GROUPS:
             try:
-                groups[name] = GROUPS[name](**values)
+                groups[name] = values if isinstance(values, GROUPS[name]) else GROUPS[name](**values)
             except TypeError as err:
                 known = [f.name for f in dataclasses.fields(GROUPS[name])]
                 raise DatasetError(f"{where}: {name}: {err}; its settings are {known}") from err

@@ -50,6 +50,7 @@ from torch import Tensor
 from dlfd_lightning.core import constants as K
 from dlfd_lightning.core.errors import CheckpointError
 from dlfd_lightning.core.spec import SpecLike
+from dlfd_lightning.datamodules.settings import flatten_settings
 from dlfd_lightning.io.encoders import read_fusion
 from dlfd_lightning.models.jacobian import batched_jacobian
 from dlfd_lightning.models.rmlp import Activation, RecurrentMLP
@@ -283,7 +284,8 @@ class KFRMLPTask(PoseTask):
         """Normalisation statistics and data checks as for every task, then the encoder's fusion."""
         super().setup(stage)
         datamodule = getattr(self.trainer, "datamodule", None) if self._trainer is not None else None
-        path = getattr(datamodule, "hparams", {}).get("encoder_ckpt") if datamodule is not None else None
+        hparams = getattr(datamodule, "hparams", None) if datamodule is not None else None
+        path = flatten_settings(hparams).get("encoder_ckpt") if hparams is not None else None  # frames.encoder_ckpt
         if path is not None and not bool(self.fusion_loaded):
             # before a checkpoint (if any) is restored: its own fusion, the same weights, then replaces these
             self.load_fusion(path)
