@@ -38,15 +38,12 @@ def _datamodule(
     encoder: tuple[Path, Path], tiny_root: Path, kind: type[DLfDDataModule] = DLfDDataModule
 ) -> DLfDDataModule:
     ckpt, tmp_path = encoder
-    return kind(
-        root=str(tiny_root),
-        cache_dir=str(tmp_path / "cache"),
-        cache_workers=0,
-        image_size=(24, 32),
-        batch_size=8,
-        window=3,
-        encoder_ckpt=str(ckpt),
-    )
+    return kind.from_config({
+        "source": {"root": str(tiny_root)},
+        "loader": {"cache_dir": str(tmp_path / "cache"), "cache_workers": 0, "batch_size": 8},
+        "frames": {"image_size": (24, 32), "encoder_ckpt": str(ckpt)},
+        "windows": {"window": 3},
+    })  # fmt: skip
 
 
 def _task(dm: DLfDDataModule, **kwargs: Any) -> KFRMLPTask:
