@@ -14,6 +14,8 @@ import pytest
 import torch
 from lightning.pytorch import LightningModule
 
+from dlfd_lightning.datamodules.dlfd import DLfDDataModule
+from dlfd_lightning.datamodules.settings import group_settings
 from dlfd_lightning.io.format import CHECKPOINT_FORMAT, FORMAT_KEY
 
 REPO = Path(__file__).resolve().parents[1]
@@ -29,23 +31,28 @@ ONE_SHORT_EPOCH = (
 )
 
 
+def make_datamodule(**settings: object) -> DLfDDataModule:
+    """A DLfDDataModule of settings by their flat names, for brevity (``window=3`` sets ``windows.window``)."""
+    return DLfDDataModule.from_config(group_settings(settings, warn=False))
+
+
 def cli_args(sub: str, config: str, root: Path, work: Path, out: str, *extra: str) -> list[str]:
     """Arguments of ``main`` for ``sub`` with ``config`` on the tiny data at ``root``, writing under ``work``."""
     return [
         sub,
         "--config",
         config,
-        "--data.root",
+        "--data.source.root",
         str(root),
-        "--data.cache_dir",
+        "--data.loader.cache_dir",
         str(work / "cache"),
-        "--data.cache_workers",
+        "--data.loader.cache_workers",
         "0",
-        "--data.image_size",
+        "--data.frames.image_size",
         "[24, 32]",
-        "--data.batch_size",
+        "--data.loader.batch_size",
         "8",
-        "--data.trials",
+        "--data.split.trials",
         "null",  # real-data configs pin trials 1-50; the tiny data has six
         "--trainer.default_root_dir",
         str(work / out),

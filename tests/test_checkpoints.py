@@ -8,9 +8,9 @@ from typing import Any
 
 import pytest
 import torch
-from helpers import ONE_SHORT_EPOCH, QUICKSTART, REPO, cli_args, save_task_checkpoint
+from helpers import ONE_SHORT_EPOCH, QUICKSTART, REPO, cli_args, make_datamodule, save_task_checkpoint
 
-from dlfd_lightning import CNNRegressionTask, DataSpec, DLfDDataModule, KFRMLPTask
+from dlfd_lightning import CNNRegressionTask, DataSpec, KFRMLPTask
 from dlfd_lightning.core import constants as K
 from dlfd_lightning.core.errors import CheckpointError
 from dlfd_lightning.io.checkpoints import read_checkpoint
@@ -74,8 +74,10 @@ def test_a_corrupted_checkpoint_gets_the_same_clear_message_at_every_entry_point
     fitted: tuple[Path, Path], corrupted: Path, tiny_root: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     _, work = fitted
-    # fit with --data.encoder_ckpt: the data module reads it for the feature cache
-    err = _clean_exit(capsys, cli_args("fit", KF_RMLP, tiny_root, work, "kf", "--data.encoder_ckpt", str(corrupted)))
+    # fit with --data.frames.encoder_ckpt: the data module reads it for the feature cache
+    err = _clean_exit(
+        capsys, cli_args("fit", KF_RMLP, tiny_root, work, "kf", "--data.frames.encoder_ckpt", str(corrupted))
+    )
     assert f"encoder_ckpt {corrupted} {UNREADABLE}" in err
     # test --ckpt_path: read before Lightning's own weights_only load would fail with an UnpicklingError
     err = _clean_exit(capsys, cli_args("test", QUICKSTART, tiny_root, work, "test", "--ckpt_path", str(corrupted)))
@@ -202,7 +204,7 @@ def _shift(saved: dict[str, Any]) -> torch.Tensor:
 
 
 def _test_batch(tiny_root: Path, tmp_path: Path) -> dict[str, torch.Tensor]:
-    dm = DLfDDataModule(
+    dm = make_datamodule(
         root=str(tiny_root), image_size=(24, 32), sample_stride=4, cache_dir=str(tmp_path / "cache"), cache_workers=0
     )
     dm.prepare_data()

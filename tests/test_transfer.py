@@ -11,12 +11,12 @@ import pytest
 import torch
 import yaml
 from conftest import TINY_VIEWS
-from helpers import only
+from helpers import make_datamodule, only
 
 from dlfd_lightning.apps.transfer import map_views, retarget, set_trainable
 from dlfd_lightning.core.errors import CheckpointError
 from dlfd_lightning.data.synthetic import write_synthetic_dataset
-from dlfd_lightning.datamodules.dlfd import DLfDDataModule
+from dlfd_lightning.datamodules.settings import group_settings
 from dlfd_lightning.io import zoo, zoo_registry
 from dlfd_lightning.main import main
 from dlfd_lightning.tasks.kf_rmlp import KFRMLPTask
@@ -50,14 +50,14 @@ def moved_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def source_entry(tiny_root: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> str:
     """A zoo entry ``source`` (the tiny CNN with the tiny data's statistics) with a config of its data."""
     task = tiny_task()
-    datamodule = DLfDDataModule(str(tiny_root), cache_dir=str(tmp_path / "cache"), **DATA)
+    datamodule = make_datamodule(root=str(tiny_root), cache_dir=str(tmp_path / "cache"), **DATA)
     datamodule.prepare_data()
     datamodule.setup("fit")
     task.normalizer.load_stats(datamodule.statistics("last_command"))
     folder = tmp_path / "zoo"
     _, digest = zoo.save_entry(task, folder / "source")
     data = {**DATA, "root": str(tiny_root), "cache_dir": str(tmp_path / "cache"), "split_seed": 1}
-    (folder / "source" / "config.yaml").write_text(yaml.safe_dump({"data": data}))
+    (folder / "source" / "config.yaml").write_text(yaml.safe_dump({"data": group_settings(data, warn=False)}))
     entry = zoo_registry.Weights(
         "source", digest, "dlfd_lightning.tasks.regression.CNNRegressionTask", TINY_VIEWS, 1, (24, 32), 1, "tiny"
     )
@@ -107,7 +107,7 @@ def test_a_retargeted_model_keeps_its_weights_and_is_held_to_its_new_views(tiny_
     assert list(moved.spec.views) == moved.hparams["spec"]["views"] == ["p2_right", "p1_right"]
     assert list(task.spec.views) == list(TINY_VIEWS)  # the source is left as it was
     torch.testing.assert_close(zoo.check_output(moved), zoo.check_output(task), rtol=0, atol=0)
-    swapped = DLfDDataModule(str(tiny_root), cache_dir=str(tmp_path), **{**DATA, "views": ["p2_left", "p1_left"]})
+    swapped = make_datamodule(root=str(tiny_root), cache_dir=str(tmp_path), **{**DATA, "views": ["p2_left", "p1_left"]})
     retarget(task, ["p2_left", "p1_left"]).check_data_compatible(swapped)
     with pytest.raises(CheckpointError, match=r"views: model \['p1_left', 'p2_left'\], data \['p2_left', 'p1_left'\]"):
         task.check_data_compatible(swapped)
@@ -159,7 +159,7 @@ def test_transfer_to_unseen_camera_poses_end_to_end(
     source_entry: str, moved_root: Path, tmp_path: Path, caplog: pytest.LogCaptureFixture
 ) -> None:
     out = tmp_path / "transfer"
-    args = ["transfer", "--from", source_entry, "--data.root", str(moved_root), "--k", "[1, 2]",
+    args = ["transfer", "--from", source_entry, "--data.source.root", str(moved_root), "--k", "[1, 2]",
             "--max_epochs", "1", "--out", str(out), "--lr", "0.01"]  # fmt: skip
     main(args)
     with (out / "transfer.csv").open() as file:
@@ -210,9 +210,9 @@ def test_transfer_to_unseen_camera_poses_end_to_end(
 def test_the_command_refuses_unmapped_views_and_impossible_k(
     source_entry: str, moved_root: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    base = ["transfer", "--from", source_entry, "--data.root", str(moved_root), "--out", str(tmp_path / "out")]
+    base = ["transfer", "--from", source_entry, "--data.source.root", str(moved_root), "--out", str(tmp_path / "out")]
     cases = [
-        (["--data.views", "[p2_left, p1_left]"], "--view_map '{p2_left: p1_left, p1_left: p2_left}'"),
+        (["--data.source.views", "[p2_left, p1_left]"], "--view_map '{p2_left: p1_left, p1_left: p2_left}'"),
         (["--k", "[1, 99]"], "each k must lie in [1, "),
         (["--view_map", "[p1_left]"], "--view_map takes a mapping"),
         (["--k", "three"], "--k takes a list of whole numbers"),
@@ -223,7 +223,8 @@ def test_the_command_refuses_unmapped_views_and_impossible_k(
         assert exc.value.code == 2, extra
         assert message in capsys.readouterr().err, extra
     # mapped explicitly, the swapped cameras are served, zero-shot
-    swap = ["--data.views", "[p2_left, p1_left]", "--view_map", "{p2_left: p1_left, p1_left: p2_left}", "--k", "[]"]
+    swap = ["--data.source.views", "[p2_left, p1_left]", "--view_map", "{p2_left: p1_left, p1_left: p2_left}"]
+    swap += ["--k", "[]"]
     main([*base, *swap])
     rows = json.loads((tmp_path / "out" / "rows" / "zero-shot-k0.json").read_text())
     assert rows["figures"]["val/model/pos_mm"] > 0
@@ -237,7 +238,7 @@ def test_a_checkpoint_transfers_with_the_data_settings_it_was_trained_with(
     main(cli_args("fit", QUICKSTART, tiny_root, tmp_path, "source", *ONE_SHORT_EPOCH, "--test_after_fit", "false"))
     source = only(tmp_path / "source", "best.ckpt")
     out = tmp_path / "from_ckpt"
-    main(["transfer", "--from", str(source), "--data.root", str(moved_root), "--k", "[]", "--out", str(out)])
+    main(["transfer", "--from", str(source), "--data.source.root", str(moved_root), "--k", "[]", "--out", str(out)])
     settings = json.loads((out / "settings.json").read_text())["data"]
     assert settings["image_size"] == [24, 32] and settings["root"] == str(moved_root)  # the checkpoint's, then ours
     assert json.loads((out / "rows" / "zero-shot-k0.json").read_text())["figures"]["test/model/pos_mm"] > 0
@@ -252,8 +253,9 @@ ZERO_SHOT_P1_TO_P2 = {"val/model/pos_mm": 0.01164, "val/model/pos_mm@10": 0.2560
 @pytest.mark.real_data
 def test_zero_shot_transfer_to_another_camera_re_measures_its_recorded_figures(real_root: Path, tmp_path: Path) -> None:
     out = tmp_path / "p1_to_p2"
-    main(["transfer", "--from", "zoo:fcnn_dlfd_p1", "--data.views", "[p2_left]", "--view_map", "{p2_left: p1_left}",
-          "--data.root", str(real_root), "--k", "[]", "--out", str(out)])  # fmt: skip
+    main(["transfer", "--from", "zoo:fcnn_dlfd_p1", "--data.source.views", "[p2_left]",
+          "--view_map", "{p2_left: p1_left}", "--data.source.root", str(real_root),
+          "--k", "[]", "--out", str(out)])  # fmt: skip
     figures = json.loads((out / "rows" / "zero-shot-k0.json").read_text())["figures"]
     for key, recorded in ZERO_SHOT_P1_TO_P2.items():
         assert figures[key] == pytest.approx(recorded, rel=0.02), key

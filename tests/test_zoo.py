@@ -241,7 +241,8 @@ for name in zoo.list_pretrained():
     np.testing.assert_allclose(zoo.check_output(task), recorded, rtol=zoo.CHECK_RTOL, atol=zoo.CHECK_ATOL)
     if "_dlfd_" in name and (real / "Data").is_dir():
         data = yaml.safe_load((folder / "config.yaml").read_text())["data"]
-        datamodule = DLfDDataModule(**{{**data, "root": str(real), "num_workers": 0}})
+        data["source"]["root"], data.setdefault("loader", {{}})["num_workers"] = str(real), 0
+        datamodule = DLfDDataModule.from_config(data)
         trainer = pl.Trainer(logger=False, enable_progress_bar=False, enable_checkpointing=False, accelerator="cpu")
         measured = trainer.validate(task, datamodule=datamodule, verbose=False)[0]
         for key, value in zoo.get_weights(name).figures.items():
@@ -292,12 +293,12 @@ def test_fit_starts_from_a_zoo_entry_or_a_checkpoint_and_refuses_other_data_and_
             if not key.endswith(batch_norm):
                 assert torch.equal(started[key], value), (name, key)
     with pytest.raises(SystemExit) as exc:
-        other = ("--model.init_args.init_from", "zoo:start", "--data.window", "2", "--test_after_fit", "false")
+        other = ("--model.init_args.init_from", "zoo:start", "--data.windows.window", "2", "--test_after_fit", "false")
         main(cli_args("fit", QUICKSTART, tiny_root, tmp_path, "other", *ONE_SHORT_EPOCH, *other))
     assert exc.value.code == 2
     assert "built for other data (window: model 2, init_from zoo:start 1)" in capsys.readouterr().err
     with pytest.raises(SystemExit) as exc:  # the same views in another order are other inputs
-        swapped = ("--model.init_args.init_from", "zoo:start", "--data.views", "[p2_left, p1_left]")
+        swapped = ("--model.init_args.init_from", "zoo:start", "--data.source.views", "[p2_left, p1_left]")
         main(cli_args("fit", QUICKSTART, tiny_root, tmp_path, "swapped", *ONE_SHORT_EPOCH, *swapped))
     assert exc.value.code == 2
     err = capsys.readouterr().err
@@ -315,7 +316,9 @@ def test_a_real_entry_re_measures_its_recorded_validation_figures(name: str, rea
 
     weights = zoo.get_weights(name)
     config = yaml.safe_load((zoo.zoo_dir() / name / "config.yaml").read_text())
-    data = DLfDDataModule(**{**config["data"], "root": str(real_root), "num_workers": 0})
+    section = config["data"]
+    section["source"]["root"], section.setdefault("loader", {})["num_workers"] = str(real_root), 0
+    data = DLfDDataModule.from_config(section)
     assert tuple(data.views) == weights.views
     trainer = pl.Trainer(logger=False, enable_progress_bar=False, enable_checkpointing=False, accelerator="cpu")
     measured = trainer.validate(load_pretrained(name), datamodule=data, verbose=False)[0]

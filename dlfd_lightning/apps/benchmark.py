@@ -32,6 +32,7 @@ import yaml
 from dlfd_lightning.apps.benchmark_config import Benchmark, BenchmarkRow, load_benchmark
 from dlfd_lightning.apps.benchmark_report import BASELINE_NAMES, format_results, scored_checkpoint, write_outputs
 from dlfd_lightning.apps.runs import claim, newest, read_row, write_row
+from dlfd_lightning.datamodules.settings import flatten_settings, group_settings
 from dlfd_lightning.training.cli import build_cli
 
 __all__ = ["BASELINE_NAMES", "Benchmark", "BenchmarkRow", "format_results", "load_benchmark", "run_benchmark"]
@@ -41,7 +42,7 @@ log = logging.getLogger(__name__)
 
 def _run_config(bench: Benchmark, row: BenchmarkRow, seed: int, folder: Path, encoder: str | None) -> dict[str, Any]:
     """The fit config of one row and seed: the shared sections, the row's overrides, its encoder, its folder."""
-    data = {**bench.data, **row.data}
+    data = {**flatten_settings(bench.data), **flatten_settings(row.data)}  # flat: one namespace to merge in
     if row.blank_images:
         data["blank_images"] = True
     if encoder is not None:
@@ -56,7 +57,13 @@ def _run_config(bench: Benchmark, row: BenchmarkRow, seed: int, folder: Path, en
     if str(model.get("class_path", "")).endswith(".EnsembleTask"):
         # the members' own seeds (resamples, initial weights) follow the run's: seeds 1-100 for seed 0, ...
         model["init_args"] = {**model.get("init_args", {}), "seed": 1 + 100 * seed}
-    return {"seed_everything": seed, "test_after_fit": True, "trainer": trainer, "model": model, "data": data}
+    return {
+        "seed_everything": seed,
+        "test_after_fit": True,
+        "trainer": trainer,
+        "model": model,
+        "data": group_settings(data, warn=False),
+    }
 
 
 def _run_row(bench: Benchmark, row: BenchmarkRow, seed: int, out: Path, encoder: str | None) -> dict[str, Any]:
@@ -114,7 +121,7 @@ def run_benchmark(bench: Benchmark) -> list[dict[str, Any]]:
     """
     out = Path(bench.out)
     (out / "rows").mkdir(parents=True, exist_ok=True)
-    claim(out, "benchmark.json", {"data": bench.data, "trainer": bench.trainer}, "a benchmark run")
+    claim(out, "benchmark.json", {"data": flatten_settings(bench.data), "trainer": bench.trainer}, "a benchmark run")
     runs: list[dict[str, Any]] = []
     total = len(bench.rows) * len(bench.seeds)
     for row in bench.rows:

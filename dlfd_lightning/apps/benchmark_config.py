@@ -10,6 +10,7 @@ from typing import Any, Final
 import yaml
 
 from dlfd_lightning.core.errors import DatasetError
+from dlfd_lightning.datamodules.settings import flatten_settings
 
 TABLES: Final = ("feed-forward", "recurrent")
 """The paper's two tables, in order: a row belongs to one."""
@@ -17,7 +18,9 @@ PROTOCOL_KEYS: Final = (
     "root", "trials", "train_trials", "val_trials", "test_trials", "test_fraction", "val_fraction", "split_seed",
     "image_size", "grayscale", "sample_stride", "views", "sync",
 )  # fmt: skip
-"""Data settings every row shares (one split by trial, one image size, the same windows): a row may not change them."""
+"""Data settings every row shares (one split by trial, one image size, the same windows): a row may not change them.
+
+Flat names (``split_seed`` for ``split.seed``, see :data:`~dlfd_lightning.datamodules.settings.FLAT_KEYS`)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -110,7 +113,7 @@ def load_benchmark(path: str | Path, overrides: Mapping[str, Any] | None = None)
         if bad:
             raise DatasetError(f"{where} ({raw['name']}): unknown key(s) {bad}; known: {sorted(row_keys)}")
         row = BenchmarkRow(**{"table": "feed-forward", **raw})
-        changed = sorted(set(row.data) & set(PROTOCOL_KEYS))
+        changed = sorted(set(flatten_settings(row.data)) & set(PROTOCOL_KEYS))
         if changed:
             raise DatasetError(f"{where} ({row.name}): {changed} are the benchmark's rules, shared by every row")
         if row.table not in TABLES:

@@ -38,15 +38,12 @@ def _datamodule(
     encoder: tuple[Path, Path], tiny_root: Path, kind: type[DLfDDataModule] = DLfDDataModule
 ) -> DLfDDataModule:
     ckpt, tmp_path = encoder
-    return kind(
-        root=str(tiny_root),
-        cache_dir=str(tmp_path / "cache"),
-        cache_workers=0,
-        image_size=(24, 32),
-        batch_size=8,
-        window=3,
-        encoder_ckpt=str(ckpt),
-    )
+    return kind.from_config({
+        "source": {"root": str(tiny_root)},
+        "loader": {"cache_dir": str(tmp_path / "cache"), "cache_workers": 0, "batch_size": 8},
+        "frames": {"image_size": (24, 32), "encoder_ckpt": str(ckpt)},
+        "windows": {"window": 3},
+    })  # fmt: skip
 
 
 def _task(dm: DLfDDataModule, **kwargs: Any) -> KFRMLPTask:
@@ -103,7 +100,7 @@ def test_configs_fit_and_test_with_fast_dev_run(
                 tiny_root,
                 tmp_path,
                 "fast",
-                "--data.encoder_ckpt",
+                "--data.frames.encoder_ckpt",
                 str(ckpt),
                 "--trainer.fast_dev_run",
                 "true",
@@ -119,7 +116,7 @@ def test_a_fit_then_test_logs_the_coverage_of_the_band(
     encoder: tuple[Path, Path], tiny_root: Path, caplog: pytest.LogCaptureFixture
 ) -> None:
     ckpt, tmp_path = encoder
-    args = ("--data.encoder_ckpt", str(ckpt), "--data.window", "3")
+    args = ("--data.frames.encoder_ckpt", str(ckpt), "--data.windows.window", "3")
     main(cli_args("fit", CONFIGS[0], tiny_root, tmp_path, "kf", *args, *ONE_SHORT_EPOCH, "--test_after_fit", "false"))
     head = next((tmp_path / "kf").rglob("last.ckpt"))
     saved = torch.load(head, map_location="cpu", weights_only=True)
