@@ -18,6 +18,7 @@ from helpers import REPO
 
 from dlfd_lightning.apps.benchmark import BASELINE_NAMES, format_results, load_benchmark
 from dlfd_lightning.core.errors import DatasetError
+from dlfd_lightning.datamodules.settings import flatten_settings
 from dlfd_lightning.main import main
 
 QUICK = REPO / "configs" / "benchmark" / "quick_synthetic.yaml"
@@ -41,7 +42,8 @@ def test_every_benchmark_config_loads_with_the_papers_rows(config: Path) -> None
              "GRU-Ensemble", "KF-RMLP"]  # fmt: skip
     assert [n for n in names if n in paper] == paper
     assert any(row.blank_images for row in bench.rows), "the blanked-image ablation"
-    assert len(bench.seeds) >= 1 and bench.data["image_size"] and bench.data["sample_stride"] >= 1
+    data = flatten_settings(bench.data)
+    assert len(bench.seeds) >= 1 and data["image_size"] and data["sample_stride"] >= 1
 
 
 def test_the_quick_benchmark_end_to_end_on_tiny_data(

@@ -21,6 +21,7 @@ import torch
 import yaml
 from helpers import ONE_SHORT_EPOCH, QUICKSTART, REPO
 
+from dlfd_lightning.datamodules.settings import flatten_settings
 from dlfd_lightning.main import main
 
 # fit configs; configs/benchmark holds benchmark configs (tests/test_benchmark.py)
@@ -116,7 +117,7 @@ def zoo_encoder_ckpt(tiny_root: Path, cache: Path, tmp_path_factory: pytest.Temp
 
 def encoder_fixture(config: Path) -> str:
     """The fixture of the encoder a feature config runs on: the zoo recipe's for a config naming a zoo entry."""
-    named = str(yaml.safe_load(config.read_text())["data"].get("encoder_ckpt") or "")
+    named = str(flatten_settings(yaml.safe_load(config.read_text())["data"]).get("encoder_ckpt") or "")
     return "zoo_encoder_ckpt" if named.startswith("zoo:") else "encoder_ckpt"
 
 

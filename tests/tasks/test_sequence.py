@@ -80,7 +80,7 @@ def test_cnn_and_head_train_end_to_end_on_frames() -> None:
 
 
 def test_features_or_frames_must_be_chosen() -> None:
-    with pytest.raises(ValueError, match=r"no inputs: give --data\.encoder_ckpt"):
+    with pytest.raises(ValueError, match=r"no inputs: give --data\.frames\.encoder_ckpt"):
         RecurrentTask()  # no backbone and no features: data.encoder_ckpt is missing
     with pytest.raises(ValueError, match="drop one of them"):
         RecurrentTask(backbone="fcnn", spec=FEATURES)
