@@ -1,17 +1,31 @@
-"""Shared fixtures: a tiny synthetic dataset in the d-lfd layout, and the real dataset when it is present."""
+"""Shared fixtures: a tiny synthetic dataset in the d-lfd layout, the artefacts trained on it that several test
+files read (each trained once per session), and the real dataset when it is present."""
 
 from __future__ import annotations
 
 import shutil
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+import torch
 
 from dlfd_lightning.data.synthetic import write_synthetic_dataset
 
 REPO = Path(__file__).resolve().parents[1]
 REAL_ROOT = REPO.parent / "shared" / "d-lfd"
 TINY_VIEWS = ("p1_left", "p2_left")
+
+
+@pytest.fixture(scope="session", autouse=True)
+def one_thread() -> Iterator[None]:
+    """One torch thread in the test process: on tensors this small a second one only adds synchronisation (and,
+    on a busy machine, oversubscription that slows every step many-fold: 100 LSTM steps take 4.5 s on two
+    threads of an idle 2-core machine, 0.8 s on one). Subprocesses of the package keep torch's default."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
 
 
 @pytest.fixture(scope="session")
@@ -26,6 +40,33 @@ def tiny_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def tiny_copy(tiny_root: Path, tmp_path: Path) -> Path:
     """A private copy of the tiny dataset that a test may damage."""
     return Path(shutil.copytree(tiny_root, tmp_path / "copy"))
+
+
+@pytest.fixture(scope="session")
+def quickstart_fit(tiny_root: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The run folder of a one-short-epoch quickstart F-CNN fit on the tiny data (24x32 pixels, batch 8, no test
+    after the fit): its ``last.ckpt`` and ``best.ckpt`` serve as encoder, start or source checkpoint.
+
+    Trained once per session and shared by every test file: read-only, so a test writes its own runs, caches and
+    altered checkpoints under a folder of its own (copy a file first to change it).
+    """
+    # imported here, not at the top: Lightning's logger propagates to the root logger (so to caplog) only when it
+    # is first imported while pytest has a handler on the root, as it has during collection, not while conftest loads
+    from helpers import ONE_SHORT_EPOCH, QUICKSTART, cli_args
+
+    from dlfd_lightning.main import main
+
+    work = tmp_path_factory.mktemp("quickstart_fit")
+    main(cli_args("fit", QUICKSTART, tiny_root, work, "fcnn", *ONE_SHORT_EPOCH, "--test_after_fit", "false"))
+    return work / "fcnn"
+
+
+@pytest.fixture(scope="session")
+def quickstart_ckpt(quickstart_fit: Path) -> Path:
+    """The ``last.ckpt`` of :func:`quickstart_fit` (read-only)."""
+    from helpers import only
+
+    return only(quickstart_fit, "last.ckpt")
 
 
 @pytest.fixture(scope="session")

@@ -43,6 +43,7 @@ def test_every_benchmark_config_loads_with_the_papers_rows(config: Path) -> None
     assert len(bench.seeds) >= 1 and bench.data["image_size"] and bench.data["sample_stride"] >= 1
 
 
+@pytest.mark.slow  # the command end to end: every row of the quick benchmark trained
 def test_the_quick_benchmark_end_to_end_on_tiny_data(
     tiny_root: Path, tmp_path: Path, caplog: pytest.LogCaptureFixture
 ) -> None:
@@ -90,6 +91,7 @@ def test_the_quick_benchmark_end_to_end_on_tiny_data(
     assert exc.value.code == 2
 
 
+@pytest.mark.slow  # the command in a subprocess, killed and run again
 def test_a_killed_benchmark_resumes_at_the_row_it_was_on(tiny_root: Path, tmp_path: Path) -> None:
     args = tiny(tiny_root, tmp_path, "--only", "[LeNet, AlexNet]")
     env = {**os.environ, "PYTHONPATH": str(REPO / "tests")}

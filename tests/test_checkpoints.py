@@ -8,7 +8,7 @@ from typing import Any
 
 import pytest
 import torch
-from helpers import ONE_SHORT_EPOCH, QUICKSTART, REPO, cli_args, save_task_checkpoint
+from helpers import QUICKSTART, REPO, cli_args, save_task_checkpoint
 
 from dlfd_lightning import CNNRegressionTask, DataSpec, DLfDDataModule, KFRMLPTask
 from dlfd_lightning.core import constants as K
@@ -24,11 +24,10 @@ UNREADABLE = "cannot be read as a checkpoint with weights_only=True"
 
 
 @pytest.fixture(scope="module")
-def fitted(tiny_root: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
-    """A one-short-epoch quickstart fit on tiny data: (its last.ckpt, the work folder)."""
-    work = tmp_path_factory.mktemp("checkpoints")
-    main(cli_args("fit", QUICKSTART, tiny_root, work, "fit", *ONE_SHORT_EPOCH))
-    return next((work / "fit").rglob("last.ckpt")), work
+def fitted(quickstart_ckpt: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    """The session's one-short-epoch quickstart fit on tiny data: (its last.ckpt, read-only; this module's work
+    folder)."""
+    return quickstart_ckpt, tmp_path_factory.mktemp("checkpoints")
 
 
 @pytest.fixture

@@ -4,6 +4,9 @@ The configs are globbed, so a new one is covered without touching this file. Onl
 satisfy is overridden (root, caches, output folder, trial lists, image size, batch size); everything else, the
 model above all, is the config's own. Configs whose model reads cached features (e.g. a RecurrentTask without
 a backbone) get the encoder checkpoint of a one-epoch F-CNN fit, made once per module.
+
+The fast tier fits one config of each task family (``FAST``); the others, each another backbone, data set or
+horizon of one of those families, are fitted in the slow tier (``python -m pytest -m slow``).
 """
 
 from __future__ import annotations
@@ -12,12 +15,10 @@ import importlib
 import inspect
 import math
 import re
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import pytest
-import torch
 import yaml
 from helpers import ONE_SHORT_EPOCH, QUICKSTART, REPO
 
@@ -25,6 +26,14 @@ from dlfd_lightning.main import main
 
 # fit configs; configs/benchmark holds benchmark configs (tests/test_benchmark.py)
 CONFIGS = sorted(p for p in (REPO / "configs").rglob("*.yaml") if p.parent.name != "benchmark")
+# the configs the fast tier fits: one of each task family (see family()); the others are marked slow
+FAST = {
+    "quickstart.yaml",
+    "synthetic/cnn_ensemble.yaml",
+    "synthetic/gru.yaml",
+    "synthetic/gru_ensemble.yaml",
+    "synthetic/kf_rmlp.yaml",
+}
 # the smallest size every built-in backbone takes (AlexNet, VGG19 and GoogLeNet need 32x32)
 IMAGE_SIZE = "[32, 40]"
 # the tiny data has 6 trials: explicit lists replace whatever split or trial subset a config sets
@@ -45,6 +54,19 @@ def reads_features(config: Path) -> bool:
     init = model.get("init_args") or {}
     declared = inspect.signature(task).parameters.get("backbone")
     return init.get("backbone", declared.default if declared is not None else None) is None
+
+
+def family(config: Path) -> str:
+    """The config's task class, with its members' class for an ensemble (``EnsembleTask[RecurrentTask]``)."""
+    model: dict[str, Any] = yaml.safe_load(config.read_text())["model"]
+    name = str(model["class_path"]).rpartition(".")[2]
+    if name == "EnsembleTask":
+        name += f"[{str(model['init_args']['member']['class_path']).rpartition('.')[2]}]"
+    return name
+
+
+def name_of(config: Path) -> str:
+    return str(config.relative_to(REPO / "configs"))
 
 
 def tiny_args(config: Path | str, root: Path, cache: Path, out: Path, *extra: str) -> list[str]:
@@ -75,16 +97,6 @@ def tiny_args(config: Path | str, root: Path, cache: Path, out: Path, *extra: st
         "false",
         *extra,
     ]
-
-
-@pytest.fixture(scope="module", autouse=True)
-def one_thread() -> Iterator[None]:
-    """One torch thread: on tensors this small a second one only adds synchronisation (and, on a busy
-    machine, oversubscription that slows every step many-fold)."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
 
 
 @pytest.fixture(scope="module")
@@ -122,6 +134,12 @@ def test_configs_are_found() -> None:
     assert {"quickstart.yaml", "dlfd/fcnn.yaml", "dlfd/vgg19.yaml", "synthetic/gru.yaml"} <= names
 
 
+def test_the_fast_tier_fits_a_config_of_every_task_family() -> None:
+    fast = [p for p in CONFIGS if name_of(p) in FAST]
+    assert len(fast) == len(FAST), f"FAST names configs that are gone: {FAST - {name_of(p) for p in fast}}"
+    assert {family(p) for p in fast} == {family(p) for p in CONFIGS}
+
+
 @pytest.mark.parametrize("config", CONFIGS, ids=[str(p.relative_to(REPO / "configs")) for p in CONFIGS])
 def test_every_config_keeps_best_ckpt_and_the_newest_epoch_as_last_ckpt(config: Path) -> None:
     """Resuming from last.ckpt must resume the newest epoch: Lightning 2.6's save_last copies the best one instead."""
@@ -135,7 +153,9 @@ def test_every_config_keeps_best_ckpt_and_the_newest_epoch_as_last_ckpt(config: 
     assert len(newest) == 1 and newest[0].get("save_top_k", 1) == 1
 
 
-@pytest.mark.parametrize("config", CONFIGS, ids=[str(p.relative_to(REPO / "configs")) for p in CONFIGS])
+@pytest.mark.parametrize(
+    "config", [pytest.param(p, id=name_of(p), marks=() if name_of(p) in FAST else pytest.mark.slow) for p in CONFIGS]
+)
 def test_config_runs_a_fast_dev_run_fit(
     config: Path,
     tiny_root: Path,

@@ -23,6 +23,8 @@ DDP = ("--trainer.strategy", "ddp", "--trainer.devices", "2", "--trainer.acceler
 GRU = str(REPO / "configs" / "synthetic" / "gru.yaml")
 KF_RMLP = str(REPO / "configs" / "synthetic" / "kf_rmlp.yaml")
 GRU_ENSEMBLE = str(REPO / "configs" / "synthetic" / "gru_ensemble.yaml")
+# every test launches the command line, and its second rank, in subprocesses: CI's second tier
+pytestmark = pytest.mark.slow
 # two training batches, then every validation and test window (the comparison needs the whole split), on a
 # split whose 13 validation and 11 test windows do not divide by 2: Lightning's default sampler would repeat one
 SHORT_FIT = (

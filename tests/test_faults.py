@@ -88,6 +88,7 @@ def _killed_mid_build(tmp_path: Path, sig: int) -> tuple[Path, Path, subprocess.
     return root, log, builder
 
 
+@pytest.mark.slow  # starts cache-builder processes
 def test_sigkill_during_a_cache_build_leaves_only_whole_entries_and_the_next_build_finishes(tmp_path: Path) -> None:
     root, log, builder = _killed_mid_build(tmp_path, signal.SIGKILL)
     assert builder.returncode == -signal.SIGKILL
@@ -108,6 +109,7 @@ def test_sigkill_during_a_cache_build_leaves_only_whole_entries_and_the_next_bui
     assert sorted(computed(log)) == [0, 1, 2, 2, 3, 4, 5]
 
 
+@pytest.mark.slow  # starts cache-builder processes
 def test_sigint_during_a_cache_build_removes_its_partial_write(tmp_path: Path) -> None:
     root, log, builder = _killed_mid_build(tmp_path, signal.SIGINT)
     assert builder.returncode != 0
@@ -119,6 +121,7 @@ def test_sigint_during_a_cache_build_removes_its_partial_write(tmp_path: Path) -
     assert sorted(_entries(root)) == list(range(ENTRIES))
 
 
+@pytest.mark.slow  # starts cache-builder processes
 def test_two_processes_building_one_cache_compute_each_entry_once(tmp_path: Path) -> None:
     root, log = tmp_path / "cache", tmp_path / "computed.log"
     first = _builder(root, log, ENTRIES, delay=0.2)

@@ -116,10 +116,11 @@ def test_a_cnn_policy_streams_the_batch_predictions(cnn: tuple[Path, Path], tiny
     np.testing.assert_array_equal(again, poses)
 
 
-def test_a_kf_rmlp_policy_streams_poses_and_bands_from_its_encoder(tiny_root: Path, tmp_path: Path) -> None:
+def test_a_kf_rmlp_policy_streams_poses_and_bands_from_its_encoder(
+    tiny_root: Path, tmp_path: Path, quickstart_ckpt: Path
+) -> None:
     # the encoder of this test: the plain quickstart (KF-RMLP copies its fusion, whose state must be the default)
-    main(cli_args("fit", QUICKSTART, tiny_root, tmp_path, "enc", *ONE_SHORT_EPOCH, "--test_after_fit", "false"))
-    encoder_ckpt = next((tmp_path / "enc").rglob("last.ckpt"))
+    encoder_ckpt = quickstart_ckpt
     args = ("--data.encoder_ckpt", str(encoder_ckpt), "--data.window", "3", *ONE_SHORT_EPOCH)
     main(cli_args("fit", KF_RMLP, tiny_root, tmp_path, "kf", *args))
     head = next((tmp_path / "kf").rglob("*-calibrated.ckpt"))  # test_after_fit calibrated the band

@@ -14,9 +14,12 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+import pytest
 import torch
 from helpers import QUICKSTART, REPO, cli_args, only, run_cli
 
+# every test fits, kills and resumes the command line in subprocesses: CI's second tier
+pytestmark = pytest.mark.slow
 KF_RMLP = str(REPO / "configs" / "synthetic" / "kf_rmlp.yaml")
 # 41 training windows in batches of 8: 6 steps an epoch; a checkpoint every 2 steps (step 10 is the 4th
 # batch of epoch 1) and a kill at the end of step 11, before its own checkpoint could be written

@@ -155,6 +155,7 @@ def test_modes_a_task_cannot_train_in_are_refused() -> None:
 # The command end to end ----------------------------------------------------------------------------------
 
 
+@pytest.mark.slow  # the command end to end: ten rows trained
 def test_transfer_to_unseen_camera_poses_end_to_end(
     source_entry: str, moved_root: Path, tmp_path: Path, caplog: pytest.LogCaptureFixture
 ) -> None:
@@ -230,12 +231,9 @@ def test_the_command_refuses_unmapped_views_and_impossible_k(
 
 
 def test_a_checkpoint_transfers_with_the_data_settings_it_was_trained_with(
-    tiny_root: Path, moved_root: Path, tmp_path: Path
+    quickstart_fit: Path, moved_root: Path, tmp_path: Path
 ) -> None:
-    from helpers import ONE_SHORT_EPOCH, QUICKSTART, cli_args
-
-    main(cli_args("fit", QUICKSTART, tiny_root, tmp_path, "source", *ONE_SHORT_EPOCH, "--test_after_fit", "false"))
-    source = only(tmp_path / "source", "best.ckpt")
+    source = only(quickstart_fit, "best.ckpt")
     out = tmp_path / "from_ckpt"
     main(["transfer", "--from", str(source), "--data.root", str(moved_root), "--k", "[]", "--out", str(out)])
     settings = json.loads((out / "settings.json").read_text())["data"]
@@ -249,6 +247,7 @@ def test_a_checkpoint_transfers_with_the_data_settings_it_was_trained_with(
 ZERO_SHOT_P1_TO_P2 = {"val/model/pos_mm": 0.01164, "val/model/pos_mm@10": 0.2560, "val/model/pos_mm@25": 0.8294}
 
 
+@pytest.mark.slow  # the command end to end on the real data
 @pytest.mark.real_data
 def test_zero_shot_transfer_to_another_camera_re_measures_its_recorded_figures(real_root: Path, tmp_path: Path) -> None:
     out = tmp_path / "p1_to_p2"

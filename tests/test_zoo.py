@@ -26,6 +26,9 @@ from dlfd_lightning.tasks.regression import CNNRegressionTask
 
 ENTRIES = zoo.list_pretrained()
 REAL_ENTRIES = [name for name in ENTRIES if "_dlfd_" in name]
+# the real entries whose re-measure takes more than a few seconds (four views, or five members, of every validation
+# frame): CI's slow tier re-measures them (and the installed-package test every real entry again)
+SLOW_TO_RE_MEASURE = {"dense_ensemble_dlfd_p1", "fcnn_dlfd_4views", "fcnn_dlfd_p1pair"}
 TINY_SPEC = {"views": ["p1_left", "p2_left"], "window": 1, "image_size": [24, 32]}
 
 
@@ -215,6 +218,7 @@ def test_a_policy_from_the_zoo_streams_a_trial(tiny_entry: zoo_registry.Weights,
     np.testing.assert_allclose(poses[1:, 0, 4:], expected, atol=1e-9)
 
 
+@pytest.mark.slow  # pip installs the package, then a subprocess loads every entry
 @pytest.mark.skipif(not ENTRIES, reason="the zoo has no entries yet")
 def test_an_installed_package_finds_the_zoo_from_another_folder(tmp_path: Path) -> None:
     source, target = tmp_path / "source", tmp_path / "site"  # a copy: the build leaves its files in the source
@@ -232,6 +236,7 @@ import json, sys
 import lightning.pytorch as pl, numpy as np, yaml
 from pathlib import Path
 from dlfd_lightning.io import zoo
+from dlfd_lightning.io.pretrained import load_pretrained
 from dlfd_lightning.datamodules.dlfd import DLfDDataModule
 real = Path({str(REAL_ROOT)!r})
 for name in zoo.list_pretrained():
@@ -261,12 +266,15 @@ print(zoo.zoo_dir())
 
 
 def test_fit_starts_from_a_zoo_entry_or_a_checkpoint_and_refuses_other_data_and_it_serves_as_encoder(
-    tiny_root: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+    tiny_root: Path,
+    quickstart_fit: Path,
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
 ) -> None:
     from helpers import ONE_SHORT_EPOCH, QUICKSTART, cli_args, only
 
-    main(cli_args("fit", QUICKSTART, tiny_root, tmp_path, "source", *ONE_SHORT_EPOCH, "--test_after_fit", "false"))
-    source = only(tmp_path / "source", "best.ckpt")
+    source = only(quickstart_fit, "best.ckpt")
     folder = tmp_path / "zoo"
     monkeypatch.setenv(zoo.ZOO_DIR_VARIABLE, str(folder))
     main(["zoo", "export", str(source), str(folder / "start")])
@@ -306,7 +314,9 @@ def test_fit_starts_from_a_zoo_entry_or_a_checkpoint_and_refuses_other_data_and_
     )
 
 
-@pytest.mark.parametrize("name", REAL_ENTRIES)
+@pytest.mark.parametrize(
+    "name", [pytest.param(n, marks=pytest.mark.slow) if n in SLOW_TO_RE_MEASURE else n for n in REAL_ENTRIES]
+)
 def test_a_real_entry_re_measures_its_recorded_validation_figures(name: str, real_root: Path) -> None:
     import lightning.pytorch as pl
     import yaml

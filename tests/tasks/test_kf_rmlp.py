@@ -9,7 +9,7 @@ from typing import Any, cast
 import lightning.pytorch as pl
 import pytest
 import torch
-from helpers import ONE_SHORT_EPOCH, QUICKSTART, cli_args
+from helpers import ONE_SHORT_EPOCH, cli_args
 from lightning.pytorch.callbacks import ModelCheckpoint
 from torch.utils.data import DataLoader
 
@@ -27,11 +27,10 @@ CONFIGS = [str(REPO / "configs" / "synthetic" / "kf_rmlp.yaml"), str(REPO / "con
 
 
 @pytest.fixture(scope="module")
-def encoder(tiny_root: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
-    """A 2-batch quickstart F-CNN fit on tiny data (as in test_sequence.py). Returns (its last.ckpt, work dir)."""
-    tmp_path = tmp_path_factory.mktemp("kf_rmlp")
-    main(cli_args("fit", QUICKSTART, tiny_root, tmp_path, "fcnn", *ONE_SHORT_EPOCH, "--test_after_fit", "false"))
-    return next((tmp_path / "fcnn").rglob("last.ckpt")), tmp_path
+def encoder(quickstart_ckpt: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    """The session's 2-batch quickstart F-CNN fit on tiny data (as in test_sequence.py). Returns (its last.ckpt,
+    read-only; this module's work dir)."""
+    return quickstart_ckpt, tmp_path_factory.mktemp("kf_rmlp")
 
 
 def _datamodule(

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from helpers import ONE_SHORT_EPOCH, QUICKSTART, cli_args
+from helpers import ONE_SHORT_EPOCH, cli_args
 
 from dlfd_lightning.core import constants as K
 from dlfd_lightning.core.spec import DataSpec
@@ -89,11 +89,10 @@ def test_features_or_frames_must_be_chosen() -> None:
 
 
 @pytest.fixture(scope="module")
-def encoder(tiny_root: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
-    """A 1-epoch quickstart F-CNN fit on tiny data: its last.ckpt is the encoder. Returns (ckpt, work dir)."""
-    tmp_path = tmp_path_factory.mktemp("two_stage")
-    main(cli_args("fit", QUICKSTART, tiny_root, tmp_path, "fcnn", *ONE_SHORT_EPOCH))
-    return next((tmp_path / "fcnn").rglob("last.ckpt")), tmp_path
+def encoder(quickstart_ckpt: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    """The session's 1-epoch quickstart F-CNN fit on tiny data: its last.ckpt (read-only) is the encoder.
+    Returns (ckpt, this module's work dir)."""
+    return quickstart_ckpt, tmp_path_factory.mktemp("two_stage")
 
 
 def test_features_then_a_gru_fit_on_them(
