@@ -1,8 +1,8 @@
 # KF-RMLP on frozen F-CNN features of the real d-lfd data: the paper's EKF-trained self-recurrent MLP.
 #
 # Reproduces: the KF-RMLP of the paper, two-stage. Stage 1 is configs/dlfd/fcnn.yaml; its checkpoint is the
-# frozen encoder, given on the command line as --data.encoder_ckpt. Its backbone's features of every frame
-# are written once to the feature cache ($DLFD_CACHE_DIR/features) and its trained AUG fusion (30 image + 25
+# frozen encoder, given on the command line as --data.frames.encoder_ckpt. Its backbone's features of every
+# frame are written once to the feature cache ($DLFD_CACHE_DIR/features) and its trained AUG fusion (30 image + 25
 # state + 25 calibration features: the 80-D latent) is copied into this model and kept fixed. A RecurrentMLP
 # (one hidden layer of 20 self-recurrent tanh neurons, 7 outputs: n = 1787 weights) reads windows of 10
 # steps of that latent and is trained by the global extended Kalman filter (P: 1787 x 1787 float64, 26 MB),
