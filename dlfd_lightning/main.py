@@ -46,6 +46,20 @@ def usage() -> str:
     return "\n".join(lines)
 
 
+def _print_package_logs() -> None:
+    """Print the package's INFO logs as plain lines on stderr; leave the root logger alone.
+
+    Configuring the root logger before Lightning is imported (it is imported only by the subcommand that needs
+    it) would make Lightning log every line twice: through the root and through the handler it adds itself.
+    """
+    logger = logging.getLogger("dlfd_lightning")
+    if not logger.handlers:
+        handler = logging.StreamHandler()
+        handler.setFormatter(logging.Formatter("%(message)s"))
+        logger.addHandler(handler)
+    logger.setLevel(logging.INFO)
+
+
 def main(args: Sequence[str] | None = None) -> None:
     """Run the command line; ``args`` defaults to ``sys.argv[1:]``.
 
@@ -53,7 +67,7 @@ def main(args: Sequence[str] | None = None) -> None:
     :class:`~dlfd_lightning.core.errors.CheckpointError`) is printed as one paragraph and exits with 2.
     """
     argv = list(sys.argv[1:] if args is None else args)
-    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    _print_package_logs()
     if not argv or argv[0] in ("-h", "--help"):
         print(usage())
         return

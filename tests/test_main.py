@@ -39,6 +39,18 @@ def test_help_runs_as_a_module_and_lists_every_subcommand() -> None:
     assert fit.returncode == 0 and "usage: python -m dlfd_lightning" in fit.stdout
 
 
+@pytest.mark.slow
+def test_a_fit_from_the_shell_prints_each_line_once(tiny_root: Path, tmp_path: Path) -> None:
+    # as a user runs it: the package's own logs and Lightning's tables, each once, and no warning of ours
+    args = cli_args("fit", QUICKSTART, tiny_root, tmp_path, "shell", "--trainer.fast_dev_run", "true")
+    run = subprocess.run([sys.executable, "-m", "dlfd_lightning", *args], capture_output=True, text=True, cwd=REPO)
+    assert run.returncode == 0, run.stderr[-2000:]
+    printed = run.stdout + run.stderr
+    assert printed.count("test trials: paper metrics") == 1
+    assert printed.count("writing") <= 1 and "INFO: " not in printed
+    assert "LightningCLI's args parameter" not in printed
+
+
 def test_an_unknown_subcommand_lists_the_known_ones(capsys: pytest.CaptureFixture[str]) -> None:
     with pytest.raises(SystemExit) as exit_:
         main(["fitt"])
