@@ -10,6 +10,7 @@ import importlib
 import logging
 import sys
 from collections.abc import Sequence
+from typing import Any
 
 from dlfd_lightning.core.errors import CheckpointError, DatasetError
 
@@ -46,6 +47,19 @@ def usage() -> str:
     return "\n".join(lines)
 
 
+class _StderrHandler(logging.StreamHandler):  # type: ignore[type-arg]
+    """A handler that writes to whatever ``sys.stderr`` is when a record comes (redirected or captured)."""
+
+    @property
+    def stream(self) -> Any:
+        """The current ``sys.stderr``."""
+        return sys.stderr
+
+    @stream.setter
+    def stream(self, value: Any) -> None:
+        pass  # always the current sys.stderr
+
+
 def _print_package_logs() -> None:
     """Print the package's INFO logs as plain lines on stderr; leave the root logger alone.
 
@@ -54,7 +68,7 @@ def _print_package_logs() -> None:
     """
     logger = logging.getLogger("dlfd_lightning")
     if not logger.handlers:
-        handler = logging.StreamHandler()
+        handler = _StderrHandler()
         handler.setFormatter(logging.Formatter("%(message)s"))
         logger.addHandler(handler)
     logger.setLevel(logging.INFO)
