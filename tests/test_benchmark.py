@@ -78,8 +78,9 @@ def test_the_quick_benchmark_end_to_end_on_tiny_data(
         assert json.loads((out / "rows" / f"{slug}-s0.json").read_text())["checkpoint"].endswith("-calibrated.ckpt")
     # the recurrent rows read the F-CNN row's features: its best checkpoint of the same seed
     gru = yaml.safe_load((out / "runs" / "gru-s0" / "config.yaml").read_text())
-    assert gru["data"]["encoder_ckpt"].startswith(str(out / "runs" / "f_cnn-s0"))
-    assert gru["data"]["window"] == 5 and gru["data"]["image_size"] == [32, 40]
+    assert gru["data"]["frames"]["encoder_ckpt"].startswith(str(out / "runs" / "f_cnn-s0"))  # the grouped form
+    gru_data = flatten_settings(gru["data"])
+    assert gru_data["window"] == 5 and gru_data["image_size"] == [32, 40]
 
     finished = {p.name: p.stat().st_mtime_ns for p in (out / "rows").iterdir()}
     predicted = sorted(out.rglob("predictions.csv"))

@@ -42,7 +42,7 @@ class CNNRegressionTask(PoseTask):
         augment_jitter: training-time brightness and contrast jitter, factors in ``[1 - j, 1 + j]`` (0: none).
         augment_command_offset: training-time std (mm) of one random position offset added to every command
             of a window and to its labels, a steady servo error (0: none; see
-            :meth:`~dlfd_lightning.tasks.base.PoseTask.use_command_offset_augment`).
+            :class:`~dlfd_lightning.tasks.augmentation.CommandOffset`).
         loss: ``mse`` (the default) or ``l1``: the mean absolute error, robust to the sudden changes of motion
             that dominate a squared loss, and the paper's AE and the position error in mm are means of
             absolute errors.
