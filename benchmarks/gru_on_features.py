@@ -42,6 +42,7 @@ from dlfd_lightning.io.encoders import encoder_hash
 from dlfd_lightning.models.encoder import FrozenEncoder
 from dlfd_lightning.tasks.regression import CNNRegressionTask
 from dlfd_lightning.tasks.sequence import RecurrentTask
+from dlfd_lightning.tasks.settings import EncoderSettings
 
 WARMUP_BATCHES = 2
 
@@ -88,8 +89,7 @@ def main() -> None:
         cache_dir = args.cache_dir or Path(tmp) / "cache"
         frames = FrameCache(cache_dir / "frames", FrameSpec(image_size=size), workers=0, progress=False)
         cnn = CNNRegressionTask(
-            backbone="fcnn",
-            backbone_kwargs={"widths": args.widths},
+            encoder=EncoderSettings(backbone="fcnn", kwargs={"widths": args.widths}),
             spec=DataSpec(views=tuple(args.views), window=args.window, image_size=size),
         )
         encode = FrozenEncoder(cnn.encoder, args.views, encoder_hash(cnn), device="cpu")

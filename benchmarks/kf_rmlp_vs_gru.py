@@ -16,6 +16,7 @@ warm-up and the median of the others is reported, with the ratio KF-RMLP / GRU.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 import statistics
 import warnings
@@ -31,6 +32,7 @@ from dlfd_lightning.core import constants as K
 from dlfd_lightning.core.spec import DataSpec
 from dlfd_lightning.tasks.kf_rmlp import KFRMLPTask
 from dlfd_lightning.tasks.sequence import RecurrentTask
+from dlfd_lightning.tasks.settings import KF_FILTER
 
 
 def feature_batches(windows: int, batch: int, window: int, views: int, features: int) -> list[dict[str, Tensor]]:
@@ -89,7 +91,7 @@ def main() -> None:
     spec = DataSpec(views=views, window=args.window, feature_dim=args.features, encoder_hash="benchmark")
     pl.seed_everything(0, verbose=False)
     gru = RecurrentTask(head="gru", hidden=(150, 100), dense=(50, 40), spec=spec)
-    kf = KFRMLPTask(hidden_sizes=(20,), mode=args.mode, spec=spec)
+    kf = KFRMLPTask(hidden_sizes=(20,), filter=dataclasses.replace(KF_FILTER, mode=args.mode), spec=spec)
     kf.fusion.load_state_dict(gru.fusion.state_dict())  # any fixed fusion costs the same
     kf.fusion_loaded.fill_(True)
     n = kf.configure_optimizers().num_weights

@@ -38,6 +38,7 @@ from dlfd_lightning.data.reader import read_calibration, read_trial
 from dlfd_lightning.data.stats import fit_stats
 from dlfd_lightning.data.windows import TrialSequence, WindowDataset, collate_windows, robot_state
 from dlfd_lightning.tasks.regression import CNNRegressionTask
+from dlfd_lightning.tasks.settings import EncoderSettings
 
 
 def lightning_epochs(model: CNNRegressionTask, loader: DataLoader, epochs: int) -> list[float]:  # type: ignore[type-arg]
@@ -108,8 +109,7 @@ def main() -> None:
 
     torch.manual_seed(0)
     model = CNNRegressionTask(
-        backbone="fcnn",
-        backbone_kwargs={"widths": args.widths},
+        encoder=EncoderSettings(backbone="fcnn", kwargs={"widths": args.widths}),
         spec=DataSpec(views=tuple(args.views), window=args.window, image_size=size),
     )
     model.normalizer.load_stats(stats)

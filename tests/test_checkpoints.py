@@ -53,9 +53,9 @@ def test_a_task_checkpoint_loads_with_weights_only(fitted: tuple[Path, Path]) ->
 
 def test_spec_is_stored_as_plain_data_whatever_the_caller_passes() -> None:
     spec = DataSpec(views=("p2_left",), window=3, image_size=(32, 40))
-    task = CNNRegressionTask(backbone="fcnn", backbone_kwargs={"widths": [4]}, spec=spec)
+    task = CNNRegressionTask(encoder={"backbone": "fcnn", "kwargs": {"widths": [4]}}, spec=spec)
     assert task.hparams["spec"] == spec.to_dict() and isinstance(task.hparams["spec"]["views"], list)
-    assert CNNRegressionTask(backbone="fcnn", backbone_kwargs={"widths": [4]}, spec=spec.to_dict()).spec == spec
+    assert CNNRegressionTask(encoder={"backbone": "fcnn", "kwargs": {"widths": [4]}}, spec=spec.to_dict()).spec == spec
 
 
 def _clean_exit(capsys: pytest.CaptureFixture[str], args: list[str]) -> str:
@@ -238,8 +238,8 @@ def test_convert_maps_old_state_sizes_to_named_fields(fitted: tuple[Path, Path],
 
 
 def test_a_checkpoint_for_other_data_is_refused_by_name(tmp_path: Path) -> None:
-    task = CNNRegressionTask(backbone="fcnn", backbone_kwargs={"widths": [4]}, spec=DataSpec(window=2))
+    task = CNNRegressionTask(encoder={"backbone": "fcnn", "kwargs": {"widths": [4]}}, spec=DataSpec(window=2))
     path = save_task_checkpoint(task, tmp_path / "w2.ckpt")
-    other = CNNRegressionTask(backbone="fcnn", backbone_kwargs={"widths": [4]}, spec=DataSpec(window=3))
+    other = CNNRegressionTask(encoder={"backbone": "fcnn", "kwargs": {"widths": [4]}}, spec=DataSpec(window=3))
     with pytest.raises(CheckpointError, match=r"window: model 2, data 3"):
         other.on_load_checkpoint(torch.load(path, weights_only=True))

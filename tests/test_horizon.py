@@ -72,7 +72,7 @@ def _fitted_stats(task: PoseTask) -> None:
 
 
 TASKS = {
-    "cnn": lambda residual: CNNRegressionTask(backbone_kwargs={"widths": [4]}, spec=FRAMES, residual_to=residual),
+    "cnn": lambda residual: CNNRegressionTask(encoder={"kwargs": {"widths": [4]}}, spec=FRAMES, residual_to=residual),
     "gru": lambda residual: RecurrentTask(hidden=(6,), dense=(4,), spec=FEATURES, residual_to=residual),
     "dense": lambda residual: RecurrentTask(head="dense", dense=(4,), spec=FEATURES, residual_to=residual),
     "kf_rmlp": lambda residual: KFRMLPTask(hidden_sizes=(5,), spec=FEATURES, residual_to=residual),
@@ -186,7 +186,7 @@ def test_the_baselines_loss_on_the_training_trials_is_one(tiny_root: Path, tmp_p
     )
     dm.prepare_data()
     dm.setup("fit")
-    task = CNNRegressionTask(backbone_kwargs={"widths": [4]}, spec=dm.spec, residual_to=residual)
+    task = CNNRegressionTask(encoder={"kwargs": {"widths": [4]}}, spec=dm.spec, residual_to=residual)
     task.normalizer.load_stats(dm.statistics(residual))
     train = dm.datasets["train"]
     batch = train.__getitems__(list(range(len(train))))  # every training window

@@ -31,7 +31,7 @@ STEP_CHECKPOINTS = (
     "--trainer.callbacks.filename", "{step}",
 )  # fmt: skip
 KILL = ("--trainer.callbacks+=probes.KillAt", "--trainer.callbacks.step", "11")
-AUGMENTED = ("--model.init_args.augment_shift", "2", "--model.init_args.augment_jitter", "0.3")
+AUGMENTED = ("--model.init_args.augment.shift", "2", "--model.init_args.augment.jitter", "0.3")
 
 
 def _final_state(folder: Path) -> dict[str, Any]:

@@ -31,7 +31,7 @@ FIRST_CONV = "encoder.backbones.0.features.0.weight"
 def tiny_task() -> CNNRegressionTask:
     """A tiny CNN whose output layer is not zero (an untrained one passes no gradient back to its encoder)."""
     torch.manual_seed(0)
-    task = CNNRegressionTask(backbone="fcnn", backbone_kwargs={"widths": [4, 8]}, spec=SPEC)
+    task = CNNRegressionTask(encoder={"backbone": "fcnn", "kwargs": {"widths": [4, 8]}}, spec=SPEC)
     with torch.no_grad():
         task.head.net[-1].weight.normal_(0.0, 0.3)
     return task

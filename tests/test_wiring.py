@@ -20,7 +20,7 @@ POSE_STD = np.array([0.5, 0.5, 0.5, 0.5, 2.0, 4.0, 8.0])
 
 
 def _task() -> CNNRegressionTask:
-    task = CNNRegressionTask(backbone="fcnn", backbone_kwargs={"widths": [4]}, spec=DataSpec())
+    task = CNNRegressionTask(encoder={"backbone": "fcnn", "kwargs": {"widths": [4]}}, spec=DataSpec())
     stats = {"residual_std": np.ones((1, 7)), "pose_mean": POSE_MEAN, "pose_std": POSE_STD}
     stats.update(state_mean=np.zeros(13), state_std=np.ones(13), calibration_mean=np.zeros(24))
     stats.update(calibration_std=np.ones(24))

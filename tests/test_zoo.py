@@ -35,7 +35,7 @@ TINY_SPEC = {"views": ["p1_left", "p2_left"], "window": 1, "image_size": [24, 32
 @pytest.fixture
 def tiny_entry(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> zoo_registry.Weights:
     """An untrained tiny CNN written as an entry of a private zoo folder and registered under ``tiny``."""
-    task = CNNRegressionTask(backbone="fcnn", backbone_kwargs={"widths": [4, 8]}, spec=TINY_SPEC)
+    task = CNNRegressionTask(encoder={"backbone": "fcnn", "kwargs": {"widths": [4, 8]}}, spec=TINY_SPEC)
     folder = tmp_path / "zoo"
     _, digest = zoo.save_entry(task, folder / "tiny")
     weights = zoo_registry.Weights(
@@ -173,7 +173,7 @@ def test_a_model_of_features_names_the_entry_whose_encoder_wrote_them(
     monkeypatch.setitem(zoo_registry.REGISTRY, "tiny_gru", replace(gru, encoder=None))
     with pytest.raises(CheckpointError, match="reads cached features but the registry names no encoder"):
         load_pretrained("tiny_gru")
-    other = CNNRegressionTask(backbone="fcnn", backbone_kwargs={"widths": [4, 4]}, spec=TINY_SPEC)
+    other = CNNRegressionTask(encoder={"backbone": "fcnn", "kwargs": {"widths": [4, 4]}}, spec=TINY_SPEC)
     _, other_digest = zoo.save_entry(other, zoo.zoo_dir() / "other")
     monkeypatch.setitem(zoo_registry.REGISTRY, "other", replace(tiny_entry, name="other", sha256=other_digest))
     monkeypatch.setitem(zoo_registry.REGISTRY, "tiny_gru", replace(gru, encoder="other"))
@@ -187,7 +187,7 @@ def test_export_writes_an_entry_that_loads_as_the_checkpoint_predicts(
     from helpers import save_task_checkpoint
 
     torch.manual_seed(1)
-    task = CNNRegressionTask(backbone="fcnn", backbone_kwargs={"widths": [4, 8]}, spec=TINY_SPEC)
+    task = CNNRegressionTask(encoder={"backbone": "fcnn", "kwargs": {"widths": [4, 8]}}, spec=TINY_SPEC)
     for parameter in task.head.parameters():  # not the zero start: the output depends on the weights
         torch.nn.init.normal_(parameter)
     ckpt = save_task_checkpoint(task, tmp_path / "task.ckpt")

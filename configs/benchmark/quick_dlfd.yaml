@@ -47,9 +47,10 @@ trainer:
         filename: last
 definitions:  # shared settings the rows refer to (YAML anchors); not read otherwise
   cnn: &cnn
-    image_features: 30
-    state_features: 25
-    calibration_features: 25
+    fusion:
+      image_features: 30
+      state_features: 25
+      calibration_features: 25
     head_hidden: [20]
     residual_to: last_command
     loss: l1
@@ -60,33 +61,34 @@ definitions:  # shared settings the rows refer to (YAML anchors); not read other
   recurrent: &recurrent
     hidden: [64]
     dense: [32]
-    image_features: 30
-    state_features: 25
-    calibration_features: 25
+    fusion:
+      image_features: 30
+      state_features: 25
+      calibration_features: 25
     residual_to: last_command
     loss: l1
     optimizer: *adam
 rows:
   - name: LeNet
-    model: {class_path: dlfd_lightning.tasks.regression.CNNRegressionTask, init_args: {<<: *cnn, backbone: lenet}}
+    model: {class_path: dlfd_lightning.tasks.regression.CNNRegressionTask, init_args: {<<: *cnn, encoder: {backbone: lenet}}}
   - name: AlexNet
-    model: {class_path: dlfd_lightning.tasks.regression.CNNRegressionTask, init_args: {<<: *cnn, backbone: alexnet}}
+    model: {class_path: dlfd_lightning.tasks.regression.CNNRegressionTask, init_args: {<<: *cnn, encoder: {backbone: alexnet}}}
   - name: VGG19
-    model: {class_path: dlfd_lightning.tasks.regression.CNNRegressionTask, init_args: {<<: *cnn, backbone: vgg19}}
+    model: {class_path: dlfd_lightning.tasks.regression.CNNRegressionTask, init_args: {<<: *cnn, encoder: {backbone: vgg19}}}
     trainer: {limit_train_batches: 8}  # by far the slowest backbone: 8 batches an epoch fit the budget
   - name: ResNet18
-    model: {class_path: dlfd_lightning.tasks.regression.CNNRegressionTask, init_args: {<<: *cnn, backbone: resnet18}}
+    model: {class_path: dlfd_lightning.tasks.regression.CNNRegressionTask, init_args: {<<: *cnn, encoder: {backbone: resnet18}}}
   - name: GoogLeNet
-    model: {class_path: dlfd_lightning.tasks.regression.CNNRegressionTask, init_args: {<<: *cnn, backbone: googlenet}}
+    model: {class_path: dlfd_lightning.tasks.regression.CNNRegressionTask, init_args: {<<: *cnn, encoder: {backbone: googlenet}}}
   - name: F-CNN
     model:
       class_path: dlfd_lightning.tasks.regression.CNNRegressionTask
-      init_args: {<<: *cnn, backbone: fcnn, backbone_kwargs: {widths: [16, 32, 64], spatial_softmax: true}, cross_weight: 10.0}
+      init_args: {<<: *cnn, encoder: {backbone: fcnn, kwargs: {widths: [16, 32, 64], spatial_softmax: true}}, cross_weight: 10.0}
   - name: F-CNN, blanked images
     blank_images: true
     model:
       class_path: dlfd_lightning.tasks.regression.CNNRegressionTask
-      init_args: {<<: *cnn, backbone: fcnn, backbone_kwargs: {widths: [16, 32, 64], spatial_softmax: true}, cross_weight: 10.0}
+      init_args: {<<: *cnn, encoder: {backbone: fcnn, kwargs: {widths: [16, 32, 64], spatial_softmax: true}}, cross_weight: 10.0}
   - name: LSTM
     table: recurrent
     encoder: F-CNN
@@ -111,7 +113,7 @@ rows:
         bootstrap: trial
         member:
           class_path: dlfd_lightning.tasks.regression.CNNRegressionTask
-          init_args: {<<: *cnn, backbone: fcnn, backbone_kwargs: {widths: [16, 32, 64], spatial_softmax: true}, cross_weight: 10.0}
+          init_args: {<<: *cnn, encoder: {backbone: fcnn, kwargs: {widths: [16, 32, 64], spatial_softmax: true}}, cross_weight: 10.0}
   - name: GRU-Ensemble
     table: recurrent
     encoder: F-CNN
@@ -128,4 +130,4 @@ rows:
     data: {windows: {window: 5, horizon: 1}}
     model:
       class_path: dlfd_lightning.tasks.kf_rmlp.KFRMLPTask
-      init_args: {hidden_sizes: [20], image_features: 30, state_features: 25, calibration_features: 25, anneal_steps: 300, residual_to: last_command}
+      init_args: {hidden_sizes: [20], fusion: {image_features: 30, state_features: 25, calibration_features: 25}, filter: {anneal_steps: 300}, residual_to: last_command}

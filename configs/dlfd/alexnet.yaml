@@ -47,10 +47,12 @@ trainer:
 model:
   class_path: dlfd_lightning.tasks.regression.CNNRegressionTask
   init_args:
-    backbone: alexnet
-    image_features: 30
-    state_features: 25
-    calibration_features: 25
+    encoder:
+      backbone: alexnet
+    fusion:
+      image_features: 30
+      state_features: 25
+      calibration_features: 25
     head_hidden: [20]
     optimizer:
       class_path: torch.optim.Adam

@@ -54,14 +54,16 @@ model:
   init_args:
     head: dense
     dense: [256, 128]
-    image_features: 30
-    state_features: 32
-    calibration_features: 0
+    fusion:
+      image_features: 30
+      state_features: 32
+      calibration_features: 0
     residual_to: last_command
     loss: l1
-    # every training window's commands and labels shifted by one offset of std 0.05 mm: a steady servo
-    # error, so that a constant lead of the commands alone does not read as motion (README: trial 42)
-    augment_command_offset: 0.05
+    augment:
+      # every training window's commands and labels shifted by one offset of std 0.05 mm: a steady servo
+      # error, so that a constant lead of the commands alone does not read as motion (README: trial 42)
+      command_offset: 0.05
     optimizer:
       class_path: torch.optim.AdamW
       init_args:

@@ -48,12 +48,14 @@ model:
       init_args:
         head: dense
         dense: [256, 128]
-        image_features: 30
-        state_features: 32
-        calibration_features: 0
+        fusion:
+          image_features: 30
+          state_features: 32
+          calibration_features: 0
         residual_to: last_command
         loss: l1
-        augment_command_offset: 0.05  # a steady servo error per window (best_history.yaml)
+        augment:
+          command_offset: 0.05  # a steady servo error per window (best_history.yaml)
         optimizer:
           class_path: torch.optim.AdamW
           init_args:

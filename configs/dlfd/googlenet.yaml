@@ -46,10 +46,12 @@ trainer:
 model:
   class_path: dlfd_lightning.tasks.regression.CNNRegressionTask
   init_args:
-    backbone: googlenet
-    image_features: 30
-    state_features: 25
-    calibration_features: 25
+    encoder:
+      backbone: googlenet
+    fusion:
+      image_features: 30
+      state_features: 25
+      calibration_features: 25
     head_hidden: [20]
     optimizer:
       class_path: torch.optim.Adam

@@ -39,14 +39,16 @@ model:
     member:
       class_path: dlfd_lightning.tasks.regression.CNNRegressionTask
       init_args:
-        backbone: fcnn
-        backbone_kwargs:
-          widths: [16, 32, 64]
-          spatial_softmax: true
+        encoder:
+          backbone: fcnn
+          kwargs:
+            widths: [16, 32, 64]
+            spatial_softmax: true
         cross_weight: 100.0
-        image_features: 30
-        state_features: 25
-        calibration_features: 25
+        fusion:
+          image_features: 30
+          state_features: 25
+          calibration_features: 25
         head_hidden: [20]
         residual_to: last_command
         loss: l1

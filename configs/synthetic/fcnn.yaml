@@ -43,12 +43,14 @@ trainer:
 model:
   class_path: dlfd_lightning.tasks.regression.CNNRegressionTask
   init_args:
-    backbone: fcnn
-    backbone_kwargs:
-      widths: [16, 32, 64, 128]
-    image_features: 30
-    state_features: 25
-    calibration_features: 25
+    encoder:
+      backbone: fcnn
+      kwargs:
+        widths: [16, 32, 64, 128]
+    fusion:
+      image_features: 30
+      state_features: 25
+      calibration_features: 25
     head_hidden: [20]
     optimizer:
       class_path: torch.optim.Adam

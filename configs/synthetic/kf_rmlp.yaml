@@ -52,16 +52,18 @@ model:
   init_args:
     hidden_sizes: [20]
     activation: tanh
-    image_features: 30
-    state_features: 25
-    calibration_features: 25
-    p0: 1.0
-    r: 1.0
-    r_min: 0.1
-    q: 0.001
-    q_min: 1.0e-06
-    anneal_steps: 500
-    mode: global
+    fusion:
+      image_features: 30
+      state_features: 25
+      calibration_features: 25
+    filter:
+      p0: 1.0
+      r: 1.0
+      r_min: 0.1
+      q: 0.001
+      q_min: 1.0e-06
+      anneal_steps: 500
+      mode: global
 data:
   source:
     root: data/synthetic

@@ -47,9 +47,10 @@ model:
     head: lstm
     hidden: [150, 100]
     dense: [50, 40]
-    image_features: 30
-    state_features: 25
-    calibration_features: 25
+    fusion:
+      image_features: 30
+      state_features: 25
+      calibration_features: 25
     optimizer:
       class_path: torch.optim.Adam
       init_args:

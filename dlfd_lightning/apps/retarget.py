@@ -84,7 +84,7 @@ def fresh(source: Any, views: Sequence[str]) -> Any:
         raise CheckpointError(f"the model reads {spec.num_views} views {list(spec.views)}; got {list(views)}")
     hparams = {k: v for k, v in dict(source.hparams).items() if not k.startswith("_") and k != "init_from"}
     hparams["spec"] = dataclasses.replace(spec, views=tuple(views)).to_dict()
-    return import_task_class(class_path_of(source), "the model to transfer")(**hparams)
+    return import_task_class(class_path_of(source), "the model to transfer").from_hparams(hparams)
 
 
 def first_image_layers(task: nn.Module) -> list[nn.Module]:

@@ -14,7 +14,7 @@ from torch import Tensor, nn
 from dlfd_lightning.core.errors import CheckpointError
 from dlfd_lightning.core.spec import DataSpec
 from dlfd_lightning.io.checkpoints import read_checkpoint
-from dlfd_lightning.io.format import ENCODER_HPARAMS, ENCODER_PREFIX, FUSION_PREFIX, NORMALIZER_PREFIX, checkpoint_spec
+from dlfd_lightning.io.format import ENCODER_PREFIX, FUSION_PREFIX, NORMALIZER_PREFIX, checkpoint_spec, encoder_hparams
 from dlfd_lightning.io.weights import first_line, strip_prefix
 from dlfd_lightning.models.encoder import FrozenEncoder, ViewEncoder
 
@@ -50,7 +50,7 @@ def encoder_hash(source: nn.Module | Mapping[str, Tensor], hparams: Mapping[str,
     else:
         state = source
     hparams = hparams or {}
-    arch: dict[str, Any] = {k: hparams[k] for k in ENCODER_HPARAMS if k in hparams}
+    arch: dict[str, Any] = encoder_hparams(hparams)
     spec = hparams.get("spec")
     if isinstance(spec, (Mapping, DataSpec)):
         arch["in_chans"] = int(spec["in_chans"] if isinstance(spec, Mapping) else spec.in_chans)
@@ -90,8 +90,9 @@ def load_encoder(
     source = f"{role} {path}"
     checkpoint = read_checkpoint(path, role)
     hparams = checkpoint["hyper_parameters"]
+    arch = encoder_hparams(hparams)
     spec = checkpoint_spec(checkpoint, source)
-    if hparams.get("backbone") is None:
+    if arch.get("backbone") is None:
         raise CheckpointError(
             f"{source} holds no image encoder (its task has backbone=None: a head trained on features); give "
             "the checkpoint of the CNN that wrote those features"
@@ -101,9 +102,9 @@ def load_encoder(
         encoder = ViewEncoder(
             spec.num_views,
             spec.in_chans,
-            str(hparams["backbone"]),
-            hparams.get("backbone_kwargs"),
-            shared=bool(hparams.get("shared_encoder", True)),
+            str(arch["backbone"]),
+            arch.get("backbone_kwargs"),
+            shared=bool(arch.get("shared_encoder", True)),
         )
         encoder.load_state_dict(weights, strict=True)
     except (KeyError, TypeError, ValueError, RuntimeError) as err:

@@ -29,7 +29,21 @@ ZOO_PREFIX: Final = "zoo:"
 
 
 ENCODER_HPARAMS: Final = ("backbone", "backbone_kwargs", "shared_encoder")
-"""The task hyperparameters that, with the weights and the spec's ``in_chans``, decide what an encoder computes."""
+"""The task hyperparameters that, with the weights and the spec's ``in_chans``, decide what an encoder computes
+(the flat names of earlier releases, which the encoder's identity hashes: it stays the same)."""
+
+ENCODER_GROUP: Final = {"backbone": "backbone", "backbone_kwargs": "kwargs", "shared_encoder": "shared"}
+"""Where :data:`ENCODER_HPARAMS` are in a task's ``encoder`` settings group (``tasks.settings.EncoderSettings``)."""
+
+
+def encoder_hparams(hparams: Mapping[str, Any]) -> dict[str, Any]:
+    """The :data:`ENCODER_HPARAMS` of a task's hyperparameters, flat (earlier releases) or in the ``encoder`` group."""
+    group = hparams.get("encoder")
+    if hasattr(group, "__dataclass_fields__"):
+        group = {name: getattr(group, name) for name in ENCODER_GROUP.values()}
+    if isinstance(group, Mapping):
+        return {flat: group[field] for flat, field in ENCODER_GROUP.items() if field in group}
+    return {k: hparams[k] for k in ENCODER_HPARAMS if k in hparams}
 
 
 ENCODER_PREFIX: Final = "encoder."

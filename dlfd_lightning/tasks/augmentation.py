@@ -47,11 +47,11 @@ class CommandOffset:
             ValueError: For a negative ``std``, or a ``std`` > 0 with no command offsets in the spec's state.
         """
         if std < 0:
-            raise ValueError(f"augment_command_offset must be >= 0 mm, got {std}")
+            raise ValueError(f"augment.command_offset must be >= 0 mm, got {std}")
         if std > 0 and K.COMMAND_OFFSETS_FIELD not in dict(spec.state_fields):
             raise ValueError(
-                f"augment_command_offset={std} shifts the commands in the state, but the state has none "
-                f"({[name for name, _ in spec.state_fields]}): set data.command_history >= 1"
+                f"augment.command_offset={std} shifts the commands in the state, but the state has none "
+                f"({[name for name, _ in spec.state_fields]}): set data.state.command_history >= 1"
             )
         position = range(K.POS_SLICE.start, K.POS_SLICE.stop)
         start, columns = 0, []

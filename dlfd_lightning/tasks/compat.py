@@ -7,16 +7,17 @@ refusal names the fields that differ and what to do, in one wording.
 from __future__ import annotations
 
 import inspect
-from collections.abc import MutableMapping, Sequence
+from collections.abc import Mapping, MutableMapping, Sequence
 from pathlib import Path
 from types import FrameType
-from typing import Any, cast
+from typing import Any, ClassVar, cast
 
 from lightning.pytorch.utilities import rank_zero_info
 from torch import nn
 
 from dlfd_lightning.core.errors import CheckpointError
 from dlfd_lightning.core.spec import DataSpec
+from dlfd_lightning.datamodules.settings import as_plain
 from dlfd_lightning.io.checkpoints import read_checkpoint
 from dlfd_lightning.io.format import (
     CHECKPOINT_FORMAT,
@@ -26,6 +27,7 @@ from dlfd_lightning.io.format import (
     checkpoint_spec,
     class_path_of,
 )
+from dlfd_lightning.tasks.settings import group_hparams
 
 
 def refuse_mismatch(model: DataSpec, data: DataSpec, what: str) -> None:
@@ -105,6 +107,18 @@ class CheckpointCompat:
     spec: DataSpec
     bands: nn.Module | None
     _initialised: bool
+    SETTINGS: ClassVar[Mapping[str, type[Any]]] = {}
+    """The task's settings groups (:mod:`~dlfd_lightning.tasks.settings`): argument name and dataclass."""
+
+    @classmethod
+    def group_hparams(cls, hparams: Mapping[str, Any], where: str = "", warn: bool = True) -> dict[str, Any]:
+        """This task's arguments with the flat settings of earlier releases in their groups (see ``group_hparams``)."""
+        return group_hparams(hparams, cls.SETTINGS, where or f"{cls.__name__}'s arguments", warn)
+
+    @classmethod
+    def from_hparams(cls, hparams: Mapping[str, Any], where: str = "", warn: bool = True) -> Any:
+        """The task built from saved hyperparameters, flat (earlier releases, the zoo's files) or grouped."""
+        return cls(**cls.group_hparams(hparams, where, warn))
 
     def save_hyperparameters(
         self,
@@ -125,12 +139,25 @@ class CheckpointCompat:
         for hparams in cast(tuple[MutableMapping[str, Any], ...], stores):
             if "spec" in hparams:
                 hparams["spec"] = self.spec.to_dict()
+            for name in self.SETTINGS:
+                if name in hparams:
+                    hparams[name] = as_plain(hparams[name])  # the groups as dicts
 
     @classmethod
     def load_from_checkpoint(cls, checkpoint_path: Any, *args: Any, **kwargs: Any) -> Any:
-        """Lightning's ``load_from_checkpoint``, once :func:`~dlfd_lightning.io.checkpoints.read_checkpoint` passed."""
+        """Lightning's ``load_from_checkpoint``, once :func:`~dlfd_lightning.io.checkpoints.read_checkpoint` passed.
+
+        The flat settings of an earlier release's checkpoint are read in their groups, with a
+        :class:`DeprecationWarning` (Lightning would drop them: they are no arguments any more); ``kwargs``
+        replace saved arguments, flat ones too.
+        """
         if isinstance(checkpoint_path, (str, Path)):
-            read_checkpoint(checkpoint_path)  # a missing, damaged or old file: one clear CheckpointError
+            checkpoint = read_checkpoint(checkpoint_path)  # a missing, damaged or old file: one clear CheckpointError
+            saved = dict(checkpoint.get("hyper_parameters") or {})
+            where = f"the hyper_parameters of {checkpoint_path}"
+            grouped = cls.group_hparams(saved, where)
+            changed = {k: v for k, v in grouped.items() if k not in saved or saved[k] is not v}
+            kwargs = {**changed, **cls.group_hparams(kwargs, "load_from_checkpoint's arguments")}
         return super().load_from_checkpoint(checkpoint_path, *args, **kwargs)  # type: ignore[misc]
 
     def load_initial_weights(self, source: str) -> None:

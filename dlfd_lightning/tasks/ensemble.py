@@ -87,7 +87,9 @@ class EnsembleTask(PoseTask):
         if "class_path" not in member:
             raise ValueError(f"ensemble member must name its task as class_path, got keys {sorted(member)}")
         cls = member_class(str(member["class_path"]))
-        init_args = dict(member.get("init_args") or {})
+        init_args = cls.group_hparams(member.get("init_args") or {}, "the ensemble member's init_args")
+        member = {**member, "init_args": init_args}  # saved grouped
+        init_args = dict(init_args)  # the members' arguments: the optimizer built, the spec the ensemble's
         super().__init__(spec, str(init_args.get("residual_to", "last_command")))
         if members < 1:
             raise ValueError(f"an ensemble needs members >= 1, got {members}")
@@ -107,6 +109,18 @@ class EnsembleTask(PoseTask):
         # the test's ensembles of the first k members, k = 1 .. count
         self.by_size = nn.ModuleList([PoseErrors(self.spec.horizon) for _ in self.members])
         self._member_outputs: Tensor | None = None
+
+    @classmethod
+    def group_hparams(cls, hparams: Any, where: str = "", warn: bool = True) -> dict[str, Any]:
+        """The arguments with the member's flat settings of earlier releases (``init_args``) in their groups."""
+        grouped = dict(hparams)
+        member = _plain(grouped.get("member"))
+        if isinstance(member, dict) and "class_path" in member and member.get("init_args"):
+            where = f"{where or 'the ensemble'}: member init_args"
+            init_args = member_class(str(member["class_path"])).group_hparams(member["init_args"], where, warn)
+            if init_args != member["init_args"]:
+                grouped["member"] = {**member, "init_args": init_args}
+        return grouped
 
     # Members -----------------------------------------------------------------------------------------------
     def member_seed(self, k: int) -> int:

@@ -37,9 +37,9 @@ validation trials); ``predict`` writes each pose's std beside it.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any, Final, cast
+from typing import Any, ClassVar, Final, cast
 
 import torch
 from lightning.pytorch.core.optimizer import LightningOptimizer
@@ -55,8 +55,9 @@ from dlfd_lightning.io.encoders import read_fusion
 from dlfd_lightning.models.jacobian import batched_jacobian
 from dlfd_lightning.models.rmlp import Activation, RecurrentMLP
 from dlfd_lightning.optim.ekf import EKFMeasurement, EKFStepResult, ExtendedKalmanFilter
-from dlfd_lightning.optim.settings import EKFMode, EKFSettings
+from dlfd_lightning.optim.settings import EKFSettings
 from dlfd_lightning.tasks.base import PoseTask
+from dlfd_lightning.tasks.settings import KF_FILTER, FusionSettings, coerce, flat_hparams
 
 FUSION_WIDTHS: Final = ("image_features", "state_features", "calibration_features")
 """Hyperparameters of the encoder's task that shape its fusion; this task's must equal them."""
@@ -74,15 +75,10 @@ class KFRMLPTask(PoseTask):
     Args:
         hidden_sizes: neurons of each self-recurrent hidden layer (the paper: one layer of 20).
         activation: nonlinearity of the hidden neurons.
-        image_features: width of the fusion's image projection; must be the encoder task's.
-        state_features: width of the fusion's state branch; must be the encoder task's.
-        calibration_features: width of the fusion's calibration branch (0: none); must be the encoder task's.
-        p0, r, r_min, q, q_min, anneal_steps, mode: the filter's settings, flat so that the command line,
-            the configs and the checkpoints' hyperparameters name them alone; each is documented in
-            :class:`~dlfd_lightning.optim.settings.EKFSettings`, which :meth:`filter_settings` builds from
-            them. ``r`` and ``r_min`` are in standardised target units. The defaults here suit targets of unit
-            variance (the standardised residual) and were chosen on tiny synthetic runs; the literature's
-            ``p0 = 100`` learnt as fast there but generalised worse and left bands at the prior's width.
+        fusion: the widths of the fusion (:class:`~dlfd_lightning.tasks.settings.FusionSettings`, or its dict);
+            they must be the encoder task's.
+        filter: the filter's settings (:class:`~dlfd_lightning.optim.settings.EKFSettings`, or its dict); the
+            default is :data:`~dlfd_lightning.tasks.settings.KF_FILTER`, suited to targets of unit variance.
         spec: the data the model is built for (see :class:`PoseTask`; linked from the data); it must serve
             cached features.
         residual_to: the baseline the model corrects (see :class:`PoseTask`).
@@ -94,22 +90,15 @@ class KFRMLPTask(PoseTask):
     """
 
     gives_band = True
+    SETTINGS: ClassVar[Mapping[str, type[Any]]] = {"fusion": FusionSettings, "filter": EKFSettings}
     fusion_loaded: Tensor  # buffer: whether the fusion holds the encoder's trained weights
 
     def __init__(
         self,
         hidden_sizes: Sequence[int] = (20,),
         activation: Activation = "tanh",
-        image_features: int = 30,
-        state_features: int = 25,
-        calibration_features: int = 25,
-        p0: float = 1.0,
-        r: float = 1.0,
-        r_min: float = 0.1,
-        q: float = 1e-3,
-        q_min: float = 1e-6,
-        anneal_steps: int = 3000,
-        mode: EKFMode = "global",
+        fusion: FusionSettings = FusionSettings(),
+        filter: EKFSettings = KF_FILTER,
         spec: SpecLike | None = None,
         residual_to: str = "last_command",
         init_from: str | None = None,
@@ -120,10 +109,13 @@ class KFRMLPTask(PoseTask):
                 "KFRMLPTask reads cached features: give --data.frames.encoder_ckpt ENCODER.ckpt (the trained CNN whose "
                 "features and fusion it uses)"
             )
+        fusion = coerce(fusion, FusionSettings(), "fusion")
+        self.ekf_settings = coerce(filter, KF_FILTER, "filter")
+        self.fusion_settings = fusion
         self.save_hyperparameters()
         self.automatic_optimization = False  # the filter updates the weights itself, from the closure's Jacobian
         self.fusion = self.make_fusion(
-            self.spec.feature_dim, image_features, state_features, calibration_features
+            self.spec.feature_dim, fusion.image_features, fusion.state_features, fusion.calibration_features
         ).requires_grad_(False)
         self.register_buffer("fusion_loaded", torch.tensor(False))
         self.rmlp = RecurrentMLP(self.fusion.out_features, hidden_sizes, self.num_outputs, activation)
@@ -158,8 +150,8 @@ class KFRMLPTask(PoseTask):
                 holds no fusion, or one of other widths or input sizes than this task's.
         """
         state, statistics, hparams = read_fusion(checkpoint)
-        theirs = {k: hparams.get(k) for k in FUSION_WIDTHS}
-        ours = {k: self.hparams[k] for k in FUSION_WIDTHS}
+        theirs = {k: flat_hparams(hparams).get(k) for k in FUSION_WIDTHS}
+        ours = {k: getattr(self.fusion_settings, k) for k in FUSION_WIDTHS}
         if theirs != ours:
             fix = " ".join(f"--model.init_args.{k} {v}" for k, v in theirs.items())
             raise CheckpointError(
@@ -194,8 +186,8 @@ class KFRMLPTask(PoseTask):
 
     # Filter ------------------------------------------------------------------------------------------------
     def filter_settings(self) -> EKFSettings:
-        """The filter's settings, from this task's flat hyperparameters."""
-        return EKFSettings.from_mapping(self.hparams)
+        """The filter's settings (the ``filter`` group)."""
+        return self.ekf_settings
 
     def _new_filter(self) -> ExtendedKalmanFilter:
         """A fresh filter over the RMLP (one group per layer, so every mode applies), at ``P0 = p0 I``."""

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from typing import Any
+from typing import Any, ClassVar
 
 from lightning.pytorch.cli import OptimizerCallable
 from torch import Tensor, nn
@@ -13,20 +13,17 @@ from dlfd_lightning.core import constants as K
 from dlfd_lightning.core.spec import SpecLike
 from dlfd_lightning.models.heads import DenseHead
 from dlfd_lightning.tasks.base import PoseTask, adam
+from dlfd_lightning.tasks.settings import AugmentSettings, EncoderSettings, FusionSettings, coerce
 
 
 class CNNRegressionTask(PoseTask):
     """Per-frame CNN encoder, AUG fusion with the robot state (and calibration), dense head.
 
     Args:
-        backbone: encoder name (``fcnn``, ``lenet``, ``alexnet``, ``vgg19``, ``resnet18``, ``googlenet``
-            or any timm model name); built without downloaded weights.
-        backbone_kwargs: constructor arguments of the backbone (e.g. F-CNN ``widths``).
-        backbone_weights: optional local weights file for the backbone.
-        shared_encoder: one encoder for all views (default) or one per view.
-        image_features: width of the projected image features per step.
-        state_features: width of the robot-state branch.
-        calibration_features: width of the calibration branch (0 drops it).
+        encoder: the per-frame image encoder (:class:`~dlfd_lightning.tasks.settings.EncoderSettings`, or its
+            dict); it must name a backbone.
+        fusion: the widths of the AUG fusion (:class:`~dlfd_lightning.tasks.settings.FusionSettings`).
+        augment: training-time augmentation (:class:`~dlfd_lightning.tasks.settings.AugmentSettings`).
         head_hidden: hidden widths of the dense head.
         l1_penalty: weight of an L1 (Lasso) penalty on the weights, added to the loss.
         cross_weight: weight of an auxiliary loss (0: none) that asks a linear map of each view's image
@@ -38,28 +35,24 @@ class CNNRegressionTask(PoseTask):
         spec: the data the model is built for (see :class:`PoseTask`; linked from the data).
         residual_to: the baseline the model corrects (see :class:`PoseTask`).
         init_from: where ``fit`` starts: ``zoo:NAME`` or a checkpoint of this task (see :class:`PoseTask`).
-        augment_shift: training-time random shift of the frames, up to this many pixels (0: none).
-        augment_jitter: training-time brightness and contrast jitter, factors in ``[1 - j, 1 + j]`` (0: none).
-        augment_command_offset: training-time std (mm) of one random position offset added to every command
-            of a window and to its labels, a steady servo error (0: none; see
-            :class:`~dlfd_lightning.tasks.augmentation.CommandOffset`).
-        loss: ``mse`` (the default) or ``l1``: the mean absolute error, robust to the sudden changes of motion
-            that dominate a squared loss, and the paper's AE and the position error in mm are means of
-            absolute errors.
+        loss: the pose loss (see :meth:`PoseTask.use_loss`): ``mse`` (the default) or ``l1``.
 
     Raises:
-        ValueError: If the spec serves cached features (this task reads frames) or ``cross_weight`` < 0.
+        ValueError: If the spec serves cached features (this task reads frames), the encoder names no
+            backbone, or ``cross_weight`` < 0.
     """
+
+    SETTINGS: ClassVar[Mapping[str, type[Any]]] = {
+        "encoder": EncoderSettings,
+        "fusion": FusionSettings,
+        "augment": AugmentSettings,
+    }
 
     def __init__(
         self,
-        backbone: str = "fcnn",
-        backbone_kwargs: Mapping[str, Any] | None = None,
-        backbone_weights: str | None = None,
-        shared_encoder: bool = True,
-        image_features: int = 30,
-        state_features: int = 25,
-        calibration_features: int = 25,
+        encoder: EncoderSettings = EncoderSettings(),
+        fusion: FusionSettings = FusionSettings(),
+        augment: AugmentSettings = AugmentSettings(),
         head_hidden: Sequence[int] = (20,),
         l1_penalty: float = 0.0,
         cross_weight: float = 0.0,
@@ -67,29 +60,31 @@ class CNNRegressionTask(PoseTask):
         spec: SpecLike | None = None,
         residual_to: str = "last_command",
         init_from: str | None = None,
-        augment_shift: int = 0,
-        augment_jitter: float = 0.0,
-        augment_command_offset: float = 0.0,
         loss: str = "mse",
     ) -> None:
         super().__init__(spec, residual_to, init_from)
+        encoder = coerce(encoder, EncoderSettings(), "encoder")
+        fusion = coerce(fusion, FusionSettings(), "fusion")
+        augment = coerce(augment, AugmentSettings(), "augment")
         if self.spec.serves_features:
             raise ValueError(
                 "CNNRegressionTask learns from frames, but the data serves cached features (data.encoder_ckpt is "
                 "set); drop data.encoder_ckpt, or train a RecurrentTask on the features"
             )
+        if encoder.backbone is None:
+            raise ValueError("CNNRegressionTask learns from frames: its encoder must name a backbone")
         if cross_weight < 0:
             raise ValueError(f"cross_weight must be >= 0, got {cross_weight}")
         self.use_loss(loss)
-        self.use_command_offset_augment(augment_command_offset)
+        self.use_command_offset_augment(augment.command_offset)
         self.save_hyperparameters(ignore=["optimizer"])
         self.optimizer = optimizer
         self.l1_penalty = l1_penalty
         self.cross_weight = cross_weight
-        self.encoder = self.make_encoder(backbone, backbone_kwargs, backbone_weights, shared_encoder)
-        self.augment = self.make_augment(augment_shift, augment_jitter)
+        self.encoder = self.make_encoder(encoder.backbone, encoder.kwargs, encoder.weights, encoder.shared)
+        self.augment = self.make_augment(augment.shift, augment.jitter)
         self.fusion = self.make_fusion(
-            self.encoder.features_per_view, image_features, state_features, calibration_features
+            self.encoder.features_per_view, fusion.image_features, fusion.state_features, fusion.calibration_features
         )
         self.head = DenseHead(self.fusion.out_features, self.spec.window, head_hidden, self.num_outputs)
         self.start_at_reference(self.head)

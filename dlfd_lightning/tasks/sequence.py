@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from typing import Any
+from typing import Any, ClassVar
 
 from lightning.pytorch.cli import OptimizerCallable
 from torch import Tensor, nn
@@ -13,6 +13,7 @@ from dlfd_lightning.core.spec import SpecLike
 from dlfd_lightning.models.encoder import ViewEncoder
 from dlfd_lightning.models.heads import RNN_TYPES, DenseHead, RecurrentHead
 from dlfd_lightning.tasks.base import PoseTask, adam
+from dlfd_lightning.tasks.settings import AugmentSettings, EncoderSettings, FusionSettings, coerce
 
 HEADS = (*RNN_TYPES, "dense")
 
@@ -30,53 +31,48 @@ class RecurrentTask(PoseTask):
             the flattened window).
         hidden: units of each recurrent layer (unused by ``dense``).
         dense: hidden widths of the dense layers after the last recurrent step, or of the dense head.
-        image_features: width of the projected per-step image features.
-        state_features: width of the robot-state branch.
-        calibration_features: width of the calibration branch (0 drops it).
-        backbone: None to read cached features; an encoder name (see CNNRegressionTask) to learn from frames.
-        backbone_kwargs: constructor arguments of the backbone.
-        backbone_weights: optional local weights file for the backbone.
-        shared_encoder: one backbone for all views (default) or one per view.
+        encoder: the per-frame image encoder (:class:`~dlfd_lightning.tasks.settings.EncoderSettings`, or its
+            dict); its default names no backbone: the task reads cached features. With a backbone it learns
+            from frames end-to-end.
+        fusion: the widths of the AUG fusion (:class:`~dlfd_lightning.tasks.settings.FusionSettings`).
+        augment: training-time augmentation (:class:`~dlfd_lightning.tasks.settings.AugmentSettings`); frames
+            are augmented only with a backbone.
         optimizer: optimiser factory (default Adam, lr 1e-3).
         spec: the data the model is built for (see :class:`PoseTask`; linked from the data).
         residual_to: the baseline the model corrects (see :class:`PoseTask`).
         init_from: where ``fit`` starts: ``zoo:NAME`` or a checkpoint of this task (see :class:`PoseTask`).
-        augment_shift: training-time random shift of the frames, up to this many pixels (0: none).
-        augment_jitter: training-time brightness and contrast jitter, factors in ``[1 - j, 1 + j]`` (0: none).
-        augment_command_offset: training-time std (mm) of one random position offset added to every command
-            of a window and to its labels, a steady servo error (0: none; see
-            :class:`~dlfd_lightning.tasks.augmentation.CommandOffset`).
-        loss: ``mse`` (the default) or ``l1``: the mean absolute error, robust to the sudden changes of motion
-            that dominate a squared loss, and the paper's AE and the position error in mm are means of
-            absolute errors.
+        loss: the pose loss (see :meth:`PoseTask.use_loss`): ``mse`` (the default) or ``l1``.
 
     Raises:
         ValueError: For an unknown head, unless exactly one of ``backbone`` and the spec's features is given, or
             for augmentation without a backbone (cached features cannot be augmented).
     """
 
+    SETTINGS: ClassVar[Mapping[str, type[Any]]] = {
+        "encoder": EncoderSettings,
+        "fusion": FusionSettings,
+        "augment": AugmentSettings,
+    }
+
     def __init__(
         self,
         head: str = "gru",
         hidden: Sequence[int] = (150, 100),
         dense: Sequence[int] = (50, 40),
-        image_features: int = 30,
-        state_features: int = 25,
-        calibration_features: int = 25,
-        backbone: str | None = None,
-        backbone_kwargs: Mapping[str, Any] | None = None,
-        backbone_weights: str | None = None,
-        shared_encoder: bool = True,
+        encoder: EncoderSettings = EncoderSettings(backbone=None),
+        fusion: FusionSettings = FusionSettings(),
+        augment: AugmentSettings = AugmentSettings(),
         optimizer: OptimizerCallable = adam,
         spec: SpecLike | None = None,
         residual_to: str = "last_command",
         init_from: str | None = None,
-        augment_shift: int = 0,
-        augment_jitter: float = 0.0,
-        augment_command_offset: float = 0.0,
         loss: str = "mse",
     ) -> None:
         super().__init__(spec, residual_to, init_from)
+        encoder = coerce(encoder, EncoderSettings(backbone=None), "encoder")
+        fusion = coerce(fusion, FusionSettings(), "fusion")
+        augment = coerce(augment, AugmentSettings(), "augment")
+        backbone = encoder.backbone
         feature_dim = self.spec.feature_dim
         if head not in HEADS:
             raise ValueError(f"RecurrentTask head must be one of {list(HEADS)}, got {head!r}")
@@ -90,21 +86,23 @@ class RecurrentTask(PoseTask):
                 f"RecurrentTask got backbone={backbone!r} (learn from frames) but feature_dim={feature_dim} (the data "
                 "serves cached features: data.encoder_ckpt is set); drop one of them"
             )
-        if backbone is None and (augment_shift or augment_jitter):
+        if backbone is None and (augment.shift or augment.jitter):
             raise ValueError(
-                f"RecurrentTask got augment_shift={augment_shift}, augment_jitter={augment_jitter} but reads cached "
+                f"RecurrentTask got augment.shift={augment.shift}, augment.jitter={augment.jitter} but reads cached "
                 "features: augmentation needs frames (a backbone); drop the augmentation or give a backbone"
             )
         self.use_loss(loss)
-        self.use_command_offset_augment(augment_command_offset)
+        self.use_command_offset_augment(augment.command_offset)
         self.save_hyperparameters(ignore=["optimizer"])
         self.optimizer = optimizer
         self.encoder: ViewEncoder | None = None
         if backbone is not None:
-            self.encoder = self.make_encoder(backbone, backbone_kwargs, backbone_weights, shared_encoder)
-            self.augment = self.make_augment(augment_shift, augment_jitter)
+            self.encoder = self.make_encoder(backbone, encoder.kwargs, encoder.weights, encoder.shared)
+            self.augment = self.make_augment(augment.shift, augment.jitter)
             feature_dim = self.encoder.features_per_view
-        self.fusion = self.make_fusion(feature_dim, image_features, state_features, calibration_features)
+        self.fusion = self.make_fusion(
+            feature_dim, fusion.image_features, fusion.state_features, fusion.calibration_features
+        )
         self.head: nn.Module = (
             DenseHead(self.fusion.out_features, self.spec.window, dense, self.num_outputs)
             if head == "dense"

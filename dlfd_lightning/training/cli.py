@@ -7,6 +7,7 @@ command build it too.
 from __future__ import annotations
 
 import copy
+import importlib
 import sys
 import warnings
 from collections.abc import Sequence
@@ -25,6 +26,10 @@ from dlfd_lightning.io.checkpoints import read_checkpoint, write_calibrated_chec
 from dlfd_lightning.io.format import ZOO_PREFIX
 from dlfd_lightning.tasks.base import PoseTask
 from dlfd_lightning.tasks.ensemble import EnsembleTask
+from dlfd_lightning.tasks.kf_rmlp import KFRMLPTask
+from dlfd_lightning.tasks.regression import CNNRegressionTask
+from dlfd_lightning.tasks.sequence import RecurrentTask
+from dlfd_lightning.tasks.settings import FLAT_KEYS as TASK_FLAT_KEYS
 from dlfd_lightning.training.callbacks import PredictionWriter
 from dlfd_lightning.training.ensemble_training import train_ensemble
 
@@ -32,21 +37,57 @@ LIGHTNING_CKPT_NAMES = ("best", "last", "hpc", "registry")
 """Values of ``--ckpt_path`` that Lightning resolves itself rather than naming a file."""
 
 PARSER_MODE = "dlfd_yaml"
-"""jsonargparse's YAML, with a config's flat ``data`` section (earlier releases) read in groups (see below)."""
+"""jsonargparse's YAML, with a config's flat ``data`` and ``model`` sections (earlier releases) read in groups."""
 
 SUBCOMMANDS = ("fit", "validate", "test", "predict")
 
+MODEL_OPTIONS = "--model.init_args."
+"""The prefix of a task's options on the command line."""
+
+TASK_CLASSES: tuple[type[PoseTask], ...] = (CNNRegressionTask, RecurrentTask, KFRMLPTask, EnsembleTask)
+"""The package's tasks, which a config may name by class name alone."""
+
+
+def task_class(class_path: Any) -> type[PoseTask] | None:
+    """The task class a config's ``model.class_path`` names (an import path or a class name), or None."""
+    if not isinstance(class_path, str):
+        return None
+    module_name, _, name = class_path.rpartition(".")
+    if not module_name:
+        return next((c for c in TASK_CLASSES if c.__name__ == name), None)
+    try:
+        cls = getattr(importlib.import_module(module_name), name)
+    except (ImportError, AttributeError, ValueError):
+        return None
+    return cls if isinstance(cls, type) and issubclass(cls, PoseTask) else None
+
+
+def group_model(model: Any, where: str = "the config: model") -> Any:
+    """A ``model`` section whose old flat ``init_args`` (an ensemble member's too) are in the grouped form.
+
+    See :func:`~dlfd_lightning.tasks.settings.group_hparams`; anything else is returned as it is.
+    """
+    if not isinstance(model, dict) or not isinstance(model.get("init_args"), dict):
+        return model
+    cls = task_class(model.get("class_path"))
+    if cls is None:
+        return model
+    return {**model, "init_args": cls.group_hparams(model["init_args"], f"{where}.init_args")}
+
 
 def group_config(config: Any, where: str = "the config") -> Any:
-    """A config with its old flat ``data`` section (also under a subcommand) in the grouped form.
+    """A config with its old flat ``data`` and ``model`` sections (also under a subcommand) in the grouped form.
 
-    See :func:`~dlfd_lightning.datamodules.settings.group_settings`; anything else is returned as it is.
+    See :func:`~dlfd_lightning.datamodules.settings.group_settings` and :func:`group_model`; anything else is
+    returned as it is.
     """
     if not isinstance(config, dict):
         return config
     config = dict(config)
     if isinstance(config.get("data"), dict) and any(key in FLAT_KEYS for key in config["data"]):
         config["data"] = group_settings(config["data"], f"{where}: data")
+    if "model" in config:
+        config["model"] = group_model(config["model"], f"{where}: model")
     for name in SUBCOMMANDS:
         if isinstance(config.get(name), dict):
             config[name] = group_config(config[name], where)
@@ -54,19 +95,27 @@ def group_config(config: Any, where: str = "the config") -> Any:
 
 
 def group_flags(args: Sequence[str]) -> list[str]:
-    """A command line whose flat ``--data.root X`` (earlier releases) reads ``--data.source.root X``, with a warning."""
+    """A command line whose flat ``--data.root X`` (earlier releases) reads ``--data.source.root X``, with a warning.
+
+    So do a task's flat options: ``--model.init_args.backbone X`` reads ``--model.init_args.encoder.backbone X``.
+    """
     out, moved = [], []
     for arg in args:
         flag, eq, value = arg.partition("=")
         key = flag.removeprefix("--data.")
+        option = flag.removeprefix(MODEL_OPTIONS)
         if flag.startswith("--data.") and key in FLAT_KEYS:
             group, field = FLAT_KEYS[key]
             arg = f"--data.{group}.{field}{eq}{value}"
             moved.append(f"{flag} -> {arg.partition('=')[0]}")
+        elif flag.startswith(MODEL_OPTIONS) and option in TASK_FLAT_KEYS:
+            group, field = TASK_FLAT_KEYS[option]
+            arg = f"{MODEL_OPTIONS}{group}.{field}{eq}{value}"
+            moved.append(f"{flag} -> {arg.partition('=')[0]}")
         out.append(arg)
     if moved:
         warnings.warn(
-            f"flat data options are deprecated (the settings come in groups now); read as {', '.join(moved)}",
+            f"flat data and model options are deprecated (the settings come in groups now); read as {', '.join(moved)}",
             DeprecationWarning,
             stacklevel=3,
         )

@@ -28,9 +28,7 @@ def make_encoder_task(shared: bool = True, seed: int = 0) -> CNNRegressionTask:
     """A tiny F-CNN task whose BatchNorm running statistics are not the defaults (so eval mode shows)."""
     torch.manual_seed(seed)
     task = CNNRegressionTask(
-        backbone="fcnn",
-        backbone_kwargs={"widths": [4, 8]},
-        shared_encoder=shared,
+        encoder={"backbone": "fcnn", "kwargs": {"widths": [4, 8]}, "shared": shared},
         spec=DataSpec(views=VIEWS, image_size=SIZE),
     )
     for name, buffer in task.encoder.named_buffers():
@@ -109,9 +107,8 @@ def test_other_weights_make_other_entries(tiny_root: Path, tmp_path: Path, frame
     encoder = load_encoder(tmp_path / "a.ckpt")[0].encoder
     hparams = dict(task.hparams)
     assert encoder_hash(encoder, hparams) == first.identity
-    assert encoder_hash(encoder, {**hparams, "backbone_kwargs": {"widths": [4, 8], "pool_size": [1, 1]}}) != (
-        first.identity
-    )
+    other = {**hparams["encoder"], "kwargs": {"widths": [4, 8], "pool_size": [1, 1]}}
+    assert encoder_hash(encoder, {**hparams, "encoder": other}) != first.identity
     assert encoder_hash(encoder, {**hparams, "spec": {**hparams["spec"], "in_chans": 1}}) != first.identity
 
 

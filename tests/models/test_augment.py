@@ -56,7 +56,7 @@ def test_nothing_to_do_and_bad_arguments() -> None:
 
 def test_a_task_augments_training_batches_only() -> None:
     spec = DataSpec(window=2, image_size=(24, 32))
-    task = CNNRegressionTask(backbone_kwargs={"widths": [4]}, spec=spec, augment_shift=3, augment_jitter=0.3)
+    task = CNNRegressionTask(encoder={"kwargs": {"widths": [4]}}, spec=spec, augment={"shift": 3, "jitter": 0.3})
     seen: dict[str, torch.Tensor] = {}
 
     def remember(batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
@@ -79,10 +79,10 @@ def test_a_task_augments_training_batches_only() -> None:
 
 def test_augmenting_cached_features_is_refused() -> None:
     features = DataSpec(window=2, feature_dim=6, encoder_hash="abc")
-    with pytest.raises(ValueError, match=r"augment_shift=2, augment_jitter=0.0 but reads cached features"):
-        RecurrentTask(spec=features, augment_shift=2)
+    with pytest.raises(ValueError, match=r"augment.shift=2, augment.jitter=0.0 but reads cached features"):
+        RecurrentTask(spec=features, augment={"shift": 2})
     frames = DataSpec(window=2, image_size=(24, 32))
-    task = RecurrentTask(backbone="fcnn", backbone_kwargs={"widths": [4]}, spec=frames, augment_shift=2)
+    task = RecurrentTask(encoder={"backbone": "fcnn", "kwargs": {"widths": [4]}}, spec=frames, augment={"shift": 2})
     assert task.augment is not None and task.augment.active  # with frames it augments
 
 
@@ -110,7 +110,7 @@ def _command_batch(b: int = 5, n: int = 3, h: int = 4) -> tuple[DataSpec, dict[s
 
 def test_a_command_offset_moves_every_command_and_label_together() -> None:
     spec, batch = _command_batch()
-    task = RecurrentTask(head="dense", dense=[8], spec=spec, augment_command_offset=0.1)
+    task = RecurrentTask(head="dense", dense=[8], spec=spec, augment={"command_offset": 0.1})
     torch.manual_seed(0)
     out = task.augmented(batch)
     shift = out[K.LAST_COMMAND] - batch[K.LAST_COMMAND]  # (B, 7)
@@ -130,8 +130,8 @@ def test_a_command_offset_moves_every_command_and_label_together() -> None:
 
 def test_a_command_offset_needs_commands_in_the_state() -> None:
     spec, _ = _command_batch()
-    with pytest.raises(ValueError, match=r"augment_command_offset must be >= 0 mm, got -0.1"):
-        RecurrentTask(head="dense", spec=spec, augment_command_offset=-0.1)
+    with pytest.raises(ValueError, match=r"augment.command_offset must be >= 0 mm, got -0.1"):
+        RecurrentTask(head="dense", spec=spec, augment={"command_offset": -0.1})
     plain = DataSpec(window=2, feature_dim=6, encoder_hash="abc")
     with pytest.raises(ValueError, match=r"the state has none \(\['arm2_pose', 'arm2_joints'\]\)"):
-        RecurrentTask(head="dense", spec=plain, augment_command_offset=0.1)
+        RecurrentTask(head="dense", spec=plain, augment={"command_offset": 0.1})

@@ -37,11 +37,8 @@ GRU_MEMBER: dict[str, Any] = {
 CNN_MEMBER: dict[str, Any] = {
     "class_path": "dlfd_lightning.tasks.regression.CNNRegressionTask",
     "init_args": {
-        "backbone": "fcnn",
-        "backbone_kwargs": {"widths": [4]},
-        "image_features": 4,
-        "state_features": 4,
-        "calibration_features": 0,
+        "encoder": {"backbone": "fcnn", "kwargs": {"widths": [4]}},
+        "fusion": {"image_features": 4, "state_features": 4, "calibration_features": 0},
         "head_hidden": [4],
     },
 }
@@ -247,7 +244,7 @@ def test_the_cli_fits_tests_and_predicts_an_ensemble(
     assert list((tmp_path / "ens").rglob("test_error_by_size.png"))
     # each member's checkpoint records the member, not the ensemble the CLI instantiated around it
     member = read_checkpoint(folder / "member_1" / MEMBER_DONE)
-    assert member["hyper_parameters"]["backbone"] == "fcnn" and "members" not in member["hyper_parameters"]
+    assert member["hyper_parameters"]["encoder"]["backbone"] == "fcnn" and "members" not in member["hyper_parameters"]
     assert isinstance(Policy.from_checkpoint(folder / "member_1" / MEMBER_DONE, root=tiny_root).task, CNNRegressionTask)
     streaming = Policy.from_checkpoint(folder / "ensemble-calibrated.ckpt", root=tiny_root)
     assert isinstance(streaming.task, EnsembleTask) and bool(streaming.task.bands.calibrated)  # type: ignore[union-attr]

@@ -16,7 +16,10 @@ from dlfd_lightning.main import main
 from dlfd_lightning.tasks.regression import CNNRegressionTask
 
 B, N, V, H, W = 4, 2, 2, 24, 32
-SMALL = {"backbone": "fcnn", "backbone_kwargs": {"widths": [4, 8], "spatial_softmax": True}, "spec": DataSpec(window=N)}
+SMALL = {
+    "encoder": {"backbone": "fcnn", "kwargs": {"widths": [4, 8], "spatial_softmax": True}},
+    "spec": DataSpec(window=N),
+}
 
 
 def _batch() -> dict[str, torch.Tensor]:

@@ -62,7 +62,7 @@ def test_heads_learn_from_windows_of_features(head: str) -> None:
 
 def test_cnn_and_head_train_end_to_end_on_frames() -> None:
     task = RecurrentTask(
-        backbone="fcnn", backbone_kwargs={"widths": [4]}, hidden=(6,), dense=(3,), spec=DataSpec(window=N)
+        encoder={"backbone": "fcnn", "kwargs": {"widths": [4]}}, hidden=(6,), dense=(3,), spec=DataSpec(window=N)
     )
     images = torch.randint(0, 256, (B, N, V, 3, 24, 32), dtype=torch.uint8)  # (B, N, V, C, H, W)
     batch = _batch(images)
@@ -83,7 +83,7 @@ def test_features_or_frames_must_be_chosen() -> None:
     with pytest.raises(ValueError, match=r"no inputs: give --data\.frames\.encoder_ckpt"):
         RecurrentTask()  # no backbone and no features: data.encoder_ckpt is missing
     with pytest.raises(ValueError, match="drop one of them"):
-        RecurrentTask(backbone="fcnn", spec=FEATURES)
+        RecurrentTask(encoder={"backbone": "fcnn"}, spec=FEATURES)
     with pytest.raises(ValueError, match="head must be one of"):
         RecurrentTask(head="transformer", spec=FEATURES)
 

@@ -37,9 +37,10 @@ model:
         head: gru
         hidden: [150, 100]
         dense: [50, 40]
-        image_features: 30
-        state_features: 25
-        calibration_features: 25
+        fusion:
+          image_features: 30
+          state_features: 25
+          calibration_features: 25
         residual_to: last_command
         loss: l1
         optimizer:

@@ -27,19 +27,21 @@ model:
   init_args:
     hidden_sizes: [20]
     activation: tanh
-    image_features: 30
-    state_features: 25
-    calibration_features: 25
-    # a tight prior and no annealing: the horizon-1 correction is mostly noise (r = 1: its standardised
-    # variance), and every looser filter (p0 0.01 to 1, r annealed to 0.1, q 1e-3) fitted the training trials
-    # and lost to last_command on validation by 10-27%
-    p0: 1.0e-04
-    r: 1.0
-    r_min: 1.0
-    q: 0.0
-    q_min: 0.0
-    anneal_steps: 3000
-    mode: global
+    fusion:
+      image_features: 30
+      state_features: 25
+      calibration_features: 25
+    filter:
+      # a tight prior and no annealing: the horizon-1 correction is mostly noise (r = 1: its standardised
+      # variance), and every looser filter (p0 0.01 to 1, r annealed to 0.1, q 1e-3) fitted the training trials
+      # and lost to last_command on validation by 10-27%
+      p0: 1.0e-04
+      r: 1.0
+      r_min: 1.0
+      q: 0.0
+      q_min: 0.0
+      anneal_steps: 3000
+      mode: global
     residual_to: last_command
 data:
   source:
