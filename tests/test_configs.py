@@ -47,8 +47,8 @@ SPLIT = (
 def reads_features(config: Path) -> bool:
     """Whether the config's model learns from cached encoder features (it then needs data.encoder_ckpt).
 
-    Such a task has no image backbone of its own: RecurrentTask without ``backbone``, KFRMLPTask (which
-    has no such argument); a CNN task's backbone defaults to the F-CNN. An ensemble reads what its member reads.
+    Such a task has no image backbone of its own: RecurrentTask without ``encoder.backbone``, KFRMLPTask (which
+    has no encoder); a CNN task's backbone defaults to the F-CNN. An ensemble reads what its member reads.
     """
     model: dict[str, Any] = yaml.safe_load(config.read_text())["model"]
     if str(model["class_path"]).endswith(".EnsembleTask"):
@@ -56,8 +56,9 @@ def reads_features(config: Path) -> bool:
     module, _, name = str(model["class_path"]).rpartition(".")
     task = getattr(importlib.import_module(module), name)
     init = model.get("init_args") or {}
-    declared = inspect.signature(task).parameters.get("backbone")
-    return init.get("backbone", declared.default if declared is not None else None) is None
+    declared = inspect.signature(task).parameters.get("encoder")
+    default = declared.default.backbone if declared is not None else None
+    return (init.get("encoder") or {}).get("backbone", default) is None
 
 
 def family(config: Path) -> str:

@@ -11,7 +11,7 @@
 # costs most on a trial that is not typical (trial 42, whose Arm 2 path is 3.4 mm long; 6.5-19 mm elsewhere).
 # Split: train 1-40, validation 41-45, test 46-50: the encoder's own, so no validation or test trial trained it.
 # Ablation: the same command with --data.frames.blank_images true (zero features) measures what the images add.
-# Every training window's commands and labels are shifted by one random offset (augment_command_offset, std
+# Every training window's commands and labels are shifted by one random offset (augment.command_offset, std
 # 0.05 mm): in the training trials the commands' lead over the pose grows with the speed, and without the
 # shift the model read trial 42's steady lead on a nearly still arm as motion (173% worse than last_command
 # at step 10 on that trial; with it +22%).

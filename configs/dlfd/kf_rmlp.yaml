@@ -25,7 +25,7 @@
 #   python -m dlfd_lightning test --config configs/dlfd/kf_rmlp.yaml --data.source.root ../shared/d-lfd \
 #       --data.frames.encoder_ckpt ENCODER.ckpt --ckpt_path KF.ckpt
 #
-# Node-decoupled EKF (one 82- or 21-weight block per neuron, far cheaper per update): --model.init_args.mode neuron.
+# Node-decoupled EKF (one 82- or 21-weight block per neuron, far cheaper per update): --model.init_args.filter.mode neuron.
 seed_everything: 0
 test_after_fit: true
 trainer:

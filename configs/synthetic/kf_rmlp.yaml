@@ -27,7 +27,7 @@
 #   python -m dlfd_lightning test --config configs/synthetic/kf_rmlp.yaml \
 #       --data.frames.encoder_ckpt outputs/quickstart/lightning_logs/version_0/checkpoints/best.ckpt --ckpt_path KF.ckpt
 #
-# Node-decoupled EKF instead of the global one: --model.init_args.mode neuron.
+# Node-decoupled EKF instead of the global one: --model.init_args.filter.mode neuron.
 seed_everything: 0
 test_after_fit: true
 trainer:

@@ -72,7 +72,7 @@ def test_a_task_augments_training_batches_only() -> None:
         augmented = not torch.equal(seen["images"], batch[K.IMAGES])
         assert augmented == (stage == "train"), stage
     assert task.augmented(batch)[K.STATE] is batch[K.STATE]  # only the frames change
-    plain = CNNRegressionTask(backbone_kwargs={"widths": [4]}, spec=spec)
+    plain = CNNRegressionTask(encoder={"kwargs": {"widths": [4]}}, spec=spec)
     assert plain.augment is not None and not plain.augment.active and plain.augmented(batch) is batch
     assert set(task.state_dict()) == set(plain.state_dict())  # augmentation adds nothing to the checkpoint
 
