@@ -16,8 +16,8 @@ class EKFSettings:
     """The seven settings of an :class:`~dlfd_lightning.optim.ekf.ExtendedKalmanFilter`, checked on creation.
 
     The one place they are documented: :class:`~dlfd_lightning.tasks.kf_rmlp.KFRMLPTask` takes them as its
-    ``filter`` group (its defaults, ``tasks.settings.KF_FILTER``, suit targets of unit variance). One innovation covariance couples every parameter group, so they are filter-wide:
-    a group cannot override them.
+    ``filter`` group (its defaults, ``tasks.settings.KF_FILTER``, suit targets of unit variance). One
+    innovation covariance couples every parameter group, so they are filter-wide: a group cannot override them.
 
     Attributes:
         p0: Initial covariance ``P0 = p0 I`` (literature: around 100 for weights of order one).
@@ -63,7 +63,7 @@ class EKFSettings:
 
     @classmethod
     def from_mapping(cls, values: Mapping[str, Any]) -> EKFSettings:
-        """The settings named in ``values`` (e.g. an earlier release's flat task hyperparameters); other keys are ignored."""
+        """The settings named in ``values`` (an old release's flat task hyperparameters, say); others are ignored."""
         return cls(**{name: values[name] for name in cls.names() if name in values})
 
     def group_defaults(self) -> dict[str, Any]:
