@@ -149,15 +149,18 @@ class CheckpointCompat:
 
         The flat settings of an earlier release's checkpoint are read in their groups, with a
         :class:`DeprecationWarning` (Lightning would drop them: they are no arguments any more); ``kwargs``
-        replace saved arguments, flat ones too.
+        replace saved arguments, flat ones too, and a group's mapping replaces the fields it names.
         """
         if isinstance(checkpoint_path, (str, Path)):
             checkpoint = read_checkpoint(checkpoint_path)  # a missing, damaged or old file: one clear CheckpointError
             saved = dict(checkpoint.get("hyper_parameters") or {})
             where = f"the hyper_parameters of {checkpoint_path}"
-            grouped = cls.group_hparams(saved, where)
-            changed = {k: v for k, v in grouped.items() if k not in saved or saved[k] is not v}
-            kwargs = {**changed, **cls.group_hparams(kwargs, "load_from_checkpoint's arguments")}
+            merged = cls.group_hparams(saved, where)
+            for key, value in cls.group_hparams(kwargs, "load_from_checkpoint's arguments").items():
+                if key in cls.SETTINGS and isinstance(value, Mapping) and isinstance(merged.get(key), Mapping):
+                    value = {**merged[key], **value}  # a group's mapping replaces the fields it names
+                merged[key] = value
+            kwargs = {k: v for k, v in merged.items() if k not in saved or saved[k] is not v}
         return super().load_from_checkpoint(checkpoint_path, *args, **kwargs)  # type: ignore[misc]
 
     def load_initial_weights(self, source: str) -> None:

@@ -170,7 +170,10 @@ def test_a_checkpoint_loads_flat_or_grouped(tmp_path: Path, form: str) -> None:
     # an argument passed on loading replaces the saved one, flat or grouped
     with pytest.warns(DeprecationWarning):
         other = CNNRegressionTask.load_from_checkpoint(path, augment_shift=3, strict=False)
-    assert other.hparams["augment"]["shift"] == 3 and other.hparams["encoder"]["shared"] is False
+    assert other.hparams["augment"] == {"shift": 3, "jitter": 0.1, "command_offset": 0.0}
+    assert other.hparams["encoder"]["shared"] is False
+    moved = CNNRegressionTask.load_from_checkpoint(path, augment={"jitter": 0.2}, strict=False)
+    assert moved.hparams["augment"] == {"shift": 1, "jitter": 0.2, "command_offset": 0.0}
 
 
 def test_an_ensemble_reads_its_members_flat_init_args_with_a_warning() -> None:
