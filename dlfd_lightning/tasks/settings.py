@@ -173,7 +173,7 @@ def group_hparams(
 def flat_hparams(hparams: Mapping[str, Any]) -> dict[str, Any]:
     """Task arguments as flat keys (``fusion.image_features``: ``image_features``), flat or grouped ones alike."""
     flat: dict[str, Any] = {}
-    names = {where: flat for flat, where in FLAT_KEYS.items()}
+    names = {where: name for name, where in FLAT_KEYS.items()}
     for key, value in hparams.items():
         if key in GROUPS and dataclasses.is_dataclass(value) and not isinstance(value, type):
             value = {f.name: getattr(value, f.name) for f in dataclasses.fields(value)}
