@@ -20,6 +20,7 @@ def _python_block(heading: str) -> str:
     return "\n".join(line.removeprefix("    ") for line in block.group(1).splitlines())
 
 
+@pytest.mark.slow
 def test_the_readme_python_example_trains_and_loads_a_zoo_entry(
     tiny_root: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:

@@ -66,6 +66,7 @@ def test_the_grouped_form_parses_from_yaml_and_the_command_line(tmp_path: Path) 
     assert torch.load(tmp_path / "hp.pt", weights_only=True) == dict(dm.hparams)
 
 
+@pytest.mark.slow
 def test_print_config_and_help_show_the_groups() -> None:
     env_run = [sys.executable, "-m", "dlfd_lightning", "fit", "--config", QUICKSTART]
     printed = subprocess.run([*env_run, "--print_config"], capture_output=True, text=True, cwd=REPO, check=True)

@@ -102,6 +102,7 @@ def test_the_grouped_form_parses_from_yaml_and_the_command_line() -> None:
     assert model.hparams["encoder"]["kwargs"] == {"widths": [16, 32, 64], "spatial_softmax": True}
 
 
+@pytest.mark.slow
 def test_print_config_shows_the_groups() -> None:
     run = [sys.executable, "-m", "dlfd_lightning", "fit", "--config", QUICKSTART, "--print_config"]
     printed = subprocess.run(run, capture_output=True, text=True, cwd=REPO, check=True)
