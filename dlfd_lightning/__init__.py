@@ -18,7 +18,7 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING
 
-from dlfd_lightning import _moved
+from dlfd_lightning.core import moved
 from dlfd_lightning.core.lazy import lazy_exports
 
 __version__ = "0.8.0"
@@ -78,4 +78,4 @@ if TYPE_CHECKING:
 
 
 __getattr__, __dir__ = lazy_exports("dlfd_lightning", _EXPORTS)
-_moved.install()  # the modules of 0.7 under their old names, with a DeprecationWarning
+moved.install()  # the modules of 0.7 under their old names, with a DeprecationWarning

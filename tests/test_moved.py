@@ -10,7 +10,7 @@ import pytest
 from jsonargparse import ArgumentParser
 from lightning.pytorch import Callback
 
-from dlfd_lightning._moved import MOVED
+from dlfd_lightning.core.moved import MOVED
 
 
 @pytest.fixture(autouse=True)

@@ -37,8 +37,9 @@ LAYERS: Final = (
         ("core",),
         "The vocabulary every other layer speaks: the batch keys and pose layout (`constants`), the two errors a "
         "user sees (`DatasetError`, `CheckpointError`), atomic file writes, the `DataSpec` that is all a model "
-        "learns of its data, what one process may do alone in a multi-process run, lazy exports, and this "
-        "list of layers. It imports nothing of the package and no torch.",
+        "learns of its data, what one process may do alone in a multi-process run, lazy exports, the old "
+        "module names of 0.7 kept for one version (`moved`), and this list of layers. It imports nothing of "
+        "the package and no torch.",
     ),
     Layer(
         "optim",
@@ -108,9 +109,9 @@ LAYERS: Final = (
     ),
     Layer(
         "entry",
-        ("__init__", "__main__", "main", "_moved"),
-        "The front door: the package's public names (imported on first use), `main` that only dispatches a "
-        "subcommand, and the old module names of 0.7 kept for one version with a `DeprecationWarning`.",
+        ("__init__", "__main__", "main"),
+        "The front door: the package's public names (imported on first use) and `main`, which only dispatches "
+        "a subcommand.",
     ),
 )
 """Every layer, lowest first."""
