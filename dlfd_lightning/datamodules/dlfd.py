@@ -14,6 +14,7 @@ import torch
 from torch.utils.data import DataLoader, Dataset, Subset
 
 from dlfd_lightning.core.errors import CheckpointError, DatasetError
+from dlfd_lightning.core.settings import as_plain
 from dlfd_lightning.core.spec import DataSpec
 from dlfd_lightning.data.features import FeatureCache, FeatureJob
 from dlfd_lightning.data.frames import FrameCache, FrameSpec, VideoJob
@@ -30,7 +31,6 @@ from dlfd_lightning.datamodules.settings import (
     State,
     Synthetic,
     Windows,
-    as_plain,
     build_groups,
 )
 from dlfd_lightning.datamodules.split import resolve_split, split_trials

@@ -22,13 +22,13 @@ checkpoints' ``datamodule_hyper_parameters`` are read. Every config in the repos
 from __future__ import annotations
 
 import dataclasses
-import warnings
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from typing import Any, Final
 
 from dlfd_lightning.core.constants import ALL_VIEWS
 from dlfd_lightning.core.errors import DatasetError
+from dlfd_lightning.core.settings import flatten, group_flat
 
 
 def _ints(values: Iterable[Any] | None) -> tuple[int, ...] | None:
@@ -245,45 +245,16 @@ FLAT_KEYS: Final[dict[str, tuple[str, str]]] = {
 """Every flat argument of earlier releases (``root``, ``split_seed``, ...): its (group, field) now."""
 
 
-def flat_name(group: str, field: str) -> str:
-    """The flat name of ``group.field`` (``split.seed``: ``split_seed``), unique across the groups."""
-    return next((flat for flat, where in FLAT_KEYS.items() if where == (group, field)), f"{group}.{field}")
-
-
 def group_settings(section: Mapping[str, Any], where: str = "the data settings", warn: bool = True) -> dict[str, Any]:
     """A data section in the grouped form: flat keys of :data:`FLAT_KEYS` moved into their groups.
 
-    Grouped keys, Lightning's own (``_instantiator``) and unknown keys (for the parser to name) are kept.
-    A flat key warns once per section (:class:`DeprecationWarning`, unless ``warn`` is False), naming the new
-    keys.
+    Grouped keys, Lightning's own (``_instantiator``) and unknown keys (for the parser to name) are kept; a flat
+    key warns once per section (see :func:`~dlfd_lightning.core.settings.group_flat`).
 
     Raises:
         DatasetError: If one setting is given both flat and grouped with different values.
     """
-    grouped: dict[str, Any] = {
-        k: dict(v) if k in GROUPS and isinstance(v, Mapping) else v for k, v in section.items() if k not in FLAT_KEYS
-    }
-    moved = []
-    for key, value in section.items():
-        if key not in FLAT_KEYS:
-            continue
-        group, field = FLAT_KEYS[key]
-        values = grouped.setdefault(group, {})
-        if not isinstance(values, dict):
-            raise DatasetError(f"{where}: {group} must be a mapping of settings, got {values!r}")
-        if field in values and values[field] != value:
-            raise DatasetError(f"{where}: {key} and {group}.{field} are one setting; give it once, as {group}.{field}")
-        values[field] = value
-        moved.append(f"{key} -> {group}.{field}")
-    if moved and warn:
-        warnings.warn(
-            f"{where}: flat data settings are deprecated (the settings come in groups now); read as "
-            f"{', '.join(moved)}. "
-            "Write the data section in groups (see dlfd_lightning.datamodules.settings).",
-            DeprecationWarning,
-            stacklevel=2,
-        )
-    return grouped
+    return group_flat(section, FLAT_KEYS, where, "dlfd_lightning.datamodules.settings", DatasetError, warn)
 
 
 def build_groups(section: Mapping[str, Any], where: str = "the data settings") -> dict[str, Any]:
@@ -310,29 +281,7 @@ def build_groups(section: Mapping[str, Any], where: str = "the data settings") -
 def flatten_settings(section: Mapping[str, Any]) -> dict[str, Any]:
     """A data section as flat keys (``split.seed``: ``split_seed``): one namespace to merge and compare in.
 
-    Flat keys pass through, dotted ones (``split.seed``) are read as their group's; keys starting with ``_``
-    (Lightning's) are dropped.
+    Flat keys pass through, grouped and dotted ones (``split.seed``) are read as their group's; keys starting
+    with ``_`` (Lightning's) are dropped.
     """
-    flat: dict[str, Any] = {}
-    for key, value in section.items():
-        group, dot, field = key.partition(".")
-        if key.startswith("_"):
-            continue
-        if dot and group in GROUPS:
-            flat[flat_name(group, field)] = value
-        elif key in GROUPS and isinstance(value, Mapping):
-            flat.update({flat_name(key, field): v for field, v in value.items()})
-        else:
-            flat[key] = value
-    return flat
-
-
-def as_plain(value: Any) -> Any:
-    """Settings as plain data (dicts, lists, scalars): checkpoints are read with ``weights_only=True``."""
-    if dataclasses.is_dataclass(value) and not isinstance(value, type):
-        return {f.name: as_plain(getattr(value, f.name)) for f in dataclasses.fields(value)}
-    if isinstance(value, (list, tuple)):
-        return [as_plain(v) for v in value]
-    if isinstance(value, Mapping):
-        return {k: as_plain(v) for k, v in value.items()}
-    return value
+    return {k: v for k, v in flatten(section, FLAT_KEYS).items() if not k.startswith("_")}

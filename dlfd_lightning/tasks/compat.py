@@ -16,8 +16,8 @@ from lightning.pytorch.utilities import rank_zero_info
 from torch import nn
 
 from dlfd_lightning.core.errors import CheckpointError
+from dlfd_lightning.core.settings import as_plain
 from dlfd_lightning.core.spec import DataSpec
-from dlfd_lightning.datamodules.settings import as_plain
 from dlfd_lightning.io.checkpoints import read_checkpoint
 from dlfd_lightning.io.format import (
     CHECKPOINT_FORMAT,

@@ -26,11 +26,11 @@ are checked) and load through the same table, without a warning.
 from __future__ import annotations
 
 import dataclasses
-import warnings
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any, Final, TypeVar
 
+from dlfd_lightning.core.settings import flatten, group_flat
 from dlfd_lightning.optim.settings import EKFSettings
 
 
@@ -139,46 +139,16 @@ def group_hparams(
 ) -> dict[str, Any]:
     """Task arguments in the grouped form: flat keys of :data:`FLAT_KEYS` of the task's ``groups`` moved in.
 
-    Other keys are kept as they are (a group given as a dataclass too). A flat key warns once per mapping
-    (:class:`DeprecationWarning`, unless ``warn`` is False), naming the new keys.
+    Other keys are kept as they are; a flat key warns once per mapping (see
+    :func:`~dlfd_lightning.core.settings.group_flat`).
 
     Raises:
         ValueError: If one setting is given both flat and grouped with different values.
     """
-    moving = {k: FLAT_KEYS[k] for k in hparams if k in FLAT_KEYS and FLAT_KEYS[k][0] in groups}
-    if not moving:
-        return dict(hparams)
-    grouped: dict[str, Any] = {k: v for k, v in hparams.items() if k not in moving}
-    moved = []
-    for key, (group, field) in moving.items():
-        values = grouped.get(group, {})
-        if dataclasses.is_dataclass(values) and not isinstance(values, type):
-            values = {f.name: getattr(values, f.name) for f in dataclasses.fields(values)}
-        values = dict(values)
-        if field in values and values[field] != hparams[key]:
-            raise ValueError(f"{where}: {key} and {group}.{field} are one setting; give it once, as {group}.{field}")
-        values[field] = hparams[key]
-        grouped[group] = values
-        moved.append(f"{key} -> {group}.{field}")
-    if warn:
-        warnings.warn(
-            f"{where}: flat task settings are deprecated (the settings come in groups now); read as "
-            f"{', '.join(moved)}. Write them in groups (see dlfd_lightning.tasks.settings).",
-            DeprecationWarning,
-            stacklevel=3,
-        )
-    return grouped
+    own = {flat: where for flat, where in FLAT_KEYS.items() if where[0] in groups}
+    return group_flat(hparams, own, where, "dlfd_lightning.tasks.settings", ValueError, warn, stacklevel=3)
 
 
 def flat_hparams(hparams: Mapping[str, Any]) -> dict[str, Any]:
     """Task arguments as flat keys (``fusion.image_features``: ``image_features``), flat or grouped ones alike."""
-    flat: dict[str, Any] = {}
-    names = {where: name for name, where in FLAT_KEYS.items()}
-    for key, value in hparams.items():
-        if key in GROUPS and dataclasses.is_dataclass(value) and not isinstance(value, type):
-            value = {f.name: getattr(value, f.name) for f in dataclasses.fields(value)}
-        if key in GROUPS and isinstance(value, Mapping):
-            flat.update({names.get((key, field), f"{key}.{field}"): v for field, v in value.items()})
-        else:
-            flat[key] = value
-    return flat
+    return flatten(hparams, FLAT_KEYS)
