@@ -32,6 +32,7 @@ SUBCOMMANDS = {
     "zoo": "list, show, verify or export the model zoo's entries",
     "transfer": "score a trained model on new camera views: zero-shot, fine-tuned, from scratch",
     "benchmark": "train and test every row of a benchmark config under one protocol",
+    "cv": "cross-validate a fit config by trial: out-of-fold errors per step and per trial, the worst trial",
 }
 """The package's own subcommands: ``dlfd_lightning.commands.<name>.run(args)``."""
 

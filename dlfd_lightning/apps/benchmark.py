@@ -21,19 +21,14 @@ newest checkpoint (an ensemble member by member).
 
 from __future__ import annotations
 
-import json
 import logging
-import time
 from pathlib import Path
 from typing import Any
 
-import yaml
-
 from dlfd_lightning.apps.benchmark_config import Benchmark, BenchmarkRow, load_benchmark
-from dlfd_lightning.apps.benchmark_report import BASELINE_NAMES, format_results, scored_checkpoint, write_outputs
-from dlfd_lightning.apps.runs import claim, newest, read_row, write_row
+from dlfd_lightning.apps.benchmark_report import BASELINE_NAMES, format_results, write_outputs
+from dlfd_lightning.apps.runs import claim, fit_run, read_row, write_row
 from dlfd_lightning.datamodules.settings import flatten_settings, group_settings
-from dlfd_lightning.training.cli import build_cli
 
 __all__ = ["BASELINE_NAMES", "Benchmark", "BenchmarkRow", "format_results", "load_benchmark", "run_benchmark"]
 
@@ -69,48 +64,8 @@ def _run_config(bench: Benchmark, row: BenchmarkRow, seed: int, folder: Path, en
 def _run_row(bench: Benchmark, row: BenchmarkRow, seed: int, out: Path, encoder: str | None) -> dict[str, Any]:
     """Fit and test one row with one seed (resuming a killed run); its figures, checkpoint, times, size."""
     folder = out / "runs" / f"{row.slug}-s{seed}"
-    folder.mkdir(parents=True, exist_ok=True)
-    config = folder / "config.yaml"
-    config.write_text(yaml.safe_dump(_run_config(bench, row, seed, folder, encoder), sort_keys=False))
-    args = ["fit", "--config", str(config)]
-    last = newest(folder, "last.ckpt")
-    is_ensemble = str(row.model.get("class_path", "")).endswith(".EnsembleTask")
-    if last is not None and not is_ensemble:  # killed mid-row: go on from its newest epoch
-        log.info("benchmark: %s seed %d resumes from %s", row.name, seed, last)
-        args += ["--ckpt_path", str(last)]
-    tic = time.perf_counter()
-    cli = build_cli(args)
-    wall = time.perf_counter() - tic
-    log_dir = Path(cli.trainer.log_dir or folder)
-    callback = cli.trainer.checkpoint_callback
-    best = scored_checkpoint(cli._fitted_checkpoint or (getattr(callback, "best_model_path", "") if callback else ""))
-    tables = {stage: json.loads((log_dir / f"{stage}_metrics.json").read_text()) for stage in ("val", "test")}
-    by_step = log_dir / "test_metrics_by_step.json"
-    test_windows = len(cli.datamodule.datasets["test"])
-    test_s = _stage_seconds(cli.trainer)
-    return {
-        "name": row.name,
-        "table": row.table,
-        "seed": seed,
-        "checkpoint": str(best),
-        "log_dir": str(log_dir),
-        "fit_s": wall,
-        "infer_ms": 1000.0 * test_s / max(test_windows, 1) if test_s else float("nan"),
-        "params": sum(p.numel() for p in cli.model.parameters()),
-        "val": tables["val"],
-        "test": tables["test"],
-        "test_by_step": json.loads(by_step.read_text()) if by_step.is_file() else None,
-    }
-
-
-def _stage_seconds(trainer: Any) -> float:
-    """Seconds of the trainer's last test run (its Timer callback), 0 without one."""
-    from lightning.pytorch.callbacks import Timer
-
-    for callback in trainer.callbacks:
-        if isinstance(callback, Timer):
-            return float(callback.time_elapsed("test"))
-    return 0.0
+    run = fit_run(_run_config(bench, row, seed, folder, encoder), folder, f"benchmark: {row.name} seed {seed}")
+    return {"name": row.name, "table": row.table, "seed": seed, **run}
 
 
 def run_benchmark(bench: Benchmark) -> list[dict[str, Any]]:

@@ -14,7 +14,7 @@ import numpy as np
 import yaml
 
 from dlfd_lightning.apps.benchmark_config import TABLES, Benchmark
-from dlfd_lightning.apps.runs import markdown_table, newest, write_csv, write_text
+from dlfd_lightning.apps.runs import markdown_table, newest, scored_checkpoint, write_csv, write_text
 from dlfd_lightning.core.errors import DatasetError
 from dlfd_lightning.datamodules.settings import flatten_settings
 from dlfd_lightning.evaluation.metrics import METRIC_NAMES, split_step_key, step_key
@@ -24,14 +24,6 @@ log = logging.getLogger("dlfd_lightning.apps.benchmark")  # the benchmark's one 
 
 BASELINE_NAMES: Final = ("last_command", "constant_velocity", "persistence")
 """The baselines every table lists below its rows."""
-
-
-def scored_checkpoint(checkpoint: str) -> str:
-    """The checkpoint the tables scored: the calibrated copy ``test_after_fit`` writes for a model with a band."""
-    if not checkpoint:
-        return checkpoint
-    calibrated = Path(checkpoint).with_name(f"{Path(checkpoint).stem}-calibrated.ckpt")
-    return str(calibrated) if calibrated.is_file() else checkpoint
 
 
 CSV_METRICS: Final = (*METRIC_NAMES, "cover95_cal", "width_mm_cal")

@@ -1,23 +1,34 @@
-"""Run folders and their tables, shared by the benchmark and transfer (and any sweep of runs to come).
+"""Run folders, their fits and their tables, shared by the benchmark, transfer and cross-validation.
 
 A run folder is claimed by a marker file holding the settings its rows were measured with: a re-run with the
 same settings resumes (every finished row, one JSON file in ``<out>/rows/``, is kept), a folder of other
-settings is refused rather than mixed in. Tables are written atomically: a CSV, and Markdown tables of
-``| cell | cell |`` lines under a ``|---|`` rule.
+settings is refused rather than mixed in. :func:`fit_run` is one row's ``fit`` (the command line's, resumed
+from its newest epoch when it was killed) and what the rows keep of it. Tables are written atomically: a
+CSV, and Markdown tables of ``| cell | cell |`` lines under a ``|---|`` rule.
 """
 
 from __future__ import annotations
 
 import csv
 import json
+import logging
+import time
 from collections.abc import Collection, Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+import yaml
+
 from dlfd_lightning.core.errors import DatasetError
 from dlfd_lightning.core.files import atomic_path
+from dlfd_lightning.training.cli import build_cli
 
-__all__ = ["claim", "markdown_table", "newest", "read_row", "write_csv", "write_row", "write_text"]
+__all__ = [
+    "claim", "fit_run", "markdown_table", "newest", "read_row", "scored_checkpoint", "write_csv", "write_row",
+    "write_text",
+]  # fmt: skip
+
+log = logging.getLogger(__name__)
 
 
 def claim(out: Path, marker: str, settings: Mapping[str, Any], what: str, grows: Collection[str] = ()) -> None:
@@ -84,3 +95,64 @@ def markdown_table(header: Sequence[str], rows: Iterable[Sequence[str]]) -> list
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     lines += ["| " + " | ".join(cells) + " |" for cells in rows]
     return lines
+
+
+def scored_checkpoint(checkpoint: str) -> str:
+    """The checkpoint the tables scored: the calibrated copy ``test_after_fit`` writes for a model with a band."""
+    if not checkpoint:
+        return checkpoint
+    calibrated = Path(checkpoint).with_name(f"{Path(checkpoint).stem}-calibrated.ckpt")
+    return str(calibrated) if calibrated.is_file() else checkpoint
+
+
+def fit_run(config: Mapping[str, Any], folder: Path, what: str) -> dict[str, Any]:
+    """Fit and test one run of a fit ``config`` in ``folder`` (resuming a killed one); what its row keeps.
+
+    The config is written to ``folder/config.yaml`` and run by the command line's ``fit`` (its
+    ``test_after_fit`` tables). A killed single model resumes from its newest ``last.ckpt``; an ensemble
+    resumes member by member on its own.
+
+    Returns:
+        ``checkpoint`` (the scored one: calibrated where the model has a band), ``log_dir``, ``fit_s`` (wall),
+        ``infer_ms`` (test time per window, from a Timer callback if the config has one), ``params``, ``val``
+        and ``test`` (the stages' tables), ``test_by_step`` (every step's metrics, None for H = 1).
+    """
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / "config.yaml"
+    write_text(path, yaml.safe_dump(json.loads(json.dumps(config, default=str)), sort_keys=False))
+    args = ["fit", "--config", str(path)]
+    last = newest(folder, "last.ckpt")
+    is_ensemble = str(config.get("model", {}).get("class_path", "")).endswith(".EnsembleTask")
+    if last is not None and not is_ensemble:  # killed mid-row: go on from its newest epoch
+        log.info("%s resumes from %s", what, last)
+        args += ["--ckpt_path", str(last)]
+    tic = time.perf_counter()
+    cli = build_cli(args)
+    wall = time.perf_counter() - tic
+    log_dir = Path(cli.trainer.log_dir or folder)
+    callback = cli.trainer.checkpoint_callback
+    best = scored_checkpoint(cli._fitted_checkpoint or (getattr(callback, "best_model_path", "") if callback else ""))
+    tables = {stage: json.loads((log_dir / f"{stage}_metrics.json").read_text()) for stage in ("val", "test")}
+    by_step = log_dir / "test_metrics_by_step.json"
+    test_windows = len(cli.datamodule.datasets["test"])
+    test_s = _test_seconds(cli.trainer)
+    return {
+        "checkpoint": str(best),
+        "log_dir": str(log_dir),
+        "fit_s": wall,
+        "infer_ms": 1000.0 * test_s / max(test_windows, 1) if test_s else float("nan"),
+        "params": sum(p.numel() for p in cli.model.parameters()),
+        "val": tables["val"],
+        "test": tables["test"],
+        "test_by_step": json.loads(by_step.read_text()) if by_step.is_file() else None,
+    }
+
+
+def _test_seconds(trainer: Any) -> float:
+    """Seconds of the trainer's last test run (its Timer callback), 0 without one."""
+    from lightning.pytorch.callbacks import Timer
+
+    for callback in trainer.callbacks:
+        if isinstance(callback, Timer):
+            return float(callback.time_elapsed("test"))
+    return 0.0

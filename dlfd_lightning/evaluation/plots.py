@@ -11,7 +11,7 @@ from dlfd_lightning.core.errors import DatasetError
 from dlfd_lightning.core.files import atomic_path
 
 # the learned model drawn boldly, each baseline in its own dashed style
-_STYLES: dict[str, dict[str, Any]] = {
+LINE_STYLES: dict[str, dict[str, Any]] = {
     "model": {"color": "tab:blue", "linewidth": 2.2},
     "last_command": {"color": "tab:red", "linestyle": "--"},
     "constant_velocity": {"color": "tab:green", "linestyle": "-."},
@@ -50,7 +50,7 @@ def plot_error_by_horizon(
     from matplotlib import pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6.4, 4.2), dpi=120)
-    chosen = {**_STYLES, **(styles or {})}
+    chosen = {**LINE_STYLES, **(styles or {})}
     for name, values in curves.items():
         steps = range(1, len(values) + 1)
         ax.plot(steps, values, label=name, marker="o" if len(values) <= 12 else None, **chosen.get(name, {}))
@@ -94,7 +94,7 @@ def plot_runs_by_horizon(runs: Mapping[str, str | Path], path: str | Path, title
             ) from err
         curves[name] = model
         if i == 0:
-            styles[name] = _STYLES["model"]
+            styles[name] = LINE_STYLES["model"]
             curves.update({p: v["pos_mm"] for p, v in table.items() if p != "model"})
         else:  # thinner and dotted over the first run's model, which it may hide where they agree
             colour = _FURTHER_RUNS[(i - 1) % len(_FURTHER_RUNS)]
@@ -129,10 +129,10 @@ def plot_error_by_size(
     keys = [key for key in next(iter(by_size.values())) if key.split("@")[0] == "pos_mm"]
     fig, axes = plt.subplots(1, len(keys), figsize=(3.6 * len(keys) + 1.0, 3.8), dpi=120, squeeze=False)
     for ax, key in zip(axes[0], keys, strict=True):
-        ax.plot(sizes, [by_size[str(k)][key] for k in sizes], label="ensemble", **{"marker": "o", **_STYLES["model"]})
+        ax.plot(sizes, [by_size[str(k)][key] for k in sizes], label="ensemble", **{"marker": "o", **LINE_STYLES["model"]})
         for name, values in (baselines or {}).items():
             if key in values:
-                ax.axhline(values[key], label=name, **_STYLES.get(name, {"color": "black", "linestyle": "--"}))
+                ax.axhline(values[key], label=name, **LINE_STYLES.get(name, {"color": "black", "linestyle": "--"}))
         ax.set_title(f"horizon step {key.partition('@')[2] or '1'}")
         ax.set_xlabel("ensemble size (first k members)")
         ax.set_xticks(sizes)
@@ -228,11 +228,11 @@ def plot_transfer(
             ax.plot(*zip(*points, strict=True), marker="o", label=name, color=colours.get(name))
         flat = {name: figures[key] for name, k, figures in rows if k == 0 and key in figures}
         # the axis spans the learned rows and the best baseline; a baseline far above is named, not drawn
-        shown = [f[key] for _, k, f in rows if k > 0 and key in f] + [v for n, v in flat.items() if n not in _STYLES]
-        best_baseline = min((v for n, v in flat.items() if n in _STYLES), default=max(shown, default=1.0))
+        shown = [f[key] for _, k, f in rows if k > 0 and key in f] + [v for n, v in flat.items() if n not in LINE_STYLES]
+        best_baseline = min((v for n, v in flat.items() if n in LINE_STYLES), default=max(shown, default=1.0))
         top = 1.04 * max([*shown, best_baseline])
         for name, value in flat.items():
-            style = _STYLES.get(name, {"color": "tab:blue", "linewidth": 1.6})
+            style = LINE_STYLES.get(name, {"color": "tab:blue", "linewidth": 1.6})
             if "neutral" in name:
                 style = {"color": "tab:blue", "linestyle": (0, (1, 1))}
             if value > top:
@@ -294,7 +294,7 @@ def plot_trajectory(predictions: str | Path, trial: Any, trial_number: int, path
     fig, axes = plt.subplots(4, 1, figsize=(7.0, 8.4), dpi=120, sharex=True)
     for i, (ax, axis) in enumerate(zip(axes[:3], ("x", "y", "z"), strict=True)):
         ax.plot(np.arange(len(truth)), truth[:, i], color="black", linewidth=1.2, label="commanded (truth)")
-        ax.plot(t, pred[:, i], **_STYLES["model"], label="model")
+        ax.plot(t, pred[:, i], **LINE_STYLES["model"], label="model")
         if std is not None:
             ax.fill_between(t, pred[:, i] - 1.96 * std[:, i], pred[:, i] + 1.96 * std[:, i], color="tab:blue",
                             alpha=0.25, label="95% band")  # fmt: skip
@@ -302,8 +302,8 @@ def plot_trajectory(predictions: str | Path, trial: Any, trial_number: int, path
         ax.ticklabel_format(axis="y", useOffset=False)
         ax.grid(True, alpha=0.3)
     axes[0].legend(fontsize=8)
-    axes[3].plot(t, np.linalg.norm(pred - truth[t], axis=1), **_STYLES["model"], label="model")
-    axes[3].plot(t, np.linalg.norm(last - truth[t], axis=1), **_STYLES["last_command"], label="last_command")
+    axes[3].plot(t, np.linalg.norm(pred - truth[t], axis=1), **LINE_STYLES["model"], label="model")
+    axes[3].plot(t, np.linalg.norm(last - truth[t], axis=1), **LINE_STYLES["last_command"], label="last_command")
     if std is not None:  # at the scale of the trajectory the band is a hair: here, beside the error it bounds
         radius = 1.96 * np.linalg.norm(std, axis=1)  # (S,) mm
         axes[3].plot(t, radius, color="tab:blue", linestyle=":", label="95% band, radius")

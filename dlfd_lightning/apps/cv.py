@@ -1,0 +1,128 @@
+"""``python -m dlfd_lightning cv``: a recipe cross-validated by trial, every trial scored once, out of fold.
+
+The trials (default: every trial under the root) are drawn into ``folds`` disjoint outer folds. For fold k
+the held-out trials are the test split and never seen before it is scored; the fold's validation trials
+(early stopping, the band's calibration) are drawn from its own training trials, and so are the normalisation
+statistics. A two-stage recipe (a frozen encoder's features) retrains its encoder inside each fold from the
+encoder's own recipe: the zoo's encoder saw trials that are held out in some fold. Every run is the command
+line's ``fit`` in ``<out>/fold-<k>/<row>/``:
+
+- ``encoder``: stage 1 on the fold's split (two-stage recipes only);
+- ``model``: the recipe, its encoder this fold's;
+- ``blank``: the recipe on zero frames (or zero features), the images' ablation (``--blank``).
+
+After each run, every window of the fold's validation and held-out trials is predicted once
+(``<out>/predictions/fold-<k>-<row>-{val,test}.npz``: the model's poses, the band's std, the baselines' poses
+and the labels), and every figure is computed from these files (:mod:`~dlfd_lightning.apps.cv_report`). A
+finished run (``<out>/rows/fold-<k>-<row>.json``) is kept on a re-run; a killed one resumes from its newest
+epoch (an ensemble member by member).
+"""
+
+from __future__ import annotations
+
+import copy
+import logging
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from dlfd_lightning.apps.cv_config import STAGES, CrossValidation, fold_split, outer_folds, predictions_path
+from dlfd_lightning.apps.cv_report import write_report
+from dlfd_lightning.apps.runs import claim, fit_run, read_row, write_row
+from dlfd_lightning.core import constants as K
+from dlfd_lightning.datamodules.dlfd import DLfDDataModule
+from dlfd_lightning.datamodules.settings import flatten_settings, group_settings
+from dlfd_lightning.evaluation.baselines import BASELINES
+from dlfd_lightning.evaluation.out_of_fold import Predictions
+from dlfd_lightning.io.checkpoints import load_task
+
+log = logging.getLogger(__name__)
+
+def fold_config(recipe: dict[str, Any], split: dict[str, list[int]], folder: Path, **data: Any) -> dict[str, Any]:
+    """One run's fit config: the recipe with the fold's split, ``data``'s flat settings and its folder."""
+    config = copy.deepcopy(recipe)
+    flat = {**flatten_settings(config["data"]), **split, **data}
+    config["data"] = group_settings(flat, warn=False)
+    config["trainer"] = {**config["trainer"], "default_root_dir": str(folder), "enable_progress_bar": False}
+    config["test_after_fit"] = True
+    config.setdefault("seed_everything", 0)
+    return config
+
+
+@torch.no_grad()
+def predict_windows(checkpoint: str | Path, data: dict[str, Any]) -> dict[str, Predictions]:
+    """Every window of the validation and test trials of ``data``, predicted by the task in ``checkpoint``."""
+    task = load_task(checkpoint).eval()
+    datamodule = DLfDDataModule.from_config(data)
+    datamodule.prepare_data()
+    datamodule.setup("fit")
+    datamodule.setup("test")
+    loaders = {"val": datamodule.val_dataloader(), "test": datamodule.test_dataloader()}
+    found: dict[str, Predictions] = {}
+    for stage, loader in loaders.items():
+        parts: dict[str, list[np.ndarray]] = {}
+        for batch in loader:
+            out = task.predict_step(batch, 0)
+            known = (batch[K.CURRENT_POSE], batch[K.PREVIOUS_POSE], batch[K.LAST_COMMAND])
+            arrays = {
+                "trial": batch[K.TRIAL],
+                "t": batch[K.TIME],
+                "true": batch[K.NEXT_POSE],
+                "mask": batch[K.TARGET_MASK],
+                "pose/model": out[K.PRED_POSE],
+                **{f"pose/{name}": fn(*known, task.spec.horizon) for name, fn in BASELINES.items()},
+            }
+            if K.PRED_STD in out:
+                arrays["std"] = out[K.PRED_STD]
+            for key, value in arrays.items():
+                parts.setdefault(key, []).append(value.double().numpy() if value.is_floating_point() else value.numpy())
+        joined = {key: np.concatenate(value) for key, value in parts.items()}
+        poses = {key.removeprefix("pose/"): v for key, v in joined.items() if key.startswith("pose/")}
+        found[stage] = Predictions(
+            joined["trial"], joined["t"], joined["true"], joined["mask"].astype(bool), poses, joined.get("std")
+        )
+    return found
+
+
+def _run(cv: CrossValidation, fold: int, row: str, config: dict[str, Any]) -> dict[str, Any]:
+    """Fit one run of a fold (or keep the finished one) and predict its windows; its row."""
+    key = f"fold-{fold}-{row}"
+    done = read_row(cv.out, key)
+    if done is None:
+        log.info("cv: fold %d/%d, %s", fold + 1, cv.folds, row)
+        done = {"fold": fold, "row": row, **fit_run(config, cv.out / f"fold-{fold}" / row, f"cv: fold {fold} {row}")}
+        write_row(cv.out, key, done)
+    else:
+        log.info("cv: fold %d/%d, %s done in an earlier run, kept", fold + 1, cv.folds, row)
+    paths = [predictions_path(cv.out, fold, row, stage) for stage in STAGES]
+    if not all(p.is_file() for p in paths):
+        paths[0].parent.mkdir(parents=True, exist_ok=True)
+        for stage, pred in predict_windows(done["checkpoint"], config["data"]).items():
+            pred.save(predictions_path(cv.out, fold, row, stage))
+    return done
+
+
+def run_cv(cv: CrossValidation) -> list[dict[str, Any]]:
+    """Run every fold's runs not yet finished, predict their windows, then write the report; returns the rows.
+
+    Raises:
+        DatasetError: If the output folder holds rows of another cross-validation.
+    """
+    claim(cv.out, "cv.json", cv.settings(), "a cross-validation")
+    rows: list[dict[str, Any]] = []
+    for fold, held_out in enumerate(outer_folds(cv.trials, cv.folds, cv.seed)):
+        split = fold_split(cv.trials, held_out, cv.val_trials, cv.seed, fold)
+        folder = cv.out / f"fold-{fold}"
+        extra: dict[str, Any] = {}
+        if cv.encoder is not None:
+            encoder = _run(cv, fold, "encoder", fold_config(dict(cv.encoder), split, folder / "encoder"))
+            extra["encoder_ckpt"] = encoder["checkpoint"]
+            rows.append(encoder)
+        rows.append(_run(cv, fold, "model", fold_config(dict(cv.config), split, folder / "model", **extra)))
+        if cv.blank:
+            blank = fold_config(dict(cv.config), split, folder / "blank", blank_images=True, **extra)
+            rows.append(_run(cv, fold, "blank", blank))
+    write_report(cv)
+    return rows

@@ -1,0 +1,271 @@
+"""The report of a cross-validation: out-of-fold tables per horizon step and per trial, ``cv.md``, ``cv.csv``, PNGs.
+
+Every figure comes from the windows each fold predicted (:mod:`~dlfd_lightning.apps.cv`), each trial scored
+by the fold that held it out. Predictors:
+
+- ``model``: the recipe;
+- ``deferred``: the recipe's correction shrunk toward ``last_command`` by the
+  :class:`~dlfd_lightning.evaluation.deferral.Deferral` each fold chose on its own validation trials;
+- ``blank``: the recipe on blanked images (with ``--blank``), the images' ablation, and ``blank_deferred``;
+- the three baselines, on the same windows.
+
+Per step: the pooled mean position error (mm), its change against ``last_command`` with the paired bootstrap
+interval over trials, the worst trial's change, the share of trials won and, for a model with a band, the
+calibrated band's coverage pooled and on its lowest trial.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from dlfd_lightning.apps.cv_config import CrossValidation, fold_split, outer_folds, predictions_path
+from dlfd_lightning.apps.runs import markdown_table, write_csv, write_text
+from dlfd_lightning.core.errors import DatasetError
+from dlfd_lightning.evaluation.baselines import BASELINES
+from dlfd_lightning.evaluation.cv_plots import plot_change_by_trial, plot_error_with_interval
+from dlfd_lightning.evaluation.deferral import Deferral, choose_deferral
+from dlfd_lightning.evaluation.metrics import reported_steps
+from dlfd_lightning.evaluation.out_of_fold import Predictions, band_cover, bootstrap_ratio, concatenate, trial_sums
+
+log = logging.getLogger(__name__)
+
+REFERENCE = "last_command"
+"""The baseline every change is measured against: the bar to clear."""
+WORST_LIMIT = 0.05
+"""How much worse than the baseline a trial may be (the deferral's constraint, the table's mark)."""
+
+
+def cv_steps(horizon: int) -> list[int]:
+    """The steps the report shows: the usual ones, and 50 (2 s at 25 Hz) when the horizon reaches it."""
+    return sorted(set(reported_steps(horizon)) | ({50} if horizon >= 50 else set()))
+
+
+def collect(cv: CrossValidation) -> tuple[Predictions, dict[int, Deferral], dict[int, list[int]]]:
+    """Every fold's held-out windows in one, with the deferred and blanked predictors; each fold's deferral.
+
+    Returns:
+        The out-of-fold predictions, the deferral of each fold (chosen on its validation trials), and each
+        fold's held-out trials.
+
+    Raises:
+        DatasetError: If a fold has not been predicted, or its blanked run predicted other windows.
+    """
+    parts, deferrals, held = [], {}, {}
+    for fold, held_out in enumerate(outer_folds(cv.trials, cv.folds, cv.seed)):
+        held[fold] = held_out
+        test = _load(cv, fold, "model", "test")
+        deferrals[fold] = choose_deferral(_load(cv, fold, "model", "val"), REFERENCE, WORST_LIMIT)
+        test = test.with_pose("deferred", deferrals[fold].apply(test.poses["model"], test.poses[REFERENCE], test.std))
+        if cv.blank:
+            blank = _load(cv, fold, "blank", "test")
+            if not (np.array_equal(blank.trial, test.trial) and np.array_equal(blank.t, test.t)):
+                raise DatasetError(f"fold {fold}: the blanked run predicted other windows than the model")
+            deferral = choose_deferral(_load(cv, fold, "blank", "val"), REFERENCE, WORST_LIMIT)
+            test = test.with_pose("blank", blank.poses["model"])
+            test = test.with_pose("blank_deferred", deferral.apply(blank.poses["model"], blank.poses[REFERENCE], blank.std))
+        parts.append(test)
+    return concatenate(parts), deferrals, held
+
+
+def _load(cv: CrossValidation, fold: int, row: str, stage: str) -> Predictions:
+    path = predictions_path(cv.out, fold, row, stage)
+    if not path.is_file():
+        raise DatasetError(f"fold {fold}: {path} is missing: run the cross-validation to the end first")
+    return Predictions.load(path)
+
+
+def predictors(pred: Predictions) -> list[str]:
+    """The predictors of the tables, in order: the models, then the baselines."""
+    models = [n for n in ("model", "deferred", "blank", "blank_deferred") if n in pred.poses]
+    return [*models, *(n for n in ("last_command", "constant_velocity", "persistence") if n in BASELINES)]
+
+
+def summary(pred: Predictions, steps: Sequence[int]) -> list[dict[str, Any]]:
+    """One record per predictor and step: pooled error, change and its interval, worst trial, trials won, band."""
+    trials, ref, counts = trial_sums(pred, REFERENCE)
+    cover = band_cover(pred) if pred.std is not None else None
+    records = []
+    for name in predictors(pred):
+        _, sums, _ = trial_sums(pred, name)
+        low, high = bootstrap_ratio(sums, ref)  # (H,) each
+        per_trial = sums / ref - 1.0  # (T, H)
+        for step in steps:
+            h = step - 1
+            worst = int(np.argmax(per_trial[:, h]))
+            record = {
+                "predictor": name,
+                "step": step,
+                "error_mm": float(sums[:, h].sum() / counts[:, h].sum()),
+                "change": float(sums[:, h].sum() / ref[:, h].sum() - 1.0),
+                "ci_low": float(low[h] - 1.0),
+                "ci_high": float(high[h] - 1.0),
+                "worst_change": float(per_trial[worst, h]),
+                "worst_trial": int(trials[worst]),
+                "won": float(np.mean(per_trial[:, h] < 0)),
+            }
+            if cover is not None and name == "model":
+                record["cover"] = float(cover[0][h])
+                record["cover_lowest"] = float(cover[2][:, h].min())
+                record["cover_lowest_trial"] = int(cover[1][int(np.argmin(cover[2][:, h]))])
+            records.append(record)
+    return records
+
+
+def by_trial(pred: Predictions, steps: Sequence[int], names: Sequence[str]) -> dict[int, dict[str, list[float]]]:
+    """Each trial's mean position error (mm) of ``names`` at ``steps``."""
+    trials, _, counts = trial_sums(pred, REFERENCE)
+    table: dict[int, dict[str, list[float]]] = {int(t): {} for t in trials}
+    for name in names:
+        _, sums, _ = trial_sums(pred, name)
+        for i, trial in enumerate(trials):
+            table[int(trial)][name] = [float(sums[i, s - 1] / counts[i, s - 1]) for s in steps]
+    return table
+
+
+def _pct(value: float) -> str:
+    return f"{100 * value:+.1f}%"
+
+
+def format_summary(records: Sequence[Mapping[str, Any]], steps: Sequence[int]) -> list[str]:
+    """The out-of-fold table: one line per step and predictor."""
+    header = ["step", "predictor", "error (mm)", "vs last_command", "95% CI (trials)", "worst trial", "trials won", "band"]
+    rows = []
+    for step in steps:
+        for r in (r for r in records if r["step"] == step):
+            worst = f"{_pct(r['worst_change'])} ({r['worst_trial']})"
+            if r["worst_change"] > WORST_LIMIT:
+                worst = f"**{worst}**"
+            band = f"{r['cover']:.1f}% (lowest {r['cover_lowest']:.1f}%, {r['cover_lowest_trial']})" if "cover" in r else ""
+            rows.append([
+                str(step), r["predictor"], f"{r['error_mm']:.4g}", _pct(r["change"]),
+                f"{_pct(r['ci_low'])} .. {_pct(r['ci_high'])}", worst, f"{100 * r['won']:.0f}%", band,
+            ])  # fmt: skip
+    return markdown_table(header, rows)
+
+
+def write_report(cv: CrossValidation) -> str:
+    """Write ``cv.md``, ``cv.csv`` and the PNGs to the cross-validation's folder; returns the Markdown."""
+    pred, deferrals, held = collect(cv)
+    horizon = pred.mask.shape[1]
+    steps = cv_steps(horizon)
+    records = summary(pred, steps)
+    models = [n for n in predictors(pred) if n not in BASELINES]
+    trials_table = by_trial(pred, steps, [*models, REFERENCE])
+    fold_of = {t: k for k, trials in held.items() for t in trials}
+    lines = [
+        f"# Cross-validation of {cv.source}",
+        "",
+        f"{cv.folds} folds of trials {_ranges(cv.trials)} (seed {cv.seed}); in every fold {cv.val_trials} of its "
+        "training trials validate (early stopping, the band's calibration, the deferral), the held-out trials "
+        "are scored once. Mean position error of Arm 2's commanded pose, out of fold, every trial scored by the "
+        "fold that held it out; the change against last_command on the same labels, its 95% paired bootstrap "
+        "interval over trials, the worst trial (bold: more than 5% worse) and the share of trials won.",
+        "",
+        *format_summary(records, steps),
+        "",
+        "## Folds",
+        "",
+        *markdown_table(
+            ["fold", "held out", "validation", "deferral trust at " + ", ".join(map(str, steps))],
+            [
+                [
+                    str(k),
+                    _ranges(held[k]),
+                    _ranges(fold_split(cv.trials, held[k], cv.val_trials, cv.seed, k)["val_trials"]),
+                    ", ".join(f"{deferrals[k].trust[s - 1]:.1f}/{deferrals[k].kappa[s - 1]:g}" for s in steps),
+                ]
+                for k in sorted(held)
+            ],
+        ),
+        "",
+        "The deferral: share of the correction kept / the band's weight (see dlfd_lightning.evaluation.deferral).",
+        "",
+        "## Trial by trial",
+        "",
+        *_trial_lines(trials_table, steps, models, fold_of),
+        "",
+        "![change by trial](cv_change_by_trial.png)",
+        "![error by horizon](cv_error_by_horizon.png)",
+    ]
+    text = "\n".join(lines) + "\n"
+    write_text(cv.out / "cv.md", text)
+    _write_csv(cv.out / "cv.csv", records, trials_table, steps, fold_of)
+    _plots(cv, pred, trials_table, steps, models)
+    log.info("cv: out-of-fold figures\n%s", "\n".join(format_summary(records, steps)))
+    return text
+
+
+def _trial_lines(
+    table: Mapping[int, Mapping[str, Sequence[float]]], steps: Sequence[int], models: Sequence[str], fold_of: Mapping[int, int]
+) -> list[str]:
+    header = ["trial", "fold", *(f"{REFERENCE} h{s} (mm)" for s in steps)]
+    header += [f"{name} h{s}" for name in models for s in steps]
+    rows = []
+    for trial, values in sorted(table.items()):
+        ref = values[REFERENCE]
+        cells = [str(trial), str(fold_of[trial]), *(f"{v:.4g}" for v in ref)]
+        cells += [_pct(values[name][i] / ref[i] - 1.0) for name in models for i in range(len(steps))]
+        rows.append(cells)
+    return markdown_table(header, rows)
+
+
+def _write_csv(
+    path: Path,
+    records: Sequence[Mapping[str, Any]],
+    table: Mapping[int, Mapping[str, Sequence[float]]],
+    steps: Sequence[int],
+    fold_of: Mapping[int, int],
+) -> None:
+    header = ["predictor", "step", "trial", "fold", "error_mm", "change", "ci_low", "ci_high", "worst_change",
+              "worst_trial", "won", "cover"]  # fmt: skip
+    rows: list[list[Any]] = [
+        [r["predictor"], r["step"], "all", "", r["error_mm"], r["change"], r["ci_low"], r["ci_high"],
+         r["worst_change"], r["worst_trial"], r["won"], r.get("cover", "")]
+        for r in records
+    ]  # fmt: skip
+    for trial, values in sorted(table.items()):
+        for name, errors in values.items():
+            for i, step in enumerate(steps):
+                change = errors[i] / values[REFERENCE][i] - 1.0
+                rows.append([name, step, trial, fold_of[trial], errors[i], change, "", "", "", "", "", ""])
+    write_csv(path, header, rows)
+
+
+def _plots(
+    cv: CrossValidation,
+    pred: Predictions,
+    table: Mapping[int, Mapping[str, Sequence[float]]],
+    steps: Sequence[int],
+    models: Sequence[str],
+) -> None:
+    trials = sorted(table)
+    changes = np.array([[table[t]["model"][i] / table[t][REFERENCE][i] - 1.0 for i in range(len(steps))] for t in trials])
+    title = f"{cv.source}: each trial out of fold ({cv.folds} folds)"
+    plot_change_by_trial(trials, 100 * changes, steps, cv.out / "cv_change_by_trial.png", title, 100 * WORST_LIMIT)
+    curves, intervals = {}, {}
+    for name in predictors(pred):
+        _, sums, counts = trial_sums(pred, name)
+        curves[name] = sums.sum(0) / counts.sum(0)
+        if name in models:
+            intervals[name] = bootstrap_ratio(sums, counts)
+    plot_error_with_interval(curves, intervals, cv.out / "cv_error_by_horizon.png", f"{cv.source}: out of fold, 95% interval over trials")
+
+
+def _ranges(numbers: Sequence[int]) -> str:
+    """``1-5, 8, 10-12``: sorted numbers as runs."""
+    values = sorted(int(n) for n in numbers)
+    runs: list[str] = []
+    start = prev = values[0] if values else 0
+    for n in [*values[1:], None]:
+        if n is not None and n == prev + 1:
+            prev = n
+            continue
+        runs.append(str(start) if start == prev else f"{start}-{prev}")
+        if n is not None:
+            start = prev = n
+    return ", ".join(runs) if values else ""

@@ -1,0 +1,102 @@
+"""``cv``: a fit config cross-validated by trial, out-of-fold tables per step and per trial."""
+
+from __future__ import annotations
+
+import argparse
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from dlfd_lightning.core.errors import DatasetError
+
+
+def parse_trials(text: str) -> list[int]:
+    """``1-50``, ``1-10,12,14-20`` or a YAML list ``[1, 2, 3]`` -> the trial numbers.
+
+    Raises:
+        DatasetError: Naming the text when it is none of these.
+    """
+    import yaml
+
+    value: Any = yaml.safe_load(text) if text.strip().startswith("[") else None
+    if isinstance(value, list) and all(isinstance(v, int) for v in value):
+        return sorted(set(value))
+    numbers: set[int] = set()
+    try:
+        for part in text.split(","):
+            first, dash, last = part.strip().partition("-")
+            numbers.update(range(int(first), int(last) + 1) if dash else [int(first)])
+    except ValueError:
+        raise DatasetError(f"--trials {text!r}: give a range (1-50), a list (1-10,12) or [1, 2, 3]") from None
+    return sorted(numbers)
+
+
+def run(args: Sequence[str]) -> None:
+    """``cv``: train a recipe in every fold of a cross-validation by trial and report it out of fold."""
+    import yaml
+
+    from dlfd_lightning.apps.cv import run_cv
+    from dlfd_lightning.apps.cv_config import CrossValidation, apply_overrides, encoder_recipe, read_fit_config
+    from dlfd_lightning.data.reader import available_trials
+    from dlfd_lightning.datamodules.settings import flatten_settings
+
+    parser = argparse.ArgumentParser(
+        prog="python -m dlfd_lightning cv",
+        description=(
+            "Cross-validate a fit config by trial: the trials in --folds outer folds; in each, the recipe (and the "
+            "encoder it reads, retrained there) trains on the other trials, a few of them validating, and predicts "
+            "the held-out ones. Writes cv.md, cv.csv and PNGs: the out-of-fold error per horizon step beside the "
+            "baselines, the change against last_command with its paired bootstrap interval over trials, the worst "
+            "trial, the share of trials won, the band's coverage. Finished runs are kept; a killed one resumes."
+        ),
+        epilog="Any key of the config can be replaced: --data.source.root ROOT, --trainer.max_epochs 5, "
+        "--model.init_args.members 3 (trainer and data.source/synthetic/loader keys apply to the encoder too).",
+    )
+    parser.add_argument("--config", required=True, help="a fit config, e.g. configs/dlfd/best_history_ensemble.yaml")
+    parser.add_argument("--folds", type=int, default=5, help="outer folds (default 5)")
+    parser.add_argument(
+        "--trials", default=None, help="trials the folds partition: 1-50, 1-10,12 or [1, 2] (default: the config's)"
+    )
+    parser.add_argument("--seed", type=int, default=0, help="seed of the folds' draw (default 0)")
+    parser.add_argument(
+        "--val_trials",
+        type=int,
+        default=None,
+        help="validation trials drawn from each fold's training trials (default: as many as the config validates on)",
+    )
+    parser.add_argument("--blank", action="store_true", help="also train on blanked images: what the images add")
+    parser.add_argument(
+        "--encoder_config", default=None, help="the fit config of the encoder to retrain per fold (default: its zoo entry's)"
+    )
+    parser.add_argument("--out", default=None, help="output folder (default outputs/cv/<config name>)")
+    ns, rest = parser.parse_known_args(list(args))
+    if len(rest) % 2 or not all(k.startswith("--") for k in rest[::2]):
+        parser.error(f"overrides are --KEY VALUE pairs, got {rest}")
+    overrides = {k.removeprefix("--"): yaml.safe_load(v) for k, v in zip(rest[::2], rest[1::2], strict=True)}
+    config = apply_overrides(read_fit_config(ns.config, "--config"), overrides, shared_only=False)
+    encoder = encoder_recipe(config, ns.encoder_config, f"--config {ns.config}")
+    if encoder is not None:
+        encoder = apply_overrides(encoder, overrides, shared_only=True)
+    data = flatten_settings(config["data"])
+    listed = [data.get(k) for k in ("train_trials", "val_trials", "test_trials")]
+    if ns.trials is not None:
+        trials = parse_trials(ns.trials)
+    elif all(isinstance(v, list) for v in listed):
+        trials = sorted({t for part in listed for t in part})
+    else:
+        trials = list(data.get("trials") or available_trials(Path(data.get("root", "data/synthetic"))))
+    val_trials = ns.val_trials
+    if val_trials is None:
+        val_trials = len(listed[1]) if isinstance(listed[1], list) else max(1, round(0.125 * len(trials)))
+    cv = CrossValidation(
+        config=config,
+        encoder=encoder,
+        trials=tuple(trials),
+        folds=ns.folds,
+        seed=ns.seed,
+        val_trials=val_trials,
+        blank=ns.blank,
+        out=Path(ns.out or f"outputs/cv/{Path(ns.config).stem}"),
+        source=Path(ns.config).name,
+    )
+    run_cv(cv)

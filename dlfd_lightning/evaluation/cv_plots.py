@@ -1,0 +1,87 @@
+"""The figures of a cross-validation: each trial's change against the baseline, the error with its interval."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+import numpy as np
+
+from dlfd_lightning.core.files import atomic_path
+from dlfd_lightning.evaluation.plots import LINE_STYLES
+
+
+def plot_change_by_trial(
+    trials: Sequence[int], changes: np.ndarray, steps: Sequence[int], path: Path, title: str, limit: float = 5.0
+) -> Path:
+    """Each trial's change (%) of the model's mean position error against the baseline, bars per step.
+
+    Args:
+        trials: (T,) the trials, in the bars' order.
+        changes: (T, S) the change in % at each of ``steps`` (negative: the model is better).
+        steps: The S horizon steps shown.
+        path: The PNG to write (atomically).
+        title: The figure's title.
+        limit: A dashed line at this many % worse: the worst a trial may be.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from matplotlib import pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(max(6.4, 0.22 * len(trials) * len(steps)), 4.2), dpi=120)
+    width = 0.8 / len(steps)
+    x = np.arange(len(trials))
+    for i, step in enumerate(steps):
+        ax.bar(x + (i - (len(steps) - 1) / 2) * width, changes[:, i], width, label=f"step {step}")
+    ax.axhline(0.0, color="black", linewidth=0.8)
+    ax.axhline(limit, color="tab:red", linestyle="--", linewidth=0.9, label=f"{limit:+.0f}%")
+    ax.set_xticks(x, [str(t) for t in trials], fontsize=7, rotation=90 if len(trials) > 20 else 0)
+    ax.set_xlabel("trial (scored by the fold that held it out)")
+    ax.set_ylabel("change of mean position error vs last_command (%)")
+    ax.set_title(title, fontsize=10)
+    ax.legend(fontsize=8)
+    ax.grid(axis="y", alpha=0.3)
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png")
+    plt.close(fig)
+    return path
+
+
+def plot_error_with_interval(
+    curves: Mapping[str, np.ndarray], intervals: Mapping[str, tuple[np.ndarray, np.ndarray]], path: Path, title: str
+) -> Path:
+    """Mean position error against horizon step of each predictor, the bootstrap interval shaded where given.
+
+    Args:
+        curves: predictor -> (H,) its pooled mean error (mm).
+        intervals: predictor -> its interval's (H,) lower and upper ends.
+        path: The PNG to write (atomically).
+        title: The figure's title.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from matplotlib import pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.4, 4.2), dpi=120)
+    extra = iter(("tab:orange", "tab:purple", "tab:brown", "tab:olive"))
+    for name, values in curves.items():
+        style = dict(LINE_STYLES.get(name) or {"color": next(extra)})
+        steps = np.arange(1, len(values) + 1)
+        ax.plot(steps, values, label=name, **style)
+        if name in intervals:
+            low, high = intervals[name]
+            ax.fill_between(steps, low, high, color=style.get("color"), alpha=0.2, linewidth=0)
+    ax.set_yscale("log")
+    ax.set_xlabel("horizon step (samples ahead of t)")
+    ax.set_ylabel("mean position error, out of fold (mm)")
+    ax.set_title(title, fontsize=10)
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3, which="both")
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png")
+    plt.close(fig)
+    return path
