@@ -40,6 +40,7 @@ from dlfd_lightning.io.checkpoints import load_task
 
 log = logging.getLogger(__name__)
 
+
 def fold_config(recipe: dict[str, Any], split: dict[str, list[int]], folder: Path, **data: Any) -> dict[str, Any]:
     """One run's fit config: the recipe with the fold's split, ``data``'s flat settings and its folder."""
     config = copy.deepcopy(recipe)
@@ -91,11 +92,11 @@ def _run(cv: CrossValidation, fold: int, row: str, config: dict[str, Any]) -> di
     key = f"fold-{fold}-{row}"
     done = read_row(cv.out, key)
     if done is None:
-        log.info("cv: fold %d/%d, %s", fold + 1, cv.folds, row)
-        done = {"fold": fold, "row": row, **fit_run(config, cv.out / f"fold-{fold}" / row, f"cv: fold {fold} {row}")}
+        log.info("cv: fold-%d (%d of %d), %s", fold, fold + 1, cv.folds, row)
+        done = {"fold": fold, "row": row, **fit_run(config, cv.out / f"fold-{fold}" / row, f"cv: fold-{fold} {row}")}
         write_row(cv.out, key, done)
     else:
-        log.info("cv: fold %d/%d, %s done in an earlier run, kept", fold + 1, cv.folds, row)
+        log.info("cv: fold-%d %s done in an earlier run, kept", fold, row)
     paths = [predictions_path(cv.out, fold, row, stage) for stage in STAGES]
     if not all(p.is_file() for p in paths):
         paths[0].parent.mkdir(parents=True, exist_ok=True)

@@ -74,7 +74,9 @@ def outer_folds(trials: Sequence[int], folds: int, seed: int) -> list[list[int]]
     return [sorted(int(t) for t in part) for part in np.array_split(order, folds)]
 
 
-def fold_split(trials: Sequence[int], held_out: Sequence[int], val_trials: int, seed: int, fold: int) -> dict[str, list[int]]:
+def fold_split(
+    trials: Sequence[int], held_out: Sequence[int], val_trials: int, seed: int, fold: int
+) -> dict[str, list[int]]:
     """The split of one fold: its held-out trials are the test split; validation is drawn from the rest.
 
     Raises:
@@ -82,7 +84,9 @@ def fold_split(trials: Sequence[int], held_out: Sequence[int], val_trials: int, 
     """
     pool = sorted(set(trials) - set(held_out))
     if not 0 < val_trials < len(pool):
-        raise DatasetError(f"--val_trials must lie in [1, {len(pool) - 1}] (a fold's training trials), got {val_trials}")
+        raise DatasetError(
+            f"--val_trials must lie in [1, {len(pool) - 1}] (a fold's training trials), got {val_trials}"
+        )
     val = sorted(int(t) for t in np.random.default_rng([seed, fold]).permutation(pool)[:val_trials])
     train = [t for t in pool if t not in val]
     return {"train_trials": train, "val_trials": val, "test_trials": sorted(held_out)}

@@ -67,7 +67,8 @@ def collect(cv: CrossValidation) -> tuple[Predictions, dict[int, Deferral], dict
                 raise DatasetError(f"fold {fold}: the blanked run predicted other windows than the model")
             deferral = choose_deferral(_load(cv, fold, "blank", "val"), REFERENCE, WORST_LIMIT)
             test = test.with_pose("blank", blank.poses["model"])
-            test = test.with_pose("blank_deferred", deferral.apply(blank.poses["model"], blank.poses[REFERENCE], blank.std))
+            deferred = deferral.apply(blank.poses["model"], blank.poses[REFERENCE], blank.std)
+            test = test.with_pose("blank_deferred", deferred)
         parts.append(test)
     return concatenate(parts), deferrals, held
 
@@ -133,14 +134,17 @@ def _pct(value: float) -> str:
 
 def format_summary(records: Sequence[Mapping[str, Any]], steps: Sequence[int]) -> list[str]:
     """The out-of-fold table: one line per step and predictor."""
-    header = ["step", "predictor", "error (mm)", "vs last_command", "95% CI (trials)", "worst trial", "trials won", "band"]
+    header = ["step", "predictor", "error (mm)", "vs last_command", "95% CI (trials)", "worst trial", "trials won",
+              "band"]  # fmt: skip
     rows = []
     for step in steps:
         for r in (r for r in records if r["step"] == step):
             worst = f"{_pct(r['worst_change'])} ({r['worst_trial']})"
             if r["worst_change"] > WORST_LIMIT:
                 worst = f"**{worst}**"
-            band = f"{r['cover']:.1f}% (lowest {r['cover_lowest']:.1f}%, {r['cover_lowest_trial']})" if "cover" in r else ""
+            band = ""
+            if "cover" in r:
+                band = f"{r['cover']:.1f}% (lowest {r['cover_lowest']:.1f}%, {r['cover_lowest_trial']})"
             rows.append([
                 str(step), r["predictor"], f"{r['error_mm']:.4g}", _pct(r["change"]),
                 f"{_pct(r['ci_low'])} .. {_pct(r['ci_high'])}", worst, f"{100 * r['won']:.0f}%", band,
@@ -201,7 +205,10 @@ def write_report(cv: CrossValidation) -> str:
 
 
 def _trial_lines(
-    table: Mapping[int, Mapping[str, Sequence[float]]], steps: Sequence[int], models: Sequence[str], fold_of: Mapping[int, int]
+    table: Mapping[int, Mapping[str, Sequence[float]]],
+    steps: Sequence[int],
+    models: Sequence[str],
+    fold_of: Mapping[int, int],
 ) -> list[str]:
     header = ["trial", "fold", *(f"{REFERENCE} h{s} (mm)" for s in steps)]
     header += [f"{name} h{s}" for name in models for s in steps]
@@ -244,7 +251,7 @@ def _plots(
     models: Sequence[str],
 ) -> None:
     trials = sorted(table)
-    changes = np.array([[table[t]["model"][i] / table[t][REFERENCE][i] - 1.0 for i in range(len(steps))] for t in trials])
+    changes = np.array([np.divide(table[t]["model"], table[t][REFERENCE]) - 1.0 for t in trials])  # (T, S)
     title = f"{cv.source}: each trial out of fold ({cv.folds} folds)"
     plot_change_by_trial(trials, 100 * changes, steps, cv.out / "cv_change_by_trial.png", title, 100 * WORST_LIMIT)
     curves, intervals = {}, {}
@@ -253,7 +260,8 @@ def _plots(
         curves[name] = sums.sum(0) / counts.sum(0)
         if name in models:
             intervals[name] = bootstrap_ratio(sums, counts)
-    plot_error_with_interval(curves, intervals, cv.out / "cv_error_by_horizon.png", f"{cv.source}: out of fold, 95% interval over trials")
+    title = f"{cv.source}: out of fold, 95% interval over trials"
+    plot_error_with_interval(curves, intervals, cv.out / "cv_error_by_horizon.png", title)
 
 
 def _ranges(numbers: Sequence[int]) -> str:

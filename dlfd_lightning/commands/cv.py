@@ -66,7 +66,9 @@ def run(args: Sequence[str]) -> None:
     )
     parser.add_argument("--blank", action="store_true", help="also train on blanked images: what the images add")
     parser.add_argument(
-        "--encoder_config", default=None, help="the fit config of the encoder to retrain per fold (default: its zoo entry's)"
+        "--encoder_config",
+        default=None,
+        help="the fit config of the encoder to retrain in every fold (default: its zoo entry's config.yaml)",
     )
     parser.add_argument("--out", default=None, help="output folder (default outputs/cv/<config name>)")
     ns, rest = parser.parse_known_args(list(args))
@@ -82,7 +84,7 @@ def run(args: Sequence[str]) -> None:
     if ns.trials is not None:
         trials = parse_trials(ns.trials)
     elif all(isinstance(v, list) for v in listed):
-        trials = sorted({t for part in listed for t in part})
+        trials = sorted({int(t) for part in listed for t in (part or [])})
     else:
         trials = list(data.get("trials") or available_trials(Path(data.get("root", "data/synthetic"))))
     val_trials = ns.val_trials

@@ -129,7 +129,8 @@ def plot_error_by_size(
     keys = [key for key in next(iter(by_size.values())) if key.split("@")[0] == "pos_mm"]
     fig, axes = plt.subplots(1, len(keys), figsize=(3.6 * len(keys) + 1.0, 3.8), dpi=120, squeeze=False)
     for ax, key in zip(axes[0], keys, strict=True):
-        ax.plot(sizes, [by_size[str(k)][key] for k in sizes], label="ensemble", **{"marker": "o", **LINE_STYLES["model"]})
+        style = {"marker": "o", **LINE_STYLES["model"]}
+        ax.plot(sizes, [by_size[str(k)][key] for k in sizes], label="ensemble", **style)
         for name, values in (baselines or {}).items():
             if key in values:
                 ax.axhline(values[key], label=name, **LINE_STYLES.get(name, {"color": "black", "linestyle": "--"}))
@@ -228,7 +229,8 @@ def plot_transfer(
             ax.plot(*zip(*points, strict=True), marker="o", label=name, color=colours.get(name))
         flat = {name: figures[key] for name, k, figures in rows if k == 0 and key in figures}
         # the axis spans the learned rows and the best baseline; a baseline far above is named, not drawn
-        shown = [f[key] for _, k, f in rows if k > 0 and key in f] + [v for n, v in flat.items() if n not in LINE_STYLES]
+        shown = [f[key] for _, k, f in rows if k > 0 and key in f]
+        shown += [v for n, v in flat.items() if n not in LINE_STYLES]
         best_baseline = min((v for n, v in flat.items() if n in LINE_STYLES), default=max(shown, default=1.0))
         top = 1.04 * max([*shown, best_baseline])
         for name, value in flat.items():
