@@ -116,7 +116,7 @@ def test_an_encoder_checkpoint_needs_its_recipe(tmp_path: Path) -> None:
     one_stage = read_fit_config(REPO / "configs" / "quickstart.yaml", "--config")
     assert encoder_recipe(one_stage, None, "--config") is None
     (tmp_path / "bad.yaml").write_text("trainer: {}\n")
-    with pytest.raises(DatasetError, match="bad.yaml: not a fit config"):
+    with pytest.raises(DatasetError, match=r"bad\.yaml: not a fit config"):
         read_fit_config(tmp_path / "bad.yaml", "--config")
 
 
@@ -176,7 +176,7 @@ def test_predictions_round_trip_and_bad_files(tmp_path: Path) -> None:
     np.testing.assert_array_equal(back.mask, pred.mask)
     assert not list(tmp_path.glob("*.part"))
     (tmp_path / "bad.npz").write_bytes(b"not numpy")
-    with pytest.raises(DatasetError, match="bad.npz: not a predictions file"):
+    with pytest.raises(DatasetError, match=r"bad\.npz: not a predictions file"):
         Predictions.load(tmp_path / "bad.npz")
 
 
@@ -229,7 +229,7 @@ def test_the_report_from_the_folds_predictions(tmp_path: Path) -> None:
     trials = list(range(1, 10))
     cv = CrossValidation(config={}, encoder=None, trials=tuple(trials), folds=3, seed=0, val_trials=2, blank=False,
                          out=tmp_path, source="recipe.yaml")  # fmt: skip
-    with pytest.raises(DatasetError, match="fold 0: .* is missing"):
+    with pytest.raises(DatasetError, match=r"fold 0: .* is missing"):
         collect(cv)
     for k, held in enumerate(outer_folds(trials, 3, 0)):
         split = fold_split(trials, held, 2, 0, k)
@@ -237,7 +237,7 @@ def test_the_report_from_the_folds_predictions(tmp_path: Path) -> None:
         make_predictions(split["val_trials"], seed=10 + k).save(predictions_path(tmp_path, k, "model", "val"))
         make_predictions(held, seed=20 + k).save(predictions_path(tmp_path, k, "model", "test"))
     text = write_report(cv)
-    pred, deferrals, held = collect(cv)
+    pred, _, held = collect(cv)
     assert sorted(np.unique(pred.trial)) == trials  # every trial once, by its own fold
     _, sums, _ = trial_sums(pred, "model")
     _, ref, _ = trial_sums(pred, "last_command")

@@ -1,4 +1,4 @@
-"""``python -m dlfd_lightning cv`` end to end on the tiny data: no held-out trial reaches its fold, a killed fold resumes.
+"""``cv`` end to end on the tiny data: no held-out trial reaches its fold, a killed fold resumes.
 
 Slow: every fold trains an encoder and a recurrent head through the real CLI.
 """
@@ -103,7 +103,8 @@ def test_a_held_out_trial_never_reaches_its_fold(first_run: Path, tiny_root: Pat
     test_b = Predictions.load(predictions_path(out, 0, "model", "test")).select([held[0]])
     assert not np.array_equal(test_a.true, test_b.true)
     other = next(k for k, trials in enumerate(outer_folds(TRIALS, FOLDS, 0)) if held[0] not in trials)
-    assert any(not torch.equal(v, weights(out, other, "model")[k]) for k, v in weights(first_run, other, "model").items())
+    trained_on_it = weights(out, other, "model")
+    assert any(not torch.equal(v, trained_on_it[k]) for k, v in weights(first_run, other, "model").items())
 
 
 def test_a_killed_fold_resumes_and_finished_folds_are_kept(
