@@ -18,6 +18,7 @@ from helpers import REPO
 
 from dlfd_lightning.apps.cv_config import outer_folds, predictions_path
 from dlfd_lightning.apps.runs import read_row
+from dlfd_lightning.core.errors import DatasetError
 from dlfd_lightning.evaluation.out_of_fold import Predictions
 from dlfd_lightning.io.checkpoints import read_checkpoint
 from dlfd_lightning.main import main
@@ -142,3 +143,23 @@ def test_another_recipe_in_the_same_folder_is_refused(
         main(cv_args(tiny_root, first_run, "--seed", "1"))
     assert exit_info.value.code == 2
     assert "holds a cross-validation measured with other seed" in capsys.readouterr().err
+
+
+def test_a_stage_2_variant_reads_the_folds_encoders(first_run: Path, tiny_root: Path, tmp_path: Path) -> None:
+    out = tmp_path / "variant"
+    main(cv_args(tiny_root, out, "--encoders_from", str(first_run), "--model.init_args.hidden", "[8]"))
+    assert not (out / "rows" / "fold-0-encoder.json").exists()  # no encoder trained
+    for k in range(FOLDS):
+        config = yaml.safe_load((out / f"fold-{k}" / "model" / "config.yaml").read_text())
+        encoder = read_row(first_run, f"fold-{k}-encoder")
+        assert encoder is not None and config["data"]["frames"]["encoder_ckpt"] == encoder["checkpoint"]
+    assert (out / "cv.md").is_file()
+    with pytest.raises(DatasetError, match="its folds differ"):
+        run_cv_args(cv_args(tiny_root, tmp_path / "other", "--encoders_from", str(first_run), "--seed", "1"))
+
+
+def run_cv_args(args: list[str]) -> None:
+    """The command's own code, its errors raised rather than printed."""
+    from dlfd_lightning.commands.cv import run
+
+    run(args[1:])

@@ -7,7 +7,8 @@ statistics. A two-stage recipe (a frozen encoder's features) retrains its encode
 encoder's own recipe: the zoo's encoder saw trials that are held out in some fold. Every run is the command
 line's ``fit`` in ``<out>/fold-<k>/<row>/``:
 
-- ``encoder``: stage 1 on the fold's split (two-stage recipes only);
+- ``encoder``: stage 1 on the fold's split (two-stage recipes only; ``--encoders_from DIR`` reads each fold's
+  from an earlier cross-validation of the same folds instead, so a stage-2 variant trains its heads alone);
 - ``model``: the recipe, its encoder this fold's;
 - ``blank``: the recipe on zero frames (or zero features), the images' ablation (``--blank``).
 
@@ -21,6 +22,7 @@ epoch (an ensemble member by member).
 from __future__ import annotations
 
 import copy
+import json
 import logging
 from pathlib import Path
 from typing import Any
@@ -32,6 +34,7 @@ from dlfd_lightning.apps.cv_config import STAGES, CrossValidation, fold_split, o
 from dlfd_lightning.apps.cv_report import write_report
 from dlfd_lightning.apps.runs import claim, fit_run, read_row, write_row
 from dlfd_lightning.core import constants as K
+from dlfd_lightning.core.errors import DatasetError
 from dlfd_lightning.datamodules.dlfd import DLfDDataModule
 from dlfd_lightning.datamodules.settings import flatten_settings, group_settings
 from dlfd_lightning.evaluation.baselines import BASELINES
@@ -105,6 +108,27 @@ def _run(cv: CrossValidation, fold: int, row: str, config: dict[str, Any]) -> di
     return done
 
 
+def borrowed_encoder(cv: CrossValidation, fold: int) -> str:
+    """The checkpoint of fold ``fold``'s encoder in the cross-validation ``cv.encoders_from``.
+
+    Raises:
+        DatasetError: If that folder is not a cross-validation of the same folds, or the fold's encoder has
+            not finished there.
+    """
+    source = Path(cv.encoders_from or "")
+    claim_path = source / "cv.json"
+    if not claim_path.is_file():
+        raise DatasetError(f"--encoders_from {source}: no cross-validation there (no cv.json)")
+    earlier = json.loads(claim_path.read_text())
+    differs = [k for k, v in cv.folds_of().items() if earlier.get(k) != v]
+    if differs:
+        raise DatasetError(f"--encoders_from {source}: its folds differ ({', '.join(differs)}; see {claim_path})")
+    row = read_row(source, f"fold-{fold}-encoder")
+    if row is None:
+        raise DatasetError(f"--encoders_from {source}: fold {fold}'s encoder has not finished there")
+    return str(row["checkpoint"])
+
+
 def run_cv(cv: CrossValidation) -> list[dict[str, Any]]:
     """Run every fold's runs not yet finished, predict their windows, then write the report; returns the rows.
 
@@ -117,7 +141,9 @@ def run_cv(cv: CrossValidation) -> list[dict[str, Any]]:
         split = fold_split(cv.trials, held_out, cv.val_trials, cv.seed, fold)
         folder = cv.out / f"fold-{fold}"
         extra: dict[str, Any] = {}
-        if cv.encoder is not None:
+        if cv.encoders_from is not None:
+            extra["encoder_ckpt"] = borrowed_encoder(cv, fold)
+        elif cv.encoder is not None:
             encoder = _run(cv, fold, "encoder", fold_config(dict(cv.encoder), split, folder / "encoder"))
             extra["encoder_ckpt"] = encoder["checkpoint"]
             rows.append(encoder)

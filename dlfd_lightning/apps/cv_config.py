@@ -37,6 +37,9 @@ class CrossValidation:
         blank: Also train the recipe on blanked images (zero frames or features): the images' ablation.
         out: The output folder.
         source: Where the recipe came from, for messages.
+        encoders_from: An earlier cross-validation's folder whose fold encoders this one reads instead of
+            training its own (the same trials, folds, seed and validation trials): a stage-2 variant of a
+            recipe costs its heads alone.
     """
 
     config: Mapping[str, Any]
@@ -48,6 +51,7 @@ class CrossValidation:
     blank: bool
     out: Path
     source: str
+    encoders_from: Path | None = None
 
     def settings(self) -> dict[str, Any]:
         """What every row of the output folder is measured with (the folder's claim)."""
@@ -58,7 +62,12 @@ class CrossValidation:
             "folds": self.folds,
             "seed": self.seed,
             "val_trials": self.val_trials,
+            "encoders_from": str(self.encoders_from) if self.encoders_from is not None else None,
         }
+
+    def folds_of(self) -> dict[str, Any]:
+        """What makes two cross-validations' folds the same: the trials, folds, seed and validation trials."""
+        return {k: v for k, v in self.settings().items() if k in ("trials", "folds", "seed", "val_trials")}
 
 
 def predictions_path(out: Path, fold: int, row: str, stage: str) -> Path:

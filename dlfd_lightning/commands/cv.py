@@ -70,6 +70,11 @@ def run(args: Sequence[str]) -> None:
         default=None,
         help="the fit config of the encoder to retrain in every fold (default: its zoo entry's config.yaml)",
     )
+    parser.add_argument(
+        "--encoders_from",
+        default=None,
+        help="an earlier cv folder of the same folds: read each fold's encoder from it instead of training one",
+    )
     parser.add_argument("--out", default=None, help="output folder (default outputs/cv/<config name>)")
     ns, rest = parser.parse_known_args(list(args))
     if len(rest) % 2 or not all(k.startswith("--") for k in rest[::2]):
@@ -100,5 +105,6 @@ def run(args: Sequence[str]) -> None:
         blank=ns.blank,
         out=Path(ns.out or f"outputs/cv/{Path(ns.config).stem}"),
         source=Path(ns.config).name,
+        encoders_from=Path(ns.encoders_from) if ns.encoders_from else None,
     )
     run_cv(cv)
