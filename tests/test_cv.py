@@ -22,7 +22,14 @@ from dlfd_lightning.core.errors import DatasetError
 from dlfd_lightning.datamodules.settings import flatten_settings
 from dlfd_lightning.evaluation.bands import Z95
 from dlfd_lightning.evaluation.deferral import Deferral, choose_deferral
-from dlfd_lightning.evaluation.out_of_fold import Predictions, band_cover, bootstrap_ratio, change, trial_sums
+from dlfd_lightning.evaluation.out_of_fold import (
+    Predictions,
+    band_cover,
+    bootstrap_ratio,
+    change,
+    trial_motion,
+    trial_sums,
+)
 
 REPO = Path(__file__).resolve().parents[1]
 H = 3
@@ -163,6 +170,24 @@ def test_band_cover_by_hand() -> None:
     assert trials.tolist() == [1, 2] and 0 < expected <= 100
     with pytest.raises(DatasetError, match="no band"):
         band_cover(Predictions(pred.trial, pred.t, pred.true, pred.mask, pred.poses))
+
+
+def test_speed_and_lead_from_the_baselines() -> None:
+    pred = make_predictions([1, 2])
+    cur = pred.true[:, 0].copy()  # d[t]
+    prev = cur.copy()
+    prev[:, 4:] -= [0.3, 0.0, 0.4]  # d[t-1]: a step of 0.5 mm
+    sent = cur.copy()
+    sent[:, 4:] += [0.0, 1.2, 0.0]  # f[t-1]: 1.2 mm ahead of the pose
+    poses = {
+        "persistence": np.repeat(cur[:, None], H, 1),
+        "constant_velocity": np.repeat((2 * cur - prev)[:, None], H, 1),
+        "last_command": np.repeat((sent + cur - prev)[:, None], H, 1),
+    }
+    trials, speed, lead = trial_motion(Predictions(pred.trial, pred.t, pred.true, pred.mask, poses))
+    assert trials.tolist() == [1, 2]
+    np.testing.assert_allclose(speed, 0.5)
+    np.testing.assert_allclose(lead, 1.2)  # f[t-1] - d[t]: the lead of the command over the pose
 
 
 def test_predictions_round_trip_and_bad_files(tmp_path: Path) -> None:

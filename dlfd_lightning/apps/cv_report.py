@@ -30,7 +30,14 @@ from dlfd_lightning.evaluation.baselines import BASELINES
 from dlfd_lightning.evaluation.cv_plots import plot_change_by_trial, plot_error_with_interval
 from dlfd_lightning.evaluation.deferral import Deferral, choose_deferral
 from dlfd_lightning.evaluation.metrics import reported_steps
-from dlfd_lightning.evaluation.out_of_fold import Predictions, band_cover, bootstrap_ratio, concatenate, trial_sums
+from dlfd_lightning.evaluation.out_of_fold import (
+    Predictions,
+    band_cover,
+    bootstrap_ratio,
+    concatenate,
+    trial_motion,
+    trial_sums,
+)
 
 log = logging.getLogger(__name__)
 
@@ -175,7 +182,7 @@ def write_report(cv: CrossValidation) -> str:
         "## Folds",
         "",
         *markdown_table(
-            ["fold", "held out", "validation", "deferral trust at " + ", ".join(map(str, steps))],
+            ["fold", "held out", "validation", "deferral trust/kappa at steps " + ", ".join(map(str, steps))],
             [
                 [
                     str(k),
@@ -191,7 +198,10 @@ def write_report(cv: CrossValidation) -> str:
         "",
         "## Trial by trial",
         "",
-        *_trial_lines(trials_table, steps, models, fold_of),
+        "Each trial's Arm 2 speed (mm per sample) and the lead of the command over the pose (mm), means over "
+        "its windows; the last_command error, then each model's change against it (and the band's coverage).",
+        "",
+        *_trial_lines(trials_table, steps, models, fold_of, describe_trials(pred, steps)),
         "",
         "![change by trial](cv_change_by_trial.png)",
         "![error by horizon](cv_error_by_horizon.png)",
@@ -204,18 +214,35 @@ def write_report(cv: CrossValidation) -> str:
     return text
 
 
+def describe_trials(pred: Predictions, steps: Sequence[int]) -> dict[str, dict[int, str]]:
+    """Columns that describe each trial: its speed, its command's lead, the band's coverage at ``steps``."""
+    trials, speed, lead = trial_motion(pred)
+    columns = {
+        "speed": {int(t): f"{v:.3g}" for t, v in zip(trials, speed, strict=True)},
+        "lead": {int(t): f"{v:.3g}" for t, v in zip(trials, lead, strict=True)},
+    }
+    if pred.std is not None:
+        _, cover_trials, cover = band_cover(pred)
+        for step in steps:
+            column = {int(t): f"{c:.0f}%" for t, c in zip(cover_trials, cover[:, step - 1], strict=True)}
+            columns[f"band h{step}"] = column
+    return columns
+
+
 def _trial_lines(
     table: Mapping[int, Mapping[str, Sequence[float]]],
     steps: Sequence[int],
     models: Sequence[str],
     fold_of: Mapping[int, int],
+    columns: Mapping[str, Mapping[int, str]],
 ) -> list[str]:
-    header = ["trial", "fold", *(f"{REFERENCE} h{s} (mm)" for s in steps)]
+    header = ["trial", "fold", *columns, *(f"{REFERENCE} h{s} (mm)" for s in steps)]
     header += [f"{name} h{s}" for name in models for s in steps]
     rows = []
     for trial, values in sorted(table.items()):
         ref = values[REFERENCE]
-        cells = [str(trial), str(fold_of[trial]), *(f"{v:.4g}" for v in ref)]
+        cells = [str(trial), str(fold_of[trial]), *(column[trial] for column in columns.values())]
+        cells += [f"{v:.4g}" for v in ref]
         cells += [_pct(values[name][i] / ref[i] - 1.0) for name in models for i in range(len(steps))]
         rows.append(cells)
     return markdown_table(header, rows)

@@ -9,7 +9,8 @@ every figure below is computed from them after the folds ran, and a new figure n
 * :func:`change`: the pooled mean error of a predictor against a reference's on the same labels, ``m / r - 1``;
 * :func:`bootstrap_ratio`: the paired bootstrap interval over trials of a pooled ratio: of that change (trials
   drawn with replacement, the model and the reference on the same draw), or of a mean error;
-* :func:`band_cover`: the calibrated band's coverage of the position elements, per trial and step.
+* :func:`band_cover`: the calibrated band's coverage of the position elements, per trial and step;
+* :func:`trial_motion`: each trial's speed and the command's lead over the pose: what a losing trial is like.
 """
 
 from __future__ import annotations
@@ -157,6 +158,23 @@ def bootstrap_ratio(
     tail = (1.0 - level) / 2.0
     low, high = np.quantile(ratios, [tail, 1.0 - tail], axis=0)
     return low, high
+
+
+def trial_motion(pred: Predictions) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Each trial's mean speed of Arm 2 and the mean lead of its command over its pose, from the baselines.
+
+    At step 1 the baselines give them without the raw kinematics: ``constant_velocity - persistence`` is the
+    last measured step ``d[t] - d[t-1]`` and ``last_command - constant_velocity`` the lead ``f[t-1] - d[t]``.
+
+    Returns:
+        (T,) the trials, (T,) the mean speed (mm per sample), (T,) the mean lead (mm).
+    """
+    step = pred.poses["constant_velocity"][:, 0, POS_SLICE] - pred.poses["persistence"][:, 0, POS_SLICE]
+    lead = pred.poses["last_command"][:, 0, POS_SLICE] - pred.poses["constant_velocity"][:, 0, POS_SLICE]
+    trials = np.unique(pred.trial)
+    speed = np.array([np.linalg.norm(step[pred.trial == t], axis=-1).mean() for t in trials])
+    leads = np.array([np.linalg.norm(lead[pred.trial == t], axis=-1).mean() for t in trials])
+    return trials, speed, leads
 
 
 def band_cover(pred: Predictions, name: str = "model") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
