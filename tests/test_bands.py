@@ -159,3 +159,54 @@ def test_calibration_uses_validation_labels_that_exist_and_elements_with_a_band(
     assert scale is not None
     assert float(scale[0, 4]) == pytest.approx(1.0 / Z95)  # from the 20 existing labels only
     assert float(scale[0, 5]) == 1.0  # no band, no ratios: unchanged
+
+
+def _deferral_windows(overshoot: float, trials: int = 4, per_trial: int = 30) -> dict[str, torch.Tensor]:
+    """Windows of a few trials: labels, the baseline off them, the model at ``overshoot`` times its error."""
+    gen = torch.Generator().manual_seed(0)
+    n = trials * per_trial
+    true = torch.zeros(n, 2, 7, dtype=torch.float64)
+    true[..., 0] = 1.0
+    true[..., 4:] = torch.randn(n, 2, 3, generator=gen, dtype=torch.float64)
+    ref = true.clone()
+    ref[..., 4:] += torch.randn(n, 2, 3, generator=gen, dtype=torch.float64)
+    model = true + overshoot * (ref - true)
+    std = torch.full((n, 2, 7), 0.5, dtype=torch.float64)
+    trial = torch.arange(trials).repeat_interleave(per_trial)
+    return {"pose": model, "std": std, "true": true, "ref": ref, "trial": trial}
+
+
+@pytest.mark.parametrize(("overshoot", "trust"), [(2.0, 0.0), (0.0, 1.0)])
+def test_a_band_that_defers_chooses_on_the_validation_windows(overshoot: float, trust: float) -> None:
+    w = _deferral_windows(overshoot)
+    bands = Bands(horizon=2)
+    bands.enable_deferral()
+    assert bands.defers and "trust" in bands.state_dict()
+    # before calibration the model's poses pass unchanged
+    assert torch.equal(bands.defer(w["pose"], w["ref"], w["std"]), w["pose"])
+    bands.fit_on_validation = True
+    mask = torch.ones(len(w["trial"]), 2, dtype=torch.bool)
+    for part in torch.arange(len(w["trial"])).chunk(3):  # over batches
+        bands.update(
+            "val", w["pose"][part], w["std"][part], w["true"][part], mask[part], w["ref"][part], w["trial"][part]
+        )
+    bands.finish_fit()
+    assert bands.deferral().trust == (trust, trust)
+    deferred = bands.defer(w["pose"], w["ref"], bands.band_std(w["std"]))
+    if trust == 0.0:  # the model overshoots everywhere: it defers, and is the baseline exactly
+        assert torch.equal(deferred, w["ref"])
+    else:  # the model is the labels: kept
+        torch.testing.assert_close(deferred[..., 4:], w["pose"][..., 4:])
+    # the band is fitted around the deferred poses: it covers 95% of them
+    inside = (deferred - w["true"]).abs()[..., 4:] <= Z95 * bands.band_std(w["std"])[..., 4:]
+    assert 0.94 <= float(inside.double().mean()) <= 0.99
+
+
+def test_a_band_that_does_not_defer_keeps_the_models_poses() -> None:
+    w = _deferral_windows(2.0)
+    bands = Bands(horizon=2)
+    assert not bands.defers and "trust" not in bands.state_dict()
+    bands.fit_on_validation = True
+    bands.update("val", w["pose"], w["std"], w["true"], torch.ones(len(w["trial"]), 2, dtype=torch.bool))
+    bands.finish_fit()
+    assert torch.equal(bands.defer(w["pose"], w["ref"], w["std"]), w["pose"])

@@ -40,6 +40,8 @@ POS_SLICE: Final = slice(4, 7)
 POSE_NAMES: Final = ("qx", "qy", "qz", "qw", "x", "y", "z")
 
 # Statistics ------------------------------------------------------------------------------------------------
+Z95: Final = 1.959963984540054
+"""The two-sided 95% quantile of the standard normal: a band is ``mean +- Z95 * std``."""
 MIN_STD: Final = 1e-9
 """A spread below this is none: the element is constant in training (the orientation part of the target is:
 the commanded rotation equals the current one). Its standardised value is 0, and a residual there is 0."""

@@ -19,17 +19,18 @@ from __future__ import annotations
 import math
 from typing import cast
 
+import numpy as np
 import torch
 from torch import Tensor, nn
 from torchmetrics import Metric
 from torchmetrics.utilities.distributed import gather_all_tensors
 
-from dlfd_lightning.core.constants import POS_SLICE, POSE_DIM
+from dlfd_lightning.core.constants import POS_SLICE, POSE_DIM, Z95
 from dlfd_lightning.core.distributed import is_distributed
+from dlfd_lightning.evaluation.deferral import Deferral, choose_deferral
 from dlfd_lightning.evaluation.metrics import step_key
+from dlfd_lightning.evaluation.out_of_fold import Predictions
 
-Z95 = 1.959963984540054
-"""The two-sided 95% quantile of the standard normal: the band is ``mean +- Z95 * std``."""
 LEVEL = 0.95
 BAND_METRICS = ("cover95", "width_mm", "nll")
 CALIBRATED_SUFFIX = "_cal"
@@ -123,6 +124,11 @@ class Bands(nn.Module):
     reported raw and calibrated (``cover95`` beside ``cover95_cal``). With :attr:`fit_on_validation` set, the
     next validation epoch collects its normalised errors and fits the scale at its end (see :func:`fit_band_scale`).
 
+    After :meth:`enable_deferral` the same calibration also chooses how much of the model's correction to its
+    baseline to keep per step (:func:`~dlfd_lightning.evaluation.deferral.choose_deferral`, on the validation
+    trials: every trial within 5% of the baseline where a setting allows it), kept in the ``trust`` and
+    ``kappa`` buffers; the band's scale is then fitted around the deferred poses, and :meth:`defer` applies it.
+
     Args:
         horizon: steps H.
     """
@@ -144,6 +150,32 @@ class Bands(nn.Module):
         self.fit_on_validation = False
         self._ratios: list[Tensor] = []
         self._counted: list[Tensor] = []
+        self._windows: list[dict[str, Tensor]] = []  # what the deferral is chosen on (with enable_deferral)
+
+    def enable_deferral(self) -> None:
+        """Choose a deferral toward the baseline at the next calibration, and apply it once chosen."""
+        self.register_buffer("trust", torch.ones(self.horizon, dtype=torch.float64))
+        self.register_buffer("kappa", torch.zeros(self.horizon, dtype=torch.float64))
+
+    @property
+    def defers(self) -> bool:
+        """Whether this band's task defers toward its baseline (see :meth:`enable_deferral`)."""
+        return hasattr(self, "trust")
+
+    def deferral(self) -> Deferral:
+        """The deferral chosen at calibration (the identity before, or without :meth:`enable_deferral`)."""
+        if not self.defers:
+            return Deferral.identity(self.horizon)
+        trust = cast(Tensor, self.trust)
+        kappa = cast(Tensor, self.kappa)
+        return Deferral(tuple(trust.tolist()), tuple(kappa.tolist()))
+
+    def defer(self, pose: Tensor, reference: Tensor, std: Tensor) -> Tensor:
+        """(B, H, 7) poses, the baseline's and the band's std -> the poses with the chosen deferral applied."""
+        if not self.defers or not bool(self.calibrated):
+            return pose
+        deferred = self.deferral().apply(*(x.detach().double().cpu().numpy() for x in (pose, reference, std)))
+        return torch.from_numpy(deferred).to(pose.device, pose.dtype)
 
     def _metric(self, stage: str, kind: str) -> BandErrors:
         return cast(BandErrors, cast(nn.ModuleDict, self.metrics[stage])[kind])
@@ -152,8 +184,21 @@ class Bands(nn.Module):
         """(B, H, 7) raw std -> the std the band uses: calibrated if :attr:`calibrated`."""
         return std * self.scale.to(std.device) if bool(self.calibrated) else std
 
-    def update(self, stage: str, pred_pose: Tensor, std: Tensor, true_pose: Tensor, mask: Tensor) -> None:
-        """Score a batch's raw (and, once calibrated, calibrated) band; collect its ratios when fitting."""
+    def update(
+        self,
+        stage: str,
+        pred_pose: Tensor,
+        std: Tensor,
+        true_pose: Tensor,
+        mask: Tensor,
+        reference: Tensor | None = None,
+        trial: Tensor | None = None,
+    ) -> None:
+        """Score a batch's raw (and, once calibrated, calibrated) band; collect its ratios when fitting.
+
+        A band that defers also collects the windows (with the ``reference`` poses and each window's ``trial``)
+        its deferral is chosen on.
+        """
         self._metric(stage, "raw").update(pred_pose, std, true_pose, mask)
         if bool(self.calibrated):
             self._metric(stage, "cal").update(pred_pose, self.band_std(std), true_pose, mask)
@@ -163,6 +208,12 @@ class Bands(nn.Module):
             ratio = (pred_pose - true_pose).abs().to(torch.float64) / torch.where(counted, sigma, 1.0)
             self._ratios.append(ratio.cpu())
             self._counted.append(counted.cpu())
+            if self.defers:
+                if reference is None or trial is None:
+                    raise ValueError("a band that defers is calibrated with the reference poses and the trials")
+                window = {"pose": pred_pose, "std": std, "true": true_pose, "mask": mask, "ref": reference}
+                self._windows.append({k: v.detach().double().cpu() for k, v in window.items()})
+                self._windows[-1]["trial"] = trial.detach().cpu()
 
     def finish_fit(self) -> Tensor | None:
         """At the end of a validation epoch with :attr:`fit_on_validation`: fit, store and return the scale."""
@@ -176,11 +227,38 @@ class Bands(nn.Module):
             ratios = torch.cat(gather_all_tensors(ratios.to(device))).cpu()
             counted = torch.cat(gather_all_tensors(counted.to(device, torch.uint8))).cpu().bool()
         scale = fit_band_scale(ratios, counted)
+        if self.defers:
+            scale = self._fit_deferral(scale)
         self.scale.copy_(scale)
         self.calibrated.fill_(True)
         self.fit_on_validation = False
-        self._ratios, self._counted = [], []
+        self._ratios, self._counted, self._windows = [], [], []
         return scale
+
+    def _fit_deferral(self, scale: Tensor) -> Tensor:
+        """Choose the deferral on the collected windows (their calibrated band), then refit the scale around it."""
+        windows = {k: torch.cat([w[k] for w in self._windows]) for k in self._windows[0]}
+        if is_distributed():
+            device = self.scale.device
+            windows = {k: torch.cat(gather_all_tensors(v.to(device))).cpu() for k, v in windows.items()}
+        std = windows["std"] * scale  # (N, H, 7) the calibrated band
+        found = Predictions(
+            windows["trial"].numpy(),
+            np.zeros(len(windows["trial"]), dtype=np.int64),
+            windows["true"].numpy(),
+            windows["mask"].bool().numpy(),
+            {"model": windows["pose"].numpy(), "reference": windows["ref"].numpy()},
+            std.numpy(),
+        )
+        chosen = choose_deferral(found, "reference")
+        trust, kappa = cast(Tensor, self.trust), cast(Tensor, self.kappa)
+        trust.copy_(torch.tensor(chosen.trust, dtype=torch.float64))
+        kappa.copy_(torch.tensor(chosen.kappa, dtype=torch.float64))
+        deferred = torch.from_numpy(chosen.apply(found.poses["model"], found.poses["reference"], found.std))
+        sigma = windows["std"]
+        counted = windows["mask"].bool()[..., None] & (sigma > 0)
+        ratios = (deferred - windows["true"]).abs() / torch.where(counted, sigma, 1.0)
+        return fit_band_scale(ratios, counted)
 
     def compute(self, stage: str, steps: list[int]) -> dict[str, float]:
         """The stage's band metrics at the 1-based ``steps``, then reset: ``cover95``, ``cover95@5``, ...

@@ -21,9 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
-from dlfd_lightning.core.constants import POS_SLICE
+from dlfd_lightning.core.constants import POS_SLICE, Z95
 from dlfd_lightning.core.errors import DatasetError
-from dlfd_lightning.evaluation.bands import Z95
 
 
 @dataclasses.dataclass(frozen=True)

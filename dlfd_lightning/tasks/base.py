@@ -185,9 +185,11 @@ class PoseTask(ModelParts, CheckpointCompat, pl.LightningModule):
             loss = loss + value
         if evaluating:
             pose = self.predict_pose(batch, output)  # (B, H, 7)
-            self.update_metrics(stage, batch, pose)
             if std is not None and self.bands is not None:
-                self.bands.update(stage, pose, std, batch[K.NEXT_POSE], batch[K.TARGET_MASK])
+                reference = self.reference(batch)
+                self.bands.update(stage, pose, std, batch[K.NEXT_POSE], batch[K.TARGET_MASK], reference, batch[K.TRIAL])
+                pose = self.bands.defer(pose, reference, self.bands.band_std(std))  # the model itself once chosen
+            self.update_metrics(stage, batch, pose)
         return loss
 
     def update_metrics(self, stage: str, batch: dict[str, Tensor], pred_pose: Tensor) -> None:
@@ -216,7 +218,9 @@ class PoseTask(ModelParts, CheckpointCompat, pl.LightningModule):
         if self.bands is None:
             return {**out, K.PRED_POSE: self.predict_pose(batch, self(batch))}
         output, std = self.output_and_std(batch)  # (B, H, 7), (B, H, 7)
-        return {**out, K.PRED_POSE: self.predict_pose(batch, output), K.PRED_STD: self.bands.band_std(std)}
+        std = self.bands.band_std(std)
+        pose = self.bands.defer(self.predict_pose(batch, output), self.reference(batch), std)
+        return {**out, K.PRED_POSE: pose, K.PRED_STD: std}
 
     def on_validation_epoch_end(self) -> None:
         """Log the validation metrics; print and write them after ``validate`` (in fit they'd repeat each epoch)."""

@@ -66,6 +66,10 @@ class EnsembleTask(PoseTask):
             are not independent) or ``window``.
         full_member: add the paper's extra member trained on all training windows (m + 1 members then).
         seed: member k's resample and initial weights use seed ``seed + k - 1`` (the extra member: ``seed + m``).
+        defer: when the band is calibrated on the validation trials, also choose how much of the members' mean
+            correction to the baseline to keep at each step, so that no validation trial is more than 5% worse
+            than the baseline where a setting allows it (:mod:`~dlfd_lightning.evaluation.deferral`), and
+            predict with it from then on (tests, ``predict``, the streaming policy).
         spec: the data the members are built for (see :class:`PoseTask`; linked from the data).
 
     Raises:
@@ -81,6 +85,7 @@ class EnsembleTask(PoseTask):
         bootstrap: str = "trial",
         full_member: bool = False,
         seed: int = 1,
+        defer: bool = False,
         spec: SpecLike | None = None,
     ) -> None:
         member = _plain(member)  # the CLI may hand nested configs (the optimizer's) as jsonargparse Namespaces
@@ -106,6 +111,8 @@ class EnsembleTask(PoseTask):
         count = members + int(full_member)
         seeds = [self.member_seed(k) for k in range(1, count + 1)]
         self.members = nn.ModuleList(_build_members(cls, init_args, seeds, self.spec))
+        if defer and self.bands is not None:
+            self.bands.enable_deferral()
         # the test's ensembles of the first k members, k = 1 .. count
         self.by_size = nn.ModuleList([PoseErrors(self.spec.horizon) for _ in self.members])
         self._member_outputs: Tensor | None = None

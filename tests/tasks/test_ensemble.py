@@ -147,6 +147,23 @@ def test_one_checkpoint_round_trip_with_weights_only(tmp_path: Path) -> None:
             torch.testing.assert_close(theirs, mine)
 
 
+def test_a_deferring_ensemble_keeps_its_deferral_in_its_checkpoint(tmp_path: Path) -> None:
+    torch.manual_seed(1)
+    ensemble = _moved(EnsembleTask(member=GRU_MEMBER, members=2, defer=True, spec=FEATURES))
+    assert ensemble.bands is not None and ensemble.bands.defers
+    ensemble.bands.trust.fill_(0.0)  # type: ignore[operator]  # as a calibration that chose to defer entirely
+    ensemble.bands.calibrated.fill_(True)
+    loaded = EnsembleTask.load_from_checkpoint(write_task_checkpoint(ensemble, tmp_path / "e.ckpt")).eval()
+    batch = {**_batch(), K.TRIAL: torch.zeros(B, dtype=torch.long), K.TIME: torch.zeros(B, dtype=torch.long)}
+    with torch.no_grad():
+        out = loaded.predict_step(batch, 0)
+    assert torch.equal(out[K.PRED_POSE], loaded.reference(batch))  # defers: the baseline exactly
+    plain = EnsembleTask.load_from_checkpoint(
+        write_task_checkpoint(_moved(EnsembleTask(member=GRU_MEMBER, members=2, spec=FEATURES)), tmp_path / "p.ckpt")
+    )
+    assert plain.bands is not None and not plain.bands.defers
+
+
 class Interrupt(pl.Callback):
     """Raise when a member's training reaches epoch ``epoch`` (a killed run, seen from inside)."""
 
