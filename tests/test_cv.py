@@ -16,7 +16,7 @@ from dlfd_lightning.apps.cv_config import (
     predictions_path,
     read_fit_config,
 )
-from dlfd_lightning.apps.cv_report import collect, cv_steps, write_report
+from dlfd_lightning.apps.cv_report import collect, compare, cv_steps, write_report
 from dlfd_lightning.commands.cv import parse_trials
 from dlfd_lightning.core.errors import DatasetError
 from dlfd_lightning.datamodules.settings import flatten_settings
@@ -274,3 +274,8 @@ def test_the_report_from_the_folds_predictions(tmp_path: Path) -> None:
     assert len(lines) == 1 + 5 * steps + 9 * 3 * steps
     assert (tmp_path / "cv_change_by_trial.png").stat().st_size > 1000
     assert (tmp_path / "cv_error_by_horizon.png").stat().st_size > 1000
+    side_by_side = compare([tmp_path], steps=(1, 3))
+    assert f"| {tmp_path.name} | model | {100 * change(sums, ref)[0]:+.1f}% (" in side_by_side
+    assert f"| {tmp_path.name} | deferred |" in side_by_side
+    with pytest.raises(DatasetError, match="cv.csv is missing"):
+        compare([tmp_path / "nothing"])

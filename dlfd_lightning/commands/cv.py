@@ -52,7 +52,13 @@ def run(args: Sequence[str]) -> None:
         epilog="Any key of the config can be replaced: --data.source.root ROOT, --trainer.max_epochs 5, "
         "--model.init_args.members 3 (trainer and data.source/synthetic/loader keys apply to the encoder too).",
     )
-    parser.add_argument("--config", required=True, help="a fit config, e.g. configs/dlfd/best_history_ensemble.yaml")
+    parser.add_argument("--config", help="a fit config, e.g. configs/dlfd/best_history_ensemble.yaml")
+    parser.add_argument(
+        "--compare",
+        nargs="+",
+        metavar="DIR",
+        help="print finished cross-validations side by side (variants of a recipe) and stop",
+    )
     parser.add_argument("--folds", type=int, default=5, help="outer folds (default 5)")
     parser.add_argument(
         "--trials", default=None, help="trials the folds partition: 1-50, 1-10,12 or [1, 2] (default: the config's)"
@@ -77,6 +83,13 @@ def run(args: Sequence[str]) -> None:
     )
     parser.add_argument("--out", default=None, help="output folder (default outputs/cv/<config name>)")
     ns, rest = parser.parse_known_args(list(args))
+    if ns.compare:
+        from dlfd_lightning.apps.cv_report import compare
+
+        print(compare([Path(d) for d in ns.compare]))
+        return
+    if ns.config is None:
+        parser.error("--config is required (or --compare DIR ...)")
     if len(rest) % 2 or not all(k.startswith("--") for k in rest[::2]):
         parser.error(f"overrides are --KEY VALUE pairs, got {rest}")
     overrides = {k.removeprefix("--"): yaml.safe_load(v) for k, v in zip(rest[::2], rest[1::2], strict=True)}
