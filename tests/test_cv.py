@@ -277,5 +277,5 @@ def test_the_report_from_the_folds_predictions(tmp_path: Path) -> None:
     side_by_side = compare([tmp_path], steps=(1, 3))
     assert f"| {tmp_path.name} | model | {100 * change(sums, ref)[0]:+.1f}% (" in side_by_side
     assert f"| {tmp_path.name} | deferred |" in side_by_side
-    with pytest.raises(DatasetError, match="cv.csv is missing"):
+    with pytest.raises(DatasetError, match=r"cv\.csv is missing"):
         compare([tmp_path / "nothing"])
