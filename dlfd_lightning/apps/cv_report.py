@@ -278,17 +278,20 @@ def _plots(
     models: Sequence[str],
 ) -> None:
     trials = sorted(table)
-    changes = np.array([np.divide(table[t]["model"], table[t][REFERENCE]) - 1.0 for t in trials])  # (T, S)
+    per_trial = np.array([np.divide(table[t]["model"], table[t][REFERENCE]) - 1.0 for t in trials])  # (T, S)
     title = f"{cv.source}: each trial out of fold ({cv.folds} folds)"
-    plot_change_by_trial(trials, 100 * changes, steps, cv.out / "cv_change_by_trial.png", title, 100 * WORST_LIMIT)
-    curves, intervals = {}, {}
+    plot_change_by_trial(trials, 100 * per_trial, steps, cv.out / "cv_change_by_trial.png", title, 100 * WORST_LIMIT)
+    curves, intervals, changes = {}, {}, {}
+    _, ref, _ = trial_sums(pred, REFERENCE)
     for name in predictors(pred):
         _, sums, counts = trial_sums(pred, name)
         curves[name] = sums.sum(0) / counts.sum(0)
         if name in models:
             intervals[name] = bootstrap_ratio(sums, counts)
+            low, high = bootstrap_ratio(sums, ref)
+            changes[name] = (100 * (sums.sum(0) / ref.sum(0) - 1), 100 * (low - 1), 100 * (high - 1))
     title = f"{cv.source}: out of fold, 95% interval over trials"
-    plot_error_with_interval(curves, intervals, cv.out / "cv_error_by_horizon.png", title)
+    plot_error_with_interval(curves, intervals, changes, cv.out / "cv_error_by_horizon.png", title)
 
 
 def compare(folders: Sequence[Path], steps: Sequence[int] = (1, 10, 25)) -> str:

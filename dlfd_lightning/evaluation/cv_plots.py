@@ -29,7 +29,7 @@ def plot_change_by_trial(
     matplotlib.use("Agg")
     from matplotlib import pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(max(6.4, 0.22 * len(trials) * len(steps)), 4.2), dpi=120)
+    fig, ax = plt.subplots(figsize=(min(16.0, max(6.4, 0.07 * len(trials) * len(steps))), 4.2), dpi=120)
     width = 0.8 / len(steps)
     x = np.arange(len(trials))
     for i, step in enumerate(steps):
@@ -50,13 +50,18 @@ def plot_change_by_trial(
 
 
 def plot_error_with_interval(
-    curves: Mapping[str, np.ndarray], intervals: Mapping[str, tuple[np.ndarray, np.ndarray]], path: Path, title: str
+    curves: Mapping[str, np.ndarray],
+    intervals: Mapping[str, tuple[np.ndarray, np.ndarray]],
+    changes: Mapping[str, tuple[np.ndarray, np.ndarray, np.ndarray]],
+    path: Path,
+    title: str,
 ) -> Path:
-    """Mean position error against horizon step of each predictor, the bootstrap interval shaded where given.
+    """Left: mean position error against horizon step, the models' bootstrap interval shaded; right: the change.
 
     Args:
         curves: predictor -> (H,) its pooled mean error (mm).
-        intervals: predictor -> its interval's (H,) lower and upper ends.
+        intervals: predictor -> its interval's (H,) lower and upper ends (mm).
+        changes: model -> (H,) its change against the baseline (%) and the (H,) ends of its paired interval.
         path: The PNG to write (atomically).
         title: The figure's title.
     """
@@ -65,10 +70,12 @@ def plot_error_with_interval(
     matplotlib.use("Agg")
     from matplotlib import pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(6.4, 4.2), dpi=120)
+    fig, (ax, right) = plt.subplots(1, 2, figsize=(11.5, 4.2), dpi=120)
     extra = iter(("tab:orange", "tab:purple", "tab:brown", "tab:olive"))
+    colours: dict[str, object] = {}
     for name, values in curves.items():
         style = dict(LINE_STYLES.get(name) or {"color": next(extra)})
+        colours[name] = style.get("color")
         steps = np.arange(1, len(values) + 1)
         ax.plot(steps, values, label=name, **style)
         if name in intervals:
@@ -77,9 +84,18 @@ def plot_error_with_interval(
     ax.set_yscale("log")
     ax.set_xlabel("horizon step (samples ahead of t)")
     ax.set_ylabel("mean position error, out of fold (mm)")
-    ax.set_title(title, fontsize=10)
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3, which="both")
+    for name, (values, low, high) in changes.items():
+        steps = np.arange(1, len(values) + 1)
+        right.plot(steps, values, label=name, color=colours.get(name), linewidth=2.0)
+        right.fill_between(steps, low, high, color=colours.get(name), alpha=0.2, linewidth=0)
+    right.axhline(0.0, color="tab:red", linestyle="--", linewidth=1.0, label="last_command")
+    right.set_xlabel("horizon step (samples ahead of t)")
+    right.set_ylabel("change vs last_command (%)")
+    right.legend(fontsize=8, title="shaded: 95% over trials", title_fontsize=8)
+    right.grid(alpha=0.3)
+    fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     with atomic_path(path) as tmp:
         fig.savefig(tmp, format="png")
