@@ -274,6 +274,13 @@ def test_the_report_from_the_folds_predictions(tmp_path: Path) -> None:
     assert len(lines) == 1 + 5 * steps + 9 * 3 * steps
     assert (tmp_path / "cv_change_by_trial.png").stat().st_size > 1000
     assert (tmp_path / "cv_error_by_horizon.png").stat().st_size > 1000
+    # one fold alone: its held-out trials, and a fold that does not exist is named
+    one = CrossValidation(**{**cv.__dict__, "only": (1,)})
+    assert "folds 1 alone" in write_report(one)
+    assert sorted(np.unique(collect(one)[0].trial)) == outer_folds(trials, 3, 0)[1]
+    with pytest.raises(DatasetError, match=r"--only_folds \[3\]"):
+        CrossValidation(**{**cv.__dict__, "only": (0, 3)}).held_out()
+    write_report(cv)
     side_by_side = compare([tmp_path], steps=(1, 3))
     assert f"| {tmp_path.name} | model | {100 * change(sums, ref)[0]:+.1f}% (" in side_by_side
     assert f"| {tmp_path.name} | deferred |" in side_by_side

@@ -40,6 +40,8 @@ class CrossValidation:
         encoders_from: An earlier cross-validation's folder whose fold encoders this one reads instead of
             training its own (the same trials, folds, seed and validation trials): a stage-2 variant of a
             recipe costs its heads alone.
+        only: Run and report these folds alone (0-based; None: every fold), for a costly setting measured
+            on some folds; the report then covers their held-out trials only.
     """
 
     config: Mapping[str, Any]
@@ -52,6 +54,21 @@ class CrossValidation:
     out: Path
     source: str
     encoders_from: Path | None = None
+    only: tuple[int, ...] | None = None
+
+    def held_out(self) -> dict[int, list[int]]:
+        """The folds this run covers (every fold, or :attr:`only`) and each one's held-out trials.
+
+        Raises:
+            DatasetError: For a fold in :attr:`only` that does not exist.
+        """
+        folds = dict(enumerate(outer_folds(self.trials, self.folds, self.seed)))
+        if self.only is None:
+            return folds
+        missing = sorted(set(self.only) - set(folds))
+        if missing:
+            raise DatasetError(f"--only_folds {missing}: the folds are 0 .. {self.folds - 1}")
+        return {k: folds[k] for k in sorted(set(self.only))}
 
     def settings(self) -> dict[str, Any]:
         """What every row of the output folder is measured with (the folder's claim)."""

@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from dlfd_lightning.apps.cv_config import CrossValidation, fold_split, outer_folds, predictions_path
+from dlfd_lightning.apps.cv_config import CrossValidation, fold_split, predictions_path
 from dlfd_lightning.apps.runs import markdown_table, write_csv, write_text
 from dlfd_lightning.core.errors import DatasetError
 from dlfd_lightning.evaluation.baselines import BASELINES
@@ -63,7 +63,7 @@ def collect(cv: CrossValidation) -> tuple[Predictions, dict[int, Deferral], dict
         DatasetError: If a fold has not been predicted, or its blanked run predicted other windows.
     """
     parts, deferrals, held = [], {}, {}
-    for fold, held_out in enumerate(outer_folds(cv.trials, cv.folds, cv.seed)):
+    for fold, held_out in cv.held_out().items():
         held[fold] = held_out
         test = _load(cv, fold, "model", "test")
         deferrals[fold] = choose_deferral(_load(cv, fold, "model", "val"), REFERENCE, WORST_LIMIT)
@@ -171,7 +171,9 @@ def write_report(cv: CrossValidation) -> str:
     lines = [
         f"# Cross-validation of {cv.source}",
         "",
-        f"{cv.folds} folds of trials {_ranges(cv.trials)} (seed {cv.seed}); in every fold {cv.val_trials} of its "
+        f"{cv.folds} folds of trials {_ranges(cv.trials)} (seed {cv.seed}"
+        + (f"; folds {', '.join(map(str, sorted(held)))} alone, their held-out trials" if cv.only is not None else "")
+        + f"); in every fold {cv.val_trials} of its "
         "training trials validate (early stopping, the band's calibration, the deferral), the held-out trials "
         "are scored once. Mean position error of Arm 2's commanded pose, out of fold, every trial scored by the "
         "fold that held it out; the change against last_command on the same labels, its 95% paired bootstrap "

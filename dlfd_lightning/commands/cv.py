@@ -81,6 +81,11 @@ def run(args: Sequence[str]) -> None:
         default=None,
         help="an earlier cv folder of the same folds: read each fold's encoder from it instead of training one",
     )
+    parser.add_argument(
+        "--only_folds",
+        default=None,
+        help="run and report these folds alone, 0-based: '[0]' (a costly setting on some folds; default: all)",
+    )
     parser.add_argument("--out", default=None, help="output folder (default outputs/cv/<config name>)")
     ns, rest = parser.parse_known_args(list(args))
     if ns.compare:
@@ -119,5 +124,6 @@ def run(args: Sequence[str]) -> None:
         out=Path(ns.out or f"outputs/cv/{Path(ns.config).stem}"),
         source=Path(ns.config).name,
         encoders_from=Path(ns.encoders_from) if ns.encoders_from else None,
+        only=tuple(parse_trials(ns.only_folds)) if ns.only_folds is not None else None,
     )
     run_cv(cv)
