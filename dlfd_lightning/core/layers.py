@@ -59,7 +59,8 @@ LAYERS: Final = (
         ("evaluation",),
         "How a prediction is judged: the paper's metrics (MAE, AE, MSE, E>0.01) and the position and rotation "
         "errors by horizon step and by trial, the three trivial baselines, confidence bands with their coverage "
-        "and calibration, the text tables and the PNG plots.",
+        "and calibration, the deferral toward a baseline, out-of-fold figures with their paired bootstrap "
+        "interval over trials, the text tables and the PNG plots.",
     ),
     Layer(
         "data",
@@ -98,8 +99,8 @@ LAYERS: Final = (
     Layer(
         "apps",
         ("apps",),
-        "What is built on trained models: the benchmark of the paper's tables, transfer to new camera views, "
-        "the streaming policy, and the run folders and tables they share.",
+        "What is built on trained models: the benchmark of the paper's tables, cross-validation by trial, "
+        "transfer to new camera views, the streaming policy, and the run folders and tables they share.",
     ),
     Layer(
         "commands",
