@@ -274,6 +274,21 @@ def test_the_report_from_the_folds_predictions(tmp_path: Path) -> None:
     assert len(lines) == 1 + 5 * steps + 9 * 3 * steps
     assert (tmp_path / "cv_change_by_trial.png").stat().st_size > 1000
     assert (tmp_path / "cv_error_by_horizon.png").stat().st_size > 1000
+    # with the blanked ablation: what the images add, the model against it on the same windows
+    for k, held in enumerate(outer_folds(trials, 3, 0)):
+        split = fold_split(trials, held, 2, 0, k)
+        make_predictions(split["val_trials"], seed=30 + k).save(predictions_path(tmp_path, k, "blank", "val"))
+        blank = make_predictions(held, seed=20 + k)  # the same windows and labels, another model
+        blank.with_pose("model", blank.true + 0.5 * (blank.poses["model"] - blank.true)).save(
+            predictions_path(tmp_path, k, "blank", "test")
+        )
+    with_blank = CrossValidation(**{**cv.__dict__, "blank": True})
+    text = write_report(with_blank)
+    pooled, _, _ = collect(with_blank)
+    _, model_sums, _ = trial_sums(pooled, "model")
+    _, blank_sums, _ = trial_sums(pooled, "blank")
+    assert f"| 1 | {100 * (model_sums[:, 0].sum() / blank_sums[:, 0].sum() - 1):+.1f}% |" in text
+    assert "## What the images add" in text and "| 1 | blank |" in text
     # one fold alone: its held-out trials, and a fold that does not exist is named
     one = CrossValidation(**{**cv.__dict__, "only": (1,)})
     assert "folds 1 alone" in write_report(one)

@@ -124,6 +124,25 @@ def summary(pred: Predictions, steps: Sequence[int]) -> list[dict[str, Any]]:
     return records
 
 
+def images_table(pred: Predictions, steps: Sequence[int]) -> list[str]:
+    """What the images add, out of fold: the model against its blanked ablation on the same windows, per step.
+
+    The change of the pooled error (negative: the images help), its paired bootstrap interval over trials, and
+    the share of trials where the model with images is the better one.
+    """
+    _, model, _ = trial_sums(pred, "model")
+    _, blank, _ = trial_sums(pred, "blank")
+    low, high = bootstrap_ratio(model, blank)
+    rows = []
+    for step in steps:
+        h = step - 1
+        rows.append([
+            str(step), _pct(model[:, h].sum() / blank[:, h].sum() - 1.0),
+            f"{_pct(low[h] - 1.0)} .. {_pct(high[h] - 1.0)}", f"{100 * np.mean(model[:, h] < blank[:, h]):.0f}%",
+        ])  # fmt: skip
+    return markdown_table(["step", "model vs blank", "95% CI (trials)", "trials where the images help"], rows)
+
+
 def by_trial(pred: Predictions, steps: Sequence[int], names: Sequence[str]) -> dict[int, dict[str, list[float]]]:
     """Each trial's mean position error (mm) of ``names`` at ``steps``."""
     trials, _, counts = trial_sums(pred, REFERENCE)
@@ -181,6 +200,11 @@ def write_report(cv: CrossValidation) -> str:
         "",
         *format_summary(records, steps),
         "",
+        *(
+            ["## What the images add", "", *images_table(pred, steps), ""]
+            if "blank" in pred.poses
+            else []
+        ),
         "## Folds",
         "",
         *markdown_table(
