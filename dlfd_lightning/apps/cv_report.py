@@ -200,11 +200,7 @@ def write_report(cv: CrossValidation) -> str:
         "",
         *format_summary(records, steps),
         "",
-        *(
-            ["## What the images add", "", *images_table(pred, steps), ""]
-            if "blank" in pred.poses
-            else []
-        ),
+        *(["## What the images add", "", *images_table(pred, steps), ""] if "blank" in pred.poses else []),
         "## Folds",
         "",
         *markdown_table(
