@@ -10,6 +10,7 @@ import pytest
 from dlfd_lightning.apps.cv_config import (
     CrossValidation,
     apply_overrides,
+    default_val_trials,
     encoder_recipe,
     fold_split,
     outer_folds,
@@ -82,6 +83,13 @@ def test_a_folds_validation_comes_from_its_own_training_trials() -> None:
     assert fold_split(trials, [1], 5, 0, 0)["val_trials"] != fold_split(trials, [1], 5, 0, 1)["val_trials"]
     with pytest.raises(DatasetError, match="--val_trials"):
         fold_split(trials[:4], [1, 2], 2, 0, 0)
+
+
+def test_a_fold_validates_on_as_many_trials_as_the_config() -> None:
+    assert default_val_trials({"val_trials": [41, 42, 43, 44, 45]}, 50, 5) == 5  # the config lists them
+    assert default_val_trials({"val_fraction": 0.2}, 50, 5) == 8  # 20% of a fold's 40 training trials
+    assert default_val_trials({}, 50, 5) == 12  # the split's default val_fraction, 0.3
+    assert default_val_trials({"val_fraction": 0.0}, 6, 3) == 1  # at least one to stop early on
 
 
 def test_trials_parse_from_ranges_and_lists() -> None:
@@ -164,10 +172,12 @@ def test_band_cover_by_hand() -> None:
     pooled, trials, per_trial = band_cover(pred)
     inside = np.abs(pred.poses["model"][..., 4:] - pred.true[..., 4:]) <= Z95 * pred.std[..., 4:]  # type: ignore[index]
     first = pred.trial == 1
-    expected = inside[first][pred.mask[first]].mean(0).mean() * 100  # step 1: every label counted
     assert per_trial[0, 0] == pytest.approx(100 * inside[first][:, 0].mean())
     assert pooled[0] == pytest.approx(100 * inside[:, 0].mean())
-    assert trials.tolist() == [1, 2] and 0 < expected <= 100
+    # a later step counts only the labels that exist (each trial's last window has none there)
+    counted = pred.mask[first][:, 2]
+    assert per_trial[0, 2] == pytest.approx(100 * inside[first][counted, 2].mean())
+    assert trials.tolist() == [1, 2]
     with pytest.raises(DatasetError, match="no band"):
         band_cover(Predictions(pred.trial, pred.t, pred.true, pred.mask, pred.poses))
 

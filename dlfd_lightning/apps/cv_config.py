@@ -12,7 +12,7 @@ import numpy as np
 import yaml
 
 from dlfd_lightning.core.errors import DatasetError
-from dlfd_lightning.datamodules.settings import FLAT_KEYS, flatten_settings, group_settings
+from dlfd_lightning.datamodules.settings import FLAT_KEYS, Split, flatten_settings, group_settings
 from dlfd_lightning.io.zoo import zoo_dir
 
 SHARED_GROUPS: Final = ("source", "synthetic", "loader")
@@ -98,6 +98,18 @@ def outer_folds(trials: Sequence[int], folds: int, seed: int) -> list[list[int]]
         raise DatasetError(f"--folds must lie in [2, {len(trials)}] (the number of trials), got {folds}")
     order = np.random.default_rng(seed).permutation(sorted(int(t) for t in trials))
     return [sorted(int(t) for t in part) for part in np.array_split(order, folds)]
+
+
+def default_val_trials(data: Mapping[str, Any], trials: int, folds: int) -> int:
+    """How many validation trials a fold draws when not told (at least one).
+
+    As many as the config's flat ``data`` lists, else its ``val_fraction`` of a fold's training trials
+    (``trials`` less one fold's).
+    """
+    listed = data.get("val_trials")
+    if isinstance(listed, list):
+        return len(listed)
+    return max(1, round(float(data.get("val_fraction", Split().val_fraction)) * (trials - trials // folds)))
 
 
 def fold_split(

@@ -16,10 +16,12 @@ calibrated band's coverage pooled and on its lowest trial.
 
 from __future__ import annotations
 
+import csv
+import dataclasses
 import logging
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, Final
 
 import numpy as np
 
@@ -87,20 +89,51 @@ def _load(cv: CrossValidation, fold: int, row: str, stage: str) -> Predictions:
     return Predictions.load(path)
 
 
-def predictors(pred: Predictions) -> list[str]:
-    """The predictors of the tables, in order: the models, then the baselines."""
-    models = [n for n in ("model", "deferred", "blank", "blank_deferred") if n in pred.poses]
-    return [*models, *(n for n in ("last_command", "constant_velocity", "persistence") if n in BASELINES)]
+MODELS: Final = ("model", "deferred", "blank", "blank_deferred")
+"""The learned predictors a report can hold, in table order."""
 
 
-def summary(pred: Predictions, steps: Sequence[int]) -> list[dict[str, Any]]:
-    """One record per predictor and step: pooled error, change and its interval, worst trial, trials won, band."""
-    trials, ref, counts = trial_sums(pred, REFERENCE)
-    cover = band_cover(pred) if pred.std is not None else None
+@dataclasses.dataclass(frozen=True)
+class Totals:
+    """Every predictor's summed position error per trial and step, computed once for all the report's figures.
+
+    Attributes:
+        trials: (T,) the trials, ascending.
+        counts: (T, H) each trial's labels per step (the same for every predictor: the same windows).
+        sums: predictor -> (T, H) its summed error (mm); the models first, then the baselines.
+        changes: model -> the (H,) ends of the paired bootstrap interval of its error over the reference's.
+    """
+
+    trials: np.ndarray
+    counts: np.ndarray
+    sums: Mapping[str, np.ndarray]
+    changes: Mapping[str, tuple[np.ndarray, np.ndarray]]
+
+    @classmethod
+    def of(cls, pred: Predictions) -> Totals:
+        """The totals of every predictor of ``pred`` (the baselines strongest first)."""
+        names = [*(n for n in MODELS if n in pred.poses), *reversed(list(BASELINES))]
+        sums, trials, counts = {}, np.empty(0), np.empty(0)
+        for name in names:
+            trials, sums[name], counts = trial_sums(pred, name)
+        changes = {n: bootstrap_ratio(sums[n], sums[REFERENCE]) for n in names if n in MODELS}
+        return cls(trials, counts, sums, changes)
+
+    @property
+    def models(self) -> list[str]:
+        """The learned predictors among :attr:`sums`."""
+        return [n for n in self.sums if n in MODELS]
+
+
+def summary(totals: Totals, cover: tuple[np.ndarray, ...] | None, steps: Sequence[int]) -> list[dict[str, Any]]:
+    """One record per predictor and step: pooled error, change and its interval, worst trial, trials won, band.
+
+    ``cover`` is :func:`~dlfd_lightning.evaluation.out_of_fold.band_cover` of the model (None without a band).
+    """
+    trials, ref, counts = totals.trials, totals.sums[REFERENCE], totals.counts
     records = []
-    for name in predictors(pred):
-        _, sums, _ = trial_sums(pred, name)
-        low, high = bootstrap_ratio(sums, ref)  # (H,) each
+    for name, sums in totals.sums.items():
+        low, high = totals.changes.get(name) or bootstrap_ratio(sums, ref)  # (H,) each
         per_trial = sums / ref - 1.0  # (T, H)
         for step in steps:
             h = step - 1
@@ -124,14 +157,13 @@ def summary(pred: Predictions, steps: Sequence[int]) -> list[dict[str, Any]]:
     return records
 
 
-def images_table(pred: Predictions, steps: Sequence[int]) -> list[str]:
+def images_table(totals: Totals, steps: Sequence[int]) -> list[str]:
     """What the images add, out of fold: the model against its blanked ablation on the same windows, per step.
 
     The change of the pooled error (negative: the images help), its paired bootstrap interval over trials, and
     the share of trials where the model with images is the better one.
     """
-    _, model, _ = trial_sums(pred, "model")
-    _, blank, _ = trial_sums(pred, "blank")
+    model, blank = totals.sums["model"], totals.sums["blank"]
     low, high = bootstrap_ratio(model, blank)
     rows = []
     for step in steps:
@@ -143,15 +175,13 @@ def images_table(pred: Predictions, steps: Sequence[int]) -> list[str]:
     return markdown_table(["step", "model vs blank", "95% CI (trials)", "trials where the images help"], rows)
 
 
-def by_trial(pred: Predictions, steps: Sequence[int], names: Sequence[str]) -> dict[int, dict[str, list[float]]]:
+def by_trial(totals: Totals, steps: Sequence[int], names: Sequence[str]) -> dict[int, dict[str, list[float]]]:
     """Each trial's mean position error (mm) of ``names`` at ``steps``."""
-    trials, _, counts = trial_sums(pred, REFERENCE)
-    table: dict[int, dict[str, list[float]]] = {int(t): {} for t in trials}
-    for name in names:
-        _, sums, _ = trial_sums(pred, name)
-        for i, trial in enumerate(trials):
-            table[int(trial)][name] = [float(sums[i, s - 1] / counts[i, s - 1]) for s in steps]
-    return table
+    columns = [s - 1 for s in steps]
+    return {
+        int(trial): {n: (totals.sums[n][i, columns] / totals.counts[i, columns]).tolist() for n in names}
+        for i, trial in enumerate(totals.trials)
+    }
 
 
 def _pct(value: float) -> str:
@@ -181,11 +211,12 @@ def format_summary(records: Sequence[Mapping[str, Any]], steps: Sequence[int]) -
 def write_report(cv: CrossValidation) -> str:
     """Write ``cv.md``, ``cv.csv`` and the PNGs to the cross-validation's folder; returns the Markdown."""
     pred, deferrals, held = collect(cv)
-    horizon = pred.mask.shape[1]
-    steps = cv_steps(horizon)
-    records = summary(pred, steps)
-    models = [n for n in predictors(pred) if n not in BASELINES]
-    trials_table = by_trial(pred, steps, [*models, REFERENCE])
+    steps = cv_steps(pred.mask.shape[1])
+    totals = Totals.of(pred)
+    cover = band_cover(pred) if pred.std is not None else None
+    records = summary(totals, cover, steps)
+    models = totals.models
+    trials_table = by_trial(totals, steps, [*models, REFERENCE])
     fold_of = {t: k for k, trials in held.items() for t in trials}
     lines = [
         f"# Cross-validation of {cv.source}",
@@ -200,7 +231,7 @@ def write_report(cv: CrossValidation) -> str:
         "",
         *format_summary(records, steps),
         "",
-        *(["## What the images add", "", *images_table(pred, steps), ""] if "blank" in pred.poses else []),
+        *(["## What the images add", "", *images_table(totals, steps), ""] if "blank" in models else []),
         "## Folds",
         "",
         *markdown_table(
@@ -223,7 +254,7 @@ def write_report(cv: CrossValidation) -> str:
         "Each trial's Arm 2 speed (mm per sample) and the lead of the command over the pose (mm), means over "
         "its windows; the last_command error, then each model's change against it (and the band's coverage).",
         "",
-        *_trial_lines(trials_table, steps, models, fold_of, describe_trials(pred, steps)),
+        *_trial_lines(trials_table, steps, models, fold_of, describe_trials(pred, cover, steps)),
         "",
         "![change by trial](cv_change_by_trial.png)",
         "![error by horizon](cv_error_by_horizon.png)",
@@ -231,22 +262,24 @@ def write_report(cv: CrossValidation) -> str:
     text = "\n".join(lines) + "\n"
     write_text(cv.out / "cv.md", text)
     _write_csv(cv.out / "cv.csv", records, trials_table, steps, fold_of)
-    _plots(cv, pred, trials_table, steps, models)
+    _plots(cv, totals, trials_table, steps)
     log.info("cv: out-of-fold figures\n%s", "\n".join(format_summary(records, steps)))
     return text
 
 
-def describe_trials(pred: Predictions, steps: Sequence[int]) -> dict[str, dict[int, str]]:
-    """Columns that describe each trial: its speed, its command's lead, the band's coverage at ``steps``."""
+def describe_trials(
+    pred: Predictions, cover: tuple[np.ndarray, ...] | None, steps: Sequence[int]
+) -> dict[str, dict[int, str]]:
+    """Columns that describe each trial: its speed, its command's lead, the band's ``cover`` at ``steps``."""
     trials, speed, lead = trial_motion(pred)
     columns = {
         "speed": {int(t): f"{v:.3g}" for t, v in zip(trials, speed, strict=True)},
         "lead": {int(t): f"{v:.3g}" for t, v in zip(trials, lead, strict=True)},
     }
-    if pred.std is not None:
-        _, cover_trials, cover = band_cover(pred)
+    if cover is not None:
+        _, cover_trials, per_trial = cover
         for step in steps:
-            column = {int(t): f"{c:.0f}%" for t, c in zip(cover_trials, cover[:, step - 1], strict=True)}
+            column = {int(t): f"{c:.0f}%" for t, c in zip(cover_trials, per_trial[:, step - 1], strict=True)}
             columns[f"band h{step}"] = column
     return columns
 
@@ -293,24 +326,19 @@ def _write_csv(
 
 
 def _plots(
-    cv: CrossValidation,
-    pred: Predictions,
-    table: Mapping[int, Mapping[str, Sequence[float]]],
-    steps: Sequence[int],
-    models: Sequence[str],
+    cv: CrossValidation, totals: Totals, table: Mapping[int, Mapping[str, Sequence[float]]], steps: Sequence[int]
 ) -> None:
     trials = sorted(table)
     per_trial = np.array([np.divide(table[t]["model"], table[t][REFERENCE]) - 1.0 for t in trials])  # (T, S)
     title = f"{cv.source}: each trial out of fold ({cv.folds} folds)"
     plot_change_by_trial(trials, 100 * per_trial, steps, cv.out / "cv_change_by_trial.png", title, 100 * WORST_LIMIT)
     curves, intervals, changes = {}, {}, {}
-    _, ref, _ = trial_sums(pred, REFERENCE)
-    for name in predictors(pred):
-        _, sums, counts = trial_sums(pred, name)
+    ref, counts = totals.sums[REFERENCE], totals.counts
+    for name, sums in totals.sums.items():
         curves[name] = sums.sum(0) / counts.sum(0)
-        if name in models:
+        if name in totals.changes:
             intervals[name] = bootstrap_ratio(sums, counts)
-            low, high = bootstrap_ratio(sums, ref)
+            low, high = totals.changes[name]
             changes[name] = (100 * (sums.sum(0) / ref.sum(0) - 1), 100 * (low - 1), 100 * (high - 1))
     title = f"{cv.source}: out of fold, 95% interval over trials"
     plot_error_with_interval(curves, intervals, changes, cv.out / "cv_error_by_horizon.png", title)
@@ -325,8 +353,6 @@ def compare(folders: Sequence[Path], steps: Sequence[int] = (1, 10, 25)) -> str:
     Raises:
         DatasetError: For a folder without a finished report.
     """
-    import csv
-
     header = ["cv", "predictor", *(f"step {s}: change (worst trial)" for s in steps)]
     rows = []
     for folder in folders:

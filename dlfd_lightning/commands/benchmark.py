@@ -8,9 +8,8 @@ from collections.abc import Sequence
 
 def run(args: Sequence[str]) -> None:
     """``benchmark``: every row of a benchmark config under one protocol, each seed; results.csv, results.md, plots."""
-    import yaml
-
     from dlfd_lightning.apps.benchmark import load_benchmark, run_benchmark
+    from dlfd_lightning.commands.overrides import parse_overrides
 
     parser = argparse.ArgumentParser(
         prog="python -m dlfd_lightning benchmark",
@@ -24,8 +23,4 @@ def run(args: Sequence[str]) -> None:
     )
     parser.add_argument("--config", required=True, help="a benchmark config, e.g. configs/benchmark/quick_dlfd.yaml")
     ns, rest = parser.parse_known_args(list(args))
-    if len(rest) % 2 or not all(k.startswith("--") for k in rest[::2]):
-        parser.error(f"overrides are --KEY VALUE pairs, got {rest}")
-    pairs = zip(rest[::2], rest[1::2], strict=True)
-    overrides = {key.removeprefix("--"): yaml.safe_load(value) for key, value in pairs}
-    run_benchmark(load_benchmark(ns.config, overrides))
+    run_benchmark(load_benchmark(ns.config, parse_overrides(parser, rest)))

@@ -33,12 +33,17 @@ def parse_trials(text: str) -> list[int]:
 
 def run(args: Sequence[str]) -> None:
     """``cv``: train a recipe in every fold of a cross-validation by trial and report it out of fold."""
-    import yaml
-
     from dlfd_lightning.apps.cv import run_cv
-    from dlfd_lightning.apps.cv_config import CrossValidation, apply_overrides, encoder_recipe, read_fit_config
+    from dlfd_lightning.apps.cv_config import (
+        CrossValidation,
+        apply_overrides,
+        default_val_trials,
+        encoder_recipe,
+        read_fit_config,
+    )
+    from dlfd_lightning.commands.overrides import parse_overrides
     from dlfd_lightning.data.reader import available_trials
-    from dlfd_lightning.datamodules.settings import flatten_settings
+    from dlfd_lightning.datamodules.settings import Source, flatten_settings
 
     parser = argparse.ArgumentParser(
         prog="python -m dlfd_lightning cv",
@@ -68,7 +73,8 @@ def run(args: Sequence[str]) -> None:
         "--val_trials",
         type=int,
         default=None,
-        help="validation trials drawn from each fold's training trials (default: as many as the config validates on)",
+        help="validation trials drawn from each fold's training trials (default: as many as the config lists, "
+        "else its val_fraction of a fold's training trials)",
     )
     parser.add_argument("--blank", action="store_true", help="also train on blanked images: what the images add")
     parser.add_argument(
@@ -95,9 +101,7 @@ def run(args: Sequence[str]) -> None:
         return
     if ns.config is None:
         parser.error("--config is required (or --compare DIR ...)")
-    if len(rest) % 2 or not all(k.startswith("--") for k in rest[::2]):
-        parser.error(f"overrides are --KEY VALUE pairs, got {rest}")
-    overrides = {k.removeprefix("--"): yaml.safe_load(v) for k, v in zip(rest[::2], rest[1::2], strict=True)}
+    overrides = parse_overrides(parser, rest)
     config = apply_overrides(read_fit_config(ns.config, "--config"), overrides, shared_only=False)
     encoder = encoder_recipe(config, ns.encoder_config, f"--config {ns.config}")
     if encoder is not None:
@@ -109,10 +113,8 @@ def run(args: Sequence[str]) -> None:
     elif all(isinstance(v, list) for v in listed):
         trials = sorted({int(t) for part in listed for t in (part or [])})
     else:
-        trials = list(data.get("trials") or available_trials(Path(data.get("root", "data/synthetic"))))
-    val_trials = ns.val_trials
-    if val_trials is None:
-        val_trials = len(listed[1]) if isinstance(listed[1], list) else max(1, round(0.125 * len(trials)))
+        trials = list(data.get("trials") or available_trials(Path(data.get("root", Source().root))))
+    val_trials = ns.val_trials if ns.val_trials is not None else default_val_trials(data, len(trials), ns.folds)
     cv = CrossValidation(
         config=config,
         encoder=encoder,

@@ -108,19 +108,26 @@ def position_errors(pose: np.ndarray, true: np.ndarray) -> np.ndarray:
     return np.linalg.norm(pose[..., POS_SLICE] - true[..., POS_SLICE], axis=-1)
 
 
+def sum_by_trial(trial: np.ndarray, *values: np.ndarray) -> tuple[np.ndarray, ...]:
+    """(N,) each window's trial and (N, H) values per window -> (T,) the trials, ascending, and each (T, H) sum."""
+    trials = np.unique(trial)
+    index = np.searchsorted(trials, trial)  # (N,) each window's row
+    sums = []
+    for value in values:
+        total = np.zeros((len(trials), *value.shape[1:]))
+        np.add.at(total, index, value)
+        sums.append(total)
+    return (trials, *sums)
+
+
 def trial_sums(pred: Predictions, name: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Each trial's summed position error of predictor ``name`` and its label count, per step.
 
     Returns:
         (T,) the trials in ascending order, (T, H) the summed error (mm), (T, H) the number of labels.
     """
-    trials = np.unique(pred.trial)
     errors = np.where(pred.mask, position_errors(pred.poses[name], pred.true), 0.0)  # (N, H)
-    index = np.searchsorted(trials, pred.trial)  # (N,) each window's row
-    sums = np.zeros((len(trials), errors.shape[1]))
-    counts = np.zeros_like(sums)
-    np.add.at(sums, index, errors)
-    np.add.at(counts, index, pred.mask.astype(float))
+    trials, sums, counts = sum_by_trial(pred.trial, errors, pred.mask.astype(float))
     return trials, sums, counts
 
 
@@ -170,10 +177,10 @@ def trial_motion(pred: Predictions) -> tuple[np.ndarray, np.ndarray, np.ndarray]
     """
     step = pred.poses["constant_velocity"][:, 0, POS_SLICE] - pred.poses["persistence"][:, 0, POS_SLICE]
     lead = pred.poses["last_command"][:, 0, POS_SLICE] - pred.poses["constant_velocity"][:, 0, POS_SLICE]
-    trials = np.unique(pred.trial)
-    speed = np.array([np.linalg.norm(step[pred.trial == t], axis=-1).mean() for t in trials])
-    leads = np.array([np.linalg.norm(lead[pred.trial == t], axis=-1).mean() for t in trials])
-    return trials, speed, leads
+    norms = np.linalg.norm(np.stack([step, lead], axis=1), axis=-1)  # (N, 2) |step|, |lead|
+    trials, totals, counts = sum_by_trial(pred.trial, norms, np.ones((len(norms), 1)))
+    means = totals / counts  # (T, 2)
+    return trials, means[:, 0], means[:, 1]
 
 
 def band_cover(pred: Predictions, name: str = "model") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -189,13 +196,6 @@ def band_cover(pred: Predictions, name: str = "model") -> tuple[np.ndarray, np.n
         raise DatasetError("the predictions hold no band (the model gives no std)")
     error = np.abs(pred.poses[name][..., POS_SLICE] - pred.true[..., POS_SLICE])  # (N, H, 3)
     inside = (error <= Z95 * pred.std[..., POS_SLICE]).sum(-1).astype(float)  # (N, H) elements inside
-    inside = np.where(pred.mask, inside, 0.0)
-    counted = 3.0 * pred.mask
-    trials = np.unique(pred.trial)
-    index = np.searchsorted(trials, pred.trial)
-    per_trial = np.zeros((len(trials), pred.mask.shape[1]))
-    per_count = np.zeros_like(per_trial)
-    np.add.at(per_trial, index, inside)
-    np.add.at(per_count, index, counted)
+    trials, per_trial, per_count = sum_by_trial(pred.trial, np.where(pred.mask, inside, 0.0), 3.0 * pred.mask)
     pooled = 100.0 * per_trial.sum(0) / np.maximum(per_count.sum(0), 1.0)
     return pooled, trials, 100.0 * per_trial / np.maximum(per_count, 1.0)
