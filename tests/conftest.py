@@ -45,7 +45,8 @@ def tiny_copy(tiny_root: Path, tmp_path: Path) -> Path:
 @pytest.fixture(scope="session")
 def quickstart_fit(tiny_root: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
     """The run folder of a one-short-epoch quickstart F-CNN fit on the tiny data (24x32 pixels, batch 8, no test
-    after the fit): its ``last.ckpt`` and ``best.ckpt`` serve as encoder, start or source checkpoint.
+    after the fit): its ``last.ckpt`` and ``best.ckpt`` serve as encoder, start or source checkpoint. It reads
+    the default state (Arm 2's pose and joints), the state the tests' data modules serve unless told otherwise.
 
     Trained once per session and shared by every test file: read-only, so a test writes its own runs, caches and
     altered checkpoints under a folder of its own (copy a file first to change it).
@@ -57,7 +58,12 @@ def quickstart_fit(tiny_root: Path, tmp_path_factory: pytest.TempPathFactory) ->
     from dlfd_lightning.main import main
 
     work = tmp_path_factory.mktemp("quickstart_fit")
-    main(cli_args("fit", QUICKSTART, tiny_root, work, "fcnn", *ONE_SHORT_EPOCH, "--test_after_fit", "false"))
+    default_state = ("--data.state.include_velocity", "false", "--data.state.command_history", "0")
+    main(
+        cli_args(
+            "fit", QUICKSTART, tiny_root, work, "fcnn", *ONE_SHORT_EPOCH, *default_state, "--test_after_fit", "false"
+        )
+    )
     return work / "fcnn"
 
 
@@ -67,6 +73,20 @@ def quickstart_ckpt(quickstart_fit: Path) -> Path:
     from helpers import only
 
     return only(quickstart_fit, "last.ckpt")
+
+
+@pytest.fixture(scope="session")
+def quickstart_state_ckpt(tiny_root: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The ``last.ckpt`` of the same quickstart fit on the quickstart's own state (Arm 2's last step and last 3
+    commands besides its pose): the encoder of configs/synthetic's feature configs, whose copied fusion must fit
+    that state (read-only)."""
+    from helpers import ONE_SHORT_EPOCH, QUICKSTART, cli_args, only
+
+    from dlfd_lightning.main import main
+
+    work = tmp_path_factory.mktemp("quickstart_state_fit")
+    main(cli_args("fit", QUICKSTART, tiny_root, work, "fcnn", *ONE_SHORT_EPOCH, "--test_after_fit", "false"))
+    return only(work / "fcnn", "last.ckpt")
 
 
 @pytest.fixture(scope="session")

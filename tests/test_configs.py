@@ -128,10 +128,24 @@ def zoo_encoder_ckpt(tiny_root: Path, cache: Path, tmp_path_factory: pytest.Temp
     return next(out.rglob("last.ckpt"))
 
 
+@pytest.fixture(scope="module")
+def default_state_encoder_ckpt(tiny_root: Path, cache: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The quickstart F-CNN of ``encoder_ckpt`` fitted on the default state (Arm 2's pose and joints alone): the
+    encoder of a config that keeps that state (configs/dlfd/fcnn.yaml's, which configs/dlfd/kf_rmlp.yaml reads)."""
+    out = tmp_path_factory.mktemp("default_state_encoder")
+    state = ("--data.state.include_velocity", "false", "--data.state.command_history", "0")
+    main(tiny_args(QUICKSTART, tiny_root, cache, out, *ONE_SHORT_EPOCH, *state))
+    return next(out.rglob("last.ckpt"))
+
+
 def encoder_fixture(config: Path) -> str:
-    """The fixture of the encoder a feature config runs on: the zoo recipe's for a config naming a zoo entry."""
+    """The fixture of the encoder a feature config runs on: the zoo recipe's for a config naming a zoo entry,
+    the quickstart's for a synthetic config (their commands give its best.ckpt, and a copied fusion must fit
+    its state), else the same F-CNN on the default state (a real-data config reads configs/dlfd/fcnn.yaml's)."""
     named = str(flatten_settings(yaml.safe_load(config.read_text())["data"]).get("encoder_ckpt") or "")
-    return "zoo_encoder_ckpt" if named.startswith("zoo:") else "encoder_ckpt"
+    if named.startswith("zoo:"):
+        return "zoo_encoder_ckpt"
+    return "encoder_ckpt" if config.parent.name == "synthetic" else "default_state_encoder_ckpt"
 
 
 def test_configs_are_found() -> None:

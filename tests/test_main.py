@@ -150,8 +150,13 @@ def test_predict_writes_a_table_of_poses(tiny_root: Path, tmp_path: Path) -> Non
     assert [r[:3] for r in body] == sorted(r[:3] for r in body) and {r[2] for r in body} == {1.0}
     # one row per test window, in trial and sample order, each the model's pose for that window
     task = CNNRegressionTask.load_from_checkpoint(ckpt, map_location="cpu").eval()
-    dm = make_datamodule(
-        root=str(tiny_root), image_size=(24, 32), sample_stride=2, cache_dir=str(tmp_path / "cache"), cache_workers=0
+    dm = make_datamodule(  # the quickstart's windows and state
+        root=str(tiny_root),
+        image_size=(24, 32),
+        include_velocity=True,
+        command_history=3,
+        cache_dir=str(tmp_path / "cache"),
+        cache_workers=0,
     )
     dm.setup("predict")
     windows = dm.datasets["test"]

@@ -118,17 +118,20 @@ def test_a_cnn_policy_streams_the_batch_predictions(cnn: tuple[Path, Path], tiny
 
 
 def test_a_kf_rmlp_policy_streams_poses_and_bands_from_its_encoder(
-    tiny_root: Path, tmp_path: Path, quickstart_ckpt: Path
+    tiny_root: Path, tmp_path: Path, quickstart_state_ckpt: Path
 ) -> None:
-    # the encoder of this test: the plain quickstart (KF-RMLP copies its fusion, whose state must be the default)
-    encoder_ckpt = quickstart_ckpt
+    # the encoder of this test: the quickstart, on its own state (KF-RMLP copies its fusion, so the state must be
+    # the quickstart's: its last step and last 3 commands, which the policy builds from what it was sent)
+    encoder_ckpt = quickstart_state_ckpt
     args = ("--data.frames.encoder_ckpt", str(encoder_ckpt), "--data.windows.window", "3", *ONE_SHORT_EPOCH)
     main(cli_args("fit", KF_RMLP, tiny_root, tmp_path, "kf", *args))
     head = next((tmp_path / "kf").rglob("*-calibrated.ckpt"))  # test_after_fit calibrated the band
     with pytest.raises(CheckpointError, match="reads cached features"):
         Policy.from_checkpoint(head, root=tiny_root)
     policy = Policy.from_checkpoint(head, root=tiny_root, encoder_ckpt=encoder_ckpt)
-    dm = _datamodule(tiny_root, tmp_path, window=3, encoder_ckpt=str(encoder_ckpt))
+    dm = _datamodule(
+        tiny_root, tmp_path, window=3, encoder_ckpt=str(encoder_ckpt), include_velocity=True, command_history=3
+    )
     dm.prepare_data()
     batch = _batch_predict(policy.task, dm, 4)
     poses, stds = _stream(policy, read_trial(tiny_root, 4, ["p1_left", "p2_left"]))

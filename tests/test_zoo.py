@@ -268,14 +268,14 @@ print(zoo.zoo_dir())
 
 def test_fit_starts_from_a_zoo_entry_or_a_checkpoint_and_refuses_other_data_and_it_serves_as_encoder(
     tiny_root: Path,
-    quickstart_fit: Path,
+    quickstart_state_ckpt: Path,
     tmp_path: Path,
     monkeypatch: pytest.MonkeyPatch,
     capsys: pytest.CaptureFixture[str],
 ) -> None:
     from helpers import ONE_SHORT_EPOCH, QUICKSTART, cli_args, only
 
-    source = only(quickstart_fit, "best.ckpt")
+    source = quickstart_state_ckpt  # a quickstart fit on the quickstart's state, as the fits below
     folder = tmp_path / "zoo"
     monkeypatch.setenv(zoo.ZOO_DIR_VARIABLE, str(folder))
     main(["zoo", "export", str(source), str(folder / "start")])

@@ -63,6 +63,6 @@ data:
     image_size: [61, 78]
   windows:
     window: 2
-    sample_stride: 2  # as the quickstart: neighbouring samples differ little, distinct trials matter more
+    sample_stride: 2  # neighbouring frames differ little; distinct trials matter more
   loader:
     batch_size: 32

@@ -6,8 +6,8 @@
 # members' mean, their spread the confidence band, calibrated on the validation trials
 # (ensemble/ensemble-calibrated.ckpt). The test adds the band raw and calibrated (cover95, width_mm, nll) and
 # the error of the ensembles of the first 1..5 members. A killed run resumes with the same command.
-# Budget (2 CPU cores): not yet measured as a whole; each member is 10 of the quickstart's 15 epochs (the
-# quickstart measured 4 min 39 s to 7 min 24 s), so expect 20-30 minutes for the five.
+# Budget (2 CPU cores): not yet measured as a whole; each member is 10 epochs of the quickstart's F-CNN (0.8's
+# quickstart, 15 epochs every 2nd sample, measured 4 min 39 s to 7 min 24 s), so expect 20-30 minutes for the five.
 #
 #   python -m dlfd_lightning fit --config configs/synthetic/cnn_ensemble.yaml
 #   python -m dlfd_lightning predict --config configs/synthetic/cnn_ensemble.yaml \

@@ -11,8 +11,9 @@
 # it was on resumes from its last.ckpt).
 # Measured (2 CPU cores, after the quickstart, the cores shared with another training run throughout):
 # 19 min 56 s for the five members, the calibration and the tables; alone on the cores expect about half.
-# Test mean position error 0.01484 mm vs last_command 0.01485 (a tie at the next command, as the quickstart);
-# the calibrated band holds 92.1% of the test positions (raw 10.3%), width 0.048 mm.
+# On 0.8's synthetic data (the set-point's tremor then drifted, b = 0.9, and the state had no commands):
+# test mean position error 0.01484 mm vs last_command 0.01485, a tie at the next command; the calibrated band
+# held 92.1% of the test positions (raw 10.3%), width 0.048 mm. Not re-measured on 0.9's data.
 #
 #   python -m dlfd_lightning fit --config configs/quickstart.yaml
 #   python -m dlfd_lightning fit --config configs/synthetic/gru_ensemble.yaml \
@@ -70,5 +71,8 @@ data:
   windows:
     window: 10
     sample_stride: 2
+  state:  # the quickstart's, whose features (and fusion) this model reads
+    include_velocity: true
+    command_history: 3
   loader:
     batch_size: 32

@@ -66,6 +66,9 @@ data:
     image_size: [61, 78]
   windows:
     window: 10
-    sample_stride: 2  # as the quickstart: neighbouring samples differ little, distinct trials matter more
+    sample_stride: 2  # neighbouring frames differ little; distinct trials matter more
+  state:  # the quickstart's, whose features (and fusion) this model reads
+    include_velocity: true
+    command_history: 3
   loader:
     batch_size: 32

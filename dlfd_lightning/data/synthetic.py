@@ -9,11 +9,12 @@ with a lag, as the real robot's does:
     f_t = d_t + k_t (X_exit - M_t) / a + r_t,        r_t = b r_{t-1} + e_t,        e_t ~ N(0, 0.009 mm),
     d_{t+1} = d_t + a (f_t - d_t) + w_t,              w_t ~ N(0, 0.005 mm)           (per axis),
 
-where ``M_t`` is the mark's current world position, ``a = 0.5`` the servo's tracking per sample and ``r`` a
-slowly forgotten (``b = 0.9``) jitter of the set-point. The command so leads the measured pose by a smooth
-offset whose increments are nearly white, the relation the real recordings show (their offsets f - d have
-increments of about 0.014 mm, their steps are smooth): "the last command plus the last measured step" is
-then the strongest trivial predictor, short of the jitter ``e``. Where the tissue must go depends on where the
+where ``M_t`` is the mark's current world position, ``a = 0.5`` the servo's tracking per sample and ``r`` the
+set-point's tremor, white (``b = 0``: it does not carry over from one sample to the next). The command so
+leads the measured pose by a smooth offset plus the tremor: "the last command plus the last measured step" is
+the strongest trivial predictor, and it errs by about two tremors (the next one, and the last one, which it
+repeats). A predictor that knows the controller's output ``k_t (X_exit - M_t) / a`` can take the last tremor
+out of the last command and err by one (about 30% less); the controller's output depends on where the
 mark is, which only the images (and the derived fields g, h) show. Everything is drawn from
 ``numpy.random.default_rng`` streams keyed on (seed, trial), so the output is the same for any number of
 worker processes. The motion (parameters, controller, servo) is simulated in
@@ -79,6 +80,24 @@ logger = logging.getLogger(__name__)
 
 FPS: Final = 25  # video frame rate, as in d-lfd
 G_ROWS: Final = 8  # rows of g: cameras 1..6, then the last row repeated, like the real trial 1
+# The motion model a written dataset follows, in its root's GENERATOR_FILE; raised whenever the same seed would
+# give other kinematics. 2 (0.9): the set-point's tremor is white. Absent (0.8 and earlier): it drifted.
+GENERATOR_VERSION: Final = 2
+GENERATOR_FILE: Final = "synthetic_generator.txt"
+
+
+def generator_version(root: str | Path) -> int | None:
+    """The :data:`GENERATOR_VERSION` that wrote the synthetic dataset at ``root``.
+
+    None where no version is recorded: data written by 0.8 or earlier, or a real dataset.
+    """
+    marker = Path(root) / GENERATOR_FILE
+    if not marker.is_file():
+        return None
+    try:
+        return int(marker.read_text().split()[0])
+    except (IndexError, ValueError) as err:
+        raise DatasetError(f"{marker}: expected the generator version, an integer; got {marker.read_text()!r}") from err
 
 
 def _to_base(world: FloatArray, base_to_world: FloatArray) -> FloatArray:
@@ -324,8 +343,9 @@ def write_synthetic_dataset(
 
     The files are those of the real dataset (``Data/<n>/Data.mat``, ``Data/<n>/<view>.mp4``,
     ``Data/DatasetSize.csv``, ``Data/calibrationData.csv``, ``Data/Eye2HandResult_R*_P*.mat`` and
-    ``sync_start_s.csv``), with the same shapes and units. Everything is first written to a hidden sibling
-    folder and renamed into place at the end, so an interrupted run never leaves a partial dataset at ``out``.
+    ``sync_start_s.csv``), with the same shapes and units, and :data:`GENERATOR_FILE` with the generator's version.
+    Everything is first written to a hidden sibling folder and renamed into place at the end, so an interrupted run
+    never leaves a partial dataset at ``out``.
 
     Args:
         out: the dataset root to create; it must not exist or be an empty folder.
@@ -358,6 +378,7 @@ def write_synthetic_dataset(
         jobs = [_TrialJob(tmp, int(seed), n, views, (lo, hi), offset) for n in range(1, int(trials) + 1)]
         results = list(_run_jobs(jobs, int(workers), progress))
         _write_index_files(tmp, results, build_rig(offset))
+        (tmp / GENERATOR_FILE).write_text(f"{GENERATOR_VERSION}\n")
         if out.exists():
             out.rmdir()  # empty (checked above); fails loudly if someone wrote into it meanwhile
         os.replace(tmp, out)

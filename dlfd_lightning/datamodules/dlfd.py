@@ -341,6 +341,7 @@ class DLfDDataModule(pl.LightningDataModule):
                     found,
                     n,
                 )
+            self._warn_if_old_synthetic()
         if n > 0 and not self.root.exists():
             from dlfd_lightning.data.synthetic import write_synthetic_dataset
 
@@ -352,6 +353,28 @@ class DLfDDataModule(pl.LightningDataModule):
                 samples=self.synthetic.samples,
                 workers=self.loader.cache_workers or 1,
                 camera_offset=self.synthetic.camera_offset,
+            )
+
+    def _warn_if_old_synthetic(self) -> None:
+        """A synthetic root written by another generator version holds other motion than its seed now gives."""
+        from dlfd_lightning.data.synthetic import GENERATOR_FILE, GENERATOR_VERSION, generator_version
+
+        version = generator_version(self.root)
+        if version is None:
+            log.warning(
+                "%s has no %s: if it is synthetic data written by 0.8 or earlier, its motion is not what the "
+                "configured seed now gives (0.9 made the set-point's tremor white); delete the folder to write "
+                "the current data",
+                self.root,
+                GENERATOR_FILE,
+            )
+        elif version != GENERATOR_VERSION:
+            log.warning(
+                "%s was written by synthetic generator %d, this package's is %d: delete the folder to write the "
+                "data the configured seed now gives",
+                self.root,
+                version,
+                GENERATOR_VERSION,
             )
 
     def _trial(self, number: int) -> Trial:

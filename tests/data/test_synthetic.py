@@ -327,9 +327,13 @@ def test_command_direction_follows_the_mark_offset_across_trials() -> None:
         assert np.corrcoef(p[:, axis], -o[:, axis])[0, 1] > 0.6
 
 
-def test_the_last_command_plus_the_last_step_is_the_strongest_rule_short_of_the_jitter() -> None:
-    """As in the real recordings: persistence >> constant velocity > last command + step ~ the jitter e."""
+def test_the_last_command_plus_the_last_step_is_the_strongest_rule_and_the_tremor_leaves_room() -> None:
+    """As in the real recordings: persistence >> constant velocity > last command + step. The set-point's tremor
+    is white, so the last command carries its last jump, which the next command does not repeat: the rule errs
+    by about two tremors (sqrt 2 e), and a predictor that knows the controller's output (from the mark, which
+    the images show) and the commands sent errs by one (e) at best, about 30% less."""
     errors: dict[str, list[np.ndarray]] = {"persistence": [], "constant_velocity": [], "last_command": []}
+    knowing_the_controller = []
     for n in range(1, 9):
         traj = simulate_trial(sample_trial_params(0, n, (200, 200)))
         d, f = traj.arm2[:-1, :3, 3], traj.command  # (N, 3) mm
@@ -340,12 +344,18 @@ def test_the_last_command_plus_the_last_step_is_the_strongest_rule_short_of_the_
         controller = traj.gain[:, None] * (traj.exit_point - traj.mark[:-1]) / synthetic_motion.TRACKING
         label = controller + traj.setpoint_jitter
         np.testing.assert_allclose(f - d, label, atol=1e-12)  # what only the mark (images) and r explain
+        # the best guess of f[t] from d[t] and the controller, r[t] unknown: its expectation, b r[t-1]
+        tremor = f[:-2] - d[:-2] - controller[:-2]  # (N - 2, 3): r[t-1], from the command sent and the mark
+        guess = d[1:-1] + controller[1:-1] + synthetic_motion.SETPOINT_MEMORY * tremor
+        knowing_the_controller.append(f[1:-1] - guess)
     mean = {k: float(np.linalg.norm(np.concatenate(v), axis=1).mean()) for k, v in errors.items()}
     assert (
-        mean["persistence"] > 1.5 * mean["constant_velocity"] and mean["constant_velocity"] > 2 * mean["last_command"]
+        mean["persistence"] > 1.5 * mean["constant_velocity"] and mean["constant_velocity"] > 1.5 * mean["last_command"]
     )
     jitter = synthetic_motion.SETPOINT_JITTER * np.sqrt(8 / np.pi)  # the mean norm of 3-D N(0, e^2) noise
-    assert 0.8 * jitter < mean["last_command"] < 1.5 * jitter, mean
+    assert 1.25 * jitter < mean["last_command"] < 1.6 * jitter, mean
+    best = float(np.linalg.norm(np.concatenate(knowing_the_controller), axis=1).mean())
+    assert 0.9 * jitter < best < 1.1 * jitter and best < 0.8 * mean["last_command"], (best, mean)
 
 
 def test_arm2_moves_millimetres_over_a_trial() -> None:

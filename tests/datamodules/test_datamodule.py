@@ -9,6 +9,7 @@ from helpers import make_datamodule
 from dlfd_lightning.core import constants as K
 from dlfd_lightning.core.errors import DatasetError
 from dlfd_lightning.data.reader import available_trials
+from dlfd_lightning.data.synthetic import GENERATOR_FILE, GENERATOR_VERSION, generator_version
 from dlfd_lightning.datamodules.dlfd import DLfDDataModule, split_trials
 
 
@@ -118,6 +119,29 @@ def test_an_existing_root_with_other_trials_is_used_with_a_warning(
         dm.prepare_data()
     assert f"{tiny_root} already holds 6 trials; synthetic.trials=40" in caplog.text
     assert len(available_trials(tiny_root)) == 6  # nothing written over it
+
+
+def test_a_synthetic_root_of_another_generator_is_used_with_a_warning(
+    tiny_copy: Path, tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """Data written by an older generator follows other motion than its seed now gives: say so, and delete."""
+    assert generator_version(tiny_copy) == GENERATOR_VERSION  # the writer records its version
+    with caplog.at_level("WARNING"):
+        _dm(tiny_copy, tmp_path, synthetic_trials=6).prepare_data()
+    assert "generator" not in caplog.text  # the current generator's data: no warning
+    (tiny_copy / GENERATOR_FILE).unlink()  # as 0.8 wrote it
+    with caplog.at_level("WARNING"):
+        _dm(tiny_copy, tmp_path, synthetic_trials=6).prepare_data()
+    assert f"{tiny_copy} has no {GENERATOR_FILE}: if it is synthetic data written by 0.8 or earlier" in caplog.text
+    (tiny_copy / GENERATOR_FILE).write_text("1\n")
+    caplog.clear()
+    with caplog.at_level("WARNING"):
+        _dm(tiny_copy, tmp_path, synthetic_trials=6).prepare_data()
+    assert f"{tiny_copy} was written by synthetic generator 1, this package's is {GENERATOR_VERSION}" in caplog.text
+    assert len(available_trials(tiny_copy)) == 6  # nothing written over it
+    (tiny_copy / GENERATOR_FILE).write_text("two\n")
+    with pytest.raises(DatasetError, match=rf"{GENERATOR_FILE}: expected the generator version, an integer"):
+        generator_version(tiny_copy)
 
 
 def test_the_state_options_reach_the_served_state(tiny_root: Path, tmp_path: Path) -> None:

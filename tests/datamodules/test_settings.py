@@ -58,7 +58,8 @@ def test_the_grouped_form_parses_from_yaml_and_the_command_line(tmp_path: Path) 
     split = ["--data.split.val_trials", "[4]", "--data.split.train_trials=[1, 2]", "--data.split.test_trials", "[3]"]
     dm = _data(["--config", str(path), *split, "--data.windows.window", "3"])
     assert dm.split == Split(trials=(1, 2, 3, 4, 5, 6), train_trials=(1, 2), val_trials=(4,), test_trials=(3,))
-    assert dm.windows == Windows(window=3, sample_stride=2) and dm.synthetic.trials == 80
+    assert dm.windows == Windows(window=3, sample_stride=1) and dm.synthetic.trials == 80
+    assert dm.state.command_history == 3 and dm.state.include_velocity  # the quickstart's, not the defaults
     assert isinstance(dm.source, Source) and dm.source.views == ("p1_left", "p2_left")
     # the hyperparameters are plain data, one mapping per group: a checkpoint holds them under weights_only
     assert set(dm.hparams) == set(GROUPS) and dm.hparams["split"]["val_trials"] == [4]

@@ -88,9 +88,15 @@ class InOrder(DLfDDataModule):
 
 @pytest.mark.parametrize("config", CONFIGS, ids=["synthetic", "dlfd"])
 def test_configs_fit_and_test_with_fast_dev_run(
-    config: str, encoder: tuple[Path, Path], tiny_root: Path, caplog: pytest.LogCaptureFixture
+    config: str,
+    encoder: tuple[Path, Path],
+    quickstart_state_ckpt: Path,
+    tiny_root: Path,
+    caplog: pytest.LogCaptureFixture,
 ) -> None:
     ckpt, tmp_path = encoder
+    if config == CONFIGS[0]:  # the synthetic config reads the quickstart's encoder, on the quickstart's state
+        ckpt = quickstart_state_ckpt
     with caplog.at_level("INFO"):
         main(
             cli_args(
@@ -112,9 +118,10 @@ def test_configs_fit_and_test_with_fast_dev_run(
 
 
 def test_a_fit_then_test_logs_the_coverage_of_the_band(
-    encoder: tuple[Path, Path], tiny_root: Path, caplog: pytest.LogCaptureFixture
+    encoder: tuple[Path, Path], quickstart_state_ckpt: Path, tiny_root: Path, caplog: pytest.LogCaptureFixture
 ) -> None:
-    ckpt, tmp_path = encoder
+    _, tmp_path = encoder
+    ckpt = quickstart_state_ckpt  # CONFIGS[0], the synthetic config, reads the quickstart's encoder and state
     args = ("--data.frames.encoder_ckpt", str(ckpt), "--data.windows.window", "3")
     main(cli_args("fit", CONFIGS[0], tiny_root, tmp_path, "kf", *args, *ONE_SHORT_EPOCH, "--test_after_fit", "false"))
     head = next((tmp_path / "kf").rglob("last.ckpt"))
