@@ -23,6 +23,7 @@ from dlfd_lightning.core.errors import DatasetError
 from dlfd_lightning.datamodules.settings import flatten_settings
 from dlfd_lightning.evaluation.bands import Z95
 from dlfd_lightning.evaluation.deferral import Deferral, choose_deferral
+from dlfd_lightning.evaluation.online_gate import OnlineGate, choose_gate
 from dlfd_lightning.evaluation.out_of_fold import (
     Predictions,
     band_cover,
@@ -257,6 +258,73 @@ def test_the_deferral_is_chosen_on_the_validation_trials() -> None:
     assert choose_deferral(better).trust == (1.0,) * H
 
 
+def one_trial(model_error: np.ndarray, base_error: np.ndarray) -> Predictions:
+    """One trial of W windows and H steps whose model and last_command are off the labels by the given (W, H)
+    position errors (along x), in time order."""
+    w, h = model_error.shape
+    true = np.zeros((w, h, 7))
+    true[..., 3] = 1.0  # the identity quaternion (x, y, z, w)
+    model, base = true.copy(), true.copy()
+    model[..., 4] += model_error
+    base[..., 4] += base_error
+    poses = {"model": model, "last_command": base}
+    return Predictions(np.full(w, 7), np.arange(w), true, np.ones((w, h), dtype=bool), poses)
+
+
+def test_the_gate_reads_the_trials_record_by_hand() -> None:
+    # step 1 (H = 1): window t' is known from sample t' + 1 on; the model errs 1, 3, 1, 1 against 2, 2, 2, 2
+    pred = one_trial(np.array([[1.0], [3.0], [1.0], [1.0]]), np.full((4, 1), 2.0))
+    switch = OnlineGate((0.0,), (0,)).weights(pred)[:, 0]
+    # t=0 nothing known: the model; t=1 ratio 1/2; t=2 (1 + 3) / 4 = 1; t=3 5/6
+    np.testing.assert_array_equal(switch, [1.0, 1.0, 1.0, 1.0])
+    pred = one_trial(np.array([[1.0], [5.0], [1.0], [1.0]]), np.full((4, 1), 2.0))
+    soft = OnlineGate((0.5,), (0,)).weights(pred)[:, 0]
+    # ratios: -, 0.5, 6/4 = 1.5, 7/6: shares 1, 1, 1 - 0.5 / 0.5 = 0, 1 - (1/6) / 0.5 = 2/3
+    np.testing.assert_allclose(soft, [1.0, 1.0, 0.0, 2 / 3])
+    warm = OnlineGate((0.5,), (2,)).weights(pred)[:, 0]  # two known windows before it may act
+    np.testing.assert_allclose(warm, [1.0, 1.0, 0.0, 2 / 3])
+    late = OnlineGate((0.5,), (3,)).weights(pred)[:, 0]
+    np.testing.assert_allclose(late, [1.0, 1.0, 1.0, 2 / 3])
+    # step 2 of the same windows is known a sample later: at t=2 only window 0's
+    two = one_trial(np.array([[1.0, 1.0], [5.0, 5.0], [1.0, 1.0], [1.0, 1.0]]), np.full((4, 2), 2.0))
+    np.testing.assert_allclose(OnlineGate((0.5, 0.5), (0, 0)).weights(two)[:, 1], [1.0, 1.0, 1.0, 0.0])
+
+
+def test_the_gate_never_reads_a_command_not_yet_sent() -> None:
+    rng = np.random.default_rng(0)
+    pred = make_predictions([1, 2], per_trial=20, seed=4, model_noise=1.0)
+    gate = OnlineGate((0.2,) * H, (0,) * H)
+    before = gate.weights(pred)
+    for t in (3, 9):
+        later = pred.t[:, None] + np.arange(H) >= t  # (N, H): the labels f[t' + h] sent at t or after
+        true = np.where(later[..., None], pred.true + rng.normal(size=pred.true.shape), pred.true)
+        changed = Predictions(pred.trial, pred.t, true, pred.mask, pred.poses, pred.std)
+        after = gate.weights(changed)
+        np.testing.assert_array_equal(after[pred.t <= t], before[pred.t <= t])
+        assert not np.array_equal(after, before)  # the windows after t do read them
+    # the trials are apart: another trial's record does not reach this one's
+    other = {k: np.where((pred.trial == 2)[:, None, None], v + 3.0, v) for k, v in pred.poses.items() if k == "model"}
+    shifted = Predictions(pred.trial, pred.t, pred.true, pred.mask, {**pred.poses, **other}, pred.std)
+    np.testing.assert_array_equal(gate.weights(shifted)[pred.trial == 1], before[pred.trial == 1])
+
+
+def test_a_gate_on_a_losing_trial_falls_back_to_last_command_exactly() -> None:
+    losing = one_trial(np.full((6, 2), 3.0), np.full((6, 2), 1.0))
+    gated = OnlineGate((0.0, 0.0), (0, 0)).apply(losing)
+    # step 1 of window 0 is known from t = 1 on, step 2 from t = 2 on: last_command exactly from then
+    np.testing.assert_array_equal(gated[1:, 0], losing.poses["last_command"][1:, 0])
+    np.testing.assert_array_equal(gated[2:, 1], losing.poses["last_command"][2:, 1])
+    np.testing.assert_array_equal(gated[:1], losing.poses["model"][:1])  # nothing known yet: the model
+    np.testing.assert_array_equal(gated[1, 1], losing.poses["model"][1, 1])
+    winning = one_trial(np.full((6, 2), 1.0), np.full((6, 2), 3.0))
+    np.testing.assert_array_equal(OnlineGate((0.0, 0.0), (0, 0)).apply(winning), winning.poses["model"])
+    # chosen on validation trials where it loses: a gate that drops it; where it wins: one that keeps it
+    lose_val = make_predictions([1, 2, 3], per_trial=30, seed=5, model_noise=2.0)
+    assert np.all(
+        choose_gate(lose_val).apply(lose_val)[lose_val.t >= 5] == lose_val.poses["last_command"][lose_val.t >= 5]
+    )
+
+
 # The report -----------------------------------------------------------------------------------------------
 
 
@@ -272,7 +340,7 @@ def test_the_report_from_the_folds_predictions(tmp_path: Path) -> None:
         make_predictions(split["val_trials"], seed=10 + k).save(predictions_path(tmp_path, k, "model", "val"))
         make_predictions(held, seed=20 + k).save(predictions_path(tmp_path, k, "model", "test"))
     text = write_report(cv)
-    pred, _, held = collect(cv)
+    pred = collect(cv).pred
     assert sorted(np.unique(pred.trial)) == trials  # every trial once, by its own fold
     _, sums, _ = trial_sums(pred, "model")
     _, ref, _ = trial_sums(pred, "last_command")
@@ -281,7 +349,8 @@ def test_the_report_from_the_folds_predictions(tmp_path: Path) -> None:
     lines = (tmp_path / "cv.csv").read_text().splitlines()
     # a pooled line per predictor and step, then each trial's of the models and last_command
     steps = len(cv_steps(H))
-    assert len(lines) == 1 + 5 * steps + 9 * 3 * steps
+    assert len(lines) == 1 + 6 * steps + 9 * 4 * steps  # model, deferred, gated; the three baselines
+    assert "| 1 | gated |" in text and "gate width/warmup" in text
     assert (tmp_path / "cv_change_by_trial.png").stat().st_size > 1000
     assert (tmp_path / "cv_error_by_horizon.png").stat().st_size > 1000
     # with the blanked ablation: what the images add, the model against it on the same windows
@@ -294,7 +363,7 @@ def test_the_report_from_the_folds_predictions(tmp_path: Path) -> None:
         )
     with_blank = CrossValidation(**{**cv.__dict__, "blank": True})
     text = write_report(with_blank)
-    pooled, _, _ = collect(with_blank)
+    pooled = collect(with_blank).pred
     _, model_sums, _ = trial_sums(pooled, "model")
     _, blank_sums, _ = trial_sums(pooled, "blank")
     assert f"| 1 | {100 * (model_sums[:, 0].sum() / blank_sums[:, 0].sum() - 1):+.1f}% |" in text
@@ -302,7 +371,7 @@ def test_the_report_from_the_folds_predictions(tmp_path: Path) -> None:
     # one fold alone: its held-out trials, and a fold that does not exist is named
     one = CrossValidation(**{**cv.__dict__, "only": (1,)})
     assert "folds 1 alone" in write_report(one)
-    assert sorted(np.unique(collect(one)[0].trial)) == outer_folds(trials, 3, 0)[1]
+    assert sorted(np.unique(collect(one).pred.trial)) == outer_folds(trials, 3, 0)[1]
     with pytest.raises(DatasetError, match=r"--only_folds \[3\]"):
         CrossValidation(**{**cv.__dict__, "only": (0, 3)}).held_out()
     write_report(cv)

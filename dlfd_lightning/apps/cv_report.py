@@ -6,6 +6,8 @@ by the fold that held it out. Predictors:
 - ``model``: the recipe;
 - ``deferred``: the recipe's correction shrunk toward ``last_command`` by the
   :class:`~dlfd_lightning.evaluation.deferral.Deferral` each fold chose on its own validation trials;
+- ``gated``: the recipe gated toward ``last_command`` on each trial's own record so far by the
+  :class:`~dlfd_lightning.evaluation.online_gate.OnlineGate` each fold chose on its validation trials;
 - ``blank``: the recipe on blanked images (with ``--blank``), the images' ablation, and ``blank_deferred``;
 - the three baselines, on the same windows.
 
@@ -32,6 +34,7 @@ from dlfd_lightning.evaluation.baselines import BASELINES
 from dlfd_lightning.evaluation.cv_plots import plot_change_by_trial, plot_error_with_interval
 from dlfd_lightning.evaluation.deferral import Deferral, choose_deferral
 from dlfd_lightning.evaluation.metrics import reported_steps
+from dlfd_lightning.evaluation.online_gate import OnlineGate, choose_gate
 from dlfd_lightning.evaluation.out_of_fold import (
     Predictions,
     band_cover,
@@ -54,22 +57,38 @@ def cv_steps(horizon: int) -> list[int]:
     return sorted(set(reported_steps(horizon)) | ({50} if horizon >= 50 else set()))
 
 
-def collect(cv: CrossValidation) -> tuple[Predictions, dict[int, Deferral], dict[int, list[int]]]:
-    """Every fold's held-out windows in one, with the deferred and blanked predictors; each fold's deferral.
+@dataclasses.dataclass(frozen=True)
+class Collected:
+    """Every fold's held-out windows in one, and what each fold chose on its own validation trials.
 
-    Returns:
-        The out-of-fold predictions, the deferral of each fold (chosen on its validation trials), and each
-        fold's held-out trials.
+    Attributes:
+        pred: the out-of-fold predictions, with the ``deferred``, ``gated`` and (``--blank``) blanked poses.
+        deferrals: fold -> its :class:`~dlfd_lightning.evaluation.deferral.Deferral`.
+        gates: fold -> its :class:`~dlfd_lightning.evaluation.online_gate.OnlineGate`.
+        held: fold -> its held-out trials.
+    """
+
+    pred: Predictions
+    deferrals: Mapping[int, Deferral]
+    gates: Mapping[int, OnlineGate]
+    held: Mapping[int, list[int]]
+
+
+def collect(cv: CrossValidation) -> Collected:
+    """Every fold's held-out windows in one, with the deferred, gated and blanked predictors.
 
     Raises:
         DatasetError: If a fold has not been predicted, or its blanked run predicted other windows.
     """
-    parts, deferrals, held = [], {}, {}
+    parts, deferrals, gates, held = [], {}, {}, {}
     for fold, held_out in cv.held_out().items():
         held[fold] = held_out
         test = _load(cv, fold, "model", "test")
-        deferrals[fold] = choose_deferral(_load(cv, fold, "model", "val"), REFERENCE, WORST_LIMIT)
+        val = _load(cv, fold, "model", "val")
+        deferrals[fold] = choose_deferral(val, REFERENCE, WORST_LIMIT)
         test = test.with_pose("deferred", deferrals[fold].apply(test.poses["model"], test.poses[REFERENCE], test.std))
+        gates[fold] = choose_gate(val, "model", REFERENCE, WORST_LIMIT)
+        test = test.with_pose("gated", gates[fold].apply(test, "model", REFERENCE))
         if cv.blank:
             blank = _load(cv, fold, "blank", "test")
             if not (np.array_equal(blank.trial, test.trial) and np.array_equal(blank.t, test.t)):
@@ -79,7 +98,7 @@ def collect(cv: CrossValidation) -> tuple[Predictions, dict[int, Deferral], dict
             deferred = deferral.apply(blank.poses["model"], blank.poses[REFERENCE], blank.std)
             test = test.with_pose("blank_deferred", deferred)
         parts.append(test)
-    return concatenate(parts), deferrals, held
+    return Collected(concatenate(parts), deferrals, gates, held)
 
 
 def _load(cv: CrossValidation, fold: int, row: str, stage: str) -> Predictions:
@@ -89,7 +108,7 @@ def _load(cv: CrossValidation, fold: int, row: str, stage: str) -> Predictions:
     return Predictions.load(path)
 
 
-MODELS: Final = ("model", "deferred", "blank", "blank_deferred")
+MODELS: Final = ("model", "deferred", "gated", "blank", "blank_deferred")
 """The learned predictors a report can hold, in table order."""
 
 
@@ -210,7 +229,8 @@ def format_summary(records: Sequence[Mapping[str, Any]], steps: Sequence[int]) -
 
 def write_report(cv: CrossValidation) -> str:
     """Write ``cv.md``, ``cv.csv`` and the PNGs to the cross-validation's folder; returns the Markdown."""
-    pred, deferrals, held = collect(cv)
+    collected = collect(cv)
+    pred, deferrals, gates, held = collected.pred, collected.deferrals, collected.gates, collected.held
     steps = cv_steps(pred.mask.shape[1])
     totals = Totals.of(pred)
     cover = band_cover(pred) if pred.std is not None else None
@@ -235,19 +255,29 @@ def write_report(cv: CrossValidation) -> str:
         "## Folds",
         "",
         *markdown_table(
-            ["fold", "held out", "validation", "deferral trust/kappa at steps " + ", ".join(map(str, steps))],
+            [
+                "fold",
+                "held out",
+                "validation",
+                "deferral trust/kappa at steps " + ", ".join(map(str, steps)),
+                "gate width/warmup",
+            ],
             [
                 [
                     str(k),
                     _ranges(held[k]),
                     _ranges(fold_split(cv.trials, held[k], cv.val_trials, cv.seed, k)["val_trials"]),
                     ", ".join(f"{deferrals[k].trust[s - 1]:.1f}/{deferrals[k].kappa[s - 1]:g}" for s in steps),
+                    ", ".join(f"{gates[k].width[s - 1]:g}/{gates[k].warmup[s - 1]}" for s in steps),
                 ]
                 for k in sorted(held)
             ],
         ),
         "",
-        "The deferral: share of the correction kept / the band's weight (see dlfd_lightning.evaluation.deferral).",
+        "The deferral: share of the correction kept / the band's weight (see dlfd_lightning.evaluation.deferral). "
+        "The gate: the span of the trial's error ratio (model over last_command, on the windows whose labels "
+        "are known) over which the model is dropped / the known windows before it may act (see "
+        "dlfd_lightning.evaluation.online_gate).",
         "",
         "## Trial by trial",
         "",
@@ -361,7 +391,7 @@ def compare(folders: Sequence[Path], steps: Sequence[int] = (1, 10, 25)) -> str:
             raise DatasetError(f"{path} is missing: run that cross-validation to the end first")
         with path.open(newline="") as file:
             pooled = [r for r in csv.DictReader(file) if r["trial"] == "all"]
-        for name in ("model", "deferred", "blank", "blank_deferred"):
+        for name in MODELS:
             found = {int(r["step"]): r for r in pooled if r["predictor"] == name}
             if not found:
                 continue

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from typing import Final
 
 import numpy as np
@@ -69,15 +69,7 @@ class Deferral:
 
         Where a step's share is 0 the pose is ``reference``'s exactly.
         """
-        w = self.weights(model, reference, std)[..., None]  # (N, H, 1)
-        # q and -q are one rotation: blend the model's quaternion from the reference's side
-        quat = model[..., QUAT_SLICE]
-        sign = np.where(np.sum(quat * reference[..., QUAT_SLICE], axis=-1, keepdims=True) < 0, -1.0, 1.0)
-        aligned = np.concatenate([sign * quat, model[..., POS_SLICE]], axis=-1)
-        pose = reference + w * (aligned - reference)
-        norm = np.linalg.norm(pose[..., QUAT_SLICE], axis=-1, keepdims=True)
-        pose[..., QUAT_SLICE] = pose[..., QUAT_SLICE] / np.where(norm > 0, norm, 1.0)
-        return np.where(w == 0, reference, pose)
+        return shrink_toward(model, reference, self.weights(model, reference, std))
 
     def as_dict(self) -> dict[str, list[float | str]]:
         """Plain data (``inf`` as the string ``"inf"``: JSON has no infinity)."""
@@ -85,6 +77,51 @@ class Deferral:
             "trust": list(self.trust),
             "kappa": [("inf" if math.isinf(k) else k) for k in self.kappa],
         }
+
+
+def shrink_toward(model: np.ndarray, reference: np.ndarray, share: np.ndarray) -> np.ndarray:
+    """(N, H, 7) x 2 poses and (N, H) shares in [0, 1] -> ``reference + share * (model - reference)``, per pose.
+
+    The quaternions are blended from the reference's side (q and -q are one rotation) and renormalised; where
+    the share is 0 the pose is ``reference``'s exactly.
+    """
+    w = share[..., None]  # (N, H, 1)
+    quat = model[..., QUAT_SLICE]
+    sign = np.where(np.sum(quat * reference[..., QUAT_SLICE], axis=-1, keepdims=True) < 0, -1.0, 1.0)
+    aligned = np.concatenate([sign * quat, model[..., POS_SLICE]], axis=-1)
+    pose = reference + w * (aligned - reference)
+    norm = np.linalg.norm(pose[..., QUAT_SLICE], axis=-1, keepdims=True)
+    pose[..., QUAT_SLICE] = pose[..., QUAT_SLICE] / np.where(norm > 0, norm, 1.0)
+    return np.where(w == 0, reference, pose)
+
+
+def choose_per_step(pooled: np.ndarray, worst: np.ndarray, worst_limit: float) -> list[int]:
+    """(C, H) pooled and worst-trial changes of C candidate settings -> each step's chosen candidate.
+
+    Among the candidates whose worst trial is at most ``worst_limit`` worse than the baseline, the one of the
+    smallest pooled change; if none, the one whose worst trial is best. Ties go to the earlier candidate.
+    """
+    chosen = []
+    for h in range(pooled.shape[1]):
+        feasible = worst[:, h] <= worst_limit
+        chosen.append(
+            int(np.argmin(np.where(feasible, pooled[:, h], np.inf))) if feasible.any() else int(np.argmin(worst[:, h]))
+        )
+    return chosen
+
+
+def candidate_changes(pred: Predictions, poses: Iterable[np.ndarray], reference: str) -> tuple[np.ndarray, np.ndarray]:
+    """The (C, H) pooled and worst-trial changes against ``reference`` of C candidate poses on ``pred``'s windows.
+
+    ``poses`` may be a generator: one candidate's (N, H, 7) poses are held at a time.
+    """
+    _, ref_sums, _ = trial_sums(pred, reference)  # (T, H)
+    pooled, worst = [], []
+    for pose in poses:
+        _, sums, _ = trial_sums(pred.with_pose("candidate", pose), "candidate")
+        pooled.append(sums.sum(0) / ref_sums.sum(0) - 1.0)
+        worst.append((sums / np.maximum(ref_sums, 1e-300) - 1.0).max(0))
+    return np.stack(pooled), np.stack(worst)
 
 
 def choose_deferral(
@@ -108,20 +145,10 @@ def choose_deferral(
         kappas: The band weights tried (0 alone when ``pred`` has no band).
     """
     horizon = pred.mask.shape[1]
-    _, ref_sums, _ = trial_sums(pred, reference)  # (T, H)
     candidates = [(tr, ka) for tr in trusts for ka in (kappas if pred.std is not None else (0.0,))]
-    pooled = np.zeros((len(candidates), horizon))
-    worst = np.zeros_like(pooled)
-    for i, (tr, ka) in enumerate(candidates):
-        deferral = Deferral((tr,) * horizon, (ka,) * horizon)
-        pose = deferral.apply(pred.poses["model"], pred.poses[reference], pred.std)
-        _, sums, _ = trial_sums(pred.with_pose("deferred", pose), "deferred")
-        pooled[i] = sums.sum(0) / ref_sums.sum(0) - 1.0
-        worst[i] = (sums / np.maximum(ref_sums, 1e-300) - 1.0).max(0)
-    trust, kappa = [], []
-    for h in range(horizon):
-        feasible = worst[:, h] <= worst_limit
-        i = int(np.argmin(np.where(feasible, pooled[:, h], np.inf))) if feasible.any() else int(np.argmin(worst[:, h]))
-        trust.append(float(candidates[i][0]))
-        kappa.append(float(candidates[i][1]))
-    return Deferral(tuple(trust), tuple(kappa))
+    poses = (
+        Deferral((tr,) * horizon, (ka,) * horizon).apply(pred.poses["model"], pred.poses[reference], pred.std)
+        for tr, ka in candidates
+    )
+    chosen = choose_per_step(*candidate_changes(pred, poses, reference), worst_limit)
+    return Deferral(tuple(float(candidates[i][0]) for i in chosen), tuple(float(candidates[i][1]) for i in chosen))
