@@ -26,9 +26,10 @@ GRU_ENSEMBLE = str(REPO / "configs" / "synthetic" / "gru_ensemble.yaml")
 # every test launches the command line, and its second rank, in subprocesses: CI's second tier
 pytestmark = pytest.mark.slow
 # two training batches, then every validation and test window (the comparison needs the whole split), on a
-# split whose 13 validation and 11 test windows do not divide by 2: Lightning's default sampler would repeat one
+# split whose 13 validation and 11 test windows (every 2nd sample) do not divide by 2: Lightning's default
+# sampler would repeat one
 SHORT_FIT = (
-    "--trainer.max_epochs", "1", "--trainer.limit_train_batches", "2",
+    "--trainer.max_epochs", "1", "--trainer.limit_train_batches", "2", "--data.windows.sample_stride", "2",
     "--data.split.train_trials", "[1, 2, 5, 6]", "--data.split.val_trials", "[3]", "--data.split.test_trials", "[4]",
 )  # fmt: skip
 

@@ -21,9 +21,9 @@ from helpers import QUICKSTART, REPO, cli_args, only, run_cli
 # every test fits, kills and resumes the command line in subprocesses: CI's second tier
 pytestmark = pytest.mark.slow
 KF_RMLP = str(REPO / "configs" / "synthetic" / "kf_rmlp.yaml")
-# 41 training windows in batches of 8: 6 steps an epoch; a checkpoint every 2 steps (step 10 is the 4th
-# batch of epoch 1) and a kill at the end of step 11, before its own checkpoint could be written
-EPOCHS = ("--trainer.max_epochs", "3")
+# every 2nd sample: 41 training windows in batches of 8, 6 steps an epoch; a checkpoint every 2 steps (step 10
+# is the 4th batch of epoch 1) and a kill at the end of step 11, before its own checkpoint could be written
+EPOCHS = ("--trainer.max_epochs", "3", "--data.windows.sample_stride", "2")
 STEP_CHECKPOINTS = (
     "--trainer.callbacks+=lightning.pytorch.callbacks.ModelCheckpoint",
     "--trainer.callbacks.every_n_train_steps", "2",
