@@ -15,6 +15,9 @@ from dlfd_lightning.core import constants as K
 from dlfd_lightning.core.errors import CheckpointError, DatasetError
 from dlfd_lightning.data.reader import Trial, read_calibration, read_trial
 from dlfd_lightning.datamodules.dlfd import DLfDDataModule
+from dlfd_lightning.evaluation.baselines import last_command as baseline_last_command
+from dlfd_lightning.evaluation.online_gate import OnlineGate
+from dlfd_lightning.evaluation.out_of_fold import Predictions
 from dlfd_lightning.main import main
 from dlfd_lightning.tasks.base import PoseTask
 
@@ -115,6 +118,35 @@ def test_a_cnn_policy_streams_the_batch_predictions(cnn: tuple[Path, Path], tiny
     # a new trial starts afresh: the same stream gives the same answers
     again, _ = _stream(policy, read_trial(tiny_root, number, ["p1_left", "p2_left"]))
     np.testing.assert_array_equal(again, poses)
+
+
+def test_a_gated_policy_streams_what_the_offline_gate_gives(cnn: tuple[Path, Path], tiny_root: Path) -> None:
+    """The controller's gate (Policy(gate=...)) equals OnlineGate.apply on the trial's batch predictions, where
+    every label is known afterwards: so the streaming record reads each command exactly when it is sent."""
+    ckpt, work = cnn
+    dm = _datamodule(
+        tiny_root, work, window=3, horizon=2, command_history=2, include_velocity=True, include_progress=True,
+        include_arm1=True,
+    )  # fmt: skip
+    dm.prepare_data()
+    number = 4
+    gate = OnlineGate((5.0, 0.0), (0, 2))  # step 1 soft (shares between 0 and 1), step 2 a switch after 2
+    policy = Policy.from_checkpoint(ckpt, root=tiny_root, gate=gate)
+    windows = _trial_windows(dm, number)
+    model = _batch_predict(policy.task, dm, number)[K.PRED_POSE].numpy()  # (T, 2, 7)
+    base = baseline_last_command(windows[K.CURRENT_POSE], windows[K.PREVIOUS_POSE], windows[K.LAST_COMMAND], 2)
+    offline = Predictions(
+        windows[K.TRIAL].numpy(), windows[K.TIME].numpy(), windows[K.NEXT_POSE].numpy(),
+        windows[K.TARGET_MASK].numpy(), {"model": model, "last_command": base.numpy()},
+    )  # fmt: skip
+    share = gate.weights(offline)  # (T, 2)
+    assert 0 < share[:, 0].min() < 1 and np.any(share[:, 1] == 0)  # the gate acts on this trial
+    poses, _ = _stream(policy, read_trial(tiny_root, number, ["p1_left", "p2_left"]))
+    np.testing.assert_allclose(poses, gate.apply(offline), rtol=0, atol=1e-9)
+    dropped = share == 0
+    np.testing.assert_allclose(poses[dropped], base.numpy()[dropped], rtol=0, atol=1e-12)
+    with pytest.raises(ValueError, match="gate has 1 widths and 1 warmups; the model predicts 2 steps"):
+        Policy.from_checkpoint(ckpt, root=tiny_root, gate=OnlineGate((0.0,), (0,)))
 
 
 def test_a_kf_rmlp_policy_streams_poses_and_bands_from_its_encoder(

@@ -28,6 +28,9 @@ from dlfd_lightning.core.errors import CheckpointError, DatasetError
 from dlfd_lightning.data.frames import FrameSpec, preprocess_frame
 from dlfd_lightning.data.reader import align_quaternions, read_calibration
 from dlfd_lightning.data.windows import last_commands, robot_state
+from dlfd_lightning.evaluation.baselines import last_command as baseline_last_command
+from dlfd_lightning.evaluation.deferral import shrink_toward
+from dlfd_lightning.evaluation.online_gate import OnlineGate, TrialRecord
 from dlfd_lightning.io.checkpoints import load_task
 from dlfd_lightning.io.encoders import load_encoder
 from dlfd_lightning.io.format import ZOO_PREFIX
@@ -97,14 +100,28 @@ class Policy:
         task: the trained task (put in eval mode).
         calibration: (V, C) calibration of the task's views, in its order (:func:`read_calibration`).
         encoder: for a task that reads cached features, the frozen encoder that wrote them.
+        gate: an :class:`~dlfd_lightning.evaluation.online_gate.OnlineGate` of the task's horizon: each trial's
+            forecasts fall back toward ``last_command`` as the model's record on the trial so far falls behind
+            (its std is the model's, unchanged); None: the model's poses as they are.
 
     Raises:
         CheckpointError: For a feature-reading task without its encoder, or an encoder of other features.
         DatasetError: For a calibration of the wrong shape.
     """
 
-    def __init__(self, task: PoseTask, calibration: np.ndarray, encoder: FrozenEncoder | None = None) -> None:
+    def __init__(
+        self,
+        task: PoseTask,
+        calibration: np.ndarray,
+        encoder: FrozenEncoder | None = None,
+        gate: OnlineGate | None = None,
+    ) -> None:
         spec = task.spec
+        if gate is not None and (len(gate.width) != spec.horizon or len(gate.warmup) != spec.horizon):
+            raise ValueError(
+                f"gate has {len(gate.width)} widths and {len(gate.warmup)} warmups; the model predicts "
+                f"{spec.horizon} steps"
+            )
         if spec.serves_features and encoder is None:
             raise CheckpointError("the model reads cached features: give Policy its encoder (encoder_ckpt)")
         if spec.serves_features and encoder is not None and encoder.identity != spec.encoder_hash:
@@ -126,7 +143,9 @@ class Policy:
         # for the later windows it is part of (a window of N steps would otherwise encode N V frames a step)
         own = getattr(task, "encoder", None)
         self._frame_encoder = own if isinstance(own, ViewEncoder) and not spec.serves_features else None
+        self.gate = gate
         self._history = _History()
+        self._record = TrialRecord(gate) if gate is not None else None
 
     @classmethod
     def from_checkpoint(
@@ -135,6 +154,7 @@ class Policy:
         calibration: np.ndarray | None = None,
         root: str | Path | None = None,
         encoder_ckpt: str | Path | None = None,
+        gate: OnlineGate | None = None,
     ) -> Policy:
         """The policy of a task checkpoint (read with ``weights_only=True``).
 
@@ -143,6 +163,7 @@ class Policy:
             calibration: (V, C) calibration of the model's views; or give ``root``.
             root: a d-lfd folder whose ``calibrationData.csv`` holds the views' calibration.
             encoder_ckpt: the encoder whose features a feature-reading model was trained on.
+            gate: the trial-record gate toward ``last_command`` (see the class), or None.
 
         Raises:
             CheckpointError: For a bad checkpoint, or a feature model without its encoder.
@@ -150,11 +171,15 @@ class Policy:
         """
         task = load_task(path)
         encoder = load_encoder(encoder_ckpt)[0] if encoder_ckpt is not None else None
-        return cls(task, _calibration_of(task, calibration, root, "Policy.from_checkpoint"), encoder)
+        return cls(task, _calibration_of(task, calibration, root, "Policy.from_checkpoint"), encoder, gate)
 
     @classmethod
     def from_pretrained(
-        cls, name: str, calibration: np.ndarray | None = None, root: str | Path | None = None
+        cls,
+        name: str,
+        calibration: np.ndarray | None = None,
+        root: str | Path | None = None,
+        gate: OnlineGate | None = None,
     ) -> Policy:
         """The policy of a model zoo entry (:func:`dlfd_lightning.io.zoo.load_pretrained`; its sha256 checked).
 
@@ -162,6 +187,7 @@ class Policy:
             name: the entry's name (``python -m dlfd_lightning zoo list``), with or without ``zoo:``.
             calibration: (V, C) calibration of the entry's views; or give ``root``.
             root: a d-lfd folder whose ``calibrationData.csv`` holds the views' calibration.
+            gate: the trial-record gate toward ``last_command`` (see the class), or None.
 
         Raises:
             CheckpointError: For an unknown entry or an altered file.
@@ -173,11 +199,12 @@ class Policy:
         task = load_pretrained(name)
         link = get_weights(name).encoder  # a model of features: its frames go through that entry's encoder
         encoder = load_encoder(f"{ZOO_PREFIX}{link}")[0] if link is not None else None
-        return cls(task, _calibration_of(task, calibration, root, "Policy.from_pretrained"), encoder)
+        return cls(task, _calibration_of(task, calibration, root, "Policy.from_pretrained"), encoder, gate)
 
     def reset(self) -> None:
         """Forget the trial: the next :meth:`step` is a trial's first sample."""
         self._history = _History()
+        self._record = TrialRecord(self.gate) if self.gate is not None else None
 
     def step(self, frames: Mapping[str, np.ndarray], measured: Measurement) -> Action:
         """Take sample t's frames and measurement; return the next H commanded poses.
@@ -200,6 +227,8 @@ class Policy:
                 pose = np.concatenate([-pose[:4], pose[4:]])
             sent = align_quaternions(np.asarray(measured.last_command, dtype=np.float64)[None], pose[None])[0]
             history.arm2_next[-1] = sent  # the command of t-1, now known
+            if self._record is not None:
+                self._record.command_sent(sent)  # the label of earlier forecasts, now known
         history.arm2_pose.append(pose)
         history.arm2_joints.append(np.asarray(measured.arm2_joints, dtype=np.float64))
         history.arm1_pose.append(np.asarray(measured.arm1_pose, dtype=np.float64))
@@ -210,10 +239,19 @@ class Policy:
             with torch.no_grad():
                 features = self._frame_encoder(torch.from_numpy(inputs)[None, None])  # (1, 1, V * F)
             history.frame_features.append(features[0, 0])
+        batch = self._batch()
         with torch.no_grad():
-            out = self.task.predict_step(self._batch(), 0)
+            out = self.task.predict_step(batch, 0)
         std = out.get(K.PRED_STD)
-        return Action(out[K.PRED_POSE][0].numpy(), None if std is None else std[0].numpy())
+        pose = out[K.PRED_POSE][0].numpy()  # (H, 7)
+        if self._record is not None:
+            base = baseline_last_command(
+                batch[K.CURRENT_POSE], batch[K.PREVIOUS_POSE], batch[K.LAST_COMMAND], self.spec.horizon
+            )[0].numpy()  # (H, 7)
+            share = self._record.share()  # (H,) from the forecasts whose commands were sent
+            self._record.forecast(pose, base)
+            pose = shrink_toward(pose[None], base[None], share[None])[0]
+        return Action(pose, None if std is None else std[0].numpy())
 
     # Internals -------------------------------------------------------------------------------------------
     def _inputs(self, frames: Mapping[str, np.ndarray]) -> np.ndarray:

@@ -59,8 +59,8 @@ LAYERS: Final = (
         ("evaluation",),
         "How a prediction is judged: the paper's metrics (MAE, AE, MSE, E>0.01) and the position and rotation "
         "errors by horizon step and by trial, the three trivial baselines, confidence bands with their coverage "
-        "and calibration, the deferral toward a baseline, out-of-fold figures with their paired bootstrap "
-        "interval over trials, the text tables and the PNG plots.",
+        "and calibration, the deferral and the trial-record gate toward a baseline, out-of-fold figures with their "
+        "paired bootstrap interval over trials, the text tables and the PNG plots.",
     ),
     Layer(
         "data",

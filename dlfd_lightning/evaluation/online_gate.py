@@ -53,8 +53,7 @@ class OnlineGate:
         """
         own = np.where(pred.mask, position_errors(pred.poses[model], pred.true), 0.0)  # (N, H) mm
         base = np.where(pred.mask, position_errors(pred.poses[reference], pred.true), 0.0)  # (N, H)
-        width = np.asarray(self.width, dtype=float)  # (H,)
-        warmup = np.asarray(self.warmup)  # (H,)
+        width, warmup = np.asarray(self.width, dtype=float), np.asarray(self.warmup)  # (H,) each
         share = np.ones(own.shape)
         for trial in np.unique(pred.trial):
             rows = np.flatnonzero(pred.trial == trial)
@@ -70,13 +69,7 @@ class OnlineGate:
                 sum_own = np.where(known > 0, past_own[last, h], 0.0)
                 sum_base = np.where(known > 0, past_base[last, h], 0.0)
                 count = np.where(known > 0, past_count[last, h], 0)
-                with np.errstate(invalid="ignore", divide="ignore"):
-                    ratio = np.where(sum_base > 0, sum_own / sum_base, 0.0)
-                if width[h] > 0:
-                    kept = np.clip(1.0 - (ratio - 1.0) / width[h], 0.0, 1.0)
-                else:
-                    kept = (ratio <= 1.0).astype(float)
-                share[rows, h] = np.where(count < warmup[h], 1.0, kept)
+                share[rows, h] = kept_share(sum_own, sum_base, count, width[h], warmup[h])
         return share
 
     def apply(self, pred: Predictions, model: str = "model", reference: str = "last_command") -> np.ndarray:
@@ -86,6 +79,57 @@ class OnlineGate:
     def as_dict(self) -> dict[str, list[float] | list[int]]:
         """Plain data."""
         return {"width": list(self.width), "warmup": list(self.warmup)}
+
+
+def kept_share(
+    sum_own: np.ndarray, sum_base: np.ndarray, count: np.ndarray, width: np.ndarray | float, warmup: np.ndarray | int
+) -> np.ndarray:
+    """The share of the correction kept from a record: summed errors of the model and the baseline, known count.
+
+    ``1`` until ``warmup`` windows are known or while the model's sum is at most the baseline's, falling
+    linearly to 0 at ``1 + width`` times it (a switch for ``width = 0``). Shapes broadcast.
+    """
+    with np.errstate(invalid="ignore", divide="ignore"):
+        ratio = np.where(sum_base > 0, sum_own / sum_base, 0.0)
+        falling = np.clip(1.0 - (ratio - 1.0) / width, 0.0, 1.0)
+    kept = np.where(np.asarray(width) > 0, falling, (ratio <= 1.0).astype(float))
+    return np.where(count < warmup, 1.0, kept)
+
+
+class TrialRecord:
+    """:meth:`OnlineGate.weights` one sample at a time, for a controller: one trial's record, kept as it runs.
+
+    At sample t: :meth:`command_sent` with ``f[t-1]`` (from t = 1 on), then :meth:`share` for window t's
+    forecast, then :meth:`forecast` with that window's model and baseline poses. The shares equal
+    :meth:`OnlineGate.weights` on the same trial's windows.
+    """
+
+    def __init__(self, gate: OnlineGate) -> None:
+        self.gate = gate
+        horizon = len(gate.width)
+        self._own, self._base = np.zeros(horizon), np.zeros(horizon)  # (H,) summed position errors, mm
+        self._count = np.zeros(horizon, dtype=np.int64)  # (H,) known labels per step
+        self._forecasts: list[tuple[np.ndarray, np.ndarray]] = []  # per window t': (H, 7) model and baseline
+
+    def command_sent(self, command: np.ndarray) -> None:
+        """The command ``f[t-1]`` (7,), now known: the label of window ``t - 1 - h`` at step ``h + 1``."""
+        t = len(self._forecasts)  # the sample about to be forecast
+        for h in range(len(self._count)):
+            window = t - 1 - h
+            if window < 0:
+                break
+            model, base = self._forecasts[window]
+            self._own[h] += float(position_errors(model[h], command))
+            self._base[h] += float(position_errors(base[h], command))
+            self._count[h] += 1
+
+    def share(self) -> np.ndarray:
+        """(H,) the share of the next forecast's correction kept, per step."""
+        return kept_share(self._own, self._base, self._count, np.asarray(self.gate.width), np.asarray(self.gate.warmup))
+
+    def forecast(self, model: np.ndarray, base: np.ndarray) -> None:
+        """Keep window t's (H, 7) model and baseline poses: their errors count once their commands are sent."""
+        self._forecasts.append((np.asarray(model, dtype=np.float64), np.asarray(base, dtype=np.float64)))
 
 
 def choose_gate(
