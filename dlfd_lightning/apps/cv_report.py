@@ -120,7 +120,7 @@ class Totals:
         trials: (T,) the trials, ascending.
         counts: (T, H) each trial's labels per step (the same for every predictor: the same windows).
         sums: predictor -> (T, H) its summed error (mm); the models first, then the baselines.
-        changes: model -> the (H,) ends of the paired bootstrap interval of its error over the reference's.
+        changes: predictor -> the (H,) ends of the paired bootstrap interval of its error over the reference's.
     """
 
     trials: np.ndarray
@@ -135,7 +135,7 @@ class Totals:
         sums, trials, counts = {}, np.empty(0), np.empty(0)
         for name in names:
             trials, sums[name], counts = trial_sums(pred, name)
-        changes = {n: bootstrap_ratio(sums[n], sums[REFERENCE]) for n in names if n in MODELS}
+        changes = {n: bootstrap_ratio(sums[n], sums[REFERENCE]) for n in names}
         return cls(trials, counts, sums, changes)
 
     @property
@@ -152,7 +152,7 @@ def summary(totals: Totals, cover: tuple[np.ndarray, ...] | None, steps: Sequenc
     trials, ref, counts = totals.trials, totals.sums[REFERENCE], totals.counts
     records = []
     for name, sums in totals.sums.items():
-        low, high = totals.changes.get(name) or bootstrap_ratio(sums, ref)  # (H,) each
+        low, high = totals.changes[name]  # (H,) each
         per_trial = sums / ref - 1.0  # (T, H)
         for step in steps:
             h = step - 1

@@ -144,8 +144,7 @@ class Policy:
         own = getattr(task, "encoder", None)
         self._frame_encoder = own if isinstance(own, ViewEncoder) and not spec.serves_features else None
         self.gate = gate
-        self._history = _History()
-        self._record = TrialRecord(gate) if gate is not None else None
+        self.reset()
 
     @classmethod
     def from_checkpoint(

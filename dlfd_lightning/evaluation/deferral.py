@@ -17,7 +17,6 @@ every one of those trials within ``worst_limit`` of the baseline, else the setti
 from __future__ import annotations
 
 import dataclasses
-import math
 from collections.abc import Iterable, Sequence
 from typing import Final
 
@@ -70,13 +69,6 @@ class Deferral:
         Where a step's share is 0 the pose is ``reference``'s exactly.
         """
         return shrink_toward(model, reference, self.weights(model, reference, std))
-
-    def as_dict(self) -> dict[str, list[float | str]]:
-        """Plain data (``inf`` as the string ``"inf"``: JSON has no infinity)."""
-        return {
-            "trust": list(self.trust),
-            "kappa": [("inf" if math.isinf(k) else k) for k in self.kappa],
-        }
 
 
 def shrink_toward(model: np.ndarray, reference: np.ndarray, share: np.ndarray) -> np.ndarray:

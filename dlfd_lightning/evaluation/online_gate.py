@@ -19,6 +19,7 @@ fold did not hold, by :func:`~dlfd_lightning.evaluation.deferral.choose_per_step
 from __future__ import annotations
 
 import dataclasses
+from collections import deque
 from collections.abc import Sequence
 from typing import Final
 
@@ -76,10 +77,6 @@ class OnlineGate:
         """(N, H, 7) ``model``'s poses gated toward ``reference``'s: exactly ``reference``'s where the share is 0."""
         return shrink_toward(pred.poses[model], pred.poses[reference], self.weights(pred, model, reference))
 
-    def as_dict(self) -> dict[str, list[float] | list[int]]:
-        """Plain data."""
-        return {"width": list(self.width), "warmup": list(self.warmup)}
-
 
 def kept_share(
     sum_own: np.ndarray, sum_base: np.ndarray, count: np.ndarray, width: np.ndarray | float, warmup: np.ndarray | int
@@ -109,16 +106,12 @@ class TrialRecord:
         horizon = len(gate.width)
         self._own, self._base = np.zeros(horizon), np.zeros(horizon)  # (H,) summed position errors, mm
         self._count = np.zeros(horizon, dtype=np.int64)  # (H,) known labels per step
-        self._forecasts: list[tuple[np.ndarray, np.ndarray]] = []  # per window t': (H, 7) model and baseline
+        # the last H windows' (H, 7) model and baseline poses, newest last: older ones have no label left to learn
+        self._recent: deque[tuple[np.ndarray, np.ndarray]] = deque(maxlen=horizon)
 
     def command_sent(self, command: np.ndarray) -> None:
         """The command ``f[t-1]`` (7,), now known: the label of window ``t - 1 - h`` at step ``h + 1``."""
-        t = len(self._forecasts)  # the sample about to be forecast
-        for h in range(len(self._count)):
-            window = t - 1 - h
-            if window < 0:
-                break
-            model, base = self._forecasts[window]
+        for h, (model, base) in enumerate(reversed(self._recent)):  # windows t - 1, t - 2, ...
             self._own[h] += float(position_errors(model[h], command))
             self._base[h] += float(position_errors(base[h], command))
             self._count[h] += 1
@@ -129,7 +122,7 @@ class TrialRecord:
 
     def forecast(self, model: np.ndarray, base: np.ndarray) -> None:
         """Keep window t's (H, 7) model and baseline poses: their errors count once their commands are sent."""
-        self._forecasts.append((np.asarray(model, dtype=np.float64), np.asarray(base, dtype=np.float64)))
+        self._recent.append((np.asarray(model, dtype=np.float64), np.asarray(base, dtype=np.float64)))
 
 
 def choose_gate(
