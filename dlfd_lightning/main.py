@@ -27,6 +27,7 @@ LIGHTNING_SUBCOMMANDS = {
 SUBCOMMANDS = {
     "synth": "write a synthetic needle-insertion dataset in the d-lfd layout",
     "features": "build the frame and feature caches of a fit config, then stop",
+    "export": "write a dataset in another format: export lerobot (a LeRobotDataset v3.0)",
     "convert": "rewrite a checkpoint of an older format in the current one",
     "plot": "draw the error against horizon of several runs in one PNG",
     "zoo": "list, show, verify or export the model zoo's entries",

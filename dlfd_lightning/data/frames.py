@@ -35,7 +35,16 @@ import numpy.typing as npt
 from dlfd_lightning.core.errors import DatasetError
 from dlfd_lightning.data.store import ArrayStore, source_identity
 
-__all__ = ["CACHE_FORMAT_VERSION", "FrameCache", "FrameSpec", "VideoJob", "decode_frames", "preprocess_frame"]
+__all__ = [
+    "CACHE_FORMAT_VERSION",
+    "DECODERS",
+    "FrameCache",
+    "FrameSpec",
+    "VideoJob",
+    "decode_frames",
+    "decode_frames_pyav",
+    "preprocess_frame",
+]
 
 CACHE_FORMAT_VERSION: Final = 2
 """Bump when the decoding or the stored layout changes, so old entries are no longer matched."""
@@ -43,6 +52,7 @@ CACHE_FORMAT_VERSION: Final = 2
 _INTERPOLATION: Final = cv2.INTER_AREA  # the right filter for downscaling: averages, does not alias
 _INTERPOLATION_NAME: Final = "INTER_AREA"  # spelled out in the key: OpenCV's enum values are not a contract
 _UNSAFE_NAME: Final = re.compile(r"[^A-Za-z0-9_.]+")
+DECODERS: Final = ("opencv", "pyav")
 
 
 @dataclass(frozen=True)
@@ -109,18 +119,24 @@ class VideoJob:
         frame_indices: For each row to store, the index of the video frame (0 = first). Usually one per robot
             sample: non-decreasing, with repeats where two samples fall on one frame; any order is accepted.
             Numpy integer arrays are accepted and stored as a tuple of ints.
+        decoder: ``opencv`` reads the file from its start (d-lfd's one trial per file); ``pyav`` seeks by
+            timestamp to the first wanted frame (a LeRobotDataset's file of many episodes).
 
     Raises:
-        DatasetError: If ``frame_indices`` is empty, not integer, or holds a negative index.
+        DatasetError: If ``frame_indices`` is empty, not integer, or holds a negative index, or the decoder is
+            unknown.
     """
 
     path: Path
     frame_indices: tuple[int, ...]
+    decoder: str = "opencv"
 
     def __post_init__(self) -> None:
         path = Path(self.path)
         object.__setattr__(self, "path", path)
         object.__setattr__(self, "frame_indices", _check_indices(path, self.frame_indices))
+        if self.decoder not in DECODERS:
+            raise DatasetError(f"{path}: decoder {self.decoder!r} is not one of {list(DECODERS)}")
 
 
 def preprocess_frame(bgr: cv2.typing.MatLike, spec: FrameSpec, out: npt.NDArray[np.uint8]) -> None:
@@ -215,6 +231,75 @@ def decode_frames(
     return out
 
 
+def decode_frames_pyav(
+    path: str | Path,
+    frame_indices: Iterable[int] | npt.NDArray[np.integer[Any]],
+    spec: FrameSpec,
+    *,
+    out: npt.NDArray[np.uint8] | None = None,
+) -> npt.NDArray[np.uint8]:
+    """:func:`decode_frames` through PyAV, seeking by timestamp to the first wanted frame.
+
+    A frame's index is its presentation time times the stream's frame rate (from the stream's start), the way
+    LeRobot locates an episode's frames by ``from_timestamp``; the seek lands on the key frame before the first
+    wanted frame and decoding runs forward from there, so only one episode of a many-episode file is decoded.
+
+    Raises:
+        DatasetError: If the file is missing or not a video PyAV can open, or it ends before the last index.
+    """
+    import av
+
+    path = Path(path)
+    indices = _check_indices(path, frame_indices)
+    if not path.is_file():
+        raise DatasetError(f"video file not found: {path}")
+    height, width = spec.image_size
+    shape = (len(indices), spec.channels, height, width)
+    if out is None:
+        out = np.empty(shape, dtype=np.uint8)  # (K, C, H, W)
+    elif out.shape != shape or out.dtype != np.uint8:
+        raise ValueError(f"decode_frames_pyav: out is {out.dtype} {out.shape}, the frames are uint8 {shape}")
+    rows: dict[int, list[int]] = {}
+    for row, index in enumerate(indices):
+        rows.setdefault(index, []).append(row)
+    first, last = min(indices), max(indices)
+    try:
+        container = av.open(str(path))
+    except (av.FFmpegError, OSError) as err:
+        raise DatasetError(f"PyAV cannot open video {path}: not a video file or damaged ({err})") from err
+    with container:
+        if not container.streams.video:
+            raise DatasetError(f"{path} holds no video stream")
+        stream = container.streams.video[0]
+        rate, base = float(stream.average_rate or 0), stream.time_base
+        if rate <= 0 or base is None:
+            raise DatasetError(f"{path}: its video stream has no frame rate or time base")
+        start = stream.start_time or 0
+        if first > 0:  # the key frame at or before the first wanted frame
+            container.seek(start + int(first / rate / base), stream=stream, backward=True)
+        seen = -1
+        try:
+            for frame in container.decode(stream):
+                if frame.pts is None:
+                    continue
+                seen = round(float((frame.pts - start) * base) * rate)
+                wanted = rows.get(seen)
+                if wanted is not None:
+                    target = out[wanted[0]]  # (C, H, W)
+                    preprocess_frame(frame.to_ndarray(format="bgr24"), spec, target)
+                    if len(wanted) > 1:
+                        out[wanted[1:]] = target
+                if seen >= last:
+                    break
+        except av.FFmpegError as err:
+            raise DatasetError(f"video {path} is damaged near frame {seen + 1}: {err}") from err
+    if seen < last:
+        raise DatasetError(
+            f"video {path} is truncated or too short: it ends at frame {seen}, but frame {last} is needed"
+        )
+    return out
+
+
 @contextmanager
 def opencv_threads(count: int) -> Iterator[None]:
     """Set OpenCV's own thread pool to ``count`` threads inside the block, and back afterwards.
@@ -262,17 +347,26 @@ class FrameCache(ArrayStore[VideoJob]):
         Raises:
             DatasetError: If the video file does not exist.
         """
+        # the decoder enters the key only when it is not OpenCV, so the entries of earlier releases still match
+        decoder = {} if job.decoder == "opencv" else {"decoder": job.decoder}
         return {
             "kind": "frames",
             "format_version": CACHE_FORMAT_VERSION,
             "source": source_identity(job.path),
             "frame_indices": list(job.frame_indices),
+            **decoder,
             **self.spec.key_parts(),
         }
 
     def label(self, job: VideoJob) -> str:
-        """``<trial folder>_<video name>``, so a human can tell entries apart; the key keeps them unique."""
-        return _UNSAFE_NAME.sub("_", f"{job.path.parent.name}_{job.path.stem}").strip("_") or "video"
+        """``<trial folder>_<video name>``, so a human can tell entries apart; the key keeps them unique.
+
+        A LeRobot video (``videos/<key>/chunk-000/file-000.mp4``, many episodes) adds its key and first frame.
+        """
+        name = f"{job.path.parent.name}_{job.path.stem}"
+        if job.decoder == "pyav":
+            name = f"{job.path.parent.parent.name}_{name}_from{min(job.frame_indices)}"
+        return _UNSAFE_NAME.sub("_", name).strip("_") or "video"
 
     def shape(self, job: VideoJob) -> tuple[int, ...]:
         """``(K, C, H, W)``: one frame per requested index."""
@@ -280,7 +374,10 @@ class FrameCache(ArrayStore[VideoJob]):
 
     def fill(self, job: VideoJob, out: np.ndarray) -> None:
         """Decode ``job``'s frames straight into ``out``."""
-        decode_frames(job.path, job.frame_indices, self.spec, out=out)
+        if job.decoder == "pyav":
+            decode_frames_pyav(job.path, job.frame_indices, self.spec, out=out)
+        else:
+            decode_frames(job.path, job.frame_indices, self.spec, out=out)
 
     def sidecar(self, job: VideoJob) -> dict[str, object]:
         """The OpenCV version that decoded the entry."""

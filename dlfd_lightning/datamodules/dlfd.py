@@ -18,8 +18,11 @@ from dlfd_lightning.core.settings import as_plain
 from dlfd_lightning.core.spec import DataSpec
 from dlfd_lightning.data.features import FeatureCache, FeatureJob
 from dlfd_lightning.data.frames import FrameCache, FrameSpec, VideoJob
-from dlfd_lightning.data.reader import Trial, available_trials, cross_position, read_calibration, read_trial
+from dlfd_lightning.data.lerobot_layout import is_lerobot_root
+from dlfd_lightning.data.lerobot_reader import LeRobotFeatures
+from dlfd_lightning.data.reader import Trial, available_trials, cross_position
 from dlfd_lightning.data.sampling import EpochSampler, ResumableLoader, evaluation_sampler, global_seed
+from dlfd_lightning.data.sources import TrialSource, open_source
 from dlfd_lightning.data.stats import fit_stats
 from dlfd_lightning.data.windows import TrialSequence, WindowDataset, collate_windows, robot_state, state_fields
 from dlfd_lightning.datamodules.settings import (
@@ -66,11 +69,12 @@ class DLfDDataModule(pl.LightningDataModule):
     :attr:`spec` (a :class:`~dlfd_lightning.core.spec.DataSpec`) is all a model learns of the data: views, window,
     image size and channels, the state fields, calibration size, and which encoder's features it serves.
 
-    The settings come in seven groups (:mod:`~dlfd_lightning.datamodules.settings`, each field documented
-    there and in ``--help``): ``source`` (root, views, sync), ``synthetic`` (data written on first use),
-    ``split`` (the trials of train/val/test), ``frames`` (size, colour, blank or an encoder's features),
-    ``windows`` (window, stride, horizon), ``state`` (the robot-state fields) and ``loader`` (batches and
-    caches). A config's ``data`` section holds one mapping per group; :meth:`from_config` builds the module
+    The settings come in eight groups (:mod:`~dlfd_lightning.datamodules.settings`, each field documented
+    there and in ``--help``): ``source`` (root, views, sync, format), ``synthetic`` (data written on first
+    use), ``split`` (the trials of train/val/test), ``frames`` (size, colour, blank or an encoder's features),
+    ``windows`` (window, stride, horizon), ``state`` (the robot-state fields), ``loader`` (batches and caches)
+    and ``lerobot`` (which features of a LeRobotDataset are the views, the state and the action). A config's
+    ``data`` section holds one mapping per group; :meth:`from_config` builds the module
     from one (or from a checkpoint's ``datamodule_hyper_parameters``), old flat keys included.
     """
 
@@ -83,10 +87,12 @@ class DLfDDataModule(pl.LightningDataModule):
         windows: Windows = Windows(),
         state: State = State(),
         loader: Loader = Loader(),
+        lerobot: LeRobotFeatures = LeRobotFeatures(),
     ) -> None:
         super().__init__()
         self.source, self.synthetic, self.split = source, synthetic, split
         self.frames, self.windows, self.state, self.loader = frames, windows, state, loader
+        self.lerobot = lerobot
         # plain data, one mapping per group: checkpoints are read with weights_only=True (see load_from_checkpoint)
         self.save_hyperparameters({name: as_plain(getattr(self, name)) for name in GROUPS})
         self.root = Path(source.root)
@@ -128,6 +134,7 @@ class DLfDDataModule(pl.LightningDataModule):
         self.splits: dict[str, list[int]] = {}
         self.datasets: dict[str, WindowDataset] = {}
         self._trials: dict[int, Trial] = {}
+        self._reader: TrialSource | None = None
         # a bagging member's resample of the training windows (see resample_training); None: each once
         self._train_indices: np.ndarray | None = None
 
@@ -176,6 +183,13 @@ class DLfDDataModule(pl.LightningDataModule):
             horizon=self.windows.horizon,
         )
 
+    @property
+    def reader(self) -> TrialSource:
+        """The reader of ``source.root`` in ``source.format``, opened on first use (after synthetic data is written)."""
+        if self._reader is None:
+            self._reader = open_source(self.root, self.source.format, self.lerobot, self.source.sync)
+        return self._reader
+
     # Lightning hooks -----------------------------------------------------------------------------------
     def prepare_data(self) -> None:
         """Write synthetic data if asked and absent, decode every needed video into the cache, then encode it.
@@ -184,7 +198,7 @@ class DLfDDataModule(pl.LightningDataModule):
         its worker processes and the encoder its threads.
         """
         self._ensure_root()
-        train, val, test = resolve_split(self.root, self.split)
+        train, val, test = resolve_split(self.reader, self.split)
         trials = [self._trial(t) for t in [*train, *val, *test]]
         self.cache.build([job for trial in trials for job in self._jobs(trial)])
         if self.features is not None:
@@ -193,9 +207,9 @@ class DLfDDataModule(pl.LightningDataModule):
     def setup(self, stage: str | None = None) -> None:
         """Split by trial and build the window datasets (statistics: :meth:`statistics`)."""
         self._ensure_root()
-        train, val, test = resolve_split(self.root, self.split)
+        train, val, test = resolve_split(self.reader, self.split)
         self.splits = {"train": train, "val": val, "test": test}
-        calibration = read_calibration(self.root, self.views)  # (V, 24)
+        calibration = self.reader.calibration(self.views)  # (V, 24)
         self._calibration = calibration
         self._statistics = {}
         train_sequences = [self._sequence(t) for t in train]
@@ -331,7 +345,7 @@ class DLfDDataModule(pl.LightningDataModule):
 
     def _ensure_root(self) -> None:
         n = self.synthetic.trials
-        if n > 0 and self.root.exists():
+        if n > 0 and self.root.exists() and not is_lerobot_root(self.root):
             found = len(available_trials(self.root)) if (self.root / "Data").is_dir() else 0
             if found != n:
                 log.warning(
@@ -379,11 +393,11 @@ class DLfDDataModule(pl.LightningDataModule):
 
     def _trial(self, number: int) -> Trial:
         if number not in self._trials:
-            self._trials[number] = read_trial(self.root, number, self.views, sync=self.source.sync)
+            self._trials[number] = self.reader.read(number, self.views)
         return self._trials[number]
 
     def _jobs(self, trial: Trial) -> list[VideoJob]:
-        return [VideoJob(trial.videos[v], tuple(int(i) for i in trial.frame_index)) for v in self.views]
+        return self.reader.jobs(trial, self.views)
 
     def _feature_jobs(self, trial: Trial) -> list[FeatureJob]:
         return [FeatureJob(job, view) for view, job in zip(self.views, self._jobs(trial), strict=True)]

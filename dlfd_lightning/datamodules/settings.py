@@ -1,4 +1,4 @@
-"""The DLfDDataModule's settings: seven small frozen dataclasses, one per concern, and the old flat names.
+"""The DLfDDataModule's settings: eight small frozen dataclasses, one per concern, and the old flat names.
 
 A config's ``data`` section holds one mapping per group (LightningCLI and jsonargparse build the dataclasses;
 ``--print_config`` shows the groups, ``--help`` each field's line below):
@@ -29,6 +29,8 @@ from typing import Any, Final
 from dlfd_lightning.core.constants import ALL_VIEWS
 from dlfd_lightning.core.errors import DatasetError
 from dlfd_lightning.core.settings import flatten, group_flat
+from dlfd_lightning.data.lerobot_reader import LeRobotFeatures
+from dlfd_lightning.data.sources import FORMATS
 
 
 def _ints(values: Iterable[Any] | None) -> tuple[int, ...] | None:
@@ -40,21 +42,27 @@ class Source:
     """Where the trials come from.
 
     Attributes:
-        root: Dataset root in the d-lfd layout (the folder that holds ``Data/``).
-        views: Camera views, in the order the model sees them.
-        sync: Where video sync offsets come from: ``auto``, ``dlfd``, ``derive`` or a CSV path.
+        root: Dataset root: a d-lfd folder (the one that holds ``Data/``) or a LeRobotDataset (the one that
+            holds ``meta/info.json``).
+        views: Camera views, in the order the model sees them (a LeRobotDataset's: its video features
+            ``observation.images.<view>``, see the ``lerobot`` group).
+        sync: Where d-lfd's video sync offsets come from: ``auto``, ``dlfd``, ``derive`` or a CSV path.
+        format: ``auto`` (a LeRobotDataset if ``meta/info.json`` exists, else d-lfd), ``dlfd`` or ``lerobot``.
     """
 
     root: str = "data/synthetic"
     views: tuple[str, ...] = ("p1_left", "p2_left")
     sync: str = "auto"
+    format: str = "auto"
 
     def __post_init__(self) -> None:
-        """Check the views: distinct names of :data:`~dlfd_lightning.core.constants.ALL_VIEWS`."""
+        """Check the views (distinct; d-lfd's named as in :data:`~dlfd_lightning.core.constants.ALL_VIEWS`)."""
         views = tuple(self.views)
-        unknown = [v for v in views if v not in ALL_VIEWS]
+        unknown = [v for v in views if v not in ALL_VIEWS] if self.format == "dlfd" else []
         if not views or unknown or len(set(views)) != len(views):
-            raise DatasetError(f"views must be distinct names from {list(ALL_VIEWS)}, got {list(views)}")
+            raise DatasetError(f"views must be distinct names (d-lfd's: from {list(ALL_VIEWS)}), got {list(views)}")
+        if self.format not in FORMATS:
+            raise DatasetError(f"source.format must be one of {list(FORMATS)}, got {self.format!r}")
         object.__setattr__(self, "views", views)
 
 
@@ -227,8 +235,10 @@ GROUPS: Final[dict[str, type[Any]]] = {
     "windows": Windows,
     "state": State,
     "loader": Loader,
+    "lerobot": LeRobotFeatures,
 }
 """The DLfDDataModule's arguments, in order: group name and its dataclass."""
+_NEVER_FLAT: Final = ("lerobot", "source.format")  # settings that came after the flat form: no flat name
 
 _RENAMED: Final = {"split_seed": ("split", "seed")} | {
     f"synthetic_{f.name}": ("synthetic", f.name) for f in dataclasses.fields(Synthetic)
@@ -239,6 +249,8 @@ FLAT_KEYS: Final[dict[str, tuple[str, str]]] = {
         for group, cls in GROUPS.items()
         for f in dataclasses.fields(cls)
         if (group, f.name) not in _RENAMED.values()
+        and group not in _NEVER_FLAT
+        and f"{group}.{f.name}" not in _NEVER_FLAT
     },
     **_RENAMED,
 }

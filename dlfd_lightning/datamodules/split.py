@@ -3,12 +3,11 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
-from pathlib import Path
 
 import numpy as np
 
 from dlfd_lightning.core.errors import DatasetError
-from dlfd_lightning.data.reader import available_trials, check_trials
+from dlfd_lightning.data.sources import TrialSource
 from dlfd_lightning.datamodules.settings import Split
 
 
@@ -30,8 +29,8 @@ def split_trials(
     return sorted(train), sorted(val), sorted(test)
 
 
-def resolve_split(root: Path, split: Split) -> tuple[list[int], list[int], list[int]]:
-    """The (train, val, test) trials of ``split`` under ``root``: its explicit lists, else its seeded draw.
+def resolve_split(source: TrialSource, split: Split) -> tuple[list[int], list[int], list[int]]:
+    """The (train, val, test) trials of ``split`` in ``source``: its explicit lists, else its seeded draw.
 
     Raises:
         DatasetError: For a trial in two splits, a trial not under ``root``, or an empty split.
@@ -41,10 +40,10 @@ def resolve_split(root: Path, split: Split) -> tuple[list[int], list[int], list[
         overlap = (set(train) & set(val)) | (set(train) & set(test)) | (set(val) & set(test))
         if overlap:
             raise DatasetError(f"trials {sorted(overlap)} appear in more than one of train/val/test")
-        check_trials(root, [*train, *val, *test])
+        source.check_trials([*train, *val, *test])
     else:
-        pool = list(split.trials) if split.trials is not None else available_trials(root)
-        check_trials(root, pool)
+        pool = list(split.trials) if split.trials is not None else source.trials()
+        source.check_trials(pool)
         train, val, test = split_trials(pool, split.test_fraction, split.val_fraction, split.seed)
     for name, numbers in (("train", train), ("val", val), ("test", test)):
         if not numbers:

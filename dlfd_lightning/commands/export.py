@@ -1,0 +1,43 @@
+"""``export``: write a dataset in another format (``export lerobot``: a LeRobotDataset v3.0)."""
+
+from __future__ import annotations
+
+import argparse
+from collections.abc import Sequence
+
+
+def _ints(text: str) -> list[int]:
+    """``1-3,7`` -> [1, 2, 3, 7]."""
+    out: list[int] = []
+    for part in text.split(","):
+        first, dash, last = part.strip().partition("-")
+        try:
+            out += list(range(int(first), int(last) + 1)) if dash else [int(first)]
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected trial numbers such as 1-3,7, got {text!r}") from None
+    return out
+
+
+def run(args: Sequence[str]) -> None:
+    """``export lerobot``: a d-lfd folder (real or synthetic) as a LeRobotDataset v3.0."""
+    parser = argparse.ArgumentParser(prog="python -m dlfd_lightning export", description=__doc__)
+    formats = parser.add_subparsers(dest="format", required=True, metavar="FORMAT")
+    lerobot = formats.add_parser(
+        "lerobot",
+        help="a d-lfd folder as a LeRobotDataset v3.0 (parquet + h264 mp4, one episode per trial)",
+        description="Write a d-lfd folder (the real release or synthetic data) as a LeRobotDataset v3.0: one "
+        "episode per trial, observation.state (both arms' poses and joints), action (Arm 2's commanded pose), "
+        "observation.images.<view> (h264, 25 fps, the synchronised frames), observation.meta.* (calibration, "
+        "target tracking, the trial number) and LeRobot's statistics.",
+    )
+    lerobot.add_argument("--root", required=True, help="the d-lfd folder (the one that holds Data/)")
+    lerobot.add_argument("--out", required=True, help="the dataset folder to create (must not exist)")
+    lerobot.add_argument("--views", nargs="+", help="camera views to export (default: every view of the first trial)")
+    lerobot.add_argument("--trials", type=_ints, help="trials to export, e.g. 1-40,45 (default: all)")
+    lerobot.add_argument("--sync", default="auto", help="where the video sync offsets come from (default auto)")
+    ns = parser.parse_args(list(args))
+
+    from dlfd_lightning.apps.lerobot_export import export_dlfd
+
+    out = export_dlfd(ns.root, ns.out, views=ns.views, trials=ns.trials, sync=ns.sync)
+    print(f"wrote {out}")
