@@ -95,3 +95,20 @@ def real_root() -> Path:
     if not (REAL_ROOT / "Data").is_dir():
         pytest.skip(f"the real d-lfd dataset is not at {REAL_ROOT} (CI provides it as ../shared/d-lfd)")
     return REAL_ROOT
+
+
+@pytest.fixture(scope="session")
+def tiny_lerobot(tiny_root: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """:func:`tiny_root` exported as a LeRobotDataset v3.0 by the package's exporter (read-only)."""
+    from dlfd_lightning.apps.lerobot_export import export_dlfd
+
+    return export_dlfd(tiny_root, tmp_path_factory.mktemp("lerobot") / "tiny", progress=False)
+
+
+@pytest.fixture(scope="session")
+def lerobot_fixture() -> Path:
+    """The LeRobotDataset written by LeRobot 0.4.4 itself (d-lfd trials 1-3, two views); skipped when absent."""
+    path = REPO.parent / "shared" / "lerobot" / "dlfd_mini_v30"
+    if not (path / "meta" / "info.json").is_file():
+        pytest.skip(f"the LeRobot-written fixture is not at {path} (CI provides it as ../shared/lerobot)")
+    return path

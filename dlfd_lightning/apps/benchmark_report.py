@@ -16,7 +16,6 @@ import yaml
 from dlfd_lightning.apps.benchmark_config import TABLES, Benchmark
 from dlfd_lightning.apps.runs import markdown_table, newest, scored_checkpoint, write_csv, write_text
 from dlfd_lightning.core.errors import DatasetError
-from dlfd_lightning.datamodules.settings import flatten_settings
 from dlfd_lightning.evaluation.metrics import METRIC_NAMES, split_step_key, step_key
 from dlfd_lightning.training.cli import build_cli
 
@@ -179,7 +178,7 @@ def _trajectory_plot(bench: Benchmark, run: Mapping[str, Any], folder: Path) -> 
 
     The predictions of an earlier call are reused: a re-run of a finished benchmark predicts nothing again.
     """
-    from dlfd_lightning.data.reader import read_trial
+    from dlfd_lightning.datamodules.settings import configured_source
     from dlfd_lightning.evaluation.plots import plot_trajectory
 
     slug = next(row.slug for row in bench.rows if row.name == run["name"])
@@ -195,6 +194,5 @@ def _trajectory_plot(bench: Benchmark, run: Mapping[str, Any], folder: Path) -> 
     with written.open() as file:  # the test trials, as the predictions hold them
         trials = sorted({int(line["trial"]) for line in csv.DictReader(file)})
     number = bench.plot_trial if bench.plot_trial is not None else trials[0]
-    root = flatten_settings(yaml.safe_load(config.read_text())["data"])["root"]
-    trial = read_trial(root, number, ())
+    trial = configured_source(yaml.safe_load(config.read_text())["data"]).read(number)
     plot_trajectory(written, trial, number, folder / f"trajectory_{slug}_trial{number}.png", title=run["name"])

@@ -26,7 +26,8 @@ import torch
 from dlfd_lightning.core import constants as K
 from dlfd_lightning.core.errors import CheckpointError, DatasetError
 from dlfd_lightning.data.frames import FrameSpec, preprocess_frame
-from dlfd_lightning.data.reader import align_quaternions, read_calibration
+from dlfd_lightning.data.reader import align_quaternions
+from dlfd_lightning.data.sources import open_source
 from dlfd_lightning.data.windows import last_commands, robot_state
 from dlfd_lightning.evaluation.baselines import last_command as baseline_last_command
 from dlfd_lightning.evaluation.deferral import shrink_toward
@@ -98,7 +99,7 @@ class Policy:
 
     Args:
         task: the trained task (put in eval mode).
-        calibration: (V, C) calibration of the task's views, in its order (:func:`read_calibration`).
+        calibration: (V, C) calibration of the task's views, in its order (a data source's ``calibration``).
         encoder: for a task that reads cached features, the frozen encoder that wrote them.
         gate: an :class:`~dlfd_lightning.evaluation.online_gate.OnlineGate` of the task's horizon: each trial's
             forecasts fall back toward ``last_command`` as the model's record on the trial so far falls behind
@@ -160,7 +161,8 @@ class Policy:
         Args:
             path: the checkpoint (``last.ckpt``, ``best.ckpt``, an ensemble's ``ensemble-calibrated.ckpt``).
             calibration: (V, C) calibration of the model's views; or give ``root``.
-            root: a d-lfd folder whose ``calibrationData.csv`` holds the views' calibration.
+            root: a d-lfd folder (its ``calibrationData.csv``) or a LeRobotDataset (its
+                ``observation.meta.calibration``) that holds the views' calibration.
             encoder_ckpt: the encoder whose features a feature-reading model was trained on.
             gate: the trial-record gate toward ``last_command`` (see the class), or None.
 
@@ -185,7 +187,8 @@ class Policy:
         Args:
             name: the entry's name (``python -m dlfd_lightning zoo list``), with or without ``zoo:``.
             calibration: (V, C) calibration of the entry's views; or give ``root``.
-            root: a d-lfd folder whose ``calibrationData.csv`` holds the views' calibration.
+            root: a d-lfd folder (its ``calibrationData.csv``) or a LeRobotDataset (its
+                ``observation.meta.calibration``) that holds the views' calibration.
             gate: the trial-record gate toward ``last_command`` (see the class), or None.
 
         Raises:
@@ -313,4 +316,4 @@ def _calibration_of(task: PoseTask, calibration: np.ndarray | None, root: str | 
         return calibration
     if root is None:
         raise DatasetError(f"{caller} needs the views' calibration: give calibration or root")
-    return read_calibration(root, list(task.spec.views))
+    return open_source(root).calibration(list(task.spec.views))

@@ -42,8 +42,7 @@ def run(args: Sequence[str]) -> None:
         read_fit_config,
     )
     from dlfd_lightning.commands.overrides import parse_overrides
-    from dlfd_lightning.data.reader import available_trials
-    from dlfd_lightning.datamodules.settings import Source, flatten_settings
+    from dlfd_lightning.datamodules.settings import configured_source, flatten_settings
 
     parser = argparse.ArgumentParser(
         prog="python -m dlfd_lightning cv",
@@ -113,7 +112,7 @@ def run(args: Sequence[str]) -> None:
     elif all(isinstance(v, list) for v in listed):
         trials = sorted({int(t) for part in listed for t in (part or [])})
     else:
-        trials = list(data.get("trials") or available_trials(Path(data.get("root", Source().root))))
+        trials = list(data.get("trials") or configured_source(config["data"]).trials())
     val_trials = ns.val_trials if ns.val_trials is not None else default_val_trials(data, len(trials), ns.folds)
     cv = CrossValidation(
         config=config,

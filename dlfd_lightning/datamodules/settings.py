@@ -30,7 +30,7 @@ from dlfd_lightning.core.constants import ALL_VIEWS
 from dlfd_lightning.core.errors import DatasetError
 from dlfd_lightning.core.settings import flatten, group_flat
 from dlfd_lightning.data.lerobot_reader import LeRobotFeatures
-from dlfd_lightning.data.sources import FORMATS
+from dlfd_lightning.data.sources import FORMATS, TrialSource, open_source
 
 
 def _ints(values: Iterable[Any] | None) -> tuple[int, ...] | None:
@@ -297,3 +297,13 @@ def flatten_settings(section: Mapping[str, Any]) -> dict[str, Any]:
     with ``_`` (Lightning's) are dropped.
     """
     return {k: v for k, v in flatten(section, FLAT_KEYS).items() if not k.startswith("_")}
+
+
+def configured_source(section: Mapping[str, Any]) -> TrialSource:
+    """The reader a data section (grouped or flat) points at: its root, format, LeRobot mapping and sync."""
+    flat = flatten_settings(section)
+    mapping = flat.get("lerobot") or {}
+    features = mapping if isinstance(mapping, LeRobotFeatures) else LeRobotFeatures(**mapping)
+    return open_source(
+        flat.get("root", Source.root), flat.get("source.format", "auto"), features, flat.get("sync", Source.sync)
+    )
