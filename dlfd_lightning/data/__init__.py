@@ -1,4 +1,7 @@
-"""Data: the d-lfd reader, the synthetic generator, the keyed caches of frames and features, windows, statistics.
+"""Data: the readers (d-lfd, LeRobotDataset), the writers, the caches, windows, statistics.
+
+The d-lfd reader, the LeRobotDataset reader and writer, the synthetic generator, the keyed caches of frames and
+features, windows, statistics and samplers.
 
 Nothing here imports models or tasks: the feature cache gets its encoder as a function from its caller.
 The names are imported on first use, so a generator process that imports ``dlfd_lightning.data.synthetic``
@@ -17,6 +20,10 @@ _EXPORTS = {
     "read_calibration": "dlfd_lightning.data.reader",
     "available_trials": "dlfd_lightning.data.reader",
     "write_synthetic_dataset": "dlfd_lightning.data.synthetic",
+    "LeRobotFeatures": "dlfd_lightning.data.lerobot_reader",
+    "LeRobotSource": "dlfd_lightning.data.lerobot_reader",
+    "LeRobotWriter": "dlfd_lightning.data.lerobot_writer",
+    "open_source": "dlfd_lightning.data.sources",
     "ArrayStore": "dlfd_lightning.data.store",
     "FrameCache": "dlfd_lightning.data.frames",
     "FrameSpec": "dlfd_lightning.data.frames",
@@ -34,12 +41,16 @@ __all__ = [
     "FeatureJob",
     "FrameCache",
     "FrameSpec",
+    "LeRobotFeatures",
+    "LeRobotSource",
+    "LeRobotWriter",
     "Trial",
     "TrialSequence",
     "VideoJob",
     "WindowDataset",
     "available_trials",
     "fit_stats",
+    "open_source",
     "read_calibration",
     "read_trial",
     "write_synthetic_dataset",
@@ -48,7 +59,10 @@ __all__ = [
 if TYPE_CHECKING:
     from dlfd_lightning.data.features import FeatureCache, FeatureJob
     from dlfd_lightning.data.frames import FrameCache, FrameSpec, VideoJob
+    from dlfd_lightning.data.lerobot_reader import LeRobotFeatures, LeRobotSource
+    from dlfd_lightning.data.lerobot_writer import LeRobotWriter
     from dlfd_lightning.data.reader import Trial, available_trials, read_calibration, read_trial
+    from dlfd_lightning.data.sources import open_source
     from dlfd_lightning.data.stats import fit_stats
     from dlfd_lightning.data.store import ArrayStore
     from dlfd_lightning.data.synthetic import write_synthetic_dataset

@@ -84,3 +84,12 @@ def test_the_frame_cache_names_a_lerobot_entry_by_its_camera_and_first_frame(
     _module(tiny_lerobot, tmp_path)
     names = sorted(p.name.split("-")[0] for p in tmp_path.glob("*.npy"))
     assert len(names) == 12 and names[0].startswith("observation.images.p1_left_chunk_000_file_000_from0")
+
+
+def test_a_fit_runs_on_the_dataset_lerobot_wrote(lerobot_fixture: Path, tmp_path: Path) -> None:
+    split = ["--data.split.train_trials=[1]", "--data.split.val_trials=[2]", "--data.split.test_trials=[3]"]
+    main(cli_args("fit", QUICKSTART, lerobot_fixture, tmp_path, "fit", *ONE_SHORT_EPOCH, *split))
+    metrics = json.loads(only(tmp_path / "fit", "test_metrics.json").read_text())
+    # LeRobot's float32 kinematics: last_command's error on trial 3 is the d-lfd reader's to float32 rounding
+    assert metrics["last_command"]["pos_mm"] == pytest.approx(0.008368, rel=1e-3)
+    assert np.isfinite(metrics["model"]["pos_mm"])
