@@ -65,7 +65,8 @@ LAYERS: Final = (
     Layer(
         "data",
         ("data",),
-        "Data on disk and in windows: the d-lfd reader and its checks, the synthetic generator, the keyed "
+        "Data on disk and in windows: the d-lfd reader and its checks, the LeRobotDataset reader (v3.0, v2.1) "
+        "and writer (v3.0), one interface to both (`sources.py`), the synthetic generator, the keyed "
         "frame and feature caches, the leakage-free windows, the training-trial statistics, the bootstrap by "
         "trial and the resumable sampler. It never imports models: the feature cache gets its encoder as a "
         "function.",
@@ -100,7 +101,8 @@ LAYERS: Final = (
         "apps",
         ("apps",),
         "What is built on trained models: the benchmark of the paper's tables, cross-validation by trial, "
-        "transfer to new camera views, the streaming policy, and the run folders and tables they share.",
+        "transfer to new camera views, the streaming policy, the export of a d-lfd folder as a LeRobotDataset, "
+        "and the run folders and tables they share.",
     ),
     Layer(
         "commands",

@@ -6,8 +6,10 @@ interrupted export leaves no half-written dataset):
 
 * ``data/chunk-000/file-000.parquet``: one row group per episode, the features as fixed-size lists (scalars
   for shape (1,)), with the Hugging Face ``datasets`` schema in the file's metadata as LeRobot writes it;
-* ``videos/<key>/chunk-000/file-000.mp4``: each camera's episodes one after the other, h264 / yuv420p, a key
-  frame every 2 frames (LeRobot's default GOP, so that seeking to an episode is cheap);
+* ``videos/<key>/chunk-000/file-000.mp4``: each camera's episodes one after the other, h264 / yuv420p at
+  constant rate factor 18, a key frame every 10 frames (LeRobot's default is 2, made for decoding single frames
+  at random; on d-lfd's frames 10 gives a file a third the size that decodes 35% faster, and a frame at random
+  costs at most 9 more decoded);
 * ``meta/episodes/chunk-000/file-000.parquet``, ``meta/tasks.parquet``, ``meta/info.json``, ``meta/stats.json``.
 
 The statistics are LeRobot's (min, max, mean, std, count, q01, q10, q50, q90, q99; images per channel in
@@ -37,7 +39,7 @@ VIDEO_PATH: Final = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index
 QUANTILES: Final = (0.01, 0.10, 0.50, 0.90, 0.99)
 IMAGE_STATS_FRAMES: Final = 100
 """Frames of an episode its image statistics are computed on, evenly spaced (LeRobot samples about as many)."""
-GOP: Final = 2
+GOP: Final = 10
 CRF: Final = 18
 _DEFAULT_SPECS: Final = {
     "timestamp": ("float32", [1]),

@@ -161,6 +161,13 @@ def test_the_export_info_and_episodes_table_agree_with_the_frames(tiny_root: Pat
     np.testing.assert_allclose(first["stats/observation.state/q50"], np.quantile(state[: lengths[0]], 0.5, axis=0))
 
 
+def test_the_trial_numbers_travel_with_the_export(tiny_root: Path, tmp_path: Path) -> None:
+    source = LeRobotSource(export_dlfd(tiny_root, tmp_path / "two", views=["p2_left"], trials=[5, 2], progress=False))
+    assert source.trials() == [2, 5] and [e.index for e in source.episodes] == [0, 1]  # episodes in the order asked
+    np.testing.assert_array_equal(source.read(2).arm2_next, read_trial(tiny_root, 2).arm2_next)
+    np.testing.assert_array_equal(source.read(5).arm2_next, read_trial(tiny_root, 5).arm2_next)
+
+
 def test_a_v21_layout_reads_as_its_v30_original(tiny_lerobot: Path, tmp_path: Path) -> None:
     v21 = LeRobotSource(to_v21(tiny_lerobot, tmp_path / "v21"))
     v30 = LeRobotSource(tiny_lerobot)
