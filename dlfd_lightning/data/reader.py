@@ -235,8 +235,14 @@ def cross_position(trial: Trial, views: Sequence[str]) -> np.ndarray:
     g holds pixel positions in the original ~640x480 recording; dividing by that size makes them
     independent of the video's resolution and of the size frames are resized to.
 
+    A view that is not one of d-lfd's six cameras (another LeRobotDataset's) has no track: zeros, the image's
+    centre.
+
     Returns:
         (N, V, 2) float32: x (left to right) then y (top to bottom), -1 and 1 at the image borders.
     """
-    pixels = trial.cross_px[:, [ALL_VIEWS.index(v) for v in views]]  # (N, V, 2)
-    return (pixels / np.array(G_FRAME_SIZE) * 2.0 - 1.0).astype(np.float32)
+    out = np.zeros((trial.num_samples, len(views), 2), dtype=np.float32)  # (N, V, 2)
+    for k, view in enumerate(views):
+        if view in ALL_VIEWS:
+            out[:, k] = trial.cross_px[:, ALL_VIEWS.index(view)] / np.array(G_FRAME_SIZE) * 2.0 - 1.0
+    return out

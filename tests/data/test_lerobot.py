@@ -11,13 +11,12 @@ import av
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
-from lerobot_v21 import to_v21
+from lerobot_helpers import POSITION_MAPPING, position_dataset, to_v21
 
 from dlfd_lightning.apps.lerobot_export import export_dlfd
 from dlfd_lightning.core.errors import DatasetError
 from dlfd_lightning.data.frames import FrameSpec, decode_frames, decode_frames_pyav
 from dlfd_lightning.data.lerobot_reader import LeRobotFeatures, LeRobotSource
-from dlfd_lightning.data.lerobot_writer import LeRobotWriter
 from dlfd_lightning.data.reader import Trial, read_trial
 from dlfd_lightning.data.sources import open_source
 
@@ -199,31 +198,9 @@ def test_a_mapping_that_names_what_the_dataset_lacks_is_refused_with_the_key(tin
         LeRobotSource(tiny_lerobot).read(9)
 
 
-def _position_dataset(out: Path, numbers: int = 2) -> Path:
-    """A dataset of another robot: a 5-D state (gripper x, y, z, opening, wrist), a 3-D position action."""
-    names = ["ee.x", "ee.y", "ee.z", "gripper", "wrist"]
-    features = {
-        "observation.state": {"dtype": "float32", "shape": [5], "names": names},
-        "action": {"dtype": "float32", "shape": [3], "names": ["ee.x.cmd", "ee.y.cmd", "ee.z.cmd"]},
-        "observation.images.top": {"dtype": "video", "shape": [32, 40, 3], "names": None},
-    }
-    writer = LeRobotWriter(out, 25, features, "pick", "arm")
-    rng = np.random.default_rng(0)
-    for _ in range(numbers):
-        state = rng.normal(size=(12, 5)).cumsum(axis=0)
-        frames = (rng.random((12, 32, 40, 3)) * 255).astype(np.uint8)
-        writer.add_episode(
-            {"observation.state": state, "action": state[:, :3] + 0.1}, {"observation.images.top": iter(frames)}
-        )
-    return writer.finalize()
-
-
 def test_a_position_action_is_a_pose_with_the_orientation_held(tmp_path: Path) -> None:
-    root = _position_dataset(tmp_path / "other")
-    mapping = LeRobotFeatures(
-        action_layout="position", measured=("ee.x", "ee.y", "ee.z"), joints=(), other_pose=(), other_joints=()
-    )
-    source = LeRobotSource(root, mapping)
+    root = position_dataset(tmp_path / "other")
+    source = LeRobotSource(root, POSITION_MAPPING)
     trial = source.read(2, ["top"])
     state = pq.read_table(root / "data" / "chunk-000" / "file-000.parquet")["observation.state"]
     raw = state.combine_chunks().flatten().to_numpy().reshape(-1, 5)[12:]  # episode 1 is trial 2

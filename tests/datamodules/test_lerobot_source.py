@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from helpers import ONE_SHORT_EPOCH, QUICKSTART, cli_args, make_datamodule, only
+from lerobot_helpers import POSITION_MAPPING, position_dataset
 
 from dlfd_lightning.apps.policy import Policy
 from dlfd_lightning.core import constants as K
@@ -92,4 +93,20 @@ def test_a_fit_runs_on_the_dataset_lerobot_wrote(lerobot_fixture: Path, tmp_path
     metrics = json.loads(only(tmp_path / "fit", "test_metrics.json").read_text())
     # LeRobot's float32 kinematics: last_command's error on trial 3 is the d-lfd reader's to float32 rounding
     assert metrics["last_command"]["pos_mm"] == pytest.approx(0.008368, rel=1e-3)
+    assert np.isfinite(metrics["model"]["pos_mm"])
+
+
+def test_a_fit_reads_another_robots_position_actions_through_the_mapping(tmp_path: Path) -> None:
+    root = position_dataset(tmp_path / "other", episodes=4, length=30)
+    mapping = [
+        f"--data.lerobot.{k}={json.dumps(list(v))}"
+        for k, v in (("measured", POSITION_MAPPING.measured), ("joints", ()), ("other_pose", ()), ("other_joints", ()))
+    ]
+    split = ["--data.split.train_trials=[1, 2]", "--data.split.val_trials=[3]", "--data.split.test_trials=[4]"]
+    main(cli_args("fit", QUICKSTART, root, tmp_path, "fit", *ONE_SHORT_EPOCH, *split, *mapping,
+                  "--data.lerobot.action_layout", "position", "--data.source.views", "[top]"))  # fmt: skip
+    metrics = json.loads(only(tmp_path / "fit", "test_metrics.json").read_text())
+    # the action is the position 0.1 ahead on every axis: persistence errs by sqrt(3) * 0.1, the orientation by 0
+    assert metrics["persistence"]["pos_mm"] == pytest.approx(0.1 * 3**0.5, rel=1e-5)
+    assert metrics["persistence"]["rot_deg"] == metrics["model"]["rot_deg"] == 0.0
     assert np.isfinite(metrics["model"]["pos_mm"])

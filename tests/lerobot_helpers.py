@@ -1,5 +1,6 @@
-"""A LeRobotDataset v3.0 rewritten in the v2.1 layout, as LeRobot 0.3 wrote it: one parquet and one mp4 per
-episode, ``meta/episodes.jsonl`` and ``meta/tasks.jsonl``; the test's way to a v2.1 dataset without LeRobot."""
+"""LeRobot datasets the tests make: a v3.0 export rewritten in the v2.1 layout (as LeRobot 0.3 wrote it: one parquet
+and one mp4 per episode, ``meta/episodes.jsonl``, ``meta/tasks.jsonl``), and another robot's dataset whose action is
+a 3-D position."""
 
 from __future__ import annotations
 
@@ -10,6 +11,9 @@ import av
 import numpy as np
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
+
+from dlfd_lightning.data.lerobot_reader import LeRobotFeatures
+from dlfd_lightning.data.lerobot_writer import LeRobotWriter
 
 V21_DATA = "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet"
 V21_VIDEO = "videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4"
@@ -72,3 +76,29 @@ def to_v21(v30: Path, out: Path) -> Path:
     }
     (out / "meta" / "info.json").write_text(json.dumps(info, indent=4))
     return out
+
+
+POSITION_MAPPING = LeRobotFeatures(
+    action_layout="position", measured=("ee.x", "ee.y", "ee.z"), joints=(), other_pose=(), other_joints=()
+)
+"""The mapping of :func:`position_dataset`."""
+
+
+def position_dataset(out: Path, episodes: int = 2, length: int = 12) -> Path:
+    """A dataset of another robot: a 5-D state (gripper x, y, z, opening, wrist), a 3-D position action (the
+    next position: the state's plus 0.1), one 32x40 camera ``top`` of random frames."""
+    names = ["ee.x", "ee.y", "ee.z", "gripper", "wrist"]
+    features = {
+        "observation.state": {"dtype": "float32", "shape": [5], "names": names},
+        "action": {"dtype": "float32", "shape": [3], "names": ["ee.x.cmd", "ee.y.cmd", "ee.z.cmd"]},
+        "observation.images.top": {"dtype": "video", "shape": [32, 40, 3], "names": None},
+    }
+    writer = LeRobotWriter(out, 25, features, "pick", "arm")
+    rng = np.random.default_rng(0)
+    for _ in range(episodes):
+        state = rng.normal(size=(length, 5)).cumsum(axis=0)
+        frames = (rng.random((length, 32, 40, 3)) * 255).astype(np.uint8)
+        writer.add_episode(
+            {"observation.state": state, "action": state[:, :3] + 0.1}, {"observation.images.top": iter(frames)}
+        )
+    return writer.finalize()
