@@ -15,18 +15,8 @@ from _common import DEFAULT_ROOT, parse_trials
 from tqdm import tqdm
 
 from dlfd_lightning.data.frames import FrameCache, FrameSpec
+from dlfd_lightning.data.reader import KINEMATICS
 from dlfd_lightning.data.sources import DLfDSource, open_source
-
-KINEMATICS = (
-    "arm1_joints",
-    "arm2_joints",
-    "arm1_pose",
-    "arm2_pose",
-    "arm1_next",
-    "arm2_next",
-    "cross_px",
-    "target_cam3",
-)
 
 
 def main() -> None:

@@ -155,6 +155,33 @@ def preprocess_frame(bgr: cv2.typing.MatLike, spec: FrameSpec, out: npt.NDArray[
         out[:] = small[:, :, ::-1].transpose(2, 0, 1)  # (3, H, W) RGB
 
 
+def _decode_target(
+    path: str | Path,
+    frame_indices: Iterable[int] | npt.NDArray[np.integer[Any]],
+    spec: FrameSpec,
+    out: npt.NDArray[np.uint8] | None,
+    caller: str,
+) -> tuple[Path, tuple[int, ...], npt.NDArray[np.uint8], dict[int, list[int]]]:
+    """What both decoders start from: the checked path and indices, the output array, and each frame's rows.
+
+    A video frame maps to the output rows that show it: a frame wanted twice is decoded and resized once.
+    """
+    path = Path(path)
+    indices = _check_indices(path, frame_indices)
+    if not path.is_file():
+        raise DatasetError(f"video file not found: {path}")
+    height, width = spec.image_size
+    shape = (len(indices), spec.channels, height, width)
+    if out is None:
+        out = np.empty(shape, dtype=np.uint8)  # (K, C, H, W)
+    elif out.shape != shape or out.dtype != np.uint8:
+        raise ValueError(f"{caller}: out is {out.dtype} {out.shape}, the frames are uint8 {shape}")
+    rows: dict[int, list[int]] = {}  # video frame index -> output rows that show it
+    for row, index in enumerate(indices):
+        rows.setdefault(index, []).append(row)
+    return path, indices, out, rows
+
+
 def decode_frames(
     path: str | Path,
     frame_indices: Iterable[int] | npt.NDArray[np.integer[Any]],
@@ -187,19 +214,7 @@ def decode_frames(
             decodable frames than the largest index needs.
         ValueError: If ``out`` has another shape or dtype than the frames.
     """
-    path = Path(path)
-    indices = _check_indices(path, frame_indices)
-    if not path.is_file():
-        raise DatasetError(f"video file not found: {path}")
-    height, width = spec.image_size
-    shape = (len(indices), spec.channels, height, width)
-    if out is None:
-        out = np.empty(shape, dtype=np.uint8)  # (K, C, H, W)
-    elif out.shape != shape or out.dtype != np.uint8:
-        raise ValueError(f"decode_frames: out is {out.dtype} {out.shape}, the frames are uint8 {shape}")
-    rows: dict[int, list[int]] = {}  # video frame index -> output rows that show it
-    for row, index in enumerate(indices):
-        rows.setdefault(index, []).append(row)
+    path, indices, out, rows = _decode_target(path, frame_indices, spec, out, "decode_frames")
     last = max(indices)
 
     params = [cv2.CAP_PROP_N_THREADS, decoder_threads] if decoder_threads > 0 else []
@@ -249,19 +264,7 @@ def decode_frames_pyav(
     """
     import av
 
-    path = Path(path)
-    indices = _check_indices(path, frame_indices)
-    if not path.is_file():
-        raise DatasetError(f"video file not found: {path}")
-    height, width = spec.image_size
-    shape = (len(indices), spec.channels, height, width)
-    if out is None:
-        out = np.empty(shape, dtype=np.uint8)  # (K, C, H, W)
-    elif out.shape != shape or out.dtype != np.uint8:
-        raise ValueError(f"decode_frames_pyav: out is {out.dtype} {out.shape}, the frames are uint8 {shape}")
-    rows: dict[int, list[int]] = {}
-    for row, index in enumerate(indices):
-        rows.setdefault(index, []).append(row)
+    path, indices, out, rows = _decode_target(path, frame_indices, spec, out, "decode_frames_pyav")
     first, last = min(indices), max(indices)
     try:
         container = av.open(str(path))

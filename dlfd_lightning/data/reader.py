@@ -44,6 +44,7 @@ from dlfd_lightning.data.sync import (
 __all__ = [
     "FIELDS",
     "FIELD_SHAPES",
+    "KINEMATICS",
     "SyncSource",
     "Trial",
     "_ranges",
@@ -65,6 +66,17 @@ __all__ = [
     "video_info",
 ]
 
+KINEMATICS = (
+    "arm1_joints",
+    "arm2_joints",
+    "arm1_pose",
+    "arm2_pose",
+    "arm1_next",
+    "arm2_next",
+    "cross_px",
+    "target_cam3",
+)
+"""The per-sample arrays of a :class:`Trial`: what a reader of another layout must give back unchanged."""
 FIELDS = ("a", "b", "c", "d", "e", "f", "g", "h")
 """The fields of every sample of ``Data.mat``, in order (see FORMAT.md of the dataset)."""
 FIELD_SHAPES: Mapping[str, tuple[int, ...]] = {

@@ -17,21 +17,11 @@ from dlfd_lightning.apps.lerobot_export import export_dlfd
 from dlfd_lightning.core.errors import DatasetError
 from dlfd_lightning.data.frames import FrameSpec, decode_frames, decode_frames_pyav
 from dlfd_lightning.data.lerobot_reader import LeRobotFeatures, LeRobotSource
-from dlfd_lightning.data.reader import Trial, read_trial
+from dlfd_lightning.data.reader import KINEMATICS, Trial, read_trial
 from dlfd_lightning.data.sources import open_source
 
 VIEWS = ["p1_left", "p2_left"]
 SPEC = FrameSpec(image_size=(61, 78))
-KINEMATICS = (
-    "arm1_joints",
-    "arm2_joints",
-    "arm1_pose",
-    "arm2_pose",
-    "arm1_next",
-    "arm2_next",
-    "cross_px",
-    "target_cam3",
-)
 # the exporter's h264 at crf 18, measured: 1.1-1.8 grey levels on the synthetic trials, 1.4 on real trials 1-3
 EXPORT_TOLERANCE = 2.5
 # LeRobot's own h264 at its crf 30 (the fixture), measured: 2.6
