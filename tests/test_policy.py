@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import cast
+from typing import Any, cast
 
 import numpy as np
 import pytest
@@ -118,6 +118,25 @@ def test_a_cnn_policy_streams_the_batch_predictions(cnn: tuple[Path, Path], tiny
     # a new trial starts afresh: the same stream gives the same answers
     again, _ = _stream(policy, read_trial(tiny_root, number, ["p1_left", "p2_left"]))
     np.testing.assert_array_equal(again, poses)
+
+
+def test_a_step_builds_the_state_of_its_window_alone(
+    cnn: tuple[Path, Path], tiny_root: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The step's cost does not grow with the trial: robot_state reads the window's rows, whatever t is."""
+    import dlfd_lightning.apps.policy as policy_module
+
+    calls: list[int] = []  # the rows of each call; -1 for the whole trial
+    real = policy_module.robot_state
+
+    def counting(trial: Trial, fields: Any, rows: np.ndarray | None = None) -> np.ndarray:
+        calls.append(-1 if rows is None else len(rows))
+        return real(trial, fields, rows=rows)
+
+    monkeypatch.setattr(policy_module, "robot_state", counting)
+    policy = Policy.from_checkpoint(cnn[0], root=tiny_root)
+    poses, _ = _stream(policy, read_trial(tiny_root, 4, ["p1_left", "p2_left"]))
+    assert calls == [policy.spec.window] * len(poses)
 
 
 def test_a_gated_policy_streams_what_the_offline_gate_gives(cnn: tuple[Path, Path], tiny_root: Path) -> None:

@@ -28,7 +28,7 @@ from dlfd_lightning.core.errors import CheckpointError, DatasetError
 from dlfd_lightning.data.frames import FrameSpec, preprocess_frame
 from dlfd_lightning.data.reader import align_quaternions
 from dlfd_lightning.data.sources import open_source
-from dlfd_lightning.data.windows import last_commands, robot_state
+from dlfd_lightning.data.windows import robot_state
 from dlfd_lightning.evaluation.baselines import last_command as baseline_last_command
 from dlfd_lightning.evaluation.deferral import shrink_toward
 from dlfd_lightning.evaluation.online_gate import OnlineGate, TrialRecord
@@ -72,26 +72,42 @@ class Action:
     std: np.ndarray | None
 
 
+class _Kinematics:
+    """The trial's kinematics so far as (T, k) arrays, the columns :func:`robot_state` reads from a trial.
+
+    Rows are appended into arrays that double when full, so a step costs the same at every sample of a trial
+    (amortised) and reading the columns copies nothing: they are views of the filled rows.
+    """
+
+    NAMES = ("arm2_pose", "arm2_joints", "arm1_pose", "arm1_joints", "arm2_next")
+
+    def __init__(self) -> None:
+        self.length = 0
+        self._arrays: dict[str, np.ndarray] = {}
+
+    def append(self, **rows: np.ndarray) -> None:
+        """Add one sample's row of every column."""
+        if not self._arrays:
+            self._arrays = {name: np.empty((64, len(rows[name]))) for name in self.NAMES}
+        if self.length == len(self._arrays["arm2_pose"]):  # full: double, so appends stay O(1) amortised
+            self._arrays = {name: np.concatenate([a, np.empty_like(a)]) for name, a in self._arrays.items()}
+        for name in self.NAMES:
+            self._arrays[name][self.length] = rows[name]
+        self.length += 1
+
+    def __getattr__(self, name: str) -> np.ndarray:
+        if name in _Kinematics.NAMES:
+            return self._arrays[name][: self.length]  # (T, k), a view
+        raise AttributeError(name)
+
+
 @dataclass
 class _History:
-    """The trial so far, as the columns :func:`robot_state` reads (one row per sample)."""
+    """The trial so far: its kinematics, and each sample's model input (and frame features)."""
 
-    arm2_pose: list[np.ndarray] = field(default_factory=list)
-    arm2_joints: list[np.ndarray] = field(default_factory=list)
-    arm1_pose: list[np.ndarray] = field(default_factory=list)
-    arm1_joints: list[np.ndarray] = field(default_factory=list)
-    # f[s] for s < t; the row of t is a placeholder that nothing reads (robot_state never reads f[t])
-    arm2_next: list[np.ndarray] = field(default_factory=list)
+    kinematics: _Kinematics = field(default_factory=_Kinematics)
     inputs: list[np.ndarray] = field(default_factory=list)  # per sample (V, C, H, W) frames or (V, F) features
     frame_features: list[torch.Tensor] = field(default_factory=list)  # per sample (V * F,): the task's own encoder
-
-
-class _Columns:
-    """The history's lists as the (T, k) arrays :func:`robot_state` takes from a trial."""
-
-    def __init__(self, history: _History) -> None:
-        for name in ("arm2_pose", "arm2_joints", "arm1_pose", "arm1_joints", "arm2_next"):
-            setattr(self, name, np.stack(getattr(history, name)))
 
 
 class Policy:
@@ -220,22 +236,25 @@ class Policy:
             DatasetError: For a missing view or a frame of the wrong shape or type.
         """
         history = self._history
+        kinematics = history.kinematics
         inputs = self._inputs(frames)  # checked and computed before the history changes: a bad step leaves none
         pose = np.asarray(measured.arm2_pose, dtype=np.float64)
-        if history.arm2_pose:
+        if kinematics.length:
             if measured.last_command is None:
                 raise DatasetError("Measurement.last_command is None after a trial's first sample: give f[t-1]")
-            if np.dot(pose[:4], history.arm2_pose[-1][:4]) < 0:  # the reader's rule: one hemisphere in a trial
+            if np.dot(pose[:4], kinematics.arm2_pose[-1][:4]) < 0:  # the reader's rule: one hemisphere in a trial
                 pose = np.concatenate([-pose[:4], pose[4:]])
             sent = align_quaternions(np.asarray(measured.last_command, dtype=np.float64)[None], pose[None])[0]
-            history.arm2_next[-1] = sent  # the command of t-1, now known
+            kinematics.arm2_next[-1] = sent  # the command of t-1, now known
             if self._record is not None:
                 self._record.command_sent(sent)  # the label of earlier forecasts, now known
-        history.arm2_pose.append(pose)
-        history.arm2_joints.append(np.asarray(measured.arm2_joints, dtype=np.float64))
-        history.arm1_pose.append(np.asarray(measured.arm1_pose, dtype=np.float64))
-        history.arm1_joints.append(np.asarray(measured.arm1_joints, dtype=np.float64))
-        history.arm2_next.append(pose)  # placeholder for f[t]: never read for sample t
+        kinematics.append(
+            arm2_pose=pose,
+            arm2_joints=np.asarray(measured.arm2_joints, dtype=np.float64),
+            arm1_pose=np.asarray(measured.arm1_pose, dtype=np.float64),
+            arm1_joints=np.asarray(measured.arm1_joints, dtype=np.float64),
+            arm2_next=pose,  # placeholder for f[t]: never read for sample t
+        )
         history.inputs.append(inputs)
         if self._frame_encoder is not None:
             with torch.no_grad():
@@ -284,15 +303,15 @@ class Policy:
     def _batch(self) -> dict[str, torch.Tensor]:
         """A batch of one window ending at the newest sample, laid out as :class:`WindowDataset` serves it."""
         history = self._history
-        t = len(history.arm2_pose) - 1
+        columns: Any = history.kinematics
+        t = columns.length - 1
         n = self.spec.window
         steps = np.arange(t - n + 1, t + 1)  # (N,)
         pad = steps < 0
         steps = np.maximum(steps, 0)  # the first sample repeated where the window starts before the trial
-        columns: Any = _Columns(history)
-        state = robot_state(columns, self.spec.state_fields)[steps]  # (N, D)
-        current = columns.arm2_pose  # (T, 7)
-        sent = last_commands(current, columns.arm2_next)[t]  # f[t-1], the pose at t = 0
+        state = robot_state(columns, self.spec.state_fields, rows=steps)  # (N, D): the window's rows only
+        current = columns.arm2_pose  # (T, 7), a view
+        sent = columns.arm2_next[t - 1] if t > 0 else current[0]  # f[t-1], the pose at t = 0 (last_commands' rule)
         images = np.stack([history.inputs[s] for s in steps])  # (N, V, ...)
         batch = {
             K.IMAGES: torch.from_numpy(images)[None],

@@ -91,19 +91,28 @@ def future_samples(t: np.ndarray, horizon: int, length: int) -> tuple[np.ndarray
     return np.minimum(ahead, length - 1), ahead < length
 
 
-def command_offsets(pose: np.ndarray, command: np.ndarray, history: int) -> np.ndarray:
+def command_offsets(pose: np.ndarray, command: np.ndarray, history: int, rows: np.ndarray | None = None) -> np.ndarray:
     """The last ``history`` commands relative to the current pose: ``f[t-k] - d[t]`` for k = 1 .. history.
 
     Before the trial's start the command is taken as the first pose (nothing was sent yet). Relative rather
     than absolute: an offset is a few hundredths of a mm, about 1% of a pose's spread across trials, so a
     network would recover it poorly from two standardised absolute poses.
 
+    Args:
+        pose: (T, 7) measured poses d.
+        command: (T, 7) commands f.
+        history: commands K per row.
+        rows: the samples t to compute (default: all); each row costs O(K), whatever T is.
+
     Returns:
-        (T, 7 * history) float64, the k = 1 offset first.
+        (len(rows), 7 * history) float64, the k = 1 offset first.
     """
-    padded = np.concatenate([np.repeat(pose[:1], history, axis=0), command])  # (history + T, 7): s -> s + history
-    t = np.arange(len(pose))
-    return np.concatenate([padded[t + history - k] - pose for k in range(1, history + 1)], axis=1)
+    t = np.arange(len(pose)) if rows is None else np.asarray(rows)
+    offsets = []
+    for k in range(1, history + 1):
+        sent = np.where((t >= k)[:, None], command[np.maximum(t - k, 0)], pose[:1])  # (R, 7) f[t-k], d[0] before
+        offsets.append(sent - pose[t])
+    return np.concatenate(offsets, axis=1) if offsets else np.zeros((len(t), 0))
 
 
 def state_fields(
@@ -139,7 +148,9 @@ def state_fields(
     return tuple(parts)
 
 
-def robot_state(trial: Trial, fields: Sequence[tuple[str, int]] | None = None) -> np.ndarray:
+def robot_state(
+    trial: Trial, fields: Sequence[tuple[str, int]] | None = None, rows: np.ndarray | None = None
+) -> np.ndarray:
     """The state vector of every sample, laid out as ``fields`` (from :func:`state_fields`) say.
 
     Everything in it is known to the controller at t: measured poses and joints up to t, and the commands it
@@ -159,30 +170,35 @@ def robot_state(trial: Trial, fields: Sequence[tuple[str, int]] | None = None) -
         trial: the trial.
         fields: ``(name, size)`` of each part, in order (default: :func:`state_fields`'s, Arm 2's pose and
             joints).
+        rows: the samples to compute (default: all). Each row reads only its own sample, the one before, the
+            last K commands and the trial's first sample, so the streaming policy's window costs the same at
+            every step of a trial, however long.
 
     Returns:
-        (T, D) float64, D the sum of the field sizes.
+        (len(rows), D) float64, D the sum of the field sizes.
 
     Raises:
         ValueError: For a field name this function does not know.
     """
     pose = trial.arm2_pose  # (T, 7)
+    t = np.arange(len(pose)) if rows is None else np.asarray(rows)  # (R,)
     columns = {
-        "arm2_pose": lambda size: pose,
-        "arm2_joints": lambda size: trial.arm2_joints,
-        "arm2_velocity": lambda size: np.concatenate([np.zeros((1, pose.shape[1])), np.diff(pose, axis=0)]),
-        K.COMMAND_OFFSETS_FIELD: lambda size: command_offsets(pose, trial.arm2_next, size // K.POSE_DIM),
-        "arm1_pose": lambda size: trial.arm1_pose,
-        "arm1_joints": lambda size: trial.arm1_joints,
-        "arm2_displacement": lambda size: pose - pose[:1],
-        "arm1_displacement": lambda size: trial.arm1_pose - trial.arm1_pose[:1],
-        "elapsed_samples": lambda size: np.arange(len(pose), dtype=np.float64)[:, None],
+        "arm2_pose": lambda size: pose[t],
+        "arm2_joints": lambda size: trial.arm2_joints[t],
+        # zero at the first sample: its pose minus itself
+        "arm2_velocity": lambda size: pose[t] - pose[np.maximum(t - 1, 0)],
+        K.COMMAND_OFFSETS_FIELD: lambda size: command_offsets(pose, trial.arm2_next, size // K.POSE_DIM, t),
+        "arm1_pose": lambda size: trial.arm1_pose[t],
+        "arm1_joints": lambda size: trial.arm1_joints[t],
+        "arm2_displacement": lambda size: pose[t] - pose[:1],
+        "arm1_displacement": lambda size: trial.arm1_pose[t] - trial.arm1_pose[:1],
+        "elapsed_samples": lambda size: t.astype(np.float64)[:, None],
     }
     chosen = state_fields() if fields is None else fields
     unknown = [name for name, _ in chosen if name not in columns]
     if unknown:
         raise ValueError(f"unknown state field(s) {unknown}; known: {list(columns)}")
-    return np.concatenate([columns[name](size) for name, size in chosen], axis=1)  # (T, D)
+    return np.concatenate([columns[name](size) for name, size in chosen], axis=1)  # (R, D)
 
 
 class WindowDataset(Dataset[dict[str, torch.Tensor]]):

@@ -31,7 +31,7 @@ from dlfd_lightning.tasks.augmentation import CommandOffset, augment_batch
 from dlfd_lightning.tasks.compat import CheckpointCompat
 from dlfd_lightning.tasks.loss import check_loss_kind, pose_loss
 from dlfd_lightning.tasks.parts import ModelParts
-from dlfd_lightning.tasks.reporting import report_stage
+from dlfd_lightning.tasks.reporting import log_stage_figures, report_stage
 from dlfd_lightning.tasks.scoring import StageScores
 
 
@@ -231,6 +231,8 @@ class PoseTask(ModelParts, CheckpointCompat, pl.LightningModule):
                 factors = [[round(float(v), 3) for v in row] for row in scale[:, K.POS_SLICE]]
                 rank_zero_info(f"band calibrated on the validation trials; position factors by step: {factors}")
             return
+        if not self.trainer.sanity_checking:  # the plots of every validation epoch, as images in TensorBoard
+            log_stage_figures(self.trainer, "val", self.scores, self.residual_to)
         if self.trainer.state.fn == TrainerFn.VALIDATING:
             report_stage(table, "val", self.scores, self.residual_to, report_folder(self.trainer))
 

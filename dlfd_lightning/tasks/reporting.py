@@ -3,8 +3,11 @@
 from __future__ import annotations
 
 import json
+import tempfile
 from pathlib import Path
 
+import lightning.pytorch as pl
+from lightning.pytorch.loggers import TensorBoardLogger
 from lightning.pytorch.utilities import rank_zero_info
 
 from dlfd_lightning.evaluation.metrics import reported_steps
@@ -41,3 +44,37 @@ def report_stage(
     if by_trial:
         (folder / f"{stage}_metrics_by_trial.json").write_text(json.dumps(by_trial, indent=2))
         plot_error_by_trial(by_trial, steps, reference, folder / f"{stage}_error_by_trial.png", f"{title}, one by one")
+
+
+def log_stage_figures(trainer: pl.Trainer, stage: str, scores: StageScores, reference: str) -> list[str]:
+    """Draw the stage's plots and log them as images to every TensorBoard logger, at the trainer's step.
+
+    The error by trial (the model against ``reference``, each trial and reported step) always, the error by
+    horizon for H > 1: the figures :func:`report_stage` writes, here at every validation epoch so that
+    TensorBoard shows them change as the model trains. Only the process of global rank 0 draws.
+
+    Returns:
+        The tags logged (none without a TensorBoard logger).
+    """
+    from matplotlib import image
+
+    boards = [logger for logger in trainer.loggers if isinstance(logger, TensorBoardLogger)]
+    if not boards or not trainer.is_global_zero:
+        return []
+    title = f"{STAGE_TITLES[stage]} trials"
+    by_trial, steps = scores.by_trial.get(stage, {}), reported_steps(scores.horizon)
+    logged = []
+    with tempfile.TemporaryDirectory() as tmp:
+        pictures = {}
+        if scores.horizon > 1:
+            curves = {name: values["pos_mm"] for name, values in scores.curves[stage].items()}
+            pictures["error_by_horizon"] = plot_error_by_horizon(curves, Path(tmp) / "horizon.png", title=title)
+        if by_trial:
+            path = Path(tmp) / "trial.png"
+            pictures["error_by_trial"] = plot_error_by_trial(by_trial, steps, reference, path, f"{title}, one by one")
+        for name, path in pictures.items():
+            pixels = image.imread(path)[..., :3]  # (H, W, 3) floats in [0, 1], the PNG's alpha dropped
+            for board in boards:
+                board.experiment.add_image(f"{stage}/{name}", pixels, trainer.global_step, dataformats="HWC")
+            logged.append(f"{stage}/{name}")
+    return logged

@@ -32,6 +32,7 @@ from dlfd_lightning.tasks.sequence import RecurrentTask
 from dlfd_lightning.tasks.settings import FLAT_KEYS as TASK_FLAT_KEYS
 from dlfd_lightning.training.callbacks import PredictionWriter
 from dlfd_lightning.training.ensemble_training import train_ensemble
+from dlfd_lightning.training.loggers import default_loggers, wants_default_loggers
 
 LIGHTNING_CKPT_NAMES = ("best", "last", "hpc", "registry")
 """Values of ``--ckpt_path`` that Lightning resolves itself rather than naming a file."""
@@ -175,6 +176,16 @@ class DLfDCLI(LightningCLI):
         if ckpt_path and ckpt_path not in LIGHTNING_CKPT_NAMES:
             read_checkpoint(ckpt_path, "ckpt_path")
 
+    def instantiate_trainer(self, **kwargs: Any) -> pl.Trainer:
+        """Lightning's trainer, with TensorBoard and CSV loggers where the config sets none.
+
+        See :mod:`~dlfd_lightning.training.loggers`.
+        """
+        settings = self._get(self.config_init, "trainer", default={})
+        if "logger" not in kwargs and wants_default_loggers(settings.get("logger")):
+            kwargs["logger"] = default_loggers(settings.get("default_root_dir") or Path.cwd())
+        return super().instantiate_trainer(**kwargs)
+
     def fit(self, model: pl.LightningModule, **kwargs: Any) -> None:
         """``Trainer.fit``; for an ensemble, its members one by one, then its one checkpoint.
 
@@ -203,6 +214,8 @@ class DLfDCLI(LightningCLI):
         settings["callbacks"] = [copy.deepcopy(c) for c in callbacks if not isinstance(c, SaveConfigCallback)]
         if isinstance(settings.get("logger"), (pl.loggers.Logger, list)):
             settings["logger"] = copy.deepcopy(settings["logger"])
+        elif wants_default_loggers(settings.get("logger")):
+            settings["logger"] = default_loggers(folder)
         settings["default_root_dir"] = str(folder)
         return self.trainer_class(**settings)
 

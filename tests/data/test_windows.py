@@ -234,6 +234,9 @@ def test_robot_state_is_laid_out_as_its_fields_say(
         assert size == expected[name].shape[1], name
         np.testing.assert_array_equal(state[:, start : start + size], expected[name], err_msg=name)
         start += size
+    # the streaming policy's rows: the window's samples alone give the same values as the whole trial's
+    rows = np.array([0, 0, 1, 2, trial.num_samples - 1])
+    np.testing.assert_array_equal(robot_state(trial, fields, rows=rows), state[rows])
 
 
 def test_no_input_of_window_t_sees_a_command_from_t_on(tiny_root: Path) -> None:
