@@ -19,7 +19,8 @@ from torch.utils.data import DataLoader
 from dlfd_lightning.core import constants as K
 from dlfd_lightning.data.frames import FrameCache, FrameSpec, VideoJob
 from dlfd_lightning.data.reader import read_calibration, read_trial
-from dlfd_lightning.data.windows import TrialSequence, WindowDataset, collate_windows, robot_state
+from dlfd_lightning.data.state import robot_state
+from dlfd_lightning.data.windows import TrialSequence, WindowDataset, collate_windows
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -4,7 +4,7 @@ A :class:`Policy` wraps a task checkpoint. At every sample the controller hands 
 view and what it measured (:class:`Measurement`: both arms' poses and joints, and the command it sent at the
 previous sample); :meth:`Policy.step` returns the next H commanded poses of Arm 2, with their std where the
 model gives a band. The policy builds its inputs with the functions the training data is built with
-(:func:`~dlfd_lightning.data.windows.robot_state`, the frame cache's preprocessing, the feature cache's frozen
+(:func:`~dlfd_lightning.data.state.robot_state`, the frame cache's preprocessing, the feature cache's frozen
 encoder), so its outputs are those of batch ``predict`` on the same trial::
 
     policy = Policy.from_checkpoint("best.ckpt", root="../shared/d-lfd")  # calibration from the root
@@ -28,7 +28,7 @@ from dlfd_lightning.core.errors import CheckpointError, DatasetError
 from dlfd_lightning.data.frames import FrameSpec, preprocess_frame
 from dlfd_lightning.data.reader import align_quaternions
 from dlfd_lightning.data.sources import open_source
-from dlfd_lightning.data.windows import robot_state
+from dlfd_lightning.data.state import robot_state
 from dlfd_lightning.evaluation.baselines import last_command as baseline_last_command
 from dlfd_lightning.evaluation.deferral import shrink_toward
 from dlfd_lightning.evaluation.online_gate import OnlineGate, TrialRecord

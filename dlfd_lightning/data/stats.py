@@ -13,7 +13,8 @@ import numpy as np
 import torch
 
 from dlfd_lightning.core.constants import MIN_STD
-from dlfd_lightning.data.windows import TrialSequence, future_samples, last_commands
+from dlfd_lightning.data.state import future_samples, last_commands
+from dlfd_lightning.data.windows import TrialSequence
 from dlfd_lightning.evaluation.baselines import BASELINES
 
 STAT_NAMES = ("state", "pose", "calibration")

@@ -23,8 +23,9 @@ from dlfd_lightning.data.lerobot_reader import LeRobotFeatures
 from dlfd_lightning.data.reader import Trial, available_trials, cross_position
 from dlfd_lightning.data.sampling import EpochSampler, ResumableLoader, evaluation_sampler, global_seed
 from dlfd_lightning.data.sources import TrialSource, open_source
+from dlfd_lightning.data.state import robot_state, state_fields
 from dlfd_lightning.data.stats import fit_stats
-from dlfd_lightning.data.windows import TrialSequence, WindowDataset, collate_windows, robot_state, state_fields
+from dlfd_lightning.data.windows import TrialSequence, WindowDataset, collate_windows
 from dlfd_lightning.datamodules.settings import (
     GROUPS,
     Frames,

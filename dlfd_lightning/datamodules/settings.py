@@ -185,7 +185,7 @@ class Windows:
 
 @dataclass(frozen=True)
 class State:
-    """The robot state of each step (see :func:`~dlfd_lightning.data.windows.state_fields`).
+    """The robot state of each step (see :func:`~dlfd_lightning.data.state.state_fields`).
 
     Attributes:
         include_arm1: Add Arm 1's pose and joints.

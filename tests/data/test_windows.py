@@ -11,14 +11,8 @@ from hypothesis import strategies as st
 
 from dlfd_lightning.core import constants as K
 from dlfd_lightning.data.reader import read_trial
-from dlfd_lightning.data.windows import (
-    TrialSequence,
-    WindowDataset,
-    collate_windows,
-    last_commands,
-    robot_state,
-    state_fields,
-)
+from dlfd_lightning.data.state import last_commands, robot_state, state_fields
+from dlfd_lightning.data.windows import TrialSequence, WindowDataset, collate_windows
 
 
 def _sequence(number: int, length: int, offset: float) -> TrialSequence:

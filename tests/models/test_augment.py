@@ -8,7 +8,7 @@ import torch
 from dlfd_lightning import CNNRegressionTask, RecurrentTask
 from dlfd_lightning.core import constants as K
 from dlfd_lightning.core.spec import DataSpec
-from dlfd_lightning.data.windows import state_fields
+from dlfd_lightning.data.state import state_fields
 from dlfd_lightning.models.augment import FrameAugment
 
 
