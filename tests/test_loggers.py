@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 from pathlib import Path
 
+import pytest
 from helpers import ONE_SHORT_EPOCH, QUICKSTART, cli_args, only
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
@@ -21,7 +22,7 @@ def _events(folder: Path) -> dict[str, EventAccumulator]:
 
 
 def test_a_fit_logs_to_tensorboard_and_csv_in_one_folder_with_the_plots_as_images(
-    tiny_root: Path, tmp_path: Path
+    tiny_root: Path, tmp_path: Path, recwarn: pytest.WarningsRecorder
 ) -> None:
     epochs = ["--trainer.max_epochs", "2", "--trainer.limit_train_batches", "2", "--trainer.limit_val_batches", "2",
               "--trainer.log_every_n_steps", "1"]  # fmt: skip
@@ -36,6 +37,8 @@ def test_a_fit_logs_to_tensorboard_and_csv_in_one_folder_with_the_plots_as_image
         images = fit.Images(tag)
         assert [image.step for image in images] == [2, 4]  # one per validation epoch, at the trainer's step
         assert images[0].width > 100 and images[0].height > 100
+    # the two loggers share the folder without CSV's warning that it deletes earlier logs there
+    assert not [w for w in recwarn if "exists and is not empty" in str(w.message)]
     rows = list(csv.DictReader((folder / "metrics.csv").open()))
     # both epochs, and the validation after the fit (test_after_fit) at the epoch count
     assert {row["epoch"] for row in rows if row.get("val/model/AE")} == {"0", "1", "2"}

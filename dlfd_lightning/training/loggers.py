@@ -34,4 +34,7 @@ def default_loggers(root_dir: str | Path) -> list[Logger]:
     tensorboard = TensorBoardLogger(save_dir=str(root_dir), name=LOGS_NAME, default_hp_metric=False)
     # the same version: CSV would otherwise pick the next free number after TensorBoard created its folder
     csv = CSVLogger(save_dir=str(root_dir), name=LOGS_NAME, version=tensorboard.version)
+    # CSV's writer made now, while the new folder is empty: made after TensorBoard's first files, it would warn
+    # that it deletes the folder's earlier logs (it only ever writes its own metrics.csv)
+    _ = csv.experiment
     return [tensorboard, csv]
