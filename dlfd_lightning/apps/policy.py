@@ -28,7 +28,7 @@ from dlfd_lightning.core.errors import CheckpointError, DatasetError
 from dlfd_lightning.data.frames import FrameSpec, preprocess_frame
 from dlfd_lightning.data.reader import align_quaternions
 from dlfd_lightning.data.sources import open_source
-from dlfd_lightning.data.state import robot_state
+from dlfd_lightning.data.state import last_commands, robot_state
 from dlfd_lightning.evaluation.baselines import last_command as baseline_last_command
 from dlfd_lightning.evaluation.deferral import shrink_toward
 from dlfd_lightning.evaluation.online_gate import OnlineGate, TrialRecord
@@ -311,7 +311,7 @@ class Policy:
         steps = np.maximum(steps, 0)  # the first sample repeated where the window starts before the trial
         state = robot_state(columns, self.spec.state_fields, rows=steps)  # (N, D): the window's rows only
         current = columns.arm2_pose  # (T, 7), a view
-        sent = columns.arm2_next[t - 1] if t > 0 else current[0]  # f[t-1], the pose at t = 0 (last_commands' rule)
+        sent = last_commands(current, columns.arm2_next, rows=np.array([t]))[0]  # f[t-1], the pose at t = 0
         images = np.stack([history.inputs[s] for s in steps])  # (N, V, ...)
         batch = {
             K.IMAGES: torch.from_numpy(images)[None],

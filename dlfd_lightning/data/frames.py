@@ -383,7 +383,11 @@ class FrameCache(ArrayStore[VideoJob]):
             decode_frames(job.path, job.frame_indices, self.spec, out=out)
 
     def sidecar(self, job: VideoJob) -> dict[str, object]:
-        """The OpenCV version that decoded the entry."""
+        """The version of the library that decoded the entry (OpenCV, or PyAV for a ``pyav`` job)."""
+        if job.decoder == "pyav":
+            import av
+
+            return {"pyav": av.__version__}
         return {"opencv": cv2.__version__}
 
     def build(self, jobs: Sequence[VideoJob]) -> None:

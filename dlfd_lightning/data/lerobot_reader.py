@@ -155,15 +155,7 @@ class LeRobotSource:
 
     def trials(self) -> list[int]:
         """Trial numbers of the episodes, sorted (``observation.meta.trial``, else ``episode_index + 1``)."""
-        if self._numbers is None:
-            if TRIAL_KEY in self.info.features:
-                numbers = [int(self._rows(ref, [TRIAL_KEY])[TRIAL_KEY][0, 0]) for ref in self.episodes]
-            else:
-                numbers = [ref.index + 1 for ref in self.episodes]
-            if len(set(numbers)) != len(numbers):
-                raise DatasetError(f"{self.root}: {TRIAL_KEY} repeats a trial number across episodes: {numbers}")
-            self._numbers = numbers
-        return sorted(self._numbers)
+        return sorted(self._episode_numbers())
 
     def check_trials(self, trials: Sequence[int]) -> None:
         """Raise a :class:`DatasetError` naming every requested trial the dataset lacks."""
@@ -241,10 +233,20 @@ class LeRobotSource:
         return first[index].reshape(len(views), len(CALIBRATION_ELEMENTS))
 
     # internals -----------------------------------------------------------------------------------------
+    def _episode_numbers(self) -> list[int]:
+        """The trial number of each episode, in episode order (read once)."""
+        if self._numbers is None:
+            if TRIAL_KEY in self.info.features:
+                numbers = [int(self._rows(ref, [TRIAL_KEY])[TRIAL_KEY][0, 0]) for ref in self.episodes]
+            else:
+                numbers = [ref.index + 1 for ref in self.episodes]
+            if len(set(numbers)) != len(numbers):
+                raise DatasetError(f"{self.root}: {TRIAL_KEY} repeats a trial number across episodes: {numbers}")
+            self._numbers = numbers
+        return self._numbers
+
     def _episode(self, number: int) -> EpisodeRef:
-        self.trials()
-        assert self._numbers is not None
-        return self.episodes[self._numbers.index(number)]
+        return self.episodes[self._episode_numbers().index(number)]
 
     def _videos(self, ref: EpisodeRef, views: Sequence[str]) -> dict[str, tuple[Path, int]]:
         have = self.views()

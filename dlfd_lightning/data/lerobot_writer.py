@@ -8,7 +8,7 @@ interrupted export leaves no half-written dataset):
   for shape (1,)), with the Hugging Face ``datasets`` schema in the file's metadata as LeRobot writes it;
 * ``videos/<key>/chunk-000/file-000.mp4``: each camera's episodes one after the other, h264 / yuv420p at
   constant rate factor 18, a key frame every 10 frames (LeRobot's default is 2, made for decoding single frames
-  at random; on d-lfd's frames 10 gives a file a third the size that decodes 35% faster, and a frame at random
+  at random; on d-lfd's frames 10 gives a file a third the size that decodes 36% faster, and a frame at random
   costs at most 9 more decoded);
 * ``meta/episodes/chunk-000/file-000.parquet``, ``meta/tasks.parquet``, ``meta/info.json``, ``meta/stats.json``.
 
@@ -68,8 +68,8 @@ def feature_stats(values: np.ndarray) -> dict[str, np.ndarray]:
 def _image_stats(frames: np.ndarray) -> dict[str, np.ndarray]:
     """Per-channel statistics of (K, H, W, 3) uint8 frames in [0, 1], shaped (3, 1, 1) as LeRobot's.
 
-    Every 4th pixel in each direction, as LeRobot downsamples before its statistics: exact quantiles of every
-    pixel would cost more than the encoding.
+    Every 4th pixel in each direction (LeRobot too downsamples the frames before its statistics): exact
+    quantiles of every pixel would cost more than the encoding.
     """
     small = frames[:, ::4, ::4]  # (K, H/4, W/4, 3)
     pixels = small.reshape(-1, small.shape[-1]).astype(np.float64) / 255.0  # (K H W / 16, 3)
@@ -169,14 +169,16 @@ class LeRobotWriter:
             for key in self.video_keys
         }
         self.batches: list[Any] = []
-        self.episodes: list[dict[str, Any]] = []
+        self.episodes: list[dict[str, Any]] = []  # the episodes table's columns of each episode, stats aside
+        self.stats: list[dict[str, dict[str, np.ndarray]]] = []  # feature -> its statistics, per episode
         self.frames_written = 0
 
     def add_episode(self, columns: Mapping[str, np.ndarray], frames: Mapping[str, Iterable[np.ndarray]]) -> None:
         """Append one episode: ``columns`` (N, size) per row feature, ``frames`` (H, W, 3) uint8 RGB per video.
 
         Raises:
-            DatasetError: For a missing or misshapen column, or a camera with another frame count or size.
+            DatasetError: For a missing or misshapen column, or a camera with another frame count or size. Some
+                of the episode's frames may be encoded by then: :meth:`abort` is the only way on.
         """
         index = len(self.episodes)
         lengths = {len(columns[k]) for k in self.row_keys if k in columns}
@@ -230,13 +232,10 @@ class LeRobotWriter:
                 f"videos/{key}/to_timestamp": video.frames / self.fps,
             }
             stats[key] = _image_stats(np.stack(kept))
-        for key in self.features:
-            if key not in self.video_keys:
-                stats[key] = feature_stats(rows[key])
-        for key in DEFAULT_FEATURES:
+        for key in [*self.row_keys, *DEFAULT_FEATURES]:
             stats[key] = feature_stats(rows[key])
-        episode["_stats"] = stats
         self.episodes.append(episode)
+        self.stats.append(stats)
         self.batches.append(self._record_batch(rows))
         self.frames_written += n
 
@@ -262,14 +261,14 @@ class LeRobotWriter:
             self._write_episodes()
             self._write_tasks()
             order = [*self.features, *DEFAULT_FEATURES]
-            total = {key: _aggregate([e["_stats"][key] for e in self.episodes]) for key in order}
+            total = {key: _aggregate([stats[key] for stats in self.stats]) for key in order}
             (self.staging / "meta" / "stats.json").write_text(
                 json.dumps({k: _plain(v) for k, v in total.items()}, indent=4)
             )
             (self.staging / INFO_PATH).write_text(json.dumps(self._info(), indent=4))
             self.staging.rename(self.out)
         except BaseException:
-            shutil.rmtree(self.staging, ignore_errors=True)
+            self.abort()
             raise
         return self.out
 
@@ -312,10 +311,10 @@ class LeRobotWriter:
 
         order = [*self.features, *DEFAULT_FEATURES]
         records = []
-        for episode in self.episodes:
-            record = {k: v for k, v in episode.items() if k != "_stats"}
+        for episode, stats in zip(self.episodes, self.stats, strict=True):
+            record = dict(episode)
             for key in order:
-                for stat, value in episode["_stats"][key].items():
+                for stat, value in stats[key].items():
                     record[f"stats/{key}/{stat}"] = np.asarray(value).tolist()
             record["meta/episodes/chunk_index"] = 0
             record["meta/episodes/file_index"] = 0

@@ -15,15 +15,21 @@ import numpy as np
 from dlfd_lightning.core import constants as K
 from dlfd_lightning.data.reader import Trial
 
-__all__ = ["command_offsets", "future_samples", "last_commands", "robot_state", "state_fields"]
+__all__ = ["command_offsets", "future_samples", "last_commands", "robot_state", "sent_before", "state_fields"]
 
 
-def last_commands(pose: np.ndarray, command: np.ndarray) -> np.ndarray:
-    """(T, 7) measured poses d and commands f -> (T, 7) the command sent before each t, f[t-1].
+def sent_before(pose: np.ndarray, command: np.ndarray, t: np.ndarray, k: int) -> np.ndarray:
+    """(R, 7) the command sent k samples before each t, f[t-k]; before the trial's start the first pose d[0]."""
+    return np.where((t >= k)[:, None], command[np.maximum(t - k, 0)], pose[:1])
+
+
+def last_commands(pose: np.ndarray, command: np.ndarray, rows: np.ndarray | None = None) -> np.ndarray:
+    """(T, 7) measured poses d and commands f -> the command sent before each t, f[t-1].
 
     At t = 0 the pose d[0] (nothing was sent yet), so the last-command baseline falls back to persistence there.
+    ``rows`` picks the samples t (default: all), each at O(1) cost.
     """
-    return np.concatenate([pose[:1], command[:-1]])
+    return sent_before(pose, command, np.arange(len(pose)) if rows is None else np.asarray(rows), 1)
 
 
 def future_samples(t: np.ndarray, horizon: int, length: int) -> tuple[np.ndarray, np.ndarray]:
@@ -61,8 +67,7 @@ def command_offsets(pose: np.ndarray, command: np.ndarray, history: int, rows: n
     t = np.arange(len(pose)) if rows is None else np.asarray(rows)
     offsets = []
     for k in range(1, history + 1):
-        sent = np.where((t >= k)[:, None], command[np.maximum(t - k, 0)], pose[:1])  # (R, 7) f[t-k], d[0] before
-        offsets.append(sent - pose[t])
+        offsets.append(sent_before(pose, command, t, k) - pose[t])  # (R, 7)
     return np.concatenate(offsets, axis=1) if offsets else np.zeros((len(t), 0))
 
 

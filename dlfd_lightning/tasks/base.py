@@ -231,10 +231,11 @@ class PoseTask(ModelParts, CheckpointCompat, pl.LightningModule):
                 factors = [[round(float(v), 3) for v in row] for row in scale[:, K.POS_SLICE]]
                 rank_zero_info(f"band calibrated on the validation trials; position factors by step: {factors}")
             return
-        if not self.trainer.sanity_checking:  # the plots of every validation epoch, as images in TensorBoard
-            log_stage_figures(self.trainer, "val", self.scores, self.residual_to)
+        drawn = None
         if self.trainer.state.fn == TrainerFn.VALIDATING:
-            report_stage(table, "val", self.scores, self.residual_to, report_folder(self.trainer))
+            drawn = report_stage(table, "val", self.scores, self.residual_to, report_folder(self.trainer))
+        if not self.trainer.sanity_checking:  # the plots of every validation epoch, as images in TensorBoard
+            log_stage_figures(self.trainer, "val", self.scores, self.residual_to, drawn)
 
     def on_test_epoch_end(self) -> None:
         """Log the test metrics and report them, the model beside the baselines."""

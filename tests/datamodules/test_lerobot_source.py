@@ -85,6 +85,9 @@ def test_the_frame_cache_names_a_lerobot_entry_by_its_camera_and_first_frame(
     _module(tiny_lerobot, tmp_path)
     names = sorted(p.name.split("-")[0] for p in tmp_path.glob("*.npy"))
     assert len(names) == 12 and names[0].startswith("observation.images.p1_left_chunk_000_file_000_from0")
+    sidecar = json.loads(next(tmp_path.glob("*.json")).read_text())
+    # keyed by its decoder, and the sidecar names the library that decoded it
+    assert sidecar["parts"]["decoder"] == "pyav" and "pyav" in sidecar and "opencv" not in sidecar
 
 
 def test_a_fit_runs_on_the_dataset_lerobot_wrote(lerobot_fixture: Path, tmp_path: Path) -> None:
