@@ -1,12 +1,15 @@
-"""Latency of one streaming-policy step against the camera's frame budget.
+"""Latency of one streaming-policy step, PyTorch and onnxruntime side by side, against the camera's frame budget.
 
-Runs :class:`dlfd_lightning.apps.policy.Policy` over a real trial sample by sample, as the control loop would, and
-times (a) one ``step`` with frames already decoded and resized to the model's size (uint8 arrays), and
-(b) decoding the sample's frame of every view from its mp4 plus the ``step`` that resizes it. Prints p50 and
-p99 of each and their ratio to the goal (p99 of one step under 10 ms; frames arrive every 40 ms).
+Runs a model over a real trial sample by sample, as the control loop would, through the torch
+:class:`~dlfd_lightning.apps.policy.Policy` and through the :class:`~dlfd_lightning.apps.onnx_policy.OnnxPolicy`
+of its export (written to a temporary folder first), on the same trial and the same threads. It times (a) one
+``step`` with frames already decoded and resized to the model's size (uint8 arrays), and (b) decoding the
+sample's frame of every view from its mp4 plus the ``step`` that resizes it. Prints p50 and p99 of each and the
+step's p99 against its goal (torch 10 ms, onnxruntime 5 ms; frames arrive every 40 ms)::
 
-    python benchmarks/policy_step.py --ckpt BEST.ckpt --root ../shared/d-lfd --trial 46
-    python benchmarks/policy_step.py --ckpt GRU.ckpt --encoder_ckpt FCNN.ckpt --root ../shared/d-lfd --trial 46
+    python benchmarks/policy_step.py --from zoo:dense_ensemble_dlfd_p1 --root ../shared/d-lfd --trial 46
+    python benchmarks/policy_step.py --from zoo:gru_dlfd_p1 --root ../shared/d-lfd --trial 46
+    python benchmarks/policy_step.py --from BEST.ckpt --encoder_ckpt FCNN.ckpt --backends onnxruntime
 
 Time on a quiet machine (the script prints the load average): other processes on the cores make the tail long.
 """
@@ -15,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import tempfile
 import time
 from pathlib import Path
 
@@ -23,14 +27,23 @@ import numpy as np
 import torch
 from _common import DEFAULT_ROOT
 
-from dlfd_lightning.apps.policy import Measurement, Policy
+from dlfd_lightning.apps.onnx_export import export_onnx
+from dlfd_lightning.apps.onnx_policy import OnnxPolicy
+from dlfd_lightning.apps.policy import Policy, load_model
+from dlfd_lightning.apps.stream import Measurement, StreamingPolicy
 from dlfd_lightning.data.frames import FrameSpec, preprocess_frame
-from dlfd_lightning.data.reader import read_trial
+from dlfd_lightning.data.reader import Trial, read_trial
+from dlfd_lightning.data.sources import open_source
 
-GOAL_MS = 10.0
+GOAL_MS = {"torch": 10.0, "onnxruntime": 5.0}
 
 
-def measurement(trial, t: int) -> Measurement:  # type: ignore[no-untyped-def]
+def calibration_of(views: tuple[str, ...], root: Path) -> np.ndarray:
+    """(V, C) the views' calibration from the data root."""
+    return open_source(root).calibration(list(views))
+
+
+def measurement(trial: Trial, t: int) -> Measurement:
     """The controller's measurement at sample t of a recorded trial."""
     return Measurement(
         trial.arm2_pose[t],
@@ -47,53 +60,46 @@ def percentiles(seconds: list[float]) -> tuple[float, float]:
     return float(np.percentile(ms, 50)), float(np.percentile(ms, 99))
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--ckpt", type=Path, required=True, help="a task checkpoint")
-    parser.add_argument("--encoder_ckpt", type=Path, default=None, help="the encoder of a feature-reading model")
-    parser.add_argument("--root", type=Path, default=DEFAULT_ROOT)
-    parser.add_argument("--trial", type=int, default=46)
-    parser.add_argument("--threads", type=int, default=torch.get_num_threads())
-    args = parser.parse_args()
-    torch.set_num_threads(args.threads)
-
-    policy = Policy.from_checkpoint(args.ckpt, root=args.root, encoder_ckpt=args.encoder_ckpt)
-    views = list(policy.spec.views)
-    trial = read_trial(args.root, args.trial, views)
-    spec = FrameSpec(policy.spec.image_size, grayscale=policy.spec.in_chans == 1)
-    captures = {view: cv2.VideoCapture(str(trial.videos[view])) for view in views}
-    raw: dict[str, list[np.ndarray]] = {view: [] for view in views}
-    for view, capture in captures.items():  # decode once for (a): the whole video, then the synced frames
+def decoded_frames(trial: Trial, views: list[str], spec: FrameSpec) -> dict[str, list[np.ndarray]]:
+    """Each sample's frame of every view, decoded and resized to the model's size ahead of time."""
+    shape = (spec.channels, *spec.image_size)
+    small: dict[str, list[np.ndarray]] = {view: [] for view in views}
+    for view in views:
+        capture = cv2.VideoCapture(str(trial.videos[view]))
+        raw = []
         while True:
             ok, frame = capture.read()
             if not ok:
                 break
-            raw[view].append(frame)
+            raw.append(frame)
         capture.release()
-    shape = (spec.channels, *spec.image_size)
-    small = {view: [] for view in views}  # type: dict[str, list[np.ndarray]]
-    for view in views:
         for index in trial.frame_index:
             out = np.empty(shape, dtype=np.uint8)
-            preprocess_frame(raw[view][index], spec, out)
+            preprocess_frame(raw[index], spec, out)
             small[view].append(out)
+    return small
 
-    steps = len(trial.arm2_pose)
-    step_s: list[float] = []
+
+def time_steps(policy: StreamingPolicy, trial: Trial, small: dict[str, list[np.ndarray]]) -> list[float]:
+    """(a): seconds of each step on frames already decoded and resized."""
     policy.reset()
-    for t in range(steps):
-        frames = {view: small[view][t] for view in views}
+    seconds = []
+    for t in range(len(trial.arm2_pose)):
+        frames = {view: small[view][t] for view in small}
         start = time.perf_counter()
         policy.step(frames, measurement(trial, t))
-        step_s.append(time.perf_counter() - start)
+        seconds.append(time.perf_counter() - start)
+    return seconds
 
-    # (b): decode each sample's frame from the mp4 as it arrives (sequential reads, the sync rule's index)
-    decode_s: list[float] = []
+
+def time_decode_and_steps(policy: StreamingPolicy, trial: Trial, views: list[str]) -> list[float]:
+    """(b): seconds of decoding each sample's frames from the mp4s as they arrive, plus the step."""
     captures = {view: cv2.VideoCapture(str(trial.videos[view])) for view in views}
     position = {view: -1 for view in views}
     current: dict[str, np.ndarray] = {}
     policy.reset()
-    for t in range(steps):
+    seconds = []
+    for t in range(len(trial.arm2_pose)):
         start = time.perf_counter()
         for view, capture in captures.items():
             while position[view] < trial.frame_index[t]:  # a sample may reuse the frame of the previous one
@@ -102,20 +108,57 @@ def main() -> None:
                     raise SystemExit(f"{trial.videos[view]} ended before frame {trial.frame_index[t]}")
                 current[view], position[view] = frame, position[view] + 1
         policy.step(dict(current), measurement(trial, t))
-        decode_s.append(time.perf_counter() - start)
+        seconds.append(time.perf_counter() - start)
     for capture in captures.values():
         capture.release()
+    return seconds
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--from", dest="source", required=True, help="zoo:NAME or a task checkpoint")
+    parser.add_argument("--encoder_ckpt", type=Path, default=None, help="the encoder of a feature-reading checkpoint")
+    parser.add_argument("--root", type=Path, default=DEFAULT_ROOT)
+    parser.add_argument("--trial", type=int, default=46)
+    parser.add_argument("--threads", type=int, default=torch.get_num_threads(), help="torch and onnxruntime threads")
+    parser.add_argument("--repeats", type=int, default=3, help="passes over the trial per measurement")
+    parser.add_argument("--backends", nargs="+", default=["torch", "onnxruntime"], choices=sorted(GOAL_MS))
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+
+    task, encoder = load_model(args.source, args.encoder_ckpt)
+    with tempfile.TemporaryDirectory() as tmp:
+        policies: dict[str, StreamingPolicy] = {}
+        if "torch" in args.backends:
+            policies["torch"] = Policy(task, calibration_of(task.spec.views, args.root), encoder)
+        if "onnxruntime" in args.backends:
+            folder = export_onnx(task, Path(tmp) / "export", encoder, source=args.source)
+            policies["onnxruntime"] = OnnxPolicy(
+                folder, calibration_of(task.spec.views, args.root), threads=args.threads
+            )
+        spec = task.spec
+        views = list(spec.views)
+        trial = read_trial(args.root, args.trial, views)
+        small = decoded_frames(trial, views, FrameSpec(spec.image_size, grayscale=spec.in_chans == 1))
+        rows = []
+        for backend, policy in policies.items():
+            time_steps(policy, trial, small)  # a pass to warm up: the first steps pay one-off allocations
+            step = percentiles([s for _ in range(args.repeats) for s in time_steps(policy, trial, small)])
+            decode = percentiles([s for _ in range(args.repeats) for s in time_decode_and_steps(policy, trial, views)])
+            rows.append((backend, *decode, *step, step[1] / GOAL_MS[backend]))
 
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
-    task = type(policy.task).__name__
     print(
-        f"{task}: views {views}, window {policy.spec.window}, image {list(policy.spec.image_size)}, horizon "
-        f"{policy.spec.horizon}, {'features' if policy.spec.serves_features else 'frames'}; trial {args.trial}, "
-        f"{steps} steps; {args.threads} torch threads; load average {load:.2f}"
+        f"{args.source} ({type(task).__name__}): views {views}, window {spec.window}, image {list(spec.image_size)}, "
+        f"horizon {spec.horizon}; trial {args.trial}, {args.repeats} x {len(trial.arm2_pose)} steps; "
+        f"{args.threads} threads; load average {load:.2f}"
     )
-    for name, seconds in (("step (decoded frames)", step_s), ("decode from mp4 + step", decode_s)):
-        p50, p99 = percentiles(seconds[1:])  # the first step pays one-off allocations
-        print(f"{name:<24} p50 {p50:7.2f} ms   p99 {p99:7.2f} ms   p99 / {GOAL_MS:.0f} ms goal = {p99 / GOAL_MS:.2f}")
+    print(f"{'backend':<13}{'decode+step p50':>17}{'p99':>9}{'step p50':>11}{'p99':>9}   step p99 / goal")
+    for backend, d50, d99, s50, s99, ratio in rows:
+        print(
+            f"{backend:<13}{d50:>14.2f} ms{d99:>6.2f} ms{s50:>8.2f} ms{s99:>6.2f} ms   "
+            f"{ratio:.2f} of {GOAL_MS[backend]:.0f} ms"
+        )
 
 
 if __name__ == "__main__":

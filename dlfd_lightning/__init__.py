@@ -36,7 +36,8 @@ _EXPORTS = {
     "ExtendedKalmanFilter": "dlfd_lightning.optim.ekf",
     "load_pretrained": "dlfd_lightning.io.pretrained",
     "Policy": "dlfd_lightning.apps.policy",
-    "Measurement": "dlfd_lightning.apps.policy",
+    "OnnxPolicy": "dlfd_lightning.apps.onnx_policy",
+    "Measurement": "dlfd_lightning.apps.stream",
     "PoseErrors": "dlfd_lightning.evaluation.metrics",
     "CheckpointError": "dlfd_lightning.core.errors",
     "DatasetError": "dlfd_lightning.core.errors",
@@ -52,6 +53,7 @@ __all__ = [
     "ExtendedKalmanFilter",
     "KFRMLPTask",
     "Measurement",
+    "OnnxPolicy",
     "Policy",
     "PoseErrors",
     "PoseTask",
@@ -62,7 +64,9 @@ __all__ = [
 ]
 
 if TYPE_CHECKING:
-    from dlfd_lightning.apps.policy import Measurement, Policy
+    from dlfd_lightning.apps.onnx_policy import OnnxPolicy
+    from dlfd_lightning.apps.policy import Policy
+    from dlfd_lightning.apps.stream import Measurement
     from dlfd_lightning.core.errors import CheckpointError, DatasetError
     from dlfd_lightning.core.spec import DataSpec
     from dlfd_lightning.datamodules.dlfd import DLfDDataModule

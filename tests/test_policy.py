@@ -124,16 +124,16 @@ def test_a_step_builds_the_state_of_its_window_alone(
     cnn: tuple[Path, Path], tiny_root: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """The step's cost does not grow with the trial: robot_state reads the window's rows, whatever t is."""
-    import dlfd_lightning.apps.policy as policy_module
+    import dlfd_lightning.apps.stream as stream_module
 
     calls: list[int] = []  # the rows of each call; -1 for the whole trial
-    real = policy_module.robot_state
+    real = stream_module.robot_state
 
     def counting(trial: Trial, fields: Any, rows: np.ndarray | None = None) -> np.ndarray:
         calls.append(-1 if rows is None else len(rows))
         return real(trial, fields, rows=rows)
 
-    monkeypatch.setattr(policy_module, "robot_state", counting)
+    monkeypatch.setattr(stream_module, "robot_state", counting)
     policy = Policy.from_checkpoint(cnn[0], root=tiny_root)
     poses, _ = _stream(policy, read_trial(tiny_root, 4, ["p1_left", "p2_left"]))
     assert calls == [policy.spec.window] * len(poses)
@@ -207,7 +207,7 @@ def test_bad_frames_and_measurements_are_named(cnn: tuple[Path, Path], tiny_root
     ):
         policy.step({"p1_left": frame[..., 0], "p2_left": frame}, measured)
     first = policy.step({"p1_left": frame, "p2_left": frame}, measured)  # the failed steps left nothing behind
-    assert policy._batch()[K.TIME].item() == 0
+    assert policy.window().time == 0
     with pytest.raises(DatasetError, match="last_command is None after a trial's first sample"):
         policy.step({"p1_left": frame, "p2_left": frame}, measured)
     policy.reset()

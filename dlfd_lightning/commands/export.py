@@ -1,4 +1,8 @@
-"""``export``: write a dataset in another format (``export lerobot``: a LeRobotDataset v3.0)."""
+"""``export``: write a dataset or a model in another format.
+
+``export lerobot``: a d-lfd folder as a LeRobotDataset v3.0; ``export onnx``: a model as ONNX graphs for
+onnxruntime.
+"""
 
 from __future__ import annotations
 
@@ -19,7 +23,7 @@ def _ints(text: str) -> list[int]:
 
 
 def run(args: Sequence[str]) -> None:
-    """``export lerobot``: a d-lfd folder (real or synthetic) as a LeRobotDataset v3.0."""
+    """``export lerobot``: a d-lfd folder as a LeRobotDataset v3.0; ``export onnx``: a model as ONNX graphs."""
     parser = argparse.ArgumentParser(prog="python -m dlfd_lightning export", description=__doc__)
     formats = parser.add_subparsers(dest="format", required=True, metavar="FORMAT")
     lerobot = formats.add_parser(
@@ -35,7 +39,27 @@ def run(args: Sequence[str]) -> None:
     lerobot.add_argument("--views", nargs="+", help="camera views to export (default: every view of the first trial)")
     lerobot.add_argument("--trials", type=_ints, help="trials to export, e.g. 1-40,45 (default: all)")
     lerobot.add_argument("--sync", default="auto", help="where the video sync offsets come from (default auto)")
+    onnx = formats.add_parser(
+        "onnx",
+        help="a zoo entry or task checkpoint as ONNX graphs that onnxruntime runs without torch",
+        description="Write a model as an export folder: encoder.onnx (one sample's frames -> features), head.onnx "
+        "(one window -> poses, their baseline and the band's std) and policy.json (data spec, view order, "
+        "statistics, band calibration, versions). dlfd_lightning.apps.onnx_policy.OnnxPolicy steps it with numpy, "
+        "OpenCV and onnxruntime.",
+    )
+    onnx.add_argument("--from", dest="source", required=True, help="zoo:NAME or a task checkpoint")
+    onnx.add_argument("--out", required=True, help="the export folder to create (must not exist)")
+    onnx.add_argument(
+        "--encoder_ckpt", help="a checkpoint's encoder when it reads cached features (a zoo entry names its own)"
+    )
     ns = parser.parse_args(list(args))
+    if ns.format == "onnx":
+        from dlfd_lightning.apps.onnx_export import export_onnx
+        from dlfd_lightning.apps.policy import load_model
+
+        task, encoder = load_model(ns.source, ns.encoder_ckpt)
+        print(f"wrote {export_onnx(task, ns.out, encoder, source=ns.source)}")
+        return
 
     from dlfd_lightning.apps.lerobot_export import export_dlfd
 

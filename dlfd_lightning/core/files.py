@@ -10,13 +10,21 @@ from __future__ import annotations
 
 import os
 import secrets
+import shutil
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Final
 
-__all__ = ["STALE_TEMP_AGE_S", "TEMP_MARKER", "atomic_path", "atomic_write_text", "clean_stale_temps"]
+__all__ = [
+    "STALE_TEMP_AGE_S",
+    "TEMP_MARKER",
+    "atomic_folder",
+    "atomic_path",
+    "atomic_write_text",
+    "clean_stale_temps",
+]
 
 TEMP_MARKER: Final = ".tmp-"
 """What marks a file as a write in progress: ``<name>.tmp-<pid>-<random>``. No reader ever opens one."""
@@ -50,6 +58,33 @@ def atomic_path(target: str | Path) -> Iterator[Path]:
     except BaseException:
         # BaseException too: a KeyboardInterrupt mid-write must not leave the temporary file behind either.
         tmp.unlink(missing_ok=True)
+        raise
+
+
+@contextmanager
+def atomic_folder(target: str | Path) -> Iterator[Path]:
+    """Give a temporary folder next to ``target`` and rename it to ``target`` only if the block succeeds.
+
+    The folder's files appear together or not at all: a failed block removes the temporary folder, and
+    ``target`` is never created half-filled.
+
+    Args:
+        target: The folder to create. It must not exist; its parent is created.
+
+    Raises:
+        FileExistsError: If ``target`` exists (nothing already written is replaced).
+    """
+    target = Path(target)
+    if target.exists():
+        raise FileExistsError(f"{target} exists; give a new folder (nothing there is replaced)")
+    target.parent.mkdir(parents=True, exist_ok=True)
+    tmp = target.with_name(f"{target.name}{TEMP_MARKER}{os.getpid()}-{secrets.token_hex(4)}")
+    tmp.mkdir()
+    try:
+        yield tmp
+        tmp.rename(target)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
         raise
 
 

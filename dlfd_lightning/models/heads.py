@@ -80,8 +80,10 @@ class RecurrentHead(nn.Module):
         return self.dense(x[:, -1])
 
     def _run_layer(self, layer: nn.RNNBase, x: Tensor, pad_mask: Tensor) -> Tensor:
-        if not pad_mask.any():
-            return layer(x)[0]  # the common case: one fused call over the whole window
+        # the common case: one fused call over the whole window; an exported graph cannot branch on the data,
+        # so it always takes the masked loop below (the same outputs when nothing is padded)
+        if not torch.compiler.is_exporting() and not pad_mask.any():
+            return layer(x)[0]
         b, n, _ = x.shape
         h = x.new_zeros(1, b, layer.hidden_size)
         state: Tensor | tuple[Tensor, Tensor] = (h, h.clone()) if self.kind == "lstm" else h

@@ -142,6 +142,67 @@ class RecurrentMLP(nn.Module):
         out: Tensor = self.output(h[:, -1])  # (B, m)
         return out
 
+    def weight_jacobian(self, x: Tensor, pad_mask: Tensor | None = None) -> Tensor:
+        """Per-sample Jacobians of the outputs with respect to every weight: ``(B, N, F)`` window -> ``(B, m, n)``.
+
+        Backpropagation through time written out in tensor operations, every output at once.
+
+        The columns are the weights in :meth:`layer_param_groups` order, each flattened row-major (the
+        Kalman filter's order). It equals :func:`~dlfd_lightning.models.jacobian.batched_jacobian` of this
+        module, but needs no ``torch.func`` transform, so the band's Jacobian can be traced into an exported
+        graph (an exporter cannot trace ``jacrev`` under ``vmap``), and it runs as one pass over the window.
+
+        Args:
+            x: ``(B, N, F)`` inputs, as :meth:`forward`.
+            pad_mask: ``(B, N)`` bool, as :meth:`forward`.
+        """
+        b, n, _ = x.shape
+        m = self.out_features
+        keep = x.new_ones(b, n, dtype=torch.bool) if pad_mask is None else ~pad_mask  # (B, N): real steps
+        inputs: list[Tensor] = []  # per layer: (B, N, F_l) its inputs
+        states: list[Tensor] = []  # per layer: (B, N, H_l) its hidden states
+        h_in = x if pad_mask is None else x.masked_fill(pad_mask[..., None], 0.0)
+        for layer in self.hidden:
+            inputs.append(h_in)
+            h_in = layer(h_in, pad_mask)
+            states.append(h_in)
+        last = states[-1][:, -1]  # (B, H_L)
+        eye = torch.eye(m, dtype=x.dtype, device=x.device).expand(b, m, m)  # (B, m, m): d y_i / d b_out
+        columns = [(eye[..., None] * last[:, None, None, :]).reshape(b, m, -1), eye]  # W_out (B, m, m*H_L), b_out
+        # the adjoint of each hidden state of the top layer: only its last step feeds the output
+        outside = x.new_zeros(b, n, m, last.shape[-1])  # (B, N, m, H_L)
+        outside[:, -1] = self.output.weight  # (m, H_L)
+        for layer, layer_in, h in zip(reversed(self.hidden), reversed(inputs), reversed(states), strict=True):
+            layer = cast(SelfRecurrentLayer, layer)
+            u = layer.recurrent_weight  # (H,)
+            g = x.new_zeros(b, m, h.shape[-1])  # (B, m, H): the adjoint of h_t carried back in time
+            d_weight = x.new_zeros(b, m, *layer.linear.weight.shape)  # (B, m, H, F)
+            d_bias = x.new_zeros(b, m, h.shape[-1])
+            d_recurrent = x.new_zeros(b, m, h.shape[-1])
+            below = x.new_zeros(b, n, m, layer_in.shape[-1])  # (B, N, m, F): the adjoint of this layer's inputs
+            for t in range(n - 1, -1, -1):
+                g = g + outside[:, t]
+                prev = h[:, t - 1] if t > 0 else torch.zeros_like(h[:, 0])  # (B, H): h_{t-1}, zero before the window
+                real = keep[:, t, None, None]  # (B, 1, 1): a padded step passes h_{t-1} on unchanged
+                delta = torch.where(real, g * self._derivative(h[:, t])[:, None], 0.0)  # (B, m, H): d / d a_t
+                d_weight = d_weight + delta[..., None] * layer_in[:, t, None, None, :]
+                d_bias = d_bias + delta
+                d_recurrent = d_recurrent + delta * prev[:, None]
+                below[:, t] = delta @ layer.linear.weight  # (B, m, F)
+                g = torch.where(real, delta * u, g)
+            columns[:0] = [d_weight.reshape(b, m, -1), d_bias, d_recurrent]
+            outside = below
+        return torch.cat(columns, dim=-1)  # (B, m, n)
+
+    def _derivative(self, h: Tensor) -> Tensor:
+        """The activation's derivative at each neuron, from its output ``h = act(a)``."""
+        activation = cast(SelfRecurrentLayer, self.hidden[0]).activation
+        if activation == "tanh":
+            return 1 - h * h
+        if activation == "sigmoid":
+            return h * (1 - h)
+        return (h > 0).to(h.dtype)  # relu
+
     def layer_param_groups(self) -> list[dict[str, Any]]:
         """One parameter group per layer, each tensor's dim 0 indexing the layer's neurons.
 

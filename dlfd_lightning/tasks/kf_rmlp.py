@@ -235,12 +235,10 @@ class KFRMLPTask(PoseTask):
         """
         ekf = self.covariance_filter()
         latent = self.latent(batch)  # (B, N, L)
-        # Lightning evaluates under inference mode, whose tensors torch.func cannot differentiate through:
-        # leave it and clone the inputs into ordinary tensors.
-        with torch.inference_mode(False), torch.enable_grad():
-            output, jacobian = batched_jacobian(
-                self.rmlp, latent.clone(), batch[K.PAD_MASK].clone(), params=ekf.params
-            )  # (B, H*7), (B, H*7, n)
+        output = self.rmlp(latent, batch[K.PAD_MASK]).flatten(1)  # (B, H*7)
+        # written-out backpropagation rather than torch.func: no autograd (Lightning evaluates under inference
+        # mode) and traceable into an exported graph; its columns are the filter's (layer_param_groups order)
+        jacobian = self.rmlp.weight_jacobian(latent, batch[K.PAD_MASK])  # (B, H*7, n)
         variance = ekf.predictive_variance(jacobian)  # (B, H*7) float64
         return self.as_steps(output), self.as_steps(variance.sqrt())
 

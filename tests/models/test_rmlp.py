@@ -169,3 +169,19 @@ def test_ekf_training_learns_a_sequence_task(mode: str) -> None:
     # and 0.010 (neuron).
     assert final < 0.1 * initial
     assert final < 0.06 * mean_predictor
+
+
+@pytest.mark.parametrize("activation", ["tanh", "sigmoid", "relu"])
+def test_the_written_out_jacobian_equals_torch_func_in_the_filters_column_order(activation: str) -> None:
+    """weight_jacobian (the band's, traceable into an ONNX graph) is batched_jacobian over layer_param_groups,
+    on two hidden layers and windows with padded starts of every length."""
+    torch.manual_seed(0)
+    model = RecurrentMLP(6, (4, 3), 5, activation).double()
+    x = torch.randn(5, 4, 6, dtype=torch.float64)
+    pad = torch.arange(4)[None] < torch.arange(5)[:, None]  # row k: its first k steps padded (the last: all)
+    params = [p for group in model.layer_param_groups() for p in group["params"]]
+    _, reference = batched_jacobian(model, x, pad, params=params)  # (5, 5, n)
+    jacobian = model.weight_jacobian(x, pad)
+    assert jacobian.shape == reference.shape == (5, 5, sum(p.numel() for p in params))
+    torch.testing.assert_close(jacobian, reference, rtol=1e-10, atol=1e-12)
+    torch.testing.assert_close(model.weight_jacobian(x), batched_jacobian(model, x, None, params=params)[1])
