@@ -21,7 +21,7 @@ from dlfd_lightning.apps.policy import Policy, load_model
 from dlfd_lightning.apps.stream import Measurement, StreamingPolicy
 from dlfd_lightning.core import constants as K
 from dlfd_lightning.core.errors import CheckpointError, DatasetError
-from dlfd_lightning.data.reader import Trial, read_trial
+from dlfd_lightning.data.reader import Trial, read_calibration, read_trial
 from dlfd_lightning.io.checkpoints import load_task
 from dlfd_lightning.io.zoo import list_pretrained
 from dlfd_lightning.main import main
@@ -114,6 +114,31 @@ def test_an_export_steps_as_the_torch_policy_and_batch_predict(
     np.testing.assert_allclose(flipped, got, rtol=0, atol=1e-9)
 
 
+def test_a_banded_model_that_defers_exports_its_band_and_deferral(tiny_root: Path, tmp_path: Path) -> None:
+    """KF-RMLP's band (its Jacobian against P) in the graph, its deferral in policy.json: the onnxruntime
+    policy's poses and stds are the torch policy's (the camera images are resized to the entry's 61x78)."""
+    task, encoder = load_model("zoo:kf_rmlp_dlfd_p1")
+    bands = task.bands
+    assert bands is not None and bool(bands.calibrated)
+    bands.enable_deferral()
+    bands.trust.fill_(0.8)  # type: ignore[operator]
+    bands.kappa.fill_(1.0)  # type: ignore[operator]
+    out = export_onnx(task, tmp_path / "kf", encoder)
+    assert json.loads((out / META_FILE).read_text())["band"]["deferral"] == {"trust": [0.8], "kappa": [1.0]}
+    trial = read_trial(tiny_root, 4, ["p1_left"])
+    frames = _frames(trial, ["p1_left"], 12)
+    calibration = read_calibration(tiny_root, ["p1_left"])
+    want, want_std, _ = _stream(Policy(task, calibration, encoder), trial, frames)
+    got, got_std, _ = _stream(OnnxPolicy(out, calibration), trial, frames)
+    assert want_std is not None and got_std is not None and want_std[..., 4:].min() > 0
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-5)
+    np.testing.assert_allclose(got_std, want_std, rtol=0, atol=1e-5)
+    bands.trust.fill_(1.0)  # type: ignore[operator]
+    bands.kappa.fill_(0.0)  # type: ignore[operator]
+    undeferred, _, _ = _stream(Policy(task, calibration, encoder), trial, frames)
+    assert np.abs(undeferred - want).max() > 1e-6  # the deferral acted, so the equality above tested it
+
+
 def test_the_sidecar_holds_what_the_graphs_do_not(exported: Path, quickstart_ckpt: Path) -> None:
     task = load_task(quickstart_ckpt)
     meta = json.loads((exported / META_FILE).read_text())
@@ -168,13 +193,22 @@ def test_bad_frames_and_views_are_named_and_leave_nothing(exported: Path, tiny_r
     assert policy.window().time == 0  # the failed steps left nothing behind
 
 
-def test_an_export_is_refused_where_it_would_replace_or_lack_something(exported: Path) -> None:
+def test_an_export_is_refused_where_it_would_replace_or_lack_something(
+    exported: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     task, _ = load_model("zoo:gru_dlfd_p1")
     with pytest.raises(CheckpointError, match="reads cached features: export it with its encoder"):
         export_onnx(task, exported.parent / "gru")
     assert not (exported.parent / "gru").exists()
-    with pytest.raises(CheckpointError, match="exists; give export onnx a new --out folder"):
-        export_onnx(task, exported)
+    before = {p.name: p.read_bytes() for p in exported.iterdir()}
+    with pytest.raises(SystemExit) as exit_info:
+        main(["export", "onnx", "--from", "zoo:gru_dlfd_p1", "--out", str(exported)])
+    assert exit_info.value.code == 2
+    assert "exists; give export onnx a new --out folder" in capsys.readouterr().err
+    assert {p.name: p.read_bytes() for p in exported.iterdir()} == before  # nothing there was replaced
+    with pytest.raises(SystemExit):
+        main(["export", "onnx", "--from", "zoo:nope", "--out", str(exported.parent / "nope")])
+    assert "the zoo has no entry 'nope'" in capsys.readouterr().err
 
 
 @pytest.mark.slow

@@ -101,7 +101,8 @@ LAYERS: Final = (
         "apps",
         ("apps",),
         "What is built on trained models: the benchmark of the paper's tables, cross-validation by trial, "
-        "transfer to new camera views, the streaming policy, the export of a d-lfd folder as a LeRobotDataset, "
+        "transfer to new camera views, the streaming policies (torch, and onnxruntime without torch: stream and "
+        "onnx_policy import no torch) and the ONNX export, the export of a d-lfd folder as a LeRobotDataset, "
         "and the run folders and tables they share.",
     ),
     Layer(

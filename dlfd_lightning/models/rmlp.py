@@ -174,22 +174,20 @@ class RecurrentMLP(nn.Module):
         outside[:, -1] = self.output.weight  # (m, H_L)
         for layer, layer_in, h in zip(reversed(self.hidden), reversed(inputs), reversed(states), strict=True):
             layer = cast(SelfRecurrentLayer, layer)
-            u = layer.recurrent_weight  # (H,)
             g = x.new_zeros(b, m, h.shape[-1])  # (B, m, H): the adjoint of h_t carried back in time
-            d_weight = x.new_zeros(b, m, *layer.linear.weight.shape)  # (B, m, H, F)
-            d_bias = x.new_zeros(b, m, h.shape[-1])
-            d_recurrent = x.new_zeros(b, m, h.shape[-1])
-            below = x.new_zeros(b, n, m, layer_in.shape[-1])  # (B, N, m, F): the adjoint of this layer's inputs
+            deltas = []  # per step, newest first: (B, m, H) the adjoint of the pre-activation a_t
             for t in range(n - 1, -1, -1):
                 g = g + outside[:, t]
-                prev = h[:, t - 1] if t > 0 else torch.zeros_like(h[:, 0])  # (B, H): h_{t-1}, zero before the window
                 real = keep[:, t, None, None]  # (B, 1, 1): a padded step passes h_{t-1} on unchanged
-                delta = torch.where(real, g * self._derivative(h[:, t])[:, None], 0.0)  # (B, m, H): d / d a_t
-                d_weight = d_weight + delta[..., None] * layer_in[:, t, None, None, :]
-                d_bias = d_bias + delta
-                d_recurrent = d_recurrent + delta * prev[:, None]
-                below[:, t] = delta @ layer.linear.weight  # (B, m, F)
-                g = torch.where(real, delta * u, g)
+                delta = torch.where(real, g * self._derivative(h[:, t])[:, None], 0.0)  # (B, m, H)
+                deltas.append(delta)
+                g = torch.where(real, delta * layer.recurrent_weight, g)
+            delta_all = torch.stack(deltas[::-1], dim=1)  # (B, N, m, H), oldest step first
+            previous = torch.cat([torch.zeros_like(h[:, :1]), h[:, :-1]], dim=1)  # (B, N, H): h_{t-1}, 0 at t = 0
+            d_weight = torch.einsum("btmh,btf->bmhf", delta_all, layer_in)  # (B, m, H, F)
+            d_bias = delta_all.sum(dim=1)  # (B, m, H)
+            d_recurrent = torch.einsum("btmh,bth->bmh", delta_all, previous)  # (B, m, H)
+            below = delta_all @ layer.linear.weight  # (B, N, m, F): the adjoint of this layer's inputs
             columns[:0] = [d_weight.reshape(b, m, -1), d_bias, d_recurrent]
             outside = below
         return torch.cat(columns, dim=-1)  # (B, m, n)
