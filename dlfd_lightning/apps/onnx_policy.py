@@ -158,18 +158,11 @@ class OnnxPolicy(StreamingPolicy):
     ) -> None:
         folder = Path(folder)
         self.info = read_export_info(folder)
-        spec = self.info.spec
-        if calibration.shape != (spec.num_views, spec.calibration_dim):
-            raise DatasetError(
-                f"calibration must be ({spec.num_views}, {spec.calibration_dim}) for views {list(spec.views)}, "
-                f"got {calibration.shape}"
-            )
-        self.calibration = np.ascontiguousarray(calibration, dtype=np.float32)[None]  # (1, V, C)
+        super().__init__(self.info.spec, calibration, gate)
         graphs = self.info.values["graphs"]
         self._encoder = None if self.info.reads_frames else inference_session(folder / graphs["encoder"], threads)
         self._head = inference_session(folder / graphs["head"], threads)
         self._outputs = [o.name for o in self._head.get_outputs()]  # pose, reference[, std]
-        super().__init__(spec, gate)
 
     @classmethod
     def from_export(

@@ -66,19 +66,13 @@ class Policy(StreamingPolicy):
                 f"the encoder's features ({encoder.identity[:12]}) are not those the model was trained on "
                 f"({spec.encoder_hash[:12]}); give the encoder_ckpt its data used"
             )
-        if calibration.shape != (spec.num_views, spec.calibration_dim):
-            raise DatasetError(
-                f"calibration must be ({spec.num_views}, {spec.calibration_dim}) for views {list(spec.views)}, "
-                f"got {calibration.shape}"
-            )
         self.task = task.eval()
+        super().__init__(spec, calibration, gate)
         self.encoder = encoder
-        self.calibration = torch.as_tensor(calibration, dtype=torch.float32)[None]  # (1, V, C)
         # a task that encodes frames itself: each frame is encoded once, when it arrives, and its features kept
         # for the later windows it is part of (a window of N steps would otherwise encode N V frames a step)
         own = getattr(task, "encoder", None)
         self._frame_encoder = own if isinstance(own, ViewEncoder) and not spec.serves_features else None
-        super().__init__(spec, gate)
 
     @classmethod
     def from_checkpoint(
@@ -152,7 +146,7 @@ class Policy(StreamingPolicy):
         inputs = torch.from_numpy(window.inputs)[None]  # (1, N, V, ...)
         batch = {
             K.STATE: torch.from_numpy(window.state)[None],  # (1, N, D)
-            K.CALIBRATION: self.calibration,
+            K.CALIBRATION: torch.from_numpy(self.calibration),  # (1, V, C)
             K.PAD_MASK: torch.from_numpy(window.pad)[None],
             K.CURRENT_POSE: torch.from_numpy(window.current_pose)[None],
             K.PREVIOUS_POSE: torch.from_numpy(window.previous_pose)[None],

@@ -132,21 +132,29 @@ class StreamingPolicy:
 
     Args:
         spec: the data the model was trained on (views, window, horizon, image size, state fields).
+        calibration: (V, C) calibration of the model's views, in its order (a data source's ``calibration``).
         gate: an :class:`~dlfd_lightning.evaluation.online_gate.OnlineGate` of the model's horizon: each trial's
             forecasts fall back toward ``last_command`` as the model's record on the trial so far falls behind
             (its std is the model's, unchanged); None: the model's poses as they are.
 
     Raises:
+        DatasetError: For a calibration of the wrong shape.
         ValueError: For a gate of another horizon.
     """
 
-    def __init__(self, spec: DataSpec, gate: OnlineGate | None = None) -> None:
+    def __init__(self, spec: DataSpec, calibration: np.ndarray, gate: OnlineGate | None = None) -> None:
+        if calibration.shape != (spec.num_views, spec.calibration_dim):
+            raise DatasetError(
+                f"calibration must be ({spec.num_views}, {spec.calibration_dim}) for views {list(spec.views)}, "
+                f"got {calibration.shape}"
+            )
         if gate is not None and (len(gate.width) != spec.horizon or len(gate.warmup) != spec.horizon):
             raise ValueError(
                 f"gate has {len(gate.width)} widths and {len(gate.warmup)} warmups; the model predicts "
                 f"{spec.horizon} steps"
             )
         self.spec = spec
+        self.calibration = np.ascontiguousarray(calibration, dtype=np.float32)[None]  # (1, V, C)
         self.frame_spec = FrameSpec(spec.image_size, grayscale=spec.in_chans == 1)
         self.gate = gate
         self.reset()
