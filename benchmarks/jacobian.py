@@ -40,7 +40,7 @@ def main() -> None:
     torch.testing.assert_close(fast, loop, rtol=1e-5, atol=1e-6)
     filter_order = [p for group in model.layer_param_groups() for p in group["params"]]  # weight_jacobian's columns
     _, ordered = batched_jacobian(model, x, mask, params=filter_order)
-    torch.testing.assert_close(model.weight_jacobian(x, mask), ordered, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(model.weight_jacobian(x, mask)[1], ordered, rtol=1e-5, atol=1e-6)
     for _ in range(args.repeats):  # interleaved, medians: background load hits both alike
         start = time.perf_counter()
         batched_jacobian(model, x, mask)

@@ -146,7 +146,8 @@ def test_the_sidecar_holds_what_the_graphs_do_not(exported: Path, quickstart_ckp
     assert meta["spec"] == json.loads(json.dumps(task.spec.to_dict()))
     assert meta["graphs"] == {"encoder": "encoder.onnx", "head": HEAD_FILE} and meta["band"] is None
     np.testing.assert_allclose(meta["normalizer"]["state_mean"], task.normalizer.state_mean.numpy())
-    assert max(meta["parity_checked"].values()) <= 1e-5
+    assert set(meta["parity_checked"]) == {"encoder", "head"}  # both graphs were run against the model
+    assert meta["outputs"] == ["pose", "reference"] and meta["feature_dim"] == task.encoder.features_per_view
 
 
 def test_bad_export_folders_are_named(exported: Path, tmp_path: Path, tiny_root: Path) -> None:

@@ -15,7 +15,6 @@ must equal the task's within :data:`PARITY_MM`, else nothing is written.
 from __future__ import annotations
 
 import json
-import logging
 import warnings
 from importlib import metadata
 from pathlib import Path
@@ -170,7 +169,6 @@ def check_window(task: PoseTask, encoder_graph: EncoderGraph | None) -> dict[str
 def _export(module: nn.Module, args: tuple[Tensor, ...], path: Path, inputs: list[str], outputs: list[str]) -> None:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the exporter's notes on its own internals, not the user's model
-        logging.getLogger("torch.onnx").setLevel(logging.ERROR)
         program = torch.onnx.export(
             module, args, dynamo=True, opset_version=OPSET, input_names=inputs, output_names=outputs, verbose=False
         )
@@ -205,34 +203,28 @@ def export_onnx(task: PoseTask, out: str | Path, encoder: FrozenEncoder | None =
         The folder.
 
     Raises:
-        CheckpointError: For a feature model without its encoder, or a graph that does not reproduce the task.
-        FileExistsError: If ``out`` exists.
+        CheckpointError: For a feature model without its encoder, a graph that does not reproduce the task, or
+            an ``out`` that exists.
     """
     if Path(out).exists():  # before the export's minutes: nothing already there is replaced
         raise CheckpointError(f"{out} exists; give export onnx a new --out folder (nothing there is replaced)")
     task = task.eval()
-    spec = task.spec
     encoder_graph = frame_encoder(task, encoder)
     if encoder_graph is not None:
         encoder_graph.eval()
-    feature_dim = None
-    if encoder_graph is not None:
-        with torch.no_grad():
-            probe = torch.zeros(1, spec.in_chans, *spec.image_size, dtype=torch.uint8)
-            feature_dim = int(encoder_graph.backbones[0](pixels_to_input(probe)).shape[-1])
-    input_key = K.IMAGES if spec.serves_features or encoder_graph is None else K.FRAME_FEATURES
+    input_key = K.IMAGES if task.spec.serves_features or encoder_graph is None else K.FRAME_FEATURES
     head = HeadGraph(task, input_key).eval()
     window = check_window(task, encoder_graph)
+    # the encoder's features of the window's last frames, computed there: what its graph must give on them
+    feature_dim = int(window["inputs"].shape[-1]) if encoder_graph is not None else None
     head_args = tuple(torch.from_numpy(np.ascontiguousarray(window[name])) for name in HEAD_INPUTS)
     outputs = list(HEAD_OUTPUTS if task.bands is not None else HEAD_OUTPUTS[:2])
     with torch.no_grad():
         expected_head = [t.numpy() for t in head(*head_args)]
-        expected_features = None
-        if encoder_graph is not None:
-            expected_features = encoder_graph(torch.from_numpy(window["frames"])).numpy()
     with atomic_folder(out) as staging:
         checks: dict[str, float] = {}
-        if encoder_graph is not None and expected_features is not None:
+        if encoder_graph is not None:
+            expected_features = window["inputs"][0, -1]  # (V, F)
             _export(
                 encoder_graph, (torch.from_numpy(window["frames"]),), staging / ENCODER_FILE, ["frames"], ["features"]
             )
@@ -242,14 +234,19 @@ def export_onnx(task: PoseTask, out: str | Path, encoder: FrozenEncoder | None =
         got = inference_session(staging / HEAD_FILE, None).run(None, {name: window[name] for name in HEAD_INPUTS})
         checks["head"] = _parity(expected_head, got, outputs, "head")
         graphs = {"encoder": ENCODER_FILE if encoder_graph is not None else None, "head": HEAD_FILE}
-        meta = _meta(task, source, graphs, feature_dim, checks)
+        meta = _meta(task, source, graphs, outputs, feature_dim, checks)
         meta["sha256"] = {name: sha256_of(staging / name) for name in graphs.values() if name is not None}
         (staging / META_FILE).write_text(json.dumps(meta, indent=2) + "\n", encoding="utf-8")
     return Path(out)
 
 
 def _meta(
-    task: PoseTask, source: str, graphs: dict[str, str | None], feature_dim: int | None, checks: dict[str, float]
+    task: PoseTask,
+    source: str,
+    graphs: dict[str, str | None],
+    outputs: list[str],
+    feature_dim: int | None,
+    checks: dict[str, float],
 ) -> dict[str, Any]:
     """``policy.json``: what the graphs do not hold, and what they were written with."""
     bands = task.bands
@@ -278,7 +275,7 @@ def _meta(
             "frames": "(V, C, H, W) uint8, one sample's frames in the order of views (the encoder graph)",
             "head": list(HEAD_INPUTS),
         },
-        "outputs": list(HEAD_OUTPUTS if bands is not None else HEAD_OUTPUTS[:2]),
+        "outputs": outputs,
         "normalizer": {k: v.tolist() for k, v in task.normalizer.state_dict().items()},
         "band": band,
         "parity_checked": checks,  # the largest difference from the task on the export's check window

@@ -28,10 +28,9 @@ from typing import Any, Final
 
 import numpy as np
 
-from dlfd_lightning.apps.stream import StreamingPolicy, Window
-from dlfd_lightning.core.errors import CheckpointError, DatasetError
+from dlfd_lightning.apps.stream import StreamingPolicy, Window, calibration_of
+from dlfd_lightning.core.errors import CheckpointError
 from dlfd_lightning.core.spec import DataSpec
-from dlfd_lightning.data.sources import open_source
 from dlfd_lightning.evaluation.deferral import Deferral
 from dlfd_lightning.evaluation.online_gate import OnlineGate
 
@@ -57,6 +56,7 @@ class ExportInfo:
     """What ``policy.json`` says of an export folder (:func:`read_export_info`).
 
     Attributes:
+        folder: the export folder.
         spec: the data the model was trained on.
         reads_frames: True when the head reads each window's frames ((V, C, H, W) uint8 per step, no encoder
             graph); else each step holds the (V, F) features of the encoder graph.
@@ -64,6 +64,7 @@ class ExportInfo:
         values: the whole of ``policy.json``.
     """
 
+    folder: Path
     spec: DataSpec
     reads_frames: bool
     deferral: Deferral | None
@@ -114,6 +115,7 @@ def read_export_info(folder: str | Path) -> ExportInfo:
     band = values.get("band")
     deferral = band.get("deferral") if band else None
     return ExportInfo(
+        folder=folder,
         spec=DataSpec.from_dict(values["spec"]),
         reads_frames=values["graphs"]["encoder"] is None,
         deferral=Deferral(tuple(deferral["trust"]), tuple(deferral["kappa"])) if deferral else None,
@@ -139,7 +141,7 @@ class OnnxPolicy(StreamingPolicy):
     """An exported model run one sample at a time through onnxruntime (see the module docstring).
 
     Args:
-        folder: the export folder (``export onnx --out``).
+        export: the export folder (``export onnx --out``), or what :func:`read_export_info` read of it.
         calibration: (V, C) calibration of the model's views, in its order (a data source's ``calibration``).
         gate: the trial-record gate toward ``last_command``, as :class:`~dlfd_lightning.apps.policy.Policy`'s.
         threads: onnxruntime's intra-op threads per graph (None: its default, one per core).
@@ -151,15 +153,14 @@ class OnnxPolicy(StreamingPolicy):
 
     def __init__(
         self,
-        folder: str | Path,
+        export: str | Path | ExportInfo,
         calibration: np.ndarray,
         gate: OnlineGate | None = None,
         threads: int | None = None,
     ) -> None:
-        folder = Path(folder)
-        self.info = read_export_info(folder)
+        self.info = export if isinstance(export, ExportInfo) else read_export_info(export)
         super().__init__(self.info.spec, calibration, gate)
-        graphs = self.info.values["graphs"]
+        graphs, folder = self.info.values["graphs"], self.info.folder
         self._encoder = None if self.info.reads_frames else inference_session(folder / graphs["encoder"], threads)
         self._head = inference_session(folder / graphs["head"], threads)
         self._outputs = [o.name for o in self._head.get_outputs()]  # pose, reference[, std]
@@ -186,11 +187,8 @@ class OnnxPolicy(StreamingPolicy):
             CheckpointError: For a bad export folder.
             DatasetError: Without calibration or root.
         """
-        if calibration is None:
-            if root is None:
-                raise DatasetError("OnnxPolicy.from_export needs the views' calibration: give calibration or root")
-            calibration = open_source(root).calibration(list(read_export_info(folder).spec.views))
-        return cls(folder, calibration, gate, threads)
+        info = read_export_info(folder)  # read and its graphs' sha256 checked once
+        return cls(info, calibration_of(info.spec, calibration, root, "OnnxPolicy.from_export"), gate, threads)
 
     def _encode(self, frames: np.ndarray) -> np.ndarray:
         if self._encoder is None:

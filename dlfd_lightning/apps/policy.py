@@ -20,10 +20,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from dlfd_lightning.apps.stream import Action, Measurement, StreamingPolicy, Window
+from dlfd_lightning.apps.stream import Action, Measurement, StreamingPolicy, Window, calibration_of
 from dlfd_lightning.core import constants as K
-from dlfd_lightning.core.errors import CheckpointError, DatasetError
-from dlfd_lightning.data.sources import open_source
+from dlfd_lightning.core.errors import CheckpointError
 from dlfd_lightning.evaluation.online_gate import OnlineGate
 from dlfd_lightning.io.checkpoints import load_task
 from dlfd_lightning.io.encoders import load_encoder
@@ -97,8 +96,8 @@ class Policy(StreamingPolicy):
             CheckpointError: For a bad checkpoint, or a feature model without its encoder.
             DatasetError: Without calibration or root.
         """
-        task, encoder = load_model(Path(path), encoder_ckpt)
-        return cls(task, _calibration_of(task, calibration, root, "Policy.from_checkpoint"), encoder, gate)
+        task, encoder = load_model(path, encoder_ckpt)
+        return cls(task, calibration_of(task.spec, calibration, root, "Policy.from_checkpoint"), encoder, gate)
 
     @classmethod
     def from_pretrained(
@@ -122,7 +121,7 @@ class Policy(StreamingPolicy):
             DatasetError: Without calibration or root.
         """
         task, encoder = load_model(name if name.startswith(ZOO_PREFIX) else f"{ZOO_PREFIX}{name}")
-        return cls(task, _calibration_of(task, calibration, root, "Policy.from_pretrained"), encoder, gate)
+        return cls(task, calibration_of(task.spec, calibration, root, "Policy.from_pretrained"), encoder, gate)
 
     # Internals -------------------------------------------------------------------------------------------
     def _encode(self, frames: np.ndarray) -> np.ndarray:
@@ -166,7 +165,7 @@ def load_model(source: str | Path, encoder_ckpt: str | Path | None = None) -> tu
 
     Args:
         source: ``zoo:NAME`` or a task checkpoint's path.
-        encoder_ckpt: a checkpoint's encoder when it reads cached features (a zoo entry names its own).
+        encoder_ckpt: the encoder when the model reads cached features (default for a zoo entry: the one it names).
 
     Raises:
         CheckpointError: For an unknown entry, an altered file or a bad checkpoint.
@@ -177,16 +176,8 @@ def load_model(source: str | Path, encoder_ckpt: str | Path | None = None) -> tu
 
         task = load_pretrained(source)
         link = get_weights(source).encoder  # a model of features: its frames go through that entry's encoder
-        encoder_ckpt = f"{ZOO_PREFIX}{link}" if link is not None else None
+        if encoder_ckpt is None and link is not None:
+            encoder_ckpt = f"{ZOO_PREFIX}{link}"
     else:
         task = load_task(source)
     return task, load_encoder(encoder_ckpt)[0] if encoder_ckpt is not None else None
-
-
-def _calibration_of(task: PoseTask, calibration: np.ndarray | None, root: str | Path | None, caller: str) -> np.ndarray:
-    """The given calibration, else that of the task's views read from ``root``."""
-    if calibration is not None:
-        return calibration
-    if root is None:
-        raise DatasetError(f"{caller} needs the views' calibration: give calibration or root")
-    return open_source(root).calibration(list(task.spec.views))

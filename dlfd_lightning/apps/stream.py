@@ -13,6 +13,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -22,6 +23,7 @@ from dlfd_lightning.core.errors import DatasetError
 from dlfd_lightning.core.spec import DataSpec
 from dlfd_lightning.data.frames import FrameSpec, preprocess_frame
 from dlfd_lightning.data.poses import align_quaternions
+from dlfd_lightning.data.sources import open_source
 from dlfd_lightning.data.state import last_commands, robot_state
 from dlfd_lightning.evaluation.deferral import shrink_toward
 from dlfd_lightning.evaluation.online_gate import OnlineGate, TrialRecord
@@ -110,6 +112,22 @@ class Kinematics:
         if name in Kinematics.NAMES:
             return self._arrays[name][: self.length]  # (T, k), a view
         raise AttributeError(name)
+
+
+def calibration_of(spec: DataSpec, calibration: np.ndarray | None, root: str | Path | None, caller: str) -> np.ndarray:
+    """The given (V, C) calibration, else that of the model's views read from ``root``.
+
+    ``root`` is a d-lfd folder (its ``calibrationData.csv``) or a LeRobotDataset (its
+    ``observation.meta.calibration``).
+
+    Raises:
+        DatasetError: Without either (``caller`` names the constructor the user called).
+    """
+    if calibration is not None:
+        return calibration
+    if root is None:
+        raise DatasetError(f"{caller} needs the views' calibration: give calibration or root")
+    return open_source(root).calibration(list(spec.views))
 
 
 def last_command_baseline(window: Window, horizon: int) -> np.ndarray:

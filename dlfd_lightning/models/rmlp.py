@@ -142,8 +142,8 @@ class RecurrentMLP(nn.Module):
         out: Tensor = self.output(h[:, -1])  # (B, m)
         return out
 
-    def weight_jacobian(self, x: Tensor, pad_mask: Tensor | None = None) -> Tensor:
-        """Per-sample Jacobians of the outputs with respect to every weight: ``(B, N, F)`` window -> ``(B, m, n)``.
+    def weight_jacobian(self, x: Tensor, pad_mask: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """The outputs and their per-sample Jacobians with respect to every weight, from one forward pass.
 
         Backpropagation through time written out in tensor operations, every output at once.
 
@@ -155,6 +155,9 @@ class RecurrentMLP(nn.Module):
         Args:
             x: ``(B, N, F)`` inputs, as :meth:`forward`.
             pad_mask: ``(B, N)`` bool, as :meth:`forward`.
+
+        Returns:
+            ``(outputs, jacobian)``: ``(B, m)`` (:meth:`forward`'s) and ``(B, m, n)``.
         """
         b, n, _ = x.shape
         m = self.out_features
@@ -190,7 +193,7 @@ class RecurrentMLP(nn.Module):
             below = delta_all @ layer.linear.weight  # (B, N, m, F): the adjoint of this layer's inputs
             columns[:0] = [d_weight.reshape(b, m, -1), d_bias, d_recurrent]
             outside = below
-        return torch.cat(columns, dim=-1)  # (B, m, n)
+        return self.output(last), torch.cat(columns, dim=-1)  # (B, m), (B, m, n)
 
     def _derivative(self, h: Tensor) -> Tensor:
         """The activation's derivative at each neuron, from its output ``h = act(a)``."""

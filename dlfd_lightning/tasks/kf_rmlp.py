@@ -235,10 +235,9 @@ class KFRMLPTask(PoseTask):
         """
         ekf = self.covariance_filter()
         latent = self.latent(batch)  # (B, N, L)
-        output = self.rmlp(latent, batch[K.PAD_MASK]).flatten(1)  # (B, H*7)
         # written-out backpropagation rather than torch.func: no autograd (Lightning evaluates under inference
         # mode) and traceable into an exported graph; its columns are the filter's (layer_param_groups order)
-        jacobian = self.rmlp.weight_jacobian(latent, batch[K.PAD_MASK])  # (B, H*7, n)
+        output, jacobian = self.rmlp.weight_jacobian(latent, batch[K.PAD_MASK])  # (B, H*7), (B, H*7, n)
         variance = ekf.predictive_variance(jacobian)  # (B, H*7) float64
         return self.as_steps(output), self.as_steps(variance.sqrt())
 

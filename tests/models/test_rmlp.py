@@ -181,7 +181,8 @@ def test_the_written_out_jacobian_equals_torch_func_in_the_filters_column_order(
     pad = torch.arange(4)[None] < torch.arange(5)[:, None]  # row k: its first k steps padded (the last: all)
     params = [p for group in model.layer_param_groups() for p in group["params"]]
     _, reference = batched_jacobian(model, x, pad, params=params)  # (5, 5, n)
-    jacobian = model.weight_jacobian(x, pad)
+    outputs, jacobian = model.weight_jacobian(x, pad)
     assert jacobian.shape == reference.shape == (5, 5, sum(p.numel() for p in params))
     torch.testing.assert_close(jacobian, reference, rtol=1e-10, atol=1e-12)
-    torch.testing.assert_close(model.weight_jacobian(x), batched_jacobian(model, x, None, params=params)[1])
+    torch.testing.assert_close(outputs, model(x, pad), rtol=0, atol=0)  # the forward pass's outputs, bit for bit
+    torch.testing.assert_close(model.weight_jacobian(x)[1], batched_jacobian(model, x, None, params=params)[1])
