@@ -13,6 +13,8 @@ from dlfd_lightning.apps.cv_config import (
     default_val_trials,
     encoder_recipe,
     fold_split,
+    forward_folds,
+    forward_split,
     outer_folds,
     predictions_path,
     read_fit_config,
@@ -84,6 +86,31 @@ def test_a_folds_validation_comes_from_its_own_training_trials() -> None:
     assert fold_split(trials, [1], 5, 0, 0)["val_trials"] != fold_split(trials, [1], 5, 0, 1)["val_trials"]
     with pytest.raises(DatasetError, match="--val_trials"):
         fold_split(trials[:4], [1, 2], 2, 0, 0)
+
+
+def test_forward_folds_train_on_the_past_alone() -> None:
+    trials = list(range(1, 51))
+    folds = forward_folds(trials, 10, 20)
+    assert folds == [list(range(21, 31)), list(range(31, 41)), list(range(41, 51))]
+    for held in folds:
+        split = forward_split(trials, held, 5)
+        assert split["test_trials"] == held
+        # every trial it learns or chooses from was recorded before the block; the newest of them validate
+        assert max(split["train_trials"] + split["val_trials"]) < min(held)
+        assert split["val_trials"] == list(range(min(held) - 5, min(held)))
+        assert split["train_trials"] == list(range(1, min(held) - 5))
+    assert forward_folds([3, 1, 2, 7, 5, 9, 8], 2, 3) == [[5, 7], [8, 9]]  # by number, the last block shorter
+    assert forward_folds(range(1, 12), 10, 5) == [list(range(6, 12))]
+    with pytest.raises(DatasetError, match="--first 50"):
+        forward_folds(trials, 10, 50)
+    with pytest.raises(DatasetError, match=r"--val_trials .* before the block 21-30"):
+        forward_split(trials, folds[0], 20)
+    cv = CrossValidation(config={}, encoder=None, trials=tuple(trials), folds=3, seed=0, val_trials=5, blank=False,
+                         out=Path("x"), source="r.yaml", scheme="forward")  # fmt: skip
+    assert cv.held_out() == dict(enumerate(folds)) and cv.split(2) == forward_split(trials, folds[2], 5)
+    assert cv.folds_of()["scheme"] == "forward" and cv.folds_of()["first"] == 20
+    shuffled = CrossValidation(**{**cv.__dict__, "scheme": "shuffled", "folds": 5})
+    assert shuffled.split(1) == fold_split(trials, outer_folds(trials, 5, 0)[1], 5, 0, 1)
 
 
 def test_a_fold_validates_on_as_many_trials_as_the_config() -> None:
@@ -349,7 +376,8 @@ def test_the_report_from_the_folds_predictions(tmp_path: Path) -> None:
     lines = (tmp_path / "cv.csv").read_text().splitlines()
     # a pooled line per predictor and step, then each trial's of the models and last_command
     steps = len(cv_steps(H))
-    assert len(lines) == 1 + 6 * steps + 9 * 4 * steps  # model, deferred, gated; the three baselines
+    # model, deferred, gated, adapted, adapted_offset, adapted_gated; the three baselines
+    assert len(lines) == 1 + 9 * steps + 9 * 7 * steps
     assert "| 1 | gated |" in text and "gate width/warmup" in text
     assert (tmp_path / "cv_change_by_trial.png").stat().st_size > 1000
     assert (tmp_path / "cv_error_by_horizon.png").stat().st_size > 1000
@@ -380,3 +408,28 @@ def test_the_report_from_the_folds_predictions(tmp_path: Path) -> None:
     assert f"| {tmp_path.name} | deferred |" in side_by_side
     with pytest.raises(DatasetError, match=r"cv\.csv is missing"):
         compare([tmp_path / "nothing"])
+
+
+def test_the_forward_report_shows_the_drift_by_trial_index(tmp_path: Path) -> None:
+    trials = list(range(1, 13))
+    cv = CrossValidation(config={}, encoder=None, trials=tuple(trials), folds=2, seed=0, val_trials=2, blank=False,
+                         out=tmp_path, source="recipe.yaml", scheme="forward", block=4, first=4)  # fmt: skip
+    for k in cv.held_out():
+        split = cv.split(k)
+        predictions_path(tmp_path, k, "model", "val").parent.mkdir(exist_ok=True)
+        make_predictions(split["val_trials"], seed=10 + k).save(predictions_path(tmp_path, k, "model", "val"))
+        # the later block is harder: the model's error grows
+        make_predictions(split["test_trials"], seed=20 + k, model_noise=0.3 + 0.5 * k).save(
+            predictions_path(tmp_path, k, "model", "test")
+        )
+    text = write_report(cv)
+    assert "Forward in time: trials 1-12" in text and "the latest 2 of those validate" in text
+    pred = collect(cv).pred
+    assert sorted(np.unique(pred.trial)) == list(range(5, 13))  # the first 4 trials are never scored
+    trial, sums, _ = trial_sums(pred, "model")
+    _, ref, _ = trial_sums(pred, "last_command")
+    late = trial >= 9
+    expected = sums[late, 0].sum() / ref[late, 0].sum() - 1.0
+    assert f"| 9-12 | model | {100 * expected:+.1f}% (" in text
+    assert "| 5-8 | adapted |" in text and "| 9-12 | gated |" in text
+    assert (tmp_path / "cv_drift.png").stat().st_size > 1000

@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from dlfd_lightning.apps.cv_config import STAGES, CrossValidation, fold_split, predictions_path
+from dlfd_lightning.apps.cv_config import STAGES, CrossValidation, predictions_path
 from dlfd_lightning.apps.cv_report import write_report
 from dlfd_lightning.apps.runs import claim, fit_run, read_row, write_row
 from dlfd_lightning.core import constants as K
@@ -137,8 +137,8 @@ def run_cv(cv: CrossValidation) -> list[dict[str, Any]]:
     """
     claim(cv.out, "cv.json", cv.settings(), "a cross-validation")
     rows: list[dict[str, Any]] = []
-    for fold, held_out in cv.held_out().items():
-        split = fold_split(cv.trials, held_out, cv.val_trials, cv.seed, fold)
+    for fold in cv.held_out():
+        split = cv.split(fold)
         folder = cv.out / f"fold-{fold}"
         extra: dict[str, Any] = {}
         if cv.encoders_from is not None:

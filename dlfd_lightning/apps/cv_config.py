@@ -21,6 +21,9 @@ SHARED_FRAMES: Final = ("image_size", "grayscale")
 """Frame settings an override sets in the encoder's recipe too: the features are of the encoder's frames."""
 STAGES: Final = ("val", "test")
 """The splits predicted in every fold: the validation trials (to choose on) and the held-out ones (scored)."""
+SCHEMES: Final = ("shuffled", "forward")
+"""How the folds are drawn: seeded random groups of trials, or blocks of consecutive trials each trained on the
+trials recorded before it (:func:`forward_folds`)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -42,6 +45,11 @@ class CrossValidation:
             recipe costs its heads alone.
         only: Run and report these folds alone (0-based; None: every fold), for a costly setting measured
             on some folds; the report then covers their held-out trials only.
+        scheme: ``shuffled`` (:func:`outer_folds`: each fold trains on every other trial) or ``forward``
+            (:func:`forward_folds`: each fold trains on the trials recorded before it, as a deployed model meets
+            the next demonstrations); ``folds`` is then the number of blocks.
+        block: The trials of a block: a forward fold's test trials, and the rows of the report's drift table.
+        first: The trials before a forward scheme's first test block, trained on alone by its first fold.
     """
 
     config: Mapping[str, Any]
@@ -55,6 +63,15 @@ class CrossValidation:
     source: str
     encoders_from: Path | None = None
     only: tuple[int, ...] | None = None
+    scheme: str = "shuffled"
+    block: int = 10
+    first: int = 20
+
+    def all_folds(self) -> list[list[int]]:
+        """Every fold's held-out trials, by :attr:`scheme`."""
+        if self.scheme == "forward":
+            return forward_folds(self.trials, self.block, self.first)
+        return outer_folds(self.trials, self.folds, self.seed)
 
     def held_out(self) -> dict[int, list[int]]:
         """The folds this run covers (every fold, or :attr:`only`) and each one's held-out trials.
@@ -62,13 +79,20 @@ class CrossValidation:
         Raises:
             DatasetError: For a fold in :attr:`only` that does not exist.
         """
-        folds = dict(enumerate(outer_folds(self.trials, self.folds, self.seed)))
+        folds = dict(enumerate(self.all_folds()))
         if self.only is None:
             return folds
         missing = sorted(set(self.only) - set(folds))
         if missing:
-            raise DatasetError(f"--only_folds {missing}: the folds are 0 .. {self.folds - 1}")
+            raise DatasetError(f"--only_folds {missing}: the folds are 0 .. {len(folds) - 1}")
         return {k: folds[k] for k in sorted(set(self.only))}
+
+    def split(self, fold: int) -> dict[str, list[int]]:
+        """Fold ``fold``'s split: its held-out trials test; train and validation from the trials it may see."""
+        held = self.all_folds()[fold]
+        if self.scheme == "forward":
+            return forward_split(self.trials, held, self.val_trials)
+        return fold_split(self.trials, held, self.val_trials, self.seed, fold)
 
     def settings(self) -> dict[str, Any]:
         """What every row of the output folder is measured with (the folder's claim)."""
@@ -80,11 +104,14 @@ class CrossValidation:
             "seed": self.seed,
             "val_trials": self.val_trials,
             "encoders_from": str(self.encoders_from) if self.encoders_from is not None else None,
+            "scheme": self.scheme,
+            **({"block": self.block, "first": self.first} if self.scheme == "forward" else {}),
         }
 
     def folds_of(self) -> dict[str, Any]:
-        """What makes two cross-validations' folds the same: the trials, folds, seed and validation trials."""
-        return {k: v for k, v in self.settings().items() if k in ("trials", "folds", "seed", "val_trials")}
+        """What makes two cross-validations' folds the same: the trials, scheme, folds, seed, validation trials."""
+        keys = ("trials", "folds", "seed", "val_trials", "scheme", "block", "first")
+        return {k: v for k, v in self.settings().items() if k in keys}
 
 
 def predictions_path(out: Path, fold: int, row: str, stage: str) -> Path:
@@ -98,6 +125,48 @@ def outer_folds(trials: Sequence[int], folds: int, seed: int) -> list[list[int]]
         raise DatasetError(f"--folds must lie in [2, {len(trials)}] (the number of trials), got {folds}")
     order = np.random.default_rng(seed).permutation(sorted(int(t) for t in trials))
     return [sorted(int(t) for t in part) for part in np.array_split(order, folds)]
+
+
+def forward_folds(trials: Sequence[int], block: int, first: int) -> list[list[int]]:
+    """Forward-in-time folds: after the ``first`` trials, blocks of ``block`` consecutive trials.
+
+    Fold k tests its block (the last may be shorter) and trains on the trials before it alone.
+
+    The trial numbers are taken as the order of recording (d-lfd's are), so every fold is scored as a user
+    meets the next demonstrations: on trials recorded after everything it learnt from.
+
+    Raises:
+        DatasetError: If no block is left after ``first``, or a size is not positive.
+    """
+    ordered = sorted(int(t) for t in trials)
+    if block < 1 or first < 1:
+        raise DatasetError(f"--block and --first must be at least 1, got {block} and {first}")
+    if first >= len(ordered):
+        raise DatasetError(
+            f"--first {first}: the forward scheme needs trials after the first {first} to test, and there are "
+            f"{len(ordered)} ({ordered[0]}-{ordered[-1]})"
+        )
+    rest = ordered[first:]
+    return [rest[k : k + block] for k in range(0, len(rest), block)]
+
+
+def forward_split(trials: Sequence[int], held_out: Sequence[int], val_trials: int) -> dict[str, list[int]]:
+    """A forward fold's split: train on the trials before ``held_out``, the latest ``val_trials`` of them validating.
+
+    Validation is the newest record, not a draw: early stopping, the band's calibration and the online
+    settings are then chosen on the trials most like the next ones, as a user would tune on the newest
+    demonstrations before deploying; nothing after the block's first trial is seen.
+
+    Raises:
+        DatasetError: If too few trials come before the block.
+    """
+    pool = [t for t in sorted(int(t) for t in trials) if t < min(held_out)]
+    if not 0 < val_trials < len(pool):
+        raise DatasetError(
+            f"--val_trials must lie in [1, {len(pool) - 1}] (the trials before the block {min(held_out)}-"
+            f"{max(held_out)}), got {val_trials}"
+        )
+    return {"train_trials": pool[:-val_trials], "val_trials": pool[-val_trials:], "test_trials": sorted(held_out)}
 
 
 def default_val_trials(data: Mapping[str, Any], trials: int, folds: int) -> int:

@@ -8,6 +8,9 @@ by the fold that held it out. Predictors:
   :class:`~dlfd_lightning.evaluation.deferral.Deferral` each fold chose on its own validation trials;
 - ``gated``: the recipe gated toward ``last_command`` on each trial's own record so far by the
   :class:`~dlfd_lightning.evaluation.online_gate.OnlineGate` each fold chose on its validation trials;
+- ``adapted``: the recipe's correction re-weighted online on each trial's own record by the
+  :class:`~dlfd_lightning.evaluation.online_adapt.OnlineAdaptation` each fold chose on its validation trials;
+  ``adapted_offset`` with a steady offset learnt as well, ``adapted_gated`` the adapted recipe gated;
 - ``blank``: the recipe on blanked images (with ``--blank``), the images' ablation, and ``blank_deferred``;
 - the three baselines, on the same windows.
 
@@ -27,13 +30,15 @@ from typing import Any, Final
 
 import numpy as np
 
-from dlfd_lightning.apps.cv_config import CrossValidation, fold_split, predictions_path
+from dlfd_lightning.apps.cv_config import CrossValidation, predictions_path
+from dlfd_lightning.apps.cv_drift import DRIFT_PREDICTORS, block_changes, drift_table, trial_blocks
 from dlfd_lightning.apps.runs import markdown_table, write_csv, write_text
 from dlfd_lightning.core.errors import DatasetError
 from dlfd_lightning.evaluation.baselines import BASELINES
-from dlfd_lightning.evaluation.cv_plots import plot_change_by_trial, plot_error_with_interval
+from dlfd_lightning.evaluation.cv_plots import plot_change_by_trial, plot_drift, plot_error_with_interval
 from dlfd_lightning.evaluation.deferral import Deferral, choose_deferral
 from dlfd_lightning.evaluation.metrics import reported_steps
+from dlfd_lightning.evaluation.online_adapt import OnlineAdaptation, choose_adaptation
 from dlfd_lightning.evaluation.online_gate import OnlineGate, choose_gate
 from dlfd_lightning.evaluation.out_of_fold import (
     Predictions,
@@ -66,12 +71,15 @@ class Collected:
         deferrals: fold -> its :class:`~dlfd_lightning.evaluation.deferral.Deferral`.
         gates: fold -> its :class:`~dlfd_lightning.evaluation.online_gate.OnlineGate`.
         held: fold -> its held-out trials.
+        adaptations: (fold, predictor) -> the fold's
+            :class:`~dlfd_lightning.evaluation.online_adapt.OnlineAdaptation` of ``adapted`` or ``adapted_offset``.
     """
 
     pred: Predictions
     deferrals: Mapping[int, Deferral]
     gates: Mapping[int, OnlineGate]
     held: Mapping[int, list[int]]
+    adaptations: Mapping[tuple[int, str], OnlineAdaptation]
 
 
 def collect(cv: CrossValidation) -> Collected:
@@ -81,6 +89,7 @@ def collect(cv: CrossValidation) -> Collected:
         DatasetError: If a fold has not been predicted, or its blanked run predicted other windows.
     """
     parts, deferrals, gates, held = [], {}, {}, {}
+    adaptations: dict[tuple[int, str], OnlineAdaptation] = {}
     for fold, held_out in cv.held_out().items():
         held[fold] = held_out
         test = _load(cv, fold, "model", "test")
@@ -89,6 +98,13 @@ def collect(cv: CrossValidation) -> Collected:
         test = test.with_pose("deferred", deferrals[fold].apply(test.poses["model"], test.poses[REFERENCE], test.std))
         gates[fold] = choose_gate(val, "model", REFERENCE, WORST_LIMIT)
         test = test.with_pose("gated", gates[fold].apply(test, "model", REFERENCE))
+        for name, offset in (("adapted", False), ("adapted_offset", True)):
+            adaptation = choose_adaptation(val, "model", REFERENCE, WORST_LIMIT, offset=offset)
+            adaptations[fold, name] = adaptation
+            test = test.with_pose(name, adaptation.apply(test, "model", REFERENCE))
+            val = val.with_pose(name, adaptation.apply(val, "model", REFERENCE))
+        adapted_gate = choose_gate(val, "adapted", REFERENCE, WORST_LIMIT)
+        test = test.with_pose("adapted_gated", adapted_gate.apply(test, "adapted", REFERENCE))
         if cv.blank:
             blank = _load(cv, fold, "blank", "test")
             if not (np.array_equal(blank.trial, test.trial) and np.array_equal(blank.t, test.t)):
@@ -98,7 +114,7 @@ def collect(cv: CrossValidation) -> Collected:
             deferred = deferral.apply(blank.poses["model"], blank.poses[REFERENCE], blank.std)
             test = test.with_pose("blank_deferred", deferred)
         parts.append(test)
-    return Collected(concatenate(parts), deferrals, gates, held)
+    return Collected(concatenate(parts), deferrals, gates, held, adaptations)
 
 
 def _load(cv: CrossValidation, fold: int, row: str, stage: str) -> Predictions:
@@ -108,7 +124,9 @@ def _load(cv: CrossValidation, fold: int, row: str, stage: str) -> Predictions:
     return Predictions.load(path)
 
 
-MODELS: Final = ("model", "deferred", "gated", "blank", "blank_deferred")
+MODELS: Final = (
+    "model", "deferred", "gated", "adapted", "adapted_offset", "adapted_gated", "blank", "blank_deferred",
+)  # fmt: skip
 """The learned predictors a report can hold, in table order."""
 
 
@@ -241,17 +259,21 @@ def write_report(cv: CrossValidation) -> str:
     lines = [
         f"# Cross-validation of {cv.source}",
         "",
-        f"{cv.folds} folds of trials {_ranges(cv.trials)} (seed {cv.seed}"
-        + (f"; folds {', '.join(map(str, sorted(held)))} alone, their held-out trials" if cv.only is not None else "")
-        + f"); in every fold {cv.val_trials} of its "
-        "training trials validate (early stopping, the band's calibration, the deferral), the held-out trials "
-        "are scored once. Mean position error of Arm 2's commanded pose, out of fold, every trial scored by the "
-        "fold that held it out; the change against last_command on the same labels, its 95% paired bootstrap "
-        "interval over trials, the worst trial (bold: more than 5% worse) and the share of trials won.",
+        describe_folds(cv, held),
         "",
         *format_summary(records, steps),
         "",
         *(["## What the images add", "", *images_table(totals, steps), ""] if "blank" in models else []),
+        "## By trial index",
+        "",
+        f"The trials in order of recording, in blocks of {cv.block}: each block's pooled change against "
+        "last_command and its worst trial. A gain that falls with the index is one a user meets on the next "
+        "demonstrations.",
+        "",
+        *drift_table(totals.trials, totals.sums, totals.sums[REFERENCE], steps, cv.block),
+        "",
+        "![change by trial index](cv_drift.png)",
+        "",
         "## Folds",
         "",
         *markdown_table(
@@ -261,14 +283,20 @@ def write_report(cv: CrossValidation) -> str:
                 "validation",
                 "deferral trust/kappa at steps " + ", ".join(map(str, steps)),
                 "gate width/warmup",
+                "adapted forgetting/prior",
             ],
             [
                 [
                     str(k),
                     _ranges(held[k]),
-                    _ranges(fold_split(cv.trials, held[k], cv.val_trials, cv.seed, k)["val_trials"]),
+                    _ranges(cv.split(k)["val_trials"]),
                     ", ".join(f"{deferrals[k].trust[s - 1]:.1f}/{deferrals[k].kappa[s - 1]:g}" for s in steps),
                     ", ".join(f"{gates[k].width[s - 1]:g}/{gates[k].warmup[s - 1]}" for s in steps),
+                    ", ".join(
+                        f"{adapted.forgetting[s - 1]:g}/{adapted.prior[s - 1]:g}"
+                        for adapted in [collected.adaptations[k, "adapted"]]
+                        for s in steps
+                    ),
                 ]
                 for k in sorted(held)
             ],
@@ -277,7 +305,8 @@ def write_report(cv: CrossValidation) -> str:
         "The deferral: share of the correction kept / the band's weight (see dlfd_lightning.evaluation.deferral). "
         "The gate: the span of the trial's error ratio (model over last_command, on the windows whose labels "
         "are known) over which the model is dropped / the known windows before it may act (see "
-        "dlfd_lightning.evaluation.online_gate).",
+        "dlfd_lightning.evaluation.online_gate). The adaptation: the forgetting per known window / the prior's "
+        "weight in windows (see dlfd_lightning.evaluation.online_adapt).",
         "",
         "## Trial by trial",
         "",
@@ -295,6 +324,28 @@ def write_report(cv: CrossValidation) -> str:
     _plots(cv, totals, trials_table, steps)
     log.info("cv: out-of-fold figures\n%s", "\n".join(format_summary(records, steps)))
     return text
+
+
+def describe_folds(cv: CrossValidation, held: Mapping[int, Sequence[int]]) -> str:
+    """The report's first paragraph: how the folds were drawn, what validates, what the table shows."""
+    alone = f"; folds {', '.join(map(str, sorted(held)))} alone, their held-out trials" if cv.only is not None else ""
+    if cv.scheme == "forward":
+        folds = (
+            f"Forward in time: trials {_ranges(cv.trials)} in order of recording; after the first {cv.first}, "
+            f"{cv.folds} blocks of {cv.block}, each fold testing its block and training on the trials recorded "
+            f"before it alone{alone}; in every fold the latest {cv.val_trials} of those validate"
+        )
+    else:
+        folds = (
+            f"{cv.folds} folds of trials {_ranges(cv.trials)} (seed {cv.seed}{alone}); in every fold "
+            f"{cv.val_trials} of its training trials, drawn at random, validate"
+        )
+    return (
+        folds + " (early stopping, the band's calibration, the deferral, the gate, the adaptation), the held-out "
+        "trials are scored once. Mean position error of Arm 2's commanded pose, out of fold, every trial scored "
+        "by the fold that held it out; the change against last_command on the same labels, its 95% paired "
+        "bootstrap interval over trials, the worst trial (bold: more than 5% worse) and the share of trials won."
+    )
 
 
 def describe_trials(
@@ -360,7 +411,7 @@ def _plots(
 ) -> None:
     trials = sorted(table)
     per_trial = np.array([np.divide(table[t]["model"], table[t][REFERENCE]) - 1.0 for t in trials])  # (T, S)
-    title = f"{cv.source}: each trial out of fold ({cv.folds} folds)"
+    title = f"{cv.source}: each trial out of fold ({cv.folds} {cv.scheme} folds)"
     plot_change_by_trial(trials, 100 * per_trial, steps, cv.out / "cv_change_by_trial.png", title, 100 * WORST_LIMIT)
     curves, intervals, changes = {}, {}, {}
     ref, counts = totals.sums[REFERENCE], totals.counts
@@ -372,6 +423,14 @@ def _plots(
             changes[name] = (100 * (sums.sum(0) / ref.sum(0) - 1), 100 * (low - 1), 100 * (high - 1))
     title = f"{cv.source}: out of fold, 95% interval over trials"
     plot_error_with_interval(curves, intervals, changes, cv.out / "cv_error_by_horizon.png", title)
+    shown = [n for n in DRIFT_PREDICTORS if n in totals.sums]
+    blocks = trial_blocks(totals.trials.tolist(), cv.block)
+    drift = {n: 100 * (totals.sums[n][:, [s - 1 for s in steps]] / ref[:, [s - 1 for s in steps]] - 1) for n in shown}
+    pooled = {
+        n: 100 * block_changes(totals.trials, totals.sums[n], ref, blocks)[0][:, [s - 1 for s in steps]] for n in shown
+    }
+    title = f"{cv.source}: the change by trial index ({cv.scheme} folds)"
+    plot_drift(totals.trials.tolist(), drift, pooled, blocks, steps, cv.out / "cv_drift.png", title, 100 * WORST_LIMIT)
 
 
 def compare(folders: Sequence[Path], steps: Sequence[int] = (1, 10, 25)) -> str:

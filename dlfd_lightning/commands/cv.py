@@ -39,6 +39,7 @@ def run(args: Sequence[str]) -> None:
         apply_overrides,
         default_val_trials,
         encoder_recipe,
+        forward_folds,
         read_fit_config,
     )
     from dlfd_lightning.commands.overrides import parse_overrides
@@ -63,7 +64,20 @@ def run(args: Sequence[str]) -> None:
         metavar="DIR",
         help="print finished cross-validations side by side (variants of a recipe) and stop",
     )
-    parser.add_argument("--folds", type=int, default=5, help="outer folds (default 5)")
+    parser.add_argument(
+        "--scheme",
+        choices=("shuffled", "forward"),
+        default="shuffled",
+        help="shuffled: seeded folds, each trained on every other trial; forward: blocks of consecutive trials, "
+        "each trained on the trials recorded before it alone, its latest ones validating (default shuffled)",
+    )
+    parser.add_argument("--folds", type=int, default=5, help="outer folds of the shuffled scheme (default 5)")
+    parser.add_argument(
+        "--block", type=int, default=10, help="trials per forward fold, and per row of the drift table (default 10)"
+    )
+    parser.add_argument(
+        "--first", type=int, default=20, help="trials before the forward scheme's first test block (default 20)"
+    )
     parser.add_argument(
         "--trials", default=None, help="trials the folds partition: 1-50, 1-10,12 or [1, 2] (default: the config's)"
     )
@@ -113,18 +127,22 @@ def run(args: Sequence[str]) -> None:
         trials = sorted({int(t) for part in listed for t in (part or [])})
     else:
         trials = list(data.get("trials") or configured_source(config["data"]).trials())
-    val_trials = ns.val_trials if ns.val_trials is not None else default_val_trials(data, len(trials), ns.folds)
+    folds = len(forward_folds(trials, ns.block, ns.first)) if ns.scheme == "forward" else ns.folds
+    val_trials = ns.val_trials if ns.val_trials is not None else default_val_trials(data, len(trials), folds)
     cv = CrossValidation(
         config=config,
         encoder=encoder,
         trials=tuple(trials),
-        folds=ns.folds,
+        folds=folds,
         seed=ns.seed,
         val_trials=val_trials,
         blank=ns.blank,
-        out=Path(ns.out or f"outputs/cv/{Path(ns.config).stem}"),
+        out=Path(ns.out or f"outputs/cv/{Path(ns.config).stem}" + ("-forward" if ns.scheme == "forward" else "")),
         source=Path(ns.config).name,
         encoders_from=Path(ns.encoders_from) if ns.encoders_from else None,
         only=tuple(parse_trials(ns.only_folds)) if ns.only_folds is not None else None,
+        scheme=ns.scheme,
+        block=ns.block,
+        first=ns.first,
     )
     run_cv(cv)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
@@ -71,7 +72,7 @@ def plot_error_with_interval(
     from matplotlib import pyplot as plt
 
     fig, (ax, right) = plt.subplots(1, 2, figsize=(11.5, 4.2), dpi=120)
-    extra = iter(("tab:orange", "tab:purple", "tab:brown", "tab:olive"))
+    extra = itertools.cycle(("tab:orange", "tab:purple", "tab:brown", "tab:olive", "tab:pink", "tab:cyan", "navy"))
     colours: dict[str, object] = {}
     for name, values in curves.items():
         style = dict(LINE_STYLES.get(name) or {"color": next(extra)})
@@ -95,6 +96,60 @@ def plot_error_with_interval(
     right.set_ylabel("change vs last_command (%)")
     right.legend(fontsize=8, title="shaded: 95% over trials", title_fontsize=8)
     right.grid(alpha=0.3)
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png")
+    plt.close(fig)
+    return path
+
+
+def plot_drift(
+    trials: Sequence[int],
+    changes: Mapping[str, np.ndarray],
+    blocks: Mapping[str, np.ndarray],
+    block_trials: Sequence[Sequence[int]],
+    steps: Sequence[int],
+    path: Path,
+    title: str,
+    limit: float = 5.0,
+) -> Path:
+    """The change against the baseline by trial index, one panel per step: each trial's, and each block's pooled.
+
+    Args:
+        trials: (T,) the scored trials, ascending (the order of recording).
+        changes: predictor -> (T, S) each trial's change in % at each of ``steps``.
+        blocks: predictor -> (B, S) each block's pooled change in %.
+        block_trials: The B blocks' trials (drawn as spans, their edges dashed).
+        steps: The S horizon steps.
+        path: The PNG to write (atomically).
+        title: The figure's title.
+        limit: A dotted line at this many % worse: the worst a trial may be.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from matplotlib import pyplot as plt
+
+    fig, axes = plt.subplots(1, len(steps), figsize=(4.2 * len(steps), 3.8), dpi=120, sharex=True, squeeze=False)
+    colours = dict(zip(changes, itertools.cycle(("tab:blue", "tab:green", "tab:orange", "tab:purple", "tab:grey"))))
+    x = np.asarray(trials)
+    for i, (ax, step) in enumerate(zip(axes[0], steps, strict=True)):
+        for name, values in changes.items():
+            ax.plot(x, values[:, i], marker=".", linewidth=0.6, alpha=0.6, color=colours[name])
+            for b, members in enumerate(block_trials):
+                label = name if b == 0 else None
+                ax.hlines(blocks[name][b, i], members[0] - 0.4, members[-1] + 0.4, color=colours[name], linewidth=2.4,
+                          label=label)  # fmt: skip
+        for members in block_trials[1:]:
+            ax.axvline(members[0] - 0.5, color="black", linestyle="--", linewidth=0.6, alpha=0.5)
+        ax.axhline(0.0, color="tab:red", linewidth=0.9)
+        ax.axhline(limit, color="tab:red", linestyle=":", linewidth=0.9)
+        ax.set_title(f"step {step}", fontsize=9)
+        ax.set_xlabel("trial (order of recording)")
+        ax.grid(alpha=0.3)
+    axes[0][0].set_ylabel("change vs last_command (%)\nthin: each trial; thick: its block pooled")
+    axes[0][-1].legend(fontsize=7)
     fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     with atomic_path(path) as tmp:
