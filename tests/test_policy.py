@@ -16,8 +16,11 @@ from dlfd_lightning.core.errors import CheckpointError, DatasetError
 from dlfd_lightning.data.reader import Trial, read_calibration, read_trial
 from dlfd_lightning.datamodules.dlfd import DLfDDataModule
 from dlfd_lightning.evaluation.baselines import last_command as baseline_last_command
+from dlfd_lightning.evaluation.online import OnlineRule
+from dlfd_lightning.evaluation.online_adapt import OnlineAdaptation
 from dlfd_lightning.evaluation.online_gate import OnlineGate
 from dlfd_lightning.evaluation.out_of_fold import Predictions
+from dlfd_lightning.io.checkpoints import load_task, write_task_checkpoint
 from dlfd_lightning.main import main
 from dlfd_lightning.tasks.base import PoseTask
 
@@ -139,18 +142,36 @@ def test_a_step_builds_the_state_of_its_window_alone(
     assert calls == [policy.spec.window] * len(poses)
 
 
-def test_a_gated_policy_streams_what_the_offline_gate_gives(cnn: tuple[Path, Path], tiny_root: Path) -> None:
-    """The controller's gate (Policy(gate=...)) equals OnlineGate.apply on the trial's batch predictions, where
-    every label is known afterwards: so the streaming record reads each command exactly when it is sent."""
+RULES = {
+    # step 1 soft (shares between 0 and 1), step 2 a switch after 2 known windows
+    "gate": OnlineRule("gate", OnlineGate((5.0, 0.0), (0, 2))),
+    "adapt": OnlineRule("adapt", None, OnlineAdaptation((0.9, 1.0), (2.0, 5.0))),
+    "adapt_gate": OnlineRule(
+        "adapt_gate", OnlineGate((5.0, 0.0), (0, 2)), OnlineAdaptation((0.9, 1.0), (2.0, 5.0), True)
+    ),
+}
+
+
+@pytest.mark.parametrize("kind", list(RULES))
+def test_the_policy_streams_what_the_online_rule_gives_offline(
+    cnn: tuple[Path, Path], tiny_root: Path, tmp_path: Path, kind: str
+) -> None:
+    """The controller's rule equals OnlineRule.apply on the trial's batch predictions, where every label is known
+    afterwards: so the streaming record reads each command exactly when it is sent. The rule a checkpoint holds
+    is the policy's with no argument."""
     ckpt, work = cnn
     dm = _datamodule(
         tiny_root, work, window=3, horizon=2, command_history=2, include_velocity=True, include_progress=True,
         include_arm1=True,
     )  # fmt: skip
     dm.prepare_data()
-    number = 4
-    gate = OnlineGate((5.0, 0.0), (0, 2))  # step 1 soft (shares between 0 and 1), step 2 a switch after 2
-    policy = Policy.from_checkpoint(ckpt, root=tiny_root, gate=gate)
+    number, rule = 4, RULES[kind]
+    task = cast(PoseTask, load_task(ckpt))
+    assert task.online_rule().kind == "none"  # a fit without --online ships none
+    task.online_settings.store(rule)
+    shipped = write_task_checkpoint(task, tmp_path / "shipped.ckpt")
+    policy = Policy.from_checkpoint(shipped, root=tiny_root)
+    assert policy.online == rule
     windows = _trial_windows(dm, number)
     model = _batch_predict(policy.task, dm, number)[K.PRED_POSE].numpy()  # (T, 2, 7)
     base = baseline_last_command(windows[K.CURRENT_POSE], windows[K.PREVIOUS_POSE], windows[K.LAST_COMMAND], 2)
@@ -158,14 +179,16 @@ def test_a_gated_policy_streams_what_the_offline_gate_gives(cnn: tuple[Path, Pat
         windows[K.TRIAL].numpy(), windows[K.TIME].numpy(), windows[K.NEXT_POSE].numpy(),
         windows[K.TARGET_MASK].numpy(), {"model": model, "last_command": base.numpy()},
     )  # fmt: skip
-    share = gate.weights(offline)  # (T, 2)
-    assert 0 < share[:, 0].min() < 1 and np.any(share[:, 1] == 0)  # the gate acts on this trial
+    expected = rule.apply(offline)
+    assert np.abs(expected - model).max() > 1e-6  # the rule acts on this trial
     poses, _ = _stream(policy, read_trial(tiny_root, number, ["p1_left", "p2_left"]))
-    np.testing.assert_allclose(poses, gate.apply(offline), rtol=0, atol=1e-9)
-    dropped = share == 0
-    np.testing.assert_allclose(poses[dropped], base.numpy()[dropped], rtol=0, atol=1e-12)
-    with pytest.raises(ValueError, match="gate has 1 widths and 1 warmups; the model predicts 2 steps"):
-        Policy.from_checkpoint(ckpt, root=tiny_root, gate=OnlineGate((0.0,), (0,)))
+    np.testing.assert_allclose(poses, expected, rtol=0, atol=1e-9)
+    # the rule is the policy's own: OnlineRule() switches it off
+    off = Policy.from_checkpoint(shipped, root=tiny_root, online=OnlineRule())
+    raw, _ = _stream(off, read_trial(tiny_root, number, ["p1_left", "p2_left"]))
+    np.testing.assert_allclose(raw, model, rtol=0, atol=1e-9)
+    with pytest.raises(ValueError, match="the online rule has 1 steps; the model predicts 2"):
+        Policy.from_checkpoint(ckpt, root=tiny_root, online=OnlineRule("gate", OnlineGate((0.0,), (0,))))
 
 
 def test_a_kf_rmlp_policy_streams_poses_and_bands_from_its_encoder(

@@ -14,9 +14,9 @@ line's ``fit`` in ``<out>/fold-<k>/<row>/``:
 
 After each run, every window of the fold's validation and held-out trials is predicted once
 (``<out>/predictions/fold-<k>-<row>-{val,test}.npz``: the model's poses, the band's std, the baselines' poses
-and the labels), and every figure is computed from these files (:mod:`~dlfd_lightning.apps.cv_report`). A
-finished run (``<out>/rows/fold-<k>-<row>.json``) is kept on a re-run; a killed one resumes from its newest
-epoch (an ensemble member by member).
+and the labels; ``fold-<k>-<row>-online.json``: the online rule the fit shipped), and every figure is computed
+from these files (:mod:`~dlfd_lightning.apps.cv_report`). A finished run (``<out>/rows/fold-<k>-<row>.json``)
+is kept on a re-run; a killed one resumes from its newest epoch (an ensemble member by member).
 """
 
 from __future__ import annotations
@@ -27,19 +27,15 @@ import logging
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-import torch
-
-from dlfd_lightning.apps.cv_config import STAGES, CrossValidation, predictions_path
+from dlfd_lightning.apps.cv_config import STAGES, CrossValidation, predictions_path, rule_path
 from dlfd_lightning.apps.cv_report import write_report
-from dlfd_lightning.apps.runs import claim, fit_run, read_row, write_row
-from dlfd_lightning.core import constants as K
+from dlfd_lightning.apps.runs import claim, fit_run, read_row, write_row, write_text
 from dlfd_lightning.core.errors import DatasetError
 from dlfd_lightning.datamodules.dlfd import DLfDDataModule
 from dlfd_lightning.datamodules.settings import flatten_settings, group_settings
-from dlfd_lightning.evaluation.baselines import BASELINES
 from dlfd_lightning.evaluation.out_of_fold import Predictions
 from dlfd_lightning.io.checkpoints import load_task
+from dlfd_lightning.training.predicting import predict_loader
 
 log = logging.getLogger(__name__)
 
@@ -55,39 +51,14 @@ def fold_config(recipe: dict[str, Any], split: dict[str, list[int]], folder: Pat
     return config
 
 
-@torch.no_grad()
-def predict_windows(checkpoint: str | Path, data: dict[str, Any]) -> dict[str, Predictions]:
-    """Every window of the validation and test trials of ``data``, predicted by the task in ``checkpoint``."""
-    task = load_task(checkpoint).eval()
+def predict_windows(task: Any, data: dict[str, Any]) -> dict[str, Predictions]:
+    """Every window of the validation and test trials of ``data``, predicted by ``task`` (its raw model)."""
     datamodule = DLfDDataModule.from_config(data)
     datamodule.prepare_data()
     datamodule.setup("fit")
     datamodule.setup("test")
     loaders = {"val": datamodule.val_dataloader(), "test": datamodule.test_dataloader()}
-    found: dict[str, Predictions] = {}
-    for stage, loader in loaders.items():
-        parts: dict[str, list[np.ndarray]] = {}
-        for batch in loader:
-            out = task.predict_step(batch, 0)
-            known = (batch[K.CURRENT_POSE], batch[K.PREVIOUS_POSE], batch[K.LAST_COMMAND])
-            arrays = {
-                "trial": batch[K.TRIAL],
-                "t": batch[K.TIME],
-                "true": batch[K.NEXT_POSE],
-                "mask": batch[K.TARGET_MASK],
-                "pose/model": out[K.PRED_POSE],
-                **{f"pose/{name}": fn(*known, task.spec.horizon) for name, fn in BASELINES.items()},
-            }
-            if K.PRED_STD in out:
-                arrays["std"] = out[K.PRED_STD]
-            for key, value in arrays.items():
-                parts.setdefault(key, []).append(value.double().numpy() if value.is_floating_point() else value.numpy())
-        joined = {key: np.concatenate(value) for key, value in parts.items()}
-        poses = {key.removeprefix("pose/"): v for key, v in joined.items() if key.startswith("pose/")}
-        found[stage] = Predictions(
-            joined["trial"], joined["t"], joined["true"], joined["mask"].astype(bool), poses, joined.get("std")
-        )
-    return found
+    return {stage: predict_loader(task, loader) for stage, loader in loaders.items()}
 
 
 def _run(cv: CrossValidation, fold: int, row: str, config: dict[str, Any]) -> dict[str, Any]:
@@ -101,10 +72,13 @@ def _run(cv: CrossValidation, fold: int, row: str, config: dict[str, Any]) -> di
     else:
         log.info("cv: fold-%d %s done in an earlier run, kept", fold, row)
     paths = [predictions_path(cv.out, fold, row, stage) for stage in STAGES]
-    if not all(p.is_file() for p in paths):
+    rule = rule_path(cv.out, fold, row)
+    if not all(p.is_file() for p in [*paths, rule]):
         paths[0].parent.mkdir(parents=True, exist_ok=True)
-        for stage, pred in predict_windows(done["checkpoint"], config["data"]).items():
+        task = load_task(done["checkpoint"]).eval()
+        for stage, pred in predict_windows(task, config["data"]).items():
             pred.save(predictions_path(cv.out, fold, row, stage))
+        write_text(rule, json.dumps(task.online_rule().as_dict(), indent=1))  # what the fold's fit shipped
     return done
 
 

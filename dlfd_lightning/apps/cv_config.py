@@ -119,6 +119,11 @@ def predictions_path(out: Path, fold: int, row: str, stage: str) -> Path:
     return out / "predictions" / f"fold-{fold}-{row}-{stage}.npz"
 
 
+def rule_path(out: Path, fold: int, row: str) -> Path:
+    """Where the online rule that ``row``'s fit in ``fold`` shipped is kept (JSON)."""
+    return out / "predictions" / f"fold-{fold}-{row}-online.json"
+
+
 def outer_folds(trials: Sequence[int], folds: int, seed: int) -> list[list[int]]:
     """``trials`` in ``folds`` disjoint groups of (nearly) equal size, drawn by a seeded permutation; sorted."""
     if folds < 2 or folds > len(trials):

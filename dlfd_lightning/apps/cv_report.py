@@ -12,6 +12,8 @@ by the fold that held it out. Predictors:
   :class:`~dlfd_lightning.evaluation.online_adapt.OnlineAdaptation` each fold chose on its validation trials;
   ``adapted_offset`` with a steady offset learnt as well, ``adapted_gated`` the adapted recipe gated;
 - ``blank``: the recipe on blanked images (with ``--blank``), the images' ablation, and ``blank_deferred``;
+- ``shipped``: the recipe with the online rule its fit chose on the fold's validation trials and kept in its
+  checkpoint (``online:`` in the recipe): what ``predict``, the policies and an export of that model send;
 - the three baselines, on the same windows.
 
 Per step: the pooled mean position error (mm), its change against ``last_command`` with the paired bootstrap
@@ -23,6 +25,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import json
 import logging
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -30,7 +33,7 @@ from typing import Any, Final
 
 import numpy as np
 
-from dlfd_lightning.apps.cv_config import CrossValidation, predictions_path
+from dlfd_lightning.apps.cv_config import CrossValidation, predictions_path, rule_path
 from dlfd_lightning.apps.cv_drift import DRIFT_PREDICTORS, block_changes, drift_table, trial_blocks
 from dlfd_lightning.apps.runs import markdown_table, write_csv, write_text
 from dlfd_lightning.core.errors import DatasetError
@@ -38,6 +41,7 @@ from dlfd_lightning.evaluation.baselines import BASELINES
 from dlfd_lightning.evaluation.cv_plots import plot_change_by_trial, plot_drift, plot_error_with_interval
 from dlfd_lightning.evaluation.deferral import Deferral, choose_deferral
 from dlfd_lightning.evaluation.metrics import reported_steps
+from dlfd_lightning.evaluation.online import OnlineRule
 from dlfd_lightning.evaluation.online_adapt import OnlineAdaptation, choose_adaptation
 from dlfd_lightning.evaluation.online_gate import OnlineGate, choose_gate
 from dlfd_lightning.evaluation.out_of_fold import (
@@ -105,6 +109,9 @@ def collect(cv: CrossValidation) -> Collected:
             val = val.with_pose(name, adaptation.apply(val, "model", REFERENCE))
         adapted_gate = choose_gate(val, "adapted", REFERENCE, WORST_LIMIT)
         test = test.with_pose("adapted_gated", adapted_gate.apply(test, "adapted", REFERENCE))
+        shipped = shipped_rule(cv, fold)
+        if shipped is not None:
+            test = test.with_pose("shipped", shipped.apply(test, "model", REFERENCE))
         if cv.blank:
             blank = _load(cv, fold, "blank", "test")
             if not (np.array_equal(blank.trial, test.trial) and np.array_equal(blank.t, test.t)):
@@ -117,6 +124,13 @@ def collect(cv: CrossValidation) -> Collected:
     return Collected(concatenate(parts), deferrals, gates, held, adaptations)
 
 
+def shipped_rule(cv: CrossValidation, fold: int) -> OnlineRule | None:
+    """The online rule fold ``fold``'s fit chose and shipped in its checkpoint; None where it ships none."""
+    path = rule_path(cv.out, fold, "model")
+    rule = OnlineRule.from_dict(json.loads(path.read_text())) if path.is_file() else None
+    return rule if rule is not None and rule.kind != "none" else None
+
+
 def _load(cv: CrossValidation, fold: int, row: str, stage: str) -> Predictions:
     path = predictions_path(cv.out, fold, row, stage)
     if not path.is_file():
@@ -125,7 +139,7 @@ def _load(cv: CrossValidation, fold: int, row: str, stage: str) -> Predictions:
 
 
 MODELS: Final = (
-    "model", "deferred", "gated", "adapted", "adapted_offset", "adapted_gated", "blank", "blank_deferred",
+    "shipped", "model", "deferred", "gated", "adapted", "adapted_offset", "adapted_gated", "blank", "blank_deferred",
 )  # fmt: skip
 """The learned predictors a report can hold, in table order."""
 

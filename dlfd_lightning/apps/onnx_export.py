@@ -278,5 +278,6 @@ def _meta(
         "outputs": outputs,
         "normalizer": {k: v.tolist() for k, v in task.normalizer.state_dict().items()},
         "band": band,
+        "online": task.online_rule().as_dict(),  # run by the policy on each trial's record (numpy)
         "parity_checked": checks,  # the largest difference from the task on the export's check window
     }

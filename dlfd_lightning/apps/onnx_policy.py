@@ -32,7 +32,7 @@ from dlfd_lightning.apps.stream import StreamingPolicy, Window, calibration_of
 from dlfd_lightning.core.errors import CheckpointError
 from dlfd_lightning.core.spec import DataSpec
 from dlfd_lightning.evaluation.deferral import Deferral
-from dlfd_lightning.evaluation.online_gate import OnlineGate
+from dlfd_lightning.evaluation.online import OnlineRule
 
 EXPORT_FORMAT: Final = "dlfd_lightning.onnx_policy"
 FORMAT_VERSION: Final = 1
@@ -61,6 +61,7 @@ class ExportInfo:
         reads_frames: True when the head reads each window's frames ((V, C, H, W) uint8 per step, no encoder
             graph); else each step holds the (V, F) features of the encoder graph.
         deferral: the band's deferral toward the baseline, applied after the head; None when it keeps the poses.
+        online: the online rule shipped with the model (kind ``none`` in an export written before 0.12).
         values: the whole of ``policy.json``.
     """
 
@@ -68,6 +69,7 @@ class ExportInfo:
     spec: DataSpec
     reads_frames: bool
     deferral: Deferral | None
+    online: OnlineRule
     values: dict[str, Any]
 
 
@@ -119,6 +121,7 @@ def read_export_info(folder: str | Path) -> ExportInfo:
         spec=DataSpec.from_dict(values["spec"]),
         reads_frames=values["graphs"]["encoder"] is None,
         deferral=Deferral(tuple(deferral["trust"]), tuple(deferral["kappa"])) if deferral else None,
+        online=OnlineRule.from_dict(values.get("online") or {"kind": "none"}),
         values=values,
     )
 
@@ -143,7 +146,8 @@ class OnnxPolicy(StreamingPolicy):
     Args:
         export: the export folder (``export onnx --out``), or what :func:`read_export_info` read of it.
         calibration: (V, C) calibration of the model's views, in its order (a data source's ``calibration``).
-        gate: the trial-record gate toward ``last_command``, as :class:`~dlfd_lightning.apps.policy.Policy`'s.
+        online: the online rule, as :class:`~dlfd_lightning.apps.policy.Policy`'s; None: the one exported with
+            the model (``policy.json``'s ``online``).
         threads: onnxruntime's intra-op threads per graph (None: its default, one per core).
 
     Raises:
@@ -155,11 +159,11 @@ class OnnxPolicy(StreamingPolicy):
         self,
         export: str | Path | ExportInfo,
         calibration: np.ndarray,
-        gate: OnlineGate | None = None,
+        online: OnlineRule | None = None,
         threads: int | None = None,
     ) -> None:
         self.info = export if isinstance(export, ExportInfo) else read_export_info(export)
-        super().__init__(self.info.spec, calibration, gate)
+        super().__init__(self.info.spec, calibration, online if online is not None else self.info.online)
         graphs, folder = self.info.values["graphs"], self.info.folder
         self._encoder = None if self.info.reads_frames else inference_session(folder / graphs["encoder"], threads)
         self._head = inference_session(folder / graphs["head"], threads)
@@ -171,7 +175,7 @@ class OnnxPolicy(StreamingPolicy):
         folder: str | Path,
         calibration: np.ndarray | None = None,
         root: str | Path | None = None,
-        gate: OnlineGate | None = None,
+        online: OnlineRule | None = None,
         threads: int | None = None,
     ) -> OnnxPolicy:
         """The policy of an export folder, its views' calibration given or read from ``root``.
@@ -180,7 +184,7 @@ class OnnxPolicy(StreamingPolicy):
             folder: the export folder.
             calibration: (V, C) calibration of the model's views; or give ``root``.
             root: a d-lfd folder (its ``calibrationData.csv``) or a LeRobotDataset that holds the calibration.
-            gate: the trial-record gate toward ``last_command``, or None.
+            online: the online rule; None: the one exported with the model.
             threads: onnxruntime's intra-op threads per graph.
 
         Raises:
@@ -188,7 +192,7 @@ class OnnxPolicy(StreamingPolicy):
             DatasetError: Without calibration or root.
         """
         info = read_export_info(folder)  # read and its graphs' sha256 checked once
-        return cls(info, calibration_of(info.spec, calibration, root, "OnnxPolicy.from_export"), gate, threads)
+        return cls(info, calibration_of(info.spec, calibration, root, "OnnxPolicy.from_export"), online, threads)
 
     def _encode(self, frames: np.ndarray) -> np.ndarray:
         if self._encoder is None:

@@ -23,7 +23,7 @@ import torch
 from dlfd_lightning.apps.stream import Action, Measurement, StreamingPolicy, Window, calibration_of
 from dlfd_lightning.core import constants as K
 from dlfd_lightning.core.errors import CheckpointError
-from dlfd_lightning.evaluation.online_gate import OnlineGate
+from dlfd_lightning.evaluation.online import OnlineRule
 from dlfd_lightning.io.checkpoints import load_task
 from dlfd_lightning.io.encoders import load_encoder
 from dlfd_lightning.io.format import ZOO_PREFIX
@@ -40,14 +40,15 @@ class Policy(StreamingPolicy):
         task: the trained task (put in eval mode).
         calibration: (V, C) calibration of the task's views, in its order (a data source's ``calibration``).
         encoder: for a task that reads cached features, the frozen encoder that wrote them.
-        gate: an :class:`~dlfd_lightning.evaluation.online_gate.OnlineGate` of the task's horizon: each trial's
-            forecasts fall back toward ``last_command`` as the model's record on the trial so far falls behind
-            (its std is the model's, unchanged); None: the model's poses as they are.
+        online: the :class:`~dlfd_lightning.evaluation.online.OnlineRule` run on each trial's record (the gate,
+            the adaptation; the std is the model's, unchanged); None: the one shipped with the task
+            (:meth:`~dlfd_lightning.tasks.base.PoseTask.online_rule`); ``OnlineRule()``: the model's poses as
+            they are.
 
     Raises:
         CheckpointError: For a feature-reading task without its encoder, or an encoder of other features.
         DatasetError: For a calibration of the wrong shape.
-        ValueError: For a gate of another horizon.
+        ValueError: For a rule of another horizon.
     """
 
     def __init__(
@@ -55,7 +56,7 @@ class Policy(StreamingPolicy):
         task: PoseTask,
         calibration: np.ndarray,
         encoder: FrozenEncoder | None = None,
-        gate: OnlineGate | None = None,
+        online: OnlineRule | None = None,
     ) -> None:
         spec = task.spec
         if spec.serves_features and encoder is None:
@@ -66,7 +67,7 @@ class Policy(StreamingPolicy):
                 f"({spec.encoder_hash[:12]}); give the encoder_ckpt its data used"
             )
         self.task = task.eval()
-        super().__init__(spec, calibration, gate)
+        super().__init__(spec, calibration, online if online is not None else task.online_rule())
         self.encoder = encoder
         # a task that encodes frames itself: each frame is encoded once, when it arrives, and its features kept
         # for the later windows it is part of (a window of N steps would otherwise encode N V frames a step)
@@ -80,7 +81,7 @@ class Policy(StreamingPolicy):
         calibration: np.ndarray | None = None,
         root: str | Path | None = None,
         encoder_ckpt: str | Path | None = None,
-        gate: OnlineGate | None = None,
+        online: OnlineRule | None = None,
     ) -> Policy:
         """The policy of a task checkpoint (read with ``weights_only=True``).
 
@@ -90,14 +91,14 @@ class Policy(StreamingPolicy):
             root: a d-lfd folder (its ``calibrationData.csv``) or a LeRobotDataset (its
                 ``observation.meta.calibration``) that holds the views' calibration.
             encoder_ckpt: the encoder whose features a feature-reading model was trained on.
-            gate: the trial-record gate toward ``last_command`` (see the class), or None.
+            online: the online rule (see the class); None: the one shipped with the model.
 
         Raises:
             CheckpointError: For a bad checkpoint, or a feature model without its encoder.
             DatasetError: Without calibration or root.
         """
         task, encoder = load_model(path, encoder_ckpt)
-        return cls(task, calibration_of(task.spec, calibration, root, "Policy.from_checkpoint"), encoder, gate)
+        return cls(task, calibration_of(task.spec, calibration, root, "Policy.from_checkpoint"), encoder, online)
 
     @classmethod
     def from_pretrained(
@@ -105,7 +106,7 @@ class Policy(StreamingPolicy):
         name: str,
         calibration: np.ndarray | None = None,
         root: str | Path | None = None,
-        gate: OnlineGate | None = None,
+        online: OnlineRule | None = None,
     ) -> Policy:
         """The policy of a model zoo entry (:func:`dlfd_lightning.io.zoo.load_pretrained`; its sha256 checked).
 
@@ -114,14 +115,14 @@ class Policy(StreamingPolicy):
             calibration: (V, C) calibration of the entry's views; or give ``root``.
             root: a d-lfd folder (its ``calibrationData.csv``) or a LeRobotDataset (its
                 ``observation.meta.calibration``) that holds the views' calibration.
-            gate: the trial-record gate toward ``last_command`` (see the class), or None.
+            online: the online rule (see the class); None: the one shipped with the model.
 
         Raises:
             CheckpointError: For an unknown entry or an altered file.
             DatasetError: Without calibration or root.
         """
         task, encoder = load_model(name if name.startswith(ZOO_PREFIX) else f"{ZOO_PREFIX}{name}")
-        return cls(task, calibration_of(task.spec, calibration, root, "Policy.from_pretrained"), encoder, gate)
+        return cls(task, calibration_of(task.spec, calibration, root, "Policy.from_pretrained"), encoder, online)
 
     # Internals -------------------------------------------------------------------------------------------
     def _encode(self, frames: np.ndarray) -> np.ndarray:

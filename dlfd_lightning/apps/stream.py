@@ -3,7 +3,8 @@
 :class:`StreamingPolicy` keeps a trial's kinematics and each sample's model input, builds the window that ends
 at the newest sample exactly as :class:`~dlfd_lightning.data.windows.WindowDataset` lays it out (with
 :func:`~dlfd_lightning.data.state.robot_state` on the window's rows alone, so a step costs the same at every
-sample), and applies the trial-record gate. What runs the model is a subclass's: the PyTorch
+sample), and applies the model's online rule (:mod:`~dlfd_lightning.evaluation.online`: the gate, the
+adaptation) on the trial's own record. What runs the model is a subclass's: the PyTorch
 :class:`~dlfd_lightning.apps.policy.Policy`, or the onnxruntime
 :class:`~dlfd_lightning.apps.onnx_policy.OnnxPolicy` of an exported model. This module imports numpy and
 OpenCV only, so a deployment without torch can import it.
@@ -25,8 +26,7 @@ from dlfd_lightning.data.frames import FrameSpec, preprocess_frame
 from dlfd_lightning.data.poses import align_quaternions
 from dlfd_lightning.data.sources import open_source
 from dlfd_lightning.data.state import last_commands, robot_state
-from dlfd_lightning.evaluation.deferral import shrink_toward
-from dlfd_lightning.evaluation.online_gate import OnlineGate, TrialRecord
+from dlfd_lightning.evaluation.online import OnlineRule
 
 
 @dataclass(frozen=True)
@@ -143,7 +143,7 @@ def last_command_baseline(window: Window, horizon: int) -> np.ndarray:
 
 
 class StreamingPolicy:
-    """A model run one sample at a time: the trial's history, its windows and the gate; subclasses run the model.
+    """A model run one sample at a time: the trial's history, its windows, its online rule; subclasses run the model.
 
     A subclass gives :meth:`_encode` (the sample's (V, C, H, W) uint8 frames -> what a window step holds) and
     :meth:`_predict` (a :class:`Window` -> the (H, 7) poses and their (H, 7) std or None).
@@ -151,37 +151,34 @@ class StreamingPolicy:
     Args:
         spec: the data the model was trained on (views, window, horizon, image size, state fields).
         calibration: (V, C) calibration of the model's views, in its order (a data source's ``calibration``).
-        gate: an :class:`~dlfd_lightning.evaluation.online_gate.OnlineGate` of the model's horizon: each trial's
-            forecasts fall back toward ``last_command`` as the model's record on the trial so far falls behind
-            (its std is the model's, unchanged); None: the model's poses as they are.
+        online: the :class:`~dlfd_lightning.evaluation.online.OnlineRule` of the model's horizon, run on each
+            trial's own record as its commands are sent: the gate toward ``last_command``, the adaptation of the
+            correction (the std is the model's, unchanged); None or kind ``none``: the model's poses as they are.
 
     Raises:
         DatasetError: For a calibration of the wrong shape.
-        ValueError: For a gate of another horizon.
+        ValueError: For a rule of another horizon.
     """
 
-    def __init__(self, spec: DataSpec, calibration: np.ndarray, gate: OnlineGate | None = None) -> None:
+    def __init__(self, spec: DataSpec, calibration: np.ndarray, online: OnlineRule | None = None) -> None:
         if calibration.shape != (spec.num_views, spec.calibration_dim):
             raise DatasetError(
                 f"calibration must be ({spec.num_views}, {spec.calibration_dim}) for views {list(spec.views)}, "
                 f"got {calibration.shape}"
             )
-        if gate is not None and (len(gate.width) != spec.horizon or len(gate.warmup) != spec.horizon):
-            raise ValueError(
-                f"gate has {len(gate.width)} widths and {len(gate.warmup)} warmups; the model predicts "
-                f"{spec.horizon} steps"
-            )
+        if online is not None and online.horizon not in (None, spec.horizon):
+            raise ValueError(f"the online rule has {online.horizon} steps; the model predicts {spec.horizon}")
         self.spec = spec
         self.calibration = np.ascontiguousarray(calibration, dtype=np.float32)[None]  # (1, V, C)
         self.frame_spec = FrameSpec(spec.image_size, grayscale=spec.in_chans == 1)
-        self.gate = gate
+        self.online = online if online is not None and online.kind != "none" else None
         self.reset()
 
     def reset(self) -> None:
         """Forget the trial: the next :meth:`step` is a trial's first sample."""
         self._kinematics = Kinematics()
         self._inputs: list[Any] = []  # per sample, what _encode returned
-        self._record = TrialRecord(self.gate) if self.gate is not None else None
+        self._record = self.online.record() if self.online is not None else None
 
     def step(self, frames: Mapping[str, np.ndarray], measured: Measurement) -> Action:
         """Take sample t's frames and measurement; return the next H commanded poses.
@@ -220,10 +217,7 @@ class StreamingPolicy:
         window = self.window()
         pose, std = self._predict(window)
         if self._record is not None:
-            base = last_command_baseline(window, self.spec.horizon)  # (H, 7)
-            share = self._record.share()  # (H,) from the forecasts whose commands were sent
-            self._record.forecast(pose, base)
-            pose = shrink_toward(pose[None], base[None], share[None])[0]
+            pose = self._record.adjust(pose, last_command_baseline(window, self.spec.horizon))
         return Action(pose, std)
 
     def model_frames(self, frames: Mapping[str, np.ndarray]) -> np.ndarray:

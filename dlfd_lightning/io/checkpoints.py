@@ -111,19 +111,21 @@ def write_task_checkpoint(task: nn.Module, path: str | Path) -> Path:
     return _save_checkpoint(checkpoint, target)
 
 
-def write_calibrated_checkpoint(source: str | Path, bands: nn.Module) -> Path:
-    """Copy the checkpoint ``source`` beside itself as ``<stem>-calibrated.ckpt``, with the band calibration.
+def write_calibrated_checkpoint(source: str | Path, parts: Mapping[str, nn.Module]) -> Path:
+    """Copy the checkpoint ``source`` beside itself as ``<stem>-calibrated.ckpt``, with what validation chose.
 
     Args:
-        source: a banded task's checkpoint (kept as it is).
-        bands: the task's :class:`~dlfd_lightning.evaluation.bands.Bands` (its ``bands`` submodule), once calibrated.
+        source: a task's checkpoint (kept as it is).
+        parts: state-dict prefix -> the task's submodule whose buffers validation set: ``bands.`` (the band's
+            :class:`~dlfd_lightning.evaluation.bands.Bands`), ``online_settings.`` (the online rule).
 
     Returns:
         The path written.
     """
     source = Path(source)
     checkpoint = read_checkpoint(source)
-    checkpoint["state_dict"].update({k: v.detach().cpu() for k, v in bands.state_dict(prefix="bands.").items()})
+    for prefix, module in parts.items():
+        checkpoint["state_dict"].update({k: v.detach().cpu() for k, v in module.state_dict(prefix=prefix).items()})
     return _save_checkpoint(checkpoint, source.with_name(f"{source.stem}-calibrated{source.suffix}"))
 
 

@@ -25,11 +25,13 @@ from dlfd_lightning.data.sampling import seed_batch
 from dlfd_lightning.evaluation.bands import Bands
 from dlfd_lightning.evaluation.baselines import BASELINES
 from dlfd_lightning.evaluation.metrics import reported_steps
+from dlfd_lightning.evaluation.online import OnlineRule
 from dlfd_lightning.models.augment import FrameAugment
 from dlfd_lightning.models.normalizer import Normalizer
 from dlfd_lightning.tasks.augmentation import CommandOffset, augment_batch
 from dlfd_lightning.tasks.compat import CheckpointCompat
 from dlfd_lightning.tasks.loss import check_loss_kind, pose_loss
+from dlfd_lightning.tasks.online_settings import OnlineSettings
 from dlfd_lightning.tasks.parts import ModelParts
 from dlfd_lightning.tasks.reporting import log_stage_figures, report_stage
 from dlfd_lightning.tasks.scoring import StageScores
@@ -83,6 +85,8 @@ class PoseTask(ModelParts, CheckpointCompat, pl.LightningModule):
         self.scores = StageScores(self.spec.horizon)
         # a task with a spread: its band's calibration (saved in the checkpoint) and band metrics
         self.bands: Bands | None = Bands(self.spec.horizon) if self.gives_band else None
+        # the online rule chosen when the fit ends (saved in the checkpoint): see online_rule
+        self.online_settings = OnlineSettings(self.spec.horizon)
 
     # Hooks a concrete task provides ----------------------------------------------------------------------
     def forward(self, batch: dict[str, Tensor]) -> Tensor:
@@ -104,6 +108,10 @@ class PoseTask(ModelParts, CheckpointCompat, pl.LightningModule):
     def prediction_optimizer_state(self) -> dict[str, Any] | None:
         """The optimizer state the predictions need, stored in a zoo entry (KF-RMLP's filter); None here."""
         return None
+
+    def online_rule(self) -> OnlineRule:
+        """The online rule shipped with the model (the gate, the adaptation; kind ``none`` until one is chosen)."""
+        return self.online_settings.rule()
 
     # Settings a task's __init__ calls ------------------------------------------------------------------------
     def use_command_offset_augment(self, std: float) -> None:
@@ -213,8 +221,17 @@ class PoseTask(ModelParts, CheckpointCompat, pl.LightningModule):
         self._shared_step(batch, "test")
 
     def predict_step(self, batch: dict[str, Tensor], batch_idx: int) -> dict[str, Tensor]:
-        """The (B, H, 7) poses of every window with its trial and sample; a banded task adds each pose's std."""
+        """The (B, H, 7) poses of every window with its trial and sample; a banded task adds each pose's std.
+
+        The poses are the model's: an online rule (:meth:`online_rule`) needs each trial's record, so the
+        writer applies it once every window is in (:class:`~dlfd_lightning.training.callbacks.PredictionWriter`).
+        For it, a task with a rule passes on the batch's labels, masks and ``last_command`` poses.
+        """
         out = {K.TRIAL: batch[K.TRIAL], K.TIME: batch[K.TIME]}
+        if K.NEXT_POSE in batch and self.online_rule().kind != "none":
+            known = (batch[K.CURRENT_POSE], batch[K.PREVIOUS_POSE], batch[K.LAST_COMMAND])
+            out[K.NEXT_POSE], out[K.TARGET_MASK] = batch[K.NEXT_POSE], batch[K.TARGET_MASK]
+            out[K.LAST_COMMAND] = BASELINES["last_command"](*known, self.spec.horizon)  # (B, H, 7)
         if self.bands is None:
             return {**out, K.PRED_POSE: self.predict_pose(batch, self(batch))}
         output, std = self.output_and_std(batch)  # (B, H, 7), (B, H, 7)

@@ -27,6 +27,7 @@ from dlfd_lightning.io.format import (
     checkpoint_spec,
     class_path_of,
 )
+from dlfd_lightning.tasks.online_settings import fill_missing
 from dlfd_lightning.tasks.settings import group_hparams
 
 
@@ -67,6 +68,7 @@ def load_initial_weights(task: nn.Module, spec: DataSpec, source: str) -> None:
     if task_class is not None and task_class != mine:
         raise CheckpointError(f"init_from {source} is a {task_class}; this model is a {mine}")
     refuse_mismatch(spec, theirs, f"init_from {source}")
+    fill_missing(state, task)  # an entry of an earlier release: the rule none
     try:
         task.load_state_dict(state, strict=True)
     except RuntimeError as err:
@@ -180,5 +182,9 @@ class CheckpointCompat:
         stamp(checkpoint, self)
 
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
-        """Refuse checkpoints of another format or data; an uncalibrated band's loads uncalibrated."""
+        """Refuse checkpoints of another format or data; an uncalibrated band's loads uncalibrated.
+
+        One written before the online rule existed loads with the rule ``none``.
+        """
         check_loaded(checkpoint, self.spec, self.bands)
+        fill_missing(checkpoint.setdefault("state_dict", {}), cast(nn.Module, self))

@@ -19,9 +19,11 @@ from jsonargparse import get_loader, set_loader
 from lightning.pytorch.cli import LightningArgumentParser, LightningCLI, SaveConfigCallback
 from lightning.pytorch.utilities import rank_zero_info
 
+from dlfd_lightning.core.distributed import report_folder
 from dlfd_lightning.core.errors import CheckpointError
 from dlfd_lightning.datamodules.dlfd import DLfDDataModule
 from dlfd_lightning.datamodules.settings import FLAT_KEYS, group_settings
+from dlfd_lightning.evaluation.online import ONLINE_KINDS, choose_online_rule
 from dlfd_lightning.io.checkpoints import read_checkpoint, write_calibrated_checkpoint
 from dlfd_lightning.io.format import ZOO_PREFIX
 from dlfd_lightning.tasks.base import PoseTask
@@ -33,6 +35,8 @@ from dlfd_lightning.tasks.settings import FLAT_KEYS as TASK_FLAT_KEYS
 from dlfd_lightning.training.callbacks import PredictionWriter
 from dlfd_lightning.training.ensemble_training import train_ensemble
 from dlfd_lightning.training.loggers import default_loggers, wants_default_loggers
+from dlfd_lightning.training.predicting import predict_loader
+from dlfd_lightning.training.shipped import report_shipped
 
 LIGHTNING_CKPT_NAMES = ("best", "last", "hpc", "registry")
 """Values of ``--ckpt_path`` that Lightning resolves itself rather than naming a file."""
@@ -150,6 +154,14 @@ class DLfDCLI(LightningCLI):
             default=False,
             help="after fit, score the best checkpoint on the validation and the test trials, beside the baselines",
         )
+        parser.add_argument(
+            "--online",
+            type=str,
+            default="none",
+            help="the online rule shipped with the model, its settings chosen on the validation trials after fit "
+            f"(with test_after_fit): one of {', '.join(ONLINE_KINDS)} (gate: toward last_command as the trial's "
+            "record falls behind; adapt: the correction re-weighted on the trial's record; adapt_gate: both)",
+        )
 
     def parse_arguments(self, parser: LightningArgumentParser, args: Any) -> None:
         """Parse, then read ``--ckpt_path`` once here, so a bad file is one clear message, not a traceback.
@@ -167,6 +179,9 @@ class DLfDCLI(LightningCLI):
             warnings.filterwarnings("ignore", message="LightningCLI's args parameter")
             super().parse_arguments(parser, args)
         subcommand = self.config.get("subcommand")
+        online = self.config[subcommand].get("online") if subcommand else None
+        if online is not None and online not in ONLINE_KINDS:
+            raise CheckpointError(f"--online {online!r}: give one of {', '.join(ONLINE_KINDS)}")
         ckpt_path = self.config[subcommand].get("ckpt_path") if subcommand else None
         if ckpt_path and str(ckpt_path).startswith(ZOO_PREFIX):
             raise CheckpointError(
@@ -224,9 +239,15 @@ class DLfDCLI(LightningCLI):
 
         Both tables are printed and written beside the logs (``val_metrics.json``, ``test_metrics.json``). A
         model with a band (KF-RMLP, an ensemble) first calibrates it on the validation trials and writes the
-        calibrated copy of the checkpoint (``<name>-calibrated.ckpt``), which the tables then score.
+        calibrated copy of the checkpoint (``<name>-calibrated.ckpt``), which the tables then score. With
+        ``--online KIND`` the online rule's settings are chosen on the validation trials too, kept in that copy,
+        and the shipped predictor (the model with its rule) is scored beside the model on both stages.
         """
-        if not self.config["fit"].get("test_after_fit"):
+        settings = self.config["fit"]
+        online = str(settings.get("online") or "none")
+        if not settings.get("test_after_fit"):
+            if online != "none":
+                rank_zero_info(f"--online {online} is chosen on the validation trials after fit: set test_after_fit")
             return
         callback = self.trainer.checkpoint_callback
         best = self._fitted_checkpoint or (getattr(callback, "best_model_path", "") if callback is not None else "")
@@ -236,11 +257,29 @@ class DLfDCLI(LightningCLI):
         if bands is not None:
             bands.fit_on_validation = True
             self.trainer.validate(model, datamodule=self.datamodule, ckpt_path=best or None, verbose=False)
-            if best:  # else (a fast_dev_run, say) the weights in memory are scored, calibrated in memory
-                best = str(write_calibrated_checkpoint(best, bands))
-                rank_zero_info(f"wrote {best}: the band calibrated on the validation trials")
+        elif online != "none" and best:
+            model.load_state_dict(read_checkpoint(best)["state_dict"])  # the rule is chosen for the weights scored
+        if online != "none":
+            rule = choose_online_rule(predict_loader(model, self.datamodule.val_dataloader()), online)
+            model.online_settings.store(rule)
+            rank_zero_info(f"online rule chosen on the validation trials: {rule.describe()}")
+        if best and (bands is not None or online != "none"):  # else (a fast_dev_run, say) scored in memory
+            parts = {"online_settings.": model.online_settings, **({"bands.": bands} if bands is not None else {})}
+            best = str(write_calibrated_checkpoint(best, parts))
+            rank_zero_info(f"wrote {best}: the band and the online rule chosen on the validation trials")
         self.trainer.validate(model, datamodule=self.datamodule, ckpt_path=best or None, verbose=False)
         self.trainer.test(model, datamodule=self.datamodule, ckpt_path=best or None, verbose=False)
+        self._report_shipped(model, ("val", "test"))
+
+    def after_test(self) -> None:
+        """A model with an online rule: its shipped row on the test trials, beside the model and the baselines."""
+        self._report_shipped(self.model, ("test",))
+
+    def _report_shipped(self, model: Any, stages: Sequence[str]) -> None:
+        if model.online_rule().kind == "none":
+            return
+        loaders = {"val": self.datamodule.val_dataloader, "test": self.datamodule.test_dataloader}
+        report_shipped(model, {stage: loaders[stage]() for stage in stages}, report_folder(self.trainer))
 
     def before_predict(self) -> None:
         """Write the predictions to ``<log dir>/predictions.csv`` unless a PredictionWriter is configured."""

@@ -256,7 +256,7 @@ def test_bands_after_loading_a_checkpoint_are_those_of_the_trained_filter(
     assert trained.bands is not None
     trained.bands.scale.fill_(2.0)
     trained.bands.calibrated.fill_(True)
-    calibrated = write_calibrated_checkpoint(tmp_path / "last.ckpt", trained.bands)
+    calibrated = write_calibrated_checkpoint(tmp_path / "last.ckpt", {"bands.": trained.bands})
     assert calibrated == tmp_path / "last-calibrated.ckpt"
     torch.testing.assert_close(stds(_task(dm), ckpt_path=str(calibrated)), 2 * live, rtol=1e-9, atol=0)
     torch.testing.assert_close(stds(_task(dm), ckpt_path=str(tmp_path / "last.ckpt")), live, rtol=1e-9, atol=0)

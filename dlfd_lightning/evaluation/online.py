@@ -1,0 +1,173 @@
+"""What a trained predictor does with a trial's own record as it runs: the rule shipped with the model.
+
+An :class:`OnlineRule` is one of :data:`ONLINE_KINDS`:
+
+- ``none``: the model's poses as they are;
+- ``gate``: the :class:`~dlfd_lightning.evaluation.online_gate.OnlineGate` toward ``last_command``;
+- ``adapt``: the :class:`~dlfd_lightning.evaluation.online_adapt.OnlineAdaptation` of the model's correction;
+- ``adapt_gate``: the adaptation, then a gate on the adapted forecasts' own record.
+
+Its settings are chosen on the validation trials (:func:`choose_online_rule`) when the model is fitted, and
+travel with it: in the checkpoint and the zoo entry (as the task's buffers), in an ONNX export's sidecar (as
+:meth:`OnlineRule.as_dict`). The same rule runs on whole trials (:meth:`OnlineRule.apply`: the tables, ``cv``,
+``predict``) and one sample at a time (:meth:`OnlineRule.record`: the policies), with equal poses. numpy alone.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Final
+
+import numpy as np
+
+from dlfd_lightning.evaluation.deferral import shrink_toward
+from dlfd_lightning.evaluation.online_adapt import AdaptationRecord, OnlineAdaptation, choose_adaptation
+from dlfd_lightning.evaluation.online_gate import OnlineGate, TrialRecord, choose_gate
+from dlfd_lightning.evaluation.out_of_fold import Predictions
+
+ONLINE_KINDS: Final = ("none", "gate", "adapt", "adapt_gate")
+"""The rules a fit can ship, in the order of their codes in a checkpoint."""
+REFERENCE: Final = "last_command"
+"""The baseline the rules fall back to and adapt around: the bar the model has to clear."""
+
+
+@dataclasses.dataclass(frozen=True)
+class OnlineRule:
+    """A trained predictor's online rule and its chosen settings.
+
+    Attributes:
+        kind: One of :data:`ONLINE_KINDS`.
+        gate: The gate (``gate`` and ``adapt_gate``), else None.
+        adaptation: The adaptation (``adapt`` and ``adapt_gate``), else None.
+    """
+
+    kind: str = "none"
+    gate: OnlineGate | None = None
+    adaptation: OnlineAdaptation | None = None
+
+    def __post_init__(self) -> None:
+        if self.kind not in ONLINE_KINDS:
+            raise ValueError(f"online must be one of {list(ONLINE_KINDS)}, got {self.kind!r}")
+        if ("gate" in self.kind) != (self.gate is not None) or ("adapt" in self.kind) != (self.adaptation is not None):
+            raise ValueError(f"an online rule {self.kind!r} needs exactly its own settings")
+        if self.gate is not None and self.adaptation is not None:
+            if len(self.gate.width) != len(self.adaptation.forgetting):
+                raise ValueError("an online rule's gate and adaptation cover different horizons")
+
+    @property
+    def horizon(self) -> int | None:
+        """The steps its settings cover (None for ``none``)."""
+        if self.gate is not None:
+            return len(self.gate.width)
+        return len(self.adaptation.forgetting) if self.adaptation is not None else None
+
+    def apply(self, pred: Predictions, model: str = "model", reference: str = REFERENCE) -> np.ndarray:
+        """(N, H, 7) the shipped poses of ``pred``'s windows (whole trials, any order), from each trial's record."""
+        pose = pred.poses[model]
+        if self.adaptation is not None:
+            pose = self.adaptation.apply(pred, model, reference)
+        if self.gate is not None:
+            pose = self.gate.apply(pred.with_pose("adapted", pose), "adapted", reference)
+        return pose
+
+    def record(self) -> OnlineRecord:
+        """A fresh trial's record, to run the rule one sample at a time."""
+        return OnlineRecord(self)
+
+    def as_dict(self) -> dict[str, Any]:
+        """The rule as plain data (JSON): the kind and each part's per-step settings."""
+        out: dict[str, Any] = {"kind": self.kind}
+        if self.gate is not None:
+            out["gate"] = {"width": list(self.gate.width), "warmup": list(self.gate.warmup)}
+        if self.adaptation is not None:
+            adaptation = self.adaptation
+            out["adaptation"] = {
+                "forgetting": list(adaptation.forgetting), "prior": list(adaptation.prior), "offset": adaptation.offset,
+            }  # fmt: skip
+        return out
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> OnlineRule:
+        """The rule :meth:`as_dict` wrote."""
+        gate, adaptation = data.get("gate"), data.get("adaptation")
+        return cls(
+            str(data.get("kind", "none")),
+            OnlineGate(tuple(float(w) for w in gate["width"]), tuple(int(w) for w in gate["warmup"])) if gate else None,
+            OnlineAdaptation(
+                tuple(float(v) for v in adaptation["forgetting"]),
+                tuple(float(v) for v in adaptation["prior"]),
+                bool(adaptation["offset"]),
+            )
+            if adaptation
+            else None,
+        )
+
+    def describe(self) -> str:
+        """One line for a user: the kind and its settings at steps 1, 10 and the last."""
+        if self.kind == "none":
+            return "none (the model's poses as they are)"
+        parts = [self.kind]
+        horizon = len(
+            (self.gate.width if self.gate else None) or (self.adaptation.forgetting if self.adaptation else ())
+        )
+        steps = sorted({1, min(10, horizon), horizon})
+        if self.adaptation is not None:
+            a = self.adaptation
+            settings = ", ".join(f"h{s} {a.forgetting[s - 1]:g}/{a.prior[s - 1]:g}" for s in steps)
+            parts.append(f"adaptation forgetting/prior {settings}" + (" with offset" if a.offset else ""))
+        if self.gate is not None:
+            g = self.gate
+            parts.append("gate width/warmup " + ", ".join(f"h{s} {g.width[s - 1]:g}/{g.warmup[s - 1]}" for s in steps))
+        return "; ".join(parts)
+
+
+class OnlineRecord:
+    """:meth:`OnlineRule.apply` one sample at a time: a trial's record for a controller.
+
+    At sample t: :meth:`command_sent` with ``f[t-1]`` (from t = 1 on), then :meth:`adjust` with window t's
+    (H, 7) model and baseline poses, which returns the shipped poses.
+    """
+
+    def __init__(self, rule: OnlineRule) -> None:
+        self.rule = rule
+        self._adapt = AdaptationRecord(rule.adaptation) if rule.adaptation is not None else None
+        self._gate = TrialRecord(rule.gate) if rule.gate is not None else None
+
+    def command_sent(self, command: np.ndarray) -> None:
+        """The command ``f[t-1]`` (7,), now known: the label of earlier forecasts."""
+        if self._adapt is not None:
+            self._adapt.command_sent(command)
+        if self._gate is not None:
+            self._gate.command_sent(command)
+
+    def adjust(self, model: np.ndarray, base: np.ndarray) -> np.ndarray:
+        """Window t's (H, 7) model and ``last_command`` poses -> its (H, 7) shipped poses."""
+        pose = np.asarray(model, dtype=np.float64)
+        if self._adapt is not None:
+            pose = self._adapt.adjust(pose, base)
+        if self._gate is not None:
+            share = self._gate.share()  # (H,) from the forecasts whose commands were sent
+            self._gate.forecast(pose, base)
+            pose = shrink_toward(pose[None], np.asarray(base, dtype=np.float64)[None], share[None])[0]
+        return pose
+
+
+def choose_online_rule(
+    pred: Predictions, kind: str, model: str = "model", reference: str = REFERENCE, worst_limit: float = 0.05
+) -> OnlineRule:
+    """The rule ``kind`` with its settings chosen on ``pred``'s trials (the validation trials), per step.
+
+    ``adapt_gate`` chooses the adaptation first, then the gate on the adapted forecasts.
+    """
+    if kind not in ONLINE_KINDS:
+        raise ValueError(f"online must be one of {list(ONLINE_KINDS)}, got {kind!r}")
+    adaptation = choose_adaptation(pred, model, reference, worst_limit) if "adapt" in kind else None
+    gated = pred
+    if adaptation is not None:
+        gated = pred.with_pose("adapted", adaptation.apply(pred, model, reference))
+    gate = (
+        choose_gate(gated, "adapted" if adaptation is not None else model, reference, worst_limit)
+        if "gate" in kind
+        else None
+    )
+    return OnlineRule(kind, gate, adaptation)
