@@ -22,6 +22,9 @@ from dlfd_lightning.apps.stream import Measurement, StreamingPolicy
 from dlfd_lightning.core import constants as K
 from dlfd_lightning.core.errors import CheckpointError, DatasetError
 from dlfd_lightning.data.reader import Trial, read_calibration, read_trial
+from dlfd_lightning.evaluation.online import OnlineRule
+from dlfd_lightning.evaluation.online_adapt import OnlineAdaptation
+from dlfd_lightning.evaluation.online_gate import OnlineGate
 from dlfd_lightning.io.checkpoints import load_task
 from dlfd_lightning.io.zoo import list_pretrained
 from dlfd_lightning.main import main
@@ -137,6 +140,25 @@ def test_a_banded_model_that_defers_exports_its_band_and_deferral(tiny_root: Pat
     bands.kappa.fill_(0.0)  # type: ignore[operator]
     undeferred, _, _ = _stream(Policy(task, calibration, encoder), trial, frames)
     assert np.abs(undeferred - want).max() > 1e-6  # the deferral acted, so the equality above tested it
+
+
+def test_an_export_carries_the_models_online_rule(quickstart_ckpt: Path, tiny_root: Path, tmp_path: Path) -> None:
+    """The rule a checkpoint ships is in policy.json, and the onnxruntime policy runs it as the torch one does."""
+    task = load_task(quickstart_ckpt)
+    rule = OnlineRule("adapt_gate", OnlineGate((0.2,), (3,)), OnlineAdaptation((0.9,), (2.0,), offset=True))
+    task.online_settings.store(rule)
+    out = export_onnx(task, tmp_path / "shipped", source="quickstart")
+    assert json.loads((out / META_FILE).read_text())["online"] == rule.as_dict()
+    trial = read_trial(tiny_root, 4, TINY_VIEWS)
+    frames = _frames(trial, TINY_VIEWS, len(trial.arm2_pose))
+    calibration = read_calibration(tiny_root, TINY_VIEWS)
+    onnx_policy = OnnxPolicy(out, calibration)
+    assert onnx_policy.online == rule
+    want, _, _ = _stream(Policy(task, calibration), trial, frames)
+    got, _, _ = _stream(onnx_policy, trial, frames)
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-5)
+    raw, _, _ = _stream(OnnxPolicy(out, calibration, online=OnlineRule()), trial, frames)
+    assert np.abs(raw - got).max() > 1e-6  # the rule acted, so the equality above tested it
 
 
 def test_the_sidecar_holds_what_the_graphs_do_not(exported: Path, quickstart_ckpt: Path) -> None:

@@ -35,6 +35,10 @@ def run(args: Sequence[str]) -> None:
         for key, value in vars(w).items():
             print(f"{key:<12} {value}")
         print(f"{'path':<12} {zoo.zoo_dir() / w.file}")
+        from dlfd_lightning.io.pretrained import load_pretrained
+
+        # what the entry ships besides its weights: the online rule every reader applies (see evaluation.online)
+        print(f"{'online':<12} {load_pretrained(ns.name).online_rule().describe()}")
     elif ns.action == "verify":
         for name in [ns.name] if ns.name else zoo.list_pretrained():
             print(f"{name}: ok, {zoo.verify(name)}")

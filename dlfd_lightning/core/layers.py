@@ -59,8 +59,9 @@ LAYERS: Final = (
         ("evaluation",),
         "How a prediction is judged: the paper's metrics (MAE, AE, MSE, E>0.01) and the position and rotation "
         "errors by horizon step and by trial, the three trivial baselines, confidence bands with their coverage "
-        "and calibration, the deferral and the trial-record gate toward a baseline, out-of-fold figures with their "
-        "paired bootstrap interval over trials, the text tables and the PNG plots.",
+        "and calibration, the deferral and the trial-record gate toward a baseline, the online adaptation of the "
+        "correction and the online rule a model ships with (both on whole trials and one sample at a time), "
+        "out-of-fold figures with their paired bootstrap interval over trials, the text tables and the PNG plots.",
     ),
     Layer(
         "data",
@@ -94,8 +95,9 @@ LAYERS: Final = (
     Layer(
         "training",
         ("training",),
-        "Training runs: the LightningCLI of `fit`, `validate`, `test` and `predict`, its callbacks, and "
-        "ensembles trained member by member and resumed.",
+        "Training runs: the LightningCLI of `fit`, `validate`, `test` and `predict`, its callbacks, "
+        "ensembles trained member by member and resumed, a loader's windows predicted whole, and the shipped "
+        "predictor's report (the model with the online rule its fit chose).",
     ),
     Layer(
         "apps",
