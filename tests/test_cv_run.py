@@ -5,6 +5,7 @@ Slow: every fold trains an encoder and a recurrent head through the real CLI.
 
 from __future__ import annotations
 
+import json
 import logging
 import shutil
 from pathlib import Path
@@ -163,3 +164,33 @@ def run_cv_args(args: list[str]) -> None:
     from dlfd_lightning.commands.cv import run
 
     run(args[1:])
+
+
+def test_a_forward_cv_trains_on_the_past_and_scores_the_rule_its_fits_ship(tiny_root: Path, tmp_path: Path) -> None:
+    recipe = yaml.safe_load((REPO / "configs" / "synthetic" / "gru.yaml").read_text())
+    recipe["online"] = "adapt_gate"  # every fold's fit chooses it on the fold's validation trials and keeps it
+    config = tmp_path / "gru_adapt_gate.yaml"
+    config.write_text(yaml.safe_dump(recipe))
+    out = tmp_path / "forward"
+    args = cv_args(tiny_root, out, "--scheme", "forward", "--first", "2", "--block", "2")
+    args[args.index("--config") + 1] = str(config)
+    main(args)
+    text = (out / "cv.md").read_text()
+    assert "Forward in time: trials 1-6" in text and "| 5-6 | shipped |" in text
+    for k, block in enumerate(([3, 4], [5, 6])):
+        run = yaml.safe_load((out / f"fold-{k}" / "model" / "config.yaml").read_text())
+        split = run["data"]["split"]
+        assert split["test_trials"] == block and max(split["train_trials"] + split["val_trials"]) < block[0]
+        assert split["val_trials"] == [block[0] - 1]  # the newest earlier trial validates
+        record = read_row(out, f"fold-{k}-model")
+        assert record is not None
+        rule = json.loads((out / "predictions" / f"fold-{k}-model-online.json").read_text())
+        assert rule["kind"] == "adapt_gate"
+    from dlfd_lightning.apps.cv_config import CrossValidation
+    from dlfd_lightning.apps.cv_report import collect
+
+    cv = CrossValidation(config={}, encoder=None, trials=tuple(TRIALS), folds=2, seed=0, val_trials=1, blank=False,
+                         out=out, source="x", scheme="forward", block=2, first=2)  # fmt: skip
+    pred = collect(cv).pred
+    # what the fits shipped is what cv chooses on the same validation windows: the adaptation, then the gate
+    np.testing.assert_allclose(pred.poses["shipped"], pred.poses["adapted_gated"], rtol=0, atol=1e-9)
