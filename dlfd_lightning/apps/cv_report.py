@@ -176,10 +176,11 @@ class Totals:
         return [n for n in self.sums if n in MODELS]
 
 
-def summary(totals: Totals, cover: tuple[np.ndarray, ...] | None, steps: Sequence[int]) -> list[dict[str, Any]]:
+def summary(totals: Totals, covers: Mapping[str, tuple[np.ndarray, ...]], steps: Sequence[int]) -> list[dict[str, Any]]:
     """One record per predictor and step: pooled error, change and its interval, worst trial, trials won, band.
 
-    ``cover`` is :func:`~dlfd_lightning.evaluation.out_of_fold.band_cover` of the model (None without a band).
+    ``covers``: predictor -> :func:`~dlfd_lightning.evaluation.out_of_fold.band_cover` of the model's band around
+    its poses (empty without a band).
     """
     trials, ref, counts = totals.trials, totals.sums[REFERENCE], totals.counts
     records = []
@@ -200,7 +201,8 @@ def summary(totals: Totals, cover: tuple[np.ndarray, ...] | None, steps: Sequenc
                 "worst_trial": int(trials[worst]),
                 "won": float(np.mean(per_trial[:, h] < 0)),
             }
-            if cover is not None and name == "model":
+            cover = covers.get(name)
+            if cover is not None:
                 record["cover"] = float(cover[0][h])
                 record["cover_lowest"] = float(cover[2][:, h].min())
                 record["cover_lowest_trial"] = int(cover[1][int(np.argmin(cover[2][:, h]))])
@@ -265,8 +267,12 @@ def write_report(cv: CrossValidation) -> str:
     pred, deferrals, gates, held = collected.pred, collected.deferrals, collected.gates, collected.held
     steps = cv_steps(pred.mask.shape[1])
     totals = Totals.of(pred)
-    cover = band_cover(pred) if pred.std is not None else None
-    records = summary(totals, cover, steps)
+    # the band is the model's: around each learnt predictor's poses, does it still cover?
+    covers = (
+        {n: band_cover(pred, n) for n in totals.models if not n.startswith("blank")} if pred.std is not None else {}
+    )
+    cover = covers.get("model")
+    records = summary(totals, covers, steps)
     models = totals.models
     trials_table = by_trial(totals, steps, [*models, REFERENCE])
     fold_of = {t: k for k, trials in held.items() for t in trials}
