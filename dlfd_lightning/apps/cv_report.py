@@ -43,6 +43,7 @@ from dlfd_lightning.evaluation.deferral import Deferral, choose_deferral
 from dlfd_lightning.evaluation.metrics import reported_steps
 from dlfd_lightning.evaluation.online import OnlineRule
 from dlfd_lightning.evaluation.online_adapt import OnlineAdaptation, choose_adaptation
+from dlfd_lightning.evaluation.online_band import choose_band
 from dlfd_lightning.evaluation.online_gate import OnlineGate, choose_gate
 from dlfd_lightning.evaluation.out_of_fold import (
     Predictions,
@@ -77,6 +78,8 @@ class Collected:
         held: fold -> its held-out trials.
         adaptations: (fold, predictor) -> the fold's
             :class:`~dlfd_lightning.evaluation.online_adapt.OnlineAdaptation` of ``adapted`` or ``adapted_offset``.
+        stds: predictor -> the (N, H, 7) band it sends where it re-scales the model's online
+            (:class:`~dlfd_lightning.evaluation.online_band.OnlineBand`): ``shipped``, ``adapted_gated``.
     """
 
     pred: Predictions
@@ -84,6 +87,7 @@ class Collected:
     gates: Mapping[int, OnlineGate]
     held: Mapping[int, list[int]]
     adaptations: Mapping[tuple[int, str], OnlineAdaptation]
+    stds: Mapping[str, np.ndarray]
 
 
 def collect(cv: CrossValidation) -> Collected:
@@ -93,6 +97,7 @@ def collect(cv: CrossValidation) -> Collected:
         DatasetError: If a fold has not been predicted, or its blanked run predicted other windows.
     """
     parts, deferrals, gates, held = [], {}, {}, {}
+    std_parts: dict[str, list[np.ndarray | None]] = {}
     adaptations: dict[tuple[int, str], OnlineAdaptation] = {}
     for fold, held_out in cv.held_out().items():
         held[fold] = held_out
@@ -109,9 +114,14 @@ def collect(cv: CrossValidation) -> Collected:
             val = val.with_pose(name, adaptation.apply(val, "model", REFERENCE))
         adapted_gate = choose_gate(val, "adapted", REFERENCE, WORST_LIMIT)
         test = test.with_pose("adapted_gated", adapted_gate.apply(test, "adapted", REFERENCE))
+        if test.std is not None:  # the band re-scaled online around the adapted, gated poses
+            val = val.with_pose("adapted_gated", adapted_gate.apply(val, "adapted", REFERENCE))
+            scale = choose_band(val, "adapted_gated").multipliers(test, "adapted_gated")  # (N, H)
+            std_parts.setdefault("adapted_gated", []).append(test.std * scale[..., None])
         shipped = shipped_rule(cv, fold)
         if shipped is not None:
             test = test.with_pose("shipped", shipped.apply(test, "model", REFERENCE))
+            std_parts.setdefault("shipped", []).append(shipped.band_std(test, test.poses["shipped"]))
         if cv.blank:
             blank = _load(cv, fold, "blank", "test")
             if not (np.array_equal(blank.trial, test.trial) and np.array_equal(blank.t, test.t)):
@@ -121,7 +131,12 @@ def collect(cv: CrossValidation) -> Collected:
             deferred = deferral.apply(blank.poses["model"], blank.poses[REFERENCE], blank.std)
             test = test.with_pose("blank_deferred", deferred)
         parts.append(test)
-    return Collected(concatenate(parts), deferrals, gates, held, adaptations)
+    stds = {
+        name: np.concatenate([std for std in found if std is not None])
+        for name, found in std_parts.items()
+        if len(found) == len(parts) and all(std is not None for std in found)
+    }
+    return Collected(concatenate(parts), deferrals, gates, held, adaptations, stds)
 
 
 def shipped_rule(cv: CrossValidation, fold: int) -> OnlineRule | None:

@@ -217,7 +217,7 @@ class StreamingPolicy:
         window = self.window()
         pose, std = self._predict(window)
         if self._record is not None:
-            pose = self._record.adjust(pose, last_command_baseline(window, self.spec.horizon))
+            pose, std = self._record.adjust(pose, last_command_baseline(window, self.spec.horizon), std)
         return Action(pose, std)
 
     def model_frames(self, frames: Mapping[str, np.ndarray]) -> np.ndarray:

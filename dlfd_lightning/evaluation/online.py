@@ -7,7 +7,9 @@ An :class:`OnlineRule` is one of :data:`ONLINE_KINDS`:
 - ``adapt``: the :class:`~dlfd_lightning.evaluation.online_adapt.OnlineAdaptation` of the model's correction;
 - ``adapt_gate``: the adaptation, then a gate on the adapted forecasts' own record.
 
-Its settings are chosen on the validation trials (:func:`choose_online_rule`) when the model is fitted, and
+A model with a band ships an :class:`~dlfd_lightning.evaluation.online_band.OnlineBand` with any of them: the
+band around the shipped poses re-scaled by its own misses on the trial. Its settings are chosen on the
+validation trials (:func:`choose_online_rule`) when the model is fitted, and
 travel with it: in the checkpoint and the zoo entry (as the task's buffers), in an ONNX export's sidecar (as
 :meth:`OnlineRule.as_dict`). The same rule runs on whole trials (:meth:`OnlineRule.apply`: the tables, ``cv``,
 ``predict``) and one sample at a time (:meth:`OnlineRule.record`: the policies), with equal poses. numpy alone.
@@ -22,6 +24,7 @@ import numpy as np
 
 from dlfd_lightning.evaluation.deferral import shrink_toward
 from dlfd_lightning.evaluation.online_adapt import AdaptationRecord, OnlineAdaptation, choose_adaptation
+from dlfd_lightning.evaluation.online_band import BandRecord, OnlineBand, choose_band
 from dlfd_lightning.evaluation.online_gate import OnlineGate, TrialRecord, choose_gate
 from dlfd_lightning.evaluation.out_of_fold import Predictions
 
@@ -39,20 +42,25 @@ class OnlineRule:
         kind: One of :data:`ONLINE_KINDS`.
         gate: The gate (``gate`` and ``adapt_gate``), else None.
         adaptation: The adaptation (``adapt`` and ``adapt_gate``), else None.
+        band: The online re-scaling of the band around the shipped poses (a model with a band), else None.
     """
 
     kind: str = "none"
     gate: OnlineGate | None = None
     adaptation: OnlineAdaptation | None = None
+    band: OnlineBand | None = None
 
     def __post_init__(self) -> None:
         if self.kind not in ONLINE_KINDS:
             raise ValueError(f"online must be one of {list(ONLINE_KINDS)}, got {self.kind!r}")
         if ("gate" in self.kind) != (self.gate is not None) or ("adapt" in self.kind) != (self.adaptation is not None):
             raise ValueError(f"an online rule {self.kind!r} needs exactly its own settings")
-        if self.gate is not None and self.adaptation is not None:
-            if len(self.gate.width) != len(self.adaptation.forgetting):
-                raise ValueError("an online rule's gate and adaptation cover different horizons")
+        if self.kind == "none" and self.band is not None:
+            raise ValueError("the online rule none keeps the band as it is")
+        lengths = {len(x) for x in (self.gate and self.gate.width, self.adaptation and self.adaptation.forgetting,
+                                    self.band and self.band.rate) if x}  # fmt: skip
+        if len(lengths) > 1:
+            raise ValueError("an online rule's parts cover different horizons")
 
     @property
     def horizon(self) -> int | None:
@@ -70,6 +78,13 @@ class OnlineRule:
             pose = self.gate.apply(pred.with_pose("adapted", pose), "adapted", reference)
         return pose
 
+    def band_std(self, pred: Predictions, pose: np.ndarray) -> np.ndarray | None:
+        """(N, H, 7) the std sent around the shipped ``pose`` (:meth:`apply`'s): ``pred.std``, re-scaled online."""
+        if self.band is None or pred.std is None:
+            return pred.std
+        scale = self.band.multipliers(pred.with_pose("shipped", pose), "shipped")  # (N, H)
+        return pred.std * scale[..., None]
+
     def record(self) -> OnlineRecord:
         """A fresh trial's record, to run the rule one sample at a time."""
         return OnlineRecord(self)
@@ -79,6 +94,8 @@ class OnlineRule:
         out: dict[str, Any] = {"kind": self.kind}
         if self.gate is not None:
             out["gate"] = {"width": list(self.gate.width), "warmup": list(self.gate.warmup)}
+        if self.band is not None:
+            out["band"] = {"rate": list(self.band.rate)}
         if self.adaptation is not None:
             adaptation = self.adaptation
             out["adaptation"] = {
@@ -89,7 +106,7 @@ class OnlineRule:
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> OnlineRule:
         """The rule :meth:`as_dict` wrote."""
-        gate, adaptation = data.get("gate"), data.get("adaptation")
+        gate, adaptation, band = data.get("gate"), data.get("adaptation"), data.get("band")
         return cls(
             str(data.get("kind", "none")),
             OnlineGate(tuple(float(w) for w in gate["width"]), tuple(int(w) for w in gate["warmup"])) if gate else None,
@@ -100,6 +117,7 @@ class OnlineRule:
             )
             if adaptation
             else None,
+            OnlineBand(tuple(float(v) for v in band["rate"])) if band else None,
         )
 
     def describe(self) -> str:
@@ -118,6 +136,8 @@ class OnlineRule:
         if self.gate is not None:
             g = self.gate
             parts.append("gate width/warmup " + ", ".join(f"h{s} {g.width[s - 1]:g}/{g.warmup[s - 1]}" for s in steps))
+        if self.band is not None:
+            parts.append("band rate " + ", ".join(f"h{s} {self.band.rate[s - 1]:g}" for s in steps))
         return "; ".join(parts)
 
 
@@ -132,6 +152,7 @@ class OnlineRecord:
         self.rule = rule
         self._adapt = AdaptationRecord(rule.adaptation) if rule.adaptation is not None else None
         self._gate = TrialRecord(rule.gate) if rule.gate is not None else None
+        self._band = BandRecord(rule.band) if rule.band is not None else None
 
     def command_sent(self, command: np.ndarray) -> None:
         """The command ``f[t-1]`` (7,), now known: the label of earlier forecasts."""
@@ -139,9 +160,13 @@ class OnlineRecord:
             self._adapt.command_sent(command)
         if self._gate is not None:
             self._gate.command_sent(command)
+        if self._band is not None:
+            self._band.command_sent(command)
 
-    def adjust(self, model: np.ndarray, base: np.ndarray) -> np.ndarray:
-        """Window t's (H, 7) model and ``last_command`` poses -> its (H, 7) shipped poses."""
+    def adjust(
+        self, model: np.ndarray, base: np.ndarray, std: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray | None]:
+        """Window t's (H, 7) model and ``last_command`` poses and std -> its (H, 7) shipped poses and std."""
         pose = np.asarray(model, dtype=np.float64)
         if self._adapt is not None:
             pose = self._adapt.adjust(pose, base)
@@ -149,7 +174,9 @@ class OnlineRecord:
             share = self._gate.share()  # (H,) from the forecasts whose commands were sent
             self._gate.forecast(pose, base)
             pose = shrink_toward(pose[None], np.asarray(base, dtype=np.float64)[None], share[None])[0]
-        return pose
+        if self._band is not None and std is not None:
+            std = self._band.adjust(pose, std)
+        return pose, std
 
 
 def choose_online_rule(
@@ -157,7 +184,8 @@ def choose_online_rule(
 ) -> OnlineRule:
     """The rule ``kind`` with its settings chosen on ``pred``'s trials (the validation trials), per step.
 
-    ``adapt_gate`` chooses the adaptation first, then the gate on the adapted forecasts.
+    ``adapt_gate`` chooses the adaptation first, then the gate on the adapted forecasts; a model with a band
+    (``pred.std``) then its :class:`~dlfd_lightning.evaluation.online_band.OnlineBand` around the shipped poses.
     """
     if kind not in ONLINE_KINDS:
         raise ValueError(f"online must be one of {list(ONLINE_KINDS)}, got {kind!r}")
@@ -170,4 +198,8 @@ def choose_online_rule(
         if "gate" in kind
         else None
     )
-    return OnlineRule(kind, gate, adaptation)
+    rule = OnlineRule(kind, gate, adaptation)
+    if kind == "none" or pred.std is None:
+        return rule
+    shipped = pred.with_pose("shipped", rule.apply(pred, model, reference))
+    return dataclasses.replace(rule, band=choose_band(shipped, "shipped"))

@@ -15,6 +15,7 @@ from torch import Tensor, nn
 
 from dlfd_lightning.evaluation.online import ONLINE_KINDS, OnlineRule
 from dlfd_lightning.evaluation.online_adapt import OnlineAdaptation
+from dlfd_lightning.evaluation.online_band import OnlineBand
 from dlfd_lightning.evaluation.online_gate import OnlineGate
 
 PREFIX = "online_settings."
@@ -34,6 +35,8 @@ class OnlineSettings(nn.Module):
     forgetting: Tensor
     prior: Tensor
     offset: Tensor
+    band_rate: Tensor
+    band: Tensor
 
     def __init__(self, horizon: int = 1) -> None:
         super().__init__()
@@ -43,13 +46,16 @@ class OnlineSettings(nn.Module):
         self.register_buffer("forgetting", torch.ones(horizon, dtype=torch.float64))
         self.register_buffer("prior", torch.ones(horizon, dtype=torch.float64))
         self.register_buffer("offset", torch.tensor(False))
+        self.register_buffer("band_rate", torch.zeros(horizon, dtype=torch.float64))
+        self.register_buffer("band", torch.tensor(False))
 
     def rule(self) -> OnlineRule:
         """The rule these buffers hold."""
         kind = ONLINE_KINDS[int(self.kind)]
         gate = OnlineGate(tuple(self.gate_width.tolist()), tuple(int(v) for v in self.gate_warmup.tolist()))
         adaptation = OnlineAdaptation(tuple(self.forgetting.tolist()), tuple(self.prior.tolist()), bool(self.offset))
-        return OnlineRule(kind, gate if "gate" in kind else None, adaptation if "adapt" in kind else None)
+        band = OnlineBand(tuple(self.band_rate.tolist())) if bool(self.band) else None
+        return OnlineRule(kind, gate if "gate" in kind else None, adaptation if "adapt" in kind else None, band)
 
     def store(self, rule: OnlineRule) -> None:
         """Keep ``rule`` (of this horizon) in the buffers."""
@@ -63,6 +69,9 @@ class OnlineSettings(nn.Module):
             self.forgetting.copy_(torch.tensor(rule.adaptation.forgetting, dtype=torch.float64))
             self.prior.copy_(torch.tensor(rule.adaptation.prior, dtype=torch.float64))
             self.offset.fill_(rule.adaptation.offset)
+        self.band.fill_(rule.band is not None)
+        if rule.band is not None:
+            self.band_rate.copy_(torch.tensor(rule.band.rate, dtype=torch.float64))
 
 
 def fill_missing(state: MutableMapping[str, Tensor], task: nn.Module) -> None:

@@ -61,9 +61,11 @@ class PredictionWriter(BasePredictionWriter):
         if arrays and rule is not None and rule.kind != "none":
             found = Predictions(
                 arrays[K.TRIAL], arrays[K.TIME], arrays[K.NEXT_POSE], arrays[K.TARGET_MASK].astype(bool),
-                {"model": arrays[K.PRED_POSE], "last_command": arrays[K.LAST_COMMAND]},
+                {"model": arrays[K.PRED_POSE], "last_command": arrays[K.LAST_COMMAND]}, arrays.get(K.PRED_STD),
             )  # fmt: skip
             arrays[K.PRED_POSE] = rule.apply(found)
+            if has_std:
+                arrays[K.PRED_STD] = rule.band_std(found, arrays[K.PRED_POSE])
             self.applied = rule.describe()
         rows: list[list[float | int]] = []
         for i in range(len(arrays.get(K.TRIAL, ()))):

@@ -8,6 +8,7 @@ position error, its change against ``last_command``, the worst trial), then per 
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from collections.abc import Iterable, Mapping
 from pathlib import Path
@@ -18,7 +19,7 @@ from lightning.pytorch.utilities import rank_zero_info
 
 from dlfd_lightning.evaluation.baselines import BASELINES
 from dlfd_lightning.evaluation.metrics import reported_steps
-from dlfd_lightning.evaluation.out_of_fold import Predictions, trial_sums
+from dlfd_lightning.evaluation.out_of_fold import Predictions, band_cover, trial_sums
 from dlfd_lightning.training.predicting import predict_loader
 
 REFERENCE = "last_command"
@@ -68,6 +69,9 @@ def format_shipped(table: Mapping[str, Any], title: str, rule: str) -> str:
             for m, s in zip(values["model"], values["shipped"], strict=True)
         )
         lines.append(f"{trial:<8}" + "".join(cells))
+    for step, band in table.get("band", {}).items():
+        lines.append(f"band around the shipped poses, {step}: {band['cover']:.1f}% covered (lowest trial "
+                     f"{band['lowest']:.1f}%, {band['lowest_trial']})")  # fmt: skip
     return "\n".join(lines)
 
 
@@ -80,6 +84,14 @@ def report_shipped(task: Any, loaders: Mapping[str, Any], folder: Path | None) -
         pred = predict_loader(task, loader)
         pred = pred.with_pose("shipped", rule.apply(pred))
         tables[stage] = shipped_table(pred, reported_steps(task.spec.horizon))
+        if pred.std is not None:  # the band sent with the shipped poses: its coverage pooled and per trial
+            shipped_band = dataclasses.replace(pred, std=rule.band_std(pred, pred.poses["shipped"]))
+            pooled, trials, per_trial = band_cover(shipped_band, "shipped")
+            tables[stage]["band"] = {
+                f"step {s}": {"cover": float(pooled[s - 1]), "lowest": float(per_trial[:, s - 1].min()),
+                              "lowest_trial": int(trials[np.argmin(per_trial[:, s - 1])])}
+                for s in tables[stage]["steps"]
+            }  # fmt: skip
         rank_zero_info(format_shipped(tables[stage], titles.get(stage, stage), rule.describe()))
         if folder is not None:
             (folder / f"{stage}_shipped.json").write_text(
