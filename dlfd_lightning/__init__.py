@@ -21,7 +21,7 @@ from typing import TYPE_CHECKING
 from dlfd_lightning.core import moved
 from dlfd_lightning.core.lazy import lazy_exports
 
-__version__ = "0.11.0"
+__version__ = "0.12.0"
 
 # public name -> the module that defines it
 _EXPORTS = {

@@ -62,3 +62,19 @@ def test_bad_resamples_are_refused() -> None:
         member_windows(WINDOW_TRIALS, "trials", 1)
     with pytest.raises(ValueError, match=r"^cannot draw a bootstrap resample from no trials$"):
         bootstrap_trials([], 1)
+
+
+def test_a_recency_half_life_draws_the_newest_trials_more() -> None:
+    trials = list(range(1, 41))
+    counts = np.zeros(41)
+    for seed in range(200):
+        np.add.at(counts, bootstrap_trials(trials, seed, recency=10.0), 1)
+    newest, older = counts[31:41].sum(), counts[21:31].sum()  # the 10 newest against the 10 before them
+    assert 1.6 < newest / older < 2.5  # ten trials older: half as often
+    assert counts[1:11].sum() < 0.2 * newest
+    uniform = np.zeros(41)
+    for seed in range(200):
+        np.add.at(uniform, bootstrap_trials(trials, seed), 1)
+    assert 0.8 < uniform[31:41].sum() / uniform[21:31].sum() < 1.25
+    with pytest.raises(ValueError, match="recency must be a positive half-life"):
+        bootstrap_trials(trials, 0, recency=0.0)

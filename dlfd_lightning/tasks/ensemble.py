@@ -71,9 +71,13 @@ class EnsembleTask(PoseTask):
             than the baseline where a setting allows it (:mod:`~dlfd_lightning.evaluation.deferral`), and
             predict with it from then on (tests, ``predict``, the streaming policy).
         spec: the data the members are built for (see :class:`PoseTask`; linked from the data).
+        recency: with ``bootstrap: trial``, favour the newest training trials: a trial this many trials older
+            than the newest is drawn half as often (None: every trial alike; see
+            :func:`~dlfd_lightning.data.bagging.bootstrap_trials`).
 
     Raises:
-        ValueError: For fewer than 1 member, an unknown bootstrap, or a member that is not a task.
+        ValueError: For fewer than 1 member, an unknown bootstrap, a recency that is not positive, or a member
+            that is not a task.
     """
 
     gives_band = True
@@ -87,6 +91,7 @@ class EnsembleTask(PoseTask):
         seed: int = 1,
         defer: bool = False,
         spec: SpecLike | None = None,
+        recency: float | None = None,
     ) -> None:
         member = _plain(member)  # the CLI may hand nested configs (the optimizer's) as jsonargparse Namespaces
         if "class_path" not in member:
@@ -100,6 +105,8 @@ class EnsembleTask(PoseTask):
             raise ValueError(f"an ensemble needs members >= 1, got {members}")
         if bootstrap not in BOOTSTRAPS:
             raise ValueError(f"bootstrap must be one of {list(BOOTSTRAPS)}, got {bootstrap!r}")
+        if recency is not None and recency <= 0:
+            raise ValueError(f"recency must be a positive half-life in trials, got {recency}")
         self.save_hyperparameters()
         optimizer = init_args.pop("optimizer", None)
         if isinstance(optimizer, dict):
@@ -133,6 +140,11 @@ class EnsembleTask(PoseTask):
     def member_seed(self, k: int) -> int:
         """The seed of member ``k`` (1-based): its resample's and its initial weights'."""
         return int(self.hparams["seed"]) + k - 1
+
+    def member_recency(self) -> float | None:
+        """The half-life in trials of the newest trials' extra weight in the resamples (None: none)."""
+        recency = self.hparams.get("recency")
+        return None if recency is None else float(recency)
 
     def member_bootstrap(self, k: int) -> str | None:
         """What member ``k`` resamples (see :func:`~dlfd_lightning.data.bagging.member_windows`); None: all data."""

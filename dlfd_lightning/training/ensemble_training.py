@@ -73,7 +73,9 @@ def train_ensemble(
                 member.load_state_dict(read_checkpoint(done, f"member {k}")["state_dict"])
                 log.info("member %d/%d: finished before, weights from %s", k, count, done)
                 continue
-            indices = member_windows(window_trials, ensemble.member_bootstrap(k), ensemble.member_seed(k))
+            indices = member_windows(
+                window_trials, ensemble.member_bootstrap(k), ensemble.member_seed(k), ensemble.member_recency()
+            )
             datamodule.resample_training(indices)
             drawn = sorted({int(t) for t in window_trials[indices]})
             log.info(
