@@ -95,3 +95,18 @@ def test_an_unknown_rule_is_refused_before_training(
         )
     assert "--online 'gates': give one of none, gate, adapt, adapt_gate" in capsys.readouterr().err
     assert not list(tmp_path.rglob("*.ckpt"))  # refused before anything was trained
+
+
+def test_a_model_to_deploy_trains_and_validates_on_every_trial(tiny_root: Path, tmp_path: Path) -> None:
+    """``test_trials: []`` is a split of its own: train and validate on every trial, no test table."""
+    split = ("--data.split.train_trials", "[1, 2, 3, 4]", "--data.split.val_trials", "[5, 6]")
+    split += ("--data.split.test_trials", "[]")
+    main(cli_args("fit", QUICKSTART, tiny_root, tmp_path, "deploy", *SHORT, *split, "--test_after_fit", "true",
+                  "--online", "gate"))  # fmt: skip
+    ckpt = next((tmp_path / "deploy").rglob("*-calibrated.ckpt"))
+    assert cast(PoseTask, load_task(ckpt)).online_rule().kind == "gate"
+    assert next((tmp_path / "deploy").rglob("val_shipped.json"))
+    assert not list((tmp_path / "deploy").rglob("test_metrics.json"))
+    with pytest.raises(SystemExit):  # any other empty split is still refused
+        main(cli_args("fit", QUICKSTART, tiny_root, tmp_path, "x", *SHORT, "--data.split.train_trials", "[1, 2]",
+                      "--data.split.val_trials", "[]", "--data.split.test_trials", "[3]"))  # fmt: skip

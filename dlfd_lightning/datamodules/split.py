@@ -32,8 +32,11 @@ def split_trials(
 def resolve_split(source: TrialSource, split: Split) -> tuple[list[int], list[int], list[int]]:
     """The (train, val, test) trials of ``split`` in ``source``: its explicit lists, else its seeded draw.
 
+    An explicit empty ``test_trials`` (``[]``) is kept: a model to deploy trains and validates on every trial,
+    and is scored out of fold by ``cv`` instead.
+
     Raises:
-        DatasetError: For a trial in two splits, a trial not under ``root``, or an empty split.
+        DatasetError: For a trial in two splits, a trial not under ``root``, or an empty split (but that one).
     """
     if split.train_trials is not None and split.val_trials is not None and split.test_trials is not None:
         train, val, test = (sorted(s) for s in (split.train_trials, split.val_trials, split.test_trials))
@@ -45,7 +48,8 @@ def resolve_split(source: TrialSource, split: Split) -> tuple[list[int], list[in
         pool = list(split.trials) if split.trials is not None else source.trials()
         source.check_trials(pool)
         train, val, test = split_trials(pool, split.test_fraction, split.val_fraction, split.seed)
+    no_test = split.test_trials is not None and not list(split.test_trials)
     for name, numbers in (("train", train), ("val", val), ("test", test)):
-        if not numbers:
+        if not numbers and not (name == "test" and no_test):
             raise DatasetError(f"the {name} split is empty; give more trials or change test_fraction/val_fraction")
     return train, val, test

@@ -268,8 +268,10 @@ class DLfDCLI(LightningCLI):
             best = str(write_calibrated_checkpoint(best, parts))
             rank_zero_info(f"wrote {best}: the band and the online rule chosen on the validation trials")
         self.trainer.validate(model, datamodule=self.datamodule, ckpt_path=best or None, verbose=False)
-        self.trainer.test(model, datamodule=self.datamodule, ckpt_path=best or None, verbose=False)
-        self._report_shipped(model, ("val", "test"))
+        tested = bool(getattr(self.datamodule, "splits", {}).get("test", True))  # a model to deploy may have none
+        if tested:
+            self.trainer.test(model, datamodule=self.datamodule, ckpt_path=best or None, verbose=False)
+        self._report_shipped(model, ("val", "test") if tested else ("val",))
 
     def after_test(self) -> None:
         """A model with an online rule: its shipped row on the test trials, beside the model and the baselines."""
