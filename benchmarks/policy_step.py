@@ -5,7 +5,8 @@ Runs a model over a real trial sample by sample, as the control loop would, thro
 of its export (written to a temporary folder first), on the same trial and the same threads. It times (a) one
 ``step`` with frames already decoded and resized to the model's size (uint8 arrays), and (b) decoding the
 sample's frame of every view from its mp4 plus the ``step`` that resizes it. Prints p50 and p99 of each and the
-step's p99 against its goal (torch 10 ms, onnxruntime 5 ms; frames arrive every 40 ms)::
+step's p99 against its goal (torch 5 ms, onnxruntime 1 ms; frames arrive every 40 ms), with the online rule the
+model ships (``--online none`` times the raw model)::
 
     python benchmarks/policy_step.py --from zoo:dense_ensemble_dlfd_p1 --root ../shared/d-lfd --trial 46
     python benchmarks/policy_step.py --from zoo:gru_dlfd_p1 --root ../shared/d-lfd --trial 46
@@ -34,8 +35,10 @@ from dlfd_lightning.apps.stream import Measurement, StreamingPolicy
 from dlfd_lightning.data.frames import FrameSpec, preprocess_frame
 from dlfd_lightning.data.reader import Trial, read_trial
 from dlfd_lightning.data.sources import open_source
+from dlfd_lightning.evaluation.online import OnlineRule
 
-GOAL_MS = {"torch": 10.0, "onnxruntime": 5.0}
+GOAL_MS = {"torch": 5.0, "onnxruntime": 1.0}
+"""Step p99 goals (frames arrive every 40 ms), with the model's online rule on."""
 
 
 def calibration_of(views: tuple[str, ...], root: Path) -> np.ndarray:
@@ -123,10 +126,15 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=torch.get_num_threads(), help="torch and onnxruntime threads")
     parser.add_argument("--repeats", type=int, default=3, help="passes over the trial per measurement")
     parser.add_argument("--backends", nargs="+", default=["torch", "onnxruntime"], choices=sorted(GOAL_MS))
+    parser.add_argument(
+        "--online", choices=("shipped", "none"), default="shipped", help="the model's own online rule, or none"
+    )
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
 
     task, encoder = load_model(args.source, args.encoder_ckpt)
+    if args.online == "none":
+        task.online_settings.store(OnlineRule())
     with tempfile.TemporaryDirectory() as tmp:
         policies: dict[str, StreamingPolicy] = {}
         if "torch" in args.backends:
@@ -151,13 +159,13 @@ def main() -> None:
     print(
         f"{args.source} ({type(task).__name__}): views {views}, window {spec.window}, image {list(spec.image_size)}, "
         f"horizon {spec.horizon}; trial {args.trial}, {args.repeats} x {len(trial.arm2_pose)} steps; "
-        f"{args.threads} threads; load average {load:.2f}"
+        f"{args.threads} threads; load average {load:.2f}\nonline rule: {task.online_rule().describe()}"
     )
     print(f"{'backend':<13}{'decode+step p50':>17}{'p99':>9}{'step p50':>11}{'p99':>9}   step p99 / goal")
     for backend, d50, d99, s50, s99, ratio in rows:
         print(
             f"{backend:<13}{d50:>14.2f} ms{d99:>6.2f} ms{s50:>8.2f} ms{s99:>6.2f} ms   "
-            f"{ratio:.2f} of {GOAL_MS[backend]:.0f} ms"
+            f"{ratio:.2f} of {GOAL_MS[backend]:g} ms"
         )
 
 
