@@ -16,6 +16,10 @@
 #   python -m dlfd_lightning fit --config configs/dlfd/best_history_ensemble.yaml --data.source.root ../shared/d-lfd
 seed_everything: 0
 test_after_fit: true
+# the online rule shipped with the model, chosen on the validation trials after fit and kept in the calibrated
+# checkpoint: the correction re-weighted on each trial's own record, then gated toward last_command, the band
+# re-scaled by its own misses (dlfd_lightning.evaluation.online; chosen on the forward folds, docs/cv/)
+online: adapt_gate
 trainer:
   max_epochs: 60
   accelerator: auto
