@@ -376,8 +376,8 @@ def test_the_report_from_the_folds_predictions(tmp_path: Path) -> None:
     lines = (tmp_path / "cv.csv").read_text().splitlines()
     # a pooled line per predictor and step, then each trial's of the models and last_command
     steps = len(cv_steps(H))
-    # model, deferred, gated, adapted, adapted_offset, adapted_gated; the three baselines
-    assert len(lines) == 1 + 9 * steps + 9 * 7 * steps
+    # model, deferred, gated, adapted, adapted_offset, adapted_gated, adapted_offset_gated; the three baselines
+    assert len(lines) == 1 + 10 * steps + 9 * 8 * steps
     assert "| 1 | gated |" in text and "gate width/warmup" in text
     assert (tmp_path / "cv_change_by_trial.png").stat().st_size > 1000
     assert (tmp_path / "cv_error_by_horizon.png").stat().st_size > 1000
@@ -431,5 +431,5 @@ def test_the_forward_report_shows_the_drift_by_trial_index(tmp_path: Path) -> No
     late = trial >= 9
     expected = sums[late, 0].sum() / ref[late, 0].sum() - 1.0
     assert f"| 9-12 | model | {100 * expected:+.1f}% (" in text
-    assert "| 5-8 | adapted |" in text and "| 9-12 | gated |" in text
+    assert "| 5-8 | adapted_offset_gated |" in text and "| 9-12 | gated |" in text
     assert (tmp_path / "cv_drift.png").stat().st_size > 1000

@@ -145,7 +145,8 @@ def test_a_banded_model_that_defers_exports_its_band_and_deferral(tiny_root: Pat
 def test_an_export_carries_the_models_online_rule(quickstart_ckpt: Path, tiny_root: Path, tmp_path: Path) -> None:
     """The rule a checkpoint ships is in policy.json, and the onnxruntime policy runs it as the torch one does."""
     task = load_task(quickstart_ckpt)
-    rule = OnlineRule("adapt_gate", OnlineGate((0.2,), (3,)), OnlineAdaptation((0.9,), (2.0,), offset=True))
+    adaptation = OnlineAdaptation((0.9,), (2.0,), offset=True)
+    rule = OnlineRule("adapt_offset_gate", OnlineGate((0.2,), (3,)), adaptation)
     task.online_settings.store(rule)
     out = export_onnx(task, tmp_path / "shipped", source="quickstart")
     assert json.loads((out / META_FILE).read_text())["online"] == rule.as_dict()

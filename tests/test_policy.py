@@ -146,8 +146,8 @@ RULES = {
     # step 1 soft (shares between 0 and 1), step 2 a switch after 2 known windows
     "gate": OnlineRule("gate", OnlineGate((5.0, 0.0), (0, 2))),
     "adapt": OnlineRule("adapt", None, OnlineAdaptation((0.9, 1.0), (2.0, 5.0))),
-    "adapt_gate": OnlineRule(
-        "adapt_gate", OnlineGate((5.0, 0.0), (0, 2)), OnlineAdaptation((0.9, 1.0), (2.0, 5.0), True)
+    "adapt_offset_gate": OnlineRule(
+        "adapt_offset_gate", OnlineGate((5.0, 0.0), (0, 2)), OnlineAdaptation((0.9, 1.0), (2.0, 5.0), True)
     ),
 }
 

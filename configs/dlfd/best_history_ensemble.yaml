@@ -17,9 +17,10 @@
 seed_everything: 0
 test_after_fit: true
 # the online rule shipped with the model, chosen on the validation trials after fit and kept in the calibrated
-# checkpoint: the correction re-weighted on each trial's own record, then gated toward last_command, the band
-# re-scaled by its own misses (dlfd_lightning.evaluation.online; chosen on the forward folds, docs/cv/)
-online: adapt_gate
+# checkpoint: the correction re-weighted and shifted on each trial's own record, then gated toward
+# last_command, the band re-scaled by its own misses (dlfd_lightning.evaluation.online; chosen on the forward
+# folds: docs/cv/best_history_ensemble-forward.md)
+online: adapt_offset_gate
 trainer:
   max_epochs: 60
   accelerator: auto

@@ -14,7 +14,7 @@ import numpy as np
 
 from dlfd_lightning.apps.runs import markdown_table
 
-DRIFT_PREDICTORS = ("shipped", "model", "gated", "adapted", "adapted_gated", "blank")
+DRIFT_PREDICTORS = ("shipped", "model", "gated", "adapted_gated", "adapted_offset_gated", "blank")
 """The predictors the drift table and plot show, where the report holds them."""
 
 

@@ -10,7 +10,8 @@ by the fold that held it out. Predictors:
   :class:`~dlfd_lightning.evaluation.online_gate.OnlineGate` each fold chose on its validation trials;
 - ``adapted``: the recipe's correction re-weighted online on each trial's own record by the
   :class:`~dlfd_lightning.evaluation.online_adapt.OnlineAdaptation` each fold chose on its validation trials;
-  ``adapted_offset`` with a steady offset learnt as well, ``adapted_gated`` the adapted recipe gated;
+  ``adapted_offset`` with a steady offset learnt as well, ``adapted_gated`` and ``adapted_offset_gated`` each
+  of them gated;
 - ``blank``: the recipe on blanked images (with ``--blank``), the images' ablation, and ``blank_deferred``;
 - ``shipped``: the recipe with the online rule its fit chose on the fold's validation trials and kept in its
   checkpoint (``online:`` in the recipe): what ``predict``, the policies and an export of that model send;
@@ -114,6 +115,8 @@ def collect(cv: CrossValidation) -> Collected:
             val = val.with_pose(name, adaptation.apply(val, "model", REFERENCE))
         adapted_gate = choose_gate(val, "adapted", REFERENCE, WORST_LIMIT)
         test = test.with_pose("adapted_gated", adapted_gate.apply(test, "adapted", REFERENCE))
+        offset_gate = choose_gate(val, "adapted_offset", REFERENCE, WORST_LIMIT)
+        test = test.with_pose("adapted_offset_gated", offset_gate.apply(test, "adapted_offset", REFERENCE))
         if test.std is not None:  # the band re-scaled online around the adapted, gated poses
             val = val.with_pose("adapted_gated", adapted_gate.apply(val, "adapted", REFERENCE))
             scale = choose_band(val, "adapted_gated").multipliers(test, "adapted_gated")  # (N, H)
@@ -154,7 +157,8 @@ def _load(cv: CrossValidation, fold: int, row: str, stage: str) -> Predictions:
 
 
 MODELS: Final = (
-    "shipped", "model", "deferred", "gated", "adapted", "adapted_offset", "adapted_gated", "blank", "blank_deferred",
+    "shipped", "model", "deferred", "gated", "adapted", "adapted_offset", "adapted_gated", "adapted_offset_gated",
+    "blank", "blank_deferred",
 )  # fmt: skip
 """The learned predictors a report can hold, in table order."""
 

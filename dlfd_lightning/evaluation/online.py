@@ -5,7 +5,8 @@ An :class:`OnlineRule` is one of :data:`ONLINE_KINDS`:
 - ``none``: the model's poses as they are;
 - ``gate``: the :class:`~dlfd_lightning.evaluation.online_gate.OnlineGate` toward ``last_command``;
 - ``adapt``: the :class:`~dlfd_lightning.evaluation.online_adapt.OnlineAdaptation` of the model's correction;
-- ``adapt_gate``: the adaptation, then a gate on the adapted forecasts' own record.
+- ``adapt_gate``: the adaptation, then a gate on the adapted forecasts' own record;
+- ``adapt_offset``, ``adapt_offset_gate``: the same with the adaptation's steady offset learnt too.
 
 A model with a band ships an :class:`~dlfd_lightning.evaluation.online_band.OnlineBand` with any of them: the
 band around the shipped poses re-scaled by its own misses on the trial. Its settings are chosen on the
@@ -28,8 +29,8 @@ from dlfd_lightning.evaluation.online_band import BandRecord, OnlineBand, choose
 from dlfd_lightning.evaluation.online_gate import OnlineGate, TrialRecord, choose_gate
 from dlfd_lightning.evaluation.out_of_fold import Predictions
 
-ONLINE_KINDS: Final = ("none", "gate", "adapt", "adapt_gate")
-"""The rules a fit can ship, in the order of their codes in a checkpoint."""
+ONLINE_KINDS: Final = ("none", "gate", "adapt", "adapt_gate", "adapt_offset", "adapt_offset_gate")
+"""The rules a fit can ship, in the order of their codes in a checkpoint (append only)."""
 REFERENCE: Final = "last_command"
 """The baseline the rules fall back to and adapt around: the bar the model has to clear."""
 
@@ -55,6 +56,8 @@ class OnlineRule:
             raise ValueError(f"online must be one of {list(ONLINE_KINDS)}, got {self.kind!r}")
         if ("gate" in self.kind) != (self.gate is not None) or ("adapt" in self.kind) != (self.adaptation is not None):
             raise ValueError(f"an online rule {self.kind!r} needs exactly its own settings")
+        if self.adaptation is not None and self.adaptation.offset != ("offset" in self.kind):
+            raise ValueError(f"an online rule {self.kind!r} learns an offset exactly when its kind says so")
         if self.kind == "none" and self.band is not None:
             raise ValueError("the online rule none keeps the band as it is")
         lengths = {len(x) for x in (self.gate and self.gate.width, self.adaptation and self.adaptation.forgetting,
@@ -189,7 +192,8 @@ def choose_online_rule(
     """
     if kind not in ONLINE_KINDS:
         raise ValueError(f"online must be one of {list(ONLINE_KINDS)}, got {kind!r}")
-    adaptation = choose_adaptation(pred, model, reference, worst_limit) if "adapt" in kind else None
+    offset = "offset" in kind
+    adaptation = choose_adaptation(pred, model, reference, worst_limit, offset) if "adapt" in kind else None
     gated = pred
     if adaptation is not None:
         gated = pred.with_pose("adapted", adaptation.apply(pred, model, reference))

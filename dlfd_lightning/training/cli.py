@@ -160,7 +160,8 @@ class DLfDCLI(LightningCLI):
             default="none",
             help="the online rule shipped with the model, its settings chosen on the validation trials after fit "
             f"(with test_after_fit): one of {', '.join(ONLINE_KINDS)} (gate: toward last_command as the trial's "
-            "record falls behind; adapt: the correction re-weighted on the trial's record; adapt_gate: both)",
+            "record falls behind; adapt: the correction re-weighted on the trial's record; adapt_offset: and shifted "
+            "by a steady offset; adapt_gate, adapt_offset_gate: then gated)",
         )
 
     def parse_arguments(self, parser: LightningArgumentParser, args: Any) -> None:
