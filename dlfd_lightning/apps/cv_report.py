@@ -119,8 +119,11 @@ def collect(cv: CrossValidation) -> Collected:
         test = test.with_pose("adapted_offset_gated", offset_gate.apply(test, "adapted_offset", REFERENCE))
         if test.std is not None:  # the band re-scaled online around the adapted, gated poses
             val = val.with_pose("adapted_gated", adapted_gate.apply(val, "adapted", REFERENCE))
-            scale = choose_band(val, "adapted_gated").multipliers(test, "adapted_gated")  # (N, H)
-            std_parts.setdefault("adapted_gated", []).append(test.std * scale[..., None])
+            val = val.with_pose("adapted_offset_gated", offset_gate.apply(val, "adapted_offset", REFERENCE))
+            for name in ("adapted_gated", "adapted_offset_gated"):
+                scale = choose_band(val, name).multipliers(test, name)  # (N, H)
+                std_parts.setdefault(name, []).append(test.std * scale[..., None])
+
         shipped = shipped_rule(cv, fold)
         if shipped is not None:
             test = test.with_pose("shipped", shipped.apply(test, "model", REFERENCE))
@@ -287,9 +290,8 @@ def write_report(cv: CrossValidation) -> str:
     steps = cv_steps(pred.mask.shape[1])
     totals = Totals.of(pred)
     # the band is the model's: around each learnt predictor's poses, does it still cover?
-    covers = (
-        {n: band_cover(pred, n) for n in totals.models if not n.startswith("blank")} if pred.std is not None else {}
-    )
+    banded = [n for n in totals.models if not n.startswith("blank")] if pred.std is not None else []
+    covers = {n: band_cover(dataclasses.replace(pred, std=collected.stds.get(n, pred.std)), n) for n in banded}
     cover = covers.get("model")
     records = summary(totals, covers, steps)
     models = totals.models

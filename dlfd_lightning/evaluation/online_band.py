@@ -9,8 +9,11 @@ the band's std by ``m``, updated with every known label as adaptive conformal in
     log m  <-  log m + rate * (missed - 0.05)          missed: the share of the label's 3 positions outside
 
 so a trial whose band misses more than 5% widens it, one that misses less narrows it; ``m`` starts at 1 with
-each trial. ``rate`` (0: the calibrated band unchanged) is chosen per step on trials the outer fold did not
-hold (:func:`choose_band`). numpy alone; :class:`BandRecord` is the same one sample at a time.
+each trial and stays within [1/4, 4]. A label is scored against the band as it is now (``m`` times the
+forecast's own std), not as it was sent: at step h the labels arrive h samples late, and scoring each against
+its older, narrower band would widen the band once for every forecast still in flight. ``rate`` (0: the
+calibrated band unchanged) is chosen per step on trials the outer fold did not hold (:func:`choose_band`).
+numpy alone; :class:`BandRecord` is the same one sample at a time.
 """
 
 from __future__ import annotations
@@ -29,6 +32,8 @@ MISS_RATE: Final = 0.05
 """The share of labels a 95% band may miss."""
 RATE_GRID: Final = (0.0, 0.01, 0.02, 0.05, 0.1, 0.2)
 """The step sizes :func:`choose_band` tries (per known label, on log m)."""
+LOG_LIMIT: Final = float(np.log(4.0))
+"""``|log m|`` stays below this: the band is at most 4 times narrower or wider than calibrated."""
 
 
 def missed(pose: np.ndarray, std: np.ndarray, true: np.ndarray) -> np.ndarray:
@@ -51,7 +56,7 @@ class OnlineBand:
         """(N, H) each window's multiplier of the std, from the labels known at its sample (``pred.std`` set).
 
         The band of window t surrounds ``model``'s poses with ``pred.std`` times the multiplier; each known label
-        is scored against the band that was sent with its forecast.
+        is scored against its forecast's std times the multiplier of the moment.
         """
         if pred.std is None:
             raise ValueError("OnlineBand needs the model's std (a model with a band)")
@@ -70,9 +75,9 @@ class OnlineBand:
                     known = int(np.searchsorted(times, t - h - 1, side="right"))
                     for j in range(counted[h], known):
                         if pred.mask[rows[j], h]:
-                            sent = pred.std[rows[j], h] * scale[rows[j], h]  # the band sent with that forecast
-                            miss = missed(pred.poses[model][rows[j], h], sent, pred.true[rows[j], h])
-                            log_m[h] += rate[h] * (miss - MISS_RATE)
+                            now = pred.std[rows[j], h] * np.exp(log_m[h])  # that forecast's band, as it is now
+                            miss = missed(pred.poses[model][rows[j], h], now, pred.true[rows[j], h])
+                            log_m[h] = np.clip(log_m[h] + rate[h] * (miss - MISS_RATE), -LOG_LIMIT, LOG_LIMIT)
                     counted[h] = max(counted[h], known)
                 scale[rows[i]] = np.exp(log_m)
         return scale
@@ -84,19 +89,20 @@ class BandRecord:
     def __init__(self, band: OnlineBand) -> None:
         self.rate = np.asarray(band.rate, dtype=float)  # (H,)
         self._log_m = np.zeros(len(self.rate))
-        # the last H windows' (H, 7) poses and (H, 7) stds as sent, newest last
+        # the last H windows' (H, 7) poses and (H, 7) own stds, newest last
         self._recent: deque[tuple[np.ndarray, np.ndarray]] = deque(maxlen=len(self.rate))
 
     def command_sent(self, command: np.ndarray) -> None:
         """The command ``f[t-1]`` (7,), now known: the label of window ``t - 1 - h`` at step ``h + 1``."""
         for h, (pose, std) in enumerate(reversed(self._recent)):  # windows t - 1, t - 2, ...
-            self._log_m[h] += self.rate[h] * (missed(pose[h], std[h], np.asarray(command)) - MISS_RATE)
+            miss = missed(pose[h], std[h] * np.exp(self._log_m[h]), np.asarray(command, dtype=np.float64))
+            self._log_m[h] = np.clip(self._log_m[h] + self.rate[h] * (miss - MISS_RATE), -LOG_LIMIT, LOG_LIMIT)
 
     def adjust(self, pose: np.ndarray, std: np.ndarray) -> np.ndarray:
         """Window t's (H, 7) poses and std -> the (H, 7) std sent with them; both kept for their labels."""
-        sent = np.asarray(std, dtype=np.float64) * np.exp(self._log_m)[:, None]
-        self._recent.append((np.asarray(pose, dtype=np.float64), sent))
-        return sent
+        own = np.asarray(std, dtype=np.float64)
+        self._recent.append((np.asarray(pose, dtype=np.float64), own))
+        return own * np.exp(self._log_m)[:, None]
 
 
 def choose_band(pred: Predictions, model: str = "model", rates: Sequence[float] = RATE_GRID) -> OnlineBand:
