@@ -190,20 +190,19 @@ REGISTRY: Final[dict[str, Weights]] = {
         ),
         Weights(
             name="dense_ensemble_dlfd_p1",
-            sha256="a100ec783bb5b5303ed31f84ab5078c9bef922b7d771b58d98675346e5583bcb",
+            sha256="70df431002c80f6df19747518d38ed0d9628460d2a136214bb14a0766364dcc0",
             task_class="dlfd_lightning.tasks.ensemble.EnsembleTask",
             views=("p1_left",),
             window=25,
             image_size=(61, 78),
             horizon=25,
-            data="d-lfd trials 1-40 (train, resampled per member), 41-45 (validation), 46-50 (test); "
-            "configs/dlfd/best_history_ensemble.yaml",
+            data="d-lfd trials 1-45 (train, resampled per member), 46-50 (validation: early stopping, the band, the "
+            "online rule adapt_offset_gate), no test split: scored out of fold by cv --scheme forward; "
+            "zoo/dense_ensemble_dlfd_p1/config.yaml",
             figures=pos_mm_figures(
                 (1, 10, 25),
-                val_model=(0.01225, 0.2173, 0.64468),
-                val_last_command=(0.012984, 0.26854, 0.87982),
-                test_model=(0.011169, 0.19962, 0.67531),
-                test_last_command=(0.011914, 0.23546, 0.92111),
+                val_model=(0.011046, 0.19636, 0.66192),
+                val_last_command=(0.011914, 0.23546, 0.92111),
             ),
             encoder="fcnn_dlfd_p1",
         ),

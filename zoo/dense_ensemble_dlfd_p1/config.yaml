@@ -1,17 +1,23 @@
-# The zoo entry dense_ensemble_dlfd_p1: configs/dlfd/best_history_ensemble.yaml (five dense heads over 1 s of
-# the features of the zoo entry fcnn_dlfd_p1's encoder and the state, bagged by trial; trials 1-40, validation
-# 41-45, test 46-50). Trained and exported with:
+# The zoo entry dense_ensemble_dlfd_p1: configs/dlfd/best_history_ensemble.yaml's recipe (its online rule
+# adapt_offset_gate included) trained to deploy, on every trial of the public release: 1-45 train (resampled
+# per member), the newest 46-50 validate (early stopping, the band, the online rule), no test split (its
+# out-of-fold figures come from cv --scheme forward: docs/cv/best_history_ensemble-forward.md).
 #
-#   python -m dlfd_lightning fit --config configs/dlfd/best_history_ensemble.yaml --data.source.root ../shared/d-lfd
-#   python -m dlfd_lightning zoo export OUT/ensemble/ensemble-calibrated.ckpt zoo/dense_ensemble_dlfd_p1
+#   python -m dlfd_lightning fit --config zoo/dense_ensemble_dlfd_p1/config.yaml
+#   python -m dlfd_lightning zoo export outputs/zoo/dense_ensemble_dlfd_p1/ensemble/ensemble-calibrated.ckpt zoo/dense_ensemble_dlfd_p1
 seed_everything: 0
 test_after_fit: true
+# the online rule shipped with the model, chosen on the validation trials after fit and kept in the calibrated
+# checkpoint: the correction re-weighted and shifted on each trial's own record, then gated toward
+# last_command, the band re-scaled by its own misses (dlfd_lightning.evaluation.online; chosen on the forward
+# folds: docs/cv/best_history_ensemble-forward.md)
+online: adapt_offset_gate
 trainer:
   max_epochs: 60
   accelerator: auto
   devices: 1
   log_every_n_steps: 20
-  default_root_dir: outputs/dlfd/best_history_ensemble
+  default_root_dir: outputs/zoo/dense_ensemble_dlfd_p1
   callbacks:
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint
       init_args:
@@ -57,9 +63,9 @@ data:
     views: [p1_left]
     sync: auto
   split:
-    train_trials: [1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, 16, 17, 18, 19, 20, 21, 22, 23, 24, 25, 26, 27, 28, 29, 30, 31, 32, 33, 34, 35, 36, 37, 38, 39, 40]
-    val_trials: [41, 42, 43, 44, 45]
-    test_trials: [46, 47, 48, 49, 50]
+    train_trials: [1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, 16, 17, 18, 19, 20, 21, 22, 23, 24, 25, 26, 27, 28, 29, 30, 31, 32, 33, 34, 35, 36, 37, 38, 39, 40, 41, 42, 43, 44, 45]
+    val_trials: [46, 47, 48, 49, 50]
+    test_trials: []
   frames:
     encoder_ckpt: zoo:fcnn_dlfd_p1
     image_size: [61, 78]
