@@ -29,7 +29,6 @@ by :func:`~dlfd_lightning.evaluation.deferral.choose_per_step`'s rule.
 from __future__ import annotations
 
 import dataclasses
-from collections import deque
 from collections.abc import Sequence
 from typing import Final
 
@@ -37,6 +36,7 @@ import numpy as np
 
 from dlfd_lightning.core.constants import POS_SLICE
 from dlfd_lightning.evaluation.deferral import candidate_changes, choose_per_step, shrink_toward
+from dlfd_lightning.evaluation.online_gate import RecentWindows
 from dlfd_lightning.evaluation.out_of_fold import Predictions
 
 FORGETTING_GRID: Final = (0.9, 0.95, 0.98, 0.99, 1.0)
@@ -155,19 +155,21 @@ class AdaptationRecord:
         self._gram = np.zeros((horizon, size, size))  # (H, P, P) forgetting-weighted Phi^T Phi
         self._moment = np.zeros((horizon, size))  # (H, P) Phi^T y
         self._count = np.zeros(horizon)  # (H,) forgetting-weighted number of known labels
-        # the last H windows' (H, 7) model and baseline poses, newest last: older ones have no label left to learn
-        self._recent: deque[tuple[np.ndarray, np.ndarray]] = deque(maxlen=horizon)
+        self._recent = RecentWindows(horizon)  # the last H windows' model and baseline poses
 
     def command_sent(self, command: np.ndarray) -> None:
         """The command ``f[t-1]`` (7,), now known: the label of window ``t - 1 - h`` at step ``h + 1``."""
-        for h, (model, base) in enumerate(reversed(self._recent)):  # windows t - 1, t - 2, ...
-            correction = model[h, POS_SLICE] - base[h, POS_SLICE]
-            target = np.asarray(command, dtype=np.float64)[POS_SLICE] - base[h, POS_SLICE]
-            gram, moment = _statistics(correction, target, self.adaptation.offset)
-            lam = self._forgetting[h]
-            self._gram[h] = lam * self._gram[h] + gram
-            self._moment[h] = lam * self._moment[h] + moment
-            self._count[h] = lam * self._count[h] + 1.0
+        if not self._recent:
+            return
+        model, base = self._recent.arriving()  # (R, 7) each: windows t - 1, t - 2, ... at steps 1, 2, ...
+        known = len(model)
+        correction = model[:, POS_SLICE] - base[:, POS_SLICE]  # (R, 3)
+        target = np.asarray(command, dtype=np.float64)[POS_SLICE] - base[:, POS_SLICE]
+        gram, moment = _statistics(correction, target, self.adaptation.offset)  # (R, P, P), (R, P)
+        lam = self._forgetting[:known]
+        self._gram[:known] = lam[:, None, None] * self._gram[:known] + gram
+        self._moment[:known] = lam[:, None] * self._moment[:known] + moment
+        self._count[:known] = lam * self._count[:known] + 1.0
 
     def theta(self) -> np.ndarray:
         """(H, P) the next forecast's ``(w, b)`` per step."""
@@ -177,7 +179,7 @@ class AdaptationRecord:
         """Window t's (H, 7) model and baseline poses -> its (H, 7) adapted poses; both kept for their labels."""
         model, base = np.asarray(model, dtype=np.float64), np.asarray(base, dtype=np.float64)
         pose = adapted_pose(model, base, self.theta())
-        self._recent.append((model, base))
+        self._recent.append(model, base)
         return pose
 
 

@@ -19,13 +19,13 @@ numpy alone; :class:`BandRecord` is the same one sample at a time.
 from __future__ import annotations
 
 import dataclasses
-from collections import deque
 from collections.abc import Sequence
 from typing import Final
 
 import numpy as np
 
 from dlfd_lightning.core.constants import POS_SLICE, Z95
+from dlfd_lightning.evaluation.online_gate import RecentWindows
 from dlfd_lightning.evaluation.out_of_fold import Predictions
 
 MISS_RATE: Final = 0.05
@@ -89,19 +89,23 @@ class BandRecord:
     def __init__(self, band: OnlineBand) -> None:
         self.rate = np.asarray(band.rate, dtype=float)  # (H,)
         self._log_m = np.zeros(len(self.rate))
-        # the last H windows' (H, 7) poses and (H, 7) own stds, newest last
-        self._recent: deque[tuple[np.ndarray, np.ndarray]] = deque(maxlen=len(self.rate))
+        self._recent = RecentWindows(len(self.rate))  # the last H windows' poses and own stds
 
     def command_sent(self, command: np.ndarray) -> None:
         """The command ``f[t-1]`` (7,), now known: the label of window ``t - 1 - h`` at step ``h + 1``."""
-        for h, (pose, std) in enumerate(reversed(self._recent)):  # windows t - 1, t - 2, ...
-            miss = missed(pose[h], std[h] * np.exp(self._log_m[h]), np.asarray(command, dtype=np.float64))
-            self._log_m[h] = np.clip(self._log_m[h] + self.rate[h] * (miss - MISS_RATE), -LOG_LIMIT, LOG_LIMIT)
+        if not self._recent:
+            return
+        pose, std = self._recent.arriving()  # (R, 7) each: windows t - 1, t - 2, ... at steps 1, 2, ...
+        known = len(pose)
+        now = std * np.exp(self._log_m[:known])[:, None]  # their bands as they are now
+        miss = missed(pose, now, np.asarray(command, dtype=np.float64))  # (R,)
+        step = self._log_m[:known] + self.rate[:known] * (miss - MISS_RATE)
+        self._log_m[:known] = np.clip(step, -LOG_LIMIT, LOG_LIMIT)
 
     def adjust(self, pose: np.ndarray, std: np.ndarray) -> np.ndarray:
         """Window t's (H, 7) poses and std -> the (H, 7) std sent with them; both kept for their labels."""
         own = np.asarray(std, dtype=np.float64)
-        self._recent.append((np.asarray(pose, dtype=np.float64), own))
+        self._recent.append(pose, own)
         return own * np.exp(self._log_m)[:, None]
 
 
