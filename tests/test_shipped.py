@@ -43,6 +43,7 @@ def _test_predictions(task: PoseTask, work: Path) -> Any:
     return predict_loader(task, dm.test_dataloader())
 
 
+@pytest.mark.slow  # end to end: a fit through the CLI
 def test_fit_keeps_the_rule_and_reports_the_shipped_predictor(shipped_fit: tuple[Path, Path], tiny_root: Path) -> None:
     ckpt, work = shipped_fit
     task = cast(PoseTask, load_task(ckpt))
@@ -67,6 +68,7 @@ def test_fit_keeps_the_rule_and_reports_the_shipped_predictor(shipped_fit: tuple
     assert (log_dir / "val_shipped.json").is_file()
 
 
+@pytest.mark.slow  # end to end: a fit and a predict through the CLI
 def test_predict_writes_the_shipped_poses(shipped_fit: tuple[Path, Path], tiny_root: Path, tmp_path: Path) -> None:
     ckpt, work = shipped_fit
     main(cli_args("predict", QUICKSTART, tiny_root, work, "pred", *SHORT, "--ckpt_path", str(ckpt)))
@@ -97,6 +99,7 @@ def test_an_unknown_rule_is_refused_before_training(
     assert not list(tmp_path.rglob("*.ckpt"))  # refused before anything was trained
 
 
+@pytest.mark.slow  # end to end: a fit through the CLI
 def test_a_model_to_deploy_trains_and_validates_on_every_trial(tiny_root: Path, tmp_path: Path) -> None:
     """``test_trials: []`` is a split of its own: train and validate on every trial, no test table."""
     split = ("--data.split.train_trials", "[1, 2, 3, 4]", "--data.split.val_trials", "[5, 6]")
