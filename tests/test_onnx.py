@@ -284,9 +284,14 @@ def test_every_zoo_entry_exports_and_steps_as_the_torch_policy_on_a_real_trial(
     onnx_policy = OnnxPolicy.from_export(out, root=real_root)
     frames = {view: all_frames[view] for view in torch_policy.spec.views}
     flips = range(1, REAL_SAMPLES, 4)  # the robot sends -q for both arms and the last command at these samples
-    want, want_std, batches = _stream(torch_policy, trial, frames)
-    batch = _batch_predict(torch_policy, batches)
-    np.testing.assert_allclose(batch[K.PRED_POSE].numpy(), want, rtol=0, atol=1e-5)
+    # batch predict is the raw model's: the stream without the entry's online rule gives it
+    raw_policy = Policy.from_pretrained(name, root=real_root, online=OnlineRule())
+    raw, raw_std, batches = _stream(raw_policy, trial, frames)
+    batch = _batch_predict(raw_policy, batches)
+    np.testing.assert_allclose(batch[K.PRED_POSE].numpy(), raw, rtol=0, atol=1e-5)
+    if raw_std is not None:
+        np.testing.assert_allclose(batch[K.PRED_STD].numpy(), raw_std, rtol=0, atol=1e-5)
+    want, want_std, _ = _stream(torch_policy, trial, frames)  # with the entry's own rule, as shipped
     for flip in ((), flips):
         got, got_std, _ = _stream(onnx_policy, trial, frames, flip)
         np.testing.assert_allclose(got, want, rtol=0, atol=1e-5, err_msg=f"{name}, flips {list(flip)}")
@@ -295,5 +300,4 @@ def test_every_zoo_entry_exports_and_steps_as_the_torch_policy_on_a_real_trial(
         assert (got_std is None) == (want_std is None) == (torch_policy.task.bands is None)
         if want_std is not None and got_std is not None and flipped_std is not None:
             np.testing.assert_allclose(got_std, want_std, rtol=0, atol=1e-5)
-            np.testing.assert_allclose(batch[K.PRED_STD].numpy(), want_std, rtol=0, atol=1e-5)
             assert want_std[..., 4:].min() > 0
