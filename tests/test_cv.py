@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from dlfd_lightning.apps.cv_compare import compare
 from dlfd_lightning.apps.cv_config import (
     CrossValidation,
     apply_overrides,
@@ -19,7 +20,7 @@ from dlfd_lightning.apps.cv_config import (
     predictions_path,
     read_fit_config,
 )
-from dlfd_lightning.apps.cv_report import collect, compare, cv_steps, write_report
+from dlfd_lightning.apps.cv_report import collect, cv_steps, write_report
 from dlfd_lightning.commands.cv import parse_trials
 from dlfd_lightning.core.errors import DatasetError
 from dlfd_lightning.datamodules.settings import flatten_settings

@@ -24,9 +24,7 @@ calibrated band's coverage pooled and on its lowest trial.
 
 from __future__ import annotations
 
-import csv
 import dataclasses
-import json
 import logging
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -34,129 +32,27 @@ from typing import Any, Final
 
 import numpy as np
 
-from dlfd_lightning.apps.cv_config import CrossValidation, predictions_path, rule_path
+from dlfd_lightning.apps.cv_collect import REFERENCE, WORST_LIMIT, collect
+from dlfd_lightning.apps.cv_config import CrossValidation
 from dlfd_lightning.apps.cv_drift import DRIFT_PREDICTORS, block_changes, drift_table, trial_blocks
 from dlfd_lightning.apps.runs import markdown_table, write_csv, write_text
-from dlfd_lightning.core.errors import DatasetError
 from dlfd_lightning.evaluation.baselines import BASELINES
 from dlfd_lightning.evaluation.cv_plots import plot_change_by_trial, plot_drift, plot_error_with_interval
-from dlfd_lightning.evaluation.deferral import Deferral, choose_deferral
 from dlfd_lightning.evaluation.metrics import reported_steps
-from dlfd_lightning.evaluation.online import OnlineRule
-from dlfd_lightning.evaluation.online_adapt import OnlineAdaptation, choose_adaptation
-from dlfd_lightning.evaluation.online_band import choose_band
-from dlfd_lightning.evaluation.online_gate import OnlineGate, choose_gate
 from dlfd_lightning.evaluation.out_of_fold import (
     Predictions,
     band_cover,
     bootstrap_ratio,
-    concatenate,
     trial_motion,
     trial_sums,
 )
 
 log = logging.getLogger(__name__)
 
-REFERENCE = "last_command"
-"""The baseline every change is measured against: the bar to clear."""
-WORST_LIMIT = 0.05
-"""How much worse than the baseline a trial may be (the deferral's constraint, the table's mark)."""
-
 
 def cv_steps(horizon: int) -> list[int]:
     """The steps the report shows: the usual ones, and 50 (2 s at 25 Hz) when the horizon reaches it."""
     return sorted(set(reported_steps(horizon)) | ({50} if horizon >= 50 else set()))
-
-
-@dataclasses.dataclass(frozen=True)
-class Collected:
-    """Every fold's held-out windows in one, and what each fold chose on its own validation trials.
-
-    Attributes:
-        pred: the out-of-fold predictions, with the ``deferred``, ``gated`` and (``--blank``) blanked poses.
-        deferrals: fold -> its :class:`~dlfd_lightning.evaluation.deferral.Deferral`.
-        gates: fold -> its :class:`~dlfd_lightning.evaluation.online_gate.OnlineGate`.
-        held: fold -> its held-out trials.
-        adaptations: (fold, predictor) -> the fold's
-            :class:`~dlfd_lightning.evaluation.online_adapt.OnlineAdaptation` of ``adapted`` or ``adapted_offset``.
-        stds: predictor -> the (N, H, 7) band it sends where it re-scales the model's online
-            (:class:`~dlfd_lightning.evaluation.online_band.OnlineBand`): ``shipped``, ``adapted_gated``.
-    """
-
-    pred: Predictions
-    deferrals: Mapping[int, Deferral]
-    gates: Mapping[int, OnlineGate]
-    held: Mapping[int, list[int]]
-    adaptations: Mapping[tuple[int, str], OnlineAdaptation]
-    stds: Mapping[str, np.ndarray]
-
-
-def collect(cv: CrossValidation) -> Collected:
-    """Every fold's held-out windows in one, with the deferred, gated and blanked predictors.
-
-    Raises:
-        DatasetError: If a fold has not been predicted, or its blanked run predicted other windows.
-    """
-    parts, deferrals, gates, held = [], {}, {}, {}
-    std_parts: dict[str, list[np.ndarray | None]] = {}
-    adaptations: dict[tuple[int, str], OnlineAdaptation] = {}
-    for fold, held_out in cv.held_out().items():
-        held[fold] = held_out
-        test = _load(cv, fold, "model", "test")
-        val = _load(cv, fold, "model", "val")
-        deferrals[fold] = choose_deferral(val, REFERENCE, WORST_LIMIT)
-        test = test.with_pose("deferred", deferrals[fold].apply(test.poses["model"], test.poses[REFERENCE], test.std))
-        gates[fold] = choose_gate(val, "model", REFERENCE, WORST_LIMIT)
-        test = test.with_pose("gated", gates[fold].apply(test, "model", REFERENCE))
-        for name, offset in (("adapted", False), ("adapted_offset", True)):
-            adaptation = choose_adaptation(val, "model", REFERENCE, WORST_LIMIT, offset=offset)
-            adaptations[fold, name] = adaptation
-            test = test.with_pose(name, adaptation.apply(test, "model", REFERENCE))
-            val = val.with_pose(name, adaptation.apply(val, "model", REFERENCE))
-        adapted_gate = choose_gate(val, "adapted", REFERENCE, WORST_LIMIT)
-        test = test.with_pose("adapted_gated", adapted_gate.apply(test, "adapted", REFERENCE))
-        offset_gate = choose_gate(val, "adapted_offset", REFERENCE, WORST_LIMIT)
-        test = test.with_pose("adapted_offset_gated", offset_gate.apply(test, "adapted_offset", REFERENCE))
-        if test.std is not None:  # the band re-scaled online around the adapted, gated poses
-            val = val.with_pose("adapted_gated", adapted_gate.apply(val, "adapted", REFERENCE))
-            val = val.with_pose("adapted_offset_gated", offset_gate.apply(val, "adapted_offset", REFERENCE))
-            for name in ("adapted_gated", "adapted_offset_gated"):
-                scale = choose_band(val, name).multipliers(test, name)  # (N, H)
-                std_parts.setdefault(name, []).append(test.std * scale[..., None])
-
-        shipped = shipped_rule(cv, fold)
-        if shipped is not None:
-            test = test.with_pose("shipped", shipped.apply(test, "model", REFERENCE))
-            std_parts.setdefault("shipped", []).append(shipped.band_std(test, test.poses["shipped"]))
-        if cv.blank:
-            blank = _load(cv, fold, "blank", "test")
-            if not (np.array_equal(blank.trial, test.trial) and np.array_equal(blank.t, test.t)):
-                raise DatasetError(f"fold {fold}: the blanked run predicted other windows than the model")
-            deferral = choose_deferral(_load(cv, fold, "blank", "val"), REFERENCE, WORST_LIMIT)
-            test = test.with_pose("blank", blank.poses["model"])
-            deferred = deferral.apply(blank.poses["model"], blank.poses[REFERENCE], blank.std)
-            test = test.with_pose("blank_deferred", deferred)
-        parts.append(test)
-    stds = {
-        name: np.concatenate([std for std in found if std is not None])
-        for name, found in std_parts.items()
-        if len(found) == len(parts) and all(std is not None for std in found)
-    }
-    return Collected(concatenate(parts), deferrals, gates, held, adaptations, stds)
-
-
-def shipped_rule(cv: CrossValidation, fold: int) -> OnlineRule | None:
-    """The online rule fold ``fold``'s fit chose and shipped in its checkpoint; None where it ships none."""
-    path = rule_path(cv.out, fold, "model")
-    rule = OnlineRule.from_dict(json.loads(path.read_text())) if path.is_file() else None
-    return rule if rule is not None and rule.kind != "none" else None
-
-
-def _load(cv: CrossValidation, fold: int, row: str, stage: str) -> Predictions:
-    path = predictions_path(cv.out, fold, row, stage)
-    if not path.is_file():
-        raise DatasetError(f"fold {fold}: {path} is missing: run the cross-validation to the end first")
-    return Predictions.load(path)
 
 
 MODELS: Final = (
@@ -472,35 +368,6 @@ def _plots(
     }
     title = f"{cv.source}: the change by trial index ({cv.scheme} folds)"
     plot_drift(totals.trials.tolist(), drift, pooled, blocks, steps, cv.out / "cv_drift.png", title, 100 * WORST_LIMIT)
-
-
-def compare(folders: Sequence[Path], steps: Sequence[int] = (1, 10, 25)) -> str:
-    """A Markdown table of several cross-validations (variants of a recipe) side by side, from their ``cv.csv``.
-
-    One line per folder and model predictor: the change against last_command at ``steps`` with the worst
-    trial's in brackets: the figure a knob is chosen by.
-
-    Raises:
-        DatasetError: For a folder without a finished report.
-    """
-    header = ["cv", "predictor", *(f"step {s}: change (worst trial)" for s in steps)]
-    rows = []
-    for folder in folders:
-        path = Path(folder) / "cv.csv"
-        if not path.is_file():
-            raise DatasetError(f"{path} is missing: run that cross-validation to the end first")
-        with path.open(newline="") as file:
-            pooled = [r for r in csv.DictReader(file) if r["trial"] == "all"]
-        for name in MODELS:
-            found = {int(r["step"]): r for r in pooled if r["predictor"] == name}
-            if not found:
-                continue
-            cells = [
-                f"{_pct(float(found[s]['change']))} ({_pct(float(found[s]['worst_change']))})" if s in found else ""
-                for s in steps
-            ]
-            rows.append([Path(folder).name, name, *cells])
-    return "\n".join(markdown_table(header, rows))
 
 
 def _ranges(numbers: Sequence[int]) -> str:

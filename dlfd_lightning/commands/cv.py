@@ -108,7 +108,7 @@ def run(args: Sequence[str]) -> None:
     parser.add_argument("--out", default=None, help="output folder (default outputs/cv/<config name>)")
     ns, rest = parser.parse_known_args(list(args))
     if ns.compare:
-        from dlfd_lightning.apps.cv_report import compare
+        from dlfd_lightning.apps.cv_compare import compare
 
         print(compare([Path(d) for d in ns.compare]))
         return
