@@ -5,7 +5,15 @@ Per frame (one per robot sample, the synchronised video frames):
 * ``observation.state`` (26): Arm 2's pose (qx, qy, qz, qw, x_mm, y_mm, z_mm) and 6 joints, then Arm 1's, each
   element named ``arm2.qx`` .. ``arm1.joint6`` (the names of LeRobot's own export of the shared fixture);
 * ``action`` (7): Arm 2's commanded pose, field f of Data.mat (``arm2.cmd.qx`` ..): the learning target;
-* ``observation.images.<view>``: the frames at the videos' own size, h264;
+
+  with ``state="commands"``, ``observation.state`` is instead the package's own recipe state (Arm 2's pose
+  change since the previous sample and the offsets of its last 3 commands from its pose, 28 values), and with
+  ``action="command_change"`` the action is the command's change ``f[t] - f[t-1]`` (``f[-1]`` the first pose,
+  as the last-command baseline takes it). A chunk of changes is summed onto the last command sent. Both are for
+  training other libraries' policies on what the package's models see; the package's own reader wants the
+  defaults;
+* ``observation.images.<view>``: the frames at the videos' own size (or ``image_size``, resized as the package
+  resizes its inputs), h264;
 * ``observation.meta.trial`` (the d-lfd trial number), ``.arm1_command`` (field e), ``.cross_px`` (g: the red
   cross in cameras 1-6, px of the 640x480 recording), ``.target_cam3`` (h, mm) and ``.calibration`` (each
   exported view's 24 values of ``calibrationData.csv``, constant over frames).
@@ -43,9 +51,10 @@ from dlfd_lightning.data.lerobot_layout import (
 )
 from dlfd_lightning.data.lerobot_writer import LeRobotWriter
 from dlfd_lightning.data.reader import Trial, read_trial
+from dlfd_lightning.data.state import last_commands, robot_state, state_fields
 from dlfd_lightning.data.sync import video_info
 
-__all__ = ["FPS", "ROBOT_TYPE", "TASK", "export_dlfd"]
+__all__ = ["ACTIONS", "FPS", "ROBOT_TYPE", "STATES", "TASK", "export_dlfd"]
 
 FPS: Final = 25
 ROBOT_TYPE: Final = "davinci_psm"
@@ -57,14 +66,31 @@ STATE_NAMES: Final = (
     *arm_names(1, JOINT_ELEMENTS),
 )
 
+COMMANDS_STATE: Final = state_fields(include_velocity=True, command_history=3, include_pose=False)
+"""``state="commands"``: the state of configs/dlfd/best_history.yaml (velocity, 3 command offsets)."""
+STATES: Final = ("robot", "commands")
+ACTIONS: Final = ("command", "command_change")
 
-def _features(views: Sequence[str], size: tuple[int, int]) -> dict[str, dict[str, Any]]:
+
+def _field_names(fields: Sequence[tuple[str, int]]) -> tuple[str, ...]:
+    """``arm2_velocity.qx`` .., ``arm2_command_offsets1.qx`` ..: one name per element of pose-sized fields."""
+    names: list[str] = []
+    for field, size in fields:
+        repeats = size // len(POSE_ELEMENTS)
+        for k in range(repeats):
+            prefix = field if repeats == 1 else f"{field}{k + 1}"
+            names += [f"{prefix}.{element}" for element in POSE_ELEMENTS]
+    return tuple(names)
+
+
+def _features(views: Sequence[str], size: tuple[int, int], state: str, action: str) -> dict[str, dict[str, Any]]:
     def vector(names: Sequence[str]) -> dict[str, Any]:
         return {"dtype": "float64", "shape": [len(names)], "names": list(names)}
 
+    infix = "cmd_change." if action == "command_change" else "cmd."
     features = {
-        STATE_KEY: vector(STATE_NAMES),
-        ACTION_KEY: vector(arm_names(2, POSE_ELEMENTS, "cmd.")),
+        STATE_KEY: vector(STATE_NAMES if state == "robot" else _field_names(COMMANDS_STATE)),
+        ACTION_KEY: vector(arm_names(2, POSE_ELEMENTS, infix)),
         **{IMAGES_PREFIX + v: {"dtype": "video", "shape": [size[0], size[1], 3], "names": None} for v in views},
         TRIAL_KEY: {"dtype": "int64", "shape": [1], "names": None},
         ARM1_COMMAND_KEY: vector(arm_names(1, POSE_ELEMENTS, "cmd.")),
@@ -75,8 +101,20 @@ def _features(views: Sequence[str], size: tuple[int, int]) -> dict[str, dict[str
     return features
 
 
+def _state_and_action(trial: Trial, state: str, action: str) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 26 or 28) the trial's ``observation.state`` and (N, 7) its ``action`` columns."""
+    if state == "robot":
+        observed = np.concatenate([trial.arm2_pose, trial.arm2_joints, trial.arm1_pose, trial.arm1_joints], axis=1)
+    else:
+        observed = robot_state(trial, COMMANDS_STATE)  # (N, 28)
+    command = trial.arm2_next
+    if action == "command_change":
+        command = command - last_commands(trial.arm2_pose, trial.arm2_next)  # f[t] - f[t-1]
+    return observed, command
+
+
 def _frames(trial: Trial, view: str, size: tuple[int, int]) -> Iterator[np.ndarray]:
-    """The trial's synchronised frames of ``view`` at the video's own size, (H, W, 3) uint8 RGB each."""
+    """The trial's synchronised frames of ``view`` at ``size`` (height, width), (H, W, 3) uint8 RGB each."""
     frames = decode_frames(trial.videos[view], trial.frame_index, FrameSpec(image_size=size))  # (N, 3, H, W)
     for frame in frames:
         yield frame.transpose(1, 2, 0)
@@ -88,6 +126,9 @@ def export_dlfd(
     views: Sequence[str] | None = None,
     trials: Sequence[int] | None = None,
     sync: str = "auto",
+    image_size: tuple[int, int] | None = None,
+    state: str = "robot",
+    action: str = "command",
     progress: bool = True,
 ) -> Path:
     """Write the trials of a d-lfd folder as a LeRobotDataset v3.0 at ``out`` (see the module's docstring).
@@ -98,6 +139,10 @@ def export_dlfd(
         views: Camera views to export (default: every view the first trial has a video of).
         trials: Trials to export, one episode each in this order (default: all).
         sync: Where the video sync offsets come from (see :func:`~dlfd_lightning.data.sync.resolve_sync`).
+        image_size: (height, width) to resize the frames to, both even (h264 in yuv420p); default the videos'
+            own size. A policy trained on the export then sees the frames the package's models see.
+        state: ``robot`` (both arms' poses and joints) or ``commands`` (the package's recipe state).
+        action: ``command`` (Arm 2's commanded pose) or ``command_change`` (its change since the last one).
         progress: Show a progress bar.
 
     Returns:
@@ -105,7 +150,14 @@ def export_dlfd(
 
     Raises:
         DatasetError: For a bad root, trial or view, videos of odd or unequal size, or an existing ``out``.
+        ValueError: For an ``image_size`` that is not two positive even numbers, or an unknown state or action.
     """
+    if state not in STATES or action not in ACTIONS:
+        raise ValueError(
+            f"state must be one of {list(STATES)} and action one of {list(ACTIONS)}, got {state!r}, {action!r}"
+        )
+    if image_size is not None and (len(image_size) != 2 or any(s <= 0 or s % 2 for s in image_size)):
+        raise ValueError(f"image_size must be (height, width), both positive and even for h264, got {image_size}")
     numbers = list(trials) if trials is not None else available_trials(root)
     check_trials(root, numbers)
     if not numbers:
@@ -115,23 +167,25 @@ def export_dlfd(
         views = [v for v in ALL_VIEWS if (folder / f"{v}.mp4").is_file()]
     views = list(views)
     first = read_trial(root, numbers[0], views, sync=sync)
-    size = video_info(first.videos[views[0]])[2]  # (height, width)
+    native = video_info(first.videos[views[0]])[2]  # (height, width)
+    size = (int(image_size[0]), int(image_size[1])) if image_size is not None else native
     if size[0] % 2 or size[1] % 2:
         raise DatasetError(f"{first.videos[views[0]]}: {size[1]}x{size[0]} px; h264 in yuv420p needs even sizes")
     calibration = read_calibration(root, views).reshape(-1)  # (V * 24,)
-    writer = LeRobotWriter(out, FPS, _features(views, size), TASK, ROBOT_TYPE)
+    writer = LeRobotWriter(out, FPS, _features(views, size, state, action), TASK, ROBOT_TYPE)
     try:
         for number in tqdm(numbers, desc=f"export {Path(out).name}", unit="trial", disable=not progress):
             trial = first if number == numbers[0] else read_trial(root, number, views, sync=sync)
             for view in views:
-                if video_info(trial.videos[view])[2] != size:
-                    raise DatasetError(f"{trial.videos[view]}: its frames are not {size[1]}x{size[0]} px as the others")
+                if video_info(trial.videos[view])[2] != native:
+                    raise DatasetError(
+                        f"{trial.videos[view]}: its frames are not {native[1]}x{native[0]} px as the others"
+                    )
             n = trial.num_samples
+            observed, command = _state_and_action(trial, state, action)
             columns = {
-                STATE_KEY: np.concatenate(
-                    [trial.arm2_pose, trial.arm2_joints, trial.arm1_pose, trial.arm1_joints], axis=1
-                ),  # (N, 26)
-                ACTION_KEY: trial.arm2_next,
+                STATE_KEY: observed,
+                ACTION_KEY: command,
                 TRIAL_KEY: np.full((n, 1), number),
                 ARM1_COMMAND_KEY: trial.arm1_next,
                 CROSS_KEY: trial.cross_px.reshape(n, 12),

@@ -39,6 +39,19 @@ def run(args: Sequence[str]) -> None:
     lerobot.add_argument("--views", nargs="+", help="camera views to export (default: every view of the first trial)")
     lerobot.add_argument("--trials", type=_ints, help="trials to export, e.g. 1-40,45 (default: all)")
     lerobot.add_argument("--sync", default="auto", help="where the video sync offsets come from (default auto)")
+    lerobot.add_argument(
+        "--image_size", type=int, nargs=2, metavar=("HEIGHT", "WIDTH"),
+        help="resize the frames to HEIGHT x WIDTH px, both even (default: the videos' own size)",
+    )  # fmt: skip
+    lerobot.add_argument(
+        "--state", choices=["robot", "commands"], default="robot",
+        help="observation.state: both arms' poses and joints (robot, the default: what the package reads back) or "
+        "the package's recipe state, Arm 2's velocity and its last 3 commands' offsets (commands)",
+    )  # fmt: skip
+    lerobot.add_argument(
+        "--action", choices=["command", "command_change"], default="command",
+        help="action: Arm 2's commanded pose (command, the default) or its change since the last command",
+    )  # fmt: skip
     onnx = formats.add_parser(
         "onnx",
         help="a zoo entry or task checkpoint as ONNX graphs that onnxruntime runs without torch",
@@ -63,5 +76,14 @@ def run(args: Sequence[str]) -> None:
 
     from dlfd_lightning.apps.lerobot_export import export_dlfd
 
-    out = export_dlfd(ns.root, ns.out, views=ns.views, trials=ns.trials, sync=ns.sync)
+    out = export_dlfd(
+        ns.root,
+        ns.out,
+        views=ns.views,
+        trials=ns.trials,
+        sync=ns.sync,
+        image_size=ns.image_size,
+        state=ns.state,
+        action=ns.action,
+    )
     print(f"wrote {out}")

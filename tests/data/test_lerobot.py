@@ -15,7 +15,7 @@ from lerobot_helpers import POSITION_MAPPING, position_dataset, to_v21
 
 from dlfd_lightning.apps.lerobot_export import export_dlfd
 from dlfd_lightning.core.errors import DatasetError
-from dlfd_lightning.data.frames import FrameSpec, decode_frames, decode_frames_pyav
+from dlfd_lightning.data.frames import FrameSpec, decode_frames, decode_frames_pyav, preprocess_frame
 from dlfd_lightning.data.lerobot_reader import LeRobotFeatures, LeRobotSource
 from dlfd_lightning.data.reader import KINEMATICS, Trial, read_trial
 from dlfd_lightning.data.sources import open_source
@@ -280,3 +280,79 @@ def test_the_readme_mapping_reads_a_position_dataset(tmp_path: Path) -> None:
     assert mapping == POSITION_MAPPING
     trial = LeRobotSource(position_dataset(tmp_path / "other"), mapping).read(1, config["data"]["source"]["views"])
     assert trial.num_samples == 12 and set(trial.videos) == {"top"}
+
+
+LEROBOT_TOLERANCE_S = 1e-4
+"""LeRobotDataset's default ``tolerance_s``: how far a decoded frame's time may lie from the row's timestamp."""
+
+
+def _decoded_with_times(path: Path) -> tuple[np.ndarray, list[np.ndarray]]:
+    """Every frame of an mp4 in decode order, and its presentation time in seconds."""
+    with av.open(str(path)) as container:
+        decoded = [(float(f.time), f.to_ndarray(format="rgb24")) for f in container.decode(video=0)]
+    return np.array([t for t, _ in decoded]), [rgb for _, rgb in decoded]
+
+
+def test_every_row_decoded_by_its_timestamp_as_lerobot_does_is_the_frame_written(
+    tiny_root: Path, tiny_lerobot: Path
+) -> None:
+    # LeRobot (v3.0) finds row r's frame at the episode's from_timestamp + r's timestamp, the nearest decoded
+    # frame within tolerance_s; not by index. A timestamp column or from_timestamp off by a frame, or frame
+    # times that drift, serve a neighbouring frame that index-based reading would not notice.
+    info = json.loads((tiny_lerobot / "meta" / "info.json").read_text())
+    episodes = pq.read_table(tiny_lerobot / "meta" / "episodes" / "chunk-000" / "file-000.parquet").to_pylist()
+    data = pq.read_table(tiny_lerobot / "data" / "chunk-000" / "file-000.parquet").to_pydict()
+    assert len(episodes) == 6
+    for view in VIEWS:
+        key = f"observation.images.{view}"
+        times, frames = _decoded_with_times(
+            tiny_lerobot / info["video_path"].format(video_key=key, chunk_index=0, file_index=0)
+        )
+        for episode in episodes:
+            rows = [i for i, e in enumerate(data["episode_index"]) if e == episode["episode_index"]]
+            query = episode[f"videos/{key}/from_timestamp"] + np.array([data["timestamp"][i] for i in rows])
+            distance = np.abs(times[None, :] - query[:, None])  # (rows, frames)
+            nearest = distance.argmin(axis=1)
+            assert distance[np.arange(len(rows)), nearest].max() < LEROBOT_TOLERANCE_S, episode["episode_index"]
+            picked = np.stack([frames[k] for k in nearest])  # (N, H, W, 3) as LeRobot would serve them
+            ours = np.zeros((len(picked), 3, *SPEC.image_size), dtype=np.uint8)
+            for k, rgb in enumerate(picked):
+                preprocess_frame(np.ascontiguousarray(rgb[:, :, ::-1]), SPEC, ours[k])  # as the cache resizes
+            number = int(data["observation.meta.trial"][rows[0]])
+            original = read_trial(tiny_root, number, VIEWS)
+            reference = decode_frames(original.videos[view], original.frame_index, SPEC).astype(np.int64)
+            _assert_frames_match(ours.astype(np.int64), reference, EXPORT_TOLERANCE)
+
+
+def test_the_recipe_state_and_command_change_export_for_other_policies(tiny_root: Path, tmp_path: Path) -> None:
+    from dlfd_lightning.apps.lerobot_export import COMMANDS_STATE
+    from dlfd_lightning.data.state import robot_state
+
+    out = export_dlfd(
+        tiny_root, tmp_path / "recipe", views=["p1_left"], trials=[2, 4], image_size=(24, 32), state="commands",
+        action="command_change", progress=False,
+    )  # fmt: skip
+    info = json.loads((out / "meta" / "info.json").read_text())
+    assert info["features"]["observation.state"]["shape"] == [28]
+    assert info["features"]["observation.images.p1_left"]["shape"][:2] == [24, 32]
+    data = pq.read_table(out / "data" / "chunk-000" / "file-000.parquet").to_pydict()
+    state, change = np.array(data["observation.state"]), np.array(data["action"])
+    first = read_trial(tiny_root, 2)
+    n = first.num_samples
+    np.testing.assert_array_equal(state[:n], robot_state(first, COMMANDS_STATE))
+    # the change summed onto the previous command is the command: a chunk of changes re-assembles the poses
+    previous = np.vstack([first.arm2_pose[:1], first.arm2_next[:-1]])
+    np.testing.assert_allclose(previous + change[:n], first.arm2_next, atol=1e-12)
+    with av.open(str(out / "videos" / "observation.images.p1_left" / "chunk-000" / "file-000.mp4")) as container:
+        assert (container.streams.video[0].height, container.streams.video[0].width) == (24, 32)
+    with pytest.raises(DatasetError, match=r"arm2\.qx"):  # the package reads back its own layout only
+        LeRobotSource(out)
+
+
+def test_an_odd_or_unknown_export_setting_is_refused_before_anything_is_written(
+    tiny_root: Path, tmp_path: Path
+) -> None:
+    for kwargs, message in (({"image_size": (25, 32)}, "even"), ({"state": "joints"}, "state must be one of")):
+        with pytest.raises(ValueError, match=message):
+            export_dlfd(tiny_root, tmp_path / "bad", trials=[1], progress=False, **kwargs)  # type: ignore[arg-type]
+        assert not (tmp_path / "bad").exists()
