@@ -27,7 +27,7 @@ LIGHTNING_SUBCOMMANDS = {
 SUBCOMMANDS = {
     "synth": "write a synthetic needle-insertion dataset in the d-lfd layout",
     "features": "build the frame and feature caches of a fit config, then stop",
-    "export": "write a dataset in another format: export lerobot (a LeRobotDataset v3.0)",
+    "export": "write a dataset or a model in another format",
     "convert": "rewrite a checkpoint of an older format in the current one",
     "plot": "draw the error against horizon of several runs in one PNG",
     "zoo": "list, show, verify or export the model zoo's entries",
@@ -37,6 +37,20 @@ SUBCOMMANDS = {
 }
 """The package's own subcommands: ``dlfd_lightning.commands.<name>.run(args)``."""
 
+VERBS = {
+    "export": {
+        "lerobot": "a d-lfd folder as a LeRobotDataset v3.0",
+        "onnx": "a model as ONNX graphs that onnxruntime steps without torch",
+    },
+    "zoo": {
+        "list": "one line per entry",
+        "show": "what the registry records of an entry, its online rule included",
+        "verify": "check every entry's (or one's) sha256",
+        "export": "write a task checkpoint as a zoo entry's weights",
+    },
+}
+"""The sub-verbs of the subcommands that have them, listed under them in the top-level help."""
+
 
 def usage() -> str:
     """The top-level help: every subcommand with one line."""
@@ -45,7 +59,12 @@ def usage() -> str:
     lines += ["Training and evaluation (LightningCLI):"]
     lines += [f"  {name:<{width}}{text}" for name, text in LIGHTNING_SUBCOMMANDS.items()]
     lines += ["", "Data, models and experiments:"]
-    lines += [f"  {name:<{width}}{text}" for name, text in SUBCOMMANDS.items()]
+    for name, text in SUBCOMMANDS.items():
+        lines.append(f"  {name:<{width}}{text}")
+        verbs = VERBS.get(name, {})
+        verb_width = max(map(len, verbs), default=0) + 2
+        lines += [f"      {name} {verb:<{verb_width}}{help_}" for verb, help_ in verbs.items()]
+    lines += ["", f"  --version  print the package's version ({PROG} --version)"]
     return "\n".join(lines)
 
 
@@ -86,6 +105,11 @@ def main(args: Sequence[str] | None = None) -> None:
     _print_package_logs()
     if not argv or argv[0] in ("-h", "--help"):
         print(usage())
+        return
+    if argv[0] in ("-V", "--version"):
+        from dlfd_lightning import __version__
+
+        print(f"dlfd_lightning {__version__}")
         return
     try:
         if argv[0] in SUBCOMMANDS:

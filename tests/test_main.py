@@ -13,7 +13,7 @@ from helpers import QUICKSTART, cli_args, make_datamodule
 
 from dlfd_lightning.core import constants as K
 from dlfd_lightning.io.format import CHECKPOINT_FORMAT
-from dlfd_lightning.main import LIGHTNING_SUBCOMMANDS, SUBCOMMANDS, main
+from dlfd_lightning.main import LIGHTNING_SUBCOMMANDS, SUBCOMMANDS, VERBS, main
 from dlfd_lightning.tasks.regression import CNNRegressionTask
 from dlfd_lightning.training.cli import build_cli
 
@@ -29,7 +29,8 @@ def test_help_runs_as_a_module_and_lists_every_subcommand() -> None:
     out = subprocess.run(
         [sys.executable, "-m", "dlfd_lightning", "--help"], capture_output=True, text=True, check=True, cwd=REPO
     )
-    listed = [line.split()[0] for line in out.stdout.splitlines() if line.startswith("  ")]
+    lines = out.stdout.splitlines()
+    listed = [line.split()[0] for line in lines if line.startswith("  ") and line[2] != " " and line[2:4] != "--"]
     assert listed == [*LIGHTNING_SUBCOMMANDS, *SUBCOMMANDS]
     assert "__main__" not in out.stdout and out.stderr == ""
     for sub in SUBCOMMANDS:  # every one answers its own --help, under the package's name
@@ -49,6 +50,23 @@ def test_a_fit_from_the_shell_prints_each_line_once(tiny_root: Path, tmp_path: P
     assert printed.count("test trials: paper metrics") == 1
     assert printed.count("writing") <= 1 and "INFO: " not in printed
     assert "LightningCLI's args parameter" not in printed
+
+
+def test_the_help_lists_every_sub_verb_and_the_version_prints(capsys: pytest.CaptureFixture[str]) -> None:
+    from dlfd_lightning import __version__
+    from dlfd_lightning.commands import export, zoo
+
+    main(["--help"])
+    listed = [line.split()[:2] for line in capsys.readouterr().out.splitlines() if line.startswith("      ")]
+    assert listed == [[sub, verb] for sub, verbs in VERBS.items() for verb in verbs]
+    for sub, module in (("export", export), ("zoo", zoo)):  # each listed verb is one its parser takes
+        for verb in VERBS[sub]:
+            with pytest.raises(SystemExit) as exit_:
+                module.run([verb, "--help"])
+            assert exit_.value.code == 0, (sub, verb)
+            assert f"{sub} {verb}" in capsys.readouterr().out
+    main(["--version"])
+    assert capsys.readouterr().out == f"dlfd_lightning {__version__}\n"
 
 
 def test_an_unknown_subcommand_lists_the_known_ones(capsys: pytest.CaptureFixture[str]) -> None:
