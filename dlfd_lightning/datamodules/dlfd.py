@@ -45,6 +45,9 @@ __all__ = ["CALIBRATION_DIM", "DLfDDataModule", "default_cache_dir", "split_tria
 
 log = logging.getLogger(__name__)
 
+DEFAULT_SYNTHETIC_ROOT = Source.root
+"""The quickstart's root (``data/synthetic``, relative to the working folder): the only one written on first use."""
+
 CALIBRATION_DIM = 24
 
 
@@ -97,6 +100,7 @@ class DLfDDataModule(pl.LightningDataModule):
         # plain data, one mapping per group: checkpoints are read with weights_only=True (see load_from_checkpoint)
         self.save_hyperparameters({name: as_plain(getattr(self, name)) for name in GROUPS})
         self.root = Path(source.root)
+        self._root_noted = False  # the notes on an existing root are printed once
         self.views = list(source.views)
         try:
             self.state_fields = state_fields(
@@ -345,19 +349,33 @@ class DLfDDataModule(pl.LightningDataModule):
         return int(cast(Any, trainer.fit_loop.epoch_loop.batch_progress.current).processed)
 
     def _ensure_root(self) -> None:
+        """Write the quickstart's synthetic data on first use; refuse any other missing root.
+
+        Only the default root (``data/synthetic``) is written: a mistyped ``--data.source.root`` with the
+        quickstart's config is an error that names it, not 95 MB of trials in a new folder. A root that holds
+        other trials than ``synthetic.trials`` is noted once per data module, not at every stage.
+        """
         n = self.synthetic.trials
         if n > 0 and self.root.exists() and not is_lerobot_root(self.root):
-            found = len(available_trials(self.root)) if (self.root / "Data").is_dir() else 0
-            if found != n:
-                log.warning(
-                    "%s already holds %d trials; synthetic.trials=%d applies only when the root does not exist "
-                    "(delete it to write the configured dataset)",
-                    self.root,
-                    found,
-                    n,
-                )
-            self._warn_if_old_synthetic()
+            if not self._root_noted:
+                found = len(available_trials(self.root)) if (self.root / "Data").is_dir() else 0
+                if found != n:
+                    log.warning(
+                        "%s already holds %d trials; synthetic.trials=%d applies only when the root does not "
+                        "exist (delete it to write the configured dataset)",
+                        self.root,
+                        found,
+                        n,
+                    )
+                self._warn_if_old_synthetic()
+            self._root_noted = True
         if n > 0 and not self.root.exists():
+            if self.root.resolve() != Path(DEFAULT_SYNTHETIC_ROOT).resolve():
+                raise DatasetError(
+                    f"dataset root {str(self.root)!r} does not exist. Synthetic data is written on first use only "
+                    f"to the default root {DEFAULT_SYNTHETIC_ROOT}; to make {n} synthetic trials there run "
+                    f"`python -m dlfd_lightning synth --out {self.root} --trials {n}`"
+                )
             from dlfd_lightning.data.synthetic import write_synthetic_dataset
 
             log.info("writing %d synthetic trials to %s (first use)", n, self.root)

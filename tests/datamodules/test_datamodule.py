@@ -10,7 +10,7 @@ from dlfd_lightning.core import constants as K
 from dlfd_lightning.core.errors import DatasetError
 from dlfd_lightning.data.reader import available_trials
 from dlfd_lightning.data.synthetic import GENERATOR_FILE, GENERATOR_VERSION, generator_version
-from dlfd_lightning.datamodules.dlfd import DLfDDataModule, split_trials
+from dlfd_lightning.datamodules.dlfd import DEFAULT_SYNTHETIC_ROOT, DLfDDataModule, split_trials
 
 
 def _dm(root: Path, tmp_path: Path, **kwargs: object) -> DLfDDataModule:
@@ -89,13 +89,21 @@ def test_bad_configuration_is_refused_with_the_reason(tiny_root: Path, tmp_path:
         _dm(tiny_root, tmp_path, trials=[1, 2], test_fraction=0.5, val_fraction=0.0).setup("fit")
 
 
-def test_synthetic_data_is_written_on_first_use(tmp_path: Path) -> None:
-    root = tmp_path / "made"
+def test_synthetic_data_is_written_on_first_use_to_the_default_root_only(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.chdir(tmp_path)  # the default root is relative to the working folder, as the quickstart runs
+    root = Path(DEFAULT_SYNTHETIC_ROOT)
     dm = _dm(root, tmp_path, synthetic_trials=5, synthetic_samples=(12, 15), window=1)
     dm.prepare_data()
     dm.setup("fit")
     assert (root / "Data" / "5" / "Data.mat").is_file()
     assert len(dm.datasets["test"]) > 0
+    # a mistyped root is an error that names it and says how to make data there, not a new dataset
+    typo = tmp_path / "data" / "synthtic"
+    with pytest.raises(DatasetError, match=rf"'{typo}' does not exist.*synth --out {typo} --trials 5"):
+        _dm(typo, tmp_path, synthetic_trials=5).prepare_data()
+    assert not typo.exists()
 
 
 def test_velocity_state_is_the_pose_change_constant_velocity_extrapolates(tiny_root: Path, tmp_path: Path) -> None:
@@ -117,7 +125,9 @@ def test_an_existing_root_with_other_trials_is_used_with_a_warning(
     dm = _dm(tiny_root, tmp_path, synthetic_trials=40)
     with caplog.at_level("WARNING"):
         dm.prepare_data()
-    assert f"{tiny_root} already holds 6 trials; synthetic.trials=40" in caplog.text
+        dm.setup("fit")
+        dm.setup("test")
+    assert caplog.text.count(f"{tiny_root} already holds 6 trials; synthetic.trials=40") == 1  # once a fit
     assert len(available_trials(tiny_root)) == 6  # nothing written over it
 
 
