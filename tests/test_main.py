@@ -93,6 +93,26 @@ def test_a_fit_prints_no_warning_of_the_package(
     assert ours == []
 
 
+def test_a_fast_dev_run_fit_raises_no_warning_and_prints_no_tip_or_repeated_notice(
+    tiny_root: Path,
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    recwarn: pytest.WarningsRecorder,
+    capfd: pytest.CaptureFixture[str],
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    # any warning at all fails here, the third parties' included: a new one is silenced at its source
+    # (dlfd_lightning.training.quiet) or fixed, not left for every user to read at every fit
+    args = cli_args("fit", QUICKSTART, tiny_root, tmp_path, "quiet", "--trainer.fast_dev_run", "true")
+    monkeypatch.setattr(sys, "argv", ["dlfd_lightning", *args])
+    with caplog.at_level("INFO"):
+        main(args)
+    assert [f"{w.filename}:{w.lineno}: {w.message}" for w in recwarn] == []
+    printed = capfd.readouterr()
+    assert "Tip:" not in printed.out + printed.err + caplog.text
+    assert caplog.text.count("trials: train") == 1  # the split, once a fit rather than at every stage
+
+
 def test_fit_then_test_prints_the_model_beside_the_baselines(
     tiny_root: Path, tmp_path: Path, caplog: pytest.LogCaptureFixture
 ) -> None:

@@ -128,6 +128,7 @@ class LeRobotSource:
         if not self.root.is_dir():
             raise DatasetError(f"dataset root {str(self.root)!r} does not exist")
         self.info: LeRobotInfo = read_info(self.root)
+        self._calibration_noted = False
         self.episodes: list[EpisodeRef] = read_episodes(self.info)
         f = self.features
         state_names = self.info.names(f.state)
@@ -224,7 +225,9 @@ class LeRobotSource:
     def calibration(self, views: Sequence[str]) -> np.ndarray:
         """(V, 24) calibration of ``views`` from ``observation.meta.calibration`` (zeros where it is absent)."""
         if CALIBRATION_KEY not in self.info.features:
-            log.warning("%s has no %s: the views' calibration input is zero", self.root, CALIBRATION_KEY)
+            if not self._calibration_noted:  # once per dataset, not at every stage's setup
+                log.warning("%s has no %s: the views' calibration input is zero", self.root, CALIBRATION_KEY)
+                self._calibration_noted = True
             return np.zeros((len(views), len(CALIBRATION_ELEMENTS)))
         names = self.info.names(CALIBRATION_KEY)
         wanted = [f"{view}.{element}" for view in views for element in CALIBRATION_ELEMENTS]

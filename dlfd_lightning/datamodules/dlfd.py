@@ -101,6 +101,7 @@ class DLfDDataModule(pl.LightningDataModule):
         self.save_hyperparameters({name: as_plain(getattr(self, name)) for name in GROUPS})
         self.root = Path(source.root)
         self._root_noted = False  # the notes on an existing root are printed once
+        self._split_note = ""  # the split last printed
         self.views = list(source.views)
         try:
             self.state_fields = state_fields(
@@ -224,13 +225,11 @@ class DLfDDataModule(pl.LightningDataModule):
             self.datasets[name] = WindowDataset(
                 sequences, calibration, windows.window, windows.sample_stride, blank, windows.horizon
             )
-        log.info(
-            "trials: train %s, val %s, test %s; windows: %s",
-            train,
-            val,
-            test,
-            {k: len(v) for k, v in self.datasets.items()},
-        )
+        sizes = {k: len(v) for k, v in self.datasets.items()}
+        note = f"trials: train {train}, val {val}, test {test}; windows: {sizes}"
+        if note != self._split_note:  # once a fit, not at every stage's setup
+            log.info(note)
+            self._split_note = note
 
     def statistics(self, reference: str = "last_command") -> dict[str, np.ndarray]:
         """Normalisation statistics of the training trials, for a target that is the residual to ``reference``.

@@ -36,6 +36,7 @@ from dlfd_lightning.training.callbacks import PredictionWriter
 from dlfd_lightning.training.ensemble_training import train_ensemble
 from dlfd_lightning.training.loggers import default_loggers, wants_default_loggers
 from dlfd_lightning.training.predicting import predict_loader
+from dlfd_lightning.training.quiet import silence_third_party_notices
 from dlfd_lightning.training.shipped import report_shipped
 
 LIGHTNING_CKPT_NAMES = ("best", "last", "hpc", "registry")
@@ -305,6 +306,7 @@ def build_cli(args: Sequence[str] | None, run: bool = True, **kwargs: Any) -> DL
         run: Run the subcommand (else only parse and instantiate: ``args`` then has no subcommand).
         **kwargs: Further LightningCLI arguments (``save_config_kwargs``, ``trainer_defaults``, ...).
     """
+    silence_third_party_notices()
     kwargs.setdefault("save_config_kwargs", {"overwrite": True})  # a rerun in the same folder replaces its config
     kwargs.setdefault("parser_kwargs", {"prog": "python -m dlfd_lightning"})  # not __main__.py
     return DLfDCLI(
