@@ -120,6 +120,8 @@ def test_fit_then_test_prints_the_model_beside_the_baselines(
         main(_args("fit", tiny_root, tmp_path, "--trainer.max_epochs", "1"))
     # test_after_fit scored the best checkpoint on the validation trials too, and printed that table once
     assert caplog.text.count("validation trials: paper metrics") == 1
+    last = caplog.records[-1].getMessage()  # the run's last line names the folder its tables went to
+    assert last.startswith("run folder: ") and (Path(last.removeprefix("run folder: ")) / "val_metrics.json").is_file()
     val = json.loads(next((tmp_path / "out").rglob("val_metrics.json")).read_text())
     assert set(val) == {"model", "persistence", "constant_velocity", "last_command"}
     assert val["model"]["AE"] > 0
@@ -134,6 +136,7 @@ def test_fit_then_test_prints_the_model_beside_the_baselines(
     with caplog.at_level("INFO"):
         main(_args("test", tiny_root, tmp_path, "--ckpt_path", str(ckpt)))
     assert all(name in caplog.text for name in ("persistence", "constant_velocity", "last_command"))
+    assert caplog.records[-1].getMessage().startswith("run folder: ")
     metrics = json.loads(next((tmp_path / "out").rglob("test_metrics.json")).read_text())
     assert set(metrics) == {"model", "persistence", "constant_velocity", "last_command"}
     assert metrics["persistence"]["pos_mm"] > 0

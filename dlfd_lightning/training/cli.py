@@ -250,6 +250,7 @@ class DLfDCLI(LightningCLI):
         if not settings.get("test_after_fit"):
             if online != "none":
                 rank_zero_info(f"--online {online} is chosen on the validation trials after fit: set test_after_fit")
+            self._say_run_folder()
             return
         callback = self.trainer.checkpoint_callback
         best = self._fitted_checkpoint or (getattr(callback, "best_model_path", "") if callback is not None else "")
@@ -274,10 +275,22 @@ class DLfDCLI(LightningCLI):
         if tested:
             self.trainer.test(model, datamodule=self.datamodule, ckpt_path=best or None, verbose=False)
         self._report_shipped(model, ("val", "test") if tested else ("val",))
+        self._say_run_folder()
 
     def after_test(self) -> None:
         """A model with an online rule: its shipped row on the test trials, beside the model and the baselines."""
         self._report_shipped(self.model, ("test",))
+        self._say_run_folder()
+
+    def after_validate(self) -> None:
+        """Say where the tables went."""
+        self._say_run_folder()
+
+    def _say_run_folder(self) -> None:
+        """The run's last line: the folder it wrote (its logs, tables, plots and checkpoints)."""
+        folder = report_folder(self.trainer)
+        if folder is not None:
+            rank_zero_info(f"run folder: {folder}")
 
     def _report_shipped(self, model: Any, stages: Sequence[str]) -> None:
         if model.online_rule().kind == "none":
