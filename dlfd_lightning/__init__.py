@@ -20,6 +20,7 @@ from typing import TYPE_CHECKING
 
 from dlfd_lightning.core import moved
 from dlfd_lightning.core.lazy import lazy_exports
+from dlfd_lightning.core.quiet import silence_third_party_notices
 
 __version__ = "0.12.0"
 
@@ -83,3 +84,4 @@ if TYPE_CHECKING:
 
 __getattr__, __dir__ = lazy_exports("dlfd_lightning", _EXPORTS)
 moved.install()  # the modules of 0.7 under their old names, with a DeprecationWarning
+silence_third_party_notices()  # Lightning's tips and the deprecations its own code triggers, for library use too

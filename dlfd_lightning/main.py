@@ -107,9 +107,9 @@ def main(args: Sequence[str] | None = None) -> None:
         print(usage())
         return
     if argv[0] in ("-V", "--version"):
-        from dlfd_lightning import __version__
+        from importlib.metadata import version  # the installed distribution's: main imports no package code
 
-        print(f"dlfd_lightning {__version__}")
+        print(f"dlfd_lightning {version('dlfd_lightning')}")
         return
     try:
         if argv[0] in SUBCOMMANDS:

@@ -102,7 +102,7 @@ def test_a_fast_dev_run_fit_raises_no_warning_and_prints_no_tip_or_repeated_noti
     caplog: pytest.LogCaptureFixture,
 ) -> None:
     # any warning at all fails here, the third parties' included: a new one is silenced at its source
-    # (dlfd_lightning.training.quiet) or fixed, not left for every user to read at every fit
+    # (dlfd_lightning.core.quiet) or fixed, not left for every user to read at every fit
     args = cli_args("fit", QUICKSTART, tiny_root, tmp_path, "quiet", "--trainer.fast_dev_run", "true")
     monkeypatch.setattr(sys, "argv", ["dlfd_lightning", *args])
     with caplog.at_level("INFO"):

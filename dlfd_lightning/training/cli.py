@@ -21,6 +21,7 @@ from lightning.pytorch.utilities import rank_zero_info
 
 from dlfd_lightning.core.distributed import report_folder
 from dlfd_lightning.core.errors import CheckpointError
+from dlfd_lightning.core.quiet import silence_third_party_notices
 from dlfd_lightning.datamodules.dlfd import DLfDDataModule
 from dlfd_lightning.datamodules.settings import FLAT_KEYS, group_settings
 from dlfd_lightning.evaluation.online import ONLINE_KINDS, choose_online_rule
@@ -36,7 +37,6 @@ from dlfd_lightning.training.callbacks import PredictionWriter
 from dlfd_lightning.training.ensemble_training import train_ensemble
 from dlfd_lightning.training.loggers import default_loggers, wants_default_loggers
 from dlfd_lightning.training.predicting import predict_loader
-from dlfd_lightning.training.quiet import silence_third_party_notices
 from dlfd_lightning.training.shipped import report_shipped
 
 LIGHTNING_CKPT_NAMES = ("best", "last", "hpc", "registry")

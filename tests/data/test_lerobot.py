@@ -266,13 +266,12 @@ def test_an_export_that_fails_leaves_nothing_and_refuses_an_existing_folder(tiny
         export_dlfd(tiny_copy, out, views=VIEWS, trials=[1], progress=False)
 
 
-def test_the_readme_mapping_reads_a_position_dataset(tmp_path: Path) -> None:
+def test_the_documented_mapping_reads_a_position_dataset(tmp_path: Path) -> None:
     import re
 
     import yaml
 
-    readme = (Path(__file__).resolve().parents[2] / "README.md").read_text()
-    section = readme[readme.index("## LeRobot datasets") :]
+    section = (Path(__file__).resolve().parents[2] / "docs" / "lerobot.md").read_text()
     block = re.search(r"\n\n((?:    .*\n)+)\n", section[section.index("    data:") - 2 :])
     assert block is not None
     config = yaml.safe_load("\n".join(line.removeprefix("    ") for line in block.group(1).splitlines()))
