@@ -161,11 +161,11 @@ def main() -> None:
         f"horizon {spec.horizon}; trial {args.trial}, {args.repeats} x {len(trial.arm2_pose)} steps; "
         f"{args.threads} threads; load average {load:.2f}\nonline rule: {task.online_rule().describe()}"
     )
-    print(f"{'backend':<13}{'decode+step p50':>17}{'p99':>9}{'step p50':>11}{'p99':>9}   step p99 / goal")
-    for backend, d50, d99, s50, s99, ratio in rows:
+    print(f"{'backend':<13}{'decode+step p50':>17}{'p99':>11}{'step p50':>11}{'p99':>11}   step p99 / goal")
+    for backend, d50, d99, s50, s99, ratio in rows:  # widths hold a 999.99 ms tail on a loaded machine
         print(
-            f"{backend:<13}{d50:>14.2f} ms{d99:>6.2f} ms{s50:>8.2f} ms{s99:>6.2f} ms   "
-            f"{ratio:.2f} of {GOAL_MS[backend]:g} ms"
+            f"{backend:<13}{d50:>14.2f} ms{d99:>8.2f} ms{s50:>8.2f} ms{s99:>8.2f} ms   "
+            f"{ratio:.2f}x the {GOAL_MS[backend]:g} ms goal"
         )
 
 

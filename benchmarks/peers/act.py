@@ -204,12 +204,31 @@ def score(pred: Predictions, names: Sequence[str]) -> list[dict[str, Any]]:
     return records
 
 
+def versus(pred: Predictions, package: str, peers: Sequence[str]) -> list[dict[str, Any]]:
+    """Per step: the package's pooled error over the best peer's (its paired interval), and the trials it loses."""
+    trials, ours, _ = trial_sums(pred, package)
+    theirs = {name: trial_sums(pred, name)[1] for name in peers}
+    records = []
+    for step in STEPS:
+        h = step - 1
+        best = min(theirs, key=lambda name: theirs[name][:, h].sum())
+        low, high = bootstrap_ratio(ours, theirs[best])
+        records.append({
+            "step": step, "best_peer": best, "change": float(ours[:, h].sum() / theirs[best][:, h].sum() - 1.0),
+            "ci_low": float(low[h] - 1.0), "ci_high": float(high[h] - 1.0),
+            "peer_wins": [int(t) for t in trials[theirs[best][:, h] < ours[:, h]]],
+        })  # fmt: skip
+    return records
+
+
 def _pct(value: float) -> str:
     return f"{100 * value:+.1f}%"
 
 
-def report_lines(records: Sequence[Mapping[str, Any]], costs: Mapping[str, Mapping[str, Any]]) -> list[str]:
-    """The markdown table: one line per step and predictor, then the costs."""
+def report_lines(
+    records: Sequence[Mapping[str, Any]], costs: Mapping[str, Mapping[str, Any]], against: Sequence[Mapping[str, Any]]
+) -> list[str]:
+    """The markdown tables: one line per step and predictor, the package against the best peer, the costs."""
     rows = []
     for step in STEPS:
         for r in (r for r in records if r["step"] == step):
@@ -226,7 +245,14 @@ def report_lines(records: Sequence[Mapping[str, Any]], costs: Mapping[str, Mappi
          f"{c['p50_ms']:.2f} / {c['p99_ms']:.2f} ms" if "p50_ms" in c else ""]
         for name, c in costs.items()
     ]  # fmt: skip
-    return [*lines, "", *markdown_table(["predictor", "training wall time", "budget", "step p50 / p99"], cost_rows)]
+    versus_rows = [
+        [str(r["step"]), r["best_peer"], _pct(r["change"]), f"{_pct(r['ci_low'])} .. {_pct(r['ci_high'])}",
+         ", ".join(map(str, r["peer_wins"])) or "none"]
+        for r in against
+    ]  # fmt: skip
+    versus_header = ["step", "best peer", "package vs it", "95% CI (trials)", "trials the peer wins"]
+    costs_header = ["predictor", "training wall time", "budget", "step p50 / p99"]
+    return [*lines, "", *markdown_table(versus_header, versus_rows), "", *markdown_table(costs_header, cost_rows)]
 
 
 def plot(records: Sequence[Mapping[str, Any]], path: Path, title: str) -> None:
@@ -242,6 +268,7 @@ def plot(records: Sequence[Mapping[str, Any]], path: Path, title: str) -> None:
         ax.plot([r["step"] for r in mine], [r["error_mm"] for r in mine], marker="o", label=name)
     ax.set_xlabel("step ahead (40 ms each)")
     ax.set_ylabel("mean position error (mm)")
+    ax.set_yscale("log")  # ACT on absolute poses is 100x the others at step 1
     ax.set_title(title)
     ax.legend()
     fig.tight_layout()
@@ -297,10 +324,13 @@ def main() -> None:
                               **latency}  # fmt: skip
         scored = Predictions(pred.trial, pred.t, pred.true, pred.mask, {**pred.poses, **poses})
         records = score(scored, list(poses))
+        against = versus(scored, "package", [v for v in poses if v != "package"])
         title = f"trials {test_trials[0]}-{test_trials[-1]}, trained on {train_trials[0]}-{train_trials[-1]}"
-        lines = [f"# ACT against the package: forward fold {fold}, {title}", "", *report_lines(records, costs)]
+        lines = [f"# ACT against the package: forward fold {fold}, {title}", "", *report_lines(records, costs, against)]
         (folder / "report.md").write_text("\n".join(lines) + "\n")
-        (folder / "report.json").write_text(json.dumps({"records": records, "costs": costs}, indent=2) + "\n")
+        (folder / "report.json").write_text(
+            json.dumps({"records": records, "versus": against, "costs": costs}, indent=2) + "\n"
+        )
         plot(records, folder / "act_error_by_step.png", title)
         print("\n".join(lines))
         print(f"wrote {folder}", file=sys.stderr)

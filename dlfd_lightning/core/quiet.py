@@ -18,6 +18,12 @@ TIP_PREFIX = "💡 Tip:"
 """How Lightning's advertisements begin."""
 TIP_LOGGERS = ("lightning.pytorch.utilities.rank_zero", "lightning.fabric.utilities.rank_zero")
 """The loggers Lightning's ``rank_zero_info`` writes through."""
+JSONARGPARSE_DEPRECATIONS = (
+    r"\s*By default only one JsonargparseDeprecationWarning",
+    r"\s*\S+ (parameter )?was deprecated in v4\.",
+    r"\s*``\S+`` was deprecated in v4\.",
+)
+"""How jsonargparse's deprecation messages begin (its warnings start with a newline and an indent)."""
 
 
 class _DropTips(logging.Filter):
@@ -38,4 +44,7 @@ def silence_third_party_notices() -> None:
         message=r"`isinstance\(treespec, LeafSpec\)` is deprecated",
         module=r"lightning\.pytorch\.utilities\._pytree",
     )
-    warnings.filterwarnings("ignore", category=DeprecationWarning, module=r"lightning\.pytorch\.cli")
+    for message in JSONARGPARSE_DEPRECATIONS:  # the package's own deprecations pass through the same module
+        warnings.filterwarnings(
+            "ignore", message=message, category=DeprecationWarning, module=r"lightning\.pytorch\.cli"
+        )
