@@ -28,7 +28,11 @@ CPU budget (the default): 2000 steps of batch 8, ``dim_model`` 256, ``dim_feedfo
 and skipped when present, and a killed ``lerobot-train`` resumes from its last checkpoint: rerun the same
 command to go on::
 
-    python benchmarks/peers/act.py --cv outputs/cv/best_history_ensemble-forward --root ../shared/d-lfd --folds 2
+    python benchmarks/peers/act.py --root ../shared/d-lfd --folds 2
+
+``--cv`` (default ``outputs/cv/best_history_ensemble-forward``) is the package's forward cv of ``--recipe``, whose
+fold predictions and shipped rule are scored; when it holds none, the script runs it first (its folds alone),
+so a clean clone needs this one command.
 
 Writes ``OUT/report.md`` (the table), ``OUT/report.json`` and ``OUT/act_error_by_step.png``.
 """
@@ -80,6 +84,18 @@ def ensure_venv(venv: Path) -> Path:
         subprocess.run([str(python), "-m", "pip", "install", "-q", LEROBOT], check=True)
         done.write_text(LEROBOT + "\n")
     return python
+
+
+def ensure_cv(folder: Path, recipe: Path, root: Path, folds: Sequence[int]) -> None:
+    """Run the package's forward cv of ``recipe`` into ``folder`` for ``folds`` unless it holds one (it resumes)."""
+    if (folder / "cv.json").is_file():
+        return
+    print(f"no forward cv at {folder}: running the package's, folds {list(folds)} (about 40 min a fold on 2 cores)",
+          file=sys.stderr)  # fmt: skip
+    only = ",".join(map(str, folds))
+    command = [sys.executable, "-m", "dlfd_lightning", "cv", "--config", str(recipe), "--data.source.root",
+               str(root), "--scheme", "forward", "--only_folds", only, "--out", str(folder)]  # fmt: skip
+    subprocess.run(command, check=True)
 
 
 def read_cv(folder: Path, fold: int) -> CrossValidation:
@@ -286,7 +302,11 @@ def package_training_seconds(cv: CrossValidation, fold: int) -> float:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--cv", type=Path, required=True, help="a finished `cv --scheme forward` folder")
+    parser.add_argument(
+        "--cv", type=Path, default=Path("outputs/cv/best_history_ensemble-forward"),
+        help="the package's `cv --scheme forward` folder; run into it first (--recipe) when it holds none",
+    )  # fmt: skip
+    parser.add_argument("--recipe", type=Path, default=Path("configs/dlfd/best_history_ensemble.yaml"))
     parser.add_argument("--root", type=Path, required=True, help="the d-lfd root the cv ran on")
     parser.add_argument("--folds", type=int, nargs="+", default=[2], help="forward folds (0-based; default: 41-50)")
     parser.add_argument("--variants", nargs="+", choices=list(VARIANTS), default=list(VARIANTS))
@@ -297,6 +317,7 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=Path("outputs/peers/act"))
     args = parser.parse_args()
     python = ensure_venv(args.venv)
+    ensure_cv(args.cv, args.recipe, args.root, args.folds)
     args.out.mkdir(parents=True, exist_ok=True)
     budget = BUDGETS[args.budget]
     for fold in args.folds:
