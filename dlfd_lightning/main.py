@@ -6,12 +6,14 @@ the package's own subcommands are the modules of :mod:`dlfd_lightning.commands`,
 
 from __future__ import annotations
 
+import argparse
 import importlib
 import logging
 import sys
 from collections.abc import Sequence
 from typing import Any
 
+from dlfd_lightning.core.cli_errors import short_error
 from dlfd_lightning.core.errors import CheckpointError, DatasetError
 
 PROG = "python -m dlfd_lightning"
@@ -119,7 +121,9 @@ def main(args: Sequence[str] | None = None) -> None:
 
             build_cli(argv)
         else:
-            print(f"{PROG}: unknown subcommand {argv[0]!r}\n\n{usage()}", file=sys.stderr)
+            known = [*LIGHTNING_SUBCOMMANDS, *SUBCOMMANDS]
+            message = f"invalid choice: {argv[0]!r} (choose from {', '.join(repr(k) for k in known)})"
+            print(short_error(argparse.Namespace(prog=PROG), message), file=sys.stderr)
             raise SystemExit(2)
     except (DatasetError, CheckpointError) as err:
         # bad input is the user's to fix: one clear paragraph, no traceback

@@ -69,12 +69,15 @@ def test_the_help_lists_every_sub_verb_and_the_version_prints(capsys: pytest.Cap
     assert capsys.readouterr().out == f"dlfd_lightning {__version__}\n"
 
 
-def test_an_unknown_subcommand_lists_the_known_ones(capsys: pytest.CaptureFixture[str]) -> None:
+def test_an_unknown_subcommand_is_one_error_with_a_did_you_mean(capsys: pytest.CaptureFixture[str]) -> None:
     with pytest.raises(SystemExit) as exit_:
         main(["fitt"])
     assert exit_.value.code == 2
-    err = capsys.readouterr().err
-    assert "unknown subcommand 'fitt'" in err and all(f"  {sub} " in err for sub in SUBCOMMANDS)
+    err = capsys.readouterr().err.splitlines()
+    assert err[0].startswith("error: invalid choice: 'fitt'") and err[1:] == [
+        "did you mean fit?",
+        "run `python -m dlfd_lightning --help` for the options",
+    ]
 
 
 def test_a_fit_prints_no_warning_of_the_package(

@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
-import argparse
 from collections.abc import Sequence
+
+from dlfd_lightning.core.cli_errors import CommandParser
 
 
 def run(args: Sequence[str]) -> None:
@@ -11,7 +12,7 @@ def run(args: Sequence[str]) -> None:
     from dlfd_lightning.apps.benchmark import load_benchmark, run_benchmark
     from dlfd_lightning.commands.overrides import parse_overrides
 
-    parser = argparse.ArgumentParser(
+    parser = CommandParser(
         prog="python -m dlfd_lightning benchmark",
         description=(
             "Train and test every row of a benchmark config (configs/benchmark/) with each seed under one set of "

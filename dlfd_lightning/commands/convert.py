@@ -2,15 +2,15 @@
 
 from __future__ import annotations
 
-import argparse
 from collections.abc import Sequence
 
+from dlfd_lightning.core.cli_errors import CommandParser
 from dlfd_lightning.io.convert import convert_checkpoint
 
 
 def run(args: Sequence[str]) -> None:
     """``convert``: rewrite a checkpoint of an older format in the current one."""
-    parser = argparse.ArgumentParser(
+    parser = CommandParser(
         prog="python -m dlfd_lightning convert",
         description="Rewrite a dlfd_lightning checkpoint of format 1 or 2 in the current format (same predictions).",
     )

@@ -2,11 +2,11 @@
 
 from __future__ import annotations
 
-import argparse
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from dlfd_lightning.core.cli_errors import CommandParser
 from dlfd_lightning.core.errors import DatasetError
 
 
@@ -45,7 +45,7 @@ def run(args: Sequence[str]) -> None:
     from dlfd_lightning.commands.overrides import parse_overrides
     from dlfd_lightning.datamodules.settings import configured_source, flatten_settings
 
-    parser = argparse.ArgumentParser(
+    parser = CommandParser(
         prog="python -m dlfd_lightning cv",
         description=(
             "Cross-validate a fit config by trial: the trials in --folds outer folds; in each, the recipe (and the "

@@ -9,6 +9,8 @@ from __future__ import annotations
 import argparse
 from collections.abc import Sequence
 
+from dlfd_lightning.core.cli_errors import CommandParser
+
 
 def _ints(text: str) -> list[int]:
     """``1-3,7`` -> [1, 2, 3, 7]."""
@@ -24,7 +26,7 @@ def _ints(text: str) -> list[int]:
 
 def run(args: Sequence[str]) -> None:
     """``export lerobot``: a d-lfd folder as a LeRobotDataset v3.0; ``export onnx``: a model as ONNX graphs."""
-    parser = argparse.ArgumentParser(prog="python -m dlfd_lightning export", description=__doc__)
+    parser = CommandParser(prog="python -m dlfd_lightning export", description=__doc__)
     formats = parser.add_subparsers(dest="format", required=True, metavar="FORMAT")
     lerobot = formats.add_parser(
         "lerobot",

@@ -2,16 +2,17 @@
 
 from __future__ import annotations
 
-import argparse
 from collections.abc import Sequence
 from pathlib import Path
+
+from dlfd_lightning.core.cli_errors import CommandParser
 
 
 def run(args: Sequence[str]) -> None:
     """``plot``: the error against horizon of several runs in one PNG (e.g. a model and its image ablation)."""
     from dlfd_lightning.evaluation.plots import plot_runs_by_horizon
 
-    parser = argparse.ArgumentParser(
+    parser = CommandParser(
         prog="python -m dlfd_lightning plot",
         description=(
             "Plot the mean position error against horizon step of runs with --data.windows.horizon > 1: the first "

@@ -2,11 +2,11 @@
 
 from __future__ import annotations
 
-import argparse
 import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 
+from dlfd_lightning.core.cli_errors import CommandParser
 from dlfd_lightning.core.errors import DatasetError
 
 
@@ -14,7 +14,7 @@ def run(args: Sequence[str]) -> None:
     """``synth``: write a synthetic dataset in the d-lfd layout, or as a LeRobotDataset v3.0."""
     from dlfd_lightning.data.synthetic import write_synthetic_dataset
 
-    parser = argparse.ArgumentParser(
+    parser = CommandParser(
         prog="python -m dlfd_lightning synth",
         description="Write synthetic needle-insertion trials in the d-lfd layout (videos, Data.mat, calibration), "
         "or as a LeRobotDataset v3.0 (--format lerobot).",

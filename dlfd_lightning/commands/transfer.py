@@ -2,11 +2,11 @@
 
 from __future__ import annotations
 
-import argparse
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from dlfd_lightning.core.cli_errors import CommandParser
 from dlfd_lightning.core.errors import DatasetError
 from dlfd_lightning.datamodules.dlfd import DLfDDataModule
 from dlfd_lightning.datamodules.settings import group_settings
@@ -24,7 +24,7 @@ def run(args: Sequence[str]) -> None:
     from dlfd_lightning.io.pretrained import load_pretrained
     from dlfd_lightning.training.cli import group_flags
 
-    parser = argparse.ArgumentParser(
+    parser = CommandParser(
         prog="python -m dlfd_lightning transfer",
         description=(
             "Score a trained model on camera views it was not trained on: zero-shot, fine-tuned with k trials of "

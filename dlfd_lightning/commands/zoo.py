@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
-import argparse
 import json
 from collections.abc import Sequence
 
+from dlfd_lightning.core.cli_errors import CommandParser
 from dlfd_lightning.io.checkpoints import load_task
 
 
@@ -13,7 +13,7 @@ def run(args: Sequence[str]) -> None:
     """``zoo``: list the zoo's entries, show one, verify their files, or export a checkpoint as an entry."""
     from dlfd_lightning.io import zoo
 
-    parser = argparse.ArgumentParser(prog="python -m dlfd_lightning zoo", description="The model zoo (zoo/).")
+    parser = CommandParser(prog="python -m dlfd_lightning zoo", description="The model zoo (zoo/).")
     sub = parser.add_subparsers(dest="action", required=True)
     sub.add_parser("list", help="one line per entry")
     show = sub.add_parser("show", help="everything the registry records of an entry")

@@ -34,6 +34,7 @@ from dlfd_lightning.tasks.regression import CNNRegressionTask
 from dlfd_lightning.tasks.sequence import RecurrentTask
 from dlfd_lightning.tasks.settings import FLAT_KEYS as TASK_FLAT_KEYS
 from dlfd_lightning.training.callbacks import PredictionWriter
+from dlfd_lightning.training.cli_errors import ShortErrorParser
 from dlfd_lightning.training.ensemble_training import train_ensemble
 from dlfd_lightning.training.loggers import default_loggers, wants_default_loggers
 from dlfd_lightning.training.predicting import predict_loader
@@ -322,6 +323,7 @@ def build_cli(args: Sequence[str] | None, run: bool = True, **kwargs: Any) -> DL
     silence_third_party_notices()
     kwargs.setdefault("save_config_kwargs", {"overwrite": True})  # a rerun in the same folder replaces its config
     kwargs.setdefault("parser_kwargs", {"prog": "python -m dlfd_lightning"})  # not __main__.py
+    kwargs.setdefault("parser_class", ShortErrorParser)  # an error in three lines, not the usage's hundred
     return DLfDCLI(
         PoseTask,
         DLfDDataModule,
