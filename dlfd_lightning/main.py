@@ -15,6 +15,7 @@ from typing import Any
 
 from dlfd_lightning.core.cli_errors import short_error
 from dlfd_lightning.core.errors import CheckpointError, DatasetError
+from dlfd_lightning.core.results import RESULTS_LOGGER
 
 PROG = "python -m dlfd_lightning"
 
@@ -83,8 +84,21 @@ class _StderrHandler(logging.StreamHandler):  # type: ignore[type-arg]
         pass  # always the current sys.stderr
 
 
+class _StdoutHandler(logging.StreamHandler):  # type: ignore[type-arg]
+    """A handler that writes to whatever ``sys.stdout`` is when a record comes: the results' channel."""
+
+    @property
+    def stream(self) -> Any:
+        """The current ``sys.stdout``."""
+        return sys.stdout
+
+    @stream.setter
+    def stream(self, value: Any) -> None:
+        pass  # always the current sys.stdout
+
+
 def _print_package_logs() -> None:
-    """Print the package's INFO logs as plain lines on stderr; leave the root logger alone.
+    """Print the package's INFO logs as plain lines on stderr, its results on stdout; leave the root logger alone.
 
     Configuring the root logger before Lightning is imported (it is imported only by the subcommand that needs
     it) would make Lightning log every line twice: through the root and through the handler it adds itself.
@@ -93,7 +107,13 @@ def _print_package_logs() -> None:
     if not logger.handlers:
         handler = _StderrHandler()
         handler.setFormatter(logging.Formatter("%(message)s"))
+        handler.addFilter(lambda record: not record.name.startswith(RESULTS_LOGGER))  # those go to stdout
         logger.addHandler(handler)
+    results = logging.getLogger(RESULTS_LOGGER)
+    if not results.handlers:
+        out = _StdoutHandler()
+        out.setFormatter(logging.Formatter("%(message)s"))
+        results.addHandler(out)
     logger.setLevel(logging.INFO)
 
 

@@ -44,12 +44,15 @@ def test_help_runs_as_a_module_and_lists_every_subcommand() -> None:
 def test_a_fit_from_the_shell_prints_each_line_once(tiny_root: Path, tmp_path: Path) -> None:
     # as a user runs it: the package's own logs and Lightning's tables, each once, and no warning of ours
     args = cli_args("fit", QUICKSTART, tiny_root, tmp_path, "shell", "--trainer.fast_dev_run", "true")
+    args += ["--trainer.enable_progress_bar", "true"]  # the bars too: on stderr, never between the tables
     run = subprocess.run([sys.executable, "-m", "dlfd_lightning", *args], capture_output=True, text=True, cwd=REPO)
     assert run.returncode == 0, run.stderr[-2000:]
     printed = run.stdout + run.stderr
     assert printed.count("test trials: paper metrics") == 1
     assert printed.count("writing") <= 1 and "INFO: " not in printed
     assert "LightningCLI's args parameter" not in printed
+    assert "test trials: paper metrics" in run.stdout and "trials: train" in run.stderr  # results / logs
+    assert "Epoch 0" in run.stderr and "Epoch 0" not in run.stdout
 
 
 def test_the_help_lists_every_sub_verb_and_the_version_prints(capsys: pytest.CaptureFixture[str]) -> None:
@@ -114,6 +117,9 @@ def test_a_fast_dev_run_fit_raises_no_warning_and_prints_no_tip_or_repeated_noti
     printed = capfd.readouterr()
     assert "Tip:" not in printed.out + printed.err + caplog.text
     assert caplog.text.count("trials: train") == 1  # the split, once a fit rather than at every stage
+    # the results on stdout, the logs on stderr: `> results.txt` keeps the tables alone
+    assert "test trials: paper metrics" in printed.out and "test trials: paper metrics" not in printed.err
+    assert "trials: train" not in printed.out
 
 
 def test_fit_then_test_prints_the_model_beside_the_baselines(

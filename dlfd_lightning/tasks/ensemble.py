@@ -20,11 +20,11 @@ from typing import Any, cast
 import torch
 from lightning.pytorch.cli import instantiate_class
 from lightning.pytorch.core.mixins.hparams_mixin import _given_hyperparameters
-from lightning.pytorch.utilities import rank_zero_info
 from torch import Tensor, nn
 
 from dlfd_lightning.core import constants as K
 from dlfd_lightning.core.distributed import report_folder
+from dlfd_lightning.core.results import report_result
 from dlfd_lightning.core.spec import SpecLike
 from dlfd_lightning.data.bagging import BOOTSTRAPS
 from dlfd_lightning.evaluation.metrics import PoseErrors, reported_steps, step_key
@@ -222,7 +222,7 @@ class EnsembleTask(PoseTask):
             values = {name: v.reshape(-1) for name, v in cast(PoseErrors, metric).compute().items()}
             cast(PoseErrors, metric).reset()
             by_size[str(k)] = {step_key(m, s): float(values[m][s - 1]) for s in steps for m in SIZE_METRICS}
-        rank_zero_info(format_size_table(by_size))
+        report_result(format_size_table(by_size))
         folder = report_folder(self.trainer)
         if folder is not None:
             (folder / "test_metrics_by_size.json").write_text(json.dumps(by_size, indent=2))

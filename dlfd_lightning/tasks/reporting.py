@@ -9,8 +9,8 @@ from pathlib import Path
 
 import lightning.pytorch as pl
 from lightning.pytorch.loggers import TensorBoardLogger
-from lightning.pytorch.utilities import rank_zero_info
 
+from dlfd_lightning.core.results import report_result
 from dlfd_lightning.evaluation.metrics import reported_steps
 from dlfd_lightning.evaluation.plots import plot_error_by_horizon, plot_error_by_trial
 from dlfd_lightning.evaluation.tables import format_table, format_trial_table
@@ -52,10 +52,10 @@ def report_stage(
         The figures written, by name (see :func:`draw_stage_figures`); none without a folder.
     """
     title = f"{STAGE_TITLES[stage]} trials"
-    rank_zero_info(format_table(table, title=title))
+    report_result(format_table(table, title=title))
     by_trial, steps = scores.by_trial.get(stage, {}), reported_steps(scores.horizon)
     if by_trial:
-        rank_zero_info(format_trial_table(by_trial, steps, reference, title))
+        report_result(format_trial_table(by_trial, steps, reference, title))
     if folder is None:  # a run without a logger has no log folder, and the table is not strewn in the cwd
         return {}
     (folder / f"{stage}_metrics.json").write_text(json.dumps(table, indent=2))

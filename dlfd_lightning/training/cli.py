@@ -38,6 +38,7 @@ from dlfd_lightning.training.cli_errors import ShortErrorParser
 from dlfd_lightning.training.ensemble_training import train_ensemble
 from dlfd_lightning.training.loggers import default_loggers, wants_default_loggers
 from dlfd_lightning.training.predicting import predict_loader
+from dlfd_lightning.training.progress import StderrProgressBar, wants_stderr_progress_bar
 from dlfd_lightning.training.shipped import report_shipped
 
 LIGHTNING_CKPT_NAMES = ("best", "last", "hpc", "registry")
@@ -200,6 +201,11 @@ class DLfDCLI(LightningCLI):
         See :mod:`~dlfd_lightning.training.loggers`.
         """
         settings = self._get(self.config_init, "trainer", default={})
+        configured = settings.get("callbacks") or []
+        configured = configured if isinstance(configured, list) else [configured]
+        defaults = list(self.trainer_defaults.get("callbacks") or [])
+        if wants_stderr_progress_bar(settings, [*configured, *defaults]):  # stdout keeps the results alone
+            self.trainer_defaults["callbacks"] = [*defaults, StderrProgressBar()]
         if "logger" not in kwargs and wants_default_loggers(settings.get("logger")):
             kwargs["logger"] = default_loggers(settings.get("default_root_dir") or Path.cwd())
         return super().instantiate_trainer(**kwargs)
@@ -230,6 +236,8 @@ class DLfDCLI(LightningCLI):
         callbacks = callbacks if isinstance(callbacks, list) else [callbacks]
         # copies: a callback (ModelCheckpoint, EarlyStopping) keeps its state, which is one member's
         settings["callbacks"] = [copy.deepcopy(c) for c in callbacks if not isinstance(c, SaveConfigCallback)]
+        if wants_stderr_progress_bar(settings, settings["callbacks"]):
+            settings["callbacks"].append(StderrProgressBar())
         if isinstance(settings.get("logger"), (pl.loggers.Logger, list)):
             settings["logger"] = copy.deepcopy(settings["logger"])
         elif wants_default_loggers(settings.get("logger")):

@@ -15,8 +15,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from lightning.pytorch.utilities import rank_zero_info
 
+from dlfd_lightning.core.results import report_result
 from dlfd_lightning.evaluation.baselines import BASELINES
 from dlfd_lightning.evaluation.metrics import reported_steps
 from dlfd_lightning.evaluation.out_of_fold import Predictions, band_cover, trial_sums
@@ -92,7 +92,7 @@ def report_shipped(task: Any, loaders: Mapping[str, Any], folder: Path | None) -
                               "lowest_trial": int(trials[np.argmin(per_trial[:, s - 1])])}
                 for s in tables[stage]["steps"]
             }  # fmt: skip
-        rank_zero_info(format_shipped(tables[stage], titles.get(stage, stage), rule.describe()))
+        report_result(format_shipped(tables[stage], titles.get(stage, stage), rule.describe()))
         if folder is not None:
             (folder / f"{stage}_shipped.json").write_text(
                 json.dumps({"rule": rule.as_dict(), **tables[stage]}, indent=1)
