@@ -9,9 +9,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from helpers import QUICKSTART, cli_args, make_datamodule
+from helpers import ONE_SHORT_EPOCH, QUICKSTART, cli_args, make_datamodule
 
 from dlfd_lightning.core import constants as K
+from dlfd_lightning.core.errors import DatasetError
+from dlfd_lightning.datamodules.settings import Split
 from dlfd_lightning.io.format import CHECKPOINT_FORMAT
 from dlfd_lightning.main import LIGHTNING_SUBCOMMANDS, SUBCOMMANDS, VERBS, main
 from dlfd_lightning.tasks.regression import CNNRegressionTask
@@ -218,6 +220,28 @@ def test_predict_writes_a_table_of_poses(tiny_root: Path, tmp_path: Path) -> Non
     assert [r[:2] for r in body] == [[float(batch["trial"][i]), float(batch["t"][i])] for i in order]
     np.testing.assert_allclose([r[3:] for r in body], expected[order].numpy(), rtol=1e-6, atol=1e-9)
     assert all(abs(sum(v * v for v in r[3:7]) - 1) < 1e-6 for r in body)  # unit quaternions
+
+
+def test_predict_writes_the_splits_asked_for_and_says_which(
+    tiny_root: Path, tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    split = ("--data.split.train_trials", "[1, 2, 3]", "--data.split.val_trials", "[4]")
+    split += ("--data.split.test_trials", "[5, 6]")
+    main(_args("fit", tiny_root, tmp_path, *split, *ONE_SHORT_EPOCH, "--test_after_fit", "false"))
+    ckpt = next((tmp_path / "out").rglob("last.ckpt"))
+    out = tmp_path / "pred.csv"
+    writer = (
+        "--trainer.callbacks+=dlfd_lightning.training.callbacks.PredictionWriter",
+        f"--trainer.callbacks.path={out}",
+    )
+    with caplog.at_level("INFO"):
+        main(_args("predict", tiny_root, tmp_path, *split, "--ckpt_path", str(ckpt), *writer,
+                   "--data.split.predict", "[val, test]"))  # fmt: skip
+    rows = list(csv.reader(out.open()))[1:]
+    assert {int(float(r[0])) for r in rows} == {4, 5, 6}  # every window of both splits, none of train
+    assert f"wrote {out}: one row per window and horizon step of val (trials [4]), test (trials [5, 6])" in caplog.text
+    with pytest.raises(DatasetError, match=r"split.predict must name train, val or test, each once"):
+        Split(predict=("test", "tset"))
 
 
 def test_the_checkpoints_statistics_win_at_test_time(tiny_root: Path, tmp_path: Path) -> None:

@@ -292,9 +292,10 @@ class DLfDDataModule(pl.LightningDataModule):
         """Test windows in trial order."""
         return self._loader("test", shuffle=False)
 
-    def predict_dataloader(self) -> DataLoader:  # type: ignore[type-arg]
-        """The test windows, for ``predict``."""
-        return self._loader("test", shuffle=False)
+    def predict_dataloader(self) -> DataLoader | list[DataLoader]:  # type: ignore[type-arg]
+        """The windows of the splits ``split.predict`` names (default the test split), for ``predict``."""
+        loaders = [self._loader(name, shuffle=False) for name in self.split.predict]
+        return loaders[0] if len(loaders) == 1 else loaders
 
     # Internals ---------------------------------------------------------------------------------------
     def _loader(self, split: str, shuffle: bool) -> DataLoader:  # type: ignore[type-arg]

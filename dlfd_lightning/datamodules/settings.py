@@ -107,6 +107,7 @@ class Split:
         test_fraction: Share of the pool held out for test.
         val_fraction: Share of the remaining trials used for validation.
         seed: Seed of the split.
+        predict: The splits whose windows ``predict`` writes (``train``, ``val``, ``test``), in this order.
     """
 
     trials: tuple[int, ...] | None = None
@@ -116,9 +117,10 @@ class Split:
     test_fraction: float = 0.2
     val_fraction: float = 0.3
     seed: int = 0
+    predict: tuple[str, ...] = ("test",)
 
     def __post_init__(self) -> None:
-        """All three explicit splits or none; the fractions in [0, 1)."""
+        """All three explicit splits or none; the fractions in [0, 1); ``predict`` names splits, each once."""
         explicit = [self.train_trials, self.val_trials, self.test_trials]
         if any(s is not None for s in explicit) and not all(s is not None for s in explicit):
             raise DatasetError("give all three of train_trials, val_trials and test_trials, or none of them")
@@ -127,6 +129,10 @@ class Split:
                 raise DatasetError(f"{name} must lie in [0, 1), got {value}")
         for name in ("trials", "train_trials", "val_trials", "test_trials"):
             object.__setattr__(self, name, _ints(getattr(self, name)))
+        predict = tuple(str(v) for v in self.predict)
+        if not predict or len(set(predict)) != len(predict) or not set(predict) <= {"train", "val", "test"}:
+            raise DatasetError(f"split.predict must name train, val or test, each once, got {list(predict)}")
+        object.__setattr__(self, "predict", predict)
 
     @property
     def explicit(self) -> bool:
@@ -238,7 +244,11 @@ GROUPS: Final[dict[str, type[Any]]] = {
     "lerobot": LeRobotFeatures,
 }
 """The DLfDDataModule's arguments, in order: group name and its dataclass."""
-_NEVER_FLAT: Final = ("lerobot", "source.format")  # settings that came after the flat form: no flat name
+_NEVER_FLAT: Final = (
+    "lerobot",
+    "source.format",
+    "split.predict",
+)  # settings that came after the flat form: no flat name
 
 _RENAMED: Final = {"split_seed": ("split", "seed")} | {
     f"synthetic_{f.name}": ("synthetic", f.name) for f in dataclasses.fields(Synthetic)

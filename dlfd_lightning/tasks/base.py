@@ -220,8 +220,10 @@ class PoseTask(ModelParts, CheckpointCompat, pl.LightningModule):
         """Loss and metrics on test trials."""
         self._shared_step(batch, "test")
 
-    def predict_step(self, batch: dict[str, Tensor], batch_idx: int) -> dict[str, Tensor]:
+    def predict_step(self, batch: dict[str, Tensor], batch_idx: int, dataloader_idx: int = 0) -> dict[str, Tensor]:
         """The (B, H, 7) poses of every window with its trial and sample; a banded task adds each pose's std.
+
+        ``dataloader_idx``: which of ``split.predict``'s splits the batch is from (the trial tells it too).
 
         The poses are the model's: an online rule (:meth:`online_rule`) needs each trial's record, so the
         writer applies it once every window is in (:class:`~dlfd_lightning.training.callbacks.PredictionWriter`).

@@ -48,7 +48,9 @@ class PredictionWriter(BasePredictionWriter):
         batch_indices: Sequence[Any],
     ) -> None:
         """Gather every batch's windows, apply the task's online rule, write the rows in trial and sample order."""
-        batches = predictions[0] if predictions and isinstance(predictions[0], list) else predictions
+        # several dataloaders (split.predict names several splits): a list of batches each
+        several = bool(predictions) and isinstance(predictions[0], list)
+        batches = [batch for loader in predictions for batch in loader] if several else predictions
         keys = batches[0].keys() if batches else ()
         arrays = {key: np.concatenate([np.asarray(out[key].detach().cpu()) for out in batches]) for key in keys}
         # several processes: each predicted its share of the windows (a trial's among them); gathered first, so

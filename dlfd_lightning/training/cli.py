@@ -317,7 +317,9 @@ class DLfDCLI(LightningCLI):
         """Say where the predictions went."""
         for callback in self.trainer.callbacks:  # type: ignore[attr-defined]
             if isinstance(callback, PredictionWriter) and callback.written is not None:
-                rank_zero_info(f"wrote {callback.written}: one row per window and horizon step")
+                splits = getattr(self.datamodule, "splits", {})
+                wrote = ", ".join(f"{name} (trials {splits.get(name)})" for name in self.datamodule.split.predict)
+                rank_zero_info(f"wrote {callback.written}: one row per window and horizon step of {wrote}")
 
 
 def build_cli(args: Sequence[str] | None, run: bool = True, **kwargs: Any) -> DLfDCLI:

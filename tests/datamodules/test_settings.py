@@ -46,7 +46,7 @@ def test_every_flat_name_has_one_group_and_field() -> None:
     assert len(FLAT_KEYS) == 30 and len(set(FLAT_KEYS.values())) == 30
     fields = {(group, f.name) for group, cls in GROUPS.items() for f in dataclasses.fields(cls)}
     # the settings that came after the flat form have no flat name
-    assert set(FLAT_KEYS.values()) == fields - {("source", "format")} - {
+    assert set(FLAT_KEYS.values()) == fields - {("source", "format"), ("split", "predict")} - {
         ("lerobot", f.name) for f in dataclasses.fields(GROUPS["lerobot"])
     }
     assert FLAT_KEYS["split_seed"] == ("split", "seed") and FLAT_KEYS["synthetic_samples"] == ("synthetic", "samples")
