@@ -71,30 +71,22 @@ def usage() -> str:
     return "\n".join(lines)
 
 
-class _StderrHandler(logging.StreamHandler):  # type: ignore[type-arg]
-    """A handler that writes to whatever ``sys.stderr`` is when a record comes (redirected or captured)."""
+class _CurrentStreamHandler(logging.StreamHandler):  # type: ignore[type-arg]
+    """A handler that writes to whatever ``sys.<name>`` is when a record comes (redirected or captured)."""
+
+    def __init__(self, name: str) -> None:
+        self._stream_name = name  # "stdout" (the results) or "stderr" (everything else)
+        super().__init__()
+        self.setFormatter(logging.Formatter("%(message)s"))
 
     @property
     def stream(self) -> Any:
-        """The current ``sys.stderr``."""
-        return sys.stderr
+        """The current ``sys.stdout`` or ``sys.stderr``."""
+        return getattr(sys, self._stream_name)
 
     @stream.setter
     def stream(self, value: Any) -> None:
-        pass  # always the current sys.stderr
-
-
-class _StdoutHandler(logging.StreamHandler):  # type: ignore[type-arg]
-    """A handler that writes to whatever ``sys.stdout`` is when a record comes: the results' channel."""
-
-    @property
-    def stream(self) -> Any:
-        """The current ``sys.stdout``."""
-        return sys.stdout
-
-    @stream.setter
-    def stream(self, value: Any) -> None:
-        pass  # always the current sys.stdout
+        pass  # always the current stream
 
 
 def _print_package_logs() -> None:
@@ -105,15 +97,12 @@ def _print_package_logs() -> None:
     """
     logger = logging.getLogger("dlfd_lightning")
     if not logger.handlers:
-        handler = _StderrHandler()
-        handler.setFormatter(logging.Formatter("%(message)s"))
+        handler = _CurrentStreamHandler("stderr")
         handler.addFilter(lambda record: not record.name.startswith(RESULTS_LOGGER))  # those go to stdout
         logger.addHandler(handler)
     results = logging.getLogger(RESULTS_LOGGER)
     if not results.handlers:
-        out = _StdoutHandler()
-        out.setFormatter(logging.Formatter("%(message)s"))
-        results.addHandler(out)
+        results.addHandler(_CurrentStreamHandler("stdout"))
     logger.setLevel(logging.INFO)
 
 

@@ -42,6 +42,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import subprocess
 import sys
 import time
@@ -138,9 +139,7 @@ def train(python: Path, dataset: Path, run: Path, budget: Mapping[str, Any], dev
     else:
         done = 0
         if run.exists():  # started but killed before its first checkpoint: lerobot-train wants a new folder
-            for path in sorted(run.rglob("*"), reverse=True):
-                path.rmdir() if path.is_dir() else path.unlink()
-            run.rmdir()
+            shutil.rmtree(run)
         args = [
             f"--dataset.repo_id=local/{dataset.name}", f"--dataset.root={dataset}", "--dataset.video_backend=pyav",
             "--policy.type=act", f"--policy.device={device}", "--policy.push_to_hub=false",

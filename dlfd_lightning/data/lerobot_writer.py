@@ -23,7 +23,7 @@ from __future__ import annotations
 import json
 import shutil
 import tempfile
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any, Final
 
@@ -31,12 +31,12 @@ import numpy as np
 
 from dlfd_lightning.core.errors import DatasetError
 from dlfd_lightning.data.lerobot_layout import DEFAULT_FEATURES, EPISODES_PATH_V30, INFO_PATH
+from dlfd_lightning.data.lerobot_stats import aggregate_stats, feature_stats, image_stats, plain_stats
 
-__all__ = ["IMAGE_STATS_FRAMES", "QUANTILES", "LeRobotWriter", "feature_stats"]
+__all__ = ["IMAGE_STATS_FRAMES", "LeRobotWriter"]
 
 DATA_PATH: Final = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
 VIDEO_PATH: Final = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
-QUANTILES: Final = (0.01, 0.10, 0.50, 0.90, 0.99)
 IMAGE_STATS_FRAMES: Final = 100
 """Frames of an episode its image statistics are computed on, evenly spaced (LeRobot samples about as many)."""
 GOP: Final = 10
@@ -48,58 +48,6 @@ _DEFAULT_SPECS: Final = {
     "index": ("int64", [1]),
     "task_index": ("int64", [1]),
 }
-
-
-def feature_stats(values: np.ndarray) -> dict[str, np.ndarray]:
-    """LeRobot's statistics of an (N, ...) array over its first axis: min, max, mean, std, count, quantiles."""
-    values = np.asarray(values, dtype=np.float64)
-    stats = {
-        "min": values.min(axis=0),
-        "max": values.max(axis=0),
-        "mean": values.mean(axis=0),
-        "std": values.std(axis=0),
-        "count": np.array([len(values)]),
-    }
-    for q in QUANTILES:
-        stats[f"q{round(q * 100):02d}"] = np.quantile(values, q, axis=0)
-    return stats
-
-
-def _image_stats(frames: np.ndarray) -> dict[str, np.ndarray]:
-    """Per-channel statistics of (K, H, W, 3) uint8 frames in [0, 1], shaped (3, 1, 1) as LeRobot's.
-
-    Every 4th pixel in each direction (LeRobot too downsamples the frames before its statistics): exact
-    quantiles of every pixel would cost more than the encoding.
-    """
-    small = frames[:, ::4, ::4]  # (K, H/4, W/4, 3)
-    pixels = small.reshape(-1, small.shape[-1]).astype(np.float64) / 255.0  # (K H W / 16, 3)
-    stats = feature_stats(pixels)
-    out = {k: (v if k == "count" else v.reshape(-1, 1, 1)) for k, v in stats.items()}
-    out["count"] = np.array([len(frames)])
-    return out
-
-
-def _aggregate(per_episode: Sequence[Mapping[str, np.ndarray]]) -> dict[str, np.ndarray]:
-    """LeRobot's aggregation of episodes' statistics: weighted means, pooled variance, extreme min/max."""
-    counts = np.array([float(s["count"][0]) for s in per_episode])
-    weights = counts / counts.sum()
-    mean = sum(w * s["mean"] for w, s in zip(weights, per_episode, strict=True))
-    variance = sum(w * (s["std"] ** 2 + (s["mean"] - mean) ** 2) for w, s in zip(weights, per_episode, strict=True))
-    out = {
-        "min": np.min([s["min"] for s in per_episode], axis=0),
-        "max": np.max([s["max"] for s in per_episode], axis=0),
-        "mean": mean,
-        "std": np.sqrt(variance),
-        "count": np.array([int(counts.sum())]),
-    }
-    for q in QUANTILES:
-        key = f"q{round(q * 100):02d}"
-        out[key] = sum(w * s[key] for w, s in zip(weights, per_episode, strict=True))
-    return out
-
-
-def _plain(stats: Mapping[str, np.ndarray]) -> dict[str, Any]:
-    return {k: np.asarray(v).tolist() for k, v in stats.items()}
 
 
 class _VideoFile:
@@ -231,7 +179,7 @@ class LeRobotWriter:
                 f"videos/{key}/from_timestamp": start / self.fps,
                 f"videos/{key}/to_timestamp": video.frames / self.fps,
             }
-            stats[key] = _image_stats(np.stack(kept))
+            stats[key] = image_stats(np.stack(kept))
         for key in [*self.row_keys, *DEFAULT_FEATURES]:
             stats[key] = feature_stats(rows[key])
         self.episodes.append(episode)
@@ -261,9 +209,9 @@ class LeRobotWriter:
             self._write_episodes()
             self._write_tasks()
             order = [*self.features, *DEFAULT_FEATURES]
-            total = {key: _aggregate([stats[key] for stats in self.stats]) for key in order}
+            total = {key: aggregate_stats([stats[key] for stats in self.stats]) for key in order}
             (self.staging / "meta" / "stats.json").write_text(
-                json.dumps({k: _plain(v) for k, v in total.items()}, indent=4)
+                json.dumps({k: plain_stats(v) for k, v in total.items()}, indent=4)
             )
             (self.staging / INFO_PATH).write_text(json.dumps(self._info(), indent=4))
             self.staging.rename(self.out)

@@ -20,7 +20,7 @@ from dlfd_lightning.data.features import FeatureCache, FeatureJob
 from dlfd_lightning.data.frames import FrameCache, FrameSpec, VideoJob
 from dlfd_lightning.data.lerobot_layout import is_lerobot_root
 from dlfd_lightning.data.lerobot_reader import LeRobotFeatures
-from dlfd_lightning.data.reader import Trial, available_trials, cross_position
+from dlfd_lightning.data.reader import Trial, cross_position
 from dlfd_lightning.data.sampling import EpochSampler, ResumableLoader, evaluation_sampler, global_seed
 from dlfd_lightning.data.sources import TrialSource, open_source
 from dlfd_lightning.data.state import robot_state, state_fields
@@ -38,15 +38,13 @@ from dlfd_lightning.datamodules.settings import (
     build_groups,
 )
 from dlfd_lightning.datamodules.split import resolve_split, split_trials
+from dlfd_lightning.datamodules.synthetic_root import note_existing_root, write_on_first_use
 from dlfd_lightning.io.checkpoints import read_checkpoint
 from dlfd_lightning.io.encoders import load_encoder
 
 __all__ = ["CALIBRATION_DIM", "DLfDDataModule", "default_cache_dir", "split_trials"]
 
 log = logging.getLogger(__name__)
-
-DEFAULT_SYNTHETIC_ROOT = Source.root
-"""The quickstart's root (``data/synthetic``, relative to the working folder): the only one written on first use."""
 
 CALIBRATION_DIM = 24
 
@@ -349,66 +347,14 @@ class DLfDDataModule(pl.LightningDataModule):
         return int(cast(Any, trainer.fit_loop.epoch_loop.batch_progress.current).processed)
 
     def _ensure_root(self) -> None:
-        """Write the quickstart's synthetic data on first use; refuse any other missing root.
-
-        Only the default root (``data/synthetic``) is written: a mistyped ``--data.source.root`` with the
-        quickstart's config is an error that names it, not 95 MB of trials in a new folder. A root that holds
-        other trials than ``synthetic.trials`` is noted once per data module, not at every stage.
-        """
-        n = self.synthetic.trials
-        if n > 0 and self.root.exists() and not is_lerobot_root(self.root):
-            if not self._root_noted:
-                found = len(available_trials(self.root)) if (self.root / "Data").is_dir() else 0
-                if found != n:
-                    log.warning(
-                        "%s already holds %d trials; synthetic.trials=%d applies only when the root does not "
-                        "exist (delete it to write the configured dataset)",
-                        self.root,
-                        found,
-                        n,
-                    )
-                self._warn_if_old_synthetic()
+        """Write the quickstart's synthetic data on first use, else note a root of other trials (once)."""
+        if self.synthetic.trials <= 0:
+            return
+        if not self.root.exists():
+            write_on_first_use(self.root, self.synthetic, self.loader.cache_workers or 1)
+        elif not is_lerobot_root(self.root) and not self._root_noted:  # once per data module, not every stage
+            note_existing_root(self.root, self.synthetic.trials)
             self._root_noted = True
-        if n > 0 and not self.root.exists():
-            if self.root.resolve() != Path(DEFAULT_SYNTHETIC_ROOT).resolve():
-                raise DatasetError(
-                    f"dataset root {str(self.root)!r} does not exist. Synthetic data is written on first use only "
-                    f"to the default root {DEFAULT_SYNTHETIC_ROOT}; to make {n} synthetic trials there run "
-                    f"`python -m dlfd_lightning synth --out {self.root} --trials {n}`"
-                )
-            from dlfd_lightning.data.synthetic import write_synthetic_dataset
-
-            log.info("writing %d synthetic trials to %s (first use)", n, self.root)
-            write_synthetic_dataset(
-                self.root,
-                trials=n,
-                seed=self.synthetic.seed,
-                samples=self.synthetic.samples,
-                workers=self.loader.cache_workers or 1,
-                camera_offset=self.synthetic.camera_offset,
-            )
-
-    def _warn_if_old_synthetic(self) -> None:
-        """A synthetic root written by another generator version holds other motion than its seed now gives."""
-        from dlfd_lightning.data.synthetic import GENERATOR_FILE, GENERATOR_VERSION, generator_version
-
-        version = generator_version(self.root)
-        if version is None:
-            log.warning(
-                "%s has no %s: if it is synthetic data written by 0.8 or earlier, its motion is not what the "
-                "configured seed now gives (0.9 made the set-point's tremor white); delete the folder to write "
-                "the current data",
-                self.root,
-                GENERATOR_FILE,
-            )
-        elif version != GENERATOR_VERSION:
-            log.warning(
-                "%s was written by synthetic generator %d, this package's is %d: delete the folder to write the "
-                "data the configured seed now gives",
-                self.root,
-                version,
-                GENERATOR_VERSION,
-            )
 
     def _trial(self, number: int) -> Trial:
         if number not in self._trials:
