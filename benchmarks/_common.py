@@ -8,7 +8,7 @@ from pathlib import Path
 
 import lightning.pytorch as pl
 
-from dlfd_lightning.data.synthetic import write_synthetic_dataset
+from dlfd_lightning.data.synthetic.dataset import write_synthetic_dataset
 
 DEFAULT_ROOT = Path(__file__).resolve().parents[1].parent / "shared" / "d-lfd"
 

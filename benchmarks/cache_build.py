@@ -24,8 +24,8 @@ import cv2
 import numpy as np
 from _common import DEFAULT_ROOT, parse_trials
 
+from dlfd_lightning.data.dlfd.reader import read_trial
 from dlfd_lightning.data.frames import FrameCache, FrameSpec, VideoJob
-from dlfd_lightning.data.reader import read_trial
 
 DEFAULT_VIEWS = ("p1_left", "p1_right", "p2_left", "p2_right")
 

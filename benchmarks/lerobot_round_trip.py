@@ -14,8 +14,8 @@ import numpy as np
 from _common import DEFAULT_ROOT, parse_trials
 from tqdm import tqdm
 
+from dlfd_lightning.data.dlfd.reader import KINEMATICS
 from dlfd_lightning.data.frames import FrameCache, FrameSpec
-from dlfd_lightning.data.reader import KINEMATICS
 from dlfd_lightning.data.sources import DLfDSource, open_source
 
 

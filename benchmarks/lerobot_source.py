@@ -23,7 +23,7 @@ from pathlib import Path
 
 from _common import DEFAULT_ROOT, parse_trials
 
-from dlfd_lightning.apps.lerobot_export import export_dlfd
+from dlfd_lightning.apps.lerobot.export import export_dlfd
 from dlfd_lightning.data.frames import FrameCache, FrameSpec
 from dlfd_lightning.data.sources import DLfDSource, TrialSource, open_source
 

@@ -1,12 +1,12 @@
 """Latency of one streaming-policy step, PyTorch and onnxruntime side by side, against the camera's frame budget.
 
 Runs a model over a real trial sample by sample, as the control loop would, through the torch
-:class:`~dlfd_lightning.apps.policy.Policy` and through the :class:`~dlfd_lightning.apps.onnx_policy.OnnxPolicy`
-of its export (written to a temporary folder first), on the same trial and the same threads. It times (a) one
-``step`` with frames already decoded and resized to the model's size (uint8 arrays), and (b) decoding the
-sample's frame of every view from its mp4 plus the ``step`` that resizes it. Prints p50 and p99 of each and the
-step's p99 against its goal (torch 5 ms, onnxruntime 1 ms; frames arrive every 40 ms), with the online rule the
-model ships (``--online none`` times the raw model)::
+:class:`~dlfd_lightning.apps.deploy.policy.Policy` and through the
+:class:`~dlfd_lightning.apps.deploy.onnx_policy.OnnxPolicy` of its export (written to a temporary folder first), on
+the same trial and the same threads. It times (a) one ``step`` with frames already decoded and resized to the
+model's size (uint8 arrays), and (b) decoding the sample's frame of every view from its mp4 plus the ``step`` that
+resizes it. Prints p50 and p99 of each and the step's p99 against its goal (torch 5 ms, onnxruntime 1 ms; frames
+arrive every 40 ms), with the online rule the model ships (``--online none`` times the raw model)::
 
     python benchmarks/policy_step.py --from zoo:dense_ensemble_dlfd_p1 --root ../shared/d-lfd --trial 46
     python benchmarks/policy_step.py --from zoo:gru_dlfd_p1 --root ../shared/d-lfd --trial 46
@@ -28,12 +28,12 @@ import numpy as np
 import torch
 from _common import DEFAULT_ROOT
 
-from dlfd_lightning.apps.onnx_export import export_onnx
-from dlfd_lightning.apps.onnx_policy import OnnxPolicy
-from dlfd_lightning.apps.policy import Policy, load_model
-from dlfd_lightning.apps.stream import Measurement, StreamingPolicy
+from dlfd_lightning.apps.deploy.onnx_export import export_onnx
+from dlfd_lightning.apps.deploy.onnx_policy import OnnxPolicy
+from dlfd_lightning.apps.deploy.policy import Policy, load_model
+from dlfd_lightning.apps.deploy.stream import Measurement, StreamingPolicy
+from dlfd_lightning.data.dlfd.reader import Trial, read_trial
 from dlfd_lightning.data.frames import FrameSpec, preprocess_frame
-from dlfd_lightning.data.reader import Trial, read_trial
 from dlfd_lightning.data.sources import open_source
 from dlfd_lightning.evaluation.online import OnlineRule
 

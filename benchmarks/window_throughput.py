@@ -17,8 +17,8 @@ import torch
 from torch.utils.data import DataLoader
 
 from dlfd_lightning.core import constants as K
+from dlfd_lightning.data.dlfd.reader import read_calibration, read_trial
 from dlfd_lightning.data.frames import FrameCache, FrameSpec, VideoJob
-from dlfd_lightning.data.reader import read_calibration, read_trial
 from dlfd_lightning.data.state import robot_state
 from dlfd_lightning.data.windows import TrialSequence, WindowDataset, collate_windows
 

@@ -7,7 +7,7 @@
 # and the robot state (Arm 2's pose, its last step and the last 3 commands sent: what the rule builds on);
 # its loss is the mean absolute error of that correction. The set-point's tremor is white, so the last
 # command carries a jump that the next one does not repeat; the state tells the jump from the controller's
-# pull only together with where the mark is, which the images show (dlfd_lightning.data.synthetic).
+# pull only together with where the mark is, which the images show (dlfd_lightning.data.synthetic.dataset).
 # Measured (2-core AMD EPYC, AVX2, no GPU; from an empty data folder and cache): 4 min 5 s, the best epoch
 # 0.01843 / 0.01834 mm on validation / test against last_command's 0.02084 / 0.02081 (11.6% and 11.9%
 # below; the blanked images 10.3% and 10.8%). Over the next 10 commands: --data.windows.horizon 10 (the

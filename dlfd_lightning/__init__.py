@@ -36,9 +36,9 @@ _EXPORTS = {
     "train_ensemble": "dlfd_lightning.training.ensemble_training",
     "ExtendedKalmanFilter": "dlfd_lightning.optim.ekf",
     "load_pretrained": "dlfd_lightning.io.pretrained",
-    "Policy": "dlfd_lightning.apps.policy",
-    "OnnxPolicy": "dlfd_lightning.apps.onnx_policy",
-    "Measurement": "dlfd_lightning.apps.stream",
+    "Policy": "dlfd_lightning.apps.deploy.policy",
+    "OnnxPolicy": "dlfd_lightning.apps.deploy.onnx_policy",
+    "Measurement": "dlfd_lightning.apps.deploy.stream",
     "PoseErrors": "dlfd_lightning.evaluation.metrics",
     "CheckpointError": "dlfd_lightning.core.errors",
     "DatasetError": "dlfd_lightning.core.errors",
@@ -65,9 +65,9 @@ __all__ = [
 ]
 
 if TYPE_CHECKING:
-    from dlfd_lightning.apps.onnx_policy import OnnxPolicy
-    from dlfd_lightning.apps.policy import Policy
-    from dlfd_lightning.apps.stream import Measurement
+    from dlfd_lightning.apps.deploy.onnx_policy import OnnxPolicy
+    from dlfd_lightning.apps.deploy.policy import Policy
+    from dlfd_lightning.apps.deploy.stream import Measurement
     from dlfd_lightning.core.errors import CheckpointError, DatasetError
     from dlfd_lightning.core.spec import DataSpec
     from dlfd_lightning.datamodules.dlfd import DLfDDataModule
@@ -82,6 +82,6 @@ if TYPE_CHECKING:
     from dlfd_lightning.training.ensemble_training import train_ensemble
 
 
-__getattr__, __dir__ = lazy_exports("dlfd_lightning", _EXPORTS)
-moved.install()  # the modules of 0.7 under their old names, with a DeprecationWarning
+__getattr__, __dir__ = lazy_exports("dlfd_lightning", _EXPORTS, moved.moved_message)
+moved.install()  # an import of a module name of 0.x fails naming where its names are now
 silence_third_party_notices()  # Lightning's tips and the deprecations its own code triggers, for library use too

@@ -34,9 +34,13 @@ def layer_section(graph: Mapping[str, set[str]]) -> str:
     for index, layer in enumerate(LAYERS):
         below = [other.name for other in LAYERS[:index]]
         used = [name for name in below if name in edges[layer.name]]
+        rooms = "".join(
+            f"- `dlfd_lightning/{layer.modules[0]}/{room}/`: {job}\n" for room, job in sorted(layer.rooms.items())
+        )
         blocks.append(
             f"### {index + 1}. {layer.name}: {_where(layer.modules)}\n\n{layer.owns}\n\n"
-            f"May import: {', '.join(below) or 'nothing of the package'}. Imports today: "
+            + (f"{rooms}\n" if rooms else "")
+            + f"May import: {', '.join(below) or 'nothing of the package'}. Imports today: "
             f"{', '.join(used) or 'nothing of the package'}."
         )
     blocks.append(END)

@@ -17,9 +17,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from dlfd_lightning.apps.onnx_policy import OnnxPolicy
-from dlfd_lightning.apps.stream import Measurement, last_command_baseline
-from dlfd_lightning.data.reader import read_trial
+from dlfd_lightning.apps.deploy.onnx_policy import OnnxPolicy
+from dlfd_lightning.apps.deploy.stream import Measurement, last_command_baseline
+from dlfd_lightning.data.dlfd.reader import read_trial
 
 
 def main() -> None:

@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from dlfd_lightning.data.synthetic import write_synthetic_dataset
+from dlfd_lightning.data.synthetic.dataset import write_synthetic_dataset
 
 REPO = Path(__file__).resolve().parents[1]
 REAL_ROOT = REPO.parent / "shared" / "d-lfd"
@@ -100,7 +100,7 @@ def real_root() -> Path:
 @pytest.fixture(scope="session")
 def tiny_lerobot(tiny_root: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
     """:func:`tiny_root` exported as a LeRobotDataset v3.0 by the package's exporter (read-only)."""
-    from dlfd_lightning.apps.lerobot_export import export_dlfd
+    from dlfd_lightning.apps.lerobot.export import export_dlfd
 
     return export_dlfd(tiny_root, tmp_path_factory.mktemp("lerobot") / "tiny", progress=False)
 

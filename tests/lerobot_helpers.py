@@ -12,8 +12,8 @@ import numpy as np
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
-from dlfd_lightning.data.lerobot_reader import LeRobotFeatures
-from dlfd_lightning.data.lerobot_writer import LeRobotWriter
+from dlfd_lightning.data.lerobot.reader import LeRobotFeatures
+from dlfd_lightning.data.lerobot.writer import LeRobotWriter
 
 V21_DATA = "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet"
 V21_VIDEO = "videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4"

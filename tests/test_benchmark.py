@@ -16,7 +16,7 @@ import pytest
 import yaml
 from helpers import REPO
 
-from dlfd_lightning.apps.benchmark import BASELINE_NAMES, format_results, load_benchmark
+from dlfd_lightning.apps.benchmark.run import BASELINE_NAMES, format_results, load_benchmark
 from dlfd_lightning.core.errors import DatasetError
 from dlfd_lightning.datamodules.settings import flatten_settings
 from dlfd_lightning.main import main
@@ -85,7 +85,7 @@ def test_the_quick_benchmark_end_to_end_on_tiny_data(
     finished = {p.name: p.stat().st_mtime_ns for p in (out / "rows").iterdir()}
     predicted = sorted(out.rglob("predictions.csv"))
     caplog.clear()
-    with caplog.at_level(logging.INFO, logger="dlfd_lightning.apps.benchmark"):
+    with caplog.at_level(logging.INFO, logger="dlfd_lightning.apps.benchmark.run"):
         main(tiny(tiny_root, tmp_path))  # a re-run trains nothing
     assert caplog.text.count("done in an earlier run") == len(bench.rows)
     assert {p.name: p.stat().st_mtime_ns for p in (out / "rows").iterdir()} == finished

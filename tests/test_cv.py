@@ -7,8 +7,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from dlfd_lightning.apps.cv_compare import compare
-from dlfd_lightning.apps.cv_config import (
+from dlfd_lightning.apps.cv.compare import compare
+from dlfd_lightning.apps.cv.config import (
     CrossValidation,
     apply_overrides,
     default_val_trials,
@@ -20,7 +20,7 @@ from dlfd_lightning.apps.cv_config import (
     predictions_path,
     read_fit_config,
 )
-from dlfd_lightning.apps.cv_report import collect, cv_steps, write_report
+from dlfd_lightning.apps.cv.report import collect, cv_steps, write_report
 from dlfd_lightning.commands.cv import parse_trials
 from dlfd_lightning.core.errors import DatasetError
 from dlfd_lightning.datamodules.settings import flatten_settings

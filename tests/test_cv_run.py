@@ -17,7 +17,7 @@ import torch
 import yaml
 from helpers import REPO
 
-from dlfd_lightning.apps.cv_config import outer_folds, predictions_path
+from dlfd_lightning.apps.cv.config import outer_folds, predictions_path
 from dlfd_lightning.apps.runs import read_row
 from dlfd_lightning.core.errors import DatasetError
 from dlfd_lightning.evaluation.out_of_fold import Predictions
@@ -186,8 +186,8 @@ def test_a_forward_cv_trains_on_the_past_and_scores_the_rule_its_fits_ship(tiny_
         assert record is not None
         rule = json.loads((out / "predictions" / f"fold-{k}-model-online.json").read_text())
         assert rule["kind"] == "adapt_gate"
-    from dlfd_lightning.apps.cv_config import CrossValidation
-    from dlfd_lightning.apps.cv_report import collect
+    from dlfd_lightning.apps.cv.config import CrossValidation
+    from dlfd_lightning.apps.cv.report import collect
 
     cv = CrossValidation(config={}, encoder=None, trials=tuple(TRIALS), folds=2, seed=0, val_trials=1, blank=False,
                          out=out, source="x", scheme="forward", block=2, first=2)  # fmt: skip

@@ -35,7 +35,7 @@ from slow_store import SHAPE, SlowStore, computed, stalled
 
 from dlfd_lightning.core.errors import DatasetError
 from dlfd_lightning.core.files import TEMP_MARKER
-from dlfd_lightning.data.reader import read_trial
+from dlfd_lightning.data.dlfd.reader import read_trial
 from dlfd_lightning.main import main
 
 TESTS = Path(__file__).resolve().parent

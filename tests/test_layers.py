@@ -8,7 +8,15 @@ from pathlib import Path
 import pytest
 
 from dlfd_lightning.core import layers
-from dlfd_lightning.core.layers import LAYERS, cycles, import_graph, layer_of, package_root, upward_imports
+from dlfd_lightning.core.layers import (
+    LAYERS,
+    cycles,
+    import_graph,
+    layer_of,
+    package_root,
+    rooms_on_disk,
+    upward_imports,
+)
 
 PACKAGE = package_root()
 REPO = PACKAGE.parent
@@ -80,3 +88,14 @@ def test_the_command_line_module_only_dispatches() -> None:
         "dlfd_lightning.training.cli",
     }
     assert layers.LAYERS[-1].name == "entry"
+
+
+def test_a_layer_with_rooms_keeps_each_job_in_its_subpackage() -> None:
+    # apps/ and data/ are not halls: the folder listing names the jobs, and a new job gets a room of its own
+    root = package_root()
+    roomed = [layer for layer in LAYERS if layer.rooms]
+    assert {layer.name for layer in roomed} == {"apps", "data"}
+    for layer in roomed:
+        assert rooms_on_disk(root, layer) == set(layer.rooms), layer.name
+        flat = sorted(p.stem for p in (root / layer.modules[0]).glob("*.py") if p.stem != "__init__")
+        assert len(flat) <= 12, (layer.name, flat)  # what the jobs share; a job's modules live in its room

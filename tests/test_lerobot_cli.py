@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 from helpers import ONE_SHORT_EPOCH, QUICKSTART, cli_args, only, run_cli
 
-from dlfd_lightning.data.lerobot_reader import LeRobotSource
-from dlfd_lightning.data.reader import read_trial
+from dlfd_lightning.data.dlfd.reader import read_trial
+from dlfd_lightning.data.lerobot.reader import LeRobotSource
 
 
 @pytest.mark.slow

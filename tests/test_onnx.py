@@ -15,13 +15,13 @@ import numpy as np
 import pytest
 import torch
 
-from dlfd_lightning.apps.onnx_export import export_onnx
-from dlfd_lightning.apps.onnx_policy import HEAD_FILE, META_FILE, OPSET, OnnxPolicy
-from dlfd_lightning.apps.policy import Policy, load_model
-from dlfd_lightning.apps.stream import Measurement, StreamingPolicy
+from dlfd_lightning.apps.deploy.onnx_export import export_onnx
+from dlfd_lightning.apps.deploy.onnx_policy import HEAD_FILE, META_FILE, OPSET, OnnxPolicy
+from dlfd_lightning.apps.deploy.policy import Policy, load_model
+from dlfd_lightning.apps.deploy.stream import Measurement, StreamingPolicy
 from dlfd_lightning.core import constants as K
 from dlfd_lightning.core.errors import CheckpointError, DatasetError
-from dlfd_lightning.data.reader import Trial, read_calibration, read_trial
+from dlfd_lightning.data.dlfd.reader import Trial, read_calibration, read_trial
 from dlfd_lightning.evaluation.online import OnlineRule
 from dlfd_lightning.evaluation.online_adapt import OnlineAdaptation
 from dlfd_lightning.evaluation.online_gate import OnlineGate
@@ -250,7 +250,7 @@ def test_the_example_steps_an_export_in_a_process_without_torch(
     assert float(rows["model"][0]) > 0 and float(rows["last_command"][0]) > 0, done.stdout
     # the blocker works: the torch policy's module cannot be imported there
     probe = tmp_path / "probe.py"
-    probe.write_text("import dlfd_lightning.apps.policy\n")
+    probe.write_text("import dlfd_lightning.apps.deploy.policy\n")
     blocked = subprocess.run(
         [sys.executable, "-c", TORCH_BLOCKER, str(probe)], capture_output=True, text=True, timeout=60
     )

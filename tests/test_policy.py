@@ -10,10 +10,10 @@ import pytest
 import torch
 from helpers import ONE_SHORT_EPOCH, QUICKSTART, cli_args, make_datamodule, read_video
 
-from dlfd_lightning.apps.policy import Measurement, Policy
+from dlfd_lightning.apps.deploy.policy import Measurement, Policy
 from dlfd_lightning.core import constants as K
 from dlfd_lightning.core.errors import CheckpointError, DatasetError
-from dlfd_lightning.data.reader import Trial, read_calibration, read_trial
+from dlfd_lightning.data.dlfd.reader import Trial, read_calibration, read_trial
 from dlfd_lightning.datamodules.dlfd import DLfDDataModule
 from dlfd_lightning.evaluation.baselines import last_command as baseline_last_command
 from dlfd_lightning.evaluation.online import OnlineRule
@@ -127,7 +127,7 @@ def test_a_step_builds_the_state_of_its_window_alone(
     cnn: tuple[Path, Path], tiny_root: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """The step's cost does not grow with the trial: robot_state reads the window's rows, whatever t is."""
-    import dlfd_lightning.apps.stream as stream_module
+    import dlfd_lightning.apps.deploy.stream as stream_module
 
     calls: list[int] = []  # the rows of each call; -1 for the whole trial
     real = stream_module.robot_state

@@ -10,7 +10,7 @@ from typing import Any
 import lightning.pytorch as pl
 import pytest
 
-from dlfd_lightning.data.reader import available_trials
+from dlfd_lightning.data.dlfd.reader import available_trials
 
 REPO = Path(__file__).resolve().parents[1]
 

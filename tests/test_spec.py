@@ -111,6 +111,7 @@ def test_data_imports_no_model_or_task_code() -> None:
 
 def test_data_modules_load_without_torch() -> None:
     # a generator or cache process pays for what it uses: the package's lazy exports keep torch out
-    code = "import sys, dlfd_lightning.data.synthetic, dlfd_lightning.data.frames; print('torch' in sys.modules)"
+    modules = "dlfd_lightning.data.synthetic.dataset, dlfd_lightning.data.frames"
+    code = f"import sys, {modules}; print('torch' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"

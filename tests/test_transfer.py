@@ -13,9 +13,9 @@ import yaml
 from conftest import TINY_VIEWS
 from helpers import make_datamodule, only
 
-from dlfd_lightning.apps.transfer import map_views, retarget, set_trainable
+from dlfd_lightning.apps.transfer.run import map_views, retarget, set_trainable
 from dlfd_lightning.core.errors import CheckpointError
-from dlfd_lightning.data.synthetic import write_synthetic_dataset
+from dlfd_lightning.data.synthetic.dataset import write_synthetic_dataset
 from dlfd_lightning.datamodules.settings import group_settings
 from dlfd_lightning.io import zoo, zoo_registry
 from dlfd_lightning.main import main
@@ -199,7 +199,7 @@ def test_transfer_to_unseen_camera_poses_end_to_end(
 
     first = {p.name: p.read_text() for p in (out / "rows").iterdir()}
     caplog.clear()
-    with caplog.at_level(logging.INFO, logger="dlfd_lightning.apps.transfer"):
+    with caplog.at_level(logging.INFO, logger="dlfd_lightning.apps.transfer.run"):
         main(args)  # a re-run keeps every finished row
     assert caplog.text.count("done in an earlier run") == len(trained) + 2
     assert {p.name: p.read_text() for p in (out / "rows").iterdir()} == first

@@ -10,7 +10,7 @@ import torch
 from dlfd_lightning.core import constants as K
 from dlfd_lightning.core.errors import DatasetError
 from dlfd_lightning.core.spec import DataSpec
-from dlfd_lightning.data.reader import pose_from_matrices
+from dlfd_lightning.data.dlfd.reader import pose_from_matrices
 from dlfd_lightning.evaluation.metrics import PoseErrors
 from dlfd_lightning.tasks.regression import CNNRegressionTask
 

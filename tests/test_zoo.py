@@ -17,7 +17,7 @@ import torch
 from conftest import REAL_ROOT
 from helpers import REPO
 
-from dlfd_lightning.apps.policy import Policy
+from dlfd_lightning.apps.deploy.policy import Policy
 from dlfd_lightning.core.errors import CheckpointError
 from dlfd_lightning.io import zoo, zoo_registry
 from dlfd_lightning.io.pretrained import load_pretrained
@@ -165,7 +165,7 @@ def test_a_model_of_features_names_the_entry_whose_encoder_wrote_them(
     # its policy takes raw frames: they go through the named entry's encoder, as the cached features did
     from test_policy import _stream
 
-    from dlfd_lightning.data.reader import read_trial
+    from dlfd_lightning.data.dlfd.reader import read_trial
 
     trial = read_trial(tiny_root, 1, tiny_entry.views)
     poses, _ = _stream(Policy.from_pretrained("tiny_gru", root=tiny_root), trial)
@@ -207,7 +207,7 @@ def test_export_writes_an_entry_that_loads_as_the_checkpoint_predicts(
 def test_a_policy_from_the_zoo_streams_a_trial(tiny_entry: zoo_registry.Weights, tiny_root: Path) -> None:
     from test_policy import _stream  # the recorded trial, sample by sample, as the control loop sees it
 
-    from dlfd_lightning.data.reader import read_trial
+    from dlfd_lightning.data.dlfd.reader import read_trial
 
     policy = Policy.from_pretrained("zoo:tiny", root=tiny_root)
     trial = read_trial(tiny_root, 1, tiny_entry.views)

@@ -52,9 +52,9 @@ from typing import Any
 
 import numpy as np
 
-from dlfd_lightning.apps.cv_collect import REFERENCE, WORST_LIMIT, collect
-from dlfd_lightning.apps.cv_config import CrossValidation
-from dlfd_lightning.apps.lerobot_export import export_dlfd
+from dlfd_lightning.apps.cv.collect import REFERENCE, WORST_LIMIT, collect
+from dlfd_lightning.apps.cv.config import CrossValidation
+from dlfd_lightning.apps.lerobot.export import export_dlfd
 from dlfd_lightning.apps.runs import markdown_table
 from dlfd_lightning.evaluation.out_of_fold import Predictions, bootstrap_ratio, trial_sums
 

@@ -9,7 +9,7 @@ from dlfd_lightning.core.cli_errors import CommandParser
 
 def run(args: Sequence[str]) -> None:
     """``benchmark``: every row of a benchmark config under one protocol, each seed; results.csv, results.md, plots."""
-    from dlfd_lightning.apps.benchmark import load_benchmark, run_benchmark
+    from dlfd_lightning.apps.benchmark.run import load_benchmark, run_benchmark
     from dlfd_lightning.commands.overrides import parse_overrides
 
     parser = CommandParser(

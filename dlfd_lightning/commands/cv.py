@@ -33,8 +33,7 @@ def parse_trials(text: str) -> list[int]:
 
 def run(args: Sequence[str]) -> None:
     """``cv``: train a recipe in every fold of a cross-validation by trial and report it out of fold."""
-    from dlfd_lightning.apps.cv import run_cv
-    from dlfd_lightning.apps.cv_config import (
+    from dlfd_lightning.apps.cv.config import (
         CrossValidation,
         apply_overrides,
         default_val_trials,
@@ -42,6 +41,7 @@ def run(args: Sequence[str]) -> None:
         forward_folds,
         read_fit_config,
     )
+    from dlfd_lightning.apps.cv.run import run_cv
     from dlfd_lightning.commands.overrides import parse_overrides
     from dlfd_lightning.datamodules.settings import configured_source, flatten_settings
 
@@ -108,7 +108,7 @@ def run(args: Sequence[str]) -> None:
     parser.add_argument("--out", default=None, help="output folder (default outputs/cv/<config name>)")
     ns, rest = parser.parse_known_args(list(args))
     if ns.compare:
-        from dlfd_lightning.apps.cv_compare import compare
+        from dlfd_lightning.apps.cv.compare import compare
 
         print(compare([Path(d) for d in ns.compare]))
         return

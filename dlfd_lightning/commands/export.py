@@ -59,8 +59,8 @@ def run(args: Sequence[str]) -> None:
         help="a zoo entry or task checkpoint as ONNX graphs that onnxruntime runs without torch",
         description="Write a model as an export folder: encoder.onnx (one sample's frames -> features), head.onnx "
         "(one window -> poses, their baseline and the band's std) and policy.json (data spec, view order, "
-        "statistics, band calibration, versions). dlfd_lightning.apps.onnx_policy.OnnxPolicy steps it with numpy, "
-        "OpenCV and onnxruntime.",
+        "statistics, band calibration, versions). dlfd_lightning.apps.deploy.onnx_policy.OnnxPolicy steps it with "
+        "numpy, OpenCV and onnxruntime.",
     )
     onnx.add_argument("--from", dest="source", required=True, help="zoo:NAME or a task checkpoint")
     onnx.add_argument("--out", required=True, help="the export folder to create (must not exist)")
@@ -69,14 +69,14 @@ def run(args: Sequence[str]) -> None:
     )
     ns = parser.parse_args(list(args))
     if ns.format == "onnx":
-        from dlfd_lightning.apps.onnx_export import export_onnx
-        from dlfd_lightning.apps.policy import load_model
+        from dlfd_lightning.apps.deploy.onnx_export import export_onnx
+        from dlfd_lightning.apps.deploy.policy import load_model
 
         task, encoder = load_model(ns.source, ns.encoder_ckpt)
         print(f"wrote {export_onnx(task, ns.out, encoder, source=ns.source)}")
         return
 
-    from dlfd_lightning.apps.lerobot_export import export_dlfd
+    from dlfd_lightning.apps.lerobot.export import export_dlfd
 
     out = export_dlfd(
         ns.root,

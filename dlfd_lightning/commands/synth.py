@@ -12,7 +12,7 @@ from dlfd_lightning.core.errors import DatasetError
 
 def run(args: Sequence[str]) -> None:
     """``synth``: write a synthetic dataset in the d-lfd layout, or as a LeRobotDataset v3.0."""
-    from dlfd_lightning.data.synthetic import write_synthetic_dataset
+    from dlfd_lightning.data.synthetic.dataset import write_synthetic_dataset
 
     parser = CommandParser(
         prog="python -m dlfd_lightning synth",
@@ -45,7 +45,7 @@ def run(args: Sequence[str]) -> None:
     if ns.format == "dlfd":
         write_synthetic_dataset(out, progress=True, **options)
         return
-    from dlfd_lightning.apps.lerobot_export import export_dlfd
+    from dlfd_lightning.apps.lerobot.export import export_dlfd
 
     # the generator writes the d-lfd layout; the export reads it like the real release's, then it is dropped
     out.parent.mkdir(parents=True, exist_ok=True)

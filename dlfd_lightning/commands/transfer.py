@@ -19,7 +19,7 @@ def run(args: Sequence[str]) -> None:
     import yaml
     from jsonargparse import ArgumentParser as DataParser
 
-    from dlfd_lightning.apps import transfer
+    from dlfd_lightning.apps.transfer import run as transfer
     from dlfd_lightning.io import zoo
     from dlfd_lightning.io.pretrained import load_pretrained
     from dlfd_lightning.training.cli import group_flags

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import ast
 from collections.abc import Collection, Iterator, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Final
 
@@ -29,6 +29,8 @@ class Layer:
     """The subpackages or modules it holds, relative to the package (``core``, ``main``)."""
     owns: str
     """What it owns, one paragraph."""
+    rooms: Mapping[str, str] = field(default_factory=dict)
+    """Its subpackages, one job each (``cv``: what it does); its other modules are what the jobs share."""
 
 
 LAYERS: Final = (
@@ -37,8 +39,8 @@ LAYERS: Final = (
         ("core",),
         "The vocabulary every other layer speaks: the batch keys and pose layout (`constants`), the two errors a "
         "user sees (`DatasetError`, `CheckpointError`), atomic file writes, the `DataSpec` that is all a model "
-        "learns of its data, what one process may do alone in a multi-process run, lazy exports, the old "
-        "module names of 0.7 kept for one version (`moved`), and this list of layers. It imports nothing of "
+        "learns of its data, what one process may do alone in a multi-process run, lazy exports, the errors "
+        "that name where the module names of 0.x went (`moved`), and this list of layers. It imports nothing of "
         "the package and no torch.",
     ),
     Layer(
@@ -66,11 +68,15 @@ LAYERS: Final = (
     Layer(
         "data",
         ("data",),
-        "Data on disk and in windows: the d-lfd reader and its checks, the LeRobotDataset reader (v3.0, v2.1) "
-        "and writer (v3.0), one interface to both (`sources.py`), the synthetic generator, the keyed "
-        "frame and feature caches, the leakage-free windows, the training-trial statistics, the bootstrap by "
-        "trial and the resumable sampler. It never imports models: the feature cache gets its encoder as a "
-        "function.",
+        "Data on disk and in windows: the formats in their rooms, and beside them one interface to both "
+        "formats (`sources.py`), the robot state and the poses, the keyed frame and feature caches, the "
+        "leakage-free windows, the training-trial statistics, the bootstrap by trial and the resumable sampler. "
+        "It never imports models: the feature cache gets its encoder as a function.",
+        {
+            "dlfd": "the d-lfd release: its layout and checks, the sync rule, the reader of a trial",
+            "lerobot": "LeRobotDataset: its layout, the reader (v3.0, v2.1) as trials, the writer (v3.0)",
+            "synthetic": "the synthetic needle-insertion generator (rig, scene, motion) in the d-lfd layout",
+        },
     ),
     Layer(
         "io",
@@ -102,10 +108,15 @@ LAYERS: Final = (
     Layer(
         "apps",
         ("apps",),
-        "What is built on trained models: the benchmark of the paper's tables, cross-validation by trial, "
-        "transfer to new camera views, the streaming policies (torch, and onnxruntime without torch: stream and "
-        "onnx_policy import no torch) and the ONNX export, the export of a d-lfd folder as a LeRobotDataset, "
-        "and the run folders and tables they share.",
+        "What is built on trained models, a room a job, and the run folders and tables they share (`runs.py`).",
+        {
+            "benchmark": "the paper's tables: every row of a config trained and tested under one protocol",
+            "cv": "cross-validation by trial (shuffled or forward in time): folds, fits, the out-of-fold report",
+            "deploy": "the streaming policies (torch; onnxruntime without torch: `stream`, `onnx_policy`) and "
+            "the ONNX export",
+            "lerobot": "a d-lfd folder exported as a LeRobotDataset v3.0",
+            "transfer": "a model on new camera views: zero-shot, fine-tuned on k trials, from scratch",
+        },
     ),
     Layer(
         "commands",
@@ -163,6 +174,12 @@ def layer_of(module: str) -> int:
         if rest.split(".")[0] in layer.modules:
             return index
     raise ValueError(f"{module} is in no layer of dlfd_lightning.core.layers.LAYERS")
+
+
+def rooms_on_disk(root: Path, layer: Layer) -> set[str]:
+    """The subpackages (folders with an ``__init__.py``) of a one-folder layer."""
+    folder = root / layer.modules[0]
+    return {p.parent.name for p in folder.glob("*/__init__.py")}
 
 
 def upward_imports(graph: Mapping[str, set[str]]) -> list[str]:

@@ -1,100 +1,92 @@
-"""The modules of 0.7 that moved into layers in 0.8, importable from their old names for one version.
+"""Module names of 0.x that 1.0 removed: importing one is an error that names the module holding its names now.
 
-``import dlfd_lightning.zoo`` (or ``from dlfd_lightning.checkpoints import read_checkpoint``, or a config's
-``class_path: dlfd_lightning.callbacks.PredictionWriter``) still works and warns once with a
-:class:`DeprecationWarning` naming the new place. An old module whose names now live in several modules
-(``zoo``: the store, the registry and the loader) looks each name up in them in turn.
+``import dlfd_lightning.zoo`` (0.7) or ``from dlfd_lightning.apps.cv_report import write_report`` (0.13) raises a
+:class:`ModuleNotFoundError` saying where to import from instead; a config's ``class_path`` under an old name
+fails the same way. The finder sits last on ``sys.meta_path``, so it only answers names no file holds.
 """
 
 from __future__ import annotations
 
-import importlib
 import importlib.abc
 import importlib.machinery
 import sys
-import types
-import warnings
-from collections.abc import Sequence
 from typing import Any, Final
 
-MOVED: Final[dict[str, tuple[str, ...]]] = {
-    "constants": ("core.constants",),
-    "errors": ("core.errors",),
-    "files": ("core.files",),
-    "spec": ("core.spec",),
-    "distributed": ("core.distributed",),
-    "metrics": ("evaluation.metrics",),
-    "baselines": ("evaluation.baselines",),
-    "bands": ("evaluation.bands",),
-    "plots": ("evaluation.plots",),
-    "sampling": ("data.sampling",),
-    "bagging": ("data.bagging",),
-    "checkpoints": (
-        "io.checkpoints",
-        "io.format",
-        "io.weights",
-        "io.encoders",
-        "io.convert",
-    ),
-    "zoo": ("io.zoo", "io.zoo_registry", "io.pretrained"),
-    "callbacks": ("training.callbacks",),
-    "ensemble_training": ("training.ensemble_training",),
-    "benchmark": ("apps.benchmark",),
-    "transfer": ("apps.transfer",),
-    "policy": ("apps.policy",),
+MOVED: Final[dict[str, str]] = {
+    # 0.7 -> 0.8: the flat modules went into layers (and were kept as aliases until 1.0)
+    "constants": "core.constants",
+    "errors": "core.errors",
+    "files": "core.files",
+    "spec": "core.spec",
+    "distributed": "core.distributed",
+    "metrics": "evaluation.metrics",
+    "baselines": "evaluation.baselines",
+    "bands": "evaluation.bands",
+    "plots": "evaluation.plots",
+    "sampling": "data.sampling",
+    "bagging": "data.bagging",
+    "checkpoints": "io.checkpoints (or io.format, io.weights, io.encoders, io.convert)",
+    "zoo": "io.zoo (or io.zoo_registry, io.pretrained; load_pretrained is dlfd_lightning.load_pretrained too)",
+    "callbacks": "training.callbacks",
+    "ensemble_training": "training.ensemble_training",
+    "benchmark": "apps.benchmark.run",
+    "transfer": "apps.transfer.run",
+    "policy": "apps.deploy.policy",
+    # 0.13 -> 1.0: apps/ and data/ in subpackages by job
+    "apps.cv_collect": "apps.cv.collect",
+    "apps.cv_compare": "apps.cv.compare",
+    "apps.cv_config": "apps.cv.config",
+    "apps.cv_drift": "apps.cv.drift",
+    "apps.cv_report": "apps.cv.report",
+    "apps.benchmark_config": "apps.benchmark.config",
+    "apps.benchmark_report": "apps.benchmark.report",
+    "apps.transfer_table": "apps.transfer.table",
+    "apps.retarget": "apps.transfer.retarget",
+    "apps.policy": "apps.deploy.policy",
+    "apps.onnx_policy": "apps.deploy.onnx_policy",
+    "apps.onnx_export": "apps.deploy.onnx_export",
+    "apps.stream": "apps.deploy.stream",
+    "apps.lerobot_export": "apps.lerobot.export",
+    "data.layout": "data.dlfd.layout",
+    "data.reader": "data.dlfd.reader",
+    "data.sync": "data.dlfd.sync",
+    "data.lerobot_layout": "data.lerobot.layout",
+    "data.lerobot_reader": "data.lerobot.reader",
+    "data.lerobot_writer": "data.lerobot.writer",
+    "data.lerobot_stats": "data.lerobot.stats",
+    "data.synthetic_motion": "data.synthetic.motion",
+    "data._rig": "data.synthetic._rig",
+    "data._scene": "data.synthetic._scene",
 }
-"""Old module (under ``dlfd_lightning.``) -> the modules that now hold its names, in lookup order."""
+"""Removed module (under ``dlfd_lightning.``) -> where its names are now (under ``dlfd_lightning.``).
 
-_PACKAGE: Final = "dlfd_lightning"
+``apps.cv``, ``apps.benchmark``, ``apps.transfer`` and ``data.synthetic`` were modules and are packages now, so
+their old names import (the package) and only the names they held fail, as Python's ``ImportError``: the
+CHANGELOG lists where each went.
+"""
 
-
-class MovedModule(types.ModuleType):
-    """A stand-in for a moved module: every attribute read comes from the modules that now hold it."""
-
-    def __init__(self, name: str, targets: Sequence[str]) -> None:
-        super().__init__(name, f"Moved to {', '.join(targets)} (0.8).")
-        self._targets = tuple(targets)
-
-    def __getattr__(self, attr: str) -> Any:
-        if attr.startswith("__"):
-            raise AttributeError(attr)
-        for target in self._targets:
-            module = importlib.import_module(target)
-            if hasattr(module, attr):
-                return getattr(module, attr)
-        raise AttributeError(f"module {self.__name__!r} (moved to {', '.join(self._targets)}) has no {attr!r}")
-
-    def __dir__(self) -> list[str]:
-        return sorted({n for t in self._targets for n in dir(importlib.import_module(t)) if not n.startswith("_")})
+PACKAGE: Final = "dlfd_lightning"
 
 
-class MovedModuleFinder(importlib.abc.MetaPathFinder, importlib.abc.Loader):
-    """Finds the old names of :data:`MOVED` (after every real module: it only answers what no file holds)."""
+def moved_message(old: str) -> str | None:
+    """The error's text for the removed module ``dlfd_lightning.<old>``, or None if ``old`` is no such name."""
+    if old not in MOVED:
+        return None
+    return f"{PACKAGE}.{old} was removed in 1.0: import from {PACKAGE}.{MOVED[old]}"
+
+
+class RemovedModuleFinder(importlib.abc.MetaPathFinder):
+    """Answers an import of a name of :data:`MOVED` with a :class:`ModuleNotFoundError` naming its new place."""
 
     def find_spec(self, fullname: str, path: Any = None, target: Any = None) -> importlib.machinery.ModuleSpec | None:
-        """A spec for an old module name, else None."""
-        package, _, leaf = fullname.rpartition(".")
-        if package != _PACKAGE or leaf not in MOVED:
-            return None
-        return importlib.machinery.ModuleSpec(fullname, self)
-
-    def create_module(self, spec: importlib.machinery.ModuleSpec) -> types.ModuleType:
-        """The stand-in module, with the warning that names the new place."""
-        targets = [f"{_PACKAGE}.{t}" for t in MOVED[spec.name.rpartition(".")[2]]]
-        warnings.warn(
-            f"{spec.name} moved to {targets[0]} in dlfd_lightning 0.8"
-            + (f" (and {', '.join(targets[1:])})" if len(targets) > 1 else "")
-            + "; the old name goes in 0.9",
-            DeprecationWarning,
-            stacklevel=2,
-        )
-        return MovedModule(spec.name, targets)
-
-    def exec_module(self, module: types.ModuleType) -> None:
-        """Nothing to run: the stand-in reads from the new modules."""
+        """None for every name but a removed one (for which it raises)."""
+        package, dot, rest = fullname.partition(".")
+        if package == PACKAGE and dot and rest in MOVED:
+            raise ModuleNotFoundError(str(moved_message(rest)), name=fullname)
+        return None
 
 
 def install() -> None:
     """Put the finder on ``sys.meta_path`` once, last."""
-    if not any(isinstance(f, MovedModuleFinder) for f in sys.meta_path):
-        sys.meta_path.append(MovedModuleFinder())
+    if not any(isinstance(f, RemovedModuleFinder) for f in sys.meta_path):
+        sys.meta_path.append(RemovedModuleFinder())

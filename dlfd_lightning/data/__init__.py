@@ -4,7 +4,7 @@ The d-lfd reader, the LeRobotDataset reader and writer, the synthetic generator,
 features, windows, statistics and samplers.
 
 Nothing here imports models or tasks: the feature cache gets its encoder as a function from its caller.
-The names are imported on first use, so a generator process that imports ``dlfd_lightning.data.synthetic``
+The names are imported on first use, so a generator process that imports ``dlfd_lightning.data.synthetic.dataset``
 does not also load torch.
 """
 
@@ -15,14 +15,14 @@ from typing import TYPE_CHECKING
 from dlfd_lightning.core.lazy import lazy_exports
 
 _EXPORTS = {
-    "Trial": "dlfd_lightning.data.reader",
-    "read_trial": "dlfd_lightning.data.reader",
-    "read_calibration": "dlfd_lightning.data.reader",
-    "available_trials": "dlfd_lightning.data.reader",
-    "write_synthetic_dataset": "dlfd_lightning.data.synthetic",
-    "LeRobotFeatures": "dlfd_lightning.data.lerobot_reader",
-    "LeRobotSource": "dlfd_lightning.data.lerobot_reader",
-    "LeRobotWriter": "dlfd_lightning.data.lerobot_writer",
+    "Trial": "dlfd_lightning.data.dlfd.reader",
+    "read_trial": "dlfd_lightning.data.dlfd.reader",
+    "read_calibration": "dlfd_lightning.data.dlfd.reader",
+    "available_trials": "dlfd_lightning.data.dlfd.reader",
+    "write_synthetic_dataset": "dlfd_lightning.data.synthetic.dataset",
+    "LeRobotFeatures": "dlfd_lightning.data.lerobot.reader",
+    "LeRobotSource": "dlfd_lightning.data.lerobot.reader",
+    "LeRobotWriter": "dlfd_lightning.data.lerobot.writer",
     "open_source": "dlfd_lightning.data.sources",
     "ArrayStore": "dlfd_lightning.data.store",
     "FrameCache": "dlfd_lightning.data.frames",
@@ -57,15 +57,15 @@ __all__ = [
 ]
 
 if TYPE_CHECKING:
+    from dlfd_lightning.data.dlfd.reader import Trial, available_trials, read_calibration, read_trial
     from dlfd_lightning.data.features import FeatureCache, FeatureJob
     from dlfd_lightning.data.frames import FrameCache, FrameSpec, VideoJob
-    from dlfd_lightning.data.lerobot_reader import LeRobotFeatures, LeRobotSource
-    from dlfd_lightning.data.lerobot_writer import LeRobotWriter
-    from dlfd_lightning.data.reader import Trial, available_trials, read_calibration, read_trial
+    from dlfd_lightning.data.lerobot.reader import LeRobotFeatures, LeRobotSource
+    from dlfd_lightning.data.lerobot.writer import LeRobotWriter
     from dlfd_lightning.data.sources import open_source
     from dlfd_lightning.data.stats import fit_stats
     from dlfd_lightning.data.store import ArrayStore
-    from dlfd_lightning.data.synthetic import write_synthetic_dataset
+    from dlfd_lightning.data.synthetic.dataset import write_synthetic_dataset
     from dlfd_lightning.data.windows import TrialSequence, WindowDataset
 
 

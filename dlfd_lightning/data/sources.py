@@ -1,7 +1,7 @@
 """Where trials come from: a d-lfd folder or a LeRobotDataset, behind one small interface.
 
 The data module, the split, the policy and the benchmark ask a :class:`TrialSource` for the trial numbers,
-one trial's kinematics (a :class:`~dlfd_lightning.data.reader.Trial`), its frames' video jobs for the frame
+one trial's kinematics (a :class:`~dlfd_lightning.data.dlfd.reader.Trial`), its frames' video jobs for the frame
 cache and the views' calibration; :func:`open_source` picks the reader by the folder's format.
 """
 
@@ -14,11 +14,11 @@ from typing import Final, Protocol
 import numpy as np
 
 from dlfd_lightning.core.errors import DatasetError
+from dlfd_lightning.data.dlfd.layout import available_trials, check_trials, read_calibration
+from dlfd_lightning.data.dlfd.reader import Trial, read_trial
 from dlfd_lightning.data.frames import VideoJob
-from dlfd_lightning.data.layout import available_trials, check_trials, read_calibration
-from dlfd_lightning.data.lerobot_layout import is_lerobot_root
-from dlfd_lightning.data.lerobot_reader import LeRobotFeatures, LeRobotSource
-from dlfd_lightning.data.reader import Trial, read_trial
+from dlfd_lightning.data.lerobot.layout import is_lerobot_root
+from dlfd_lightning.data.lerobot.reader import LeRobotFeatures, LeRobotSource
 
 __all__ = ["FORMATS", "DLfDSource", "TrialSource", "detect_format", "open_source"]
 
@@ -53,11 +53,11 @@ class TrialSource(Protocol):
 
 
 class DLfDSource:
-    """A folder in the d-lfd layout (:mod:`~dlfd_lightning.data.reader`).
+    """A folder in the d-lfd layout (:mod:`~dlfd_lightning.data.dlfd.reader`).
 
     Args:
         root: The folder that holds ``Data/``.
-        sync: Where the video sync offsets come from (see :func:`~dlfd_lightning.data.sync.resolve_sync`).
+        sync: Where the video sync offsets come from (see :func:`~dlfd_lightning.data.dlfd.sync.resolve_sync`).
     """
 
     def __init__(self, root: str | Path, sync: str = "auto") -> None:
@@ -71,11 +71,11 @@ class DLfDSource:
         return available_trials(self.root)
 
     def check_trials(self, trials: Sequence[int]) -> None:
-        """See :func:`~dlfd_lightning.data.layout.check_trials`."""
+        """See :func:`~dlfd_lightning.data.dlfd.layout.check_trials`."""
         check_trials(self.root, trials)
 
     def read(self, number: int, views: Sequence[str] = ()) -> Trial:
-        """See :func:`~dlfd_lightning.data.reader.read_trial`."""
+        """See :func:`~dlfd_lightning.data.dlfd.reader.read_trial`."""
         return read_trial(self.root, number, views, sync=self.sync)
 
     def jobs(self, trial: Trial, views: Sequence[str]) -> list[VideoJob]:
@@ -83,7 +83,7 @@ class DLfDSource:
         return [VideoJob(trial.videos[v], tuple(int(i) for i in trial.frame_index)) for v in views]
 
     def calibration(self, views: Sequence[str]) -> np.ndarray:
-        """See :func:`~dlfd_lightning.data.layout.read_calibration`."""
+        """See :func:`~dlfd_lightning.data.dlfd.layout.read_calibration`."""
         return read_calibration(self.root, views)
 
 

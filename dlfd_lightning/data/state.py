@@ -13,7 +13,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from dlfd_lightning.core import constants as K
-from dlfd_lightning.data.reader import Trial
+from dlfd_lightning.data.dlfd.reader import Trial
 
 __all__ = ["command_offsets", "future_samples", "last_commands", "robot_state", "sent_before", "state_fields"]
 

@@ -35,7 +35,7 @@ class TrialSequence:
         frames: one array per view, (T, C, H, W) uint8 frames or (T, F) float features, indexable
             lazily (memory-maps are fine and are not loaded).
         cross: (T, V, 2) red-cross position in each view, x and y in [-1, 1] (see
-            :func:`~dlfd_lightning.data.reader.cross_position`); zeros when not given.
+            :func:`~dlfd_lightning.data.dlfd.reader.cross_position`); zeros when not given.
     """
 
     number: int

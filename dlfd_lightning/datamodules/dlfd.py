@@ -16,11 +16,11 @@ from torch.utils.data import DataLoader, Dataset, Subset
 from dlfd_lightning.core.errors import CheckpointError, DatasetError
 from dlfd_lightning.core.settings import as_plain
 from dlfd_lightning.core.spec import DataSpec
+from dlfd_lightning.data.dlfd.reader import Trial, cross_position
 from dlfd_lightning.data.features import FeatureCache, FeatureJob
 from dlfd_lightning.data.frames import FrameCache, FrameSpec, VideoJob
-from dlfd_lightning.data.lerobot_layout import is_lerobot_root
-from dlfd_lightning.data.lerobot_reader import LeRobotFeatures
-from dlfd_lightning.data.reader import Trial, cross_position
+from dlfd_lightning.data.lerobot.layout import is_lerobot_root
+from dlfd_lightning.data.lerobot.reader import LeRobotFeatures
 from dlfd_lightning.data.sampling import EpochSampler, ResumableLoader, evaluation_sampler, global_seed
 from dlfd_lightning.data.sources import TrialSource, open_source
 from dlfd_lightning.data.state import robot_state, state_fields

@@ -29,7 +29,7 @@ from typing import Any, Final
 from dlfd_lightning.core.constants import ALL_VIEWS
 from dlfd_lightning.core.errors import DatasetError
 from dlfd_lightning.core.settings import flatten, group_flat
-from dlfd_lightning.data.lerobot_reader import LeRobotFeatures
+from dlfd_lightning.data.lerobot.reader import LeRobotFeatures
 from dlfd_lightning.data.sources import FORMATS, TrialSource, open_source
 
 
@@ -75,7 +75,7 @@ class Synthetic:
         seed: Seed of the synthetic data.
         samples: Inclusive range of samples per synthetic trial.
         camera_offset: (azimuth deg, elevation deg, distance mm) added to every camera pair: camera poses the
-            default rig never shows (see :func:`~dlfd_lightning.data.synthetic.write_synthetic_dataset`).
+            default rig never shows (see :func:`~dlfd_lightning.data.synthetic.dataset.write_synthetic_dataset`).
     """
 
     trials: int = 0

@@ -11,7 +11,7 @@ import logging
 from pathlib import Path
 
 from dlfd_lightning.core.errors import DatasetError
-from dlfd_lightning.data.reader import available_trials
+from dlfd_lightning.data.dlfd.reader import available_trials
 from dlfd_lightning.datamodules.settings import Source, Synthetic
 
 __all__ = ["DEFAULT_SYNTHETIC_ROOT", "note_existing_root", "write_on_first_use"]
@@ -35,7 +35,7 @@ def write_on_first_use(root: Path, synthetic: Synthetic, workers: int) -> None:
             f"default root {DEFAULT_SYNTHETIC_ROOT}; to make {n} synthetic trials there run "
             f"`python -m dlfd_lightning synth --out {root} --trials {n}`"
         )
-    from dlfd_lightning.data.synthetic import write_synthetic_dataset
+    from dlfd_lightning.data.synthetic.dataset import write_synthetic_dataset
 
     log.info("writing %d synthetic trials to %s (first use)", n, root)
     write_synthetic_dataset(
@@ -64,7 +64,7 @@ def note_existing_root(root: Path, trials: int) -> None:
 
 def _warn_if_old_generator(root: Path) -> None:
     """A synthetic root written by another generator version holds other motion than its seed now gives."""
-    from dlfd_lightning.data.synthetic import GENERATOR_FILE, GENERATOR_VERSION, generator_version
+    from dlfd_lightning.data.synthetic.dataset import GENERATOR_FILE, GENERATOR_VERSION, generator_version
 
     version = generator_version(root)
     if version is None:

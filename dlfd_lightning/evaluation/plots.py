@@ -262,7 +262,7 @@ def plot_trajectory(predictions: str | Path, trial: Any, trial_number: int, path
     Args:
         predictions: a ``predictions.csv`` of :class:`~dlfd_lightning.training.callbacks.PredictionWriter` (rows of
             trial, t, step, pose and, for a model with a band, its std).
-        trial: the :class:`~dlfd_lightning.data.reader.Trial` of ``trial_number`` (its commands f are the truth).
+        trial: the :class:`~dlfd_lightning.data.dlfd.reader.Trial` of ``trial_number`` (its commands f are the truth).
         trial_number: the trial to draw.
         path: the PNG to write (atomically).
         title: the figure's title (the model's name).

@@ -13,9 +13,9 @@ from dlfd_lightning.core import constants as K
 from dlfd_lightning.core.errors import CheckpointError
 from dlfd_lightning.core.files import TEMP_MARKER
 from dlfd_lightning.core.spec import DataSpec
+from dlfd_lightning.data.dlfd.reader import read_trial
 from dlfd_lightning.data.features import FeatureCache, FeatureJob
 from dlfd_lightning.data.frames import FrameCache, FrameSpec, VideoJob
-from dlfd_lightning.data.reader import read_trial
 from dlfd_lightning.datamodules.dlfd import DLfDDataModule
 from dlfd_lightning.io.encoders import encoder_hash, load_encoder
 from dlfd_lightning.tasks.regression import CNNRegressionTask

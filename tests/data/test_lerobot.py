@@ -13,11 +13,11 @@ import pyarrow.parquet as pq
 import pytest
 from lerobot_helpers import POSITION_MAPPING, position_dataset, to_v21
 
-from dlfd_lightning.apps.lerobot_export import export_dlfd
+from dlfd_lightning.apps.lerobot.export import export_dlfd
 from dlfd_lightning.core.errors import DatasetError
+from dlfd_lightning.data.dlfd.reader import KINEMATICS, Trial, read_trial
 from dlfd_lightning.data.frames import FrameSpec, decode_frames, decode_frames_pyav, preprocess_frame
-from dlfd_lightning.data.lerobot_reader import LeRobotFeatures, LeRobotSource
-from dlfd_lightning.data.reader import KINEMATICS, Trial, read_trial
+from dlfd_lightning.data.lerobot.reader import LeRobotFeatures, LeRobotSource
 from dlfd_lightning.data.sources import open_source
 
 VIEWS = ["p1_left", "p2_left"]
@@ -117,7 +117,7 @@ def test_export_then_read_gives_the_kinematics_bit_for_bit_and_the_frames_within
         for view in VIEWS:
             reference = decode_frames(original.videos[view], original.frame_index, SPEC).astype(np.int64)
             _assert_frames_match(_frames(source, ours, view), reference, EXPORT_TOLERANCE)
-    from dlfd_lightning.data.layout import read_calibration
+    from dlfd_lightning.data.dlfd.layout import read_calibration
 
     np.testing.assert_array_equal(source.calibration(VIEWS[::-1]), read_calibration(tiny_root, VIEWS[::-1]))
 
@@ -324,7 +324,7 @@ def test_every_row_decoded_by_its_timestamp_as_lerobot_does_is_the_frame_written
 
 
 def test_the_recipe_state_and_command_change_export_for_other_policies(tiny_root: Path, tmp_path: Path) -> None:
-    from dlfd_lightning.apps.lerobot_export import COMMANDS_STATE
+    from dlfd_lightning.apps.lerobot.export import COMMANDS_STATE
     from dlfd_lightning.data.state import robot_state
 
     out = export_dlfd(

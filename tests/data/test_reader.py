@@ -9,7 +9,7 @@ import scipy.io
 from scipy.spatial.transform import Rotation
 
 from dlfd_lightning.core.errors import DatasetError
-from dlfd_lightning.data.reader import (
+from dlfd_lightning.data.dlfd.reader import (
     Trial,
     _ranges,
     align_quaternions,

@@ -15,8 +15,10 @@ from helpers import read_video
 
 from dlfd_lightning.core.constants import ALL_VIEWS
 from dlfd_lightning.core.errors import DatasetError
-from dlfd_lightning.data import _rig, _scene, synthetic, synthetic_motion
-from dlfd_lightning.data.synthetic import (
+from dlfd_lightning.data.synthetic import _rig, _scene
+from dlfd_lightning.data.synthetic import dataset as synthetic
+from dlfd_lightning.data.synthetic import motion as synthetic_motion
+from dlfd_lightning.data.synthetic.dataset import (
     frame_of_sample,
     joints_from_poses,
     sample_trial_params,

@@ -10,7 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from dlfd_lightning.core import constants as K
-from dlfd_lightning.data.reader import read_trial
+from dlfd_lightning.data.dlfd.reader import read_trial
 from dlfd_lightning.data.state import last_commands, robot_state, state_fields
 from dlfd_lightning.data.windows import TrialSequence, WindowDataset, collate_windows
 

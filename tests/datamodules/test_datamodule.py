@@ -8,8 +8,8 @@ from helpers import make_datamodule
 
 from dlfd_lightning.core import constants as K
 from dlfd_lightning.core.errors import DatasetError
-from dlfd_lightning.data.reader import available_trials
-from dlfd_lightning.data.synthetic import GENERATOR_FILE, GENERATOR_VERSION, generator_version
+from dlfd_lightning.data.dlfd.reader import available_trials
+from dlfd_lightning.data.synthetic.dataset import GENERATOR_FILE, GENERATOR_VERSION, generator_version
 from dlfd_lightning.datamodules.dlfd import DLfDDataModule, split_trials
 from dlfd_lightning.datamodules.synthetic_root import DEFAULT_SYNTHETIC_ROOT
 

@@ -11,7 +11,7 @@ import pytest
 from helpers import ONE_SHORT_EPOCH, QUICKSTART, cli_args, make_datamodule, only
 from lerobot_helpers import POSITION_MAPPING, position_dataset
 
-from dlfd_lightning.apps.policy import Policy
+from dlfd_lightning.apps.deploy.policy import Policy
 from dlfd_lightning.core import constants as K
 from dlfd_lightning.core.errors import DatasetError
 from dlfd_lightning.datamodules.dlfd import DLfDDataModule

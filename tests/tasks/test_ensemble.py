@@ -11,7 +11,7 @@ import torch
 from helpers import ONE_SHORT_EPOCH, cli_args, make_datamodule
 from jsonargparse import Namespace
 
-from dlfd_lightning.apps.policy import Policy
+from dlfd_lightning.apps.deploy.policy import Policy
 from dlfd_lightning.core import constants as K
 from dlfd_lightning.core.spec import DataSpec
 from dlfd_lightning.data.bagging import member_windows

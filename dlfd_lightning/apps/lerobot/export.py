@@ -33,9 +33,11 @@ from tqdm import tqdm
 
 from dlfd_lightning.core.constants import ALL_VIEWS
 from dlfd_lightning.core.errors import DatasetError
+from dlfd_lightning.data.dlfd.layout import available_trials, check_trials, data_dir, read_calibration
+from dlfd_lightning.data.dlfd.reader import Trial, read_trial
+from dlfd_lightning.data.dlfd.sync import video_info
 from dlfd_lightning.data.frames import FrameSpec, decode_frames
-from dlfd_lightning.data.layout import available_trials, check_trials, data_dir, read_calibration
-from dlfd_lightning.data.lerobot_layout import (
+from dlfd_lightning.data.lerobot.layout import (
     ACTION_KEY,
     ARM1_COMMAND_KEY,
     CALIBRATION_ELEMENTS,
@@ -49,10 +51,8 @@ from dlfd_lightning.data.lerobot_layout import (
     TRIAL_KEY,
     arm_names,
 )
-from dlfd_lightning.data.lerobot_writer import LeRobotWriter
-from dlfd_lightning.data.reader import Trial, read_trial
+from dlfd_lightning.data.lerobot.writer import LeRobotWriter
 from dlfd_lightning.data.state import last_commands, robot_state, state_fields
-from dlfd_lightning.data.sync import video_info
 
 __all__ = ["ACTIONS", "FPS", "ROBOT_TYPE", "STATES", "TASK", "export_dlfd"]
 
@@ -138,7 +138,7 @@ def export_dlfd(
         out: The dataset folder to create; it must not exist. Nothing is left there if the export fails.
         views: Camera views to export (default: every view the first trial has a video of).
         trials: Trials to export, one episode each in this order (default: all).
-        sync: Where the video sync offsets come from (see :func:`~dlfd_lightning.data.sync.resolve_sync`).
+        sync: Where the video sync offsets come from (see :func:`~dlfd_lightning.data.dlfd.sync.resolve_sync`).
         image_size: (height, width) to resize the frames to, both even (h264 in yuv420p); default the videos'
             own size. A policy trained on the export then sees the frames the package's models see.
         state: ``robot`` (both arms' poses and joints) or ``commands`` (the package's recipe state).

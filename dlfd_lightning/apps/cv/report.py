@@ -1,6 +1,6 @@
 """The report of a cross-validation: out-of-fold tables per horizon step and per trial, ``cv.md``, ``cv.csv``, PNGs.
 
-Every figure comes from the windows each fold predicted (:mod:`~dlfd_lightning.apps.cv`), each trial scored
+Every figure comes from the windows each fold predicted (:mod:`~dlfd_lightning.apps.cv.run`), each trial scored
 by the fold that held it out. Predictors:
 
 - ``model``: the recipe;
@@ -32,9 +32,9 @@ from typing import Any, Final
 
 import numpy as np
 
-from dlfd_lightning.apps.cv_collect import REFERENCE, WORST_LIMIT, collect
-from dlfd_lightning.apps.cv_config import CrossValidation
-from dlfd_lightning.apps.cv_drift import DRIFT_PREDICTORS, block_changes, drift_table, trial_blocks
+from dlfd_lightning.apps.cv.collect import REFERENCE, WORST_LIMIT, collect
+from dlfd_lightning.apps.cv.config import CrossValidation
+from dlfd_lightning.apps.cv.drift import DRIFT_PREDICTORS, block_changes, drift_table, trial_blocks
 from dlfd_lightning.apps.runs import markdown_table, write_csv, write_text
 from dlfd_lightning.evaluation.baselines import BASELINES
 from dlfd_lightning.evaluation.cv_plots import plot_change_by_trial, plot_drift, plot_error_with_interval

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from dlfd_lightning.apps.stream import Action, Measurement, StreamingPolicy, Window, calibration_of
+from dlfd_lightning.apps.deploy.stream import Action, Measurement, StreamingPolicy, Window, calibration_of
 from dlfd_lightning.core import constants as K
 from dlfd_lightning.core.errors import CheckpointError
 from dlfd_lightning.evaluation.online import OnlineRule
@@ -30,7 +30,7 @@ from dlfd_lightning.io.format import ZOO_PREFIX
 from dlfd_lightning.models.encoder import FrozenEncoder, ViewEncoder
 from dlfd_lightning.tasks.base import PoseTask
 
-__all__ = ["Action", "Measurement", "Policy"]  # the control loop's types live in apps.stream, beside no torch
+__all__ = ["Action", "Measurement", "Policy"]  # the control loop's types live in apps.deploy.stream, beside no torch
 
 
 class Policy(StreamingPolicy):

@@ -15,7 +15,7 @@ line's ``fit`` in ``<out>/fold-<k>/<row>/``:
 After each run, every window of the fold's validation and held-out trials is predicted once
 (``<out>/predictions/fold-<k>-<row>-{val,test}.npz``: the model's poses, the band's std, the baselines' poses
 and the labels; ``fold-<k>-<row>-online.json``: the online rule the fit shipped), and every figure is computed
-from these files (:mod:`~dlfd_lightning.apps.cv_report`). A finished run (``<out>/rows/fold-<k>-<row>.json``)
+from these files (:mod:`~dlfd_lightning.apps.cv.report`). A finished run (``<out>/rows/fold-<k>-<row>.json``)
 is kept on a re-run; a killed one resumes from its newest epoch (an ensemble member by member).
 """
 
@@ -27,8 +27,8 @@ import logging
 from pathlib import Path
 from typing import Any
 
-from dlfd_lightning.apps.cv_config import STAGES, CrossValidation, predictions_path, rule_path
-from dlfd_lightning.apps.cv_report import write_report
+from dlfd_lightning.apps.cv.config import STAGES, CrossValidation, predictions_path, rule_path
+from dlfd_lightning.apps.cv.report import write_report
 from dlfd_lightning.apps.runs import claim, fit_run, read_row, write_row, write_text
 from dlfd_lightning.core.errors import DatasetError
 from dlfd_lightning.datamodules.dlfd import DLfDDataModule

@@ -65,7 +65,7 @@ CALIBRATION_ELEMENTS: Final = tuple(
     for arm in (1, 2)
     for name in (*(f"r{i}{j}" for i in (1, 2, 3) for j in (1, 2, 3)), "tx_mm", "ty_mm", "tz_mm")
 )
-"""A view's 24 calibration values (see :func:`~dlfd_lightning.data.layout.read_calibration`), named."""
+"""A view's 24 calibration values (see :func:`~dlfd_lightning.data.dlfd.layout.read_calibration`), named."""
 
 
 def arm_names(arm: int, what: Sequence[str], infix: str = "") -> tuple[str, ...]:

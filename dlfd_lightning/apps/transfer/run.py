@@ -40,9 +40,9 @@ import torch
 from lightning.pytorch.callbacks import EarlyStopping, ModelCheckpoint
 from torch import Tensor, nn
 
-from dlfd_lightning.apps.retarget import FINETUNE_MODES, fresh, map_views, retarget, set_trainable
 from dlfd_lightning.apps.runs import claim, read_row, write_row
-from dlfd_lightning.apps.transfer_table import TransferRow, format_transfer_table, write_outputs
+from dlfd_lightning.apps.transfer.retarget import FINETUNE_MODES, fresh, map_views, retarget, set_trainable
+from dlfd_lightning.apps.transfer.table import TransferRow, format_transfer_table, write_outputs
 from dlfd_lightning.core import constants as K
 from dlfd_lightning.core.errors import CheckpointError, DatasetError
 from dlfd_lightning.core.spec import DataSpec

@@ -1,7 +1,7 @@
 """A cross-validation's held-out windows in one, with every learnt predictor each fold chose on its validation trials.
 
-:func:`collect` reads each fold's predictions (:mod:`~dlfd_lightning.apps.cv`) and adds the deferred, gated,
-adapted and blanked predictors and the rule the fold's fit shipped; :mod:`~dlfd_lightning.apps.cv_report`
+:func:`collect` reads each fold's predictions (:mod:`~dlfd_lightning.apps.cv.run`) and adds the deferred, gated,
+adapted and blanked predictors and the rule the fold's fit shipped; :mod:`~dlfd_lightning.apps.cv.report`
 scores them.
 """
 
@@ -13,7 +13,7 @@ from collections.abc import Mapping
 
 import numpy as np
 
-from dlfd_lightning.apps.cv_config import CrossValidation, predictions_path, rule_path
+from dlfd_lightning.apps.cv.config import CrossValidation, predictions_path, rule_path
 from dlfd_lightning.core.errors import DatasetError
 from dlfd_lightning.evaluation.deferral import Deferral, choose_deferral
 from dlfd_lightning.evaluation.online import OnlineRule

@@ -25,8 +25,8 @@ import logging
 from pathlib import Path
 from typing import Any
 
-from dlfd_lightning.apps.benchmark_config import Benchmark, BenchmarkRow, load_benchmark
-from dlfd_lightning.apps.benchmark_report import BASELINE_NAMES, format_results, write_outputs
+from dlfd_lightning.apps.benchmark.config import Benchmark, BenchmarkRow, load_benchmark
+from dlfd_lightning.apps.benchmark.report import BASELINE_NAMES, format_results, write_outputs
 from dlfd_lightning.apps.runs import claim, fit_run, read_row, write_row
 from dlfd_lightning.datamodules.settings import flatten_settings, group_settings
 

@@ -30,8 +30,8 @@ from typing import Any, Final
 import numpy as np
 
 from dlfd_lightning.core.errors import DatasetError
-from dlfd_lightning.data.lerobot_layout import DEFAULT_FEATURES, EPISODES_PATH_V30, INFO_PATH
-from dlfd_lightning.data.lerobot_stats import aggregate_stats, feature_stats, image_stats, plain_stats
+from dlfd_lightning.data.lerobot.layout import DEFAULT_FEATURES, EPISODES_PATH_V30, INFO_PATH
+from dlfd_lightning.data.lerobot.stats import aggregate_stats, feature_stats, image_stats, plain_stats
 
 __all__ = ["IMAGE_STATS_FRAMES", "LeRobotWriter"]
 

@@ -10,7 +10,7 @@ from pathlib import Path
 from dlfd_lightning.apps.runs import markdown_table, write_csv, write_text
 from dlfd_lightning.evaluation.metrics import reported_steps, step_key
 
-log = logging.getLogger("dlfd_lightning.apps.transfer")  # the transfer's one logger
+log = logging.getLogger("dlfd_lightning.apps.transfer.run")  # the transfer's one logger
 
 
 @dataclasses.dataclass

@@ -1,6 +1,6 @@
-"""The OpenCV renderer behind :mod:`dlfd_lightning.data.synthetic`: per-trial appearance, scene drawing, noise.
+"""The OpenCV renderer behind :mod:`dlfd_lightning.data.synthetic.dataset`: per-trial appearance, scene drawing, noise.
 
-It draws in the world frame and through the cameras of :mod:`dlfd_lightning.data._rig`. Nothing in this module
+It draws in the world frame and through the cameras of :mod:`dlfd_lightning.data.synthetic._rig`. Nothing in this module
 draws random numbers itself: callers pass a ``numpy.random.Generator`` so that the generator stays
 deterministic per trial.
 """
@@ -15,7 +15,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from dlfd_lightning.data._rig import HEIGHT, TISSUE_SIZE, WIDTH, Camera, FloatArray, Rig, apply, invert, unit
+from dlfd_lightning.data.synthetic._rig import HEIGHT, TISSUE_SIZE, WIDTH, Camera, FloatArray, Rig, apply, invert, unit
 
 ImageArray = NDArray[np.uint8]
 

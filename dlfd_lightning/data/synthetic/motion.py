@@ -8,9 +8,9 @@ from typing import Final
 
 import numpy as np
 
-from dlfd_lightning.data import _rig, _scene
-from dlfd_lightning.data._rig import FloatArray, build_rig
-from dlfd_lightning.data._scene import SceneState
+from dlfd_lightning.data.synthetic import _rig, _scene
+from dlfd_lightning.data.synthetic._rig import FloatArray, build_rig
+from dlfd_lightning.data.synthetic._scene import SceneState
 
 # Physics constants (mm, rad, samples) --------------------------------------------------------------------
 # Arm 1 drives the needle along one fixed path in every trial (as in d-lfd), so the exit point is the same

@@ -5,8 +5,8 @@ at the newest sample exactly as :class:`~dlfd_lightning.data.windows.WindowDatas
 :func:`~dlfd_lightning.data.state.robot_state` on the window's rows alone, so a step costs the same at every
 sample), and applies the model's online rule (:mod:`~dlfd_lightning.evaluation.online`: the gate, the
 adaptation) on the trial's own record. What runs the model is a subclass's: the PyTorch
-:class:`~dlfd_lightning.apps.policy.Policy`, or the onnxruntime
-:class:`~dlfd_lightning.apps.onnx_policy.OnnxPolicy` of an exported model. This module imports numpy and
+:class:`~dlfd_lightning.apps.deploy.policy.Policy`, or the onnxruntime
+:class:`~dlfd_lightning.apps.deploy.onnx_policy.OnnxPolicy` of an exported model. This module imports numpy and
 OpenCV only, so a deployment without torch can import it.
 """
 

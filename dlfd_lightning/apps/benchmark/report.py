@@ -13,13 +13,13 @@ from typing import Any, Final
 import numpy as np
 import yaml
 
-from dlfd_lightning.apps.benchmark_config import TABLES, Benchmark
+from dlfd_lightning.apps.benchmark.config import TABLES, Benchmark
 from dlfd_lightning.apps.runs import markdown_table, newest, scored_checkpoint, write_csv, write_text
 from dlfd_lightning.core.errors import DatasetError
 from dlfd_lightning.evaluation.metrics import METRIC_NAMES, split_step_key, step_key
 from dlfd_lightning.training.cli import build_cli
 
-log = logging.getLogger("dlfd_lightning.apps.benchmark")  # the benchmark's one logger
+log = logging.getLogger("dlfd_lightning.apps.benchmark.run")  # the benchmark's one logger
 
 BASELINE_NAMES: Final = ("last_command", "constant_velocity", "persistence")
 """The baselines every table lists below its rows."""

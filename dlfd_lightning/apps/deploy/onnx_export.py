@@ -1,7 +1,7 @@
-"""Export a task as ONNX graphs that :class:`~dlfd_lightning.apps.onnx_policy.OnnxPolicy` runs without torch.
+"""Export a task as ONNX graphs that :class:`~dlfd_lightning.apps.deploy.onnx_policy.OnnxPolicy` runs without torch.
 
 The frame encoder and the head are separate graphs: a streaming policy encodes each frame once, when it
-arrives, and hands the head a window of features (:class:`~dlfd_lightning.apps.stream.StreamingPolicy`), so a
+arrives, and hands the head a window of features (:class:`~dlfd_lightning.apps.deploy.stream.StreamingPolicy`), so a
 window of N steps does not encode N frames a step. The head graph holds all the task does between the window
 and the poses: the normaliser's statistics, the fusion and head, an ensemble's members with their mean and
 spread, KF-RMLP's Jacobian against the filter's covariance P, the band's calibration, and the baseline the
@@ -24,7 +24,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from dlfd_lightning.apps.onnx_policy import (
+from dlfd_lightning.apps.deploy.onnx_policy import (
     ENCODER_FILE,
     EXPORT_FORMAT,
     FORMAT_VERSION,

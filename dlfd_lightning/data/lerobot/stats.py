@@ -1,4 +1,4 @@
-"""LeRobot's dataset statistics, computed as LeRobot computes them, for :mod:`~dlfd_lightning.data.lerobot_writer`.
+"""LeRobot's dataset statistics, computed as LeRobot computes them, for :mod:`~dlfd_lightning.data.lerobot.writer`.
 
 Per feature: min, max, mean, std, count and the quantiles q01, q10, q50, q90, q99 over the frames (exact where
 LeRobot's come from a histogram); images per channel in [0, 1]; episodes aggregated by LeRobot's rule.

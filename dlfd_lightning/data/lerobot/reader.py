@@ -1,9 +1,9 @@
-"""A LeRobotDataset (v3.0 or v2.1) as the package's trials: one :class:`~dlfd_lightning.data.reader.Trial` per episode.
+"""A LeRobotDataset (v3.0 or v2.1) as the package's trials: a :class:`~dlfd_lightning.data.dlfd.reader.Trial` each.
 
 :class:`LeRobotFeatures` says which features are the camera views, the state and the action, and which state
 elements are the measured counterpart of the action (what persistence and constant velocity extrapolate), the
 tissue arm's joints and the other arm's pose and joints. Its defaults are the names the package's exporter
-writes (:mod:`~dlfd_lightning.apps.lerobot_export`), which are also those of the LeRobot-written fixture: a
+writes (:mod:`~dlfd_lightning.apps.lerobot.export`), which are also those of the LeRobot-written fixture: a
 d-lfd export reads back with no mapping at all.
 
 Trial numbers are ``observation.meta.trial`` where the dataset has it (the exporter writes the d-lfd trial
@@ -25,9 +25,10 @@ from typing import Any, Final
 import numpy as np
 
 from dlfd_lightning.core.errors import DatasetError
+from dlfd_lightning.data.dlfd.layout import _ranges
+from dlfd_lightning.data.dlfd.reader import Trial
 from dlfd_lightning.data.frames import VideoJob
-from dlfd_lightning.data.layout import _ranges
-from dlfd_lightning.data.lerobot_layout import (
+from dlfd_lightning.data.lerobot.layout import (
     ACTION_KEY,
     ARM1_COMMAND_KEY,
     CALIBRATION_ELEMENTS,
@@ -47,7 +48,6 @@ from dlfd_lightning.data.lerobot_layout import (
     read_parquet,
 )
 from dlfd_lightning.data.poses import align_quaternions, continuous_quaternions
-from dlfd_lightning.data.reader import Trial
 
 __all__ = ["ACTION_LAYOUTS", "LeRobotFeatures", "LeRobotSource"]
 

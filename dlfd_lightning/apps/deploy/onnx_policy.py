@@ -1,7 +1,7 @@
 """An exported model in the control loop through onnxruntime: numpy, OpenCV and onnxruntime, no torch.
 
 ``python -m dlfd_lightning export onnx`` writes a folder of two graphs and what they do not hold
-(:func:`~dlfd_lightning.apps.onnx_export.export_onnx`)::
+(:func:`~dlfd_lightning.apps.deploy.onnx_export.export_onnx`)::
 
     encoder.onnx   (V, C, H, W) uint8 frames of one sample -> (V, F) float32 features (absent for a model that
                    reads frames in every window)
@@ -9,9 +9,10 @@
     policy.json    the data spec, view order, normalisation statistics, band calibration and deferral, the
                    baseline, the package, format and opset versions, and each graph's sha256
 
-:class:`OnnxPolicy` reads it and steps like :class:`~dlfd_lightning.apps.policy.Policy` (the same
-:class:`~dlfd_lightning.apps.stream.Measurement` in, the same :class:`~dlfd_lightning.apps.stream.Action` out),
-from the same window building (:class:`~dlfd_lightning.apps.stream.StreamingPolicy`)::
+:class:`OnnxPolicy` reads it and steps like :class:`~dlfd_lightning.apps.deploy.policy.Policy` (the same
+:class:`~dlfd_lightning.apps.deploy.stream.Measurement` in, the same
+:class:`~dlfd_lightning.apps.deploy.stream.Action` out), from the same window building
+(:class:`~dlfd_lightning.apps.deploy.stream.StreamingPolicy`)::
 
     policy = OnnxPolicy.from_export("export/gru", root="../shared/d-lfd")  # calibration from the root
     action = policy.step({"p1_left": bgr_frame}, measured)
@@ -28,7 +29,7 @@ from typing import Any, Final
 
 import numpy as np
 
-from dlfd_lightning.apps.stream import StreamingPolicy, Window, calibration_of
+from dlfd_lightning.apps.deploy.stream import StreamingPolicy, Window, calibration_of
 from dlfd_lightning.core.errors import CheckpointError
 from dlfd_lightning.core.spec import DataSpec
 from dlfd_lightning.evaluation.deferral import Deferral
@@ -146,7 +147,7 @@ class OnnxPolicy(StreamingPolicy):
     Args:
         export: the export folder (``export onnx --out``), or what :func:`read_export_info` read of it.
         calibration: (V, C) calibration of the model's views, in its order (a data source's ``calibration``).
-        online: the online rule, as :class:`~dlfd_lightning.apps.policy.Policy`'s; None: the one exported with
+        online: the online rule, as :class:`~dlfd_lightning.apps.deploy.policy.Policy`'s; None: the one exported with
             the model (``policy.json``'s ``online``).
         threads: onnxruntime's intra-op threads per graph (None: its default, one per core).
 

@@ -6,7 +6,7 @@ import csv
 from collections.abc import Sequence
 from pathlib import Path
 
-from dlfd_lightning.apps.cv_report import MODELS, _pct
+from dlfd_lightning.apps.cv.report import MODELS, _pct
 from dlfd_lightning.apps.runs import markdown_table
 from dlfd_lightning.core.errors import DatasetError
 

@@ -18,11 +18,11 @@ out of the last command and err by one (about 30% less); the controller's output
 mark is, which only the images (and the derived fields g, h) show. Everything is drawn from
 ``numpy.random.default_rng`` streams keyed on (seed, trial), so the output is the same for any number of
 worker processes. The motion (parameters, controller, servo) is simulated in
-:mod:`~dlfd_lightning.data.synthetic_motion`, the scene drawn by :mod:`~dlfd_lightning.data._scene`; this module
-writes them in the d-lfd layout.
+:mod:`~dlfd_lightning.data.synthetic.motion`, the scene drawn by :mod:`~dlfd_lightning.data.synthetic._scene`;
+this module writes them in the d-lfd layout.
 
 Example:
-    >>> from dlfd_lightning.data.synthetic import write_synthetic_dataset
+    >>> from dlfd_lightning.data.synthetic.dataset import write_synthetic_dataset
     >>> root = write_synthetic_dataset("/tmp/dlfd_synth", trials=3, samples=(20, 30))  # doctest: +SKIP
 """
 
@@ -50,9 +50,9 @@ from tqdm.auto import tqdm
 
 from dlfd_lightning.core.constants import ALL_VIEWS
 from dlfd_lightning.core.errors import DatasetError
-from dlfd_lightning.data import _rig, _scene
-from dlfd_lightning.data._rig import ORIGINAL_SCALE, CameraOffset, FloatArray, Rig, build_rig
-from dlfd_lightning.data.synthetic_motion import (
+from dlfd_lightning.data.synthetic import _rig, _scene
+from dlfd_lightning.data.synthetic._rig import ORIGINAL_SCALE, CameraOffset, FloatArray, Rig, build_rig
+from dlfd_lightning.data.synthetic.motion import (
     Trajectory,
     TrialParams,
     joints_from_poses,

@@ -1,4 +1,4 @@
-"""World geometry and the fixed camera rig behind :mod:`dlfd_lightning.data.synthetic`.
+"""World geometry and the fixed camera rig behind :mod:`dlfd_lightning.data.synthetic.dataset`.
 
 Everything here works in one world frame in millimetres: the table is the plane z = 0, z points up, and the
 tissue block rests on the table around the origin. Cameras follow the OpenCV convention (x right, y down,

@@ -26,7 +26,7 @@ def packaged_sync_offsets() -> dict[int, float]:
     trials 1-60 of Ghalamzan et al., "Deep-LfD: Deep robot learning from demonstrations", Software Impacts
     2021 (doi 10.1016/j.simpa.2021.100087), dataset arXiv 2012.02458 (MIT licence).
     """
-    text = resources.files("dlfd_lightning.data").joinpath("resources/dlfd_sync_start_s.csv").read_text()
+    text = resources.files("dlfd_lightning.data.dlfd").joinpath("resources/dlfd_sync_start_s.csv").read_text()
     return _parse_offsets(text.splitlines(), "packaged dlfd_sync_start_s.csv")
 
 

@@ -4,8 +4,8 @@ A root folder holds ``Data/<n>/Data.mat`` (robot data), ``Data/<n>/<view>.mp4`` 
 ``Data/calibrationData.csv`` and ``Data/DatasetSize.csv``; see FORMAT.md of the dataset. :func:`read_trial`
 turns one trial into a :class:`Trial` of plain arrays in physical units, checked on the way in; every problem
 raises :class:`~dlfd_lightning.core.errors.DatasetError` naming the file and what is wrong. The checks of the
-folder layout live in :mod:`~dlfd_lightning.data.layout`, the sync rule in :mod:`~dlfd_lightning.data.sync`, the
-poses in :mod:`~dlfd_lightning.data.poses`; all are imported from here.
+folder layout live in :mod:`~dlfd_lightning.data.dlfd.layout`, the sync rule in
+:mod:`~dlfd_lightning.data.dlfd.sync`, the poses in :mod:`~dlfd_lightning.data.poses`; all are imported from here.
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ import scipy.io
 
 from dlfd_lightning.core.constants import ALL_VIEWS, G_FRAME_SIZE
 from dlfd_lightning.core.errors import DatasetError
-from dlfd_lightning.data.layout import (
+from dlfd_lightning.data.dlfd.layout import (
     _ranges,
     available_trials,
     check_trials,
@@ -28,8 +28,7 @@ from dlfd_lightning.data.layout import (
     read_calibration,
     read_dataset_sizes,
 )
-from dlfd_lightning.data.poses import align_quaternions, continuous_quaternions, pose_from_matrices
-from dlfd_lightning.data.sync import (
+from dlfd_lightning.data.dlfd.sync import (
     SYNC_COVERAGE,
     SyncSource,
     common_frame_count,
@@ -39,6 +38,7 @@ from dlfd_lightning.data.sync import (
     sync_frame_indices,
     video_info,
 )
+from dlfd_lightning.data.poses import align_quaternions, continuous_quaternions, pose_from_matrices
 
 # with the names of the layout, pose and sync modules it reads with, which are imported from here
 __all__ = [

@@ -1,0 +1,1 @@
+"""The benchmark: every row of a config trained and tested under one protocol (``benchmark``)."""
