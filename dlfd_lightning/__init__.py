@@ -22,7 +22,7 @@ from dlfd_lightning.core import moved
 from dlfd_lightning.core.lazy import lazy_exports
 from dlfd_lightning.core.quiet import silence_third_party_notices
 
-__version__ = "0.13.0"
+__version__ = "1.0.0"
 
 # public name -> the module that defines it
 _EXPORTS = {

@@ -15,6 +15,7 @@ from typing import Any
 
 from dlfd_lightning.core.cli_errors import short_error
 from dlfd_lightning.core.errors import CheckpointError, DatasetError
+from dlfd_lightning.core.optional import TRAINING_INSTALL, MissingDependency, missing_training_module
 from dlfd_lightning.core.results import RESULTS_LOGGER
 
 PROG = "python -m dlfd_lightning"
@@ -118,9 +119,9 @@ def main(args: Sequence[str] | None = None) -> None:
         print(usage())
         return
     if argv[0] in ("-V", "--version"):
-        from importlib.metadata import version  # the installed distribution's: main imports no package code
+        from dlfd_lightning import __version__  # both distributions (training, runtime) carry the same
 
-        print(f"dlfd_lightning {version('dlfd_lightning')}")
+        print(f"dlfd_lightning {__version__}")
         return
     try:
         if argv[0] in SUBCOMMANDS:
@@ -134,7 +135,15 @@ def main(args: Sequence[str] | None = None) -> None:
             message = f"invalid choice: {argv[0]!r} (choose from {', '.join(repr(k) for k in known)})"
             print(short_error(argparse.Namespace(prog=PROG), message), file=sys.stderr)
             raise SystemExit(2)
-    except (DatasetError, CheckpointError) as err:
+    except (DatasetError, CheckpointError, MissingDependency) as err:
         # bad input is the user's to fix: one clear paragraph, no traceback
         print(f"error: {err}", file=sys.stderr)
+        raise SystemExit(2) from None
+    except ModuleNotFoundError as err:
+        missing = missing_training_module(err)
+        if missing is None:
+            raise
+        # the runtime install (dlfd-lightning-runtime) runs the ONNX policy and zoo list/show/verify only
+        print(f"error: {PROG} {argv[0]} needs the training package (this install lacks {missing}): {TRAINING_INSTALL}",
+              file=sys.stderr)  # fmt: skip
         raise SystemExit(2) from None

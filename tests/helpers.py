@@ -33,7 +33,7 @@ ONE_SHORT_EPOCH = (
 
 def make_datamodule(**settings: object) -> DLfDDataModule:
     """A DLfDDataModule of settings by their flat names, for brevity (``window=3`` sets ``windows.window``)."""
-    return DLfDDataModule.from_config(group_settings(settings, warn=False))
+    return DLfDDataModule.from_config(group_settings(settings, strict=False))
 
 
 def cli_args(sub: str, config: str, root: Path, work: Path, out: str, *extra: str) -> list[str]:

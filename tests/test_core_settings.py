@@ -19,9 +19,18 @@ class Windows:
     horizon: tuple[int, ...] = (1,)
 
 
-def test_flat_keys_move_into_their_groups_with_one_warning_naming_each() -> None:
-    with pytest.warns(DeprecationWarning, match=r"the test: .*root -> source\.root, split_seed -> split\.seed"):
-        grouped = group_flat({"root": "r", "split_seed": 5, "split": {"trials": [1]}, "_x": 1}, TABLE, "the test", "m")
+def test_a_flat_key_a_user_wrote_is_an_error_naming_each_grouped_key() -> None:
+    flat = {"root": "r", "split_seed": 5, "split": {"trials": [1]}, "_x": 1}
+    with pytest.raises(
+        DatasetError, match=r"^the test: .*1\.0: write root as source\.root, split_seed as split\.seed \(see m\)$"
+    ):
+        group_flat(flat, TABLE, "the test", "m", DatasetError)
+
+
+def test_the_flat_keys_the_package_wrote_move_into_their_groups() -> None:
+    grouped = group_flat(
+        {"root": "r", "split_seed": 5, "split": {"trials": [1]}, "_x": 1}, TABLE, "t", "m", strict=False
+    )
     assert grouped == {"source": {"root": "r"}, "split": {"trials": [1], "seed": 5}, "_x": 1}
 
 
@@ -34,14 +43,14 @@ def test_a_grouped_mapping_passes_without_a_warning_and_a_dataclass_group_become
 
 def test_a_setting_given_twice_or_a_group_that_is_no_mapping_is_the_callers_error() -> None:
     with pytest.raises(DatasetError, match=r"the test: window and windows\.window are one setting"):
-        group_flat({"window": 2, "windows": {"window": 3}}, TABLE, "the test", "m", DatasetError, warn=False)
+        group_flat({"window": 2, "windows": {"window": 3}}, TABLE, "the test", "m", DatasetError, strict=False)
     with pytest.raises(ValueError, match=r"source must be a mapping of settings, got 'r'"):
-        group_flat({"root": "a", "source": "r"}, TABLE, "the test", "m", warn=False)
+        group_flat({"root": "a", "source": "r"}, TABLE, "the test", "m", strict=False)
 
 
 def test_flatten_is_the_inverse_and_reads_dotted_keys() -> None:
     flat = {"root": "r", "split_seed": 5, "window": 2, "other": 1}
-    assert flatten(group_flat(flat, TABLE, "the test", "m", warn=False), TABLE) == flat
+    assert flatten(group_flat(flat, TABLE, "the test", "m", strict=False), TABLE) == flat
     assert flatten({"split.seed": 7, "windows": Windows(4)}, TABLE) == {
         "split_seed": 7,
         "window": 4,

@@ -82,8 +82,10 @@ def test_the_architecture_doc_is_the_layer_list() -> None:
 def test_the_command_line_module_only_dispatches() -> None:
     graph = import_graph(PACKAGE)
     assert graph["dlfd_lightning.main"] == {
+        "dlfd_lightning",  # --version: the package's own (both distributions carry it)
         "dlfd_lightning.core.cli_errors",
         "dlfd_lightning.core.errors",
+        "dlfd_lightning.core.optional",  # what a runtime install lacks, in one line
         "dlfd_lightning.core.results",
         "dlfd_lightning.training.cli",
     }

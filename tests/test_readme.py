@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import functools
 import re
+import shutil
+import subprocess
 from pathlib import Path
 from typing import Any
 
@@ -46,3 +48,23 @@ def test_the_readme_python_blocks_run_in_order(tmp_path: Path, monkeypatch: pyte
 def test_the_readme_python_blocks_run_as_written(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     namespace = _run(tmp_path, monkeypatch)
     assert namespace["model"].trainer.current_epoch == 1  # the example's whole epoch ran
+
+
+def _written_paths() -> list[str]:
+    """The folders the README's and docs' commands write into the checkout (``--out X``, the python blocks' roots)."""
+    texts = [REPO / "README.md", *sorted((REPO / "docs").glob("*.md"))]
+    found = set()
+    for path in texts:
+        text = path.read_text()
+        found |= {m for m in re.findall(r"--out[ =]([\w./-]+)", text) if m not in {"DIR", "OUT"}}
+        found |= set(re.findall(r"(?:root|Path)\(?\s*=?\s*\"(data/[\w-]+)\"", text))
+    return sorted(p for p in found if not p.startswith(("/", "..", "docs/")))  # docs/: figures kept on purpose
+
+
+def test_what_the_readmes_commands_write_is_ignored_by_git() -> None:
+    if shutil.which("git") is None or not (REPO / ".git").exists():
+        pytest.skip("not a git checkout: .gitignore cannot be asked")
+    paths = _written_paths()
+    assert "data/readme" in paths and any(p.startswith("export") for p in paths)  # the scan finds them
+    done = subprocess.run(["git", "check-ignore", "--no-index", *paths], cwd=REPO, capture_output=True, text=True)
+    assert sorted(done.stdout.split()) == paths, f"not ignored: {sorted(set(paths) - set(done.stdout.split()))}"

@@ -57,7 +57,7 @@ def source_entry(tiny_root: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatc
     folder = tmp_path / "zoo"
     _, digest = zoo.save_entry(task, folder / "source")
     data = {**DATA, "root": str(tiny_root), "cache_dir": str(tmp_path / "cache"), "split_seed": 1}
-    (folder / "source" / "config.yaml").write_text(yaml.safe_dump({"data": group_settings(data, warn=False)}))
+    (folder / "source" / "config.yaml").write_text(yaml.safe_dump({"data": group_settings(data, strict=False)}))
     entry = zoo_registry.Weights(
         "source", digest, "dlfd_lightning.tasks.regression.CNNRegressionTask", TINY_VIEWS, 1, (24, 32), 1, "tiny"
     )

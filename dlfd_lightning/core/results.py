@@ -10,9 +10,19 @@ alone; in a script or a test the records reach the root logger as any other.
 from __future__ import annotations
 
 import logging
-from typing import Final
+from collections.abc import Callable
+from typing import Final, TypeVar
 
-from lightning_utilities.core.rank_zero import rank_zero_only
+_F = TypeVar("_F", bound=Callable[..., None])
+
+try:  # Lightning keeps the process's global rank on this decorator (it sets rank_zero_only.rank under DDP)
+    from lightning_utilities.core.rank_zero import rank_zero_only
+except ModuleNotFoundError:  # the runtime install (no Lightning) runs one process: it reports everything
+
+    def rank_zero_only(fn: _F) -> _F:  # type: ignore[no-redef]
+        """Runs ``fn`` as it is: without Lightning there is no other rank."""
+        return fn
+
 
 RESULTS_LOGGER: Final = "dlfd_lightning.results"
 """The logger of the results: printed on stdout by the command line."""

@@ -2,15 +2,14 @@
 
 The DataModule (``datamodules/settings.py``) and the tasks (``tasks/settings.py``) keep their settings in
 frozen dataclasses, one per group, and a table of every flat name of earlier releases: ``{flat name: (group,
-field)}``. This module is the one mechanism both use to read an old flat mapping in groups (with a
-:class:`DeprecationWarning` naming the new keys), to flatten a mapping back into one namespace, and to store
-settings as plain data.
+field)}``. This module is the one mechanism both use to refuse a flat key a user wrote (naming its grouped key),
+to read the flat mappings the package wrote itself in groups (checkpoints of earlier releases), to flatten a
+mapping into one namespace to merge in, and to store settings as plain data.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import warnings
 from collections.abc import Mapping
 from typing import Any
 
@@ -42,49 +41,42 @@ def group_flat(
     where: str,
     see: str,
     error: type[Exception] = ValueError,
-    warn: bool = True,
-    stacklevel: int = 2,
+    strict: bool = True,
 ) -> dict[str, Any]:
-    """``mapping`` with its flat keys of ``flat_keys`` moved into their groups.
+    """``mapping`` with its groups as dicts, and the flat keys of ``flat_keys`` refused (or, not strict, moved in).
 
     Groups (given as mappings or dataclasses) become dicts; every other key is kept as it is (for the caller or
-    the parser to judge). A flat key warns once per mapping (:class:`DeprecationWarning`, unless ``warn`` is
-    False), naming the new keys and ``see``, the module that documents them.
+    the parser to judge). What a user writes (a config, a flag, a task's arguments) is strict: the flat names of
+    0.x were removed in 1.0, and one is an error naming its grouped key. What the package wrote itself is not:
+    a checkpoint or a zoo entry of an earlier release, and the flat namespace the benchmark and
+    cross-validation merge their settings in (:func:`flatten`), are moved into their groups.
 
     Args:
-        mapping: Settings, flat, grouped or both.
-        flat_keys: The flat names to move, each to its (group, field).
+        mapping: Settings, grouped (or flat, not strict).
+        flat_keys: The flat names, each to its (group, field).
         where: What the mapping is, named in every message (``the config: data``).
-        see: The module that documents the groups, named in the warning.
-        error: The exception of a conflict (the caller's kind of bad input).
-        warn: Whether a flat key warns.
-        stacklevel: The warning's stack level, from this function's caller.
+        see: The module that documents the groups, named in the error.
+        error: The exception of bad input (the caller's kind).
+        strict: Whether a flat key is an error (else it is moved into its group).
 
     Raises:
-        error: If one setting is given both flat and grouped with different values, or a group that a flat
-            key joins is not a mapping.
+        error: If a flat key is given and ``strict``; if one setting is given both flat and grouped with
+            different values, or a group that a flat key joins is not a mapping.
     """
+    flat = [key for key in mapping if key in flat_keys]
+    if flat and strict:
+        moves = ", ".join(f"{key} as {'.'.join(flat_keys[key])}" for key in flat)
+        raise error(f"{where}: the flat settings of 0.x were removed in 1.0: write {moves} (see {see})")
     groups = {group for group, _ in flat_keys.values()}
     grouped = {k: _fields(v) if k in groups else v for k, v in mapping.items() if k not in flat_keys}
-    moved = []
-    for key, value in mapping.items():
-        if key not in flat_keys:
-            continue
+    for key in flat:
         group, field = flat_keys[key]
         values = grouped.setdefault(group, {})
         if not isinstance(values, dict):
             raise error(f"{where}: {group} must be a mapping of settings, got {values!r}")
-        if field in values and values[field] != value:
+        if field in values and values[field] != mapping[key]:
             raise error(f"{where}: {key} and {group}.{field} are one setting; give it once, as {group}.{field}")
-        values[field] = value
-        moved.append(f"{key} -> {group}.{field}")
-    if moved and warn:
-        warnings.warn(
-            f"{where}: flat settings are deprecated (the settings come in groups now); read as "
-            f"{', '.join(moved)}. Write them in groups (see {see}).",
-            DeprecationWarning,
-            stacklevel=stacklevel + 1,
-        )
+        values[field] = mapping[key]
     return grouped
 
 

@@ -5,9 +5,9 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from dlfd_lightning.core.errors import DatasetError
+from dlfd_lightning.core.optional import require
 
 ORTHONORMAL_TOLERANCE = 1e-3  # the release stores rotations to about 8 digits; 1e-3 catches real corruption
 
@@ -28,7 +28,9 @@ def pose_from_matrices(matrices: np.ndarray, path: Path | str = "", name: str = 
             f"{path}: field {name} of sample {k + 1} is not a rotation (|R R^T - I| = {err[k]:.2g}, "
             f"det = {det[k]:.3g}); a pose needs an orthonormal 3x3 block with determinant +1"
         )
-    quat = Rotation.from_matrix(rot).as_quat()  # (N, 4) x, y, z, w
+    # scipy only here: the streaming policies align quaternions with the rest of this module, without scipy
+    rotation = require("scipy.spatial.transform", "reading poses from rotation matrices").Rotation
+    quat = rotation.from_matrix(rot).as_quat()  # (N, 4) x, y, z, w
     quat = continuous_quaternions(quat)
     return np.concatenate([quat, matrices[:, :3, 3] * 1000.0], axis=1)
 

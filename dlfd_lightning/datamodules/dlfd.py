@@ -36,6 +36,7 @@ from dlfd_lightning.datamodules.settings import (
     Synthetic,
     Windows,
     build_groups,
+    group_settings,
 )
 from dlfd_lightning.datamodules.split import resolve_split, split_trials
 from dlfd_lightning.datamodules.synthetic_root import note_existing_root, write_on_first_use
@@ -143,17 +144,19 @@ class DLfDDataModule(pl.LightningDataModule):
         self._train_indices: np.ndarray | None = None
 
     @classmethod
-    def from_config(cls, section: Mapping[str, Any], where: str = "the data settings") -> DLfDDataModule:
+    def from_config(
+        cls, section: Mapping[str, Any], where: str = "the data settings", strict: bool = True
+    ) -> DLfDDataModule:
         """The module of a config's ``data`` section or a checkpoint's ``datamodule_hyper_parameters``.
 
-        One mapping per group; the flat keys of earlier releases are read too, with a :class:`DeprecationWarning`
-        (see :func:`~dlfd_lightning.datamodules.settings.group_settings`). Keys starting with ``_``
-        (Lightning's) are ignored.
+        One mapping per group; a flat key of 0.x is an error naming its grouped key, unless not ``strict`` (a
+        checkpoint of an earlier release: see :func:`~dlfd_lightning.datamodules.settings.group_settings`).
+        Keys starting with ``_`` (Lightning's) are ignored.
 
         Raises:
-            DatasetError: For an unknown group or setting, naming it.
+            DatasetError: For an unknown group or setting, or a flat key (strict), naming it.
         """
-        return cls(**build_groups(section, where))
+        return cls(**build_groups(section, where, strict))
 
     @classmethod
     def load_from_checkpoint(  # type: ignore[override]
@@ -162,12 +165,14 @@ class DLfDDataModule(pl.LightningDataModule):
         """The module a fit checkpoint's ``datamodule_hyper_parameters`` describe, ``kwargs`` replacing groups.
 
         Read without unpickling objects (:func:`~dlfd_lightning.io.checkpoints.read_checkpoint`) and built by
-        :meth:`from_config`, so the flat hyperparameters of earlier releases load too (with a DeprecationWarning);
+        :meth:`from_config`, so the flat hyperparameters of earlier releases load too (``kwargs`` must be grouped);
         ``map_location`` and ``hparams_file`` are not used (the module holds no tensors).
         """
         checkpoint = read_checkpoint(checkpoint_path, "checkpoint_path")
         hparams = dict(checkpoint.get(cls.CHECKPOINT_HYPER_PARAMS_KEY) or {})
-        module = cls.from_config({**hparams, **kwargs}, f"the datamodule_hyper_parameters of {checkpoint_path}")
+        where = f"the datamodule_hyper_parameters of {checkpoint_path}"
+        hparams = group_settings(hparams, where, strict=False)  # an earlier release wrote them flat
+        module = cls.from_config({**hparams, **group_settings(kwargs, "load_from_checkpoint's arguments")}, where)
         if cls.__qualname__ in checkpoint:
             module.load_state_dict(checkpoint[cls.__qualname__])
         return module

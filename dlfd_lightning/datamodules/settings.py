@@ -14,9 +14,10 @@ A config's ``data`` section holds one mapping per group (LightningCLI and jsonar
 and one field is set from the command line as ``--data.split.val_trials '[4]'``.
 
 In earlier releases the 30 settings were flat keyword arguments (``data: {root: ..., window: 2}``,
-``--data.window 2``). :data:`FLAT_KEYS` maps every flat name to its group and field; :func:`group_settings`
-applies it, with a :class:`DeprecationWarning` naming the new keys, where configs, command lines and
-checkpoints' ``datamodule_hyper_parameters`` are read. Every config in the repository is in the grouped form.
+``--data.window 2``); 1.0 removed them. :data:`FLAT_KEYS` maps every flat name to its group and field:
+:func:`group_settings` uses it to refuse a flat key in a config or a command line, naming its grouped key, to
+read checkpoints' ``datamodule_hyper_parameters`` of earlier releases in groups, and :func:`flatten_settings`
+to merge settings in one namespace (the benchmark's rows, the cross-validation's folds).
 """
 
 from __future__ import annotations
@@ -267,25 +268,26 @@ FLAT_KEYS: Final[dict[str, tuple[str, str]]] = {
 """Every flat argument of earlier releases (``root``, ``split_seed``, ...): its (group, field) now."""
 
 
-def group_settings(section: Mapping[str, Any], where: str = "the data settings", warn: bool = True) -> dict[str, Any]:
-    """A data section in the grouped form: flat keys of :data:`FLAT_KEYS` moved into their groups.
+def group_settings(section: Mapping[str, Any], where: str = "the data settings", strict: bool = True) -> dict[str, Any]:
+    """A data section in the grouped form: a flat key of :data:`FLAT_KEYS` refused (strict) or moved into its group.
 
-    Grouped keys, Lightning's own (``_instantiator``) and unknown keys (for the parser to name) are kept; a flat
-    key warns once per section (see :func:`~dlfd_lightning.core.settings.group_flat`).
-
-    Raises:
-        DatasetError: If one setting is given both flat and grouped with different values.
-    """
-    return group_flat(section, FLAT_KEYS, where, "dlfd_lightning.datamodules.settings", DatasetError, warn)
-
-
-def build_groups(section: Mapping[str, Any], where: str = "the data settings") -> dict[str, Any]:
-    """The settings objects of a data section (grouped, or flat with a warning): the DataModule's arguments.
+    Grouped keys, Lightning's own (``_instantiator``) and unknown keys (for the parser to name) are kept (see
+    :func:`~dlfd_lightning.core.settings.group_flat`: strict for what a user wrote, not for a checkpoint of an
+    earlier release or the package's own flat namespace).
 
     Raises:
-        DatasetError: For an unknown group or setting, naming it.
+        DatasetError: For a flat key (strict), or one setting given both flat and grouped with different values.
     """
-    grouped = group_settings(section, where)
+    return group_flat(section, FLAT_KEYS, where, "dlfd_lightning.datamodules.settings", DatasetError, strict)
+
+
+def build_groups(section: Mapping[str, Any], where: str = "the data settings", strict: bool = True) -> dict[str, Any]:
+    """The settings objects of a data section: the DataModule's arguments (see :func:`group_settings`).
+
+    Raises:
+        DatasetError: For an unknown group or setting, or a flat key (strict), naming it.
+    """
+    grouped = group_settings(section, where, strict)
     unknown = sorted(k for k in grouped if k not in GROUPS and not k.startswith("_"))
     if unknown:
         raise DatasetError(f"{where}: unknown key(s) {unknown}; the groups are {list(GROUPS)}")

@@ -27,7 +27,7 @@ def load_pretrained(name: str) -> Any:
     hparams = {k: v for k, v in checkpoint["hyper_parameters"].items() if k != "init_from"}  # its weights are here
     cls = import_task_class(weights.task_class, f"zoo entry {weights.name!r}")
     # the files keep the flat settings of their release (their bytes are checked): the task reads them in groups
-    task = cls.from_hparams(hparams, f"zoo entry {weights.name!r}", warn=False)
+    task = cls.from_hparams(hparams, f"zoo entry {weights.name!r}", strict=False)
     task.on_load_checkpoint(checkpoint)  # as load_from_checkpoint does: checks, and the filter state of KF-RMLP
     task.load_state_dict(checkpoint["state_dict"], strict=True)
     spec = task.spec

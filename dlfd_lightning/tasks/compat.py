@@ -113,14 +113,14 @@ class CheckpointCompat:
     """The task's settings groups (:mod:`~dlfd_lightning.tasks.settings`): argument name and dataclass."""
 
     @classmethod
-    def group_hparams(cls, hparams: Mapping[str, Any], where: str = "", warn: bool = True) -> dict[str, Any]:
+    def group_hparams(cls, hparams: Mapping[str, Any], where: str = "", strict: bool = True) -> dict[str, Any]:
         """This task's arguments with the flat settings of earlier releases in their groups (see ``group_hparams``)."""
-        return group_hparams(hparams, cls.SETTINGS, where or f"{cls.__name__}'s arguments", warn)
+        return group_hparams(hparams, cls.SETTINGS, where or f"{cls.__name__}'s arguments", strict)
 
     @classmethod
-    def from_hparams(cls, hparams: Mapping[str, Any], where: str = "", warn: bool = True) -> Any:
+    def from_hparams(cls, hparams: Mapping[str, Any], where: str = "", strict: bool = True) -> Any:
         """The task built from saved hyperparameters, flat (earlier releases, the zoo's files) or grouped."""
-        return cls(**cls.group_hparams(hparams, where, warn))
+        return cls(**cls.group_hparams(hparams, where, strict))
 
     def save_hyperparameters(
         self,
@@ -149,15 +149,15 @@ class CheckpointCompat:
     def load_from_checkpoint(cls, checkpoint_path: Any, *args: Any, **kwargs: Any) -> Any:
         """Lightning's ``load_from_checkpoint``, once :func:`~dlfd_lightning.io.checkpoints.read_checkpoint` passed.
 
-        The flat settings of an earlier release's checkpoint are read in their groups, with a
-        :class:`DeprecationWarning` (Lightning would drop them: they are no arguments any more); ``kwargs``
-        replace saved arguments, flat ones too, and a group's mapping replaces the fields it names.
+        The flat settings of an earlier release's checkpoint are read in their groups (Lightning would drop
+        them: they are no arguments any more); ``kwargs`` replace saved arguments (grouped: a flat one is an
+        error naming its grouped key), and a group's mapping replaces the fields it names.
         """
         if isinstance(checkpoint_path, (str, Path)):
             checkpoint = read_checkpoint(checkpoint_path)  # a missing, damaged or old file: one clear CheckpointError
             saved = dict(checkpoint.get("hyper_parameters") or {})
             where = f"the hyper_parameters of {checkpoint_path}"
-            merged = cls.group_hparams(saved, where)
+            merged = cls.group_hparams(saved, where, strict=False)  # an earlier release wrote them flat
             for key, value in cls.group_hparams(kwargs, "load_from_checkpoint's arguments").items():
                 if key in cls.SETTINGS and isinstance(value, Mapping) and isinstance(merged.get(key), Mapping):
                     value = {**merged[key], **value}  # a group's mapping replaces the fields it names

@@ -125,13 +125,13 @@ class EnsembleTask(PoseTask):
         self._member_outputs: Tensor | None = None
 
     @classmethod
-    def group_hparams(cls, hparams: Any, where: str = "", warn: bool = True) -> dict[str, Any]:
+    def group_hparams(cls, hparams: Any, where: str = "", strict: bool = True) -> dict[str, Any]:
         """The arguments with the member's flat settings of earlier releases (``init_args``) in their groups."""
         grouped = dict(hparams)
         member = _plain(grouped.get("member"))
         if isinstance(member, dict) and "class_path" in member and member.get("init_args"):
             where = f"{where or 'the ensemble'}: member init_args"
-            init_args = member_class(str(member["class_path"])).group_hparams(member["init_args"], where, warn)
+            init_args = member_class(str(member["class_path"])).group_hparams(member["init_args"], where, strict)
             if init_args != member["init_args"]:
                 grouped["member"] = {**member, "init_args": init_args}
         return grouped

@@ -17,10 +17,10 @@ and one field is set from the command line as ``--model.init_args.augment.shift 
 group ``filter`` (:class:`~dlfd_lightning.optim.settings.EKFSettings`).
 
 In earlier releases these were flat keyword arguments (``backbone``, ``backbone_kwargs``, ``augment_shift``,
-``p0``, ...). :data:`FLAT_KEYS` maps every flat name to its group and field; :func:`group_hparams` applies it,
-with a :class:`DeprecationWarning` naming the new keys, where configs, command lines, checkpoints'
-hyperparameters and ensemble members are read. The zoo's files keep their flat hyperparameters (their bytes
-are checked) and load through the same table, without a warning.
+``p0``, ...); 1.0 removed them. :data:`FLAT_KEYS` maps every flat name to its group and field:
+:func:`group_hparams` uses it to refuse a flat key in a config, a command line or a task's arguments, naming its
+grouped key, and to read checkpoints of earlier releases in groups. The zoo's files keep their flat
+hyperparameters (their bytes are checked) and load through the same table.
 """
 
 from __future__ import annotations
@@ -135,18 +135,21 @@ def coerce(value: Any, default: S, name: str) -> S:
 
 
 def group_hparams(
-    hparams: Mapping[str, Any], groups: Mapping[str, type[Any]], where: str = "the task's arguments", warn: bool = True
+    hparams: Mapping[str, Any],
+    groups: Mapping[str, type[Any]],
+    where: str = "the task's arguments",
+    strict: bool = True,
 ) -> dict[str, Any]:
-    """Task arguments in the grouped form: flat keys of :data:`FLAT_KEYS` of the task's ``groups`` moved in.
+    """Task arguments in the grouped form: a flat key of :data:`FLAT_KEYS` refused (strict) or moved in.
 
-    Other keys are kept as they are; a flat key warns once per mapping (see
-    :func:`~dlfd_lightning.core.settings.group_flat`).
+    Other keys are kept as they are (see :func:`~dlfd_lightning.core.settings.group_flat`: strict for what a
+    user wrote, not for a checkpoint or zoo entry of an earlier release).
 
     Raises:
-        ValueError: If one setting is given both flat and grouped with different values.
+        ValueError: For a flat key (strict), or one setting given both flat and grouped with different values.
     """
     own = {flat: where for flat, where in FLAT_KEYS.items() if where[0] in groups}
-    return group_flat(hparams, own, where, "dlfd_lightning.tasks.settings", ValueError, warn, stacklevel=3)
+    return group_flat(hparams, own, where, "dlfd_lightning.tasks.settings", ValueError, strict)
 
 
 def flat_hparams(hparams: Mapping[str, Any]) -> dict[str, Any]:

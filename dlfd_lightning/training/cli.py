@@ -20,7 +20,7 @@ from lightning.pytorch.cli import LightningArgumentParser, LightningCLI, SaveCon
 from lightning.pytorch.utilities import rank_zero_info
 
 from dlfd_lightning.core.distributed import report_folder
-from dlfd_lightning.core.errors import CheckpointError
+from dlfd_lightning.core.errors import CheckpointError, DatasetError
 from dlfd_lightning.core.quiet import silence_third_party_notices
 from dlfd_lightning.datamodules.dlfd import DLfDDataModule
 from dlfd_lightning.datamodules.settings import FLAT_KEYS, group_settings
@@ -71,7 +71,7 @@ def task_class(class_path: Any) -> type[PoseTask] | None:
 
 
 def group_model(model: Any, where: str = "the config: model") -> Any:
-    """A ``model`` section whose old flat ``init_args`` (an ensemble member's too) are in the grouped form.
+    """A ``model`` section checked for the flat ``init_args`` of 0.x (an ensemble member's too): an error naming each.
 
     See :func:`~dlfd_lightning.tasks.settings.group_hparams`; anything else is returned as it is.
     """
@@ -84,7 +84,7 @@ def group_model(model: Any, where: str = "the config: model") -> Any:
 
 
 def group_config(config: Any, where: str = "the config") -> Any:
-    """A config with its old flat ``data`` and ``model`` sections (also under a subcommand) in the grouped form.
+    """A config whose ``data`` and ``model`` sections (also under a subcommand) are grouped; a flat key is an error.
 
     See :func:`~dlfd_lightning.datamodules.settings.group_settings` and :func:`group_model`; anything else is
     returned as it is.
@@ -103,31 +103,22 @@ def group_config(config: Any, where: str = "the config") -> Any:
 
 
 def group_flags(args: Sequence[str]) -> list[str]:
-    """A command line whose flat ``--data.root X`` (earlier releases) reads ``--data.source.root X``, with a warning.
+    """The command line, checked for the flat options of 0.x (``--data.root X``, ``--model.init_args.backbone X``).
 
-    So do a task's flat options: ``--model.init_args.backbone X`` reads ``--model.init_args.encoder.backbone X``.
+    Raises:
+        DatasetError: For a flat option, naming its grouped form (``--data.source.root``): 1.0 removed them.
     """
-    out, moved = [], []
+    moves = []
     for arg in args:
-        flag, eq, value = arg.partition("=")
-        key = flag.removeprefix("--data.")
-        option = flag.removeprefix(MODEL_OPTIONS)
+        flag = arg.partition("=")[0]
+        key, option = flag.removeprefix("--data."), flag.removeprefix(MODEL_OPTIONS)
         if flag.startswith("--data.") and key in FLAT_KEYS:
-            group, field = FLAT_KEYS[key]
-            arg = f"--data.{group}.{field}{eq}{value}"
-            moved.append(f"{flag} -> {arg.partition('=')[0]}")
+            moves.append(f"{flag} as --data.{'.'.join(FLAT_KEYS[key])}")
         elif flag.startswith(MODEL_OPTIONS) and option in TASK_FLAT_KEYS:
-            group, field = TASK_FLAT_KEYS[option]
-            arg = f"{MODEL_OPTIONS}{group}.{field}{eq}{value}"
-            moved.append(f"{flag} -> {arg.partition('=')[0]}")
-        out.append(arg)
-    if moved:
-        warnings.warn(
-            f"flat data and model options are deprecated (the settings come in groups now); read as {', '.join(moved)}",
-            DeprecationWarning,
-            stacklevel=3,
-        )
-    return out
+            moves.append(f"{flag} as {MODEL_OPTIONS}{'.'.join(TASK_FLAT_KEYS[option])}")
+    if moves:
+        raise DatasetError(f"the flat options of 0.x were removed in 1.0: write {', '.join(moves)}")
+    return list(args)
 
 
 _yaml = get_loader("yaml")
@@ -171,8 +162,8 @@ class DLfDCLI(LightningCLI):
         """Parse, then read ``--ckpt_path`` once here, so a bad file is one clear message, not a traceback.
 
         Lightning reads the file next (for its hyperparameters, then its weights); a damaged, foreign or
-        old checkpoint would fail there with an unpickling or argument error. Old flat data options
-        (``--data.root``) and sections are read in groups, with a :class:`DeprecationWarning`.
+        old checkpoint would fail there with an unpickling or argument error. A flat option or section of 0.x
+        (``--data.root``) is an error naming its grouped form.
         """
         if args is None or isinstance(args, (list, tuple)):
             args = group_flags(sys.argv[1:] if args is None else args)

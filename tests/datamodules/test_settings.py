@@ -50,7 +50,7 @@ def test_every_flat_name_has_one_group_and_field() -> None:
         ("lerobot", f.name) for f in dataclasses.fields(GROUPS["lerobot"])
     }
     assert FLAT_KEYS["split_seed"] == ("split", "seed") and FLAT_KEYS["synthetic_samples"] == ("synthetic", "samples")
-    assert flatten_settings(group_settings(FLAT, warn=False)) == FLAT
+    assert flatten_settings(group_settings(FLAT, strict=False)) == FLAT
 
 
 def test_the_grouped_form_parses_from_yaml_and_the_command_line(tmp_path: Path) -> None:
@@ -91,32 +91,32 @@ def test_every_config_in_the_repository_is_grouped() -> None:
             assert set(section) <= set(GROUPS), (path, sorted(section))
 
 
-def test_an_old_flat_config_and_old_flags_still_load_with_a_warning(tmp_path: Path) -> None:
+def test_an_old_flat_config_or_flag_is_an_error_naming_the_grouped_key(tmp_path: Path) -> None:
     old = yaml.safe_load(Path(QUICKSTART).read_text())
     old["data"] = flatten_settings(old["data"])  # the section as earlier releases wrote it
     assert "synthetic_trials" in old["data"] and "root" in old["data"]
     path = tmp_path / "old.yaml"
     path.write_text(yaml.safe_dump(old))
-    with pytest.warns(DeprecationWarning) as caught:
-        dm = _data(["--config", str(path), "--data.window", "3", "--data.split_seed=5"])
-    messages = " ".join(str(w.message) for w in caught)
-    assert "synthetic_trials -> synthetic.trials" in messages and "--data.window -> --data.windows.window" in messages
-    assert dm.windows.window == 3 and dm.split.seed == 5 and dm.synthetic.trials == 80
-    new = _data(["--config", QUICKSTART, "--data.windows.window", "3", "--data.split.seed", "5"])
-    assert dict(dm.hparams) == dict(new.hparams)
+    with pytest.raises(
+        Exception, match=r"the config: data: .*removed in 1\.0: write .*synthetic_trials as synthetic\.trials"
+    ):
+        _data(["--config", str(path)])
+    with pytest.raises(DatasetError, match=r"write --data\.window as --data\.windows\.window, --data\.split_seed as"):
+        _data(["--config", QUICKSTART, "--data.window", "3", "--data.split_seed=5"])
 
 
-def test_from_config_reads_both_forms_and_names_what_it_does_not_know() -> None:
+def test_from_config_reads_the_grouped_form_and_names_what_it_does_not_know() -> None:
     grouped = DLfDDataModule.from_config(GROUPED)
-    with pytest.warns(DeprecationWarning, match=r"split_seed -> split\.seed"):
-        flat = DLfDDataModule.from_config(FLAT)
+    with pytest.raises(DatasetError, match=r"removed in 1\.0: write .*split_seed as split\.seed"):
+        DLfDDataModule.from_config(FLAT)
+    flat = DLfDDataModule.from_config(FLAT, strict=False)  # what an earlier release's checkpoint holds
     assert dict(flat.hparams) == dict(grouped.hparams)
     with pytest.raises(DatasetError, match=r"unknown key\(s\) \['colour'\]"):
         DLfDDataModule.from_config({"colour": 1})
     with pytest.raises(DatasetError, match=r"windows: .*'stride'.*its settings are \['window', 'sample_stride'"):
         DLfDDataModule.from_config({"windows": {"stride": 2}})
     with pytest.raises(DatasetError, match=r"window and windows\.window are one setting"):
-        group_settings({"window": 2, "windows": {"window": 3}})
+        group_settings({"window": 2, "windows": {"window": 3}}, strict=False)
 
 
 @pytest.mark.parametrize("form", ["flat", "grouped"])
@@ -125,10 +125,6 @@ def test_a_checkpoints_datamodule_hyperparameters_load_flat_or_grouped(tmp_path:
     path = tmp_path / "fit.ckpt"
     checkpoint = {"state_dict": {}, "hyper_parameters": {}, FORMAT_KEY: CHECKPOINT_FORMAT}
     torch.save({**checkpoint, "datamodule_hyper_parameters": hparams}, path)
-    if form == "flat":
-        with pytest.warns(DeprecationWarning, match="datamodule_hyper_parameters"):
-            dm = DLfDDataModule.load_from_checkpoint(path)
-    else:
-        dm = DLfDDataModule.load_from_checkpoint(path)
+    dm = DLfDDataModule.load_from_checkpoint(path)  # an earlier release's flat ones load as they are
     assert dm.source.root == "data/x" and dm.windows.window == 2 and dm.split.seed == 3 and dm.loader.batch_size == 8
     assert dict(dm.hparams) == dict(DLfDDataModule.from_config(GROUPED).hparams)

@@ -15,6 +15,7 @@ import torch
 import yaml
 from helpers import QUICKSTART, REPO, save_task_checkpoint
 
+from dlfd_lightning.core.errors import DatasetError
 from dlfd_lightning.core.spec import DataSpec
 from dlfd_lightning.io.pretrained import load_pretrained
 from dlfd_lightning.tasks.ensemble import EnsembleTask
@@ -64,9 +65,11 @@ def test_every_flat_name_has_one_group_and_field_and_each_task_declares_its_grou
     assert FLAT_KEYS["backbone_kwargs"] == ("encoder", "kwargs") and FLAT_KEYS["augment_shift"] == ("augment", "shift")
     for task in TASKS:
         assert set(task.SETTINGS) <= set(GROUPS) and all(GROUPS[name] is cls for name, cls in task.SETTINGS.items())
-    assert flat_hparams(group_hparams(FLAT_CNN, CNNRegressionTask.SETTINGS, warn=False)) == FLAT_CNN
+    assert flat_hparams(group_hparams(FLAT_CNN, CNNRegressionTask.SETTINGS, strict=False)) == FLAT_CNN
     with pytest.raises(ValueError, match=r"backbone and encoder\.backbone are one setting"):
-        group_hparams({"backbone": "lenet", "encoder": {"backbone": "fcnn"}}, GROUPS)
+        group_hparams({"backbone": "lenet", "encoder": {"backbone": "fcnn"}}, GROUPS, strict=False)
+    with pytest.raises(ValueError, match=r"removed in 1\.0: write backbone as encoder\.backbone"):
+        group_hparams({"backbone": "lenet"}, GROUPS)
 
 
 def test_a_task_takes_its_groups_as_dataclasses_or_dicts_and_saves_plain_data(tmp_path: Path) -> None:
@@ -132,21 +135,17 @@ def test_every_config_in_the_repository_is_grouped() -> None:
             assert not set(model.get("init_args") or {}) & set(FLAT_KEYS), (path, model)
 
 
-def test_an_old_flat_config_and_old_flags_still_load_with_a_warning(tmp_path: Path) -> None:
+def test_an_old_flat_config_or_flag_is_an_error_naming_the_grouped_key(tmp_path: Path) -> None:
     old = yaml.safe_load(Path(QUICKSTART).read_text())
     old["model"]["init_args"] = flat_hparams(_model_section(old))  # the section as earlier releases wrote it
     assert "backbone_kwargs" in old["model"]["init_args"]
     path = tmp_path / "old.yaml"
     path.write_text(yaml.safe_dump(old))
-    with pytest.warns(DeprecationWarning) as caught:
-        flat = build_cli(["--config", str(path), "--model.init_args.augment_shift", "2"], run=False).model
-    messages = " ".join(str(w.message) for w in caught)
-    assert "backbone_kwargs -> encoder.kwargs" in messages
-    assert "--model.init_args.augment_shift -> --model.init_args.augment.shift" in messages
-    grouped = build_cli(["--config", QUICKSTART, "--model.init_args.augment.shift", "2"], run=False).model
-    assert dict(flat.hparams) == dict(grouped.hparams)
-    for name, value in grouped.state_dict().items():  # the config seeds both: the same model
-        assert torch.equal(value, flat.state_dict()[name]), name
+    with pytest.raises(Exception, match=r"removed in 1\.0: write .*backbone_kwargs as encoder\.kwargs"):
+        build_cli(["--config", str(path)], run=False)
+    flag = "--model.init_args.augment_shift"
+    with pytest.raises(DatasetError, match=rf"removed in 1\.0: write {flag} as --model\.init_args\.augment\.shift"):
+        build_cli(["--config", QUICKSTART, flag, "2"], run=False)
 
 
 @pytest.mark.parametrize("form", ["flat", "grouped"])
@@ -158,35 +157,29 @@ def test_a_checkpoint_loads_flat_or_grouped(tmp_path: Path, form: str) -> None:
         checkpoint["hyper_parameters"] = flat_hparams(checkpoint["hyper_parameters"])
         assert "shared_encoder" in checkpoint["hyper_parameters"]
     torch.save(checkpoint, path)
-    if form == "flat":
-        with pytest.warns(DeprecationWarning, match=r"shared_encoder -> encoder\.shared"):
-            loaded = CNNRegressionTask.load_from_checkpoint(path)
-    else:
-        with warnings.catch_warnings():
-            warnings.simplefilter("error", DeprecationWarning)
-            loaded = CNNRegressionTask.load_from_checkpoint(path)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", DeprecationWarning)
+        loaded = CNNRegressionTask.load_from_checkpoint(path)  # an earlier release's checkpoint loads as it is
     assert dict(loaded.hparams) == dict(task.hparams)
     for name, value in task.state_dict().items():
         assert torch.equal(value, loaded.state_dict()[name]), name
-    # an argument passed on loading replaces the saved one, flat or grouped
-    with pytest.warns(DeprecationWarning):
-        other = CNNRegressionTask.load_from_checkpoint(path, augment_shift=3, strict=False)
+    # an argument passed on loading replaces the saved one; a flat one is the user's, and refused
+    with pytest.raises(ValueError, match=r"write augment_shift as augment\.shift"):
+        CNNRegressionTask.load_from_checkpoint(path, augment_shift=3, strict=False)
+    other = CNNRegressionTask.load_from_checkpoint(path, augment={"shift": 3}, strict=False)
     assert other.hparams["augment"] == {"shift": 3, "jitter": 0.1, "command_offset": 0.0}
     assert other.hparams["encoder"]["shared"] is False
     moved = CNNRegressionTask.load_from_checkpoint(path, augment={"jitter": 0.2}, strict=False)
     assert moved.hparams["augment"] == {"shift": 1, "jitter": 0.2, "command_offset": 0.0}
 
 
-def test_an_ensemble_reads_its_members_flat_init_args_with_a_warning() -> None:
+def test_an_ensemble_refuses_flat_member_init_args_and_reads_an_old_checkpoints() -> None:
     flat = {"class_path": "dlfd_lightning.tasks.regression.CNNRegressionTask", "init_args": FLAT_CNN}
-    grouped = {"class_path": flat["class_path"], "init_args": GROUPED_CNN}
-    with pytest.warns(DeprecationWarning, match=r"member's init_args.*image_features -> fusion\.image_features"):
-        old = EnsembleTask(member=flat, members=2, spec=SPEC)
-    new = EnsembleTask(member=grouped, members=2, spec=SPEC)
-    assert old.hparams["member"]["init_args"]["fusion"] == GROUPED_CNN["fusion"]
-    for name, value in new.state_dict().items():
-        assert torch.equal(value, old.state_dict()[name]), name
-    hparams = EnsembleTask.group_hparams({"member": flat, "members": 2}, warn=False)
+    with pytest.raises(
+        ValueError, match=r"member's init_args: the flat settings .* image_features as fusion\.image_features"
+    ):
+        EnsembleTask(member=flat, members=2, spec=SPEC)
+    hparams = EnsembleTask.group_hparams({"member": flat, "members": 2}, strict=False)
     assert hparams["member"]["init_args"] == GROUPED_CNN
 
 

@@ -57,7 +57,7 @@ def _run_config(bench: Benchmark, row: BenchmarkRow, seed: int, folder: Path, en
         "test_after_fit": True,
         "trainer": trainer,
         "model": model,
-        "data": group_settings(data, warn=False),
+        "data": group_settings(data, strict=False),
     }
 
 

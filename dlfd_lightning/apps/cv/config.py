@@ -247,7 +247,7 @@ def apply_overrides(config: dict[str, Any], overrides: Mapping[str, Any], shared
                 data.update(flat)
         elif section == "trainer" or not shared_only:
             _set_dotted(config[section], rest, value)
-    config["data"] = group_settings(data, warn=False)
+    config["data"] = group_settings(data, strict=False)
     return config
 
 

@@ -44,7 +44,7 @@ def fold_config(recipe: dict[str, Any], split: dict[str, list[int]], folder: Pat
     """One run's fit config: the recipe with the fold's split, ``data``'s flat settings and its folder."""
     config = copy.deepcopy(recipe)
     flat = {**flatten_settings(config["data"]), **split, **data}
-    config["data"] = group_settings(flat, warn=False)
+    config["data"] = group_settings(flat, strict=False)
     config["trainer"] = {**config["trainer"], "default_root_dir": str(folder), "enable_progress_bar": False}
     config["test_after_fit"] = True
     config.setdefault("seed_everything", 0)

@@ -15,10 +15,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import scipy.io
 
 from dlfd_lightning.core.constants import ALL_VIEWS, G_FRAME_SIZE
 from dlfd_lightning.core.errors import DatasetError
+from dlfd_lightning.core.optional import require
 from dlfd_lightning.data.dlfd.layout import (
     _ranges,
     available_trials,
@@ -215,8 +215,9 @@ def read_trial(
 
 def _read_cells(path: Path) -> dict[str, np.ndarray]:
     """Stack the fields a..h of the 1 x N cell array ``Data`` into arrays of shape (N, *field_shape)."""
+    scipy_io = require("scipy.io", f"reading {path}")  # the one scipy use of the runtime install: a replay
     try:
-        mat = scipy.io.loadmat(str(path))
+        mat = scipy_io.loadmat(str(path))
     except Exception as err:  # scipy raises several types for a damaged file
         raise DatasetError(f"{path}: not a readable MATLAB 5 MAT file ({err})") from err
     cells = mat.get("Data")
