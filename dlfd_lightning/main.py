@@ -49,7 +49,8 @@ VERBS = {
         "list": "one line per entry",
         "show": "what the registry records of an entry, its online rule included",
         "verify": "check every entry's (or one's) sha256",
-        "export": "write a task checkpoint as a zoo entry's weights",
+        "card": "write every entry's (or one's) README.md from its entry.json",
+        "export": "write a task checkpoint as a zoo entry's weights and a starting entry.json",
     },
 }
 """The sub-verbs of the subcommands that have them, listed under them in the top-level help."""

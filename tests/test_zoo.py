@@ -21,6 +21,8 @@ from dlfd_lightning.apps.deploy.policy import Policy
 from dlfd_lightning.core.errors import CheckpointError
 from dlfd_lightning.io import zoo, zoo_registry
 from dlfd_lightning.io.pretrained import load_pretrained
+from dlfd_lightning.io.zoo_cards import render_card
+from dlfd_lightning.io.zoo_entry import ENTRY_FILE, read_entry_file
 from dlfd_lightning.main import main
 from dlfd_lightning.tasks.regression import CNNRegressionTask
 
@@ -64,6 +66,8 @@ def test_every_entry_verifies_loads_by_name_and_gives_its_recorded_output(name: 
     assert list(task.spec.views) == list(weights.views) and list(task.spec.image_size) == list(weights.image_size)
     recorded = json.loads((path.parent / zoo.CHECK_FILE).read_text())["poses"]
     np.testing.assert_allclose(zoo.check_output(task), recorded, rtol=zoo.CHECK_RTOL, atol=zoo.CHECK_ATOL)
+    # zoo show prints the rule from entry.json without torch: the file must say what the weights apply
+    assert weights.online == task.online_rule().describe()
     card = (path.parent / "README.md").read_text()
     assert weights.sha256 in card and "python -m dlfd_lightning" in card  # the card says how it was made
     assert (path.parent / "config.yaml").is_file()
@@ -202,6 +206,21 @@ def test_export_writes_an_entry_that_loads_as_the_checkpoint_predicts(
     recorded = json.loads((zoo.zoo_dir() / "tiny" / zoo.CHECK_FILE).read_text())["poses"]
     np.testing.assert_allclose(zoo.check_output(loaded), recorded, rtol=1e-6)
     np.testing.assert_allclose(zoo.check_output(loaded), zoo.check_output(task.eval()), rtol=1e-6)
+    # beside the weights, a starting entry.json with the task's facts, which reads back and renders a card
+    entry_file = zoo.zoo_dir() / "tiny" / ENTRY_FILE
+    started = read_entry_file(entry_file).weights
+    assert started == replace(tiny_entry, data=started.data, online=task.online_rule().describe(), sha256=digest)
+    render_card(read_entry_file(entry_file))
+    # exported again into the folder, the author's fields stay and only the digest and the rule are rewritten
+    written = json.loads(entry_file.read_text())
+    written.update(data="my data", figures={"val/model/pos_mm": 0.5}, sha256="0" * 64, online="stale")
+    entry_file.write_text(json.dumps(written))
+    main(["zoo", "export", str(ckpt), str(zoo.zoo_dir() / "tiny")])
+    again = read_entry_file(entry_file).weights
+    assert (again.data, dict(again.figures)) == ("my data", {"val/model/pos_mm": 0.5})
+    new_digest = capsys.readouterr().out.split("sha256 ")[1].strip()
+    assert again.sha256 == new_digest == zoo.file_sha256(entry_file.with_name(zoo.WEIGHTS_FILE))
+    assert again.online == started.online
 
 
 def test_a_policy_from_the_zoo_streams_a_trial(tiny_entry: zoo_registry.Weights, tiny_root: Path) -> None:
@@ -237,6 +256,8 @@ import lightning.pytorch as pl, numpy as np, yaml
 from pathlib import Path
 from dlfd_lightning.io import zoo
 from dlfd_lightning.io.pretrained import load_pretrained
+from dlfd_lightning.io.zoo_cards import render_card
+from dlfd_lightning.io.zoo_entry import ENTRY_FILE, read_entry_file
 from dlfd_lightning.datamodules.dlfd import DLfDDataModule
 real = Path({str(REAL_ROOT)!r})
 for name in zoo.list_pretrained():

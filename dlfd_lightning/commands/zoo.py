@@ -1,18 +1,18 @@
-"""``zoo``: list, show, verify and export the model zoo's entries."""
+"""``zoo``: list, show, verify and export the model zoo's entries, and render their cards.
+
+``list``, ``show``, ``verify`` and ``card`` read the entries' ``entry.json`` files and hash their weights: they
+import no torch (an install for deployment may have none); only ``export`` loads a checkpoint.
+"""
 
 from __future__ import annotations
 
-import json
+import argparse
 from collections.abc import Sequence
 
 from dlfd_lightning.core.cli_errors import CommandParser
-from dlfd_lightning.io.checkpoints import load_task
 
 
-def run(args: Sequence[str]) -> None:
-    """``zoo``: list the zoo's entries, show one, verify their files, or export a checkpoint as an entry."""
-    from dlfd_lightning.io import zoo
-
+def _parser() -> CommandParser:
     parser = CommandParser(prog="python -m dlfd_lightning zoo", description="The model zoo (zoo/).")
     sub = parser.add_subparsers(dest="action", required=True)
     sub.add_parser("list", help="one line per entry")
@@ -20,31 +20,63 @@ def run(args: Sequence[str]) -> None:
     show.add_argument("name")
     check = sub.add_parser("verify", help="check every entry's (or one's) sha256")
     check.add_argument("name", nargs="?")
-    export = sub.add_parser("export", help="write a task checkpoint as <folder>/weights.safetensors")
+    card = sub.add_parser("card", help="write every entry's (or one's) README.md from its entry.json")
+    card.add_argument("name", nargs="?")
+    export = sub.add_parser("export", help="write a task checkpoint as <folder>/weights.safetensors and entry.json")
     export.add_argument("checkpoint", help="a task checkpoint (best.ckpt, ensemble-calibrated.ckpt, ...)")
     export.add_argument("folder", help="the entry's folder, e.g. zoo/NAME")
-    ns = parser.parse_args(list(args))
+    return parser
+
+
+def run(args: Sequence[str]) -> None:
+    """``zoo``: list the zoo's entries, show one, verify their files, render their cards, or export a checkpoint."""
+    from dlfd_lightning.io import zoo_registry as registry
+
+    ns = _parser().parse_args(list(args))
     if ns.action == "list":
-        for name in zoo.list_pretrained():
-            w = zoo.get_weights(name)
+        for name in registry.list_pretrained():
+            w = registry.get_weights(name)
             reads = f" features of {w.encoder}" if w.encoder else ""
             print(f"{name:<28} {w.task_class.rpartition('.')[2]:<18} views {list(w.views)} window {w.window} "
                   f"horizon {w.horizon}{reads}")  # fmt: skip
     elif ns.action == "show":
-        w = zoo.get_weights(ns.name)
+        w = registry.get_weights(ns.name)
         for key, value in vars(w).items():
-            print(f"{key:<12} {value}")
-        print(f"{'path':<12} {zoo.zoo_dir() / w.file}")
-        from dlfd_lightning.io.pretrained import load_pretrained
-
+            if key != "online":
+                print(f"{key:<12} {value}")
+        print(f"{'path':<12} {registry.zoo_dir() / w.file}")
         # what the entry ships besides its weights: the online rule every reader applies (see evaluation.online)
-        print(f"{'online':<12} {load_pretrained(ns.name).online_rule().describe()}")
+        print(f"{'online':<12} {w.online if w.online is not None else '(not recorded in its entry.json)'}")
     elif ns.action == "verify":
-        for name in [ns.name] if ns.name else zoo.list_pretrained():
-            print(f"{name}: ok, {zoo.verify(name)}")
+        from dlfd_lightning.io.zoo_verify import verify
+
+        for name in [ns.name] if ns.name else registry.list_pretrained():
+            print(f"{name}: ok, {verify(name)}")
+    elif ns.action == "card":
+        _write_cards(ns.name)
     else:
-        task = load_task(ns.checkpoint)
-        path, digest = zoo.save_entry(task, ns.folder)
-        reference = path.with_name(zoo.CHECK_FILE)
-        reference.write_text(json.dumps({"poses": zoo.check_output(task.eval())}, indent=1) + "\n")
-        print(f"wrote {path} and {reference}\nsha256 {digest}")
+        _export(ns)
+
+
+def _write_cards(name: str | None) -> None:
+    """Render the cards of the zoo folder's entries (all, or ``name``'s) and say which changed."""
+    from dlfd_lightning.io.zoo_cards import write_cards
+    from dlfd_lightning.io.zoo_registry import read_entries, zoo_dir
+
+    entries = read_entries(zoo_dir())
+    if name is not None:
+        entries = {name: entries[name]} if name in entries else {}
+        if not entries:
+            from dlfd_lightning.core.errors import CheckpointError
+
+            raise CheckpointError(f"{zoo_dir()} has no entry {name!r} (no {name}/entry.json)")
+    changed = write_cards(zoo_dir(), entries)
+    print(f"{len(entries)} cards, {len(changed)} rewritten" + "".join(f"\n  {path}" for path in changed))
+
+
+def _export(ns: argparse.Namespace) -> None:
+    """Write the checkpoint's weights, its check.json and its entry.json (a new one, or the old one updated)."""
+    from dlfd_lightning.io.zoo_export import export_entry
+
+    for line in export_entry(ns.checkpoint, ns.folder):
+        print(line)

@@ -82,8 +82,9 @@ LAYERS: Final = (
         "io",
         ("io",),
         "Files in and out: the checkpoint format and its checks, weights files read without unpickling, the "
-        "frozen encoder of a checkpoint, the converter of old formats, and the model zoo (its store, its "
-        "registry of entries and the loader that builds an entry's task by its recorded class name).",
+        "frozen encoder of a checkpoint, the converter of old formats, and the model zoo (its registry, read "
+        "from each entry's `entry.json` without torch, the cards rendered from those files, the store that "
+        "verifies and reads the weights, and the loader that builds an entry's task by its recorded class name).",
     ),
     Layer(
         "datamodules",

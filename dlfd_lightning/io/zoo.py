@@ -23,13 +23,7 @@ in :mod:`~dlfd_lightning.io.zoo_registry`, and :mod:`~dlfd_lightning.io.pretrain
 
 from __future__ import annotations
 
-import hashlib
-import importlib
-import importlib.resources
 import json
-import os
-import shutil
-import urllib.request
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, Final, Protocol
@@ -42,12 +36,27 @@ from dlfd_lightning.core import constants as K
 from dlfd_lightning.core.errors import CheckpointError
 from dlfd_lightning.core.files import atomic_path
 from dlfd_lightning.core.spec import DataSpec
-from dlfd_lightning.io.format import CHECKPOINT_FORMAT, ZOO_PREFIX, class_path_of
+from dlfd_lightning.io.format import CHECKPOINT_FORMAT, class_path_of
 from dlfd_lightning.io.weights import read_state_dict
-from dlfd_lightning.io.zoo_registry import REGISTRY, WEIGHTS_FILE, Weights
+from dlfd_lightning.io.zoo_registry import (
+    REGISTRY,
+    WEIGHTS_FILE,
+    ZOO_DIR_VARIABLE,
+    ZOO_PACKAGE,
+    Weights,
+    get_weights,
+    list_pretrained,
+    zoo_dir,
+)
+from dlfd_lightning.io.zoo_verify import file_sha256, verify
 
 __all__ = [
+    "REGISTRY",
+    "WEIGHTS_FILE",
+    "ZOO_DIR_VARIABLE",
+    "ZOO_PACKAGE",
     "ExportableTask",
+    "Weights",
     "check_input",
     "check_output",
     "entry_metadata",
@@ -59,12 +68,6 @@ __all__ = [
     "verify",
     "zoo_dir",
 ]
-
-
-ZOO_PACKAGE: Final = "dlfd_lightning.zoo_files"
-
-
-ZOO_DIR_VARIABLE: Final = "DLFD_ZOO_DIR"
 
 
 OPTIMIZER_PREFIX: Final = "optimizer_state."
@@ -79,97 +82,6 @@ class ExportableTask(Protocol):
 
     def prediction_optimizer_state(self) -> dict[str, Any] | None:
         """The optimizer state its predictions need (KF-RMLP's filter), else None."""
-
-
-def list_pretrained() -> list[str]:
-    """The names of the zoo's entries."""
-    return sorted(REGISTRY)
-
-
-def get_weights(name: str) -> Weights:
-    """The registry entry ``name`` (a leading ``zoo:`` is accepted).
-
-    Raises:
-        CheckpointError: For a name the zoo does not have, listing those it has.
-    """
-    key = name.removeprefix(ZOO_PREFIX)
-    if key not in REGISTRY:
-        raise CheckpointError(f"the zoo has no entry {key!r}; it has {list_pretrained()}")
-    return REGISTRY[key]
-
-
-def zoo_dir() -> Path:
-    """The zoo folder: ``$DLFD_ZOO_DIR`` if set, else the package's own (``zoo/`` of the repository)."""
-    override = os.environ.get(ZOO_DIR_VARIABLE)
-    if override:
-        return Path(override)
-    try:
-        return Path(str(importlib.resources.files(ZOO_PACKAGE)))
-    except ModuleNotFoundError:  # a checkout on PYTHONPATH, or an install made before the zoo existed
-        checkout = Path(__file__).resolve().parents[2] / "zoo"
-        if checkout.is_dir():
-            return checkout
-        raise CheckpointError(
-            f"the zoo's files ({ZOO_PACKAGE}) are not installed: reinstall the package (pip install -e . in a "
-            f"checkout) or set {ZOO_DIR_VARIABLE}"
-        ) from None
-
-
-def file_sha256(path: str | Path) -> str:
-    """Hex sha256 of a file's bytes."""
-    digest = hashlib.sha256()
-    with Path(path).open("rb") as file:
-        for block in iter(lambda: file.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
-
-
-def _cache_dir() -> Path:
-    root = os.environ.get("DLFD_CACHE_DIR")
-    return (Path(root) if root else Path.home() / ".cache" / "dlfd_lightning") / "zoo"
-
-
-def _local_file(weights: Weights) -> Path:
-    """The entry's file in the zoo folder, else in the download cache (fetched there first if it has a url)."""
-    shipped = zoo_dir() / weights.file
-    if shipped.is_file():
-        return shipped
-    cached = _cache_dir() / weights.file
-    if cached.is_file():
-        return cached
-    if weights.url is None:
-        raise CheckpointError(
-            f"zoo entry {weights.name!r}: {shipped} is missing and the entry has no url to download it from; "
-            f"reinstall the package or set {ZOO_DIR_VARIABLE} to a folder that holds it"
-        )
-    cached.parent.mkdir(parents=True, exist_ok=True)
-    # checked before it gets the entry's name: a broken or foreign download leaves nothing behind
-    with atomic_path(cached) as tmp:
-        with urllib.request.urlopen(weights.url, timeout=60) as response, tmp.open("wb") as file:
-            shutil.copyfileobj(response, file)
-        _check_sha256(weights, tmp, f"the download of {weights.url}")
-    return cached
-
-
-def _check_sha256(weights: Weights, path: Path, what: str) -> None:
-    actual = file_sha256(path)
-    if actual != weights.sha256:
-        raise CheckpointError(
-            f"zoo entry {weights.name!r}: {what} has sha256 {actual}, the registry expects {weights.sha256}; the "
-            "file is damaged or was replaced: reinstall the package (or delete it from the download cache)"
-        )
-
-
-def verify(name: str) -> Path:
-    """The entry's weights file, after checking its sha256 against the registry.
-
-    Raises:
-        CheckpointError: If the file is missing, or its bytes are not those the registry names.
-    """
-    weights = get_weights(name)
-    path = _local_file(weights)
-    _check_sha256(weights, path, str(path))
-    return path
 
 
 def entry_metadata(path: str | Path) -> dict[str, Any]:
