@@ -37,11 +37,11 @@ LAYERS: Final = (
     Layer(
         "core",
         ("core",),
-        "The vocabulary every other layer speaks: the batch keys and pose layout (`constants`), the two errors a "
-        "user sees (`DatasetError`, `CheckpointError`), atomic file writes, the `DataSpec` that is all a model "
-        "learns of its data, what one process may do alone in a multi-process run, lazy exports, the errors "
-        "that name where the module names of 0.x went (`moved`), and this list of layers. It imports nothing of "
-        "the package and no torch.",
+        "The vocabulary every other layer speaks: the batch keys and pose layout (`constants`), the names of a "
+        "metric at a horizon step (`metric_names`), the two errors a user sees (`DatasetError`, "
+        "`CheckpointError`), atomic file writes, the `DataSpec` that is all a model learns of its data, what one "
+        "process may do alone in a multi-process run, lazy exports, the errors that name where the module names "
+        "of 0.x went (`moved`), and this list of layers. It imports nothing of the package and no torch.",
     ),
     Layer(
         "optim",

@@ -16,6 +16,10 @@ from torchmetrics.utilities import dim_zero_cat
 
 from dlfd_lightning.core.constants import POS_SLICE, QUAT_SLICE
 
+# defined in core (the zoo's registry names its figures by them without torch); most callers import them from here
+from dlfd_lightning.core.metric_names import split_step_key as split_step_key
+from dlfd_lightning.core.metric_names import step_key as step_key
+
 THRESHOLD = 0.01
 METRIC_NAMES = ("MAE", "AE", "MSE", "E>0.01", "pos_mm", "rot_deg")
 REPORTED_STEPS = (1, 5, 10, 25)
@@ -25,17 +29,6 @@ REPORTED_STEPS = (1, 5, 10, 25)
 def reported_steps(horizon: int) -> list[int]:
     """The 1-based horizon steps a report shows for a target of ``horizon`` steps."""
     return sorted({s for s in REPORTED_STEPS if s <= horizon} | {horizon})
-
-
-def step_key(metric: str, step: int) -> str:
-    """The name of ``metric`` at horizon ``step`` in tables and logs: ``pos_mm`` at step 1, ``pos_mm@5`` at 5."""
-    return metric if step == 1 else f"{metric}@{step}"
-
-
-def split_step_key(key: str) -> tuple[str, int]:
-    """The inverse of :func:`step_key`: ``pos_mm@5`` -> (``pos_mm``, 5), ``MAE`` -> (``MAE``, 1)."""
-    metric, _, step = key.partition("@")
-    return metric, int(step) if step else 1
 
 
 def position_error_mm(pred_pose: Tensor, true_pose: Tensor) -> Tensor:

@@ -14,7 +14,9 @@ The io layer in one list (each module has one job):
   :func:`write_task_checkpoint` (a task built outside ``Trainer.fit``), :func:`write_calibrated_checkpoint`;
 - :mod:`~dlfd_lightning.io.encoders`: a trained task's frozen encoder and fusion, and the encoder's identity;
 - :mod:`~dlfd_lightning.io.convert`: checkpoints of formats 1 and 2 rewritten in the current one;
-- :mod:`~dlfd_lightning.io.zoo` and :mod:`~dlfd_lightning.io.zoo_registry`: the zoo's store and its entries;
+- :mod:`~dlfd_lightning.io.zoo` and :mod:`~dlfd_lightning.io.zoo_registry`: the zoo's store and its entries
+  (read from each entry's ``entry.json``: :mod:`~dlfd_lightning.io.zoo_entry`; their cards:
+  :mod:`~dlfd_lightning.io.zoo_cards`; ``zoo export``: :mod:`~dlfd_lightning.io.zoo_export`);
   :mod:`~dlfd_lightning.io.pretrained`: an entry built as its task.
 """
 

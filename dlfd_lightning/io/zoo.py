@@ -1,24 +1,25 @@
 """The model zoo: named trained models, shipped in the repository's ``zoo/`` folder, verified, loaded without pickle.
 
 Every entry is one folder of ``zoo/``: ``weights.safetensors`` (the task's tensors, with its class and
-hyperparameters as the file's string metadata: nothing is unpickled), its card ``README.md`` (what it is,
-the data and split, the figures beside the baselines, the command that made it) and the ``config.yaml`` it
-was trained with. The registry (:data:`~dlfd_lightning.io.zoo_registry.REGISTRY`, one :class:`Weights` per
-entry, in the style of torchvision's weight enums) names each file with its sha256; loading refuses a file whose
-bytes differ.
+hyperparameters as the file's string metadata: nothing is unpickled), ``entry.json`` (its facts: the file's
+sha256, task, views, shapes, figures, online rule and the card's prose; :mod:`~dlfd_lightning.io.zoo_entry`),
+its card ``README.md`` rendered from that file, ``check.json`` and the ``config.yaml`` it was trained with. The
+registry (:data:`~dlfd_lightning.io.zoo_registry.REGISTRY`, one :class:`Weights` per ``entry.json``, in the
+style of torchvision's weight enums) names each file with its sha256; loading refuses a file whose bytes differ.
 
 The folder is package data (``dlfd_lightning.zoo_files``, mapped onto ``zoo/`` by ``pyproject.toml``), so
 an installed package finds it wherever it runs; ``DLFD_ZOO_DIR`` points elsewhere (a folder of the same
-layout). An entry with a ``url`` and no file is downloaded to ``<cache>/zoo`` on first use and verified the
-same way.
+layout, whose ``entry.json`` files are then the registry). An entry with a ``url`` and no file is downloaded to
+``<cache>/zoo`` on first use and verified the same way.
 
     from dlfd_lightning import load_pretrained
     from dlfd_lightning.io.zoo import list_pretrained
     list_pretrained()                               # ['dense_ensemble_dlfd_p1', ...]
     task = load_pretrained("fcnn_synthetic_p1p2")  # eval mode, its DataSpec in task.spec
 
-This module is the store (which files, their sha256, reading and writing an entry); the entries themselves are
-in :mod:`~dlfd_lightning.io.zoo_registry`, and :mod:`~dlfd_lightning.io.pretrained` builds an entry's task.
+This module is the store's torch side (reading and writing an entry's tensors, its check input); it re-exports
+the torch-free rest: the registry and the zoo folder (:mod:`~dlfd_lightning.io.zoo_registry`) and the sha256
+check (:mod:`~dlfd_lightning.io.zoo_verify`). :mod:`~dlfd_lightning.io.pretrained` builds an entry's task.
 """
 
 from __future__ import annotations
@@ -106,7 +107,7 @@ def save_entry(task: ExportableTask, folder: str | Path) -> tuple[Path, str]:
     (:meth:`~dlfd_lightning.tasks.base.PoseTask.prediction_optimizer_state`: KF-RMLP's filter, whose
     covariance ``P`` gives its band), as ``optimizer_state.*`` tensors; covariances are stored in float32
     (half the bytes; the band moves by a relative 1e-7) and loaded back as float64. The file is what the
-    registry then names (paste the sha256 into its :class:`Weights`).
+    entry's ``entry.json`` then names by its sha256 (``zoo export`` writes it there).
     """
     hparams = {k: v for k, v in dict(getattr(task, "hparams", {})).items() if not k.startswith("_")}
     metadata = {

@@ -31,7 +31,8 @@ field is accepted, so a misspelt optional field is an error, not a silent defaul
           "figures": {"val/constant_velocity/pos_mm": 0.07035}   # default {}: cells beyond "figures"
         },
         "notes": ["markdown under the figures table"],                # default "" (markdown, as summary)
-        "made_with": ["python -m dlfd_lightning fit ..."],           # the commands, in order
+        "made_with": ["python -m dlfd_lightning fit ..."],           # the commands, in order ([]: no
+                                          # "Made with" block); a command's continuation lines after a newline
         "use": ["from dlfd_lightning ..."]                           # default []: a usage block
       }
     }
@@ -49,6 +50,7 @@ from pathlib import Path
 from typing import Any, Final
 
 from dlfd_lightning.core.errors import CheckpointError
+from dlfd_lightning.core.metric_names import step_key
 from dlfd_lightning.io.zoo_fields import Fields
 
 WEIGHTS_FILE: Final = "weights.safetensors"
@@ -61,7 +63,7 @@ ENTRY_FILE: Final = "entry.json"
 
 def pos_mm_key(stage: str, predictor: str, step: int) -> str:
     """The name the tables log for a predictor's mean position error: ``val/model/pos_mm@25`` (step 1: no ``@``)."""
-    return f"{stage}/{predictor}/pos_mm" + ("" if step == 1 else f"@{step}")
+    return f"{stage}/{predictor}/{step_key('pos_mm', step)}"
 
 
 def table_cells(table: Table) -> list[list[str]]:
