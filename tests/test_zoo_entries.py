@@ -15,6 +15,7 @@ import pytest
 from helpers import REPO
 
 from dlfd_lightning.core.errors import CheckpointError
+from dlfd_lightning.core.metric_names import step_key
 from dlfd_lightning.io import zoo_registry
 from dlfd_lightning.io.zoo_cards import CARD_FILE, render_card
 from dlfd_lightning.io.zoo_entry import ENTRY_FILE, WEIGHTS_FILE, read_entry_file
@@ -39,6 +40,18 @@ def test_every_card_is_what_its_entry_renders(name: str) -> None:
     assert f"sha256 `{entry.weights.sha256}`" in card
     if entry.card.table is not None and "val" in entry.card.table.stages:
         assert f"{entry.weights.figures['val/model/pos_mm']:#.4g}" in card
+
+
+def test_the_zoo_index_states_each_entrys_figures_as_its_entry_json() -> None:
+    index = {line.split("]")[0].removeprefix("| ["): line for line in (ZOO / "README.md").read_text().splitlines()
+             if line.startswith("| [")}  # fmt: skip
+    assert sorted(index) == ENTRIES
+    for name in ENTRIES:
+        weights = zoo_registry.get_weights(name)
+        last = step_key("pos_mm", weights.horizon)
+        headline = ["val/model/pos_mm", f"val/model/{last}", "val/last_command/pos_mm", "test/model/pos_mm"]
+        for key in (k for k in headline if k in weights.figures):
+            assert f"{weights.figures[key]:#.4g}" in index[name], (name, key)
 
 
 def _write(folder: Path, data: dict[str, Any], entry: str | None = None) -> Path:
@@ -91,6 +104,7 @@ def _edit(data: dict[str, Any], key: str, value: Any) -> None:
         ("card.rows", [["input"]], r"field 'card.rows' must be a list of \[string, string\] lists"),
         ("card.table.blod", "model", "field 'card.table.blod' is not a field"),
         ("card.table.steps", [1, 5], "field 'card.table.rows' needs the figure 'val/model/pos_mm@5'"),
+        ("card.table.figures", {"val/model/pos_mm": 0.5}, "field 'card.table.figures' repeats 'val/model/pos_mm'"),
         ("card.made_with", ..., "field 'card.made_with' is missing"),
         ("name", "gru_dlfd_p2", "field 'name' is 'gru_dlfd_p2', but the entry's folder is 'gru_dlfd_p1'"),
     ],

@@ -10,6 +10,7 @@ import argparse
 from collections.abc import Sequence
 
 from dlfd_lightning.core.cli_errors import CommandParser
+from dlfd_lightning.core.errors import CheckpointError
 
 
 def _parser() -> CommandParser:
@@ -65,11 +66,9 @@ def _write_cards(name: str | None) -> None:
 
     entries = read_entries(zoo_dir())
     if name is not None:
-        entries = {name: entries[name]} if name in entries else {}
-        if not entries:
-            from dlfd_lightning.core.errors import CheckpointError
-
+        if name not in entries:
             raise CheckpointError(f"{zoo_dir()} has no entry {name!r} (no {name}/entry.json)")
+        entries = {name: entries[name]}
     changed = write_cards(zoo_dir(), entries)
     print(f"{len(entries)} cards, {len(changed)} rewritten" + "".join(f"\n  {path}" for path in changed))
 

@@ -181,15 +181,23 @@ def read_entry_file(path: str | Path) -> Entry:
     card = _read_card(top.section("card"))
     top.no_others()
     if card.table is not None:
-        known = {**card.table.figures, **weights.figures}
-        missing = [key for row in table_cells(card.table) for key in row if key not in known]
-        if missing:
-            raise CheckpointError(f"{path}: field 'card.table.rows' needs the figure {missing[0]!r}, which neither "
-                                  "'figures' nor 'card.table.figures' holds")  # fmt: skip
+        _check_table(path, card.table, weights.figures)
     if weights.name != path.parent.name:
         folder = path.parent.name
         raise CheckpointError(f"{path}: field 'name' is {weights.name!r}, but the entry's folder is {folder!r}")
     return Entry(weights, card)
+
+
+def _check_table(path: Path, table: Table, figures: Mapping[str, float]) -> None:
+    """Refuse a table cell no figure fills, and a table figure that is one of the entry's (two values, one shown)."""
+    twice = sorted(set(table.figures) & set(figures))
+    if twice:
+        raise CheckpointError(f"{path}: field 'card.table.figures' repeats {twice[0]!r} of 'figures': keep it there")
+    known = {**table.figures, **figures}
+    missing = [key for row in table_cells(table) for key in row if key not in known]
+    if missing:
+        raise CheckpointError(f"{path}: field 'card.table.rows' needs the figure {missing[0]!r}, which neither "
+                              "'figures' nor 'card.table.figures' holds")  # fmt: skip
 
 
 def _read_card(fields: Fields) -> Card:
