@@ -37,11 +37,11 @@ LAYERS: Final = (
     Layer(
         "core",
         ("core",),
-        "The vocabulary every other layer speaks: the batch keys and pose layout (`constants`), the two errors a "
-        "user sees (`DatasetError`, `CheckpointError`), atomic file writes, the `DataSpec` that is all a model "
-        "learns of its data, what one process may do alone in a multi-process run, lazy exports, the errors "
-        "that name where the module names of 0.x went (`moved`), and this list of layers. It imports nothing of "
-        "the package and no torch.",
+        "The vocabulary every other layer speaks: the batch keys and pose layout (`constants`), the names of a "
+        "metric at a horizon step (`metric_names`), the two errors a user sees (`DatasetError`, "
+        "`CheckpointError`), atomic file writes, the `DataSpec` that is all a model learns of its data, what one "
+        "process may do alone in a multi-process run, lazy exports, the errors that name where the module names "
+        "of 0.x went (`moved`), and this list of layers. It imports nothing of the package and no torch.",
     ),
     Layer(
         "optim",
@@ -82,8 +82,9 @@ LAYERS: Final = (
         "io",
         ("io",),
         "Files in and out: the checkpoint format and its checks, weights files read without unpickling, the "
-        "frozen encoder of a checkpoint, the converter of old formats, and the model zoo (its store, its "
-        "registry of entries and the loader that builds an entry's task by its recorded class name).",
+        "frozen encoder of a checkpoint, the converter of old formats, and the model zoo (its registry, read "
+        "from each entry's `entry.json` without torch, the cards rendered from those files, the store that "
+        "verifies and reads the weights, and the loader that builds an entry's task by its recorded class name).",
     ),
     Layer(
         "datamodules",
