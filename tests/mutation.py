@@ -28,10 +28,10 @@ REPO = Path(__file__).resolve().parents[1]
 
 # module -> the pytest arguments that select the tests owning its behaviour (fast ones: each mutant runs them)
 CORE: dict[str, tuple[str, ...]] = {
-    "dlfd_lightning/evaluation/metrics.py": ("tests/test_metrics.py", "tests/test_wiring.py"),
-    "dlfd_lightning/evaluation/baselines.py": ("tests/test_metrics.py", "tests/test_wiring.py"),
+    "dlfd_lightning/evaluation/metrics.py": ("tests/evaluation/test_metrics.py", "tests/evaluation/test_wiring.py"),
+    "dlfd_lightning/evaluation/baselines.py": ("tests/evaluation/test_metrics.py", "tests/evaluation/test_wiring.py"),
     "dlfd_lightning/data/windows.py": ("tests/data/test_windows.py",),
-    "dlfd_lightning/data/stats.py": ("tests/test_metrics.py",),
+    "dlfd_lightning/data/stats.py": ("tests/evaluation/test_metrics.py",),
     # the filter's own tests; its run through Lightning's Trainer belongs to the task, and costs 2 s a mutant
     "dlfd_lightning/optim/ekf.py": (
         "tests/optim/test_ekf.py",
@@ -42,12 +42,12 @@ CORE: dict[str, tuple[str, ...]] = {
     "dlfd_lightning/optim/settings.py": ("tests/optim/test_ekf_contract.py", "tests/optim/test_settings.py"),
     "dlfd_lightning/optim/blocks.py": ("tests/optim/test_ekf.py", "tests/optim/test_ekf_contract.py"),
     "dlfd_lightning/optim/update.py": ("tests/optim/test_ekf.py", "tests/optim/test_ekf_contract.py"),
-    "dlfd_lightning/data/dlfd/reader.py": ("tests/data/test_reader.py",),
-    "dlfd_lightning/data/dlfd/layout.py": ("tests/data/test_reader.py",),
-    "dlfd_lightning/data/dlfd/sync.py": ("tests/data/test_reader.py",),
-    "dlfd_lightning/data/poses.py": ("tests/data/test_reader.py",),
-    "dlfd_lightning/evaluation/bands.py": ("tests/test_bands.py",),
-    "dlfd_lightning/data/bagging.py": ("tests/test_bagging.py",),
+    "dlfd_lightning/data/dlfd/reader.py": ("tests/data/dlfd/test_reader.py",),
+    "dlfd_lightning/data/dlfd/layout.py": ("tests/data/dlfd/test_reader.py",),
+    "dlfd_lightning/data/dlfd/sync.py": ("tests/data/dlfd/test_reader.py",),
+    "dlfd_lightning/data/poses.py": ("tests/data/dlfd/test_reader.py",),
+    "dlfd_lightning/evaluation/bands.py": ("tests/evaluation/test_bands.py",),
+    "dlfd_lightning/data/bagging.py": ("tests/data/test_bagging.py",),
 }
 GOAL = 0.9
 

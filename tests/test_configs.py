@@ -25,7 +25,7 @@ from helpers import ONE_SHORT_EPOCH, QUICKSTART, REPO
 from dlfd_lightning.datamodules.settings import flatten_settings
 from dlfd_lightning.main import main
 
-# fit configs; configs/benchmark holds benchmark configs (tests/test_benchmark.py)
+# fit configs; configs/benchmark holds benchmark configs (tests/apps/benchmark/test_benchmark.py)
 CONFIGS = sorted(p for p in (REPO / "configs").rglob("*.yaml") if p.parent.name != "benchmark")
 # the configs the fast tier fits: one of each task family (see family()); the others are marked slow
 FAST = {

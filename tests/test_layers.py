@@ -101,3 +101,19 @@ def test_a_layer_with_rooms_keeps_each_job_in_its_subpackage() -> None:
         assert rooms_on_disk(root, layer) == set(layer.rooms), layer.name
         flat = sorted(p.stem for p in (root / layer.modules[0]).glob("*.py") if p.stem != "__init__")
         assert len(flat) <= 12, (layer.name, flat)  # what the jobs share; a job's modules live in its room
+
+
+# the tests of the repository as a whole (its configs, docs, installs) and of the entry layer stay at the top
+REPOSITORY_TESTS = {
+    "test_configs.py", "test_contributing.py", "test_doc_links.py", "test_layers.py", "test_main.py",
+    "test_readme.py", "test_runtime_install.py",
+}  # fmt: skip
+
+
+def test_the_tests_mirror_the_package_layout() -> None:
+    tests = REPO / "tests"
+    assert {p.name for p in tests.glob("test_*.py")} == REPOSITORY_TESTS
+    for path in sorted(tests.rglob("test_*.py")):
+        folder = path.parent.relative_to(tests)
+        if folder.parts:  # tests/data/dlfd/test_reader.py tests dlfd_lightning/data/dlfd/
+            assert (PACKAGE / folder / "__init__.py").is_file(), f"{path.relative_to(REPO)}: no dlfd_lightning/{folder}"

@@ -6,7 +6,7 @@ The card is generated, never edited by hand: its facts (sha256, figures) are the
 
     python -m dlfd_lightning zoo card          # rewrite every zoo/NAME/README.md (zoo card NAME: one)
 
-``tests/test_zoo.py`` fails when a card differs from what its entry renders.
+``tests/io/test_zoo.py`` fails when a card differs from what its entry renders.
 """
 
 from __future__ import annotations

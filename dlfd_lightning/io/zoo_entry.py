@@ -91,7 +91,7 @@ class Weights:
         encoder: for a model of cached features, the zoo entry whose image encoder wrote them (its frames go
             through that encoder first: ``--data.frames.encoder_ckpt zoo:<encoder>``, :meth:`Policy.from_pretrained`).
         online: the online rule its weights ship, as ``task.online_rule().describe()`` words it (None: not
-            recorded; ``tests/test_zoo.py`` checks every shipped entry's against its weights).
+            recorded; ``tests/io/test_zoo.py`` checks every shipped entry's against its weights).
     """
 
     name: str

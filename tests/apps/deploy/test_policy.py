@@ -8,7 +8,8 @@ from typing import Any, cast
 import numpy as np
 import pytest
 import torch
-from helpers import ONE_SHORT_EPOCH, QUICKSTART, cli_args, make_datamodule, read_video
+from helpers import ONE_SHORT_EPOCH, QUICKSTART, cli_args, make_datamodule
+from policy_helpers import stream_trial
 
 from dlfd_lightning.apps.deploy.policy import Measurement, Policy
 from dlfd_lightning.core import constants as K
@@ -24,7 +25,7 @@ from dlfd_lightning.io.checkpoints import load_task, write_task_checkpoint
 from dlfd_lightning.main import main
 from dlfd_lightning.tasks.base import PoseTask
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[3]
 KF_RMLP = str(REPO / "configs" / "synthetic" / "kf_rmlp.yaml")
 # a window of 3, 2 future commands and every kind of state field: what the policy must rebuild step by step
 DATA = ("--data.windows.window", "3", "--data.windows.horizon", "2")
@@ -42,33 +43,6 @@ def cnn(tiny_root: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path
         )
     )
     return next((work / "cnn").rglob("last.ckpt")), work
-
-
-def _camera_frames(trial: Trial, view: str) -> list[np.ndarray]:
-    """The raw BGR video frame shown at each sample (the sync rule's frame index), as a camera would give it."""
-    frames = read_video(trial.videos[view])
-    return [frames[i] for i in trial.frame_index]
-
-
-def _stream(policy: Policy, trial: Trial) -> tuple[np.ndarray, np.ndarray | None]:
-    """Run the policy over the trial; (T, H, 7) poses and stds (None without a band)."""
-    views = list(policy.spec.views)
-    camera = {view: _camera_frames(trial, view) for view in views}
-    policy.reset()
-    poses, stds = [], []
-    for t in range(len(trial.arm2_pose)):
-        measured = Measurement(
-            arm2_pose=trial.arm2_pose[t],
-            arm2_joints=trial.arm2_joints[t],
-            arm1_pose=trial.arm1_pose[t],
-            arm1_joints=trial.arm1_joints[t],
-            last_command=trial.arm2_next[t - 1] if t > 0 else None,
-        )
-        action = policy.step({view: camera[view][t] for view in views}, measured)
-        poses.append(action.pose)
-        stds.append(action.std)
-    bands = [s for s in stds if s is not None]
-    return np.stack(poses), (np.stack(bands) if bands else None)
 
 
 def _trial_windows(dm: DLfDDataModule, number: int) -> dict[str, torch.Tensor]:
@@ -110,7 +84,7 @@ def test_a_cnn_policy_streams_the_batch_predictions(cnn: tuple[Path, Path], tiny
     encoded: list[tuple[int, ...]] = []  # each frame is encoded once, when it arrives, not once per window
     encoder = cast(torch.nn.Module, policy.task.encoder)
     hook = encoder.register_forward_hook(lambda m, i, o: encoded.append(tuple(i[0].shape[:2])))
-    poses, stds = _stream(policy, read_trial(tiny_root, number, ["p1_left", "p2_left"]))
+    poses, stds = stream_trial(policy, read_trial(tiny_root, number, ["p1_left", "p2_left"]))
     hook.remove()
     assert encoded == [(1, 1)] * len(poses)
     assert stds is None and poses.shape == (len(batch[K.PRED_POSE]), 2, 7)
@@ -119,7 +93,7 @@ def test_a_cnn_policy_streams_the_batch_predictions(cnn: tuple[Path, Path], tiny
     baseline = policy.task.reference(_trial_windows(dm, number)).numpy()  # (T, 2, 7)
     assert np.abs(poses - baseline).max() > 1e-6
     # a new trial starts afresh: the same stream gives the same answers
-    again, _ = _stream(policy, read_trial(tiny_root, number, ["p1_left", "p2_left"]))
+    again, _ = stream_trial(policy, read_trial(tiny_root, number, ["p1_left", "p2_left"]))
     np.testing.assert_array_equal(again, poses)
 
 
@@ -138,7 +112,7 @@ def test_a_step_builds_the_state_of_its_window_alone(
 
     monkeypatch.setattr(stream_module, "robot_state", counting)
     policy = Policy.from_checkpoint(cnn[0], root=tiny_root)
-    poses, _ = _stream(policy, read_trial(tiny_root, 4, ["p1_left", "p2_left"]))
+    poses, _ = stream_trial(policy, read_trial(tiny_root, 4, ["p1_left", "p2_left"]))
     assert calls == [policy.spec.window] * len(poses)
 
 
@@ -181,11 +155,11 @@ def test_the_policy_streams_what_the_online_rule_gives_offline(
     )  # fmt: skip
     expected = rule.apply(offline)
     assert np.abs(expected - model).max() > 1e-6  # the rule acts on this trial
-    poses, _ = _stream(policy, read_trial(tiny_root, number, ["p1_left", "p2_left"]))
+    poses, _ = stream_trial(policy, read_trial(tiny_root, number, ["p1_left", "p2_left"]))
     np.testing.assert_allclose(poses, expected, rtol=0, atol=1e-9)
     # the rule is the policy's own: OnlineRule() switches it off
     off = Policy.from_checkpoint(shipped, root=tiny_root, online=OnlineRule())
-    raw, _ = _stream(off, read_trial(tiny_root, number, ["p1_left", "p2_left"]))
+    raw, _ = stream_trial(off, read_trial(tiny_root, number, ["p1_left", "p2_left"]))
     np.testing.assert_allclose(raw, model, rtol=0, atol=1e-9)
     with pytest.raises(ValueError, match="the online rule has 1 steps; the model predicts 2"):
         Policy.from_checkpoint(ckpt, root=tiny_root, online=OnlineRule("gate", OnlineGate((0.0,), (0,))))
@@ -208,7 +182,7 @@ def test_a_kf_rmlp_policy_streams_poses_and_bands_from_its_encoder(
     )
     dm.prepare_data()
     batch = _batch_predict(policy.task, dm, 4)
-    poses, stds = _stream(policy, read_trial(tiny_root, 4, ["p1_left", "p2_left"]))
+    poses, stds = stream_trial(policy, read_trial(tiny_root, 4, ["p1_left", "p2_left"]))
     np.testing.assert_allclose(poses, batch[K.PRED_POSE].numpy(), rtol=0, atol=1e-7)
     assert stds is not None
     np.testing.assert_allclose(stds, batch[K.PRED_STD].numpy(), rtol=1e-6, atol=1e-9)

@@ -16,7 +16,7 @@ from dlfd_lightning.core.spec import DataSpec
 from dlfd_lightning.datamodules.dlfd import DLfDDataModule
 from dlfd_lightning.datamodules.settings import Frames, Loader, Source, State, Windows
 
-PACKAGE = Path(__file__).resolve().parents[1] / "dlfd_lightning"
+PACKAGE = Path(__file__).resolve().parents[2] / "dlfd_lightning"
 
 
 def test_round_trip_through_plain_data() -> None:

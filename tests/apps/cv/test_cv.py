@@ -36,7 +36,7 @@ from dlfd_lightning.evaluation.out_of_fold import (
     trial_sums,
 )
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[3]
 H = 3
 
 

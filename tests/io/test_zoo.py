@@ -167,7 +167,7 @@ def test_a_model_of_features_names_the_entry_whose_encoder_wrote_them(
     monkeypatch.setitem(zoo_registry.REGISTRY, "tiny_gru", gru)
     assert load_pretrained("tiny_gru").spec.encoder_hash == encoder.identity
     # its policy takes raw frames: they go through the named entry's encoder, as the cached features did
-    from test_policy import _stream
+    from policy_helpers import stream_trial as _stream
 
     from dlfd_lightning.data.dlfd.reader import read_trial
 
@@ -224,7 +224,7 @@ def test_export_writes_an_entry_that_loads_as_the_checkpoint_predicts(
 
 
 def test_a_policy_from_the_zoo_streams_a_trial(tiny_entry: zoo_registry.Weights, tiny_root: Path) -> None:
-    from test_policy import _stream  # the recorded trial, sample by sample, as the control loop sees it
+    from policy_helpers import stream_trial as _stream  # the recorded trial, sample by sample, as the loop sees it
 
     from dlfd_lightning.data.dlfd.reader import read_trial
 

@@ -271,7 +271,7 @@ def test_the_documented_mapping_reads_a_position_dataset(tmp_path: Path) -> None
 
     import yaml
 
-    section = (Path(__file__).resolve().parents[2] / "docs" / "lerobot.md").read_text()
+    section = (Path(__file__).resolve().parents[3] / "docs" / "lerobot.md").read_text()
     block = re.search(r"\n\n((?:    .*\n)+)\n", section[section.index("    data:") - 2 :])
     assert block is not None
     config = yaml.safe_load("\n".join(line.removeprefix("    ") for line in block.group(1).splitlines()))

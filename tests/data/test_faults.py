@@ -5,12 +5,12 @@ a full disk while the cache is written, SIGINT and SIGKILL during a cache build 
 process), and two processes building the same cache at once. Covered next to the code they exercise:
 
 - corrupted or truncated video: ``tests/data/test_frames.py`` (``test_truncated_file``, ``test_unreadable_video``)
-  and ``tests/data/test_reader.py`` (``test_video_problems_are_named``);
-- malformed MAT files, NaN and Inf rows: ``tests/data/test_reader.py`` (``test_nan_is_refused``,
+  and ``tests/data/dlfd/test_reader.py`` (``test_video_problems_are_named``);
+- malformed MAT files, NaN and Inf rows: ``tests/data/dlfd/test_reader.py`` (``test_nan_is_refused``,
   ``test_inf_is_refused``, ``test_unexpected_mat_structure_is_refused``,
   ``test_a_mat_file_without_a_1_by_n_data_cell_array_names_what_it_found``);
 - a view that no trial has, unknown options: ``tests/test_main.py`` (``test_user_mistakes_get_one_clear_message``);
-- a corrupted checkpoint: ``tests/test_checkpoints.py``
+- a corrupted checkpoint: ``tests/io/test_checkpoints.py``
   (``test_a_corrupted_checkpoint_gets_the_same_clear_message_at_every_entry_point``);
 - a crash in the middle of an entry, leftovers of killed builds: ``tests/data/test_frames.py``
   (``test_crash_mid_write_leaves_nothing``, ``test_killed_build_leftovers_are_ignored_then_cleaned``).
@@ -38,7 +38,7 @@ from dlfd_lightning.core.files import TEMP_MARKER
 from dlfd_lightning.data.dlfd.reader import read_trial
 from dlfd_lightning.main import main
 
-TESTS = Path(__file__).resolve().parent
+TESTS = Path(__file__).resolve().parents[1]
 ENTRIES = 6
 
 

@@ -29,7 +29,7 @@ from dlfd_lightning.io.checkpoints import load_task
 from dlfd_lightning.io.zoo import list_pretrained
 from dlfd_lightning.main import main
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[3]
 TINY_VIEWS = ["p1_left", "p2_left"]
 # every import of these fails in a process that runs a deployment's code: what runs there needs none of them
 TORCH_BLOCKER = """
