@@ -155,6 +155,14 @@ def preprocess_frame(bgr: cv2.typing.MatLike, spec: FrameSpec, out: npt.NDArray[
         out[:] = small[:, :, ::-1].transpose(2, 0, 1)  # (3, H, W) RGB
 
 
+def _store_frame(bgr: cv2.typing.MatLike, spec: FrameSpec, out: npt.NDArray[np.uint8], wanted: list[int]) -> None:
+    """Preprocess one decoded frame into the rows ``wanted`` of ``out`` (K, C, H, W): resized once, then copied."""
+    first = out[wanted[0]]  # (C, H, W), a contiguous view written in place
+    preprocess_frame(bgr, spec, first)
+    if len(wanted) > 1:  # two samples on one frame: copy, do not resize again
+        out[wanted[1:]] = first
+
+
 def _decode_target(
     path: str | Path,
     frame_indices: Iterable[int] | npt.NDArray[np.integer[Any]],
@@ -237,10 +245,7 @@ def decode_frames(
             ok, bgr = capture.retrieve()  # (H0, W0, 3) BGR
             if not ok:
                 raise DatasetError(f"video {path}: frame {index} was read but OpenCV could not decode it")
-            first = out[wanted[0]]  # (C, H, W), a contiguous view written in place
-            preprocess_frame(bgr, spec, first)
-            if len(wanted) > 1:  # two samples on one frame: copy, do not resize again
-                out[wanted[1:]] = first
+            _store_frame(bgr, spec, out, wanted)
     finally:
         capture.release()
     return out
@@ -288,10 +293,7 @@ def decode_frames_pyav(
                 seen = round(float((frame.pts - start) * base) * rate)
                 wanted = rows.get(seen)
                 if wanted is not None:
-                    target = out[wanted[0]]  # (C, H, W)
-                    preprocess_frame(frame.to_ndarray(format="bgr24"), spec, target)
-                    if len(wanted) > 1:
-                        out[wanted[1:]] = target
+                    _store_frame(frame.to_ndarray(format="bgr24"), spec, out, wanted)
                 if seen >= last:
                     break
         except av.FFmpegError as err:

@@ -117,22 +117,7 @@ class DLfDDataModule(pl.LightningDataModule):
             FrameSpec(image_size=frames.image_size, grayscale=frames.grayscale),
             workers=loader.cache_workers,
         )
-        self.features: FeatureCache | None = None
-        if frames.encoder_ckpt is not None:
-            # loaded here, not in prepare_data: the spec the model is built from needs it, and a mismatch
-            # should stop the run before any video is decoded
-            encoder, trained_on = load_encoder(frames.encoder_ckpt)
-            self._check_encoder(frames.encoder_ckpt, trained_on)
-            for view in self.views:
-                encoder.backbone_index(view)  # refuses a view a per-view encoder has no backbone for
-            self.features = FeatureCache(
-                (cache_dir or default_cache_dir()) / "features",
-                self.cache,
-                encoder,
-                encoder.identity,
-                encoder.feature_dim,
-                source=f"encoder_ckpt {frames.encoder_ckpt}",
-            )
+        self.features = self._feature_cache(frames.encoder_ckpt, cache_dir)
         self._statistics: dict[str, dict[str, np.ndarray]] = {}
         self._calibration: np.ndarray | None = None
         self.splits: dict[str, list[int]] = {}
@@ -380,6 +365,25 @@ class DLfDDataModule(pl.LightningDataModule):
             next_pose=trial.arm2_next,
             frames=frames,
             cross=cross_position(trial, self.views),
+        )
+
+    def _feature_cache(self, encoder_ckpt: str | None, cache_dir: Path | None) -> FeatureCache | None:
+        """The cache of ``encoder_ckpt``'s features of the frames; None when the model reads the frames."""
+        if encoder_ckpt is None:
+            return None
+        # loaded here, not in prepare_data: the spec the model is built from needs it, and a mismatch
+        # should stop the run before any video is decoded
+        encoder, trained_on = load_encoder(encoder_ckpt)
+        self._check_encoder(encoder_ckpt, trained_on)
+        for view in self.views:
+            encoder.backbone_index(view)  # refuses a view a per-view encoder has no backbone for
+        return FeatureCache(
+            (cache_dir or default_cache_dir()) / "features",
+            self.cache,
+            encoder,
+            encoder.identity,
+            encoder.feature_dim,
+            source=f"encoder_ckpt {encoder_ckpt}",
         )
 
     def _check_encoder(self, path: str, trained_on: DataSpec) -> None:

@@ -256,6 +256,26 @@ def plot_transfer(
     return _save(fig, path)
 
 
+def _next_command_predictions(predictions: str | Path, trial_number: int) -> tuple[Any, Any, Any]:
+    """A ``predictions.csv``'s step-1 rows of one trial: (S,) samples t, (S, 3) positions mm, (S, 3) std or None.
+
+    Raises:
+        DatasetError: If the file holds no row of the trial.
+    """
+    import csv
+
+    import numpy as np
+
+    with Path(predictions).open() as file:
+        rows = [r for r in csv.DictReader(file) if int(r["trial"]) == trial_number and int(r["step"]) == 1]
+    if not rows:
+        raise DatasetError(f"{predictions} holds no prediction of trial {trial_number}")
+    t = np.array([int(r["t"]) for r in rows])  # (S,) samples whose next command was predicted
+    pred = np.array([[float(r[a]) for a in ("x", "y", "z")] for r in rows])  # (S, 3) mm
+    std = np.array([[float(r[f"std_{a}"]) for a in ("x", "y", "z")] for r in rows]) if "std_x" in rows[0] else None
+    return t, pred, std
+
+
 def plot_trajectory(predictions: str | Path, trial: Any, trial_number: int, path: str | Path, title: str = "") -> Path:
     """Arm 2's commanded position on one trial, true against predicted (next command), with the band; and the error.
 
@@ -273,21 +293,13 @@ def plot_trajectory(predictions: str | Path, trial: Any, trial_number: int, path
     Raises:
         DatasetError: If the predictions hold no row of the trial.
     """
-    import csv
-
     import matplotlib
     import numpy as np
 
     matplotlib.use("Agg")
     from matplotlib import pyplot as plt
 
-    with Path(predictions).open() as file:
-        rows = [r for r in csv.DictReader(file) if int(r["trial"]) == trial_number and int(r["step"]) == 1]
-    if not rows:
-        raise DatasetError(f"{predictions} holds no prediction of trial {trial_number}")
-    t = np.array([int(r["t"]) for r in rows])  # (S,) samples whose next command was predicted
-    pred = np.array([[float(r[a]) for a in ("x", "y", "z")] for r in rows])  # (S, 3) mm
-    std = np.array([[float(r[f"std_{a}"]) for a in ("x", "y", "z")] for r in rows]) if "std_x" in rows[0] else None
+    t, pred, std = _next_command_predictions(predictions, trial_number)
     truth = trial.arm2_next[:, 4:7]  # (N, 3) the commands f, mm
     measured = trial.arm2_pose[:, 4:7]  # (N, 3) d
     # the last-command rule at t: the command sent at t-1 plus the last measured step

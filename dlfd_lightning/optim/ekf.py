@@ -318,6 +318,30 @@ class ExtendedKalmanFilter(torch.optim.Optimizer):
     # ---------------------------------------------------------------------------------------------------------
     # Step
 
+    @staticmethod
+    def _measure(closure: Callable[[], Any] | None) -> EKFMeasurement:
+        """The closure's measurement at the current weights (called once, with gradients enabled), checked."""
+        if closure is None:
+            raise ValueError(
+                "ExtendedKalmanFilter.step needs a closure returning EKFMeasurement(innovation, jacobian); "
+                "the filter has no gradients to use"
+            )
+        with torch.enable_grad():
+            result = closure()
+        if not isinstance(result, tuple) or len(result) not in (2, 3):
+            raise ValueError(
+                "ExtendedKalmanFilter.step: the closure must return EKFMeasurement(innovation, jacobian[, loss]) "
+                f"or a tuple of 2 or 3; got {type(result).__name__}"
+            )
+        return EKFMeasurement(*result)
+
+    def _add_to_weights(self, flat: Tensor) -> None:
+        """Add the (n,) update, in the order of :attr:`params`, to the weights."""
+        offset = 0
+        for p in self.params:
+            p.add_(flat[offset : offset + p.numel()].view_as(p).to(p.dtype))
+            offset += p.numel()
+
     @torch.no_grad()
     def step(self, closure: Callable[[], Any] | None = None) -> EKFStepResult:  # type: ignore[override]
         """Run the closure and apply one (multi-stream) Kalman update.
@@ -332,19 +356,7 @@ class ExtendedKalmanFilter(torch.optim.Optimizer):
         Raises:
             ValueError: If no closure is given, or its result does not follow the contract.
         """
-        if closure is None:
-            raise ValueError(
-                "ExtendedKalmanFilter.step needs a closure returning EKFMeasurement(innovation, jacobian); "
-                "the filter has no gradients to use"
-            )
-        with torch.enable_grad():
-            result = closure()
-        if not isinstance(result, tuple) or len(result) not in (2, 3):
-            raise ValueError(
-                "ExtendedKalmanFilter.step: the closure must return EKFMeasurement(innovation, jacobian[, loss]) "
-                f"or a tuple of 2 or 3; got {type(result).__name__}"
-            )
-        meas = EKFMeasurement(*result)
+        meas = self._measure(closure)
         xi = meas.innovation.detach().reshape(-1).to(torch.float64)  # (M,)
         rows = xi.numel()
         jac = self._flat_jacobian(meas.jacobian, rows)  # (M, n)
@@ -373,11 +385,7 @@ class ExtendedKalmanFilter(torch.optim.Optimizer):
 
         nis = update.whitened.square().sum()
         downdate_(covs, update.gains, q, state["step"])  # P <- P - C C^T + Q
-        flat = scatter(self._layout, update.deltas, self.num_weights)  # (n,)
-        offset = 0
-        for p in self.params:
-            p.add_(flat[offset : offset + p.numel()].view_as(p).to(p.dtype))
-            offset += p.numel()
+        self._add_to_weights(scatter(self._layout, update.deltas, self.num_weights))
         state["step"] += 1
         state["q"] = q
         state["r"] = r

@@ -135,6 +135,46 @@ class Trial:
         return int(self.arm2_pose.shape[0])
 
 
+def _check_sample_count(root: str | Path, trial: int, n: int, sizes: Sequence[int] | None, mat_path: Path) -> None:
+    """Refuse a trial whose ``n`` samples are not the count ``DatasetSize.csv`` lists (None: no file, no check)."""
+    if sizes is not None and trial > len(sizes):
+        raise DatasetError(
+            f"{data_dir(root) / 'DatasetSize.csv'}: lists the sample counts of {len(sizes)} trials, but trial "
+            f"{trial} exists; give one count per trial (trial 1 first), or remove the file to skip the check"
+        )
+    if sizes is not None and sizes[trial - 1] != n:
+        raise DatasetError(
+            f"{mat_path}: holds {n} samples but DatasetSize.csv says trial {trial} has {sizes[trial - 1]}"
+        )
+
+
+def _sync_videos(
+    root: str | Path, trial: int, views: Sequence[str], sync: SyncSource, n: int
+) -> tuple[dict[str, Path], np.ndarray, int, float]:
+    """The trial's checked videos of ``views``, the (n,) frame index of each sample, the frame count, the start s.
+
+    Raises:
+        DatasetError: If a video is missing, the sync offsets lack the trial, or the videos cannot cover its samples.
+    """
+    check_views(root, trial, views)
+    videos = {v: data_dir(root) / str(trial) / f"{v}.mp4" for v in views}
+    num_frames, fps = common_frame_count(videos)
+    offsets = resolve_sync(root, sync)
+    if offsets is None:
+        start_s = (num_frames - n) / fps
+    elif trial not in offsets:
+        raise DatasetError(f"the sync offsets have no entry for trial {trial}")
+    else:
+        start_s = offsets[trial]
+    frames_after_start = num_frames - start_s * fps
+    if start_s < 0 or frames_after_start < SYNC_COVERAGE * n:
+        raise DatasetError(
+            f"{videos[views[0]]}: {num_frames} frames at {fps:g} fps leave {frames_after_start:.1f} frames "
+            f"after the sync start {start_s:g} s, but the trial logs {n} samples at about one per frame"
+        )
+    return videos, sync_frame_indices(n, num_frames, fps, start_s), num_frames, start_s
+
+
 def read_trial(
     root: str | Path,
     trial: int,
@@ -158,17 +198,7 @@ def read_trial(
     mat_path = data_dir(root) / str(trial) / "Data.mat"
     fields = _read_cells(mat_path)
     n = fields["d"].shape[0]
-    if sizes is None:
-        sizes = read_dataset_sizes(root)
-    if sizes is not None and trial > len(sizes):
-        raise DatasetError(
-            f"{data_dir(root) / 'DatasetSize.csv'}: lists the sample counts of {len(sizes)} trials, but trial "
-            f"{trial} exists; give one count per trial (trial 1 first), or remove the file to skip the check"
-        )
-    if sizes is not None and sizes[trial - 1] != n:
-        raise DatasetError(
-            f"{mat_path}: holds {n} samples but DatasetSize.csv says trial {trial} has {sizes[trial - 1]}"
-        )
+    _check_sample_count(root, trial, n, read_dataset_sizes(root) if sizes is None else sizes, mat_path)
     arm1_pose = pose_from_matrices(fields["c"], mat_path, "c")
     arm2_pose = pose_from_matrices(fields["d"], mat_path, "d")
     arm1_next = align_quaternions(pose_from_matrices(fields["e"], mat_path, "e"), arm1_pose)
@@ -178,24 +208,7 @@ def read_trial(
     frame_index = np.zeros(n, dtype=np.int64)
     num_frames, start_s = 0, 0.0
     if views:
-        check_views(root, trial, views)
-        videos = {v: data_dir(root) / str(trial) / f"{v}.mp4" for v in views}
-        num_frames, fps = common_frame_count(videos)
-        offsets = resolve_sync(root, sync)
-        if offsets is None:
-            start_s = (num_frames - n) / fps
-        elif trial not in offsets:
-            raise DatasetError(f"the sync offsets have no entry for trial {trial}")
-        else:
-            start_s = offsets[trial]
-        frames_after_start = num_frames - start_s * fps
-        if start_s < 0 or frames_after_start < SYNC_COVERAGE * n:
-            raise DatasetError(
-                f"{videos[views[0]]}: {num_frames} frames at {fps:g} fps leave {frames_after_start:.1f} frames "
-                f"after the sync start {start_s:g} s, but the trial logs {n} samples at about one per frame"
-            )
-        frame_index = sync_frame_indices(n, num_frames, fps, start_s)
-
+        videos, frame_index, num_frames, start_s = _sync_videos(root, trial, views, sync, n)
     return Trial(
         number=trial,
         arm1_joints=fields["a"][:, :, 0],

@@ -121,14 +121,14 @@ class LeRobotWriter:
         self.stats: list[dict[str, dict[str, np.ndarray]]] = []  # feature -> its statistics, per episode
         self.frames_written = 0
 
-    def add_episode(self, columns: Mapping[str, np.ndarray], frames: Mapping[str, Iterable[np.ndarray]]) -> None:
-        """Append one episode: ``columns`` (N, size) per row feature, ``frames`` (H, W, 3) uint8 RGB per video.
+    def _rows(
+        self, index: int, columns: Mapping[str, np.ndarray], frames: Mapping[str, Iterable[np.ndarray]]
+    ) -> dict[str, np.ndarray]:
+        """Episode ``index``'s checked (N, size) columns, with LeRobot's timestamp and index columns added.
 
         Raises:
-            DatasetError: For a missing or misshapen column, or a camera with another frame count or size. Some
-                of the episode's frames may be encoded by then: :meth:`abort` is the only way on.
+            DatasetError: For a missing feature or a column of another length or size.
         """
-        index = len(self.episodes)
         lengths = {len(columns[k]) for k in self.row_keys if k in columns}
         missing = [k for k in self.row_keys if k not in columns] + [k for k in self.video_keys if k not in frames]
         if missing or len(lengths) != 1:
@@ -147,6 +147,42 @@ class LeRobotWriter:
         rows["episode_index"] = np.full((n, 1), index)
         rows["index"] = (self.frames_written + frame_index)[:, None]
         rows["task_index"] = np.zeros((n, 1), dtype=np.int64)
+        return rows
+
+    def _encode(self, index: int, key: str, frames: Iterable[np.ndarray], n: int) -> dict[str, np.ndarray]:
+        """Encode episode ``index``'s ``n`` frames (H, W, 3) uint8 of video ``key``; their image statistics.
+
+        Raises:
+            DatasetError: For a frame of another size or dtype, or another count of frames than ``n``.
+        """
+        video = self.videos[key]
+        start = video.frames
+        # the image statistics come from IMAGE_STATS_FRAMES frames spread over the episode, not from all of them
+        sampled = set(np.linspace(0, n - 1, min(n, IMAGE_STATS_FRAMES)).round().astype(int).tolist())
+        kept = []
+        for k, rgb in enumerate(frames):
+            if rgb.shape != tuple(self.features[key]["shape"]) or rgb.dtype != np.uint8:
+                raise DatasetError(
+                    f"episode {index}: a frame of {key} is {rgb.dtype} {rgb.shape}, the feature says uint8 "
+                    f"{tuple(self.features[key]['shape'])}"
+                )
+            video.add(rgb)
+            if k in sampled:
+                kept.append(rgb)
+        if video.frames - start != n:
+            raise DatasetError(f"episode {index}: {key} has {video.frames - start} frames for {n} rows")
+        return image_stats(np.stack(kept))
+
+    def add_episode(self, columns: Mapping[str, np.ndarray], frames: Mapping[str, Iterable[np.ndarray]]) -> None:
+        """Append one episode: ``columns`` (N, size) per row feature, ``frames`` (H, W, 3) uint8 RGB per video.
+
+        Raises:
+            DatasetError: For a missing or misshapen column, or a camera with another frame count or size. Some
+                of the episode's frames may be encoded by then: :meth:`abort` is the only way on.
+        """
+        index = len(self.episodes)
+        rows = self._rows(index, columns, frames)
+        n = len(rows["index"])
         episode: dict[str, Any] = {
             "episode_index": index,
             "tasks": [self.task],
@@ -158,28 +194,14 @@ class LeRobotWriter:
         }
         stats: dict[str, dict[str, np.ndarray]] = {}
         for key in self.video_keys:
-            video = self.videos[key]
-            start = video.frames
-            sampled = set(np.linspace(0, n - 1, min(n, IMAGE_STATS_FRAMES)).round().astype(int).tolist())
-            kept = []
-            for k, rgb in enumerate(frames[key]):
-                if rgb.shape != tuple(self.features[key]["shape"]) or rgb.dtype != np.uint8:
-                    raise DatasetError(
-                        f"episode {index}: a frame of {key} is {rgb.dtype} {rgb.shape}, the feature says uint8 "
-                        f"{tuple(self.features[key]['shape'])}"
-                    )
-                video.add(rgb)
-                if k in sampled:
-                    kept.append(rgb)
-            if video.frames - start != n:
-                raise DatasetError(f"episode {index}: {key} has {video.frames - start} frames for {n} rows")
+            start = self.videos[key].frames
+            stats[key] = self._encode(index, key, frames[key], n)
             episode |= {
                 f"videos/{key}/chunk_index": 0,
                 f"videos/{key}/file_index": 0,
                 f"videos/{key}/from_timestamp": start / self.fps,
-                f"videos/{key}/to_timestamp": video.frames / self.fps,
+                f"videos/{key}/to_timestamp": self.videos[key].frames / self.fps,
             }
-            stats[key] = image_stats(np.stack(kept))
         for key in [*self.row_keys, *DEFAULT_FEATURES]:
             stats[key] = feature_stats(rows[key])
         self.episodes.append(episode)

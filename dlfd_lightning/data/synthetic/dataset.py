@@ -51,6 +51,7 @@ from tqdm.auto import tqdm
 from dlfd_lightning.core.constants import ALL_VIEWS
 from dlfd_lightning.core.errors import DatasetError
 from dlfd_lightning.data.synthetic import _rig, _scene
+from dlfd_lightning.data.synthetic._arguments import check_arguments, check_offset
 from dlfd_lightning.data.synthetic._rig import ORIGINAL_SCALE, CameraOffset, FloatArray, Rig, build_rig
 from dlfd_lightning.data.synthetic.motion import (
     Trajectory,
@@ -287,46 +288,27 @@ def _write_index_files(root: Path, results: list[tuple[int, int]], rig: Rig) -> 
     (root / "sync_start_s.csv").write_text("trial,start_s\n" + "\n".join(lines) + "\n")
 
 
-def _is_whole(value: object) -> bool:
-    return isinstance(value, int | np.integer) and not isinstance(value, bool)
+def _jobs(
+    tmp: Path, seed: int, trials: int, views: tuple[str, ...], samples: tuple[int, int], offset: CameraOffset
+) -> list[_TrialJob]:
+    """One job per trial, numbered from 1, writing under the staging folder ``tmp``."""
+    span = (int(samples[0]), int(samples[1]))
+    return [_TrialJob(tmp, int(seed), n, views, span, offset) for n in range(1, int(trials) + 1)]
 
 
-def _check_whole(name: str, value: object, minimum: int, hint: str) -> None:
-    if not (isinstance(value, int | np.integer) and not isinstance(value, bool) and int(value) >= minimum):
-        raise DatasetError(f"{name}={value!r}: need a whole number >= {minimum} {hint}".rstrip())
+def _write_staged(
+    tmp: Path, jobs: list[_TrialJob], workers: int, progress: bool, offset: CameraOffset
+) -> list[tuple[int, int]]:
+    """Render and write every trial, the index files and :data:`GENERATOR_FILE` into the staging folder ``tmp``.
 
-
-def _check_offset(camera_offset: Sequence[float]) -> CameraOffset:
-    """The camera offset as three floats, or a DatasetError naming what is wrong with it."""
-    values = tuple(camera_offset)
-    if len(values) != 3 or not all(isinstance(v, int | float) and np.isfinite(v) for v in values):
-        raise DatasetError(
-            f"camera_offset={list(values)!r}: need three finite numbers (azimuth deg, elevation deg, distance mm)"
-        )
-    if not -40.0 <= float(values[1]) <= 40.0 or float(values[2]) <= -80.0:
-        # beyond these a pair looks from under the table or sits inside the scene
-        raise DatasetError(
-            f"camera_offset={list(values)!r}: elevation offset must lie in [-40, 40] deg and distance offset above "
-            "-80 mm"
-        )
-    return float(values[0]), float(values[1]), float(values[2])
-
-
-def _check_arguments(
-    out: Path, trials: int, seed: int, views: Sequence[str], samples: tuple[int, int], workers: int
-) -> tuple[str, ...]:
-    """Validate the arguments of write_synthetic_dataset; returns the views without duplicates."""
-    if out.exists() and (not out.is_dir() or any(out.iterdir())):
-        raise DatasetError(f"out={str(out)!r} already exists and is not an empty folder; pick a new path or remove it")
-    _check_whole("trials", trials, 1, "(the real dataset has 60)")
-    _check_whole("seed", seed, 0, "")
-    _check_whole("workers", workers, 1, "")
-    if len(samples) != 2 or not all(_is_whole(v) for v in samples) or not 2 <= samples[0] <= samples[1]:
-        raise DatasetError(f"samples={samples!r}: need an inclusive range (lo, hi) with 2 <= lo <= hi, e.g. (129, 220)")
-    unknown = [v for v in views if v not in ALL_VIEWS]
-    if unknown:
-        raise DatasetError(f"views: unknown view(s) {unknown}; choose from {list(ALL_VIEWS)}")
-    return tuple(dict.fromkeys(views))
+    Returns:
+        Each trial's (samples, sync start ticks), in trial order.
+    """
+    (tmp / "Data").mkdir(parents=True)
+    results = list(_run_jobs(jobs, workers, progress))
+    _write_index_files(tmp, results, build_rig(offset))
+    (tmp / GENERATOR_FILE).write_text(f"{GENERATOR_VERSION}\n")
+    return results
 
 
 def write_synthetic_dataset(
@@ -367,18 +349,13 @@ def write_synthetic_dataset(
         DatasetError: if ``out`` is not empty or an argument is out of range.
     """
     out = Path(out)
-    views = _check_arguments(out, trials, seed, views, samples, workers)
-    offset = _check_offset(camera_offset)
+    views = check_arguments(out, trials, seed, views, samples, workers)
+    offset = check_offset(camera_offset)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.parent / f".{out.name}.partial-{uuid.uuid4().hex[:8]}"
     tic = time.perf_counter()
     try:
-        (tmp / "Data").mkdir(parents=True)
-        lo, hi = int(samples[0]), int(samples[1])
-        jobs = [_TrialJob(tmp, int(seed), n, views, (lo, hi), offset) for n in range(1, int(trials) + 1)]
-        results = list(_run_jobs(jobs, int(workers), progress))
-        _write_index_files(tmp, results, build_rig(offset))
-        (tmp / GENERATOR_FILE).write_text(f"{GENERATOR_VERSION}\n")
+        results = _write_staged(tmp, _jobs(tmp, seed, trials, views, samples, offset), int(workers), progress, offset)
         if out.exists():
             out.rmdir()  # empty (checked above); fails loudly if someone wrote into it meanwhile
         os.replace(tmp, out)
