@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any, Final
 
@@ -72,16 +72,12 @@ class Benchmark:
     plot_trial: int | None = None
 
 
-def load_benchmark(path: str | Path, overrides: Mapping[str, Any] | None = None) -> Benchmark:
-    """Read a benchmark config; ``overrides`` replace its keys (``out``, ``seeds``, ``data.root``, ``trainer.X``).
-
-    The override ``only`` (a list of row names) keeps those rows alone.
+def _read_content(path: Path, overrides: Mapping[str, Any]) -> dict[str, Any]:
+    """The config file's mapping, ``data`` and ``trainer`` as mappings, the overrides set.
 
     Raises:
-        DatasetError: Naming the file and what is wrong with it (an unknown key, a row without a model, an
-            encoder row that does not come first, ...).
+        DatasetError: If the file cannot be read or is not a mapping.
     """
-    path = Path(path)
     try:
         content = yaml.safe_load(path.read_text())
     except (OSError, yaml.YAMLError) as err:
@@ -91,21 +87,24 @@ def load_benchmark(path: str | Path, overrides: Mapping[str, Any] | None = None)
     content = dict(content)
     for section in ("data", "trainer"):
         content[section] = dict(content.get(section) or {})
-    for key, value in (overrides or {}).items():
+    for key, value in overrides.items():
         section, dot, rest = key.partition(".")
         if dot and section in ("data", "trainer"):
             content[section][rest] = value
         else:
             content[key] = value
-    content.pop("definitions", None)  # YAML anchors the rows share
-    only = content.pop("only", None)  # run these rows alone (an override: --only '[F-CNN, GRU]')
-    known = {f.name for f in dataclasses.fields(Benchmark)}
-    unknown = sorted(set(content) - known)
-    if unknown:
-        raise DatasetError(f"benchmark config {path}: unknown key(s) {unknown}; known: {sorted(known)}")
+    return content
+
+
+def _read_rows(path: Path, raws: Sequence[Any]) -> list[BenchmarkRow]:
+    """The config's rows, each checked: a name and a model, known keys, the shared rules kept, its encoder before it.
+
+    Raises:
+        DatasetError: Naming the row and what is wrong with it.
+    """
     rows: list[BenchmarkRow] = []
     row_keys = {f.name for f in dataclasses.fields(BenchmarkRow)}
-    for i, raw in enumerate(content.get("rows") or []):
+    for i, raw in enumerate(raws):
         where = f"benchmark config {path}: row {i + 1}"
         if not isinstance(raw, dict) or "name" not in raw or "model" not in raw:
             raise DatasetError(f"{where}: needs a name and a model section")
@@ -121,14 +120,45 @@ def load_benchmark(path: str | Path, overrides: Mapping[str, Any] | None = None)
         if row.encoder is not None and row.encoder not in [r.name for r in rows]:
             raise DatasetError(f"{where} ({row.name}): its encoder row {row.encoder!r} must come before it")
         rows.append(row)
-    if only is not None:
-        missing = sorted(set(only) - {r.name for r in rows})
-        if missing:
-            raise DatasetError(f"--only: no row(s) {missing} in {path}; it has {[r.name for r in rows]}")
-        rows = [r for r in rows if r.name in only]
-        needed = sorted({r.encoder for r in rows if r.encoder is not None} - set(only))
-        if needed:
-            raise DatasetError(f"--only: the rows' encoder row(s) {needed} must run too")
+    return rows
+
+
+def _keep_only(path: Path, rows: list[BenchmarkRow], only: Sequence[str] | None) -> list[BenchmarkRow]:
+    """The rows ``only`` names (all of them for None), with the encoder rows they need.
+
+    Raises:
+        DatasetError: For a name of no row, or an encoder row left out.
+    """
+    if only is None:
+        return rows
+    missing = sorted(set(only) - {r.name for r in rows})
+    if missing:
+        raise DatasetError(f"--only: no row(s) {missing} in {path}; it has {[r.name for r in rows]}")
+    rows = [r for r in rows if r.name in only]
+    needed = sorted({r.encoder for r in rows if r.encoder is not None} - set(only))
+    if needed:
+        raise DatasetError(f"--only: the rows' encoder row(s) {needed} must run too")
+    return rows
+
+
+def load_benchmark(path: str | Path, overrides: Mapping[str, Any] | None = None) -> Benchmark:
+    """Read a benchmark config; ``overrides`` replace its keys (``out``, ``seeds``, ``data.root``, ``trainer.X``).
+
+    The override ``only`` (a list of row names) keeps those rows alone.
+
+    Raises:
+        DatasetError: Naming the file and what is wrong with it (an unknown key, a row without a model, an
+            encoder row that does not come first, ...).
+    """
+    path = Path(path)
+    content = _read_content(path, overrides or {})
+    content.pop("definitions", None)  # YAML anchors the rows share
+    only = content.pop("only", None)  # run these rows alone (an override: --only '[F-CNN, GRU]')
+    known = {f.name for f in dataclasses.fields(Benchmark)}
+    unknown = sorted(set(content) - known)
+    if unknown:
+        raise DatasetError(f"benchmark config {path}: unknown key(s) {unknown}; known: {sorted(known)}")
+    rows = _keep_only(path, _read_rows(path, content.get("rows") or []), only)
     if not rows:
         raise DatasetError(f"benchmark config {path}: no rows")
     names = [r.name for r in rows]

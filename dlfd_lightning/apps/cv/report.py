@@ -32,7 +32,7 @@ from typing import Any, Final
 
 import numpy as np
 
-from dlfd_lightning.apps.cv.collect import REFERENCE, WORST_LIMIT, collect
+from dlfd_lightning.apps.cv.collect import REFERENCE, WORST_LIMIT, Collected, collect
 from dlfd_lightning.apps.cv.config import CrossValidation
 from dlfd_lightning.apps.cv.drift import DRIFT_PREDICTORS, block_changes, drift_table, trial_blocks
 from dlfd_lightning.apps.runs import markdown_table, write_csv, write_text
@@ -182,7 +182,7 @@ def format_summary(records: Sequence[Mapping[str, Any]], steps: Sequence[int]) -
 def write_report(cv: CrossValidation) -> str:
     """Write ``cv.md``, ``cv.csv`` and the PNGs to the cross-validation's folder; returns the Markdown."""
     collected = collect(cv)
-    pred, deferrals, gates, held = collected.pred, collected.deferrals, collected.gates, collected.held
+    pred, held = collected.pred, collected.held
     steps = cv_steps(pred.mask.shape[1])
     totals = Totals.of(pred)
     # the band is the model's: around each learnt predictor's poses, does it still cover?
@@ -211,6 +211,29 @@ def write_report(cv: CrossValidation) -> str:
         "",
         "![change by trial index](cv_drift.png)",
         "",
+        *_folds_section(cv, collected, steps),
+        "## Trial by trial",
+        "",
+        "Each trial's Arm 2 speed (mm per sample) and the lead of the command over the pose (mm), means over "
+        "its windows; the last_command error, then each model's change against it (and the band's coverage).",
+        "",
+        *_trial_lines(trials_table, steps, models, fold_of, describe_trials(pred, cover, steps)),
+        "",
+        "![change by trial](cv_change_by_trial.png)",
+        "![error by horizon](cv_error_by_horizon.png)",
+    ]
+    text = "\n".join(lines) + "\n"
+    write_text(cv.out / "cv.md", text)
+    _write_csv(cv.out / "cv.csv", records, trials_table, steps, fold_of)
+    _plots(cv, totals, trials_table, steps)
+    log.info("cv: out-of-fold figures\n%s", "\n".join(format_summary(records, steps)))
+    return text
+
+
+def _folds_section(cv: CrossValidation, collected: Collected, steps: Sequence[int]) -> list[str]:
+    """The report's section on the folds: each fold's trials and the online settings it chose, explained."""
+    held, deferrals, gates = collected.held, collected.deferrals, collected.gates
+    return [
         "## Folds",
         "",
         *markdown_table(
@@ -245,22 +268,7 @@ def write_report(cv: CrossValidation) -> str:
         "dlfd_lightning.evaluation.online_gate). The adaptation: the forgetting per known window / the prior's "
         "weight in windows (see dlfd_lightning.evaluation.online_adapt).",
         "",
-        "## Trial by trial",
-        "",
-        "Each trial's Arm 2 speed (mm per sample) and the lead of the command over the pose (mm), means over "
-        "its windows; the last_command error, then each model's change against it (and the band's coverage).",
-        "",
-        *_trial_lines(trials_table, steps, models, fold_of, describe_trials(pred, cover, steps)),
-        "",
-        "![change by trial](cv_change_by_trial.png)",
-        "![error by horizon](cv_error_by_horizon.png)",
     ]
-    text = "\n".join(lines) + "\n"
-    write_text(cv.out / "cv.md", text)
-    _write_csv(cv.out / "cv.csv", records, trials_table, steps, fold_of)
-    _plots(cv, totals, trials_table, steps)
-    log.info("cv: out-of-fold figures\n%s", "\n".join(format_summary(records, steps)))
-    return text
 
 
 def describe_folds(cv: CrossValidation, held: Mapping[int, Sequence[int]]) -> str:

@@ -174,6 +174,29 @@ def run_transfer(
     (out / "rows").mkdir(parents=True, exist_ok=True)
     base = make_datamodule(None)
     data_spec: DataSpec = base.spec  # type: ignore[attr-defined]
+    _check_fit(source, data_spec, view_map, ks, modes)
+    base.prepare_data()
+    base.setup("fit")
+    splits: dict[str, list[int]] = base.splits  # type: ignore[attr-defined]
+    order = _trial_order(splits["train"], ks, seed)
+    settings = _settings(source, base, view_map, ks, modes, (max_epochs, patience, lr, weight_decay, seed))
+    claim(out, SETTINGS_FILE, settings, "a transfer", grows=("ks", "modes"))  # a new k or mode adds rows
+    runs = _Runs(source, data_spec.views, out, accelerator, seed, max_epochs, patience, lr, weight_decay)
+    rows = runs.rows(base, make_datamodule, splits, order, ks, modes)
+    rows += _baseline_rows(rows[0].figures)
+    write_outputs(rows, out, source.spec.horizon)
+    return rows
+
+
+def _check_fit(
+    source: Any, data_spec: DataSpec, view_map: Mapping[str, str] | None, ks: Sequence[int], modes: Sequence[str]
+) -> None:
+    """Refuse, before any run, data that does not fit the model, unmapped views and modes the task cannot train in.
+
+    Raises:
+        CheckpointError: If the data differs from the model beyond its views, or its views are not mapped.
+        ValueError: For a mode the task cannot fine-tune in.
+    """
     model_spec: DataSpec = source.spec
     other = model_spec.differences(data_spec, ignore=("views",))
     if other:
@@ -184,77 +207,103 @@ def run_transfer(
     map_views(model_spec.views, data_spec.views, view_map)
     for mode in (modes or ["all"]) if ks else ():  # what the task cannot train in is refused before any run
         set_trainable(retarget(source, data_spec.views), mode)
-    base.prepare_data()
-    base.setup("fit")
-    splits: dict[str, list[int]] = base.splits  # type: ignore[attr-defined]
-    train = list(splits["train"])
+
+
+def _trial_order(train: Sequence[int], ks: Sequence[int], seed: int) -> list[int]:
+    """The configured training trials in a seeded order: the first k of it are a row's k trials.
+
+    Raises:
+        DatasetError: If a k exceeds the training trials.
+    """
+    train = list(train)
     too_many = [k for k in ks if not 1 <= k <= len(train)]
     if too_many:
         raise DatasetError(f"--k {list(ks)}: each k must lie in [1, {len(train)}], the configured training trials")
-    order = [int(t) for t in np.random.default_rng(seed).permutation(train)]
-    settings = _settings(source, base, view_map, ks, modes, (max_epochs, patience, lr, weight_decay, seed))
-    claim(out, SETTINGS_FILE, settings, "a transfer", grows=("ks", "modes"))  # a new k or mode adds rows
+    return [int(t) for t in np.random.default_rng(seed).permutation(train)]
 
-    rows: list[TransferRow] = []
 
-    def finished(row: TransferRow) -> TransferRow | None:
-        record = read_row(out, row.key)
-        if record is not None:
-            log.info("%s (k=%d): done in an earlier run, kept (%s)", row.name, row.k, out / "rows" / f"{row.key}.json")
-            return TransferRow(**record)
-        return None
+def _kept_or_run(out: Path, row: TransferRow, run: Callable[[TransferRow], None]) -> TransferRow:
+    """``row`` as an earlier run kept it in ``<out>/rows``; else measured by ``run``, timed and kept."""
+    record = read_row(out, row.key)
+    if record is not None:
+        log.info("%s (k=%d): done in an earlier run, kept (%s)", row.name, row.k, out / "rows" / f"{row.key}.json")
+        return TransferRow(**record)
+    tic = time.perf_counter()
+    run(row)
+    row.seconds = time.perf_counter() - tic
+    write_row(out, row.key, dataclasses.asdict(row))
+    return row
 
-    def keep(row: TransferRow) -> None:
-        write_row(out, row.key, dataclasses.asdict(row))
-        rows.append(row)
 
-    for name, callbacks in ((ZERO_SHOT, []), (ZERO_SHOT_NEUTRAL, [NeutralCalibration()])):
-        row = TransferRow(name)
-        done = finished(row)
-        if done is not None:
-            rows.append(done)
-            continue
-        tic = time.perf_counter()
-        pl.seed_everything(seed, verbose=False)
-        task = retarget(source, data_spec.views)
-        trainer = _trainer(out / row.key, accelerator, callbacks=callbacks)
-        row.figures = _evaluate(task, base, trainer, None)
-        row.seconds = time.perf_counter() - tic
-        keep(row)
-
-    for k in ks:
-        trials = sorted(order[:k])
-        for name in (SCRATCH, *(f"fine-tune {m}" for m in modes)):
-            row = TransferRow(name, k, trials)
-            done = finished(row)
-            if done is not None:
-                rows.append(done)
-                continue
-            log.info("transfer: %s on %d trial(s) %s of the new views", name, k, trials)
-            tic = time.perf_counter()
-            pl.seed_everything(seed, verbose=False)
-            if name == SCRATCH:
-                task = fresh(source, data_spec.views)
-                row.trainable = sum(p.numel() for p in task.parameters())
-            else:
-                task = retarget(source, data_spec.views)
-                row.trainable = set_trainable(task, name.removeprefix("fine-tune "))
-            task.optimizer = functools.partial(torch.optim.AdamW, lr=lr, weight_decay=weight_decay)
-            datamodule = make_datamodule({**splits, "train": trials})
-            trainer = _trainer(out / row.key, accelerator, max_epochs, patience)
-            trainer.fit(task, datamodule=datamodule)
-            row.figures = _evaluate(task, datamodule, trainer, "best")
-            row.seconds = time.perf_counter() - tic
-            keep(row)
-
-    zero = rows[0].figures
+def _baseline_rows(zero: Mapping[str, float]) -> list[TransferRow]:
+    """The baselines' rows, from the zero-shot run's figures (each scored on the same windows as the model)."""
+    rows = []
     for baseline in BASELINES:
         figures = {
             key.replace(f"/{baseline}/", "/model/"): value for key, value in zero.items() if f"/{baseline}/" in key
         }
         rows.append(TransferRow(baseline, figures=figures))
-    write_outputs(rows, out, model_spec.horizon)
     return rows
+
+
+@dataclasses.dataclass(frozen=True)
+class _Runs:
+    """How every row of one transfer is run: the source, the new views, where it logs, the budget."""
+
+    source: Any
+    views: Sequence[str]
+    out: Path
+    accelerator: str
+    seed: int
+    max_epochs: int
+    patience: int
+    lr: float
+    weight_decay: float
+
+    def rows(
+        self,
+        base: pl.LightningDataModule,
+        make_datamodule: Callable[[Mapping[str, Sequence[int]] | None], pl.LightningDataModule],
+        splits: Mapping[str, Sequence[int]],
+        order: Sequence[int],
+        ks: Sequence[int],
+        modes: Sequence[str],
+    ) -> list[TransferRow]:
+        """The zero-shot two on ``base``, then per k scratch and each mode on the first k trials of ``order``."""
+        rows: list[TransferRow] = []
+        for name, callbacks in ((ZERO_SHOT, []), (ZERO_SHOT_NEUTRAL, [NeutralCalibration()])):
+            rows.append(_kept_or_run(self.out, TransferRow(name), functools.partial(self.zero_shot, base, callbacks)))
+        for k in ks:
+            trials = sorted(order[:k])
+            # built inside each run, after its seeded task is drawn, as a run always drew them
+            data = functools.partial(make_datamodule, {**splits, "train": trials})
+            for name in (SCRATCH, *(f"fine-tune {m}" for m in modes)):
+                row = TransferRow(name, k, trials)
+                rows.append(_kept_or_run(self.out, row, functools.partial(self.trained, data)))
+        return rows
+
+    def zero_shot(self, datamodule: pl.LightningDataModule, callbacks: Sequence[pl.Callback], row: TransferRow) -> None:
+        """Score the source as it is on the new views (``callbacks`` may change the batches): ``row``'s figures."""
+        pl.seed_everything(self.seed, verbose=False)
+        task = retarget(self.source, self.views)
+        trainer = _trainer(self.out / row.key, self.accelerator, callbacks=callbacks)
+        row.figures = _evaluate(task, datamodule, trainer, None)
+
+    def trained(self, make_datamodule: Callable[[], pl.LightningDataModule], row: TransferRow) -> None:
+        """Train ``row``'s model (scratch, or the source fine-tuned in a mode) on its k trials; score its best epoch."""
+        log.info("transfer: %s on %d trial(s) %s of the new views", row.name, row.k, row.trials)
+        pl.seed_everything(self.seed, verbose=False)
+        if row.name == SCRATCH:
+            task = fresh(self.source, self.views)
+            row.trainable = sum(p.numel() for p in task.parameters())
+        else:
+            task = retarget(self.source, self.views)
+            row.trainable = set_trainable(task, row.name.removeprefix("fine-tune "))
+        task.optimizer = functools.partial(torch.optim.AdamW, lr=self.lr, weight_decay=self.weight_decay)
+        datamodule = make_datamodule()
+        trainer = _trainer(self.out / row.key, self.accelerator, self.max_epochs, self.patience)
+        trainer.fit(task, datamodule=datamodule)
+        row.figures = _evaluate(task, datamodule, trainer, "best")
 
 
 SETTINGS_FILE: Final = "settings.json"
