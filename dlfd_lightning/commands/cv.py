@@ -3,48 +3,28 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
-from pathlib import Path
-from typing import Any
 
+from dlfd_lightning.apps.cv.options import parse_trials
 from dlfd_lightning.core.cli_errors import CommandParser
-from dlfd_lightning.core.errors import DatasetError
 
-
-def parse_trials(text: str) -> list[int]:
-    """``1-50``, ``1-10,12,14-20`` or a YAML list ``[1, 2, 3]`` -> the trial numbers.
-
-    Raises:
-        DatasetError: Naming the text when it is none of these.
-    """
-    import yaml
-
-    value: Any = yaml.safe_load(text) if text.strip().startswith("[") else None
-    if isinstance(value, list) and all(isinstance(v, int) for v in value):
-        return sorted(set(value))
-    numbers: set[int] = set()
-    try:
-        for part in text.split(","):
-            first, dash, last = part.strip().partition("-")
-            numbers.update(range(int(first), int(last) + 1) if dash else [int(first)])
-    except ValueError:
-        raise DatasetError(f"--trials {text!r}: give a range (1-50), a list (1-10,12) or [1, 2, 3]") from None
-    return sorted(numbers)
+__all__ = ["parse_trials", "run"]
 
 
 def run(args: Sequence[str]) -> None:
     """``cv``: train a recipe in every fold of a cross-validation by trial and report it out of fold."""
-    from dlfd_lightning.apps.cv.config import (
-        CrossValidation,
-        apply_overrides,
-        default_val_trials,
-        encoder_recipe,
-        forward_folds,
-        read_fit_config,
-    )
-    from dlfd_lightning.apps.cv.run import run_cv
+    from dlfd_lightning.apps.cv.options import CvOptions, cross_validate
     from dlfd_lightning.commands.overrides import parse_overrides
-    from dlfd_lightning.datamodules.settings import configured_source, flatten_settings
 
+    parser = _parser()
+    ns, rest = parser.parse_known_args(list(args))
+    if ns.config is None and not ns.compare:
+        parser.error("--config is required (or --compare DIR ...)")
+    # --compare reads finished folders alone: its other arguments are not looked at
+    cross_validate(CvOptions(**vars(ns)), {} if ns.compare else parse_overrides(parser, rest))
+
+
+def _parser() -> CommandParser:
+    """The parser of ``cv``'s options; the ``--SECTION.KEY VALUE`` overrides are left over."""
     parser = CommandParser(
         prog="python -m dlfd_lightning cv",
         description=(
@@ -64,6 +44,13 @@ def run(args: Sequence[str]) -> None:
         metavar="DIR",
         help="print finished cross-validations side by side (variants of a recipe) and stop",
     )
+    _add_fold_options(parser)
+    _add_run_options(parser)
+    return parser
+
+
+def _add_fold_options(parser: CommandParser) -> None:
+    """The options that draw the folds: the scheme, their sizes, the trials, the seed, the validation trials."""
     parser.add_argument(
         "--scheme",
         choices=("shuffled", "forward"),
@@ -89,6 +76,10 @@ def run(args: Sequence[str]) -> None:
         help="validation trials drawn from each fold's training trials (default: as many as the config lists, "
         "else its val_fraction of a fold's training trials)",
     )
+
+
+def _add_run_options(parser: CommandParser) -> None:
+    """The options of what every fold runs (the images' ablation, the encoder, the folds alone) and where."""
     parser.add_argument("--blank", action="store_true", help="also train on blanked images: what the images add")
     parser.add_argument(
         "--encoder_config",
@@ -106,43 +97,3 @@ def run(args: Sequence[str]) -> None:
         help="run and report these folds alone, 0-based: '[0]' (a costly setting on some folds; default: all)",
     )
     parser.add_argument("--out", default=None, help="output folder (default outputs/cv/<config name>)")
-    ns, rest = parser.parse_known_args(list(args))
-    if ns.compare:
-        from dlfd_lightning.apps.cv.compare import compare
-
-        print(compare([Path(d) for d in ns.compare]))
-        return
-    if ns.config is None:
-        parser.error("--config is required (or --compare DIR ...)")
-    overrides = parse_overrides(parser, rest)
-    config = apply_overrides(read_fit_config(ns.config, "--config"), overrides, shared_only=False)
-    encoder = encoder_recipe(config, ns.encoder_config, f"--config {ns.config}")
-    if encoder is not None:
-        encoder = apply_overrides(encoder, overrides, shared_only=True)
-    data = flatten_settings(config["data"])
-    listed = [data.get(k) for k in ("train_trials", "val_trials", "test_trials")]
-    if ns.trials is not None:
-        trials = parse_trials(ns.trials)
-    elif all(isinstance(v, list) for v in listed):
-        trials = sorted({int(t) for part in listed for t in (part or [])})
-    else:
-        trials = list(data.get("trials") or configured_source(config["data"]).trials())
-    folds = len(forward_folds(trials, ns.block, ns.first)) if ns.scheme == "forward" else ns.folds
-    val_trials = ns.val_trials if ns.val_trials is not None else default_val_trials(data, len(trials), folds)
-    cv = CrossValidation(
-        config=config,
-        encoder=encoder,
-        trials=tuple(trials),
-        folds=folds,
-        seed=ns.seed,
-        val_trials=val_trials,
-        blank=ns.blank,
-        out=Path(ns.out or f"outputs/cv/{Path(ns.config).stem}" + ("-forward" if ns.scheme == "forward" else "")),
-        source=Path(ns.config).name,
-        encoders_from=Path(ns.encoders_from) if ns.encoders_from else None,
-        only=tuple(parse_trials(ns.only_folds)) if ns.only_folds is not None else None,
-        scheme=ns.scheme,
-        block=ns.block,
-        first=ns.first,
-    )
-    run_cv(cv)

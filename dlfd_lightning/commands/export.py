@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 from collections.abc import Sequence
+from typing import Any
 
 from dlfd_lightning.core.cli_errors import CommandParser
 
@@ -26,8 +27,37 @@ def _ints(text: str) -> list[int]:
 
 def run(args: Sequence[str]) -> None:
     """``export lerobot``: a d-lfd folder as a LeRobotDataset v3.0; ``export onnx``: a model as ONNX graphs."""
+    ns = _parser().parse_args(list(args))
+    if ns.format == "onnx":
+        from dlfd_lightning.apps.deploy.onnx_export import export_onnx_from
+
+        export_onnx_from(ns.source, ns.out, ns.encoder_ckpt)
+        return
+    from dlfd_lightning.apps.lerobot.export import export_dlfd_from
+
+    export_dlfd_from(
+        ns.root,
+        ns.out,
+        views=ns.views,
+        trials=ns.trials,
+        sync=ns.sync,
+        image_size=ns.image_size,
+        state=ns.state,
+        action=ns.action,
+    )
+
+
+def _parser() -> CommandParser:
+    """The parser of ``export`` and its formats' subcommands."""
     parser = CommandParser(prog="python -m dlfd_lightning export", description=__doc__)
     formats = parser.add_subparsers(dest="format", required=True, metavar="FORMAT")
+    _add_lerobot(formats)
+    _add_onnx(formats)
+    return parser
+
+
+def _add_lerobot(formats: Any) -> None:
+    """``export lerobot``'s parser and options."""
     lerobot = formats.add_parser(
         "lerobot",
         help="a d-lfd folder as a LeRobotDataset v3.0 (parquet + h264 mp4, one episode per trial)",
@@ -54,6 +84,10 @@ def run(args: Sequence[str]) -> None:
         "--action", choices=["command", "command_change"], default="command",
         help="action: Arm 2's commanded pose (command, the default) or its change since the last command",
     )  # fmt: skip
+
+
+def _add_onnx(formats: Any) -> None:
+    """``export onnx``'s parser and options."""
     onnx = formats.add_parser(
         "onnx",
         help="a zoo entry or task checkpoint as ONNX graphs that onnxruntime runs without torch",
@@ -67,25 +101,3 @@ def run(args: Sequence[str]) -> None:
     onnx.add_argument(
         "--encoder_ckpt", help="a checkpoint's encoder when it reads cached features (a zoo entry names its own)"
     )
-    ns = parser.parse_args(list(args))
-    if ns.format == "onnx":
-        from dlfd_lightning.apps.deploy.onnx_export import export_onnx
-        from dlfd_lightning.apps.deploy.policy import load_model
-
-        task, encoder = load_model(ns.source, ns.encoder_ckpt)
-        print(f"wrote {export_onnx(task, ns.out, encoder, source=ns.source)}")
-        return
-
-    from dlfd_lightning.apps.lerobot.export import export_dlfd
-
-    out = export_dlfd(
-        ns.root,
-        ns.out,
-        views=ns.views,
-        trials=ns.trials,
-        sync=ns.sync,
-        image_size=ns.image_size,
-        state=ns.state,
-        action=ns.action,
-    )
-    print(f"wrote {out}")

@@ -240,6 +240,22 @@ def export_onnx(task: PoseTask, out: str | Path, encoder: FrozenEncoder | None =
     return Path(out)
 
 
+def export_onnx_from(source: str, out: str | Path, encoder_ckpt: str | None = None) -> Path:
+    """Load ``source`` (``zoo:NAME`` or a task checkpoint, with its encoder) and write its export folder at ``out``.
+
+    What ``export onnx`` runs: it prints the folder written (``wrote OUT``) and returns it.
+
+    Raises:
+        CheckpointError: For a source that cannot be loaded or exported, or an existing ``out``.
+    """
+    from dlfd_lightning.apps.deploy.policy import load_model
+
+    task, encoder = load_model(source, encoder_ckpt)
+    written = export_onnx(task, out, encoder, source=source)
+    print(f"wrote {written}")
+    return written
+
+
 def _meta(
     task: PoseTask,
     source: str,

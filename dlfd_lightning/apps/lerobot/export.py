@@ -54,7 +54,7 @@ from dlfd_lightning.data.lerobot.layout import (
 from dlfd_lightning.data.lerobot.writer import LeRobotWriter
 from dlfd_lightning.data.state import last_commands, robot_state, state_fields
 
-__all__ = ["ACTIONS", "FPS", "ROBOT_TYPE", "STATES", "TASK", "export_dlfd"]
+__all__ = ["ACTIONS", "FPS", "ROBOT_TYPE", "STATES", "TASK", "export_dlfd", "export_dlfd_from"]
 
 FPS: Final = 25
 ROBOT_TYPE: Final = "davinci_psm"
@@ -120,6 +120,38 @@ def _frames(trial: Trial, view: str, size: tuple[int, int]) -> Iterator[np.ndarr
         yield frame.transpose(1, 2, 0)
 
 
+def _check_options(image_size: tuple[int, int] | None, state: str, action: str) -> None:
+    """Refuse an unknown state or action, or an image size h264 cannot hold (ValueError)."""
+    if state not in STATES or action not in ACTIONS:
+        raise ValueError(
+            f"state must be one of {list(STATES)} and action one of {list(ACTIONS)}, got {state!r}, {action!r}"
+        )
+    if image_size is not None and (len(image_size) != 2 or any(s <= 0 or s % 2 for s in image_size)):
+        raise ValueError(f"image_size must be (height, width), both positive and even for h264, got {image_size}")
+
+
+def _check_size(trial: Trial, views: Sequence[str], native: tuple[int, int]) -> None:
+    """Refuse a trial whose videos are not of the first trial's (height, width): one size per feature."""
+    for view in views:
+        if video_info(trial.videos[view])[2] != native:
+            raise DatasetError(f"{trial.videos[view]}: its frames are not {native[1]}x{native[0]} px as the others")
+
+
+def _columns(trial: Trial, number: int, state: str, action: str, calibration: np.ndarray) -> dict[str, np.ndarray]:
+    """The trial's (N, size) row features; ``calibration`` (V * 24,) is repeated on every frame."""
+    n = trial.num_samples
+    observed, command = _state_and_action(trial, state, action)
+    return {
+        STATE_KEY: observed,
+        ACTION_KEY: command,
+        TRIAL_KEY: np.full((n, 1), number),
+        ARM1_COMMAND_KEY: trial.arm1_next,
+        CROSS_KEY: trial.cross_px.reshape(n, 12),
+        TARGET_KEY: trial.target_cam3,
+        CALIBRATION_KEY: np.tile(calibration, (n, 1)),
+    }
+
+
 def export_dlfd(
     root: str | Path,
     out: str | Path,
@@ -152,12 +184,7 @@ def export_dlfd(
         DatasetError: For a bad root, trial or view, videos of odd or unequal size, or an existing ``out``.
         ValueError: For an ``image_size`` that is not two positive even numbers, or an unknown state or action.
     """
-    if state not in STATES or action not in ACTIONS:
-        raise ValueError(
-            f"state must be one of {list(STATES)} and action one of {list(ACTIONS)}, got {state!r}, {action!r}"
-        )
-    if image_size is not None and (len(image_size) != 2 or any(s <= 0 or s % 2 for s in image_size)):
-        raise ValueError(f"image_size must be (height, width), both positive and even for h264, got {image_size}")
+    _check_options(image_size, state, action)
     numbers = list(trials) if trials is not None else available_trials(root)
     check_trials(root, numbers)
     if not numbers:
@@ -176,25 +203,36 @@ def export_dlfd(
     try:
         for number in tqdm(numbers, desc=f"export {Path(out).name}", unit="trial", disable=not progress):
             trial = first if number == numbers[0] else read_trial(root, number, views, sync=sync)
-            for view in views:
-                if video_info(trial.videos[view])[2] != native:
-                    raise DatasetError(
-                        f"{trial.videos[view]}: its frames are not {native[1]}x{native[0]} px as the others"
-                    )
-            n = trial.num_samples
-            observed, command = _state_and_action(trial, state, action)
-            columns = {
-                STATE_KEY: observed,
-                ACTION_KEY: command,
-                TRIAL_KEY: np.full((n, 1), number),
-                ARM1_COMMAND_KEY: trial.arm1_next,
-                CROSS_KEY: trial.cross_px.reshape(n, 12),
-                TARGET_KEY: trial.target_cam3,
-                CALIBRATION_KEY: np.tile(calibration, (n, 1)),
-            }
+            _check_size(trial, views, native)
             frames = {IMAGES_PREFIX + v: _frames(trial, v, size) for v in views}
-            writer.add_episode(columns, frames)
+            writer.add_episode(_columns(trial, number, state, action, calibration), frames)
     except BaseException:
         writer.abort()
         raise
     return writer.finalize()
+
+
+def export_dlfd_from(
+    root: str | Path,
+    out: str | Path,
+    views: Sequence[str] | None = None,
+    trials: Sequence[int] | None = None,
+    sync: str = "auto",
+    image_size: tuple[int, int] | None = None,
+    state: str = "robot",
+    action: str = "command",
+) -> Path:
+    """What ``export lerobot`` runs: :func:`export_dlfd` (the same arguments); prints the dataset written.
+
+    Returns:
+        ``out``.
+
+    Raises:
+        DatasetError: As :func:`export_dlfd` does.
+        ValueError: As :func:`export_dlfd` does.
+    """
+    written = export_dlfd(
+        root, out, views=views, trials=trials, sync=sync, image_size=image_size, state=state, action=action
+    )
+    print(f"wrote {written}")
+    return written
