@@ -129,14 +129,11 @@ class DLfDDataModule(pl.LightningDataModule):
         self._train_indices: np.ndarray | None = None
 
     @classmethod
-    def from_config(
-        cls, section: Mapping[str, Any], where: str = "the data settings", strict: bool = True
-    ) -> DLfDDataModule:
-        """The module of a config's ``data`` section or a checkpoint's ``datamodule_hyper_parameters``.
+    def from_config(cls, section: Mapping[str, Any], where: str = "the data", strict: bool = True) -> DLfDDataModule:
+        """The module of a config's ``data`` section, one mapping per group (``_`` keys, Lightning's, ignored).
 
-        One mapping per group; a flat key of 0.x is an error naming its grouped key, unless not ``strict`` (a
-        checkpoint of an earlier release: see :func:`~dlfd_lightning.datamodules.settings.group_settings`).
-        Keys starting with ``_`` (Lightning's) are ignored.
+        A flat key of 0.x is an error naming its grouped key, unless not ``strict`` (an earlier release's
+        checkpoint: :func:`~dlfd_lightning.datamodules.settings.group_settings`).
 
         Raises:
             DatasetError: For an unknown group or setting, or a flat key (strict), naming it.
