@@ -17,6 +17,18 @@ REAL_ROOT = REPO.parent / "shared" / "d-lfd"
 TINY_VIEWS = ("p1_left", "p2_left")
 
 
+@pytest.hookimpl(tryfirst=True)
+def pytest_configure(config: pytest.Config) -> None:
+    """The fast tier on two worker processes (``-n 2`` in pyproject's addopts), the slow tier in this one.
+
+    The slow tests start subprocesses of their own (DDP ranks on one port, cache builders, killed runs): two at a
+    time would fight over the two cores and the port. ``-m slow`` (or ``-n 0``) runs everything here.
+    """
+    markers = str(config.getoption("markexpr", "") or "")
+    if "slow" in markers and "not slow" not in markers and hasattr(config.option, "numprocesses"):
+        config.option.numprocesses, config.option.dist = None, "no"
+
+
 @pytest.fixture(scope="session", autouse=True)
 def one_thread() -> Iterator[None]:
     """One torch thread in the test process: on tensors this small a second one only adds synchronisation (and,

@@ -153,6 +153,7 @@ def test_fit_then_test_prints_the_model_beside_the_baselines(
     assert metrics["persistence"]["pos_mm"] > 0
 
 
+@pytest.mark.slow  # an end-to-end fit of the command line: the slow tier
 def test_a_checkpoint_refuses_other_views(tiny_root: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     main(_args("fit", tiny_root, tmp_path, "--trainer.max_epochs", "1"))
     ckpt = next((tmp_path / "out").rglob("last.ckpt"))
@@ -181,6 +182,7 @@ def test_user_mistakes_get_one_clear_message(
     assert "no_such_option" in capsys.readouterr().err
 
 
+@pytest.mark.slow  # an end-to-end fit of the command line: the slow tier
 def test_predict_writes_a_table_of_poses(tiny_root: Path, tmp_path: Path) -> None:
     main(_args("fit", tiny_root, tmp_path, "--trainer.max_epochs", "1", "--test_after_fit", "false"))
     ckpt = next((tmp_path / "out").rglob("last.ckpt"))
@@ -222,6 +224,7 @@ def test_predict_writes_a_table_of_poses(tiny_root: Path, tmp_path: Path) -> Non
     assert all(abs(sum(v * v for v in r[3:7]) - 1) < 1e-6 for r in body)  # unit quaternions
 
 
+@pytest.mark.slow  # an end-to-end fit of the command line: the slow tier
 def test_predict_writes_the_splits_asked_for_and_says_which(
     tiny_root: Path, tmp_path: Path, caplog: pytest.LogCaptureFixture
 ) -> None:

@@ -62,6 +62,7 @@ def test_the_format_is_detected_or_named(tiny_root: Path, tiny_lerobot: Path, tm
         module(tiny_lerobot, "hdf5")
 
 
+@pytest.mark.slow  # an end-to-end fit of the command line: the slow tier
 def test_a_fit_and_test_on_a_lerobot_folder_through_the_cli_score_the_baselines_as_on_dlfd(
     tiny_root: Path, tiny_lerobot: Path, tmp_path: Path
 ) -> None:
@@ -90,6 +91,7 @@ def test_the_frame_cache_names_a_lerobot_entry_by_its_camera_and_first_frame(
     assert sidecar["parts"]["decoder"] == "pyav" and "pyav" in sidecar and "opencv" not in sidecar
 
 
+@pytest.mark.slow  # an end-to-end fit of the command line: the slow tier
 def test_a_fit_runs_on_the_dataset_lerobot_wrote(lerobot_fixture: Path, tmp_path: Path) -> None:
     split = ["--data.split.train_trials=[1]", "--data.split.val_trials=[2]", "--data.split.test_trials=[3]"]
     main(cli_args("fit", QUICKSTART, lerobot_fixture, tmp_path, "fit", *ONE_SHORT_EPOCH, *split))

@@ -28,9 +28,6 @@ from dlfd_lightning.tasks.regression import CNNRegressionTask
 
 ENTRIES = zoo.list_pretrained()
 REAL_ENTRIES = [name for name in ENTRIES if "_dlfd_" in name]
-# the real entries whose re-measure takes more than a few seconds (four views, or five members, of every validation
-# frame): CI's slow tier re-measures them (and the installed-package test every real entry again)
-SLOW_TO_RE_MEASURE = {"dense_ensemble_dlfd_p1", "fcnn_dlfd_4views", "fcnn_dlfd_p1pair"}
 TINY_SPEC = {"views": ["p1_left", "p2_left"], "window": 1, "image_size": [24, 32]}
 
 
@@ -287,6 +284,7 @@ print(zoo.zoo_dir())
         assert done.stdout.count("re-measured") == len(REAL_ENTRIES)
 
 
+@pytest.mark.slow  # an end-to-end fit of the command line: the slow tier
 def test_fit_starts_from_a_zoo_entry_or_a_checkpoint_and_refuses_other_data_and_it_serves_as_encoder(
     tiny_root: Path,
     quickstart_state_ckpt: Path,
@@ -336,9 +334,8 @@ def test_fit_starts_from_a_zoo_entry_or_a_checkpoint_and_refuses_other_data_and_
     )
 
 
-@pytest.mark.parametrize(
-    "name", [pytest.param(n, marks=pytest.mark.slow) if n in SLOW_TO_RE_MEASURE else n for n in REAL_ENTRIES]
-)
+@pytest.mark.slow  # each decodes (and the models of features encode) its validation trials in CI's fresh cache
+@pytest.mark.parametrize("name", REAL_ENTRIES)
 def test_a_real_entry_re_measures_its_recorded_validation_figures(name: str, real_root: Path) -> None:
     import lightning.pytorch as pl
     import yaml

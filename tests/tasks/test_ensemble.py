@@ -249,6 +249,7 @@ def test_members_train_on_their_resamples_and_resume_member_by_member(tiny_root:
     assert not torch.equal(*weights)  # two members, not one model twice
 
 
+@pytest.mark.slow  # an end-to-end fit of the command line: the slow tier
 def test_the_cli_fits_tests_and_predicts_an_ensemble(
     tiny_root: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str], caplog: pytest.LogCaptureFixture
 ) -> None:

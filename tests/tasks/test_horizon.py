@@ -131,6 +131,7 @@ def test_the_loss_counts_only_labels_inside_the_trial() -> None:
         task.pose_loss(output[:, 0], batch)  # would broadcast to (B, B, 7) against the target
 
 
+@pytest.mark.slow  # an end-to-end fit of the command line: the slow tier
 def test_fit_test_and_predict_report_every_horizon_step(tiny_root: Path, tmp_path: Path) -> None:
     horizon = ("--data.windows.horizon", "6", "--data.state.command_history", "2")
     main(cli_args("fit", QUICKSTART, tiny_root, tmp_path, "out", *ONE_SHORT_EPOCH, *horizon))

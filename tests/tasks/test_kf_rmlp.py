@@ -117,6 +117,7 @@ def test_configs_fit_and_test_with_fast_dev_run(
     assert "mode 'global' over n = 1787 weights" in caplog.text  # the paper's 80 -> 20 -> 7 RMLP
 
 
+@pytest.mark.slow  # an end-to-end fit of the command line: the slow tier
 def test_a_fit_then_test_logs_the_coverage_of_the_band(
     encoder: tuple[Path, Path], quickstart_state_ckpt: Path, tiny_root: Path, caplog: pytest.LogCaptureFixture
 ) -> None:

@@ -21,6 +21,7 @@ def _events(folder: Path) -> dict[str, EventAccumulator]:
     return out
 
 
+@pytest.mark.slow  # an end-to-end fit of the command line: the slow tier
 def test_a_fit_logs_to_tensorboard_and_csv_in_one_folder_with_the_plots_as_images(
     tiny_root: Path, tmp_path: Path, recwarn: pytest.WarningsRecorder
 ) -> None:

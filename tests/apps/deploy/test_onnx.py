@@ -117,6 +117,7 @@ def test_an_export_steps_as_the_torch_policy_and_batch_predict(
     np.testing.assert_allclose(flipped, got, rtol=0, atol=1e-9)
 
 
+@pytest.mark.slow  # an end-to-end fit of the command line: the slow tier
 def test_a_banded_model_that_defers_exports_its_band_and_deferral(tiny_root: Path, tmp_path: Path) -> None:
     """KF-RMLP's band (its Jacobian against P) in the graph, its deferral in policy.json: the onnxruntime
     policy's poses and stds are the torch policy's (the camera images are resized to the entry's 61x78)."""
@@ -142,6 +143,7 @@ def test_a_banded_model_that_defers_exports_its_band_and_deferral(tiny_root: Pat
     assert np.abs(undeferred - want).max() > 1e-6  # the deferral acted, so the equality above tested it
 
 
+@pytest.mark.slow  # an end-to-end fit of the command line: the slow tier
 def test_an_export_carries_the_models_online_rule(quickstart_ckpt: Path, tiny_root: Path, tmp_path: Path) -> None:
     """The rule a checkpoint ships is in policy.json, and the onnxruntime policy runs it as the torch one does."""
     task = load_task(quickstart_ckpt)
