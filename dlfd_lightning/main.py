@@ -34,7 +34,7 @@ SUBCOMMANDS = {
     "export": "write a dataset or a model in another format",
     "convert": "rewrite a checkpoint of an older format in the current one",
     "plot": "draw the error against horizon of several runs in one PNG",
-    "zoo": "list, show, verify or export the model zoo's entries",
+    "zoo": "list, show, verify, render (card) or export the model zoo's entries",
     "transfer": "score a trained model on new camera views: zero-shot, fine-tuned, from scratch",
     "benchmark": "train and test every row of a benchmark config under one protocol",
     "cv": "cross-validate a fit config by trial: out-of-fold errors per step and per trial, the worst trial",

@@ -1,1 +1,1 @@
-"""Applications on the trained models: the benchmark, transfer to new views and the streaming policy."""
+"""Applications on trained models, a room a job: cv, benchmark, transfer, deploy (the policies, ONNX) and lerobot."""

@@ -121,13 +121,13 @@ def _frames(trial: Trial, view: str, size: tuple[int, int]) -> Iterator[np.ndarr
 
 
 def _check_options(image_size: tuple[int, int] | None, state: str, action: str) -> None:
-    """Refuse an unknown state or action, or an image size h264 cannot hold (ValueError)."""
+    """Refuse an unknown state or action, or an image size h264 cannot hold (DatasetError: the CLI prints it)."""
     if state not in STATES or action not in ACTIONS:
-        raise ValueError(
+        raise DatasetError(
             f"state must be one of {list(STATES)} and action one of {list(ACTIONS)}, got {state!r}, {action!r}"
         )
     if image_size is not None and (len(image_size) != 2 or any(s <= 0 or s % 2 for s in image_size)):
-        raise ValueError(f"image_size must be (height, width), both positive and even for h264, got {image_size}")
+        raise DatasetError(f"image_size must be (height, width), both positive and even for h264, got {image_size}")
 
 
 def _check_size(trial: Trial, views: Sequence[str], native: tuple[int, int]) -> None:

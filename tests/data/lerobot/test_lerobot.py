@@ -352,6 +352,6 @@ def test_an_odd_or_unknown_export_setting_is_refused_before_anything_is_written(
     tiny_root: Path, tmp_path: Path
 ) -> None:
     for kwargs, message in (({"image_size": (25, 32)}, "even"), ({"state": "joints"}, "state must be one of")):
-        with pytest.raises(ValueError, match=message):
+        with pytest.raises(DatasetError, match=message):  # the command line prints it in one line
             export_dlfd(tiny_root, tmp_path / "bad", trials=[1], progress=False, **kwargs)  # type: ignore[arg-type]
         assert not (tmp_path / "bad").exists()
