@@ -10,7 +10,7 @@ from typing import Any, Final
 import yaml
 
 from dlfd_lightning.core.errors import DatasetError
-from dlfd_lightning.datamodules.settings import flatten_settings
+from dlfd_lightning.datamodules.settings import flatten_settings, group_settings
 
 TABLES: Final = ("feed-forward", "recurrent")
 """The paper's two tables, in order: a row belongs to one."""
@@ -87,6 +87,7 @@ def _read_content(path: Path, overrides: Mapping[str, Any]) -> dict[str, Any]:
     content = dict(content)
     for section in ("data", "trainer"):
         content[section] = dict(content.get(section) or {})
+    group_settings(content["data"], f"benchmark config {path}: data")  # a flat key of 0.x: named, with its group
     for key, value in overrides.items():
         section, dot, rest = key.partition(".")
         if dot and section in ("data", "trainer"):
@@ -112,6 +113,7 @@ def _read_rows(path: Path, raws: Sequence[Any]) -> list[BenchmarkRow]:
         if bad:
             raise DatasetError(f"{where} ({raw['name']}): unknown key(s) {bad}; known: {sorted(row_keys)}")
         row = BenchmarkRow(**{"table": "feed-forward", **raw})
+        group_settings(row.data, f"{where} ({row.name}): data")
         changed = sorted(set(flatten_settings(row.data)) & set(PROTOCOL_KEYS))
         if changed:
             raise DatasetError(f"{where} ({row.name}): {changed} are the benchmark's rules, shared by every row")

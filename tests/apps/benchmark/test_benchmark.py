@@ -138,7 +138,15 @@ def test_bad_benchmark_configs_are_named(tmp_path: Path) -> None:
         ({"rows": [{"name": "A", "model": {}, "encoder": "B"}]}, "its encoder row 'B' must come before it"),
         ({"rows": [{"name": "A", "model": {}, "table": "other"}]}, "table must be one of"),
         ({"rows": [{"name": "A", "model": {}}], "budget": 1}, r"unknown key\(s\) \['budget'\]"),
-        ({"rows": [{"name": "A", "model": {}, "data": {"image_size": [8, 8]}}]}, r"\['image_size'\] are the benchmark"),
+        (
+            {"rows": [{"name": "A", "model": {}, "data": {"frames": {"image_size": [8, 8]}}}]},
+            r"\['image_size'\] are the",
+        ),
+        (
+            {"rows": [{"name": "A", "model": {}, "data": {"image_size": [8, 8]}}]},
+            "write image_size as frames.image_size",
+        ),
+        ({"data": {"root": "x"}, "rows": [{"name": "A", "model": {}}]}, r"data: .* 1\.0: write root as source\.root"),
     ):
         bad.write_text(yaml.safe_dump(content))
         with pytest.raises(DatasetError, match=message):
