@@ -78,7 +78,7 @@ class DLfDDataModule(pl.LightningDataModule):
     ``windows`` (window, stride, horizon), ``state`` (the robot-state fields), ``loader`` (batches and caches)
     and ``lerobot`` (which features of a LeRobotDataset are the views, the state and the action). A config's
     ``data`` section holds one mapping per group; :meth:`from_config` builds the module
-    from one (or from a checkpoint's ``datamodule_hyper_parameters``), old flat keys included.
+    from one (or from a checkpoint's ``datamodule_hyper_parameters``, an earlier release's flat ones too).
     """
 
     def __init__(

@@ -135,7 +135,7 @@ class DLfDCLI(LightningCLI):
     _fitted_checkpoint: str = ""
 
     def init_parser(self, **kwargs: Any) -> LightningArgumentParser:
-        """Lightning's parser, reading configs in :data:`PARSER_MODE` (old flat data sections in groups)."""
+        """Lightning's parser, reading configs in :data:`PARSER_MODE` (a flat section of 0.x: an error, named)."""
         kwargs.setdefault("parser_mode", PARSER_MODE)
         return super().init_parser(**kwargs)
 
