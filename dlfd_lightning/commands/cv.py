@@ -4,10 +4,9 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
-from dlfd_lightning.apps.cv.options import parse_trials
 from dlfd_lightning.core.cli_errors import CommandParser
 
-__all__ = ["parse_trials", "run"]
+__all__ = ["run"]
 
 
 def run(args: Sequence[str]) -> None:

@@ -33,18 +33,10 @@ def run(args: Sequence[str]) -> None:
 
         export_onnx_from(ns.source, ns.out, ns.encoder_ckpt)
         return
-    from dlfd_lightning.apps.lerobot.export import export_dlfd_from
+    from dlfd_lightning.apps.lerobot.export import export_dlfd
 
-    export_dlfd_from(
-        ns.root,
-        ns.out,
-        views=ns.views,
-        trials=ns.trials,
-        sync=ns.sync,
-        image_size=ns.image_size,
-        state=ns.state,
-        action=ns.action,
-    )
+    options = {k: getattr(ns, k) for k in ("views", "trials", "sync", "image_size", "state", "action")}
+    print(f"wrote {export_dlfd(ns.root, ns.out, **options)}")
 
 
 def _parser() -> CommandParser:

@@ -129,16 +129,16 @@ class DLfDDataModule(pl.LightningDataModule):
         self._train_indices: np.ndarray | None = None
 
     @classmethod
-    def from_config(cls, section: Mapping[str, Any], where: str = "the data", strict: bool = True) -> DLfDDataModule:
+    def from_config(cls, section: Mapping[str, Any], where: str = "the data settings") -> DLfDDataModule:
         """The module of a config's ``data`` section, one mapping per group (``_`` keys, Lightning's, ignored).
 
-        A flat key of 0.x is an error naming its grouped key, unless not ``strict`` (an earlier release's
-        checkpoint: :func:`~dlfd_lightning.datamodules.settings.group_settings`).
+        A flat key of 0.x is an error naming its grouped key (an earlier release's checkpoint is grouped first:
+        :meth:`load_from_checkpoint`, :func:`~dlfd_lightning.datamodules.settings.group_settings`).
 
         Raises:
-            DatasetError: For an unknown group or setting, or a flat key (strict), naming it.
+            DatasetError: For an unknown group or setting, or a flat key, naming it.
         """
-        return cls(**build_groups(section, where, strict))
+        return cls(**build_groups(section, where))
 
     @classmethod
     def load_from_checkpoint(  # type: ignore[override]

@@ -281,13 +281,13 @@ def group_settings(section: Mapping[str, Any], where: str = "the data settings",
     return group_flat(section, FLAT_KEYS, where, "dlfd_lightning.datamodules.settings", DatasetError, strict)
 
 
-def build_groups(section: Mapping[str, Any], where: str = "the data settings", strict: bool = True) -> dict[str, Any]:
+def build_groups(section: Mapping[str, Any], where: str = "the data settings") -> dict[str, Any]:
     """The settings objects of a data section: the DataModule's arguments (see :func:`group_settings`).
 
     Raises:
-        DatasetError: For an unknown group or setting, or a flat key (strict), naming it.
+        DatasetError: For an unknown group or setting, or a flat key, naming it.
     """
-    grouped = group_settings(section, where, strict)
+    grouped = group_settings(section, where)
     unknown = sorted(k for k in grouped if k not in GROUPS and not k.startswith("_"))
     if unknown:
         raise DatasetError(f"{where}: unknown key(s) {unknown}; the groups are {list(GROUPS)}")

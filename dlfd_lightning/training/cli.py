@@ -102,8 +102,8 @@ def group_config(config: Any, where: str = "the config") -> Any:
     return config
 
 
-def group_flags(args: Sequence[str]) -> list[str]:
-    """The command line, checked for the flat options of 0.x (``--data.root X``, ``--model.init_args.backbone X``).
+def refuse_flat_flags(args: Sequence[str]) -> None:
+    """Check a command line for the flat options of 0.x (``--data.root X``, ``--model.init_args.backbone X``).
 
     Raises:
         DatasetError: For a flat option, naming its grouped form (``--data.source.root``): 1.0 removed them.
@@ -118,7 +118,6 @@ def group_flags(args: Sequence[str]) -> list[str]:
             moves.append(f"{flag} as {MODEL_OPTIONS}{'.'.join(TASK_FLAT_KEYS[option])}")
     if moves:
         raise DatasetError(f"the flat options of 0.x were removed in 1.0: write {', '.join(moves)}")
-    return list(args)
 
 
 _yaml = get_loader("yaml")
@@ -166,7 +165,8 @@ class DLfDCLI(LightningCLI):
         (``--data.root``) is an error naming its grouped form.
         """
         if args is None or isinstance(args, (list, tuple)):
-            args = group_flags(sys.argv[1:] if args is None else args)
+            args = list(sys.argv[1:] if args is None else args)
+            refuse_flat_flags(args)
         elif isinstance(args, dict):
             args = group_config(args, "the arguments")
         with warnings.catch_warnings():

@@ -109,7 +109,7 @@ def test_from_config_reads_the_grouped_form_and_names_what_it_does_not_know() ->
     grouped = DLfDDataModule.from_config(GROUPED)
     with pytest.raises(DatasetError, match=r"removed in 1\.0: write .*split_seed as split\.seed"):
         DLfDDataModule.from_config(FLAT)
-    flat = DLfDDataModule.from_config(FLAT, strict=False)  # what an earlier release's checkpoint holds
+    flat = DLfDDataModule.from_config(group_settings(FLAT, strict=False))  # an earlier release's checkpoint
     assert dict(flat.hparams) == dict(grouped.hparams)
     with pytest.raises(DatasetError, match=r"unknown key\(s\) \['colour'\]"):
         DLfDDataModule.from_config({"colour": 1})

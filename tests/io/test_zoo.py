@@ -16,6 +16,7 @@ import pytest
 import torch
 from conftest import REAL_ROOT
 from helpers import REPO
+from policy_helpers import stream_trial
 
 from dlfd_lightning.apps.deploy.policy import Policy
 from dlfd_lightning.core.errors import CheckpointError
@@ -164,12 +165,10 @@ def test_a_model_of_features_names_the_entry_whose_encoder_wrote_them(
     monkeypatch.setitem(zoo_registry.REGISTRY, "tiny_gru", gru)
     assert load_pretrained("tiny_gru").spec.encoder_hash == encoder.identity
     # its policy takes raw frames: they go through the named entry's encoder, as the cached features did
-    from policy_helpers import stream_trial as _stream
-
     from dlfd_lightning.data.dlfd.reader import read_trial
 
     trial = read_trial(tiny_root, 1, tiny_entry.views)
-    poses, _ = _stream(Policy.from_pretrained("tiny_gru", root=tiny_root), trial)
+    poses, _ = stream_trial(Policy.from_pretrained("tiny_gru", root=tiny_root), trial)
     assert np.isfinite(poses).all() and poses.shape == (len(trial.arm2_pose), 1, 7)
     monkeypatch.setitem(zoo_registry.REGISTRY, "tiny_gru", replace(gru, encoder=None))
     with pytest.raises(CheckpointError, match="reads cached features but the registry names no encoder"):
@@ -221,13 +220,12 @@ def test_export_writes_an_entry_that_loads_as_the_checkpoint_predicts(
 
 
 def test_a_policy_from_the_zoo_streams_a_trial(tiny_entry: zoo_registry.Weights, tiny_root: Path) -> None:
-    from policy_helpers import stream_trial as _stream  # the recorded trial, sample by sample, as the loop sees it
 
     from dlfd_lightning.data.dlfd.reader import read_trial
 
     policy = Policy.from_pretrained("zoo:tiny", root=tiny_root)
     trial = read_trial(tiny_root, 1, tiny_entry.views)
-    poses, stds = _stream(policy, trial)  # (T, 1, 7)
+    poses, stds = stream_trial(policy, trial)  # (T, 1, 7)
     assert stds is None and poses.shape == (len(trial.arm2_pose), 1, 7)
     # untrained, the entry is its baseline: the last command plus the last measured step
     expected = trial.arm2_next[:-1, 4:] + np.diff(trial.arm2_pose[:, 4:], axis=0)

@@ -54,7 +54,7 @@ from dlfd_lightning.data.lerobot.layout import (
 from dlfd_lightning.data.lerobot.writer import LeRobotWriter
 from dlfd_lightning.data.state import last_commands, robot_state, state_fields
 
-__all__ = ["ACTIONS", "FPS", "ROBOT_TYPE", "STATES", "TASK", "export_dlfd", "export_dlfd_from"]
+__all__ = ["ACTIONS", "FPS", "ROBOT_TYPE", "STATES", "TASK", "export_dlfd"]
 
 FPS: Final = 25
 ROBOT_TYPE: Final = "davinci_psm"
@@ -181,8 +181,8 @@ def export_dlfd(
         ``out``.
 
     Raises:
-        DatasetError: For a bad root, trial or view, videos of odd or unequal size, or an existing ``out``.
-        ValueError: For an ``image_size`` that is not two positive even numbers, or an unknown state or action.
+        DatasetError: For a bad root, trial or view, videos of odd or unequal size, an existing ``out``, an
+            ``image_size`` that is not two positive even numbers, or an unknown state or action.
     """
     _check_options(image_size, state, action)
     numbers = list(trials) if trials is not None else available_trials(root)
@@ -210,29 +210,3 @@ def export_dlfd(
         writer.abort()
         raise
     return writer.finalize()
-
-
-def export_dlfd_from(
-    root: str | Path,
-    out: str | Path,
-    views: Sequence[str] | None = None,
-    trials: Sequence[int] | None = None,
-    sync: str = "auto",
-    image_size: tuple[int, int] | None = None,
-    state: str = "robot",
-    action: str = "command",
-) -> Path:
-    """What ``export lerobot`` runs: :func:`export_dlfd` (the same arguments); prints the dataset written.
-
-    Returns:
-        ``out``.
-
-    Raises:
-        DatasetError: As :func:`export_dlfd` does.
-        ValueError: As :func:`export_dlfd` does.
-    """
-    written = export_dlfd(
-        root, out, views=views, trials=trials, sync=sync, image_size=image_size, state=state, action=action
-    )
-    print(f"wrote {written}")
-    return written

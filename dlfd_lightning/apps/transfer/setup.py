@@ -123,7 +123,7 @@ def data_settings(base: Mapping[str, Any], flags: Sequence[str]) -> dict[str, An
     """
     from jsonargparse import ArgumentParser as DataParser
 
-    from dlfd_lightning.training.cli import group_flags
+    from dlfd_lightning.training.cli import refuse_flat_flags
 
     data_parser = DataParser(prog="python -m dlfd_lightning transfer")
     data_parser.add_class_arguments(DLfDDataModule, "data")
@@ -132,7 +132,8 @@ def data_settings(base: Mapping[str, Any], flags: Sequence[str]) -> dict[str, An
         f"data.{group}.{k}": v for group, values in base.items() if isinstance(values, dict) for k, v in values.items()
     }
     data_parser.set_defaults(settings)
-    data: dict[str, Any] = data_parser.parse_args(group_flags(list(flags))).data.as_dict()
+    refuse_flat_flags(flags)
+    data: dict[str, Any] = data_parser.parse_args(list(flags)).data.as_dict()
     return data
 
 

@@ -20,8 +20,8 @@ from dlfd_lightning.apps.cv.config import (
     predictions_path,
     read_fit_config,
 )
+from dlfd_lightning.apps.cv.options import parse_trials
 from dlfd_lightning.apps.cv.report import collect, cv_steps, write_report
-from dlfd_lightning.commands.cv import parse_trials
 from dlfd_lightning.core.errors import DatasetError
 from dlfd_lightning.datamodules.settings import flatten_settings
 from dlfd_lightning.evaluation.bands import Z95
