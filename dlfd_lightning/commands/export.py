@@ -35,7 +35,9 @@ def run(args: Sequence[str]) -> None:
         return
     from dlfd_lightning.apps.lerobot.export import export_dlfd
 
-    options = {k: getattr(ns, k) for k in ("views", "trials", "sync", "image_size", "state", "action")}
+    options = {k: getattr(ns, k) for k in ("views", "trials", "sync", "image_size", "state", "action", "history")}
+    if options["views"] == ["none"]:
+        options["views"] = []
     print(f"wrote {export_dlfd(ns.root, ns.out, **options)}")
 
 
@@ -60,7 +62,10 @@ def _add_lerobot(formats: Any) -> None:
     )
     lerobot.add_argument("--root", required=True, help="the d-lfd folder (the one that holds Data/)")
     lerobot.add_argument("--out", required=True, help="the dataset folder to create (must not exist)")
-    lerobot.add_argument("--views", nargs="+", help="camera views to export (default: every view of the first trial)")
+    lerobot.add_argument(
+        "--views", nargs="+",
+        help="camera views to export (default: every view of the first trial; none: no video, a state-only export)",
+    )  # fmt: skip
     lerobot.add_argument("--trials", type=_ints, help="trials to export, e.g. 1-40,45 (default: all)")
     lerobot.add_argument("--sync", default="auto", help="where the video sync offsets come from (default auto)")
     lerobot.add_argument(
@@ -68,13 +73,20 @@ def _add_lerobot(formats: Any) -> None:
         help="resize the frames to HEIGHT x WIDTH px, both even (default: the videos' own size)",
     )  # fmt: skip
     lerobot.add_argument(
-        "--state", choices=["robot", "commands"], default="robot",
-        help="observation.state: both arms' poses and joints (robot, the default: what the package reads back) or "
-        "the package's recipe state, Arm 2's velocity and its last 3 commands' offsets (commands)",
+        "--state", choices=["robot", "commands", "commands_start"], default="robot",
+        help="observation.state: both arms' poses and joints (robot, the default: what the package reads back), "
+        "the package's recipe state, Arm 2's velocity and its last 3 commands' offsets (commands), or that and Arm "
+        "2's displacement since the trial's first sample (commands_start)",
     )  # fmt: skip
     lerobot.add_argument(
-        "--action", choices=["command", "command_change"], default="command",
-        help="action: Arm 2's commanded pose (command, the default) or its change since the last command",
+        "--action", choices=["command", "command_change", "command_from_start"], default="command",
+        help="action: Arm 2's commanded pose (command, the default), its change since the last command, or the "
+        "command minus the trial's first pose",
+    )  # fmt: skip
+    lerobot.add_argument(
+        "--history", type=int, metavar="N",
+        help="also write observation.environment_state: the state of the last N samples, oldest first, for a "
+        "policy that sees one frame (default: none)",
     )  # fmt: skip
 
 

@@ -52,6 +52,7 @@ _REQUIRED_INFO: Final = ("codebase_version", "fps", "features", "data_path", "to
 # The feature keys and element names of d-lfd as exported (and as LeRobot's own writer wrote the shared fixture)
 IMAGES_PREFIX: Final = "observation.images."
 STATE_KEY: Final = "observation.state"
+ENV_STATE_KEY: Final = "observation.environment_state"
 ACTION_KEY: Final = "action"
 TRIAL_KEY: Final = "observation.meta.trial"
 ARM1_COMMAND_KEY: Final = "observation.meta.arm1_command"
