@@ -88,6 +88,23 @@ def quickstart_ckpt(quickstart_fit: Path) -> Path:
 
 
 @pytest.fixture(scope="session")
+def windowed_cnn_ckpt(tiny_root: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The ``last.ckpt`` of a one-short-epoch quickstart fit with a window of 3, 2 future commands and every kind
+    of state field (the last step, 2 commands, Arm 1, the progress): what a streaming policy must rebuild sample
+    by sample, and carry across a refused one (read-only)."""
+    from helpers import ONE_SHORT_EPOCH, QUICKSTART, cli_args, only
+
+    from dlfd_lightning.main import main
+
+    work = tmp_path_factory.mktemp("windowed_cnn_fit")
+    data = ("--data.windows.window", "3", "--data.windows.horizon", "2", "--data.state.command_history", "2")
+    data += ("--data.state.include_velocity", "true", "--data.state.include_progress", "true")
+    data += ("--data.state.include_arm1", "true")
+    main(cli_args("fit", QUICKSTART, tiny_root, work, "cnn", *data, *ONE_SHORT_EPOCH, "--test_after_fit", "false"))
+    return only(work / "cnn", "last.ckpt")
+
+
+@pytest.fixture(scope="session")
 def quickstart_state_ckpt(tiny_root: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
     """The ``last.ckpt`` of the same quickstart fit on the quickstart's own state (Arm 2's last step and last 3
     commands besides its pose): the encoder of configs/synthetic's feature configs, whose copied fusion must fit

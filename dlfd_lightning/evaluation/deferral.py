@@ -77,14 +77,19 @@ def shrink_toward(model: np.ndarray, reference: np.ndarray, share: np.ndarray) -
     The quaternions are blended from the reference's side (q and -q are one rotation) and renormalised; where
     the share is 0 the pose is ``reference``'s exactly.
     """
+    # a controller runs this at every sample on one window: the rare cases (a flipped quaternion, a zero norm, a
+    # share of 0) take their numpy calls only when they occur
     w = share[..., None]  # (N, H, 1)
-    quat = model[..., QUAT_SLICE]
-    sign = np.where(np.sum(quat * reference[..., QUAT_SLICE], axis=-1, keepdims=True) < 0, -1.0, 1.0)
-    aligned = np.concatenate([sign * quat, model[..., POS_SLICE]], axis=-1)
+    flip = (model[..., QUAT_SLICE] * reference[..., QUAT_SLICE]).sum(-1) < 0  # (N, H)
+    aligned = model
+    if flip.any():
+        aligned = model.copy()
+        aligned[flip, QUAT_SLICE] *= -1.0
     pose = reference + w * (aligned - reference)
-    norm = np.linalg.norm(pose[..., QUAT_SLICE], axis=-1, keepdims=True)
-    pose[..., QUAT_SLICE] = pose[..., QUAT_SLICE] / np.where(norm > 0, norm, 1.0)
-    return np.where(w == 0, reference, pose)
+    blended = pose[..., QUAT_SLICE]
+    norm = np.sqrt((blended * blended).sum(-1, keepdims=True))  # np.linalg.norm's own sum, at a third of its cost
+    blended /= norm if norm.all() else np.where(norm > 0, norm, 1.0)
+    return pose if share.all() else np.where(w == 0, reference, pose)
 
 
 def choose_per_step(pooled: np.ndarray, worst: np.ndarray, worst_limit: float) -> list[int]:

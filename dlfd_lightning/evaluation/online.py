@@ -13,7 +13,8 @@ band around the shipped poses re-scaled by its own misses on the trial. Its sett
 validation trials (:func:`choose_online_rule`) when the model is fitted, and
 travel with it: in the checkpoint and the zoo entry (as the task's buffers), in an ONNX export's sidecar (as
 :meth:`OnlineRule.as_dict`). The same rule runs on whole trials (:meth:`OnlineRule.apply`: the tables, ``cv``,
-``predict``) and one sample at a time (:meth:`OnlineRule.record`: the policies), with equal poses. numpy alone.
+``predict``) and one sample at a time (:meth:`OnlineRule.record`, an
+:class:`~dlfd_lightning.evaluation.online_record.OnlineRecord`: the policies), with equal poses. numpy alone.
 """
 
 from __future__ import annotations
@@ -23,10 +24,10 @@ from typing import Any, Final
 
 import numpy as np
 
-from dlfd_lightning.evaluation.deferral import shrink_toward
-from dlfd_lightning.evaluation.online_adapt import AdaptationRecord, OnlineAdaptation, choose_adaptation
-from dlfd_lightning.evaluation.online_band import BandRecord, OnlineBand, choose_band
-from dlfd_lightning.evaluation.online_gate import OnlineGate, TrialRecord, choose_gate
+from dlfd_lightning.evaluation.online_adapt import OnlineAdaptation, choose_adaptation
+from dlfd_lightning.evaluation.online_band import OnlineBand, choose_band
+from dlfd_lightning.evaluation.online_gate import OnlineGate, choose_gate
+from dlfd_lightning.evaluation.online_record import OnlineRecord
 from dlfd_lightning.evaluation.out_of_fold import Predictions
 
 ONLINE_KINDS: Final = ("none", "gate", "adapt", "adapt_gate", "adapt_offset", "adapt_offset_gate")
@@ -88,9 +89,13 @@ class OnlineRule:
         scale = self.band.multipliers(pred.with_pose("shipped", pose), "shipped")  # (N, H)
         return pred.std * scale[..., None]
 
-    def record(self) -> OnlineRecord:
-        """A fresh trial's record, to run the rule one sample at a time."""
-        return OnlineRecord(self)
+    def record(self, horizon: int | None = None) -> OnlineRecord:
+        """A fresh trial's :class:`~dlfd_lightning.evaluation.online_record.OnlineRecord`, one sample at a time.
+
+        Args:
+            horizon: the steps, for a rule of kind ``none`` (whose settings do not tell).
+        """
+        return OnlineRecord(self.adaptation, self.gate, self.band, horizon)
 
     def as_dict(self) -> dict[str, Any]:
         """The rule as plain data (JSON): the kind and each part's per-step settings."""
@@ -142,44 +147,6 @@ class OnlineRule:
         if self.band is not None:
             parts.append("band rate " + ", ".join(f"h{s} {self.band.rate[s - 1]:g}" for s in steps))
         return "; ".join(parts)
-
-
-class OnlineRecord:
-    """:meth:`OnlineRule.apply` one sample at a time: a trial's record for a controller.
-
-    At sample t: :meth:`command_sent` with ``f[t-1]`` (from t = 1 on), then :meth:`adjust` with window t's
-    (H, 7) model and baseline poses, which returns the shipped poses.
-    """
-
-    def __init__(self, rule: OnlineRule) -> None:
-        self.rule = rule
-        self._adapt = AdaptationRecord(rule.adaptation) if rule.adaptation is not None else None
-        self._gate = TrialRecord(rule.gate) if rule.gate is not None else None
-        self._band = BandRecord(rule.band) if rule.band is not None else None
-
-    def command_sent(self, command: np.ndarray) -> None:
-        """The command ``f[t-1]`` (7,), now known: the label of earlier forecasts."""
-        if self._adapt is not None:
-            self._adapt.command_sent(command)
-        if self._gate is not None:
-            self._gate.command_sent(command)
-        if self._band is not None:
-            self._band.command_sent(command)
-
-    def adjust(
-        self, model: np.ndarray, base: np.ndarray, std: np.ndarray | None = None
-    ) -> tuple[np.ndarray, np.ndarray | None]:
-        """Window t's (H, 7) model and ``last_command`` poses and std -> its (H, 7) shipped poses and std."""
-        pose = np.asarray(model, dtype=np.float64)
-        if self._adapt is not None:
-            pose = self._adapt.adjust(pose, base)
-        if self._gate is not None:
-            share = self._gate.share()  # (H,) from the forecasts whose commands were sent
-            self._gate.forecast(pose, base)
-            pose = shrink_toward(pose[None], np.asarray(base, dtype=np.float64)[None], share[None])[0]
-        if self._band is not None and std is not None:
-            std = self._band.adjust(pose, std)
-        return pose, std
 
 
 def choose_online_rule(

@@ -23,7 +23,8 @@ step's scale: with nothing known the model is unchanged. ``w`` is kept in [0, 2]
 with each trial. :func:`choose_adaptation` picks both settings per step on trials the outer fold did not hold,
 by :func:`~dlfd_lightning.evaluation.deferral.choose_per_step`'s rule.
 
-:class:`AdaptationRecord` is the same estimate one sample at a time, for a controller (numpy alone).
+The same estimate one sample at a time, for a controller, is
+:class:`~dlfd_lightning.evaluation.online_record.OnlineRecord`'s (numpy alone).
 """
 
 from __future__ import annotations
@@ -36,7 +37,6 @@ import numpy as np
 
 from dlfd_lightning.core.constants import POS_SLICE
 from dlfd_lightning.evaluation.deferral import candidate_changes, choose_per_step, shrink_toward
-from dlfd_lightning.evaluation.online_gate import RecentWindows
 from dlfd_lightning.evaluation.out_of_fold import Predictions
 
 FORGETTING_GRID: Final = (0.9, 0.95, 0.98, 0.99, 1.0)
@@ -103,7 +103,7 @@ class OnlineAdaptation:
 
         Needs every window of a trial that is to count (``pred`` as a fold predicted it: any order).
         """
-        from scipy.signal import lfilter  # the offline side alone: a controller's AdaptationRecord needs numpy
+        from scipy.signal import lfilter  # the offline side alone: a controller's OnlineRecord needs numpy
 
         correction = pred.poses[model][..., POS_SLICE] - pred.poses[reference][..., POS_SLICE]  # (N, H, 3)
         target = pred.true[..., POS_SLICE] - pred.poses[reference][..., POS_SLICE]
@@ -137,50 +137,6 @@ class OnlineAdaptation:
     def apply(self, pred: Predictions, model: str = "model", reference: str = "last_command") -> np.ndarray:
         """(N, H, 7) ``model``'s poses adapted to each trial's record so far."""
         return adapted_pose(pred.poses[model], pred.poses[reference], self.theta(pred, model, reference))
-
-
-class AdaptationRecord:
-    """:meth:`OnlineAdaptation.theta` one sample at a time, for a controller: one trial's record, kept as it runs.
-
-    At sample t: :meth:`command_sent` with ``f[t-1]`` (from t = 1 on), then :meth:`adjust` with window t's
-    model and baseline poses, which keeps them and returns the adapted poses. They equal
-    :meth:`OnlineAdaptation.apply` on the same trial's windows.
-    """
-
-    def __init__(self, adaptation: OnlineAdaptation) -> None:
-        self.adaptation = adaptation
-        horizon, size = len(adaptation.forgetting), 4 if adaptation.offset else 1
-        self._forgetting = np.asarray(adaptation.forgetting, dtype=float)  # (H,)
-        self._prior = np.asarray(adaptation.prior, dtype=float)  # (H,)
-        self._gram = np.zeros((horizon, size, size))  # (H, P, P) forgetting-weighted Phi^T Phi
-        self._moment = np.zeros((horizon, size))  # (H, P) Phi^T y
-        self._count = np.zeros(horizon)  # (H,) forgetting-weighted number of known labels
-        self._recent = RecentWindows(horizon)  # the last H windows' model and baseline poses
-
-    def command_sent(self, command: np.ndarray) -> None:
-        """The command ``f[t-1]`` (7,), now known: the label of window ``t - 1 - h`` at step ``h + 1``."""
-        if not self._recent:
-            return
-        model, base = self._recent.arriving()  # (R, 7) each: windows t - 1, t - 2, ... at steps 1, 2, ...
-        known = len(model)
-        correction = model[:, POS_SLICE] - base[:, POS_SLICE]  # (R, 3)
-        target = np.asarray(command, dtype=np.float64)[POS_SLICE] - base[:, POS_SLICE]
-        gram, moment = _statistics(correction, target, self.adaptation.offset)  # (R, P, P), (R, P)
-        lam = self._forgetting[:known]
-        self._gram[:known] = lam[:, None, None] * self._gram[:known] + gram
-        self._moment[:known] = lam[:, None] * self._moment[:known] + moment
-        self._count[:known] = lam * self._count[:known] + 1.0
-
-    def theta(self) -> np.ndarray:
-        """(H, P) the next forecast's ``(w, b)`` per step."""
-        return _solve(self._gram, self._moment, self._count, self._prior)
-
-    def adjust(self, model: np.ndarray, base: np.ndarray) -> np.ndarray:
-        """Window t's (H, 7) model and baseline poses -> its (H, 7) adapted poses; both kept for their labels."""
-        model, base = np.asarray(model, dtype=np.float64), np.asarray(base, dtype=np.float64)
-        pose = adapted_pose(model, base, self.theta())
-        self._recent.append(model, base)
-        return pose
 
 
 def choose_adaptation(

@@ -13,7 +13,7 @@ each trial and stays within [1/4, 4]. A label is scored against the band as it i
 forecast's own std), not as it was sent: at step h the labels arrive h samples late, and scoring each against
 its older, narrower band would widen the band once for every forecast still in flight. ``rate`` (0: the
 calibrated band unchanged) is chosen per step on trials the outer fold did not hold (:func:`choose_band`).
-numpy alone; :class:`BandRecord` is the same one sample at a time.
+numpy alone; :class:`~dlfd_lightning.evaluation.online_record.OnlineRecord` is the same one sample at a time.
 """
 
 from __future__ import annotations
@@ -25,7 +25,6 @@ from typing import Final
 import numpy as np
 
 from dlfd_lightning.core.constants import POS_SLICE, Z95
-from dlfd_lightning.evaluation.online_gate import RecentWindows
 from dlfd_lightning.evaluation.out_of_fold import Predictions
 
 MISS_RATE: Final = 0.05
@@ -81,32 +80,6 @@ class OnlineBand:
                     counted[h] = max(counted[h], known)
                 scale[rows[i]] = np.exp(log_m)
         return scale
-
-
-class BandRecord:
-    """:meth:`OnlineBand.multipliers` one sample at a time: a trial's record of its band's misses."""
-
-    def __init__(self, band: OnlineBand) -> None:
-        self.rate = np.asarray(band.rate, dtype=float)  # (H,)
-        self._log_m = np.zeros(len(self.rate))
-        self._recent = RecentWindows(len(self.rate))  # the last H windows' poses and own stds
-
-    def command_sent(self, command: np.ndarray) -> None:
-        """The command ``f[t-1]`` (7,), now known: the label of window ``t - 1 - h`` at step ``h + 1``."""
-        if not self._recent:
-            return
-        pose, std = self._recent.arriving()  # (R, 7) each: windows t - 1, t - 2, ... at steps 1, 2, ...
-        known = len(pose)
-        now = std * np.exp(self._log_m[:known])[:, None]  # their bands as they are now
-        miss = missed(pose, now, np.asarray(command, dtype=np.float64))  # (R,)
-        step = self._log_m[:known] + self.rate[:known] * (miss - MISS_RATE)
-        self._log_m[:known] = np.clip(step, -LOG_LIMIT, LOG_LIMIT)
-
-    def adjust(self, pose: np.ndarray, std: np.ndarray) -> np.ndarray:
-        """Window t's (H, 7) poses and std -> the (H, 7) std sent with them; both kept for their labels."""
-        own = np.asarray(std, dtype=np.float64)
-        self._recent.append(pose, own)
-        return own * np.exp(self._log_m)[:, None]
 
 
 def choose_band(pred: Predictions, model: str = "model", rates: Sequence[float] = RATE_GRID) -> OnlineBand:

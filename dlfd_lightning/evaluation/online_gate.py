@@ -13,7 +13,8 @@ and keeps the share of the correction::
 so the model is kept while it has done at least as well as the baseline, and dropped as its record falls
 behind (``width = 0``: a switch at ratio 1). Until ``warmup`` windows are known the model is kept. The state
 starts afresh with each trial. :func:`choose_gate` picks ``width`` and ``warmup`` per step on trials the outer
-fold did not hold, by :func:`~dlfd_lightning.evaluation.deferral.choose_per_step`'s rule.
+fold did not hold, by :func:`~dlfd_lightning.evaluation.deferral.choose_per_step`'s rule. The same shares one
+sample at a time, for a controller, are :class:`~dlfd_lightning.evaluation.online_record.OnlineRecord`'s.
 """
 
 from __future__ import annotations
@@ -87,73 +88,9 @@ def kept_share(
     """
     with np.errstate(invalid="ignore", divide="ignore"):
         ratio = np.where(sum_base > 0, sum_own / sum_base, 0.0)
-        falling = np.clip(1.0 - (ratio - 1.0) / width, 0.0, 1.0)
-    kept = np.where(np.asarray(width) > 0, falling, (ratio <= 1.0).astype(float))
+        falling = np.minimum(np.maximum(1.0 - (ratio - 1.0) / width, 0.0), 1.0)  # np.clip's, without its wrapper
+    kept = np.where(np.asarray(width) > 0, falling, ratio <= 1.0)
     return np.where(count < warmup, 1.0, kept)
-
-
-class RecentWindows:
-    """The last H windows' two (H, 7) arrays (a forecast's poses, its baseline's or its std), in a ring buffer.
-
-    At sample t the command ``f[t-1]`` is the step-(h + 1) label of window ``t - 1 - h`` for every h below the
-    windows kept; :meth:`arriving` gives those rows in one indexing pass, so a controller's step costs the same
-    whatever the horizon's length in Python calls. Older windows have no label left to learn.
-    """
-
-    def __init__(self, horizon: int) -> None:
-        self._first = np.zeros((horizon, horizon, 7))  # (slot, H, 7)
-        self._second = np.zeros((horizon, horizon, 7))
-        self._steps = np.arange(horizon)
-        self._next, self._count = 0, 0
-
-    def __len__(self) -> int:
-        return self._count
-
-    def append(self, first: np.ndarray, second: np.ndarray) -> None:
-        """Keep window t's two (H, 7) arrays, the oldest kept window dropped once H are kept."""
-        self._first[self._next], self._second[self._next] = first, second
-        self._next = (self._next + 1) % len(self._steps)
-        self._count = min(self._count + 1, len(self._steps))
-
-    def arriving(self) -> tuple[np.ndarray, np.ndarray]:
-        """(R, 7) x 2: row h the step-(h + 1) rows of window t-1-h, R the windows kept (newest first)."""
-        steps = self._steps[: self._count]
-        slots = (self._next - 1 - steps) % len(self._steps)  # window t-1-h's slot
-        return self._first[slots, steps], self._second[slots, steps]
-
-
-class TrialRecord:
-    """:meth:`OnlineGate.weights` one sample at a time, for a controller: one trial's record, kept as it runs.
-
-    At sample t: :meth:`command_sent` with ``f[t-1]`` (from t = 1 on), then :meth:`share` for window t's
-    forecast, then :meth:`forecast` with that window's model and baseline poses. The shares equal
-    :meth:`OnlineGate.weights` on the same trial's windows.
-    """
-
-    def __init__(self, gate: OnlineGate) -> None:
-        self.gate = gate
-        horizon = len(gate.width)
-        self._own, self._base = np.zeros(horizon), np.zeros(horizon)  # (H,) summed position errors, mm
-        self._count = np.zeros(horizon, dtype=np.int64)  # (H,) known labels per step
-        self._recent = RecentWindows(horizon)  # the last H windows' model and baseline poses
-
-    def command_sent(self, command: np.ndarray) -> None:
-        """The command ``f[t-1]`` (7,), now known: the label of window ``t - 1 - h`` at step ``h + 1``."""
-        if not self._recent:
-            return
-        model, base = self._recent.arriving()  # (R, 7) each: windows t - 1, t - 2, ... at steps 1, 2, ...
-        known = len(model)
-        self._own[:known] += position_errors(model, command)
-        self._base[:known] += position_errors(base, command)
-        self._count[:known] += 1
-
-    def share(self) -> np.ndarray:
-        """(H,) the share of the next forecast's correction kept, per step."""
-        return kept_share(self._own, self._base, self._count, np.asarray(self.gate.width), np.asarray(self.gate.warmup))
-
-    def forecast(self, model: np.ndarray, base: np.ndarray) -> None:
-        """Keep window t's (H, 7) model and baseline poses: their errors count once their commands are sent."""
-        self._recent.append(model, base)
 
 
 def choose_gate(

@@ -6,11 +6,8 @@ import numpy as np
 import pytest
 from online_helpers import H, trial_predictions
 
-from dlfd_lightning.evaluation.online_adapt import (
-    AdaptationRecord,
-    OnlineAdaptation,
-    choose_adaptation,
-)
+from dlfd_lightning.evaluation.online_adapt import OnlineAdaptation, choose_adaptation
+from dlfd_lightning.evaluation.online_record import OnlineRecord
 from dlfd_lightning.evaluation.out_of_fold import Predictions, trial_sums
 
 
@@ -60,14 +57,12 @@ def test_the_stream_equals_the_batch(offset: bool) -> None:
     pred = trial_predictions([3], length=50, scale=0.7, offset=0.1, seed=4)
     adaptation = OnlineAdaptation((0.9, 0.95, 0.98, 1.0), (5.0, 25.0, 100.0, 5.0), offset)
     batch = adaptation.apply(pred)
-    record = AdaptationRecord(adaptation)
+    record = OnlineRecord(adaptation)
     order = np.argsort(pred.t)
     for i in order:
         t = pred.t[i]
-        if t > 0:
-            # f[t-1]: the step-1 label of window t-1
-            record.command_sent(pred.true[order[t - 1], 0])
-        streamed = record.adjust(pred.poses["model"][i], pred.poses["last_command"][i])
+        sent = pred.true[order[t - 1], 0] if t > 0 else None  # f[t-1]: the step-1 label of window t-1
+        streamed, _ = record.step(sent, pred.poses["model"][i], pred.poses["last_command"][i])
         np.testing.assert_allclose(streamed, batch[i], atol=1e-12)
 
 

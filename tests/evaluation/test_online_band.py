@@ -57,9 +57,8 @@ def test_the_rule_with_a_band_streams_what_it_gives_on_the_trial() -> None:
     record = rule.record()
     order = np.argsort(pred.t)
     for i in order:
-        if pred.t[i] > 0:
-            record.command_sent(pred.true[order[pred.t[i] - 1], 0])  # f[t-1]
-        pose, std = record.adjust(pred.poses["model"][i], pred.poses["last_command"][i], pred.std[i])
+        sent = pred.true[order[pred.t[i] - 1], 0] if pred.t[i] > 0 else None  # f[t-1]
+        pose, std = record.step(sent, pred.poses["model"][i], pred.poses["last_command"][i], pred.std[i])
         np.testing.assert_allclose(pose, poses[i], atol=1e-12)
         assert std is not None
         np.testing.assert_allclose(std, stds[i], atol=1e-12)

@@ -29,6 +29,7 @@ from typing import Any, Final
 
 import numpy as np
 
+from dlfd_lightning.apps.deploy.checks import checked_output
 from dlfd_lightning.apps.deploy.stream import StreamingPolicy, Window, calibration_of
 from dlfd_lightning.core.errors import CheckpointError
 from dlfd_lightning.core.spec import DataSpec
@@ -198,7 +199,9 @@ class OnnxPolicy(StreamingPolicy):
     def _encode(self, frames: np.ndarray) -> np.ndarray:
         if self._encoder is None:
             return frames  # (V, C, H, W): the head reads the window's frames
-        return self._encoder.run(None, {"frames": frames})[0]  # (V, F) float32
+        features = self._encoder.run(None, {"frames": frames})[0]  # (V, F) float32
+        checked_output(f"the encoder graph {self.info.values['graphs']['encoder']}", self.sample, features=features)
+        return features
 
     def _predict(self, window: Window) -> tuple[np.ndarray, np.ndarray | None]:
         feeds: Mapping[str, np.ndarray] = {
@@ -211,6 +214,7 @@ class OnnxPolicy(StreamingPolicy):
             "last_command": window.last_command[None],
         }
         out = dict(zip(self._outputs, self._head.run(None, dict(feeds)), strict=True))
+        checked_output(f"the head graph {self.info.values['graphs']['head']}", window.time, **out)
         pose, std = out["pose"], out.get("std")  # (1, H, 7) each
         if self.info.deferral is not None:
             pose = self.info.deferral.apply(pose, out["reference"], std)

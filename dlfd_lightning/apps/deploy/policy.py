@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from dlfd_lightning.apps.deploy.checks import checked_output
 from dlfd_lightning.apps.deploy.stream import Action, Measurement, StreamingPolicy, Window, calibration_of
 from dlfd_lightning.core import constants as K
 from dlfd_lightning.core.errors import CheckpointError
@@ -128,18 +129,24 @@ class Policy(StreamingPolicy):
     def _encode(self, frames: np.ndarray) -> np.ndarray:
         """(V, C, H, W) uint8 frames -> (V, F) float32 features, or the frames for a task without an encoder."""
         if self.encoder is not None:
-            return self.encoder.encode_views(frames, list(self.spec.views))  # (V, F)
+            features = self.encoder.encode_views(frames, list(self.spec.views))  # (V, F)
+            checked_output("the frozen frame encoder", self.sample, features=features)
+            return features
         if self._frame_encoder is None:
             return frames
         with torch.no_grad():
-            features = self._frame_encoder(torch.from_numpy(frames)[None, None])  # (1, 1, V * F)
-        return features[0, 0].unflatten(-1, (self.spec.num_views, -1)).numpy()  # (V, F)
+            own = self._frame_encoder(torch.from_numpy(frames)[None, None])  # (1, 1, V * F)
+        features = own[0, 0].unflatten(-1, (self.spec.num_views, -1)).numpy()  # (V, F)
+        checked_output(f"the frame encoder of {type(self.task).__name__}", self.sample, features=features)
+        return features
 
     def _predict(self, window: Window) -> tuple[np.ndarray, np.ndarray | None]:
         with torch.no_grad():
             out = self.task.predict_step(self.batch(window), 0)
-        std = out.get(K.PRED_STD)
-        return out[K.PRED_POSE][0].numpy(), None if std is None else std[0].numpy()  # (H, 7), (H, 7)
+        band = out.get(K.PRED_STD)  # (1, H, 7) or None
+        pose, std = out[K.PRED_POSE][0].numpy(), None if band is None else band[0].numpy()  # (H, 7) each
+        checked_output(f"{type(self.task).__name__}.predict_step", window.time, pose=pose, std=std)
+        return pose, std
 
     def batch(self, window: Window) -> dict[str, torch.Tensor]:
         """A batch of the one window, laid out as :class:`~dlfd_lightning.data.windows.WindowDataset` serves it."""

@@ -1,13 +1,15 @@
 """The control loop's side of a policy, without torch: what it is handed, what it answers, and the trial so far.
 
-:class:`StreamingPolicy` keeps a trial's kinematics and each sample's model input, builds the window that ends
-at the newest sample exactly as :class:`~dlfd_lightning.data.windows.WindowDataset` lays it out (with
-:func:`~dlfd_lightning.data.state.robot_state` on the window's rows alone, so a step costs the same at every
-sample), and applies the model's online rule (:mod:`~dlfd_lightning.evaluation.online`: the gate, the
-adaptation) on the trial's own record. What runs the model is a subclass's: the PyTorch
-:class:`~dlfd_lightning.apps.deploy.policy.Policy`, or the onnxruntime
-:class:`~dlfd_lightning.apps.deploy.onnx_policy.OnnxPolicy` of an exported model. This module imports numpy and
-OpenCV only, so a deployment without torch can import it.
+:class:`StreamingPolicy` checks each sample before it touches the trial (:mod:`~dlfd_lightning.apps.deploy.checks`:
+a sample with a NaN, a dropped frame, a jump is refused whole, naming what is wrong), keeps the trial's kinematics
+and each sample's model input (:class:`~dlfd_lightning.apps.deploy.history.TrialHistory`), builds the window that
+ends at the newest sample exactly as :class:`~dlfd_lightning.data.windows.WindowDataset` lays it out (each
+sample's :func:`~dlfd_lightning.data.state.robot_state` row built once, so a step costs the same at every sample),
+and applies the model's online rule (:mod:`~dlfd_lightning.evaluation.online`: the gate, the adaptation) on the
+trial's own record. After a refused sample :meth:`StreamingPolicy.skip` answers in its place and keeps the
+timeline. What runs the model is a subclass's: the PyTorch :class:`~dlfd_lightning.apps.deploy.policy.Policy`, or
+the onnxruntime :class:`~dlfd_lightning.apps.deploy.onnx_policy.OnnxPolicy` of an exported model. This module
+imports numpy and OpenCV only, so a deployment without torch can import it.
 """
 
 from __future__ import annotations
@@ -15,18 +17,28 @@ from __future__ import annotations
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
-from dlfd_lightning.core.constants import QUAT_SLICE
+from dlfd_lightning.apps.deploy.checks import (
+    GO_ON,
+    MAX_STEP_MM,
+    NonFiniteOutput,
+    RefusedSample,
+    StepError,
+    checked_frame,
+    checked_measurement,
+    refuse,
+)
+from dlfd_lightning.apps.deploy.history import TrialHistory
+from dlfd_lightning.core.constants import POS_SLICE, QUAT_SLICE
 from dlfd_lightning.core.errors import DatasetError
 from dlfd_lightning.core.spec import DataSpec
 from dlfd_lightning.data.frames import FrameSpec, preprocess_frame
-from dlfd_lightning.data.poses import align_quaternions
 from dlfd_lightning.data.sources import open_source
-from dlfd_lightning.data.state import last_commands, robot_state
 from dlfd_lightning.evaluation.online import OnlineRule
+
+__all__ = ["Action", "Measurement", "NonFiniteOutput", "RefusedSample", "StepError", "StreamingPolicy", "Window"]
 
 
 @dataclass(frozen=True)
@@ -38,7 +50,8 @@ class Measurement:
         arm2_joints: (6,) Arm 2's joints.
         arm1_pose: (7,) Arm 1's measured pose (field c).
         arm1_joints: (6,) Arm 1's joints.
-        last_command: (7,) the command sent to Arm 2 at t-1 (field f of t-1); None at a trial's first sample.
+        last_command: (7,) the command sent to Arm 2 at t-1 (field f of t-1); None at a trial's first sample
+            (where one given is checked, then left out: the training windows take f[-1] as the pose d[0]).
     """
 
     arm2_pose: np.ndarray
@@ -56,10 +69,13 @@ class Action:
         pose: (H, 7) the next H commanded poses of Arm 2 (f[t] .. f[t+H-1]).
         std: (H, 7) their std (pose units; calibrated if the model's band is), or None for a model
             without a band.
+        stale: 0 for an answer from this sample; k for :meth:`StreamingPolicy.skip`'s, the forecast made k
+            samples ago, shifted (the controller decides how stale an answer it still sends).
     """
 
     pose: np.ndarray
     std: np.ndarray | None
+    stale: int = 0
 
 
 @dataclass(frozen=True)
@@ -74,6 +90,8 @@ class Window:
         previous_pose: (7,) float64 Arm 2's pose at t-1 (at t at a trial's first sample).
         last_command: (7,) float64 the command sent at t-1 (the pose at t at a trial's first sample).
         time: t.
+        carried: (N,) bool, True where a step's sample was refused and :meth:`StreamingPolicy.skip` carried the
+            sample before it forward.
     """
 
     inputs: np.ndarray
@@ -83,35 +101,7 @@ class Window:
     previous_pose: np.ndarray
     last_command: np.ndarray
     time: int
-
-
-class Kinematics:
-    """The trial's kinematics so far as (T, k) arrays, the columns :func:`robot_state` reads from a trial.
-
-    Rows are appended into arrays that double when full, so a step costs the same at every sample of a trial
-    (amortised) and reading the columns copies nothing: they are views of the filled rows.
-    """
-
-    NAMES = ("arm2_pose", "arm2_joints", "arm1_pose", "arm1_joints", "arm2_next")
-
-    def __init__(self) -> None:
-        self.length = 0
-        self._arrays: dict[str, np.ndarray] = {}
-
-    def append(self, **rows: np.ndarray) -> None:
-        """Add one sample's row of every column."""
-        if not self._arrays:
-            self._arrays = {name: np.empty((64, len(rows[name]))) for name in self.NAMES}
-        if self.length == len(self._arrays["arm2_pose"]):  # full: double, so appends stay O(1) amortised
-            self._arrays = {name: np.concatenate([a, np.empty_like(a)]) for name, a in self._arrays.items()}
-        for name in self.NAMES:
-            self._arrays[name][self.length] = rows[name]
-        self.length += 1
-
-    def __getattr__(self, name: str) -> np.ndarray:
-        if name in Kinematics.NAMES:
-            return self._arrays[name][: self.length]  # (T, k), a view
-        raise AttributeError(name)
+    carried: np.ndarray | None = None
 
 
 def calibration_of(spec: DataSpec, calibration: np.ndarray | None, root: str | Path | None, caller: str) -> np.ndarray:
@@ -137,23 +127,58 @@ def last_command_baseline(window: Window, horizon: int) -> np.ndarray:
     without torch.
     """
     step = window.current_pose - window.previous_pose  # (7,)
-    pose = window.last_command[None] + np.arange(1, horizon + 1)[:, None] * step[None]  # (H, 7)
-    pose[:, QUAT_SLICE] /= np.linalg.norm(pose[:, QUAT_SLICE], axis=-1, keepdims=True)  # unit quaternions
+    pose = window.last_command + np.arange(1.0, horizon + 1)[:, None] * step  # (H, 7)
+    quat = pose[:, QUAT_SLICE]
+    quat /= np.sqrt((quat * quat).sum(-1, keepdims=True))  # unit quaternions
     return pose
+
+
+def shifted(action: Action) -> Action:
+    """The answer one sample later from the same forecast: step h + 1 becomes step h, the last one extrapolated.
+
+    The last step's position moves on by the forecast's own last step and keeps its rotation; its std grows as
+    the forecast's does from the step before (never shrinks).
+    """
+    pose = np.concatenate([action.pose[1:], action.pose[-1:]])  # (H, 7)
+    std = None if action.std is None else np.concatenate([action.std[1:], action.std[-1:]])
+    if len(pose) > 1:
+        pose[-1, POS_SLICE] = 2.0 * action.pose[-1, POS_SLICE] - action.pose[-2, POS_SLICE]
+        if std is not None and action.std is not None:
+            std[-1] = np.maximum(action.std[-1], 2.0 * action.std[-1] - action.std[-2])
+    return Action(pose, std, action.stale + 1)
+
+
+def _hemisphere(pose: np.ndarray, reference: np.ndarray) -> np.ndarray:
+    """``pose`` with its quaternion in ``reference``'s hemisphere (a copy when flipped; q and -q are one rotation)."""
+    if pose[:4] @ reference[:4] >= 0:
+        return pose
+    flipped = pose.copy()
+    flipped[:4] *= -1
+    return flipped
 
 
 class StreamingPolicy:
     """A model run one sample at a time: the trial's history, its windows, its online rule; subclasses run the model.
 
     A subclass gives :meth:`_encode` (the sample's (V, C, H, W) uint8 frames -> what a window step holds) and
-    :meth:`_predict` (a :class:`Window` -> the (H, 7) poses and their (H, 7) std or None).
+    :meth:`_predict` (a :class:`Window` -> the (H, 7) poses and their (H, 7) std or None), each raising
+    :class:`NonFiniteOutput` (:func:`~dlfd_lightning.apps.deploy.checks.checked_output`) rather than answering a
+    value that is not finite.
+
+    A step is all or nothing: a sample that is refused (:class:`RefusedSample`), or whose model or rule answers a
+    value that is not finite (:class:`NonFiniteOutput`), leaves the trial's history and its online rule's record
+    exactly as they were; :meth:`skip` then answers in its place (docs/deployment.md, "When a sample is bad").
 
     Args:
         spec: the data the model was trained on (views, window, horizon, image size, state fields).
         calibration: (V, C) calibration of the model's views, in its order (a data source's ``calibration``).
         online: the :class:`~dlfd_lightning.evaluation.online.OnlineRule` of the model's horizon, run on each
             trial's own record as its commands are sent: the gate toward ``last_command``, the adaptation of the
-            correction (the std is the model's, unchanged); None or kind ``none``: the model's poses as they are.
+            correction, the band re-scaled; None or kind ``none``: the model's poses as they are.
+
+    Attributes:
+        max_step_mm: the farthest an arm's position may move between samples, and the last command may lie from
+            Arm 2's position (:data:`~dlfd_lightning.apps.deploy.checks.MAX_STEP_MM`; ``inf`` turns the check off).
 
     Raises:
         DatasetError: For a calibration of the wrong shape.
@@ -172,13 +197,19 @@ class StreamingPolicy:
         self.calibration = np.ascontiguousarray(calibration, dtype=np.float32)[None]  # (1, V, C)
         self.frame_spec = FrameSpec(spec.image_size, grayscale=spec.in_chans == 1)
         self.online = online if online is not None and online.kind != "none" else None
+        self.max_step_mm = MAX_STEP_MM
         self.reset()
 
     def reset(self) -> None:
         """Forget the trial: the next :meth:`step` is a trial's first sample."""
-        self._kinematics = Kinematics()
-        self._inputs: list[Any] = []  # per sample, what _encode returned
+        self._history = TrialHistory(self.spec.state_fields)
         self._record = self.online.record() if self.online is not None else None
+        self._last: Action | None = None
+
+    @property
+    def sample(self) -> int:
+        """The index in the trial of the next sample :meth:`step` or :meth:`skip` takes."""
+        return self._history.length
 
     def step(self, frames: Mapping[str, np.ndarray], measured: Measurement) -> Action:
         """Take sample t's frames and measurement; return the next H commanded poses.
@@ -189,57 +220,72 @@ class StreamingPolicy:
             measured: the sample's kinematics and the command sent at the previous sample.
 
         Raises:
-            DatasetError: For a missing view or a frame of the wrong shape or type, or a missing last command.
+            RefusedSample: For a missing view or frame, a frame of the wrong shape or type, a field that is missing,
+                misshapen or not finite, a quaternion that is not a unit one, or a position that jumps (see
+                :attr:`max_step_mm`); nothing of the sample is kept.
+            NonFiniteOutput: Where the model or its online rule answers a value that is not finite; nothing of the
+                sample is kept.
         """
-        kinematics = self._kinematics
+        history = self._history
+        t = history.length
+        previous = {"arm2_pose": history.arm2_pose[t - 1], "arm1_pose": history.arm1_pose[t - 1]} if t else None
+        values = checked_measurement(measured, t, previous, self.max_step_mm)
         inputs = self._encode(self.model_frames(frames))  # checked and computed first: a bad step leaves nothing
-        pose = np.asarray(measured.arm2_pose, dtype=np.float64)
-        arm1 = np.asarray(measured.arm1_pose, dtype=np.float64)
-        if kinematics.length:
-            if measured.last_command is None:
-                raise DatasetError("Measurement.last_command is None after a trial's first sample: give f[t-1]")
+        pose, arm1, sent = values["arm2_pose"], values["arm1_pose"], values.get("last_command")
+        if previous is not None and sent is not None:
             # the reader's rule: a trial's quaternions stay in one hemisphere (q and -q are one rotation, and a
             # robot's API may send either), so the state's differences never see a sign jump
-            pose = align_quaternions(pose[None], kinematics.arm2_pose[-1][None])[0]
-            arm1 = align_quaternions(arm1[None], kinematics.arm1_pose[-1][None])[0]
-            sent = align_quaternions(np.asarray(measured.last_command, dtype=np.float64)[None], pose[None])[0]
-            kinematics.arm2_next[-1] = sent  # the command of t-1, now known
-            if self._record is not None:
-                self._record.command_sent(sent)  # the label of earlier forecasts, now known
-        kinematics.append(
-            arm2_pose=pose,
-            arm2_joints=np.asarray(measured.arm2_joints, dtype=np.float64),
-            arm1_pose=arm1,
-            arm1_joints=np.asarray(measured.arm1_joints, dtype=np.float64),
-            arm2_next=pose,  # placeholder for f[t]: never read for sample t
-        )
-        self._inputs.append(inputs)
-        window = self.window()
-        pose, std = self._predict(window)
+            pose = _hemisphere(pose, previous["arm2_pose"])
+            arm1 = _hemisphere(arm1, previous["arm1_pose"])
+            sent = _hemisphere(sent, pose)
+        rows = {"arm2_pose": pose, "arm2_joints": values["arm2_joints"], "arm1_pose": arm1}
+        rows["arm1_joints"] = values["arm1_joints"]
+        return self._advance(rows, sent if t else None, inputs)
+
+    def skip(self) -> Action:
+        """Go on after a refused sample (or one that never came): the last kept sample carried forward.
+
+        The trial gains sample t as a copy of sample t-1 (its kinematics and model input, marked
+        :attr:`Window.carried`; the unknown command ``f[t-1]`` taken as the last one known), so the timeline
+        stays the recording's; the online rule's record learns nothing from it. The answer is the last answer's
+        forecast shifted by one sample (:func:`shifted`; :attr:`Action.stale` counts the samples since the
+        model last ran); the model does not run.
+
+        Raises:
+            DatasetError: At a trial's first sample, where there is no answer to carry forward (the next
+                sample that is kept starts the trial).
+        """
+        history, last = self._history, self._last
+        t = history.length
+        if last is None:
+            raise DatasetError(
+                f"sample {t}: skip() at a trial's first sample has no answer to carry forward; hold the arm: the "
+                "next sample that step() keeps starts the trial"
+            )
+        known = history.arm2_next[t - 2] if t >= 2 else history.arm2_pose[0]  # f[t-2], the last command known
+        history.append(history.rows(t - 1), known.copy(), history.inputs(t - 1), carried=True)
         if self._record is not None:
-            pose, std = self._record.adjust(pose, last_command_baseline(window, self.spec.horizon), std)
-        return Action(pose, std)
+            self._record.skip()
+        self._last = shifted(last)
+        return self._last
 
     def model_frames(self, frames: Mapping[str, np.ndarray]) -> np.ndarray:
         """View -> camera image or model-sized frame: the sample's (V, C, H, W) uint8 frames, in the model's order.
 
         Raises:
-            DatasetError: For a missing view, or a frame of the wrong shape or type.
+            RefusedSample: For a missing view, or a frame that is missing, empty, or of the wrong shape or type.
         """
+        t = self._history.length
+        if not isinstance(frames, Mapping):
+            raise refuse(t, "frames", f"must map each view to its frame, got {type(frames).__name__}")
         missing = [v for v in self.spec.views if v not in frames]
         if missing:
-            raise DatasetError(f"frames lack the views {missing}; the model reads {list(self.spec.views)}")
+            raise refuse(t, "frames", f"lack the views {missing}; the model reads {list(self.spec.views)}")
         shape = (self.spec.in_chans, *self.spec.image_size)
         per_view = []
         for view in self.spec.views:
-            frame = np.asarray(frames[view])
-            if frame.dtype != np.uint8:
-                raise DatasetError(f"frame of view {view!r} must be uint8, got {frame.dtype}")
+            frame = checked_frame(frames[view], view, t, shape)
             if frame.shape != shape:
-                if frame.ndim != 3 or frame.shape[2] != 3:
-                    raise DatasetError(
-                        f"frame of view {view!r} must be a (H0, W0, 3) BGR image or a {shape} frame, got {frame.shape}"
-                    )
                 small = np.empty(shape, dtype=np.uint8)
                 preprocess_frame(frame, self.frame_spec, small)
                 frame = small
@@ -248,21 +294,52 @@ class StreamingPolicy:
 
     def window(self) -> Window:
         """The window that ends at the newest sample."""
-        columns: Any = self._kinematics
-        t = columns.length - 1
-        steps = np.arange(t - self.spec.window + 1, t + 1)  # (N,)
-        pad = steps < 0
-        steps = np.maximum(steps, 0)  # the first sample repeated where the window starts before the trial
-        current = columns.arm2_pose  # (T, 7), a view
+        history = self._history
+        t = history.length - 1
+        inputs, state, pad, carried = history.window(self.spec.window)
+        pose = history.arm2_pose  # (T, 7), a view
         return Window(
-            inputs=np.stack([self._inputs[s] for s in steps]),  # (N, V, ...)
-            state=robot_state(columns, self.spec.state_fields, rows=steps).astype(np.float32),  # (N, D)
+            inputs=inputs,  # (N, V, ...)
+            state=state,  # (N, D)
             pad=pad,
-            current_pose=current[t],
-            previous_pose=current[max(t - 1, 0)],
-            last_command=last_commands(current, columns.arm2_next, rows=np.array([t]))[0],  # f[t-1]; d[0] at 0
+            current_pose=pose[t],
+            previous_pose=pose[max(t - 1, 0)],
+            last_command=history.arm2_next[t - 1] if t else pose[0],  # f[t-1]; d[0] at a trial's first sample
             time=t,
+            carried=carried,
         )
+
+    def _advance(self, rows: dict[str, np.ndarray], sent: np.ndarray | None, inputs: np.ndarray) -> Action:
+        """Keep sample t and answer; on any error the sample is forgotten again (the record never took it)."""
+        history = self._history
+        history.append(rows, sent, inputs)
+        try:
+            self._check_state(history.length - 1)
+            window = self.window()
+            pose, std = self._predict(window)
+            if self._record is not None:
+                try:
+                    pose, std = self._record.step(sent, pose, last_command_baseline(window, self.spec.horizon), std)
+                except DatasetError as err:  # the record refuses a value that is not finite, keeping its state
+                    raise NonFiniteOutput(f"{err}; {GO_ON}", window.time, "online rule") from err
+        except BaseException:
+            history.pop()
+            raise
+        self._last = Action(pose, std)
+        return self._last
+
+    def _check_state(self, t: int) -> None:
+        """Refuse sample t where its float32 state row is not finite: a finite float64 value past float32's range."""
+        row = self._history.state(t)  # (D,)
+        if np.isfinite(row.sum()):
+            return
+        bad, start = int(np.flatnonzero(~np.isfinite(row))[0]), 0
+        for name, size in self.spec.state_fields:
+            if bad < start + size:
+                raise refuse(
+                    t, f"the robot state's {name}[{bad - start}]", "overflows float32 (the model's input type)"
+                )
+            start += size
 
     # What a subclass gives -----------------------------------------------------------------------------------
     def _encode(self, frames: np.ndarray) -> np.ndarray:

@@ -8,7 +8,7 @@ from typing import Any, cast
 import numpy as np
 import pytest
 import torch
-from helpers import ONE_SHORT_EPOCH, QUICKSTART, cli_args, make_datamodule
+from helpers import ONE_SHORT_EPOCH, cli_args, make_datamodule
 from policy_helpers import stream_trial
 
 from dlfd_lightning.apps.deploy.policy import Measurement, Policy
@@ -27,22 +27,13 @@ from dlfd_lightning.tasks.base import PoseTask
 
 REPO = Path(__file__).resolve().parents[3]
 KF_RMLP = str(REPO / "configs" / "synthetic" / "kf_rmlp.yaml")
-# a window of 3, 2 future commands and every kind of state field: what the policy must rebuild step by step
-DATA = ("--data.windows.window", "3", "--data.windows.horizon", "2")
-DATA += ("--data.state.command_history", "2", "--data.state.include_velocity", "true")
-PROGRESS = ("--data.state.include_progress", "true", "--data.state.include_arm1", "true")
 
 
 @pytest.fixture(scope="module")
-def cnn(tiny_root: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
-    """A short quickstart fit with a window, a horizon and a full state. Returns (its last.ckpt, work dir)."""
-    work = tmp_path_factory.mktemp("policy")
-    main(
-        cli_args(
-            "fit", QUICKSTART, tiny_root, work, "cnn", *DATA, *PROGRESS, *ONE_SHORT_EPOCH, "--test_after_fit", "false"
-        )
-    )
-    return next((work / "cnn").rglob("last.ckpt")), work
+def cnn(windowed_cnn_ckpt: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    """The session's fit with a window of 3, a horizon of 2 and a full state (conftest's ``windowed_cnn_ckpt``).
+    Returns (its last.ckpt, a work dir for this file's caches)."""
+    return windowed_cnn_ckpt, tmp_path_factory.mktemp("policy")
 
 
 def _trial_windows(dm: DLfDDataModule, number: int) -> dict[str, torch.Tensor]:
@@ -97,11 +88,12 @@ def test_a_cnn_policy_streams_the_batch_predictions(cnn: tuple[Path, Path], tiny
     np.testing.assert_array_equal(again, poses)
 
 
-def test_a_step_builds_the_state_of_its_window_alone(
+def test_a_step_builds_the_state_of_its_own_sample_alone(
     cnn: tuple[Path, Path], tiny_root: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    """The step's cost does not grow with the trial: robot_state reads the window's rows, whatever t is."""
-    import dlfd_lightning.apps.deploy.stream as stream_module
+    """The step's cost does not grow with the trial: robot_state builds the new sample's row, whatever t is (the
+    window's other rows were built when their samples came; the equality with batch predict holds them)."""
+    import dlfd_lightning.apps.deploy.history as stream_module
 
     calls: list[int] = []  # the rows of each call; -1 for the whole trial
     real = stream_module.robot_state
@@ -113,7 +105,7 @@ def test_a_step_builds_the_state_of_its_window_alone(
     monkeypatch.setattr(stream_module, "robot_state", counting)
     policy = Policy.from_checkpoint(cnn[0], root=tiny_root)
     poses, _ = stream_trial(policy, read_trial(tiny_root, 4, ["p1_left", "p2_left"]))
-    assert calls == [policy.spec.window] * len(poses)
+    assert calls == [1] * len(poses)
 
 
 RULES = {
