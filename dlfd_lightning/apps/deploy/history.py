@@ -69,7 +69,9 @@ class TrialHistory:
         self._inputs[t] = inputs
         self._carried[t] = carried
         self.length = t + 1
-        self._states[t] = robot_state(cast(Any, self), self.state_fields, rows=np.array([t]))[0]  # (D,)
+        state = robot_state(cast(Any, self), self.state_fields, rows=np.array([t]))[0]  # (D,) float64
+        with np.errstate(over="ignore"):  # a value past float32's range becomes inf, which the policy refuses
+            self._states[t] = state
 
     def pop(self) -> None:
         """Forget the sample the last :meth:`append` kept (once): the history is as it was before it."""

@@ -101,7 +101,7 @@ class Window:
     previous_pose: np.ndarray
     last_command: np.ndarray
     time: int
-    carried: np.ndarray | None = None
+    carried: np.ndarray
 
 
 def calibration_of(spec: DataSpec, calibration: np.ndarray | None, root: str | Path | None, caller: str) -> np.ndarray:
