@@ -61,7 +61,7 @@ def good(shipped: dict[str, Any], t: int) -> tuple[dict[str, np.ndarray], Measur
         trial.arm2_pose[t], trial.arm2_joints[t], trial.arm1_pose[t], trial.arm1_joints[t],
         trial.arm2_next[t - 1] if t > 0 else None,
     )  # fmt: skip
-    return {view: shipped["frames"][view][t] for view in VIEWS}, measured
+    return {view: frames[t] for view, frames in shipped["frames"].items()}, measured
 
 
 def _set(measured: Measurement, field: str, index: Any, value: float) -> Measurement:
@@ -70,48 +70,54 @@ def _set(measured: Measurement, field: str, index: Any, value: float) -> Measure
     return dataclasses.replace(measured, **{field: array})
 
 
-Fault = Callable[[dict[str, Any], Measurement], tuple[dict[str, Any], Measurement]]
+Fault = Callable[[dict[str, Any], Measurement, str], tuple[dict[str, Any], Measurement]]
 FAULTS: dict[str, tuple[Fault, str]] = {
-    # what the controller may be handed at one sample, and the start of what the refusal says
+    # what the controller may be handed at one sample (v: the model's last view), and what the refusal says
     "nan in Arm 2's position": (
-        lambda f, m: (f, _set(m, "arm2_pose", 5, np.nan)),
+        lambda f, m, v: (f, _set(m, "arm2_pose", 5, np.nan)),
         r"Measurement\.arm2_pose\[5\] \(y \(mm\)\) is nan",
     ),
     "inf in Arm 2's position": (
-        lambda f, m: (f, _set(m, "arm2_pose", 4, np.inf)),
+        lambda f, m, v: (f, _set(m, "arm2_pose", 4, np.inf)),
         r"arm2_pose\[4\] \(x \(mm\)\) is inf",
     ),
-    "nan in the last command": (lambda f, m: (f, _set(m, "last_command", 6, np.nan)), r"last_command\[6\] .* is nan"),
-    "nan in a joint of Arm 1": (lambda f, m: (f, _set(m, "arm1_joints", 2, np.nan)), r"arm1_joints\[2\] is nan"),
-    "-inf in a quaternion": (lambda f, m: (f, _set(m, "arm1_pose", 0, -np.inf)), r"arm1_pose\[0\] .* is -inf"),
+    "nan in the last command": (
+        lambda f, m, v: (f, _set(m, "last_command", 6, np.nan)),
+        r"last_command\[6\] .* is nan",
+    ),
+    "nan in a joint of Arm 1": (lambda f, m, v: (f, _set(m, "arm1_joints", 2, np.nan)), r"arm1_joints\[2\] is nan"),
+    "-inf in a quaternion": (lambda f, m, v: (f, _set(m, "arm1_pose", 0, -np.inf)), r"arm1_pose\[0\] .* is -inf"),
     "a zero quaternion": (
-        lambda f, m: (f, _set(m, "arm2_pose", slice(0, 4), 0.0)),
+        lambda f, m, v: (f, _set(m, "arm2_pose", slice(0, 4), 0.0)),
         r"arm2_pose\[:4\] is no unit quaternion \(norm 0\)",
     ),
     "a pose that jumps": (
-        lambda f, m: (f, _set(m, "arm2_pose", 4, m.arm2_pose[4] + 50.0)),
+        lambda f, m, v: (f, _set(m, "arm2_pose", 4, m.arm2_pose[4] + 50.0)),
         r"arm2_pose\[4:\] lies 50 mm since the last",
     ),
     "a command that jumps": (
-        lambda f, m: (f, _set(m, "last_command", 6, m.last_command[6] - 40.0)),  # type: ignore[index]
+        lambda f, m, v: (f, _set(m, "last_command", 6, m.last_command[6] - 40.0)),  # type: ignore[index]
         r"last_command\[4:\] lies 40 mm from Arm 2's measured position",
     ),
-    "a command missing": (lambda f, m: (f, dataclasses.replace(m, last_command=None)), r"last_command is None after"),
-    "a joint past float32": (
-        lambda f, m: (f, _set(m, "arm2_joints", 1, 1e300)),
+    "a command missing": (
+        lambda f, m, v: (f, dataclasses.replace(m, last_command=None)),
+        r"last_command is None after",
+    ),
+    "a joint past float32": (  # refused where the model reads the joints (a model that does not is unmoved)
+        lambda f, m, v: (f, _set(m, "arm2_joints", 1, 1e300)),
         r"the robot state's arm2_joints\[1\] overflows float32",
     ),
-    "a dropped frame": (lambda f, m: ({**f, "p2_left": None}, m), r"frame of view 'p2_left' is missing \(None\)"),
+    "a dropped frame": (lambda f, m, v: ({**f, v: None}, m), r"frame of view '{view}' is missing \(None\)"),
     "an empty frame": (
-        lambda f, m: ({**f, "p1_left": np.zeros((0, 0, 3), np.uint8)}, m),
-        r"view 'p1_left' is empty \(shape \(0, 0, 3\)\)",
+        lambda f, m, v: ({**f, v: np.zeros((0, 0, 3), np.uint8)}, m),
+        r"view '{view}' is empty \(shape \(0, 0, 3\)\)",
     ),
-    "a frame of floats": (
-        lambda f, m: ({**f, "p1_left": f["p1_left"].astype(np.float32)}, m),
-        "must be uint8, got float32",
+    "a frame of floats": (lambda f, m, v: ({**f, v: f[v].astype(np.float32)}, m), "must be uint8, got float32"),
+    "a grey frame": (lambda f, m, v: ({**f, v: f[v][..., 0]}, m), r"BGR image or a \(3, \d+, \d+\) frame"),
+    "a view absent": (
+        lambda f, m, v: ({k: x for k, x in f.items() if k != v}, m),
+        r"frames lack the views \['{view}'\]",
     ),
-    "a grey frame": (lambda f, m: ({**f, "p1_left": f["p1_left"][..., 0]}, m), r"BGR image or a \(3, 24, 32\) frame"),
-    "a view absent": (lambda f, m: ({"p1_left": f["p1_left"]}, m), r"frames lack the views \['p2_left'\]"),
 }
 
 
@@ -126,8 +132,9 @@ def stream(
         frames, measured = good(shipped, t)
         if t == T0 and fault is not None:
             change, message = FAULTS[fault]
-            with pytest.raises(RefusedSample, match=rf"^sample {T0}: .*{message}") as refused:
-                policy.step(*change(frames, measured))
+            view = policy.spec.views[-1]
+            with pytest.raises(RefusedSample, match=rf"^sample {T0}: .*{message.format(view=view)}") as refused:
+                policy.step(*change(frames, measured, view))
             assert refused.value.sample == T0 and policy.sample == T0  # named, and nothing of it kept
             if go_on == "skip":
                 action = policy.skip()
@@ -236,7 +243,7 @@ def test_random_fault_sequences_never_reach_the_answer(
     for t, event in enumerate(events):
         frames, measured = good(shipped, t)
         if event in FAULTS and (t > 0 or "command" not in event):  # at t = 0 no command was sent yet
-            frames, measured = FAULTS[event][0](frames, measured)
+            frames, measured = FAULTS[event][0](frames, measured, VIEWS[-1])
         try:
             if event == "skip":  # the controller had no sample at all
                 action = policy.skip()
@@ -250,3 +257,62 @@ def test_random_fault_sequences_never_reach_the_answer(
             assert policy.sample == 0 and "first sample" in str(err)
             continue
         assert np.isfinite(action.pose).all()
+
+
+# The recommended entry on a real trial ------------------------------------------------------------------------
+RECOMMENDED, REAL_TRIAL, REAL_T0, REAL_SAMPLES = "dense_ensemble_dlfd_p1", 46, 40, 80
+
+
+@pytest.fixture(scope="module")
+def recommended(real_root: Path, tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+    """The recommended entry (window 25, horizon 25, its band and shipped rule adapt_offset_gate) as the torch
+    and the onnxruntime policy, and trial 46's first samples with their camera frames."""
+    from dlfd_lightning.apps.deploy.policy import load_model
+
+    task, encoder = load_model(f"zoo:{RECOMMENDED}")
+    out = export_onnx(task, tmp_path_factory.mktemp("recommended") / "export", encoder)
+    trial = read_trial(real_root, REAL_TRIAL, ["p1_left"])
+    frames = camera_frames(trial, "p1_left")[:REAL_SAMPLES]
+    return {
+        "torch": Policy.from_pretrained(RECOMMENDED, root=real_root),
+        "onnxruntime": OnnxPolicy.from_export(out, root=real_root),
+        "trial": trial,
+        "frames": {"p1_left": frames},
+    }
+
+
+@pytest.mark.slow  # an export and 17 passes over 80 real samples per backend
+@pytest.mark.parametrize("backend", ["torch", "onnxruntime"])
+def test_the_recommended_entry_goes_on_after_every_fault_of_a_real_trial(
+    recommended: dict[str, Any], backend: str
+) -> None:
+    """Every fault at sample 40 of trial 46: the step is refused by name (or, a joint the model does not read,
+    answered finite), skip() answers finite, every later step is finite, and 30 samples on the shipped answers
+    are within 0.1 mm of the uninterrupted trial's."""
+    policy: StreamingPolicy = recommended[backend]
+    assert policy.online is not None and policy.online.kind == "adapt_offset_gate"
+    shipped = {"trial": recommended["trial"], "frames": recommended["frames"]}
+
+    def run(fault: str | None) -> np.ndarray:
+        policy.reset()
+        poses = []
+        for t in range(REAL_SAMPLES):
+            frames, measured = good(shipped, t)
+            if t == REAL_T0 and fault is not None:
+                frames, measured = FAULTS[fault][0](frames, measured, "p1_left")
+                try:
+                    action = policy.step(frames, measured)
+                except StepError as err:
+                    assert err.sample == REAL_T0, fault
+                    action = policy.skip()
+            else:
+                action = policy.step(frames, measured)
+            assert np.isfinite(action.pose).all() and action.std is not None and np.isfinite(action.std).all()
+            poses.append(action.pose)
+        return np.stack(poses)
+
+    want = run(None)
+    for fault in FAULTS:
+        got = run(fault)
+        later = np.abs(got[REAL_T0 + 30 :, :, 4:] - want[REAL_T0 + 30 :, :, 4:]).max()
+        assert later < 0.1, f"{fault}: {later:.3g} mm from the uninterrupted trial 30 samples on"
