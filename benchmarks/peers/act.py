@@ -1,97 +1,84 @@
-"""LeRobot's ACT against the package's shipped predictor, on the forward folds' held-out trials, scored the same way.
+"""LeRobot's ACT against the package, on every forward fold's held-out trials, each side with what it can use.
 
-What a robot-learning researcher would train instead: ``lerobot-train --policy.type=act`` on the trials
-exported as a LeRobotDataset. For each forward fold of a finished ``cv --scheme forward`` folder, this script
+What a robot-learning researcher would train instead: ``lerobot-train --policy.type=act`` on the trials exported
+as a LeRobotDataset. For each forward fold of a finished ``cv --scheme forward`` folder, this script
 
 1. makes LeRobot's own venv (``--venv``; lerobot 0.4.4 pins torch 2.10, so it stays out of the package's
    environment) unless it is there;
-2. exports the fold's training trials (every trial before its block: the package's training and validation
-   trials, since ACT has no early stopping to feed) and its test block with ``export lerobot``, frames at the
-   package's own input size (62 x 78: 61 rounded up to even for h264), one view (the recipe's ``p1_left``);
-3. trains ACT with LeRobot's own entry point, two inputs:
-   ``act``: LeRobot's defaults, the images plus ``observation.state`` (both arms' poses and joints), absolute
-   commanded poses as the action; ``act_commands``: the strongest fair ACT, the images plus the package's
-   own state (Arm 2's velocity and its last 3 commands' offsets from its pose) with the command's change
-   since the last one as the action, its chunk summed onto the last command sent (the package's own
-   residual form);
-4. predicts the chunk of every test frame from that frame's observation alone (no temporal ensembling over
-   later frames: :mod:`act_predict`, run in the venv);
-5. scores ACT beside the package's shipped predictor and the trivial baselines on the package's own test
-   windows and labels (the cv folder's predictions): per step, the change against ``last_command`` with its
-   paired bootstrap interval over trials, the worst trial, the trials won; training wall time and the
-   policy step's p50 / p99 on 2 threads.
+2. exports the fold's training, validation and test trials (the package's own split: the latest training trials
+   validate) with ``export lerobot``, in each variant's input and action form (:data:`VARIANTS`); every variant
+   sees the package's state over the last 25 samples (1 s) in ``observation.environment_state``, since ACT's
+   ``n_obs_steps`` is 1 and the package's windows are that second;
+3. trains ACT with LeRobot's own entry point for ``--epochs`` epochs (50), a checkpoint every ``--save_every``
+   epochs (5); a killed run resumes from its last checkpoint when the command is run again;
+4. predicts every validation frame's chunk with every checkpoint, and keeps the checkpoint of the lowest mean
+   position error on the validation windows (the package early-stops on the same trials); writes the training
+   loss and the validation error by epoch (``fold-K/VARIANT-curve.csv`` and ``.png``);
+5. scores, on the package's own test windows and labels: ACT's chunks (a chunk of changes summed onto the last
+   command sent ``f[t-1]``: :mod:`dlfd_lightning.apps.lerobot.actions`), LeRobot's temporal ensembling over the
+   chunks of the frames already seen (``+ensemble``), and ACT with the package's shipped online rule chosen on
+   ACT's own validation windows (``+rule``), beside the raw package model (``package_raw``), the shipped
+   predictor (``package``) and the trivial baselines: per step, the change against ``last_command`` with its
+   paired bootstrap interval over trials, the worst trial, the trials won; like against like (raw against raw,
+   ruled against ruled); training wall time and the policy step's p50 / p99 on 2 threads.
 
-CPU budget (the default): 2000 steps of batch 8, ``dim_model`` 256, ``dim_feedforward`` 1024, learning rate
-1e-4 for the transformer and the backbone (LeRobot's 1e-5 assumes an ImageNet backbone, which would download),
-``chunk_size`` = ``n_action_steps`` = 25 (the package's horizon). ``--budget lerobot`` keeps LeRobot's defaults
-(100k steps, dim 512) but the chunk, for a GPU (``--device cuda``). Every stage's output is written atomically
-and skipped when present, and a killed ``lerobot-train`` resumes from its last checkpoint: rerun the same
-command to go on::
+The budget (2 CPU cores, no GPU): batch 64, ``dim_model`` 128, ``dim_feedforward`` 512 (LeRobot's layers and
+VAE otherwise: 2.0 M parameters, ample for 28-value states: the package's head has 22 k), learning rate 1e-4,
+``chunk_size`` = ``n_action_steps`` = 25 (the package's horizon), one thread a run (torch's two threads spin
+against a concurrent run on 2 cores). Every stage's output is written atomically and skipped when present::
 
-    python benchmarks/peers/act.py --root ../shared/d-lfd --folds 2
+    python benchmarks/peers/act.py --root ../shared/d-lfd
 
-``--cv`` (default ``outputs/cv/best_history_ensemble-forward``) is the package's forward cv of ``--recipe``, whose
-fold predictions and shipped rule are scored; when it holds none, the script runs it first (its folds alone),
-so a clean clone needs this one command.
-
-Writes ``OUT/report.md`` (the table), ``OUT/report.json`` and ``OUT/act_error_by_step.png``.
+``--cv`` (default ``outputs/cv/best_history_ensemble-forward``) is the package's forward cv of ``--recipe``; when it
+holds none, the script runs it first (its folds alone). Writes ``OUT/report.md``, ``OUT/report.json``,
+``OUT/act_error_by_step.png`` (the folds pooled) and the same per fold under ``OUT/fold-K/``.
 """
 
 from __future__ import annotations
 
 import argparse
+import csv
 import json
-import os
-import shutil
 import subprocess
 import sys
-import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from act_report import plot_curve, plot_steps, report_lines
+from act_runs import checkpoints, ensure_venv, predict, step_latency, steps_for, train, training_curve, wall_seconds
+from act_score import act_poses, kinematics, mean_error, score, versus
 
-from dlfd_lightning.apps.cv.collect import REFERENCE, WORST_LIMIT, collect
-from dlfd_lightning.apps.cv.config import CrossValidation
+from dlfd_lightning.apps.cv.collect import collect, shipped_rule
+from dlfd_lightning.apps.cv.config import CrossValidation, predictions_path
 from dlfd_lightning.apps.lerobot.export import export_dlfd
-from dlfd_lightning.apps.runs import markdown_table
-from dlfd_lightning.evaluation.out_of_fold import Predictions, bootstrap_ratio, trial_sums
+from dlfd_lightning.core.errors import DatasetError
+from dlfd_lightning.evaluation.online import choose_online_rule
+from dlfd_lightning.evaluation.out_of_fold import Predictions, concatenate
 
-HERE = Path(__file__).resolve().parent
-LEROBOT = "lerobot==0.4.4"
-VARIANTS: Mapping[str, Mapping[str, str]] = {
-    "act": {"state": "robot", "action": "command"},
-    "act_commands": {"state": "commands", "action": "command_change"},
-}
-BUDGETS: Mapping[str, Mapping[str, Any]] = {
-    "cpu": {"steps": 2000, "batch_size": 8, "policy.dim_model": 256, "policy.dim_feedforward": 1024,
-            "policy.optimizer_lr": 1e-4, "policy.optimizer_lr_backbone": 1e-4},
-    "lerobot": {"steps": 100_000, "batch_size": 8},
+VARIANTS: Mapping[str, Mapping[str, Any]] = {
+    # the package's recipe state, the command's change since the last one: the package's own residual form
+    "act_history": {"state": "commands", "action": "command_change", "history": 25, "views": ()},
+    # the same state with Arm 2's displacement since the trial's start, the command relative to the start pose
+    "act_history_start": {"state": "commands_start", "action": "command_from_start", "history": 25, "views": ()},
+    # act_history with the recipe's camera, the frames at the package's size (62 x 78: 61 rounded up for h264)
+    "act_history_images": {"state": "commands", "action": "command_change", "history": 25, "views": ("p1_left",)},
+}  # fmt: skip
+SETTINGS: Mapping[str, Any] = {
+    "batch_size": 64, "policy.dim_model": 128, "policy.dim_feedforward": 512, "policy.optimizer_lr": 1e-4,
+    "policy.optimizer_lr_backbone": 1e-4, "policy.chunk_size": 25, "policy.n_action_steps": 25,
 }  # fmt: skip
 IMAGE_SIZE = (62, 78)
-STEPS = (1, 5, 10, 25)
-BASELINES = ("last_command", "constant_velocity", "persistence")
-OFFLINE = {"HF_HUB_OFFLINE": "1", "HF_DATASETS_OFFLINE": "1", "WANDB_MODE": "disabled"}
-
-
-def ensure_venv(venv: Path) -> Path:
-    """The Python of LeRobot's venv at ``venv``, made with ``pip install lerobot==0.4.4`` unless it is there."""
-    python = venv / "bin" / "python"
-    done = venv / "lerobot-installed"
-    if not done.is_file():
-        print(f"making LeRobot's venv at {venv} ({LEROBOT}: several GB, minutes)", file=sys.stderr)
-        subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True)
-        subprocess.run([str(python), "-m", "pip", "install", "-q", LEROBOT], check=True)
-        done.write_text(LEROBOT + "\n")
-    return python
+PACKAGE_RAW, PACKAGE = "package_raw", "package"
+CV_COMMAND = "python -m dlfd_lightning cv --config {recipe} --data.source.root {root} --scheme forward --out {cv}"
 
 
 def ensure_cv(folder: Path, recipe: Path, root: Path, folds: Sequence[int]) -> None:
     """Run the package's forward cv of ``recipe`` into ``folder`` for ``folds`` unless it holds one (it resumes)."""
     if (folder / "cv.json").is_file():
         return
-    print(f"no forward cv at {folder}: running the package's, folds {list(folds)} (about 40 min a fold on 2 cores)",
+    print(f"no forward cv at {folder}: running the package's, folds {list(folds)} (about 15 min a fold on 2 cores)",
           file=sys.stderr)  # fmt: skip
     only = ",".join(map(str, folds))
     command = [sys.executable, "-m", "dlfd_lightning", "cv", "--config", str(recipe), "--data.source.root",
@@ -114,181 +101,105 @@ def read_cv(folder: Path, fold: int) -> CrossValidation:
     )  # fmt: skip
 
 
-def export(root: Path, trials: Sequence[int], out: Path, variant: str, views: Sequence[str]) -> Path:
-    """The trials as a LeRobotDataset of ``variant``'s state and action (kept when already written)."""
+def package_predictions(cv: CrossValidation, fold: int, command: str) -> tuple[Predictions, Predictions, str]:
+    """The fold's test windows with ``package_raw`` and ``package`` (shipped), its validation windows, the rule.
+
+    Raises:
+        SystemExit: In one line naming the missing file and the command that makes it.
+    """
+    val_path = predictions_path(cv.out, fold, "model", "val")
+    try:
+        test = collect(cv).pred
+        val = Predictions.load(val_path)
+    except (DatasetError, FileNotFoundError) as err:
+        raise SystemExit(f"fold {fold}: the package's cv is not finished ({err}): {command}") from None
+    rule = shipped_rule(cv, fold)
+    shipped = test.poses["shipped"] if "shipped" in test.poses else test.poses["model"]
+    test = test.with_pose(PACKAGE_RAW, test.poses["model"]).with_pose(PACKAGE, shipped)
+    return test, val, rule.kind if rule is not None else "none"
+
+
+def export(root: Path, trials: Sequence[int], out: Path, variant: str) -> Path:
+    """The trials as a LeRobotDataset of ``variant``'s inputs and action (kept when already written)."""
     if not (out / "meta" / "info.json").is_file():
-        export_dlfd(root, out, views=views, trials=trials, image_size=IMAGE_SIZE, **VARIANTS[variant])
+        v = VARIANTS[variant]
+        size = IMAGE_SIZE if v["views"] else None
+        export_dlfd(root, out, views=list(v["views"]), trials=trials, image_size=size, state=v["state"],
+                    action=v["action"], history=v["history"], progress=False)  # fmt: skip
     return out
 
 
-def train(python: Path, dataset: Path, run: Path, budget: Mapping[str, Any], device: str) -> dict[str, Any]:
-    """Train ACT on ``dataset`` into ``run`` with ``lerobot-train``, resuming a killed run; its wall time.
-
-    Returns ``{"seconds", "steps", "seconds_per_step"}``: the time of the run that finished, scaled to every
-    step when it resumed (a killed attempt's time is not known).
-    """
-    record = run.with_suffix(".json")
-    if record.is_file():
-        return dict(json.loads(record.read_text()))
-    last = run / "checkpoints" / "last" / "pretrained_model" / "train_config.json"
-    steps = int(budget["steps"])
-    if last.is_file():
-        done = int(json.loads((last.parent.parent / "training_state" / "training_step.json").read_text())["step"])
-        args = ["--resume=true", f"--config_path={last}"]
-        print(f"resuming {run} from step {done}", file=sys.stderr)
-    else:
-        done = 0
-        if run.exists():  # started but killed before its first checkpoint: lerobot-train wants a new folder
-            shutil.rmtree(run)
-        args = [
-            f"--dataset.repo_id=local/{dataset.name}", f"--dataset.root={dataset}", "--dataset.video_backend=pyav",
-            "--policy.type=act", f"--policy.device={device}", "--policy.push_to_hub=false",
-            "--policy.pretrained_backbone_weights=null", "--policy.chunk_size=25", "--policy.n_action_steps=25",
-            *(f"--{key}={value}" for key, value in budget.items()), f"--save_freq={max(steps // 4, 1)}",
-            "--log_freq=100", "--eval_freq=0", "--num_workers=1", "--wandb.enable=false", f"--output_dir={run}",
-        ]  # fmt: skip
-    start = time.perf_counter()
-    subprocess.run([str(python.parent / "lerobot-train"), *args], check=True, env={**os.environ, **OFFLINE})
-    seconds = time.perf_counter() - start
-    per_step = seconds / max(steps - done, 1)
-    result = {"seconds": per_step * steps, "steps": steps, "seconds_per_step": per_step}
-    record.write_text(json.dumps(result, indent=2) + "\n")
-    return result
+def frames_of(dataset: Path) -> int:
+    """The number of frames of an exported LeRobotDataset."""
+    return int(json.loads((dataset / "meta" / "info.json").read_text())["total_frames"])
 
 
-def predict(python: Path, run: Path, dataset: Path, out: Path) -> Path:
-    """Every frame's chunk of ``dataset`` from the trained policy (kept when already written)."""
-    if not out.is_file():
-        policy = run / "checkpoints" / "last" / "pretrained_model"
-        script = HERE / "act_predict.py"
-        command = [str(python), str(script), f"--policy={policy}", f"--dataset={dataset}", f"--out={out}"]
-        subprocess.run(command, check=True, env={**os.environ, **OFFLINE})
-    return out
+def choose_checkpoint(
+    python: Path, run: Path, val_data: Path, val: Predictions, variant: str, kin: Any, val_trials: Sequence[int]
+) -> tuple[int, list[dict[str, float]]]:
+    """The step of the checkpoint with the lowest validation error, and every checkpoint's (its curve)."""
+    found = checkpoints(run)
+    if not found:
+        raise SystemExit(f"{run}: no checkpoint: rerun this command to train it")
+    outs = [run.parent / f"{variant}-val" / f"{step}.npz" for step in found]
+    predict(python, list(found.values()), val_data, outs)
+    curve = []
+    for step, out in zip(found, outs, strict=True):
+        poses = act_poses(out, val, val_trials, VARIANTS[variant]["action"], kin)
+        curve.append({"step": step, "val_error_mm": mean_error(val.with_pose(variant, poses), variant)})
+    best = min(curve, key=lambda r: r["val_error_mm"])
+    return int(best["step"]), curve
 
 
-def step_latency(python: Path, run: Path, dataset: Path, out: Path) -> dict[str, float]:
-    """ACT's policy step on one frame, p50 / p99 ms on 2 threads (kept when already measured)."""
-    if not out.is_file():
-        policy = run / "checkpoints" / "last" / "pretrained_model"
-        command = [str(python), str(HERE / "act_predict.py"), f"--policy={policy}", f"--dataset={dataset}",
-                   f"--time_out={out}", "--threads=2"]  # fmt: skip
-        subprocess.run(command, check=True, env={**os.environ, **OFFLINE})
-    return dict(json.loads(out.read_text()))
+def write_curve(folder: Path, variant: str, curve: list[dict[str, float]], per_epoch: float, best: int) -> None:
+    """``VARIANT-curve.csv`` (training loss and validation error by epoch) and its PNG."""
+    train_curve = training_curve(folder / f"{variant}-run")
+    rows = [("train_loss", epoch, loss) for epoch, loss in train_curve]
+    rows += [("val_error_mm", r["step"] / per_epoch, r["val_error_mm"]) for r in curve]
+    part = folder / f"{variant}-curve.csv.part"
+    with part.open("w", newline="") as file:
+        writer = csv.writer(file)
+        writer.writerow(["series", "epoch", "value"])
+        writer.writerows((name, f"{epoch:.3f}", f"{value:.6g}") for name, epoch, value in rows)
+    part.replace(folder / f"{variant}-curve.csv")
+    val_points = [(r["step"] / per_epoch, r["val_error_mm"]) for r in curve]
+    plot_curve(train_curve, val_points, best / per_epoch, folder / f"{variant}-curve.png", f"{folder.name}: {variant}")
 
 
-def act_poses(chunks: Path, pred: Predictions, test_trials: Sequence[int], action: str) -> np.ndarray:
-    """(N, H, 7) ACT's poses for the package's windows: window (trial, t) takes frame t's chunk.
-
-    A ``command_change`` chunk is summed onto the window's last command ``f[t-1]``.
-    """
-    with np.load(chunks) as z:
-        episode, frame, chunk = z["episode"], z["frame"], z["chunk"]  # (M,), (M,), (M, H, 7)
-    row = {(int(test_trials[e]), int(f)): i for i, (e, f) in enumerate(zip(episode, frame, strict=True))}
-    missing = [(int(a), int(b)) for a, b in zip(pred.trial, pred.t, strict=True) if (int(a), int(b)) not in row]
-    if missing:
-        raise SystemExit(f"{chunks}: no chunk for {len(missing)} windows, e.g. trial {missing[0][0]} t {missing[0][1]}")
-    picked = chunk[[row[int(a), int(b)] for a, b in zip(pred.trial, pred.t, strict=True)]]
-    horizon = pred.true.shape[1]
-    if picked.shape[1] < horizon:
-        raise SystemExit(f"{chunks}: chunks of {picked.shape[1]} steps; the windows' horizon is {horizon}")
-    picked = picked[:, :horizon]
-    if action == "command_change":
-        return pred.poses[REFERENCE][:, :1] + np.cumsum(picked, axis=1)
-    return picked
-
-
-def score(pred: Predictions, names: Sequence[str]) -> list[dict[str, Any]]:
-    """Per predictor and step: mean error, change against ``last_command``, its interval, worst trial, won."""
-    sums = {}
-    for name in [*names, *BASELINES]:
-        trials, sums[name], counts = trial_sums(pred, name)
-    ref = sums[REFERENCE]
-    records = []
-    for name, total in sums.items():
-        low, high = bootstrap_ratio(total, ref)
-        per_trial = total / ref - 1.0  # (T, H)
-        for step in STEPS:
-            h = step - 1
-            worst = int(np.argmax(per_trial[:, h]))
-            records.append({
-                "predictor": name, "step": step, "error_mm": float(total[:, h].sum() / counts[:, h].sum()),
-                "change": float(total[:, h].sum() / ref[:, h].sum() - 1.0), "ci_low": float(low[h] - 1.0),
-                "ci_high": float(high[h] - 1.0), "worst_change": float(per_trial[worst, h]),
-                "worst_trial": int(trials[worst]), "won": float(np.mean(per_trial[:, h] < 0)),
-            })  # fmt: skip
-    return records
-
-
-def versus(pred: Predictions, package: str, peers: Sequence[str]) -> list[dict[str, Any]]:
-    """Per step: the package's pooled error over the best peer's (its paired interval), and the trials it loses."""
-    trials, ours, _ = trial_sums(pred, package)
-    theirs = {name: trial_sums(pred, name)[1] for name in peers}
-    records = []
-    for step in STEPS:
-        h = step - 1
-        best = min(theirs, key=lambda name: theirs[name][:, h].sum())
-        low, high = bootstrap_ratio(ours, theirs[best])
-        records.append({
-            "step": step, "best_peer": best, "change": float(ours[:, h].sum() / theirs[best][:, h].sum() - 1.0),
-            "ci_low": float(low[h] - 1.0), "ci_high": float(high[h] - 1.0),
-            "peer_wins": [int(t) for t in trials[theirs[best][:, h] < ours[:, h]]],
-        })  # fmt: skip
-    return records
-
-
-def _pct(value: float) -> str:
-    return f"{100 * value:+.1f}%"
-
-
-def report_lines(
-    records: Sequence[Mapping[str, Any]], costs: Mapping[str, Mapping[str, Any]], against: Sequence[Mapping[str, Any]]
-) -> list[str]:
-    """The markdown tables: one line per step and predictor, the package against the best peer, the costs."""
-    rows = []
-    for step in STEPS:
-        for r in (r for r in records if r["step"] == step):
-            worst = f"{_pct(r['worst_change'])} ({r['worst_trial']})"
-            rows.append([
-                str(step), r["predictor"], f"{r['error_mm']:.4g}", _pct(r["change"]),
-                f"{_pct(r['ci_low'])} .. {_pct(r['ci_high'])}", f"**{worst}**" if r["worst_change"] > WORST_LIMIT
-                else worst, f"{100 * r['won']:.0f}%",
-            ])  # fmt: skip
-    header = ["step", "predictor", "error (mm)", "vs last_command", "95% CI (trials)", "worst trial", "trials won"]
-    lines = markdown_table(header, rows)
-    cost_rows = [
-        [name, f"{c['train_s'] / 60:.1f} min" if "train_s" in c else "", c.get("budget", ""),
-         f"{c['p50_ms']:.2f} / {c['p99_ms']:.2f} ms" if "p50_ms" in c else ""]
-        for name, c in costs.items()
-    ]  # fmt: skip
-    versus_rows = [
-        [str(r["step"]), r["best_peer"], _pct(r["change"]), f"{_pct(r['ci_low'])} .. {_pct(r['ci_high'])}",
-         ", ".join(map(str, r["peer_wins"])) or "none"]
-        for r in against
-    ]  # fmt: skip
-    versus_header = ["step", "best peer", "package vs it", "95% CI (trials)", "trials the peer wins"]
-    costs_header = ["predictor", "training wall time", "budget", "step p50 / p99"]
-    return [*lines, "", *markdown_table(versus_header, versus_rows), "", *markdown_table(costs_header, cost_rows)]
-
-
-def plot(records: Sequence[Mapping[str, Any]], path: Path, title: str) -> None:
-    """Mean position error by step of every predictor (PNG)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(6.4, 4.0))
-    for name in dict.fromkeys(r["predictor"] for r in records):
-        mine = [r for r in records if r["predictor"] == name]
-        ax.plot([r["step"] for r in mine], [r["error_mm"] for r in mine], marker="o", label=name)
-    ax.set_xlabel("step ahead (40 ms each)")
-    ax.set_ylabel("mean position error (mm)")
-    ax.set_yscale("log")  # ACT on absolute poses is 100x the others at step 1
-    ax.set_title(title)
-    ax.legend()
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+def run_variant(
+    args: argparse.Namespace, python: Path, fold: int, split: Mapping[str, list[int]], pred: Predictions,
+    val: Predictions, rule_kind: str, variant: str, kin: Any,
+) -> tuple[dict[str, np.ndarray], dict[str, Any]]:  # fmt: skip
+    """One ACT variant on one fold: trained, its checkpoint chosen, its test poses (raw, +ensemble, +rule)."""
+    folder = args.out / f"fold-{fold}"
+    data = {stage: export(args.root, split[f"{stage}_trials"], folder / f"{variant}-{stage}", variant)
+            for stage in ("train", "val", "test")}  # fmt: skip
+    per_epoch = frames_of(data["train"]) / SETTINGS["batch_size"]
+    steps = steps_for(frames_of(data["train"]), args.epochs, SETTINGS["batch_size"])
+    save_every = steps_for(frames_of(data["train"]), args.save_every, SETTINGS["batch_size"])
+    run = folder / f"{variant}-run"
+    if not args.score_only:
+        train(python, data["train"], run, SETTINGS, steps, save_every)
+    best, curve = choose_checkpoint(python, run, data["val"], val, variant, kin, split["val_trials"])
+    write_curve(folder, variant, curve, per_epoch, best)
+    test_chunks = folder / f"{variant}-test" / f"chunks-{best}.npz"
+    predict(python, [checkpoints(run)[best]], data["test"], [test_chunks])
+    action = VARIANTS[variant]["action"]
+    val_chunks = folder / f"{variant}-val" / f"{best}.npz"
+    raw = act_poses(test_chunks, pred, split["test_trials"], action, kin)
+    poses = {variant: raw, f"{variant}+ensemble": act_poses(test_chunks, pred, split["test_trials"], action, kin, True)}
+    if rule_kind != "none":  # the package's rule, chosen on ACT's own validation windows (no band: ACT has none)
+        on_val = Predictions(val.trial, val.t, val.true, val.mask, {**val.poses, variant: act_poses(
+            val_chunks, val, split["val_trials"], action, kin)})  # fmt: skip
+        rule = choose_online_rule(on_val, rule_kind, model=variant)
+        poses[f"{variant}+rule"] = rule.apply(pred.with_pose(variant, raw), variant)
+    latency = step_latency(python, checkpoints(run)[best], data["test"], folder / f"{variant}-latency.json")
+    last = curve[-1]["val_error_mm"]
+    back = curve[max(len(curve) - 3, 0)]["val_error_mm"]  # two checkpoints (10 epochs) before the last
+    cost = {"train_s": wall_seconds(run), "epochs": max(checkpoints(run)) / per_epoch,
+            "best_epoch": best / per_epoch, "val_error_mm": min(r["val_error_mm"] for r in curve),
+            "last_change": last / back - 1.0, **latency}  # fmt: skip
+    return poses, cost
 
 
 def package_training_seconds(cv: CrossValidation, fold: int) -> float:
@@ -299,61 +210,63 @@ def package_training_seconds(cv: CrossValidation, fold: int) -> float:
     return end - start
 
 
+def write_report(folder: Path, title: str, pred: Predictions, names: Sequence[str], costs: Mapping[str, Any]) -> None:
+    """``report.md``, ``report.json`` and ``act_error_by_step.png`` of some windows into ``folder``."""
+    records = score(pred, names)
+    raw_peers = [n for n in names if n.startswith("act") and "+" not in n]
+    ruled_peers = [n for n in names if n.endswith("+rule")] or raw_peers
+    against = [*versus(pred, PACKAGE_RAW, raw_peers), *versus(pred, PACKAGE, ruled_peers)]
+    lines = [f"# {title}", "", *report_lines(records, against, costs)]
+    (folder / "report.md").write_text("\n".join(lines) + "\n")
+    (folder / "report.json").write_text(json.dumps({"records": records, "versus": against, "costs": costs}, indent=2))
+    plot_steps(records, folder / "act_error_by_step.png", title)
+    print("\n".join(lines))
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument(
-        "--cv", type=Path, default=Path("outputs/cv/best_history_ensemble-forward"),
-        help="the package's `cv --scheme forward` folder; run into it first (--recipe) when it holds none",
-    )  # fmt: skip
+    parser.add_argument("--cv", type=Path, default=Path("outputs/cv/best_history_ensemble-forward"),
+                        help="the package's `cv --scheme forward` folder (run into it first when absent)")  # fmt: skip
     parser.add_argument("--recipe", type=Path, default=Path("configs/dlfd/best_history_ensemble.yaml"))
     parser.add_argument("--root", type=Path, required=True, help="the d-lfd root the cv ran on")
-    parser.add_argument("--folds", type=int, nargs="+", default=[2], help="forward folds (0-based; default: 41-50)")
-    parser.add_argument("--variants", nargs="+", choices=list(VARIANTS), default=list(VARIANTS))
-    parser.add_argument("--budget", choices=list(BUDGETS), default="cpu")
-    parser.add_argument("--device", default="cpu")
-    parser.add_argument("--views", nargs="+", default=["p1_left"])
+    parser.add_argument("--folds", type=int, nargs="+", default=[0, 1, 2], help="forward folds (0-based)")
+    parser.add_argument("--variants", nargs="+", choices=list(VARIANTS), default=["act_history"])
+    parser.add_argument("--epochs", type=int, default=50, help="epochs of ACT's training (default 50)")
+    parser.add_argument("--save_every", type=int, default=5, help="epochs between checkpoints (default 5)")
+    parser.add_argument("--score_only", action="store_true", help="score the checkpoints there, train no further")
     parser.add_argument("--venv", type=Path, default=Path("outputs/peers/venv"))
     parser.add_argument("--out", type=Path, default=Path("outputs/peers/act"))
     args = parser.parse_args()
     python = ensure_venv(args.venv)
     ensure_cv(args.cv, args.recipe, args.root, args.folds)
-    args.out.mkdir(parents=True, exist_ok=True)
-    budget = BUDGETS[args.budget]
+    command = CV_COMMAND.format(recipe=args.recipe, root=args.root, cv=args.cv)
+    parts, all_costs = [], {}
     for fold in args.folds:
         cv = read_cv(args.cv, fold)
         split = cv.split(fold)
-        train_trials, test_trials = sorted(split["train_trials"] + split["val_trials"]), split["test_trials"]
-        folder = args.out / f"fold-{fold}"
-        folder.mkdir(exist_ok=True)
-        pred = collect(cv).pred
-        package = "shipped" if "shipped" in pred.poses else "adapted_offset_gated"
-        poses = {"package": pred.poses[package]}
-        costs: dict[str, dict[str, Any]] = {
-            "package": {"train_s": package_training_seconds(cv, fold), "budget": f"the recipe ({package})"}
-        }
+        pred, val, rule_kind = package_predictions(cv, fold, command)
+        kin = kinematics(args.root, sorted({*split["train_trials"], *split["val_trials"], *split["test_trials"]}))
+        costs: dict[str, Any] = {PACKAGE: {"train_s": package_training_seconds(cv, fold)}}
+        poses: dict[str, np.ndarray] = {}
         for variant in args.variants:
-            print(f"fold {fold}: {variant} on trials {train_trials[0]}-{train_trials[-1]}", file=sys.stderr)
-            data = export(args.root, train_trials, folder / f"{variant}-train", variant, args.views)
-            test = export(args.root, test_trials, folder / f"{variant}-test", variant, args.views)
-            run = folder / f"{variant}-run"
-            timing = train(python, data, run, budget, args.device)
-            chunks = predict(python, run, test, folder / f"{variant}-chunks.npz")
-            poses[variant] = act_poses(chunks, pred, test_trials, VARIANTS[variant]["action"])
-            latency = step_latency(python, run, test, folder / f"{variant}-latency.json")
-            costs[variant] = {"train_s": timing["seconds"], "budget": f"{args.budget}: {budget['steps']} steps",
-                              **latency}  # fmt: skip
+            print(f"fold {fold}: {variant}, trained on {split['train_trials'][0]}-{split['train_trials'][-1]}",
+                  file=sys.stderr)  # fmt: skip
+            found, costs[variant] = run_variant(args, python, fold, split, pred, val, rule_kind, variant, kin)
+            poses.update(found)
         scored = Predictions(pred.trial, pred.t, pred.true, pred.mask, {**pred.poses, **poses})
-        records = score(scored, list(poses))
-        against = versus(scored, "package", [v for v in poses if v != "package"])
-        title = f"trials {test_trials[0]}-{test_trials[-1]}, trained on {train_trials[0]}-{train_trials[-1]}"
-        lines = [f"# ACT against the package: forward fold {fold}, {title}", "", *report_lines(records, costs, against)]
-        (folder / "report.md").write_text("\n".join(lines) + "\n")
-        (folder / "report.json").write_text(
-            json.dumps({"records": records, "versus": against, "costs": costs}, indent=2) + "\n"
-        )
-        plot(records, folder / "act_error_by_step.png", title)
-        print("\n".join(lines))
-        print(f"wrote {folder}", file=sys.stderr)
+        names = [PACKAGE_RAW, PACKAGE, *poses]
+        test = split["test_trials"]
+        title = f"ACT against the package: forward fold {fold}, trials {test[0]}-{test[-1]}"
+        write_report(args.out / f"fold-{fold}", title, scored, names, costs)
+        keep = {n: scored.poses[n] for n in [*names, "last_command", "constant_velocity", "persistence"]}
+        parts.append(Predictions(pred.trial, pred.t, pred.true, pred.mask, keep))
+        all_costs[f"fold {fold}"] = costs
+    pooled = concatenate(parts)
+    held = sorted(int(t) for t in np.unique(pooled.trial))
+    title = f"ACT against the package: forward folds {args.folds} pooled, trials {held[0]}-{held[-1]}"
+    write_report(args.out, title, pooled, [n for n in parts[0].poses if n not in ("last_command", "constant_velocity",
+                 "persistence")], all_costs)  # fmt: skip
+    print(f"wrote {args.out}", file=sys.stderr)
 
 
 if __name__ == "__main__":

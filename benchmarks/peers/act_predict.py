@@ -1,11 +1,13 @@
-"""Predict the action chunk of every frame of a LeRobotDataset with a trained LeRobot policy: run in LeRobot's venv.
+"""Predict the action chunk of every frame of a LeRobotDataset with trained LeRobot policies: run in LeRobot's venv.
 
 Not part of the package (LeRobot pins another torch): :mod:`act` runs it with the venv's Python. Each frame's
-chunk comes from that frame's observation alone (ACT's ``n_obs_steps`` is 1), through the policy's own saved
-pre- and post-processors, with no temporal ensembling across later frames: what the package's windows get.
-Writes an ``.npz`` (``episode``, ``frame``: (N,), ``chunk``: (N, chunk_size, action_dim) float64) atomically;
-``--time_out`` instead times the policy step a controller would run, one frame already decoded (pre-processor,
-``predict_action_chunk``, post-processor), and writes its p50 / p99 in ms::
+chunk comes from that frame's observation alone (ACT's ``n_obs_steps`` is 1; a history travels in its
+``observation.environment_state``), through the policy's own saved pre- and post-processors; temporal ensembling
+over the chunks already seen is done afterwards, on the package's side. For each ``--policy`` (several
+checkpoints of one run: the dataset is read once) writes its ``--out`` ``.npz`` (``episode``, ``frame``: (N,),
+``chunk``: (N, chunk_size, action_dim) float64) atomically; ``--time_out`` instead times the policy step a
+controller would run, one frame already decoded (pre-processor, ``predict_action_chunk``, post-processor), and
+writes its p50 / p99 in ms::
 
     venv/bin/python benchmarks/peers/act_predict.py --policy RUN/checkpoints/last/pretrained_model \
         --dataset EXPORT --out chunks.npz
@@ -29,9 +31,9 @@ from tqdm import tqdm
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--policy", required=True, help="a pretrained_model folder that lerobot-train wrote")
+    parser.add_argument("--policy", nargs="+", required=True, help="pretrained_model folders that lerobot-train wrote")
     parser.add_argument("--dataset", required=True, help="the LeRobotDataset folder to predict every frame of")
-    parser.add_argument("--out", help="the .npz to write")
+    parser.add_argument("--out", nargs="+", help="the .npz to write, one per --policy")
     parser.add_argument("--time_out", help="time the one-frame policy step instead, into this .json")
     parser.add_argument("--time_steps", type=int, default=300)
     parser.add_argument("--batch_size", type=int, default=64)
@@ -39,22 +41,36 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
 
-    policy = ACTPolicy.from_pretrained(args.policy).to("cpu").eval()
-    preprocess, postprocess = make_pre_post_processors(policy.config, pretrained_path=args.policy)
     dataset = LeRobotDataset(f"local/{Path(args.dataset).name}", root=args.dataset, video_backend="pyav")
     if args.time_out:
+        policy, preprocess, postprocess = load(args.policy[0])
         time_steps(policy, preprocess, postprocess, dataset, args.time_steps, Path(args.time_out))
         return
-    loader = torch.utils.data.DataLoader(dataset, batch_size=args.batch_size, shuffle=False, num_workers=1)
+    if args.out is None or len(args.out) != len(args.policy):
+        parser.error("--out needs one .npz per --policy")
+    loader = torch.utils.data.DataLoader(dataset, batch_size=args.batch_size, shuffle=False, num_workers=0)
+    batches = [{k: v for k, v in batch.items() if k != "action"} for batch in loader]  # read once, kept
+    for folder, out in zip(args.policy, args.out, strict=True):
+        predict(folder, batches, Path(out), Path(args.dataset).name)
+
+
+def load(folder: str):  # type: ignore[no-untyped-def]
+    """The policy saved in ``folder`` on the CPU in eval mode, with its own pre- and post-processors."""
+    policy = ACTPolicy.from_pretrained(folder).to("cpu").eval()
+    preprocess, postprocess = make_pre_post_processors(policy.config, pretrained_path=folder)
+    return policy, preprocess, postprocess
+
+
+def predict(folder: str, batches: list[dict[str, torch.Tensor]], out: Path, name: str) -> None:
+    """Every frame's chunk from the policy in ``folder``, written to ``out`` atomically."""
+    policy, preprocess, postprocess = load(folder)
     episodes, frames, chunks = [], [], []
     with torch.inference_mode():
-        for batch in tqdm(loader, desc=f"ACT chunks {Path(args.dataset).name}", unit="batch"):
+        for batch in tqdm(batches, desc=f"ACT chunks {name} ({Path(folder).parent.name})", unit="batch"):
             episodes.append(batch["episode_index"].numpy())
             frames.append(batch["frame_index"].numpy())
-            observed = preprocess({k: v for k, v in batch.items() if k != "action"})
-            chunk = postprocess(policy.predict_action_chunk(observed))  # (B, chunk, action_dim)
+            chunk = postprocess(policy.predict_action_chunk(preprocess(dict(batch))))  # (B, chunk, action_dim)
             chunks.append(chunk.double().cpu().numpy())
-    out = Path(args.out)
     part = out.with_name(out.name + ".part")
     with part.open("wb") as file:
         np.savez_compressed(
