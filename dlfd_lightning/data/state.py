@@ -65,10 +65,9 @@ def command_offsets(pose: np.ndarray, command: np.ndarray, history: int, rows: n
         (len(rows), 7 * history) float64, the k = 1 offset first.
     """
     t = np.arange(len(pose)) if rows is None else np.asarray(rows)
-    offsets = []
-    for k in range(1, history + 1):
-        offsets.append(sent_before(pose, command, t, k) - pose[t])  # (R, 7)
-    return np.concatenate(offsets, axis=1) if offsets else np.zeros((len(t), 0))
+    before = t[:, None] - np.arange(1, history + 1)  # (R, K) the samples t-k, all k at once
+    sent = np.where((before >= 0)[..., None], command[np.maximum(before, 0)], pose[:1])  # (R, K, 7) f[t-k] or d[0]
+    return (sent - pose[t][:, None]).reshape(len(t), K.POSE_DIM * history)
 
 
 def state_fields(

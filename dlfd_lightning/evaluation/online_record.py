@@ -102,9 +102,11 @@ class OnlineRecord:
             DatasetError: For a value that is not finite or of the wrong shape, or an answer that would not be
                 finite; the record is then as it was.
         """
-        model, base = self._checked("forecast", model), self._checked("baseline", base)
-        own_std = None if std is None else self._checked("std", std)
-        label = None if command is None else self._checked("command", command, (7,))
+        given = {"forecast": model, "baseline": base, "std": std, "command": command}
+        values = {name: self._shaped(name, value) for name, value in given.items() if value is not None}
+        if not np.isfinite(sum(v.sum() for v in values.values())):  # NaN and inf propagate through the sums
+            self._refuse_nonfinite(values)
+        model, base, own_std, label = values["forecast"], values["baseline"], values.get("std"), values.get("command")
         state = self._learn(label[POS_SLICE]) if label is not None else self._state
         pose, gated, sent_std = self._answer(state, model, base, own_std)
         if not np.isfinite(pose.sum() + (0.0 if sent_std is None else sent_std.sum())):
@@ -125,18 +127,22 @@ class OnlineRecord:
         self._advance()
 
     # Internals -----------------------------------------------------------------------------------------------
-    def _checked(self, name: str, value: np.ndarray, shape: tuple[int, ...] | None = None) -> np.ndarray:
+    def _shaped(self, name: str, value: np.ndarray) -> np.ndarray:
         value = np.asarray(value, dtype=np.float64)
-        want = shape or (self.horizon, 7)
+        want = (7,) if name == "command" else (self.horizon, 7)
         if value.shape != want:
             raise DatasetError(f"sample {self.time}: the online record's {name} must be {want}, got {value.shape}")
-        if not np.isfinite(value.sum()):  # one sum: NaN and inf propagate, so a finite sum is a finite array
-            where = np.argwhere(~np.isfinite(value))[0].tolist()
-            raise DatasetError(
-                f"sample {self.time}: the online record's {name} holds {value[tuple(where)]} at {where}: "
-                "refused, the record is kept as it was"
-            )
         return value
+
+    def _refuse_nonfinite(self, values: dict[str, np.ndarray]) -> None:
+        for name, value in values.items():
+            bad = np.argwhere(~np.isfinite(value))
+            if len(bad):
+                where = bad[0].tolist()
+                raise DatasetError(
+                    f"sample {self.time}: the online record's {name} holds {value[tuple(where)]} at {where}: "
+                    "refused, the record is kept as it was"
+                )
 
     def _slot(self) -> slice:
         return slice(self._next * self.horizon, (self._next + 1) * self.horizon)

@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Final
@@ -34,7 +33,7 @@ from dlfd_lightning.apps.deploy.stream import StreamingPolicy, Window, calibrati
 from dlfd_lightning.core.errors import CheckpointError
 from dlfd_lightning.core.spec import DataSpec
 from dlfd_lightning.evaluation.deferral import Deferral
-from dlfd_lightning.evaluation.online import OnlineRule
+from dlfd_lightning.evaluation.online import REFERENCE, OnlineRule
 
 EXPORT_FORMAT: Final = "dlfd_lightning.onnx_policy"
 FORMAT_VERSION: Final = 1
@@ -166,10 +165,11 @@ class OnnxPolicy(StreamingPolicy):
     ) -> None:
         self.info = export if isinstance(export, ExportInfo) else read_export_info(export)
         super().__init__(self.info.spec, calibration, online if online is not None else self.info.online)
-        graphs, folder = self.info.values["graphs"], self.info.folder
-        self._encoder = None if self.info.reads_frames else inference_session(folder / graphs["encoder"], threads)
-        self._head = inference_session(folder / graphs["head"], threads)
+        self._graphs, folder = self.info.values["graphs"], self.info.folder
+        self._encoder = None if self.info.reads_frames else inference_session(folder / self._graphs["encoder"], threads)
+        self._head = inference_session(folder / self._graphs["head"], threads)
         self._outputs = [o.name for o in self._head.get_outputs()]  # pose, reference[, std]
+        self._reference_is_rules = self.info.values.get("residual_to") == REFERENCE
 
     @classmethod
     def from_export(
@@ -200,11 +200,11 @@ class OnnxPolicy(StreamingPolicy):
         if self._encoder is None:
             return frames  # (V, C, H, W): the head reads the window's frames
         features = self._encoder.run(None, {"frames": frames})[0]  # (V, F) float32
-        checked_output(f"the encoder graph {self.info.values['graphs']['encoder']}", self.sample, features=features)
+        checked_output(f"the encoder graph {self._graphs['encoder']}", self.sample, features=features)
         return features
 
-    def _predict(self, window: Window) -> tuple[np.ndarray, np.ndarray | None]:
-        feeds: Mapping[str, np.ndarray] = {
+    def _predict(self, window: Window) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+        feeds = {
             "inputs": window.inputs[None],  # (1, N, V, ...)
             "state": window.state[None],  # (1, N, D)
             "calibration": self.calibration,  # (1, V, C)
@@ -213,9 +213,11 @@ class OnnxPolicy(StreamingPolicy):
             "previous_pose": window.previous_pose[None],
             "last_command": window.last_command[None],
         }
-        out = dict(zip(self._outputs, self._head.run(None, dict(feeds)), strict=True))
-        checked_output(f"the head graph {self.info.values['graphs']['head']}", window.time, **out)
+        out = dict(zip(self._outputs, self._head.run(None, feeds), strict=True))
+        checked_output(f"the head graph {self._graphs['head']}", window.time, **out)
         pose, std = out["pose"], out.get("std")  # (1, H, 7) each
         if self.info.deferral is not None:
             pose = self.info.deferral.apply(pose, out["reference"], std)
-        return pose[0], None if std is None else std[0]
+        # the graph's reference is the online rule's baseline where the model corrects last_command: not computed twice
+        base = out["reference"][0] if self._reference_is_rules else None
+        return pose[0], None if std is None else std[0], base

@@ -140,13 +140,13 @@ class Policy(StreamingPolicy):
         checked_output(f"the frame encoder of {type(self.task).__name__}", self.sample, features=features)
         return features
 
-    def _predict(self, window: Window) -> tuple[np.ndarray, np.ndarray | None]:
+    def _predict(self, window: Window) -> tuple[np.ndarray, np.ndarray | None, None]:
         with torch.no_grad():
             out = self.task.predict_step(self.batch(window), 0)
         band = out.get(K.PRED_STD)  # (1, H, 7) or None
         pose, std = out[K.PRED_POSE][0].numpy(), None if band is None else band[0].numpy()  # (H, 7) each
         checked_output(f"{type(self.task).__name__}.predict_step", window.time, pose=pose, std=std)
-        return pose, std
+        return pose, std, None
 
     def batch(self, window: Window) -> dict[str, torch.Tensor]:
         """A batch of the one window, laid out as :class:`~dlfd_lightning.data.windows.WindowDataset` serves it."""

@@ -161,7 +161,8 @@ class StreamingPolicy:
     """A model run one sample at a time: the trial's history, its windows, its online rule; subclasses run the model.
 
     A subclass gives :meth:`_encode` (the sample's (V, C, H, W) uint8 frames -> what a window step holds) and
-    :meth:`_predict` (a :class:`Window` -> the (H, 7) poses and their (H, 7) std or None), each raising
+    :meth:`_predict` (a :class:`Window` -> the (H, 7) poses, their (H, 7) std or None, and the ``last_command``
+    forecast where its graph computes one, else None), each raising
     :class:`NonFiniteOutput` (:func:`~dlfd_lightning.apps.deploy.checks.checked_output`) rather than answering a
     value that is not finite.
 
@@ -290,7 +291,7 @@ class StreamingPolicy:
                 preprocess_frame(frame, self.frame_spec, small)
                 frame = small
             per_view.append(frame)
-        return np.stack(per_view)  # (V, C, H, W)
+        return np.stack(per_view) if len(per_view) > 1 else per_view[0][None]  # (V, C, H, W)
 
     def window(self) -> Window:
         """The window that ends at the newest sample."""
@@ -316,10 +317,12 @@ class StreamingPolicy:
         try:
             self._check_state(history.length - 1)
             window = self.window()
-            pose, std = self._predict(window)
+            pose, std, base = self._predict(window)
             if self._record is not None:
+                if base is None:
+                    base = last_command_baseline(window, self.spec.horizon)
                 try:
-                    pose, std = self._record.step(sent, pose, last_command_baseline(window, self.spec.horizon), std)
+                    pose, std = self._record.step(sent, pose, base, std)
                 except DatasetError as err:  # the record refuses a value that is not finite, keeping its state
                     raise NonFiniteOutput(f"{err}; {GO_ON}", window.time, "online rule") from err
         except BaseException:
@@ -346,6 +349,11 @@ class StreamingPolicy:
         """(V, C, H, W) uint8 frames of one sample -> what each window step holds for it."""
         raise NotImplementedError
 
-    def _predict(self, window: Window) -> tuple[np.ndarray, np.ndarray | None]:
-        """The window -> (H, 7) float64 poses and their (H, 7) std, or None without a band."""
+    def _predict(self, window: Window) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+        """The window -> the model's (H, 7) float64 poses, their std and the rule's baseline.
+
+        Returns:
+            The poses, their (H, 7) std (None without a band), and the (H, 7) ``last_command`` forecast the online
+            rule falls back to where the model computes it (None: :func:`last_command_baseline` gives it).
+        """
         raise NotImplementedError
