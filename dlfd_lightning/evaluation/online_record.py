@@ -20,6 +20,7 @@ been part of the trial. numpy alone.
 
 from __future__ import annotations
 
+import math
 from typing import Final
 
 import numpy as np
@@ -29,7 +30,7 @@ from dlfd_lightning.core.errors import DatasetError
 from dlfd_lightning.evaluation.deferral import shrink_toward
 from dlfd_lightning.evaluation.online_adapt import WEIGHT_RANGE, OnlineAdaptation
 from dlfd_lightning.evaluation.online_band import LOG_LIMIT, MISS_RATE, OnlineBand
-from dlfd_lightning.evaluation.online_gate import OnlineGate, kept_share
+from dlfd_lightning.evaluation.online_gate import OnlineGate
 
 # What a window keeps in the ring, per horizon step (columns): the adaptation's label-free part of its next row of
 # the record, [c.c, c, -c.r, -r, 1] (c the model's position correction, r the baseline's position), which a label
@@ -77,8 +78,11 @@ class OnlineRecord:
         forgetting = np.asarray(adaptation.forgetting if adaptation else (1.0,) * h, dtype=float)
         self._forgetting = np.repeat(forgetting[:, None], 9, axis=1)  # (H, 9) per row of the adaptation's sums
         self._prior = np.asarray(adaptation.prior if adaptation else (1.0,) * h, dtype=float)  # (H,)
-        self._width = np.asarray(gate.width if gate else (0.0,) * h, dtype=float)  # (H,)
+        width = np.asarray(gate.width if gate else (0.0,) * h, dtype=float)  # (H,)
+        self._switch = width == 0  # (H,) steps whose share is a switch at ratio 1
+        self._inverse_width = 1.0 / np.where(self._switch, 1.0, width)  # (H,) the falling share's slope elsewhere
         self._warmup = np.asarray(gate.warmup if gate else (0,) * h)  # (H,)
+        self._ones = np.ones((h, 1))
         self._rate = np.asarray(band.rate if band else (0.0,) * h, dtype=float)  # (H,)
         self._ring = np.zeros((h * h, _RING))  # (slot * H + step, column): the last H windows
         # row k of _arriving[i]: the ring row of window t-1-k at step k + 1, when window t would go to slot i
@@ -102,14 +106,15 @@ class OnlineRecord:
             DatasetError: For a value that is not finite or of the wrong shape, or an answer that would not be
                 finite; the record is then as it was.
         """
-        given = {"forecast": model, "baseline": base, "std": std, "command": command}
-        values = {name: self._shaped(name, value) for name, value in given.items() if value is not None}
-        if not np.isfinite(sum(v.sum() for v in values.values())):  # NaN and inf propagate through the sums
-            self._refuse_nonfinite(values)
-        model, base, own_std, label = values["forecast"], values["baseline"], values.get("std"), values.get("command")
+        model, base = self._shaped("forecast", model), self._shaped("baseline", base)
+        own_std = None if std is None else self._shaped("std", std)
+        label = None if command is None else self._shaped("command", command)
+        total = model.sum() + base.sum() + (0.0 if own_std is None else own_std.sum())
+        if not math.isfinite(total + (0.0 if label is None else label.sum())):  # NaN and inf propagate through sums
+            self._refuse_nonfinite({"forecast": model, "baseline": base, "std": own_std, "command": label})
         state = self._learn(label[POS_SLICE]) if label is not None else self._state
         pose, gated, sent_std = self._answer(state, model, base, own_std)
-        if not np.isfinite(pose.sum() + (0.0 if sent_std is None else sent_std.sum())):
+        if not math.isfinite(pose.sum() + (0.0 if sent_std is None else sent_std.sum())):
             raise DatasetError(
                 f"sample {self.time}: the online rule's answer is not finite from finite inputs; "
                 "the record is kept as it was"
@@ -134,8 +139,10 @@ class OnlineRecord:
             raise DatasetError(f"sample {self.time}: the online record's {name} must be {want}, got {value.shape}")
         return value
 
-    def _refuse_nonfinite(self, values: dict[str, np.ndarray]) -> None:
+    def _refuse_nonfinite(self, values: dict[str, np.ndarray | None]) -> None:
         for name, value in values.items():
+            if value is None:
+                continue
             bad = np.argwhere(~np.isfinite(value))
             if len(bad):
                 where = bad[0].tolist()
@@ -158,7 +165,7 @@ class OnlineRecord:
         """Window t's ring rows (see the columns above), written into its slot."""
         r = base[:, POS_SLICE]  # (H, 3)
         c = model[:, POS_SLICE] - r
-        ones = np.ones((self.horizon, 1))
+        ones = self._ones
         columns = [(c * c).sum(1, keepdims=True), c, -(c * r).sum(1, keepdims=True), -r, ones, c]
         columns += [gated[:, POS_SLICE], r, pose[:, POS_SLICE], r if std is None else std[:, POS_SLICE], ones]
         self._ring[self._slot()] = np.concatenate(columns, axis=1)  # (H, 25)
@@ -203,11 +210,21 @@ class OnlineRecord:
                 pose[:, POS_SLICE] += offset.T
         gated = pose
         if self.gate is not None:
-            share = kept_share(state[:, _OWN], state[:, _BASE], state[:, _KNOWN], self._width, self._warmup)  # (H,)
-            pose = shrink_toward(pose[None], base[None], share[None])[0]
+            pose = shrink_toward(pose[None], base[None], self._share(state)[None])[0]
         if self.band is not None and std is not None:
             std = std * np.exp(state[:, _LOG_M])[:, None]
         return pose, gated, std
+
+    def _share(self, state: np.ndarray) -> np.ndarray:
+        """(H,) the gate's share of the correction kept, from the record's summed errors and known labels.
+
+        :func:`~dlfd_lightning.evaluation.online_gate.kept_share`'s rule, with the width's two cases (a switch at
+        ratio 1, a slope) told apart once per record rather than at every sample.
+        """
+        own, base = state[:, _OWN], state[:, _BASE]
+        ratio = np.divide(own, base, out=np.zeros(self.horizon), where=base > 0)
+        falling = np.minimum(np.maximum(1.0 - (ratio - 1.0) * self._inverse_width, 0.0), 1.0)
+        return np.where(state[:, _KNOWN] < self._warmup, 1.0, np.where(self._switch, ratio <= 1.0, falling))
 
     def _theta(self, state: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(H,) the weight on the correction and (3, H) the offset, solved in closed form per step.
