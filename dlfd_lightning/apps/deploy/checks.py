@@ -10,6 +10,7 @@ Both are :class:`StepError`: the sample left nothing behind, and
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from typing import Any, Final
 
@@ -60,7 +61,7 @@ def refuse(sample: int, part: str, what: str) -> RefusedSample:
 def checked_output(source: str, sample: int, **outputs: np.ndarray | None) -> None:
     """Raise :class:`NonFiniteOutput` naming ``source`` (a graph) where one of its ``outputs`` is not finite."""
     for name, value in outputs.items():
-        if value is not None and not np.isfinite(value.sum()):  # NaN and inf propagate through the sum
+        if value is not None and not math.isfinite(value.sum()):  # NaN and inf propagate through the sum
             bad = np.argwhere(~np.isfinite(value))
             raise NonFiniteOutput(
                 f"sample {sample}: {source} answered {value[tuple(bad[0])]} in {name!r} at {bad[0].tolist()} "

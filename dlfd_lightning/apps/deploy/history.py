@@ -36,6 +36,7 @@ class TrialHistory:
         self._states = np.empty(0, dtype=np.float32)  # (capacity, D) each sample's robot state
         self._carried = np.empty(0, dtype=bool)  # (capacity,) True where the sample was carried forward
         self._undo: np.ndarray | None = None  # the placeholder f[t-1] the last append replaced
+        self._unpadded = np.zeros(0, dtype=bool)  # the pad of a window that starts inside the trial
 
     def __getattr__(self, name: str) -> np.ndarray:
         if name in TrialHistory.NAMES:
@@ -101,7 +102,9 @@ class TrialHistory:
         t = self.length - 1
         if t + 1 >= size:
             span = slice(t + 1 - size, t + 1)
-            return self._inputs[span], self._states[span], np.zeros(size, dtype=bool), self._carried[span]
+            if len(self._unpadded) != size:
+                self._unpadded = np.zeros(size, dtype=bool)  # shared by every full window (the models only read it)
+            return self._inputs[span], self._states[span], self._unpadded, self._carried[span]
         steps = np.arange(t - size + 1, t + 1)  # (N,)
         pad = steps < 0
         steps = np.maximum(steps, 0)  # the first sample repeated where the window starts before the trial
