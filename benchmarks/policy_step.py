@@ -1,18 +1,23 @@
-"""Latency of one streaming-policy step, PyTorch and onnxruntime side by side, against the camera's frame budget.
+"""Latency of one streaming-policy step, PyTorch and onnxruntime side by side, against its graphs and the frame budget.
 
 Runs a model over a real trial sample by sample, as the control loop would, through the torch
 :class:`~dlfd_lightning.apps.deploy.policy.Policy` and through the
 :class:`~dlfd_lightning.apps.deploy.onnx_policy.OnnxPolicy` of its export (written to a temporary folder first), on
 the same trial and the same threads. It times (a) one ``step`` with frames already decoded and resized to the
-model's size (uint8 arrays), and (b) decoding the sample's frame of every view from its mp4 plus the ``step`` that
-resizes it. Prints p50 and p99 of each and the step's p99 against its goal (torch 5 ms, onnxruntime 1 ms; frames
-arrive every 40 ms), with the online rule the model ships (``--online none`` times the raw model)::
+model's size (uint8 arrays), (b) decoding the sample's frame of every view from its mp4 plus the ``step`` that
+resizes it, (c) the step's graphs alone (onnxruntime: the encoder and head sessions; torch: the encoder and the
+task's ``predict_step``) re-run on the very inputs the step handed them, and (d) the online rule's record within
+the step. Passes of (a) and (c) alternate, so both meet the same load. Prints p50 and p99 of (a) and (b), p50 of
+(c) and (d), the step's p50 over its graphs' (what the window, the checks, the state and the rule add), the rule's
+share of the step, and the step's p99 against its goal (torch 5 ms, onnxruntime 1 ms; frames arrive every 40 ms),
+with the online rule the model ships (``--online none`` times the raw model)::
 
     python benchmarks/policy_step.py --from zoo:dense_ensemble_dlfd_p1 --root ../shared/d-lfd --trial 46
     python benchmarks/policy_step.py --from zoo:gru_dlfd_p1 --root ../shared/d-lfd --trial 46
     python benchmarks/policy_step.py --from BEST.ckpt --encoder_ckpt FCNN.ckpt --backends onnxruntime
 
-Time on a quiet machine (the script prints the load average): other processes on the cores make the tail long.
+Time on a quiet machine (the script prints the load average): other processes on the cores make the tail long;
+the ratios, measured in one run, move less.
 """
 
 from __future__ import annotations
@@ -21,7 +26,9 @@ import argparse
 import os
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -37,6 +44,10 @@ from dlfd_lightning.data.frames import FrameSpec, preprocess_frame
 from dlfd_lightning.data.sources import open_source
 from dlfd_lightning.evaluation.online import OnlineRule
 
+CLOCKS = {"wall": time.perf_counter, "cpu": time.process_time}
+"""``--clock``: wall time, or the process's CPU time (all its threads), which time spent waiting for a core does not
+inflate: on a machine whose cores other processes share, the step's Python and its graphs compared as work done."""
+CLOCK = CLOCKS["wall"]
 GOAL_MS = {"torch": 5.0, "onnxruntime": 1.0}
 """Step p99 goals (frames arrive every 40 ms), with the model's online rule on."""
 
@@ -83,15 +94,79 @@ def decoded_frames(trial: Trial, views: list[str], spec: FrameSpec) -> dict[str,
     return small
 
 
-def time_steps(policy: StreamingPolicy, trial: Trial, small: dict[str, list[np.ndarray]]) -> list[float]:
-    """(a): seconds of each step on frames already decoded and resized."""
+class Timed:
+    """A callable of the policy (a graph, the rule's record) that times each call and keeps its arguments."""
+
+    def __init__(self, call: Callable[..., Any]) -> None:
+        self.call = call
+        self.calls: list[tuple[tuple[Any, ...], dict[str, Any]]] = []
+        self.seconds: list[float] = []
+
+    def __call__(self, *args: Any, **kwargs: Any) -> Any:
+        start = CLOCK()
+        out = self.call(*args, **kwargs)
+        self.seconds.append(CLOCK() - start)
+        self.calls.append((args, kwargs))
+        return out
+
+    def replay(self, index: int) -> float:
+        """Seconds of kept call ``index`` run again on its own arguments, alone."""
+        args, kwargs = self.calls[index]
+        start = CLOCK()
+        self.call(*args, **kwargs)
+        return CLOCK() - start
+
+
+def graphs_of(policy: StreamingPolicy) -> list[Timed]:
+    """Wrap what runs the model's graphs in ``policy`` (in place), in the order a step calls them."""
+    graphs = []
+    if isinstance(policy, OnnxPolicy):
+        for name in ("_encoder", "_head"):
+            session = getattr(policy, name)
+            if session is not None:
+                timed = Timed(session.run)
+                session_proxy = type("TimedSession", (), {"run": staticmethod(timed)})()
+                setattr(policy, name, session_proxy)
+                graphs.append(timed)
+        return graphs
+    assert isinstance(policy, Policy)
+    if policy.encoder is not None:
+        timed = Timed(policy.encoder.encode_views)
+        policy.encoder.encode_views = timed  # type: ignore[method-assign]
+        graphs.append(timed)
+    elif policy._frame_encoder is not None:
+        timed = Timed(policy._frame_encoder)
+        policy._frame_encoder = timed  # type: ignore[assignment]
+        graphs.append(timed)
+    timed = Timed(policy.task.predict_step)
+    policy.task.predict_step = timed  # type: ignore[method-assign]
+    return [*graphs, timed]
+
+
+def time_steps(
+    policy: StreamingPolicy, trial: Trial, small: dict[str, list[np.ndarray]]
+) -> tuple[list[float], list[float]]:
+    """(a): seconds of each step on frames already decoded and resized, and (d) of its rule's record."""
     policy.reset()
+    rule: Timed | None = None
+    if policy._record is not None:
+        rule = Timed(policy._record.step)
+        policy._record.step = rule  # type: ignore[method-assign]
     seconds = []
     for t in range(len(trial.arm2_pose)):
         frames = {view: small[view][t] for view in small}
-        start = time.perf_counter()
+        start = CLOCK()
         policy.step(frames, measurement(trial, t))
-        seconds.append(time.perf_counter() - start)
+        seconds.append(CLOCK() - start)
+    return seconds, rule.seconds if rule is not None else []
+
+
+def time_graphs(graphs: list[Timed], samples: int) -> list[float]:
+    """(c): seconds of each sample's graphs re-run on the inputs its step gave them (the last pass's), in the
+    step's order (the encoder, then the head, sample by sample: each evicts the other from the caches as there)."""
+    seconds = [sum(g.replay(len(g.calls) - samples + t) for g in graphs) for t in range(samples)]
+    for g in graphs:
+        g.calls.clear()
     return seconds
 
 
@@ -103,7 +178,7 @@ def time_decode_and_steps(policy: StreamingPolicy, trial: Trial, views: list[str
     policy.reset()
     seconds = []
     for t in range(len(trial.arm2_pose)):
-        start = time.perf_counter()
+        start = CLOCK()
         for view, capture in captures.items():
             while position[view] < trial.frame_index[t]:  # a sample may reuse the frame of the previous one
                 ok, frame = capture.read()
@@ -111,7 +186,7 @@ def time_decode_and_steps(policy: StreamingPolicy, trial: Trial, views: list[str
                     raise SystemExit(f"{trial.videos[view]} ended before frame {trial.frame_index[t]}")
                 current[view], position[view] = frame, position[view] + 1
         policy.step(dict(current), measurement(trial, t))
-        seconds.append(time.perf_counter() - start)
+        seconds.append(CLOCK() - start)
     for capture in captures.values():
         capture.release()
     return seconds
@@ -129,7 +204,10 @@ def main() -> None:
     parser.add_argument(
         "--online", choices=("shipped", "none"), default="shipped", help="the model's own online rule, or none"
     )
+    parser.add_argument("--clock", choices=sorted(CLOCKS), default="wall", help="what the timings count (see CLOCKS)")
     args = parser.parse_args()
+    global CLOCK
+    CLOCK = CLOCKS[args.clock]
     torch.set_num_threads(args.threads)
 
     task, encoder = load_model(args.source, args.encoder_ckpt)
@@ -150,22 +228,36 @@ def main() -> None:
         small = decoded_frames(trial, views, FrameSpec(spec.image_size, grayscale=spec.in_chans == 1))
         rows = []
         for backend, policy in policies.items():
+            graphs = graphs_of(policy)
             time_steps(policy, trial, small)  # a pass to warm up: the first steps pay one-off allocations
-            step = percentiles([s for _ in range(args.repeats) for s in time_steps(policy, trial, small)])
+            time_graphs(graphs, len(trial.arm2_pose))
+            steps, bare, rule = [], [], []
+            for _ in range(args.repeats):  # step and graph passes alternate: both meet the same load
+                step_seconds, rule_seconds = time_steps(policy, trial, small)
+                steps += step_seconds
+                rule += rule_seconds
+                bare += time_graphs(graphs, len(trial.arm2_pose))
+            step = percentiles(steps)
             decode = percentiles([s for _ in range(args.repeats) for s in time_decode_and_steps(policy, trial, views)])
-            rows.append((backend, *decode, *step, step[1] / GOAL_MS[backend]))
+            graph50 = percentiles(bare)[0]
+            rule50 = percentiles(rule)[0] if rule else 0.0
+            rows.append((backend, *decode, *step, graph50, rule50))
 
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     print(
         f"{args.source} ({type(task).__name__}): views {views}, window {spec.window}, image {list(spec.image_size)}, "
         f"horizon {spec.horizon}; trial {args.trial}, {args.repeats} x {len(trial.arm2_pose)} steps; "
-        f"{args.threads} threads; load average {load:.2f}\nonline rule: {task.online_rule().describe()}"
+        f"{args.threads} threads; {args.clock} clock; load average {load:.2f}\n"
+        f"online rule: {task.online_rule().describe()}"
     )
-    print(f"{'backend':<13}{'decode+step p50':>17}{'p99':>11}{'step p50':>11}{'p99':>11}   step p99 / goal")
-    for backend, d50, d99, s50, s99, ratio in rows:  # widths hold a 999.99 ms tail on a loaded machine
+    print(
+        f"{'backend':<13}{'decode+step p50':>17}{'p99':>11}{'step p50':>11}{'p99':>11}{'graphs p50':>13}"
+        f"{'step/graphs':>13}{'rule p50':>11}{'rule/step':>11}   step p99 / goal"
+    )
+    for backend, d50, d99, s50, s99, g50, r50 in rows:  # widths hold a 999.99 ms tail on a loaded machine
         print(
-            f"{backend:<13}{d50:>14.2f} ms{d99:>8.2f} ms{s50:>8.2f} ms{s99:>8.2f} ms   "
-            f"{ratio:.2f}x the {GOAL_MS[backend]:g} ms goal"
+            f"{backend:<13}{d50:>14.2f} ms{d99:>8.2f} ms{s50:>8.2f} ms{s99:>8.2f} ms{g50:>10.2f} ms{s50 / g50:>12.2f}x"
+            f"{r50:>8.3f} ms{100 * r50 / s50:>10.1f}%   {s99 / GOAL_MS[backend]:.2f}x the {GOAL_MS[backend]:g} ms goal"
         )
 
 
