@@ -23,7 +23,7 @@ as a LeRobotDataset. For each forward fold of a finished ``cv --scheme forward``
    ruled against ruled); training wall time and the policy step's p50 / p99 on 2 threads.
 
 The budget (2 CPU cores, no GPU): batch 64, ``dim_model`` 128, ``dim_feedforward`` 512 (LeRobot's layers and
-VAE otherwise: 2.0 M parameters, ample for 28-value states: the package's head has 22 k), learning rate 1e-4,
+VAE otherwise: 2.0 M parameters, about the package's five dense members together), learning rate 1e-4,
 ``chunk_size`` = ``n_action_steps`` = 25 (the package's horizon), one thread a run (torch's two threads spin
 against a concurrent run on 2 cores). Every stage's output is written atomically and skipped when present::
 
