@@ -136,19 +136,19 @@ def frames_of(dataset: Path) -> int:
 
 def choose_checkpoint(
     python: Path, run: Path, val_data: Path, val: Predictions, variant: str, kin: Any, val_trials: Sequence[int]
-) -> tuple[int, list[dict[str, float]]]:
-    """The step of the checkpoint with the lowest validation error, and every checkpoint's (its curve)."""
+) -> tuple[int, list[dict[str, float]], np.ndarray]:
+    """The step of the checkpoint with the lowest validation error, every checkpoint's (its curve), its poses."""
     found = checkpoints(run)
     if not found:
         raise SystemExit(f"{run}: no checkpoint: rerun this command to train it")
     outs = [run.parent / f"{variant}-val" / f"{step}.npz" for step in found]
     predict(python, list(found.values()), val_data, outs)
-    curve = []
+    curve, poses = [], {}
     for step, out in zip(found, outs, strict=True):
-        poses = act_poses(out, val, val_trials, VARIANTS[variant]["action"], kin)
-        curve.append({"step": step, "val_error_mm": mean_error(val.with_pose(variant, poses), variant)})
-    best = min(curve, key=lambda r: r["val_error_mm"])
-    return int(best["step"]), curve
+        poses[step] = act_poses(out, val, val_trials, VARIANTS[variant]["action"], kin)  # (N, H, 7)
+        curve.append({"step": step, "val_error_mm": mean_error(val.with_pose(variant, poses[step]), variant)})
+    best = int(min(curve, key=lambda r: r["val_error_mm"])["step"])
+    return best, curve, poses[best]
 
 
 def write_curve(folder: Path, variant: str, curve: list[dict[str, float]], per_epoch: float, best: int) -> None:
@@ -180,23 +180,22 @@ def run_variant(
     run = folder / f"{variant}-run"
     if not args.score_only:
         train(python, data["train"], run, SETTINGS, steps, save_every)
-    best, curve = choose_checkpoint(python, run, data["val"], val, variant, kin, split["val_trials"])
+    best, curve, on_val = choose_checkpoint(python, run, data["val"], val, variant, kin, split["val_trials"])
     write_curve(folder, variant, curve, per_epoch, best)
+    found = checkpoints(run)
     test_chunks = folder / f"{variant}-test" / f"chunks-{best}.npz"
-    predict(python, [checkpoints(run)[best]], data["test"], [test_chunks])
+    predict(python, [found[best]], data["test"], [test_chunks])
     action = VARIANTS[variant]["action"]
-    val_chunks = folder / f"{variant}-val" / f"{best}.npz"
     raw = act_poses(test_chunks, pred, split["test_trials"], action, kin)
     poses = {variant: raw, f"{variant}+ensemble": act_poses(test_chunks, pred, split["test_trials"], action, kin, True)}
     if rule_kind != "none":  # the package's rule, chosen on ACT's own validation windows (no band: ACT has none)
-        on_val = Predictions(val.trial, val.t, val.true, val.mask, {**val.poses, variant: act_poses(
-            val_chunks, val, split["val_trials"], action, kin)})  # fmt: skip
-        rule = choose_online_rule(on_val, rule_kind, model=variant)
+        ruled = Predictions(val.trial, val.t, val.true, val.mask, {**val.poses, variant: on_val})
+        rule = choose_online_rule(ruled, rule_kind, model=variant)
         poses[f"{variant}+rule"] = rule.apply(pred.with_pose(variant, raw), variant)
-    latency = step_latency(python, checkpoints(run)[best], data["test"], folder / f"{variant}-latency.json")
+    latency = step_latency(python, found[best], data["test"], folder / f"{variant}-latency.json")
     last = curve[-1]["val_error_mm"]
     back = curve[max(len(curve) - 3, 0)]["val_error_mm"]  # two checkpoints (10 epochs) before the last
-    cost = {"train_s": wall_seconds(run), "epochs": max(checkpoints(run)) / per_epoch,
+    cost = {"train_s": wall_seconds(run), "epochs": max(found) / per_epoch,
             "best_epoch": best / per_epoch, "val_error_mm": min(r["val_error_mm"] for r in curve),
             "last_change": last / back - 1.0, **latency}  # fmt: skip
     return poses, cost
